@@ -1,0 +1,182 @@
+"""Read the device's MCAP logs (INTERFACES.md section 5) into numpy columns for calibration.
+
+Only the topics calibration needs are decoded: ``/sensors`` (one message per assembled MCU sample,
+SI signals by name) and ``/action`` (the command after safety). Times are ``t_mono`` in seconds.
+All messages of a topic are decoded with one ``json.loads`` call (fast on long 1 kHz logs).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
+from calibration.errors import CalibrationError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+SENSORS_TOPIC = "/sensors"
+ACTION_TOPIC = "/action"
+
+# Logical sensor channel -> accepted /sensors keys (first present wins). The DBC signal names come
+# first; frame-qualified names distinguish the two FSR insoles.
+SENSOR_KEYS: dict[str, tuple[str, ...]] = {
+    "angle": ("EncCount", "ENCODER.EncCount", "orthosis_angle"),
+    "force": ("LcCode", "LOADCELL.LcCode", "cable_force"),
+    "heel_r": ("FSR_RIGHT.HeelCode", "FSR_RIGHT_HeelCode", "HeelCode_R", "HeelCode"),
+    "fore_r": ("FSR_RIGHT.ForeCode", "FSR_RIGHT_ForeCode", "ForeCode_R", "ForeCode"),
+    "heel_l": ("FSR_LEFT.HeelCode", "FSR_LEFT_HeelCode", "HeelCode_L"),
+    "fore_l": ("FSR_LEFT.ForeCode", "FSR_LEFT_ForeCode", "ForeCode_L"),
+}
+REQUIRED_SENSORS = ("angle", "heel_r", "fore_r")
+
+
+@dataclass(frozen=True)
+class TrialLog:
+    """Columns of one log. ``sensors`` maps logical channel (SENSOR_KEYS) -> values at ``sensor_t`` (s);
+    ``command`` (0..1) at ``action_t`` (s); both sorted by time."""
+
+    path: Path
+    sha256: str
+    sensor_t: np.ndarray
+    sensors: dict[str, np.ndarray]
+    action_t: np.ndarray
+    command: np.ndarray
+    truncated: bool = False
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.sensor_t[-1] - self.sensor_t[0]) if self.sensor_t.size > 1 else 0.0
+
+    @property
+    def has_left_fsr(self) -> bool:
+        return "heel_l" in self.sensors and "fore_l" in self.sensors
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _collect(path: Path, allow_truncated: bool) -> tuple[dict[str, list[bytes]], bool]:
+    wanted = {SENSORS_TOPIC, ACTION_TOPIC}
+    out: dict[str, list[bytes]] = {SENSORS_TOPIC: [], ACTION_TOPIC: []}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for _schema, channel, message in reader.iter_messages(topics=list(wanted), log_time_order=False):
+                out[channel.topic].append(message.data)
+        return out, False
+    except Exception as exc:  # noqa: BLE001 - any failure of the indexed read means a damaged file
+        first_error = exc
+    # The summary at the end is missing or corrupt: the file is truncated (logger killed or still open).
+    out = {SENSORS_TOPIC: [], ACTION_TOPIC: []}
+    try:
+        with open(path, "rb") as f:
+            for record in _stream_messages(f, wanted):
+                out[record[0]].append(record[1])
+    except Exception:  # noqa: BLE001 - reading stops at the first damaged record, as intended
+        pass
+    n = len(out[SENSORS_TOPIC])
+    if not allow_truncated:
+        raise CalibrationError(
+            f"{path}: the MCAP file is truncated or damaged ({type(first_error).__name__}: {first_error}); "
+            f"{n} /sensors messages are readable before the damage. Was the logger stopped cleanly? "
+            "Re-run afo-calibrate with --allow-truncated to calibrate from the readable part."
+        )
+    return out, True
+
+
+def _stream_messages(f, wanted: set[str]):
+    """Yield (topic, data) of wanted messages in file order, up to the first damaged record."""
+    channels: dict[int, str] = {}
+    for record in StreamReader(f, validate_crcs=True).records:
+        if isinstance(record, Channel):
+            channels[record.id] = record.topic
+        elif isinstance(record, Message) and channels.get(record.channel_id) in wanted:
+            yield channels[record.channel_id], record.data
+
+
+def _decode(raw: list[bytes], topic: str, path: Path) -> list[dict]:
+    if not raw:
+        return []
+    try:
+        msgs = json.loads(b"[" + b",".join(raw) + b"]")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CalibrationError(
+            f"{path}: {topic} messages are not JSON ({exc}); calibration reads the JSON-encoded device logs "
+            "of INTERFACES.md section 5"
+        ) from None
+    if not all(isinstance(m, dict) for m in msgs[:1]):
+        raise CalibrationError(f"{path}: {topic} messages must be JSON objects")
+    return msgs
+
+
+def _column(msgs: list[dict], key: str) -> np.ndarray:
+    nan = float("nan")
+    vals = [m.get(key, nan) for m in msgs]
+    try:
+        return np.asarray(vals, dtype=float)
+    except (TypeError, ValueError):
+        return np.asarray([v if isinstance(v, (int, float)) else nan for v in vals], dtype=float)
+
+
+def read_trial(path: str | Path, allow_truncated: bool = False) -> TrialLog:
+    """Read one device log. Raises CalibrationError for a missing, non-MCAP, truncated or incomplete file."""
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError(f"{p}: log file not found; pass the .mcap files written by afo-device")
+    with open(p, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        raise CalibrationError(
+            f"{p}: not an MCAP file (it does not start with the MCAP magic bytes); pass the .mcap log "
+            "written by the device, not a calibration, YAML or CSV file"
+        )
+    raw, truncated = _collect(p, allow_truncated)
+    sensors_msgs = _decode(raw[SENSORS_TOPIC], SENSORS_TOPIC, p)
+    action_msgs = _decode(raw[ACTION_TOPIC], ACTION_TOPIC, p)
+    if not sensors_msgs:
+        raise CalibrationError(
+            f"{p}: no {SENSORS_TOPIC} messages; the log must be recorded with sensor logging on (afo-device "
+            "writes one /sensors message per MCU sample)"
+        )
+    present = set(sensors_msgs[0])
+    for m in sensors_msgs[1:50]:
+        present |= set(m)
+    sensors: dict[str, np.ndarray] = {}
+    for logical, keys in SENSOR_KEYS.items():
+        key = next((k for k in keys if k in present), None)
+        if key is not None:
+            sensors[logical] = _column(sensors_msgs, key)
+    missing = [c for c in REQUIRED_SENSORS if c not in sensors]
+    if missing:
+        wanted = {c: SENSOR_KEYS[c] for c in missing}
+        raise CalibrationError(
+            f"{p}: {SENSORS_TOPIC} lacks channel(s) {missing} (accepted keys: {wanted}; the log has "
+            f"{sorted(present)}); record with the encoder and the right FSR insole connected"
+        )
+    t = _column(sensors_msgs, "t_mono")
+    order = np.argsort(t, kind="stable")
+    t = t[order]
+    sensors = {k: v[order] for k, v in sensors.items()}
+    if action_msgs:
+        at = _column(action_msgs, "t_mono")
+        cmd = _column(action_msgs, "command")
+        o = np.argsort(at, kind="stable")
+        at, cmd = at[o], cmd[o]
+    else:
+        at, cmd = np.empty(0), np.empty(0)
+    good = np.isfinite(t)
+    if not good.all():
+        t = t[good]
+        sensors = {k: v[good] for k, v in sensors.items()}
+    return TrialLog(p, sha256_file(p), t, sensors, at, cmd, truncated)
