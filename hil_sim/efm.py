@@ -1,0 +1,481 @@
+"""Elastic foundation model (EFM) contact between a fixed triangle mesh and spheres: the pHRI law.
+
+The law is the one of Simbody's `ElasticFoundationForce` (used by OpenSim's `ElasticFoundationForce`),
+checked numerically against OpenSim 4.6 (tests/test_efm_opensim.py). Every mesh face carries one
+independent spring at its centroid p, with the face's area A. For a sphere (centre c, radius r):
+
+  a spring acts only if its centroid is inside the sphere, |p - c| < r;
+  u     = (p - c) / |p - c|            unit vector from the sphere centre through the centroid;
+  d     = r - |p - c|                  spring compression, m;
+  q     = c + r u                      contact point on the sphere surface (where the force acts);
+  v     = velocity of the sphere's material point at q relative to the mesh (v_c + w x (q - c));
+  v_n   = v . u                        approach speed (> 0: pressing deeper), m/s;
+  f     = k A d (1 + c_d v_n)          normal force; the spring is dropped if f <= 0;
+  v_t   = v - v_n u, s = |v_t|;  x = s / v_tr
+  mu    = min(x, 1) (mu_d + 2 (mu_s - mu_d) / (1 + x^2)) + mu_v s     (Stribeck, viscous in s/m)
+  F_q   = -f u - f mu v_t / s          force ON THE SPHERE at q (the mesh gets the opposite).
+
+Note the normal direction is the sphere's radial direction through each centroid, not the face normal;
+dissipation is (1 + c_d v_n), not Hunt-Crossley's (1 + 1.5 c_d v_n); the potential energy 0.5 k A d^2
+is counted for every compressed spring, even one dropped by f <= 0 (as Simbody does).
+
+Units: SI (m, m/s, rad/s, N, N*m, J). Everything is in the mesh frame with the mesh at rest. For a moving
+mesh pass the relative motion: `velocity` = v_sphere(c) - v_mesh(c) (the mesh body's material point at
+the sphere centre) and `angular_velocity` = w_sphere - w_mesh, both expressed in the mesh frame.
+
+`elastic_foundation_force` is the pure reference function. `EfmMesh` caches centroids, normals and areas
+and evaluates several spheres per call, with force, torque about a given point and application point; it
+runs a small C kernel (built once with the system C compiler into a cache folder) and falls back to an
+equivalent vectorised numpy path when no compiler is available (`AFO_EFM_BACKEND=numpy|c|auto`).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+EFM_PARAM_KEYS = (
+    "stiffness",
+    "dissipation",
+    "static_friction",
+    "dynamic_friction",
+    "viscous_friction",
+    "transition_velocity",
+)
+
+
+@dataclass(frozen=True)
+class EfmParams:
+    """EFM material parameters (defaults: the paper's Table I, EFM column).
+
+    stiffness:           N/m^3, pressure per unit compression of the foundation.
+    dissipation:         s/m, c_d in f = k A d (1 + c_d v_n).
+    static_friction:     mu_s, reached at slip speed = transition_velocity.
+    dynamic_friction:    mu_d, approached at high slip speed.
+    viscous_friction:    mu_v, s/m, adds mu_v * slip speed to the coefficient.
+    transition_velocity: m/s, Stribeck transition slip speed (> 0).
+    """
+
+    stiffness: float = 1.0e9
+    dissipation: float = 5.0
+    static_friction: float = 0.7
+    dynamic_friction: float = 0.5
+    viscous_friction: float = 0.3
+    transition_velocity: float = 0.2
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"EFM parameter {f.name!r} must be a finite number >= 0, got {value!r}")
+        if self.transition_velocity <= 0.0:
+            raise ValueError(
+                f"EFM parameter 'transition_velocity' must be > 0 m/s, got {self.transition_velocity!r}"
+            )
+
+    @classmethod
+    def from_mapping(cls, params: Mapping[str, float] | EfmParams) -> EfmParams:
+        """Validate a mapping with exactly the keys of `EFM_PARAM_KEYS` (floats, SI)."""
+        if isinstance(params, EfmParams):
+            return params
+        if not isinstance(params, Mapping):
+            raise TypeError(f"EFM params must be a mapping with keys {EFM_PARAM_KEYS}, got {type(params).__name__}")
+        missing = [k for k in EFM_PARAM_KEYS if k not in params]
+        unknown = [k for k in params if k not in EFM_PARAM_KEYS]
+        if missing or unknown:
+            raise KeyError(
+                f"EFM params: missing {missing}, unknown {unknown}; expected exactly {list(EFM_PARAM_KEYS)}"
+            )
+        try:
+            values = {k: float(params[k]) for k in EFM_PARAM_KEYS}
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"EFM params must all be numbers, got {dict(params)!r}") from exc
+        return cls(**values)
+
+    def as_array(self) -> np.ndarray:
+        """(6,) float64 in the order of `EFM_PARAM_KEYS`."""
+        return np.array([getattr(self, k) for k in EFM_PARAM_KEYS], dtype=np.float64)
+
+
+TABLE_I_EFM = EfmParams()
+
+
+# --------------------------------------------------------------------------------------------- geometry
+
+
+def _as_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 3:
+        raise ValueError(f"vertices must have shape (V>=3, 3) in m, got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("vertices contain NaN or inf; fix the mesh file")
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] < 1:
+        raise ValueError(f"faces must have shape (F>=1, 3) of vertex indices, got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integer vertex indices, got dtype {f.dtype}")
+    if f.min() < 0 or f.max() >= v.shape[0]:
+        raise ValueError(f"faces index vertices 0..{v.shape[0] - 1}, found {f.min()}..{f.max()} (0-based?)")
+    return v, f.astype(np.int64)
+
+
+def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroids (F, 3) m, unit normals (F, 3) (right-hand rule on the vertex order), areas (F,) m^2."""
+    v, f = _as_mesh(vertices, faces)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    centroids = (a + b + c) / 3.0
+    cross = np.cross(b - a, c - a)
+    twice_area = np.linalg.norm(cross, axis=1)
+    if np.any(twice_area <= 0.0):
+        bad = np.flatnonzero(twice_area <= 0.0)[:5].tolist()
+        raise ValueError(f"degenerate (zero-area) faces {bad}...; remove them from the mesh")
+    return centroids, cross / twice_area[:, None], 0.5 * twice_area
+
+
+def _vec3(x, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be a finite 3-vector in the mesh frame, got {x!r}")
+    return a
+
+
+def _spring_terms(
+    centroids: np.ndarray,
+    areas: np.ndarray,
+    center: np.ndarray,
+    radius: float,
+    velocity: np.ndarray,
+    omega: np.ndarray | None,
+    p: EfmParams,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per-spring forces on the sphere (K, 3), their points (K, 3) and the potential energy (J)."""
+    rel = centroids - center
+    dist2 = np.einsum("ij,ij->i", rel, rel)
+    idx = np.flatnonzero((dist2 < radius * radius) & (dist2 > 0.0))
+    if idx.size == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), 0.0
+    dist = np.sqrt(dist2[idx])
+    u = rel[idx] / dist[:, None]
+    depth = radius - dist
+    area = areas[idx]
+    energy = float(0.5 * p.stiffness * np.sum(area * depth * depth))
+    points = center + radius * u
+    vel = np.broadcast_to(velocity, u.shape)
+    if omega is not None:
+        vel = vel + np.cross(omega, radius * u)
+    vn = np.einsum("ij,ij->i", vel, u)
+    f = p.stiffness * area * depth * (1.0 + p.dissipation * vn)
+    keep = f > 0.0
+    u, f, vel, vn, points = u[keep], f[keep], vel[keep], vn[keep], points[keep]
+    vt = vel - vn[:, None] * u
+    slip = np.sqrt(np.einsum("ij,ij->i", vt, vt))
+    x = slip / p.transition_velocity
+    mu = np.minimum(x, 1.0) * (
+        p.dynamic_friction + 2.0 * (p.static_friction - p.dynamic_friction) / (1.0 + x * x)
+    ) + p.viscous_friction * slip
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_hat = np.where(slip[:, None] > 0.0, vt / slip[:, None], 0.0)
+    forces = -f[:, None] * (u + mu[:, None] * t_hat)
+    return forces, points, energy
+
+
+def elastic_foundation_force(
+    vertices,
+    faces,
+    sphere_center,
+    sphere_radius: float,
+    sphere_velocity,
+    params: Mapping[str, float] | EfmParams,
+    sphere_angular_velocity=None,
+) -> np.ndarray:
+    """Force (3,) in N ON THE SPHERE from the fixed mesh, mesh frame (law in the module docstring).
+
+    vertices (V, 3) m; faces (F, 3) vertex indices; sphere_center (3,) m; sphere_radius m;
+    sphere_velocity (3,) m/s of the sphere centre relative to the mesh; params: mapping with the keys of
+    `EFM_PARAM_KEYS`; sphere_angular_velocity (3,) rad/s relative to the mesh (None: no spin).
+    """
+    p = EfmParams.from_mapping(params)
+    centroids, _, areas = face_geometry(vertices, faces)
+    radius = float(sphere_radius)
+    if not (math.isfinite(radius) and radius > 0.0):
+        raise ValueError(f"sphere_radius must be a positive finite length in m, got {sphere_radius!r}")
+    omega = None if sphere_angular_velocity is None else _vec3(sphere_angular_velocity, "sphere_angular_velocity")
+    forces, _, _ = _spring_terms(
+        centroids, areas, _vec3(sphere_center, "sphere_center"), radius,
+        _vec3(sphere_velocity, "sphere_velocity"), omega, p,
+    )
+    return forces.sum(axis=0) if forces.shape[0] else np.zeros(3)
+
+
+# ------------------------------------------------------------------------------------ batched fast path
+
+
+@dataclass(frozen=True)
+class EfmContact:
+    """Result of `EfmMesh.contact` for S spheres, all in the mesh frame.
+
+    force:            (S, 3) N, total EFM force on each sphere.
+    torque:           (S, 3) N*m, moment of that sphere's spring forces about the reference point.
+    point:            (S, 3) m, application point: force-magnitude-weighted mean of the spring contact
+                      points (on the sphere surface); the sphere centre when nothing touches. The force
+                      applied there reproduces `torque` only up to the (small) friction couple; apply
+                      force + torque about the body's own reference point for an exact wrench.
+    n_springs:        (S,) number of springs that carry force.
+    potential_energy: (S,) J, 0.5 k A d^2 summed over compressed springs.
+    """
+
+    force: np.ndarray
+    torque: np.ndarray
+    point: np.ndarray
+    n_springs: np.ndarray
+    potential_energy: np.ndarray
+
+    @property
+    def total_force(self) -> np.ndarray:
+        """(3,) N, sum over spheres (e.g. both shank spheres on one body)."""
+        return self.force.sum(axis=0)
+
+    @property
+    def total_torque(self) -> np.ndarray:
+        """(3,) N*m, sum over spheres (meaningful when they share one reference point)."""
+        return self.torque.sum(axis=0)
+
+
+_N_IN = 13  # per sphere: centre(3) radius(1) velocity(3) angular velocity(3) reference point(3)
+_N_OUT = 11  # per sphere: force(3) torque(3) point(3) energy(1) n_springs(1)
+
+_KERNEL_SOURCE = r"""
+#include <math.h>
+/* EFM springs of one fixed mesh against n_spheres spheres; see hil_sim/efm.py for the law and layout.
+   in:  per sphere c[3] r v[3] w[3] ref[3];  par: k c_d mu_s mu_d mu_v v_tr;
+   out: per sphere F[3] T[3] P[3] E n. Returns the total number of force-carrying springs. */
+int efm_contact(int n_faces, const double *cen, const double *area, const double *lo, const double *hi,
+                int n_spheres, const double *in, const double *par, double *out)
+{
+    const double k = par[0], cd = par[1], mus = par[2], mud = par[3], muv = par[4], vtr = par[5];
+    int total = 0;
+    for (int s = 0; s < n_spheres; ++s) {
+        const double *q = in + 13 * s;
+        double *o = out + 11 * s;
+        const double cx = q[0], cy = q[1], cz = q[2], r = q[3], r2 = q[3] * q[3];
+        double F[3] = {0, 0, 0}, T[3] = {0, 0, 0}, P[3] = {0, 0, 0}, wsum = 0, E = 0;
+        int n = 0;
+        int near = cx + r > lo[0] && cx - r < hi[0] && cy + r > lo[1] && cy - r < hi[1]
+                   && cz + r > lo[2] && cz - r < hi[2];
+        for (int i = 0; near && i < n_faces; ++i) {
+            const double rx = cen[3 * i] - cx, ry = cen[3 * i + 1] - cy, rz = cen[3 * i + 2] - cz;
+            const double d2 = rx * rx + ry * ry + rz * rz;
+            if (!(d2 < r2) || d2 <= 0.0) continue;
+            const double dist = sqrt(d2), depth = r - dist;
+            const double ux = rx / dist, uy = ry / dist, uz = rz / dist;
+            E += 0.5 * k * area[i] * depth * depth;
+            const double ax = r * ux, ay = r * uy, az = r * uz;      /* contact point - centre */
+            const double vx = q[4] + q[8] * az - q[9] * ay;
+            const double vy = q[5] + q[9] * ax - q[7] * az;
+            const double vz = q[6] + q[7] * ay - q[8] * ax;
+            const double vn = vx * ux + vy * uy + vz * uz;
+            const double f = k * area[i] * depth * (1.0 + cd * vn);
+            if (!(f > 0.0)) continue;
+            double fx = -f * ux, fy = -f * uy, fz = -f * uz;
+            const double tx = vx - vn * ux, ty = vy - vn * uy, tz = vz - vn * uz;
+            const double slip = sqrt(tx * tx + ty * ty + tz * tz);
+            if (slip > 0.0) {
+                const double x = slip / vtr;
+                const double ff = f * ((x < 1.0 ? x : 1.0) * (mud + 2.0 * (mus - mud) / (1.0 + x * x))
+                                       + muv * slip) / slip;
+                fx -= ff * tx; fy -= ff * ty; fz -= ff * tz;
+            }
+            const double px = cx + ax, py = cy + ay, pz = cz + az;
+            F[0] += fx; F[1] += fy; F[2] += fz;
+            const double lx = px - q[10], ly = py - q[11], lz = pz - q[12];
+            T[0] += ly * fz - lz * fy; T[1] += lz * fx - lx * fz; T[2] += lx * fy - ly * fx;
+            const double m = sqrt(fx * fx + fy * fy + fz * fz);
+            P[0] += m * px; P[1] += m * py; P[2] += m * pz; wsum += m;
+            ++n;
+        }
+        o[0] = F[0]; o[1] = F[1]; o[2] = F[2]; o[3] = T[0]; o[4] = T[1]; o[5] = T[2];
+        if (wsum > 0.0) { o[6] = P[0] / wsum; o[7] = P[1] / wsum; o[8] = P[2] / wsum; }
+        else { o[6] = cx; o[7] = cy; o[8] = cz; }
+        o[9] = E; o[10] = (double)n;
+        total += n;
+    }
+    return total;
+}
+"""
+
+_KERNEL: ctypes.CDLL | None = None
+_KERNEL_ERROR: str | None = None
+
+
+def _kernel_cache_dir() -> Path:
+    env = os.environ.get("AFO_EFM_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "afo-controller" / "efm"
+
+
+def _load_kernel() -> ctypes.CDLL | None:
+    """Build (once per source version, into the cache folder) and load the C kernel; None if impossible."""
+    global _KERNEL, _KERNEL_ERROR
+    if _KERNEL is not None or _KERNEL_ERROR is not None:
+        return _KERNEL
+    tag = hashlib.sha256(_KERNEL_SOURCE.encode()).hexdigest()[:16]
+    try:
+        cache = _kernel_cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        lib_path = cache / f"efm_kernel_{tag}.so"
+        if not lib_path.is_file():
+            compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+            if compiler is None:
+                raise RuntimeError("no C compiler (cc/gcc) on PATH")
+            with tempfile.TemporaryDirectory(dir=cache) as tmp:
+                src = Path(tmp) / "efm_kernel.c"
+                src.write_text(_KERNEL_SOURCE)
+                tmp_lib = Path(tmp) / lib_path.name
+                subprocess.run(
+                    [compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
+                    check=True, capture_output=True, timeout=120,
+                )
+                os.replace(tmp_lib, lib_path)  # atomic: concurrent builders never see a partial file
+        lib = ctypes.CDLL(str(lib_path))
+        fn = lib.efm_contact
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] + [ctypes.c_void_p] * 3
+        _KERNEL = lib
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        detail = getattr(exc, "stderr", b"") or b""
+        _KERNEL_ERROR = f"{exc} {detail.decode(errors='replace')[:500]}".strip()
+    return _KERNEL
+
+
+def compiled_kernel_available() -> bool:
+    """True when the C kernel could be built and loaded here."""
+    return _load_kernel() is not None
+
+
+class EfmMesh:
+    """A fixed EFM mesh with cached spring data (centroids, normals, areas) and its material parameters.
+
+    backend: "auto" (C kernel if it builds, else numpy; env AFO_EFM_BACKEND overrides), "c" (required,
+    raises if unavailable) or "numpy".
+    """
+
+    def __init__(
+        self,
+        vertices,
+        faces,
+        params: Mapping[str, float] | EfmParams = TABLE_I_EFM,
+        backend: str | None = None,
+    ) -> None:
+        self.params = EfmParams.from_mapping(params)
+        self.vertices, self.faces = _as_mesh(vertices, faces)
+        centroids, normals, areas = face_geometry(self.vertices, self.faces)
+        self.centroids = np.ascontiguousarray(centroids)
+        self.normals = np.ascontiguousarray(normals)
+        self.areas = np.ascontiguousarray(areas)
+        for a in (self.vertices, self.centroids, self.normals, self.areas):
+            a.setflags(write=False)
+        self._lo = np.ascontiguousarray(self.centroids.min(axis=0))
+        self._hi = np.ascontiguousarray(self.centroids.max(axis=0))
+        self._par = self.params.as_array()
+        choice = (backend or os.environ.get("AFO_EFM_BACKEND") or "auto").lower()
+        if choice not in ("auto", "c", "numpy"):
+            raise ValueError(f"EFM backend must be 'auto', 'c' or 'numpy', got {choice!r}")
+        kernel = _load_kernel() if choice in ("auto", "c") else None
+        if choice == "c" and kernel is None:
+            raise RuntimeError(f"EFM C kernel unavailable ({_KERNEL_ERROR}); install a C compiler or use 'numpy'")
+        if choice == "auto" and kernel is None:
+            warnings.warn(f"EFM C kernel unavailable ({_KERNEL_ERROR}); using the slower numpy path", stacklevel=2)
+        self.backend = "c" if kernel is not None else "numpy"
+        self._fn = kernel.efm_contact if kernel is not None else None
+        self._bufs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        bufs = self._bufs.get(n)
+        if bufs is None:
+            bufs = (np.zeros((n, _N_IN)), np.zeros((n, _N_OUT)))
+            self._bufs[n] = bufs
+        return bufs
+
+    def contact(self, centers, radii, velocities, angular_velocities=None, ref_point=None) -> EfmContact:
+        """EFM on S spheres at once, mesh frame, SI.
+
+        centers (S, 3) m; radii (S,) or scalar m; velocities (S, 3) m/s of the centres relative to the
+        mesh; angular_velocities (S, 3) rad/s relative to the mesh or None; ref_point (3,) or (S, 3) m,
+        the point torques are taken about (None: each sphere's centre).
+        """
+        c = np.asarray(centers, dtype=np.float64)
+        if c.ndim == 1:
+            c = c[None, :]
+        n = c.shape[0]
+        buf_in, buf_out = self._buffers(n)
+        try:
+            buf_in[:, 0:3] = c
+            buf_in[:, 3] = radii
+            buf_in[:, 4:7] = velocities
+            buf_in[:, 7:10] = 0.0 if angular_velocities is None else angular_velocities
+            buf_in[:, 10:13] = c if ref_point is None else ref_point
+        except ValueError as exc:
+            raise ValueError(
+                f"EFM contact inputs must be centers (S,3), radii (S,), velocities (S,3), angular_velocities "
+                f"(S,3), ref_point (3,) or (S,3) with S={n}: {exc}"
+            ) from exc
+        if not np.all(np.isfinite(buf_in)):
+            raise ValueError("EFM contact inputs contain NaN or inf; check the physics state")
+        if np.any(buf_in[:, 3] <= 0.0):
+            raise ValueError(f"sphere radii must be > 0 m, got {buf_in[:, 3].tolist()}")
+        if self._fn is not None:
+            self._fn(
+                self.n_faces, self.centroids.ctypes.data, self.areas.ctypes.data, self._lo.ctypes.data,
+                self._hi.ctypes.data, n, buf_in.ctypes.data, self._par.ctypes.data, buf_out.ctypes.data,
+            )
+            out = buf_out.copy()
+        else:
+            out = self._contact_numpy(buf_in)
+        return EfmContact(
+            force=out[:, 0:3], torque=out[:, 3:6], point=out[:, 6:9],
+            n_springs=out[:, 10].astype(np.int64), potential_energy=out[:, 9],
+        )
+
+    def _contact_numpy(self, buf_in: np.ndarray) -> np.ndarray:
+        out = np.zeros((buf_in.shape[0], _N_OUT))
+        for s, row in enumerate(buf_in):
+            c, r = row[0:3], row[3]
+            out[s, 6:9] = c
+            if np.any(c + r <= self._lo) or np.any(c - r >= self._hi):
+                continue
+            omega = row[7:10] if np.any(row[7:10]) else None
+            forces, points, energy = _spring_terms(self.centroids, self.areas, c, r, row[4:7], omega, self.params)
+            out[s, 9] = energy
+            if forces.shape[0] == 0:
+                continue
+            out[s, 0:3] = forces.sum(axis=0)
+            out[s, 3:6] = np.cross(points - row[10:13], forces).sum(axis=0)
+            mag = np.linalg.norm(forces, axis=1)
+            out[s, 6:9] = (mag @ points) / mag.sum()
+            out[s, 10] = forces.shape[0]
+        return out
+
+    def force(self, center, radius: float, velocity, angular_velocity=None) -> np.ndarray:
+        """Force (3,) N on one sphere; same result as `elastic_foundation_force` on this mesh."""
+        w = None if angular_velocity is None else np.asarray(angular_velocity, dtype=np.float64)[None, :]
+        return self.contact(
+            np.asarray(center, dtype=np.float64)[None, :], radius,
+            np.asarray(velocity, dtype=np.float64)[None, :], w,
+        ).force[0]
