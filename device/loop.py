@@ -1,0 +1,503 @@
+"""The soft real-time control loop.
+
+`Controller.step(now_ns)` is one control period: drain the bus (non-blocking), decode and check E2E,
+assemble consistent samples, build the observation, compensate the actuator delay, run the policy,
+apply safety, and send ACT_COMMAND (every period, tagged with the sample id it was computed from),
+PC_HEARTBEAT (100 Hz) and PC_CONTROL (on change and at 10 Hz). `run()` paces `step()` on absolute
+deadlines; a HIL lockstep driver calls `step()` directly with its own clock.
+
+Nothing raises out of `step()` or `run()`: any exception becomes a latched fault with the safe output
+(command 0, Valve = 0 vent) in the same period, and is logged.
+Times: host monotonic clock, integer ns. Commands: activation 0..1.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Optional, Protocol
+
+import can
+
+from device.calibration import Calibration
+from device.config import DeviceConfig
+from device.delay import DelayCompensator, make_compensator
+from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler
+from device.protocol import Contract, CounterChecker, FrameError
+from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
+from device.timing import DeadlinePacer, TimingStats, TimingSummary, apply_realtime
+
+__all__ = ["Controller", "CycleOutput", "Logger", "Policy", "RunSummary"]
+
+HEARTBEAT_PERIOD_NS = 10_000_000  # PC_HEARTBEAT at 100 Hz
+CONTROL_PERIOD_NS = 100_000_000  # PC_CONTROL refresh at 10 Hz (plus on change)
+SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
+
+
+class Policy(Protocol):
+    """What the loop needs of a policy: the action vector for one observation (contract units)."""
+
+    def run(self, obs: Any) -> Any: ...
+
+
+class Logger(Protocol):
+    """What the loop needs of the logger: non-blocking `log(topic, t_ns, message_dict)`."""
+
+    def log(self, topic: str, t_ns: int, message: dict) -> Any: ...
+
+
+@dataclass
+class CycleOutput:
+    """What one `step()` sent: command (0..1), valve (1 drive / 0 vent), lifecycle state, sample id."""
+
+    command: float
+    valve: int
+    state: State
+    sample_id: int
+
+
+@dataclass
+class RunSummary:
+    """Counts and timing of a run (`/run/summary`)."""
+
+    frames_received: int
+    frames_logged: int
+    frames_sent: int
+    e2e_errors: int
+    bus_errors: int
+    samples: int
+    final_state: str
+    final_reason: str
+    faults: int
+    timing: Optional[TimingSummary] = None
+    realtime_notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {
+            "frames_received": self.frames_received,
+            "frames_logged": self.frames_logged,
+            "frames_sent": self.frames_sent,
+            "e2e_errors": self.e2e_errors,
+            "bus_errors": self.bus_errors,
+            "samples": self.samples,
+            "final_state": self.final_state,
+            "final_reason": self.final_reason,
+            "faults": self.faults,
+            "timing": None if self.timing is None else self.timing.as_dict(),
+            "realtime_notes": list(self.realtime_notes),
+        }
+
+
+class Controller:
+    """One device controller bound to a bus, a policy, a calibration, a codec and a logger."""
+
+    def __init__(
+        self,
+        config: DeviceConfig,
+        bus: can.BusABC,
+        policy: Policy,
+        codec: Contract,
+        calibration: Optional[Calibration] = None,
+        logger: Optional[Logger] = None,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.config = config
+        self.bus = bus
+        self.policy = policy
+        self.codec = codec
+        self.calibration = calibration if calibration is not None else Calibration(
+            body_weight_n=config.sensors.body_weight_n
+        )
+        self.logger = logger
+        self.clock = clock
+        self.period_ns = config.period_ns
+        sensors = config.sensors
+        optional = tuple(f for f in SENSOR_FRAMES if f not in sensors.required_frames)
+        self.assembler = SampleAssembler(sensors.required_frames, optional)
+        self.observation = ObservationBuilder(sensors, self.calibration)
+        nominal_dt = 1.0 / (sensors.mcu_rate_hz or config.rate_hz)
+        self.delay: DelayCompensator = make_compensator(
+            config.delay,
+            self.calibration.actuator.delay_s,
+            nominal_dt,
+            sensors.heel_strike_bw,
+            sensors.default_stride_s,
+        )
+        self.safety = SafetySupervisor(config.safety, 1.0 / config.rate_hz)
+        self.counters = CounterChecker()
+        self.stats = TimingStats()
+        self._inp = CycleInputs()
+        self._limits = config.safety.sensor_limits
+        # ids
+        fid = codec.frame_id
+        self._id_status = fid("MCU_STATUS")
+        self._id_pc_control = fid("PC_CONTROL")
+        self._sensor_ids = {fid(n) for n in SENSOR_FRAMES}
+        self._enc_act = codec.encoder("ACT_COMMAND")
+        self._enc_hb = codec.encoder("PC_HEARTBEAT")
+        self._enc_ctl = codec.encoder("PC_CONTROL")
+        self._id_act = fid("ACT_COMMAND")
+        self._id_hb = fid("PC_HEARTBEAT")
+        self._id_ctl = fid("PC_CONTROL")
+        self._tx_counter = {self._id_act: 0, self._id_hb: 0, self._id_ctl: 0}
+        self._msg = can.Message(is_extended_id=False, dlc=8)
+        # state
+        self.frames_received = 0
+        self.frames_sent = 0
+        self.e2e_errors = 0
+        self.bus_errors = 0
+        self.samples = 0
+        self.sample_id = 0
+        self.obs: Optional[list[float]] = None
+        self.obs_policy: Optional[list[float]] = None
+        self.raw_action = 0.0
+        self._t0: Optional[int] = None
+        self._next_hb = 0
+        self._next_ctl = 0
+        self._last_ctl: Optional[tuple[int, int, int]] = None
+        self._reset_pulse = False
+        self._reset_pending = False
+        self._estop_request = False
+        self._stop_request = threading.Event()
+        self._pending_overrun = False
+        self._logged_transitions = 0
+        self.cycle = 0
+        self.last_output = CycleOutput(0.0, 0, self.safety.state, 0)
+        self.realtime_notes: list[str] = []
+
+    # ------------------------------------------------------------------ external requests
+    def request_estop(self) -> None:
+        """Operator e-stop: the next period faults to the safe state (latched)."""
+        self._estop_request = True
+
+    def request_reset(self) -> None:
+        """Explicit fault reset (next period); also pulses PC_CONTROL.ResetFault to the MCU."""
+        self._reset_pending = True
+
+    def request_stop(self) -> None:
+        """Graceful stop: fade the command out, vent, and let `run()` return."""
+        self._stop_request.set()
+
+    # ------------------------------------------------------------------ logging helpers
+    def _log(self, topic: str, t_ns: int, msg: dict) -> None:
+        lg = self.logger
+        if lg is not None:
+            try:
+                lg.log(topic, t_ns, msg)
+            except Exception as exc:  # the logger must never take the loop down
+                self.logger = None
+                print(f"afo-device: logging disabled after error: {exc!r}", file=sys.stderr)
+
+    def _flush_transitions(self) -> None:
+        tr = self.safety.transitions
+        while self._logged_transitions < len(tr):
+            t = tr[self._logged_transitions]
+            self._logged_transitions += 1
+            self._log(
+                "/safety/state",
+                t.t_ns,
+                {"t_mono": t.t_ns, "state": t.to_state.name, "from": t.from_state.name, "reason": t.reason},
+            )
+
+    # ------------------------------------------------------------------ bus I/O
+    def _send(self, arb_id: int, data: bytes, now_ns: int) -> None:
+        msg = self._msg
+        msg.arbitration_id = arb_id
+        msg.data = bytearray(data)
+        msg.timestamp = now_ns * 1e-9
+        try:
+            self.bus.send(msg, timeout=0)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.bus_errors += 1
+            self._inp.bus_errors += 1
+            self._log("/can/tx", now_ns, {"t_mono": now_ns, "id": arb_id, "data": data.hex(), "error": str(exc)})
+            return
+        self.frames_sent += 1
+        self._log("/can/tx", now_ns, {"t_mono": now_ns, "id": arb_id, "data": data.hex()})
+
+    def _next_counter(self, arb_id: int) -> int:
+        c = self._tx_counter[arb_id]
+        self._tx_counter[arb_id] = (c + 1) & 0xF
+        return c
+
+    def _drain(self, now_ns: int, inp: CycleInputs) -> Optional[Sample]:
+        """Receive everything queued (bounded per period); returns the newest completed sample."""
+        latest: Optional[Sample] = None
+        recv = self.bus.recv
+        decode = self.codec.decode
+        counters = self.counters
+        for _ in range(self.config.realtime.max_frames_per_cycle):
+            try:
+                msg = recv(timeout=0)
+            except (can.CanError, OSError) as exc:
+                inp.bus_errors += 1
+                self.bus_errors += 1
+                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": -1, "data": "", "ok": False,
+                                              "error": f"bus error: {exc}"})
+                break
+            if msg is None:
+                break
+            self.frames_received += 1
+            data = bytes(msg.data)
+            arb = msg.arbitration_id
+            if msg.is_error_frame:
+                inp.bus_errors += 1
+                self.bus_errors += 1
+                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
+                                              "error": "CAN error frame"})
+                continue
+            try:
+                dec = decode(arb, data)
+            except FrameError as exc:
+                inp.e2e_errors += 1
+                self.e2e_errors += 1
+                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
+                                              "error": f"{type(exc).__name__}: {exc}"})
+                continue
+            verdict = counters.check(arb, dec.counter)
+            if not verdict.ok:
+                inp.e2e_errors += 1
+                self.e2e_errors += 1
+                err = f"counter {verdict.kind}" + (f" ({verdict.lost} lost)" if verdict.lost else "")
+                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
+                                              "error": err})
+                if verdict.kind == "repeated":
+                    continue
+            else:
+                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": True,
+                                              "error": None})
+            if arb in self._sensor_ids:
+                sample = self.assembler.add(dec.name, dec.sample_id, dec.signals, now_ns)
+                if sample is not None:
+                    self._consume_sample(sample, inp)
+                    latest = sample
+            elif arb == self._id_status:
+                sig = dec.signals
+                inp.last_mcu_status_ns = now_ns
+                inp.mcu_state = int(sig["McuState"])
+                inp.mcu_reset_count = int(sig["ResetCount"])
+            elif arb == self._id_pc_control:  # another node (operator panel) asserting e-stop
+                if dec.signals.get("EStop", 0) >= 0.5:
+                    self._estop_request = True
+        return latest
+
+    def _consume_sample(self, sample: Sample, inp: CycleInputs) -> None:
+        obs = self.observation.update(sample)
+        self.samples += 1
+        self.sample_id = sample.sample_id
+        inp.last_sample_ns = sample.t_ns
+        si = self.observation.si
+        msg = {"t_mono": sample.t_ns, "sample_id": sample.sample_id}
+        msg.update(si)
+        self._log("/sensors", sample.t_ns, msg)
+        self.obs = obs
+        self.obs_policy = self.delay.apply(self.observation.t_s, obs)
+
+    # ------------------------------------------------------------------ one control period
+    def step(self, now_ns: int) -> CycleOutput:
+        """One control period at time `now_ns`. Never raises; returns what was sent."""
+        inp = self._inp
+        inp.now_ns = now_ns
+        inp.e2e_errors = 0
+        inp.bus_errors = 0
+        inp.overrun = self._pending_overrun
+        self._pending_overrun = False
+        safety = self.safety
+        if self._t0 is None:
+            self._t0 = now_ns
+            self._next_hb = now_ns
+            self._next_ctl = now_ns
+        try:
+            if self._reset_pending:
+                self._reset_pending = False
+                if safety.reset(now_ns):
+                    self._reset_pulse = True
+                    self.counters.reset()
+            new = self._drain(now_ns, inp)
+            if new is not None:
+                self._evaluate(now_ns, inp)
+            inp.estop = self._estop_request
+            if self.config.safety.auto_start and not self._stop_request.is_set():
+                if safety.state is State.CONFIGURED:
+                    safety.arm(inp)
+                if safety.state is State.ARMED:
+                    safety.start(inp)
+            if self._stop_request.is_set():
+                safety.stop(now_ns)
+            command, valve = safety.update(inp)
+        except Exception as exc:  # noqa: BLE001 - the loop must never raise
+            safety.fault(now_ns, f"internal error: {type(exc).__name__}: {exc}")
+            command, valve = 0.0, 0
+        if not (0.0 <= command <= 1.0) or math.isnan(command):
+            safety.fault(now_ns, f"internal error: command {command!r} outside 0..1")
+            command, valve = 0.0, 0
+        try:
+            self._transmit(now_ns, command, valve)
+        except Exception as exc:  # noqa: BLE001
+            safety.fault(now_ns, f"internal error while sending: {type(exc).__name__}: {exc}")
+        self._flush_transitions()
+        self.cycle += 1
+        out = self.last_output
+        out.command, out.valve, out.state, out.sample_id = command, valve, safety.state, self.sample_id
+        return out
+
+    def _evaluate(self, now_ns: int, inp: CycleInputs) -> None:
+        """Policy on the newest observation, plus NaN and range checks."""
+        obs = self.obs
+        pol_obs = self.obs_policy
+        si = self.observation.si
+        inp.non_finite = first_non_finite(si)
+        if inp.non_finite is None:
+            for i, v in enumerate(pol_obs):
+                if not math.isfinite(v):
+                    inp.non_finite = f"observation {OBSERVATION_NAMES[i]}"
+                    break
+        inp.out_of_range = first_limit_violation(si, self._limits)
+        inp.policy_error = None
+        raw = 0.0
+        if inp.non_finite is None:
+            try:
+                raw = float(self.policy.run(pol_obs)[0])
+            except Exception as exc:  # noqa: BLE001 - any policy failure is a fault, not a crash
+                inp.policy_error = f"{type(exc).__name__}: {exc}"
+            else:
+                if not math.isfinite(raw):
+                    inp.non_finite = "policy action"
+                    raw = 0.0
+        inp.raw_command = raw
+        self.raw_action = raw
+        sid = self.sample_id
+        self._log("/observation", now_ns, {"t_mono": now_ns, "sample_id": sid, "values": list(obs),
+                                           "names": list(OBSERVATION_NAMES), "policy_input": list(pol_obs)})
+
+    def _transmit(self, now_ns: int, command: float, valve: int) -> None:
+        safety = self.safety
+        sid = self.sample_id
+        code = {"Command": command, "Valve": valve}
+        act = self._enc_act(code, self._next_counter(self._id_act), sid)
+        self._send(self._id_act, act, now_ns)
+        self._log("/action", now_ns, {"t_mono": now_ns, "sample_id": sid, "raw": self.raw_action,
+                                      "command": command, "valve": valve, "state": safety.state.name})
+        if now_ns >= self._next_hb:
+            self._next_hb += HEARTBEAT_PERIOD_NS
+            if self._next_hb <= now_ns:
+                self._next_hb = now_ns + HEARTBEAT_PERIOD_NS
+            uptime = ((now_ns - self._t0) // 1_000_000) & 0xFFFF
+            hb = self._enc_hb({"PcState": int(safety.state), "UptimeMs": uptime},
+                              self._next_counter(self._id_hb), sid)
+            self._send(self._id_hb, hb, now_ns)
+        st = safety.state
+        enable = 1 if st is State.RUNNING or st is State.STOPPING else 0
+        estop = 1 if st is State.FAULT else 0
+        ctl = (enable, estop, 1 if self._reset_pulse else 0)
+        if ctl != self._last_ctl or now_ns >= self._next_ctl:
+            self._next_ctl = now_ns + CONTROL_PERIOD_NS
+            self._last_ctl = ctl
+            data = self._enc_ctl({"Enable": ctl[0], "EStop": ctl[1], "ResetFault": ctl[2]},
+                                 self._next_counter(self._id_ctl), sid)
+            self._send(self._id_ctl, data, now_ns)
+            self._reset_pulse = False
+
+    # ------------------------------------------------------------------ paced loop
+    def run(
+        self,
+        duration_s: Optional[float] = None,
+        cycles: Optional[int] = None,
+        install_signal_handlers: bool = False,
+        realtime: bool = True,
+    ) -> RunSummary:
+        """Pace `step()` on absolute deadlines for `duration_s` seconds or `cycles` periods (or until
+        `request_stop()` / SIGINT / SIGTERM), then fade out, vent and return the summary."""
+        if install_signal_handlers and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self.request_stop())
+        if realtime:
+            self.realtime_notes = apply_realtime(self.config.realtime)
+            for note in self.realtime_notes:
+                print(f"afo-device: {note}", file=sys.stderr)
+        clock = self.clock
+        period = self.period_ns
+        pacer = DeadlinePacer(period, spin_ns=int(self.config.realtime.spin_us * 1e3), clock=clock)
+        end_ns = None if duration_s is None else pacer.start_ns + int(duration_s * 1e9)
+        stop_deadline: Optional[int] = None
+        stats = self.stats
+        n = 0
+        try:
+            while True:
+                if cycles is not None and n >= cycles:
+                    self.request_stop()
+                wake = pacer.wait()
+                if end_ns is not None and wake >= end_ns:
+                    self.request_stop()
+                if self._stop_request.is_set() and stop_deadline is None:
+                    stop_deadline = wake + int((self.config.safety.fade_out_s + 0.05) * 1e9)
+                missed_before = pacer.missed
+                self.step(wake)
+                done = clock()
+                compute = done - wake
+                overrun = done > pacer.deadline_ns + period or pacer.missed > missed_before
+                self._pending_overrun = overrun
+                lateness = wake - pacer.deadline_ns
+                stats.record(lateness, compute, overrun)
+                self._log("/timing", wake, {"t_mono": wake, "cycle": self.cycle, "period_error_us": lateness * 1e-3,
+                                            "compute_us": compute * 1e-3, "overrun": overrun})
+                n += 1
+                if stop_deadline is not None and (
+                    self.safety.state is not State.RUNNING and self.safety.state is not State.STOPPING
+                    or wake >= stop_deadline
+                ):
+                    break
+        except BaseException as exc:  # noqa: BLE001 - KeyboardInterrupt etc.: still end vented
+            self.safety.fault(clock(), f"loop interrupted: {type(exc).__name__}: {exc}")
+        finally:
+            self._final_safe_frames()
+        return self.summary(pacer.missed)
+
+    def _final_safe_frames(self) -> None:
+        """Command 0 + vent and Enable = 0, whatever state we are in (best effort)."""
+        now = self.clock()
+        try:
+            if self.safety.state is State.RUNNING or self.safety.state is State.STOPPING:
+                self.safety.fault(now, "shutdown before fade-out completed")
+            act = self._enc_act({"Command": 0.0, "Valve": 0}, self._next_counter(self._id_act), self.sample_id)
+            self._send(self._id_act, act, now)
+            ctl = self._enc_ctl({"Enable": 0, "EStop": 0, "ResetFault": 0}, self._next_counter(self._id_ctl),
+                                self.sample_id)
+            self._send(self._id_ctl, ctl, now)
+        except Exception as exc:  # noqa: BLE001
+            print(f"afo-device: could not send the final safe frames: {exc}", file=sys.stderr)
+        self._flush_transitions()
+
+    def summary(self, missed_deadlines: int = 0) -> RunSummary:
+        """Counts so far; `frames_logged` is what the logger accepted on `/can/rx`."""
+        timing = self.stats.summary(missed_deadlines) if len(self.stats.compute_us) else None
+        return RunSummary(
+            frames_received=self.frames_received,
+            frames_logged=_logged_count(self.logger, "/can/rx"),
+            frames_sent=self.frames_sent,
+            e2e_errors=self.e2e_errors,
+            bus_errors=self.bus_errors,
+            samples=self.samples,
+            final_state=self.safety.state.name,
+            final_reason=self.safety.reason,
+            faults=self.safety.fault_count,
+            timing=timing,
+            realtime_notes=self.realtime_notes,
+        )
+
+
+def _logged_count(logger: Any, topic: str) -> int:
+    """Messages the logger accepted on `topic` (0 without a logger)."""
+    if logger is None:
+        return 0
+    counts = getattr(logger, "counts", None)
+    if callable(counts):
+        counts = counts()
+    if isinstance(counts, dict):
+        return int(counts.get(topic, 0))
+    return 0

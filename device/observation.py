@@ -1,0 +1,327 @@
+"""From decoded sensor frames to the policy's 8-element observation (INTERFACES.md §3, §6).
+
+Pipeline, one consistent MCU sample at a time:
+
+1. `SampleAssembler` collects decoded sensor frames by their 12-bit `SampleId` and releases a sample
+   only when every required frame of that id has arrived; older incomplete samples are dropped.
+2. `sample_to_si` turns the DBC-decoded values into physical SI quantities (rad, N, N*m) with the
+   nominal sensor models (FSR conductance law, load-cell zero, FSR zero codes from calibration).
+3. `ObservationBuilder` derives what the hardware lacks (velocities by a 2nd-order low-pass
+   differentiator; ankle = orthosis; left GRF mirrored, zero or measured; horizontal GRF = 0),
+   normalises GRF by body weight (BW) and applies the calibration ``obs = scale * si + offset``.
+
+Angles are rad (dorsiflexion +, plantarflexion -), velocities rad/s, forces N, GRF observations BW.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Optional
+
+from device.calibration import Calibration
+from device.config import SensorConfig
+
+__all__ = [
+    "OBSERVATION_NAMES",
+    "LowPassDifferentiator",
+    "ObservationBuilder",
+    "Sample",
+    "SampleAssembler",
+    "StrideTracker",
+    "fsr_force",
+    "sample_to_si",
+]
+
+OBSERVATION_NAMES: tuple[str, ...] = (
+    "ankle_angle_r",
+    "ankle_velocity_r",
+    "orthosis_angle",
+    "orthosis_velocity",
+    "grf_r_vertical",
+    "grf_r_horizontal",
+    "grf_l_vertical",
+    "grf_l_horizontal",
+)
+
+SAMPLE_ID_MOD = 4096
+_FSR_FULL_SCALE = 4095
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One consistent MCU sample: decoded signals of every required frame, same `sample_id`.
+
+    `t_ns`: receive time of the frame that completed it (host monotonic clock, ns).
+    """
+
+    sample_id: int
+    t_ns: int
+    frames: dict[str, dict[str, float]]
+
+
+class SampleAssembler:
+    """Groups sensor frames by sample id; emits a `Sample` once all `required` frames are in.
+
+    Frames of a sample older than the newest completed one are stale and ignored; incomplete
+    samples older than a completed one are dropped (counted in `dropped_partial`).
+    """
+
+    def __init__(self, required: tuple[str, ...], optional: tuple[str, ...] = (), max_pending: int = 8) -> None:
+        self.required = frozenset(required)
+        self.accepted = self.required | frozenset(optional)
+        self.max_pending = max_pending
+        self._pending: dict[int, dict[str, dict[str, float]]] = {}
+        self.last_id: Optional[int] = None
+        self.completed = 0
+        self.dropped_partial = 0
+        self.stale_frames = 0
+
+    @staticmethod
+    def _older(a: int, b: int) -> bool:
+        """Whether sample id `a` is strictly older than `b` (mod 4096, half-range window)."""
+        d = (b - a) % SAMPLE_ID_MOD
+        return 0 < d < SAMPLE_ID_MOD // 2
+
+    def add(self, name: str, sample_id: int, signals: dict[str, float], t_ns: int) -> Optional[Sample]:
+        """Add one decoded frame; returns the completed `Sample`, or None."""
+        if name not in self.accepted:
+            return None
+        last = self.last_id
+        if last is not None and (sample_id == last or self._older(sample_id, last)):
+            self.stale_frames += 1
+            return None
+        frames = self._pending.get(sample_id)
+        if frames is None:
+            if len(self._pending) >= self.max_pending:
+                oldest = next(iter(self._pending))
+                del self._pending[oldest]
+                self.dropped_partial += 1
+            frames = self._pending[sample_id] = {}
+        frames[name] = signals
+        if not self.required.issubset(frames):
+            return None
+        del self._pending[sample_id]
+        for sid in [s for s in self._pending if self._older(s, sample_id)]:
+            del self._pending[sid]
+            self.dropped_partial += 1
+        self.last_id = sample_id
+        self.completed += 1
+        return Sample(sample_id, t_ns, frames)
+
+
+def fsr_force(code: float, zero_code: int, f_half_n: float) -> float:
+    """FSR ADC code -> force (N) by the inverse conductance law ``F = F_half * c / (4095 - c)``.
+
+    The unloaded `zero_code` is subtracted first; the code is clipped to 0..4094.
+    """
+    c = code - zero_code
+    if c < 0.0:
+        c = 0.0
+    elif c > _FSR_FULL_SCALE - 1:
+        c = _FSR_FULL_SCALE - 1
+    return f_half_n * c / (_FSR_FULL_SCALE - c)
+
+
+def sample_to_si(sample: Sample, sensors: SensorConfig, calibration: Calibration) -> dict[str, float]:
+    """Physical SI values of one sample: rad, N, N*m (FSR forces per channel, vertical, N)."""
+    f = sample.frames
+    si: dict[str, float] = {"orthosis_angle": f["ENCODER"]["EncCount"]}
+    lc = f.get("LOADCELL")
+    if lc is not None:
+        si["cable_force"] = lc["LcCode"] - sensors.loadcell_zero_code * 1e-4
+    ft = f.get("FT_CUFF")
+    if ft is not None:
+        si["cuff_fx"] = ft["FxCode"]
+        si["cuff_fy"] = ft["FyCode"]
+        si["cuff_mz"] = ft["MzCode"]
+    zh, zf, fh = calibration.fsr.zero_heel_code, calibration.fsr.zero_fore_code, sensors.fsr_f_half_n
+    r = f["FSR_RIGHT"]
+    si["grf_r_heel"] = fsr_force(r["HeelCode"], zh, fh)
+    si["grf_r_fore"] = fsr_force(r["ForeCode"], zf, fh)
+    left = f.get("FSR_LEFT")
+    if left is not None:
+        si["grf_l_heel"] = fsr_force(left["HeelCode"], zh, fh)
+        si["grf_l_fore"] = fsr_force(left["ForeCode"], zf, fh)
+    return si
+
+
+class LowPassDifferentiator:
+    """Velocity of a sampled signal through a 2nd-order low-pass (Butterworth, zeta = 1/sqrt(2)).
+
+    State-variable filter ``y'' = wc^2 (u - y) - 2 zeta wc y'``; the output is ``y'`` (units of u per s).
+    Integrated semi-implicitly with sub-steps so that ``wc * h <= 0.25`` for any sample spacing.
+    """
+
+    __slots__ = ("_init", "_wc", "_wc2", "_zw2", "v", "y")
+
+    def __init__(self, cutoff_hz: float) -> None:
+        self._wc = 2.0 * math.pi * cutoff_hz
+        self._wc2 = self._wc * self._wc
+        self._zw2 = 2.0 * math.sqrt(0.5) * self._wc
+        self.y = 0.0
+        self.v = 0.0
+        self._init = False
+
+    def reset(self, u: float) -> None:
+        self.y, self.v, self._init = u, 0.0, True
+
+    def update(self, u: float, dt: float) -> float:
+        """Feed sample `u` taken `dt` s after the previous one; returns the filtered derivative."""
+        if not self._init:
+            self.reset(u)
+            return 0.0
+        if dt <= 0.0:
+            return self.v
+        n = int(self._wc * dt / 0.25) + 1
+        h = dt / n
+        y, v, wc2, zw2 = self.y, self.v, self._wc2, self._zw2
+        for _ in range(n):
+            v += h * (wc2 * (u - y) - zw2 * v)
+            y += h * v
+        self.y, self.v = y, v
+        return v
+
+
+class StrideTracker:
+    """Right heel strikes from the vertical GRF (BW) and the stride period (s).
+
+    A heel strike is a rising crossing of `threshold_bw`; the detector re-arms once the GRF falls
+    below half of it. Strides shorter than `min_stride_s` are ignored; the period is the median of
+    the last three strides (or `default_stride_s` before any).
+    """
+
+    __slots__ = ("_armed", "_strides", "default_stride_s", "last_strike_s", "min_stride_s", "threshold_bw")
+
+    def __init__(self, threshold_bw: float, default_stride_s: float, min_stride_s: float = 0.4) -> None:
+        self.threshold_bw = threshold_bw
+        self.default_stride_s = default_stride_s
+        self.min_stride_s = min_stride_s
+        self.last_strike_s: Optional[float] = None
+        self._armed = False
+        self._strides: deque[float] = deque(maxlen=3)
+
+    @property
+    def stride_s(self) -> float:
+        s = self._strides
+        if not s:
+            return self.default_stride_s
+        return sorted(s)[len(s) // 2]
+
+    @property
+    def strides_seen(self) -> int:
+        return len(self._strides)
+
+    def update(self, t_s: float, grf_bw: float) -> bool:
+        """Feed one sample; returns True when it is a heel strike."""
+        if not self._armed:
+            if grf_bw < 0.5 * self.threshold_bw:
+                self._armed = True
+            return False
+        if grf_bw < self.threshold_bw:
+            return False
+        self._armed = False
+        last = self.last_strike_s
+        if last is not None:
+            stride = t_s - last
+            if stride < self.min_stride_s:
+                return False
+            if stride < 3.0 * self.stride_s + 1.0:  # a long pause (standing) is not a stride
+                self._strides.append(stride)
+        self.last_strike_s = t_s
+        return True
+
+
+class _Mirror:
+    """The right vertical GRF `lag_s` ago (s; BW), for the left foot mirrored half a cycle later."""
+
+    __slots__ = ("_buf", "_maxlen")
+
+    def __init__(self, maxlen: int = 8192) -> None:
+        self._buf: deque[tuple[float, float]] = deque()
+        self._maxlen = maxlen
+
+    def push_and_get(self, t_s: float, value: float, lag_s: float) -> float:
+        buf = self._buf
+        buf.append((t_s, value))
+        if len(buf) > self._maxlen:
+            buf.popleft()
+        t_query = t_s - lag_s
+        if buf[0][0] > t_query:
+            return 0.0  # not enough history yet: treat the other foot as unloaded
+        while len(buf) > 1 and buf[1][0] <= t_query:
+            buf.popleft()
+        return buf[0][1]
+
+
+class ObservationBuilder:
+    """Turns consecutive samples into the 8-element observation (as a list of floats).
+
+    `update()` must see every consistent sample in order (the velocity filter integrates them).
+    `si` holds the last SI values plus the derived quantities, for logging and range checks.
+    """
+
+    def __init__(self, sensors: SensorConfig, calibration: Calibration) -> None:
+        self.sensors = sensors
+        self.calibration = calibration
+        self.body_weight_n = calibration.body_weight_n
+        self._vel = LowPassDifferentiator(sensors.velocity_cutoff_hz)
+        self.stride = StrideTracker(sensors.heel_strike_bw, sensors.default_stride_s)
+        self._mirror = _Mirror()
+        self._mcu_dt = None if sensors.mcu_rate_hz is None else 1.0 / sensors.mcu_rate_hz
+        self._last_id: Optional[int] = None
+        self._t_s = 0.0
+        self._last_t_ns: Optional[int] = None
+        ch = calibration.channel
+        self._affine = [(ch(n).scale, ch(n).offset) for n in OBSERVATION_NAMES]
+        self.si: dict[str, float] = {}
+        self.values: list[float] = [0.0] * len(OBSERVATION_NAMES)
+        self.t_s = 0.0
+
+    def _advance_time(self, sample: Sample) -> float:
+        """Sample time (s since the first sample) and spacing dt (s)."""
+        if self._last_t_ns is None:
+            self._last_t_ns, self._last_id = sample.t_ns, sample.sample_id
+            return 0.0
+        if self._mcu_dt is not None:
+            steps = (sample.sample_id - self._last_id) % SAMPLE_ID_MOD
+            dt = steps * self._mcu_dt
+        else:
+            dt = (sample.t_ns - self._last_t_ns) * 1e-9
+        self._last_t_ns, self._last_id = sample.t_ns, sample.sample_id
+        self._t_s += dt
+        return dt
+
+    def update(self, sample: Sample) -> list[float]:
+        """Consume one consistent sample; returns the observation in INTERFACES.md §3 order."""
+        si = sample_to_si(sample, self.sensors, self.calibration)
+        dt = self._advance_time(sample)
+        t = self.t_s = self._t_s
+        angle = si["orthosis_angle"]
+        vel = self._vel.update(angle, dt)
+        si["orthosis_velocity"] = vel
+        bw = self.body_weight_n
+        grf_r = (si["grf_r_heel"] + si["grf_r_fore"]) / bw
+        self.stride.update(t, grf_r)
+        mode = self.sensors.left_grf
+        if mode == "fsr":
+            grf_l = (si["grf_l_heel"] + si["grf_l_fore"]) / bw
+        elif mode == "mirror":
+            grf_l = self._mirror.push_and_get(t, grf_r, 0.5 * self.stride.stride_s)
+        else:
+            grf_l = 0.0
+        raw = (angle, vel, angle, vel, grf_r, 0.0, grf_l, 0.0)
+        aff = self._affine
+        out = self.values
+        for i in range(8):
+            s, o = aff[i]
+            out[i] = s * raw[i] + o
+        si["ankle_angle_r"] = out[0]
+        si["ankle_velocity_r"] = out[1]
+        si["grf_r_vertical"] = out[4]
+        si["grf_r_horizontal"] = out[5]
+        si["grf_l_vertical"] = out[6]
+        si["grf_l_horizontal"] = out[7]
+        self.si = si
+        return out
