@@ -1,0 +1,332 @@
+"""Human drivers: what moves the musculoskeletal model, behind one interface.
+
+    driver.act(model, data, t) -> np.ndarray(18)   muscle excitations 0..1 (MUSCLES order)
+
+- `TrackingDriver`: CMC-like. PD on the reference kinematics gives desired accelerations; MuJoCo inverse
+  dynamics (mj_inverse) turns them into generalized forces; a bounded least squares over the muscles'
+  moment arms (data.actuator_moment) and force-length-velocity gains gives activations, inverted through
+  the activation dynamics to excitations. Optional pelvis residual support (tx, ty, tilt) is added to
+  data.qfrc_applied, scaled by `residual_scale` (anneal it to 0). The muscle model used for the
+  optimisation is the *healthy* one, frozen at construction: a weakened muscle is not compensated.
+- `PlaybackDriver`: kinematic playback; writes qpos/qvel from the reference, returns its excitations.
+- `OnnxPolicyDriver`: a pi_human ONNX artifact run with onnxruntime on a 37-dim observation.
+
+Units: rad, rad/s, m, N, N*m; time t in s since a right heel strike of the reference.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import mujoco
+import numpy as np
+
+from hil_sim.reference import COORDINATES, MUSCLES, ReferenceGait
+
+PELVIS_DOFS = ("pelvis_tx", "pelvis_ty", "pelvis_tilt")
+LEG_DOFS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
+
+
+class HumanDriver(Protocol):
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray: ...
+
+    def reset(self) -> None: ...
+
+
+# ----------------------------------------------------------------------------- coordinates
+class CoordinateMap:
+    """Independent coordinates of the model (the reference's names present in it) and the coupled
+    (joint-equality) ones driven by them, with the Jacobian dq_all/dq_independent."""
+
+    def __init__(self, model: mujoco.MjModel, names: Sequence[str] | None = None):
+        names = [n for n in (names or COORDINATES) if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) >= 0]
+        self.names = tuple(names)
+        self.ref_index = np.array([COORDINATES.index(n) for n in names])
+        self.qadr = np.array([model.joint(n).qposadr[0] for n in names])
+        self.dadr = np.array([model.joint(n).dofadr[0] for n in names])
+        self.couplings: list[tuple[int, int, int, int, np.ndarray, float, float]] = []
+        for e in range(model.neq):
+            if model.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT and model.eq_obj2id[e] >= 0:
+                j1, j2 = model.eq_obj1id[e], model.eq_obj2id[e]
+                self.couplings.append((int(model.jnt_qposadr[j1]), int(model.jnt_dofadr[j1]),
+                                       int(model.jnt_qposadr[j2]), int(model.jnt_dofadr[j2]),
+                                       model.eq_data[e][:5].copy(), float(model.qpos0[model.jnt_qposadr[j1]]),
+                                       float(model.qpos0[model.jnt_qposadr[j2]])))
+        self.nv = model.nv
+        self._col = {int(d): k for k, d in enumerate(self.dadr)}
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def set_state(self, data: mujoco.MjData, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None = None) -> None:
+        """Write independent q, qd (and qdd into data.qacc) plus the coupled coordinates."""
+        data.qpos[self.qadr] = q
+        data.qvel[self.dadr] = qd
+        if qdd is not None:
+            data.qacc[self.dadr] = qdd
+        for qa, da, qb, db, c, y0, x0 in self.couplings:
+            x = data.qpos[qb] - x0
+            xd = data.qvel[db]
+            d1 = c[1] + 2 * c[2] * x + 3 * c[3] * x**2 + 4 * c[4] * x**3
+            data.qpos[qa] = y0 + c[0] + c[1] * x + c[2] * x**2 + c[3] * x**3 + c[4] * x**4
+            data.qvel[da] = d1 * xd
+            if qdd is not None:
+                d2 = 2 * c[2] + 6 * c[3] * x + 12 * c[4] * x**2
+                data.qacc[da] = d1 * data.qacc[db] + d2 * xd * xd
+
+    def coupled_accelerations(self, data: mujoco.MjData) -> None:
+        """Fill data.qacc of the coupled dofs from the independent ones (chain rule)."""
+        for _qa, da, qb, db, c, _y0, x0 in self.couplings:
+            x = data.qpos[qb] - x0
+            xd = data.qvel[db]
+            d1 = c[1] + 2 * c[2] * x + 3 * c[3] * x**2 + 4 * c[4] * x**3
+            d2 = 2 * c[2] + 6 * c[3] * x + 12 * c[4] * x**2
+            data.qacc[da] = d1 * data.qacc[db] + d2 * xd * xd
+
+    def jacobian(self, data: mujoco.MjData) -> np.ndarray:
+        """(nv, n_independent) map of independent speeds to all dof speeds at the current pose."""
+        j = np.zeros((self.nv, len(self.names)))
+        j[self.dadr, np.arange(len(self.names))] = 1.0
+        for _qa, da, qb, db, c, _y0, x0 in self.couplings:
+            x = data.qpos[qb] - x0
+            j[da, self._col[db]] = c[1] + 2 * c[2] * x + 3 * c[3] * x**2 + 4 * c[4] * x**3
+        return j
+
+
+# ----------------------------------------------------------------------------- bounded least squares
+def bounded_least_squares(a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                          x0: np.ndarray | None = None, iterations: int = 60) -> np.ndarray:
+    """min ||a x - b||^2 subject to lower <= x <= upper (pure function; `a` is (m, n)).
+
+    Accelerated projected gradient (FISTA) on column-normalised variables, so that unknowns of very
+    different scale (activations, newtons) converge together.
+    """
+    scale = np.linalg.norm(a, axis=0)
+    scale[scale == 0.0] = 1.0
+    an = a / scale
+    lo, hi = lower * scale, upper * scale
+    h = an.T @ an
+    g0 = an.T @ b
+    lip = float(np.linalg.eigvalsh(h)[-1]) or 1.0
+    x = np.clip(np.zeros(a.shape[1]) if x0 is None else np.asarray(x0) * scale, lo, hi)
+    y = x.copy()
+    tk = 1.0
+    for _ in range(iterations):
+        x_new = np.clip(y - (h @ y - g0) / lip, lo, hi)
+        tk_new = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * tk * tk))
+        y = x_new + ((tk - 1.0) / tk_new) * (x_new - x)
+        x, tk = x_new, tk_new
+    return x / scale
+
+
+# ----------------------------------------------------------------------------- tracking driver
+@dataclass(frozen=True)
+class TrackingGains:
+    """PD gains on the reference (1/s^2, 1/s), effort regularisation, residual support scale."""
+
+    kp: float = 900.0
+    kd: float = 60.0
+    kp_pelvis: float = 900.0
+    kd_pelvis: float = 60.0
+    effort_weight: float = 1.0           # weight of sum(a^2), (N*m)^2 per unit activation^2
+    excitation_weight: float = 0.0       # pull towards the CMC excitations, (N*m)^2 per unit^2
+    residual_scale: float = 1.0          # 0..1 multiplier on the residual bounds (anneal to 0)
+    residual_limit: tuple[float, float, float] = (300.0, 1500.0, 300.0)   # |tx| N, |ty| N, |tilt| N*m
+    residual_weight: float = 0.01        # penalty per N (N*m) of residual, in rad/s^2 units
+    iterations: int = 80                 # projected-gradient iterations of the activation solve
+    min_activation: float = 0.01
+
+
+class TrackingDriver:
+    """CMC-like tracking of the reference by muscles (+ optional annealed pelvis residuals).
+
+    Build it once per model; it freezes the healthy muscle parameters at construction (pass
+    `healthy_gainprm` explicitly if the model given is already weakened).
+    """
+
+    def __init__(self, model: mujoco.MjModel, reference: ReferenceGait, gains: TrackingGains = TrackingGains(),
+                 ground_offset: float = 0.0, ground_speed: float = 0.0,
+                 healthy_gainprm: np.ndarray | None = None, control_dt: float = 0.005):
+        self.reference = reference
+        self.control_dt = control_dt
+        self.gains = gains
+        self.residual_scale = gains.residual_scale
+        self.ground_offset = ground_offset
+        self.ground_speed = ground_speed
+        self.coords = CoordinateMap(model)
+        self.muscle_ids = np.array([model.actuator(n).id for n in MUSCLES])
+        prm = model.actuator_gainprm if healthy_gainprm is None else healthy_gainprm
+        self._prm = np.array(prm[self.muscle_ids, :9], dtype=float)    # healthy, frozen
+        self._lr = model.actuator_lengthrange[self.muscle_ids].copy()
+        self._acc0 = model.actuator_acc0[self.muscle_ids].copy()
+        self._dyn = model.actuator_dynprm[self.muscle_ids, :2].copy()
+        self._pelvis = np.array([self.coords.index(n) for n in PELVIS_DOFS])
+        self._legs = np.array([self.coords.index(n) for n in LEG_DOFS])
+        self._moment = np.zeros((model.nu, model.nv))
+        self._residual_applied = np.zeros(model.nv)
+        self._scratch = mujoco.MjData(model)
+        self._last_a = np.full(len(MUSCLES), gains.min_activation)
+        self.last_residual = np.zeros(3)          # pelvis residual force/torque applied (N, N, N*m)
+        self.last_unmatched = np.zeros(len(self.coords.names))   # acceleration error left (rad/s^2)
+
+    def reset(self) -> None:
+        self._residual_applied[:] = 0.0
+        self._last_a[:] = self.gains.min_activation
+        self.last_residual[:] = 0.0
+
+    def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reference (q, qd, qdd) in model coordinates at time t, including ground offset/speed."""
+        ref = self.reference
+        q = ref.q(t)[self.coords.ref_index]
+        qd = ref.qd(t)[self.coords.ref_index]
+        qdd = ref.qdd(t)[self.coords.ref_index]
+        names = self.coords.names
+        if "pelvis_tx" in names:
+            q[names.index("pelvis_tx")] += self.ground_speed * t
+            qd[names.index("pelvis_tx")] += self.ground_speed
+        if "pelvis_ty" in names:
+            q[names.index("pelvis_ty")] += self.ground_offset
+        return q, qd, qdd
+
+    def _muscle_gain_bias(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        gain = np.empty(len(self.muscle_ids))
+        bias = np.empty(len(self.muscle_ids))
+        for k, i in enumerate(self.muscle_ids):
+            ln, vel = data.actuator_length[i], data.actuator_velocity[i]
+            gain[k] = mujoco.mju_muscleGain(ln, vel, self._lr[k], self._acc0[k], self._prm[k])
+            bias[k] = mujoco.mju_muscleBias(ln, self._lr[k], self._acc0[k], self._prm[k])
+        return gain, bias
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        """Excitations (18) for this control period; also writes the pelvis residual to qfrc_applied."""
+        g = self.gains
+        c = self.coords
+        q_ref, qd_ref, qdd_ref = self.target(t)
+        q, qd = data.qpos[c.qadr], data.qvel[c.dadr]
+        kp = np.full(len(c.names), g.kp)
+        kd = np.full(len(c.names), g.kd)
+        kp[self._pelvis], kd[self._pelvis] = g.kp_pelvis, g.kd_pelvis
+        acc_des = qdd_ref + kp * (q_ref - q) + kd * (qd_ref - qd)
+        # Linearised forward dynamics with contacts: qacc = qacc0 + B f, f = generalized force on the
+        # independent coordinates. qacc0: muscles passive only (act = 0), no residual of ours.
+        s = self._scratch
+        s.qpos[:] = data.qpos
+        s.qvel[:] = data.qvel
+        s.act[:] = data.act
+        s.act[self.muscle_ids] = 0.0
+        s.ctrl[:] = data.ctrl
+        s.qfrc_applied[:] = data.qfrc_applied - self._residual_applied
+        s.xfrc_applied[:] = data.xfrc_applied
+        mujoco.mj_forward(model, s)
+        acc0 = s.qacc[c.dadr].copy()
+        n_ind = len(c.names)
+        bmat = np.empty((n_ind, n_ind))
+        delta = 10.0
+        for k, dof in enumerate(c.dadr):
+            s.qfrc_applied[dof] += delta
+            mujoco.mj_forwardSkip(model, s, mujoco.mjtStage.mjSTAGE_VEL, 1)
+            bmat[:, k] = (s.qacc[c.dadr] - acc0) / delta
+            s.qfrc_applied[dof] -= delta
+        jac = c.jacobian(s)
+        mujoco.mju_sparse2dense(self._moment, s.actuator_moment, s.moment_rownnz, s.moment_rowadr,
+                                s.moment_colind)
+        arm = self._moment[self.muscle_ids] @ jac                          # (18, n_ind), healthy geometry
+        gain, _bias = self._muscle_gain_bias(s)                            # healthy strength
+        torque_per_act = arm.T * gain[None, :]                             # (n_ind, 18)
+        n = len(self.muscle_ids)
+        pel = self._pelvis
+        # unknowns x = [a (18), r (3 pelvis residual)]
+        cols = np.hstack([bmat @ torque_per_act, bmat[:, pel]])
+        rows = [cols, np.hstack([np.sqrt(g.effort_weight) * np.eye(n), np.zeros((n, 3))]),
+                np.hstack([np.zeros((3, n)), g.residual_weight * np.eye(3)])]
+        rhs = [acc_des - acc0, np.zeros(n), np.zeros(3)]
+        if g.excitation_weight > 0:
+            rows.append(np.hstack([np.sqrt(g.excitation_weight) * np.eye(n), np.zeros((n, 3))]))
+            rhs.append(np.sqrt(g.excitation_weight) * self.reference.excitations(t))
+        r_max = self.residual_scale * np.asarray(g.residual_limit)
+        lower = np.concatenate([np.full(n, g.min_activation), -r_max])
+        upper = np.concatenate([np.ones(n), r_max])
+        x0 = np.concatenate([self._last_a, np.clip(self.last_residual, -r_max, r_max)])
+        sol = bounded_least_squares(np.vstack(rows), np.concatenate(rhs), lower, upper, x0=x0,
+                                    iterations=g.iterations)
+        a_des, r = sol[:n], sol[n:]
+        self._last_a = a_des
+        self.last_unmatched = (acc_des - acc0 - cols @ sol)
+        res = np.zeros(model.nv)
+        res[c.dadr[pel]] = r
+        data.qfrc_applied[:] += res - self._residual_applied
+        self._residual_applied = res
+        self.last_residual = r.copy()
+        return excitation_for_activation(data.act[self.muscle_ids], a_des, self._dyn, self.control_dt)
+
+
+def excitation_for_activation(act: np.ndarray, target: np.ndarray, dynprm: np.ndarray, dt: float) -> np.ndarray:
+    """Excitation u that brings MuJoCo muscle activation `act` to `target` in one step dt (clipped 0..1).
+
+    MuJoCo: act_dot = (u - act) / tau, tau = tau_act (0.5 + 1.5 act) if u > act else tau_deact / (0.5 + 1.5 act).
+    """
+    up = target > act
+    tau = np.where(up, dynprm[:, 0] * (0.5 + 1.5 * act), dynprm[:, 1] / (0.5 + 1.5 * act))
+    u = act + (target - act) * np.maximum(tau / dt, 1.0)
+    return np.clip(u, 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- playback driver
+class PlaybackDriver:
+    """Kinematic playback: each call writes the reference pose and speeds into data (no dynamics)."""
+
+    def __init__(self, model: mujoco.MjModel, reference: ReferenceGait, ground_offset: float = 0.0,
+                 ground_speed: float = 0.0):
+        self.reference = reference
+        self.coords = CoordinateMap(model)
+        self.ground_offset = ground_offset
+        self.ground_speed = ground_speed
+
+    def reset(self) -> None:
+        pass
+
+    def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return TrackingDriver.target(self, t)  # same offsets/speed handling
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        q, qd, _ = self.target(t)
+        self.coords.set_state(data, q, qd)
+        mujoco.mj_forward(model, data)
+        return self.reference.excitations(t)
+
+
+# ----------------------------------------------------------------------------- ONNX policy driver
+class OnnxPolicyDriver:
+    """Runs a pi_human ONNX artifact (onnxruntime, CPU) on the 37-dim human observation.
+
+    `observe(model, data, t) -> np.ndarray(37)` builds the observation in the contract's order (the
+    training package provides it: training.observations.HumanObserver). Output clipped to 0..1.
+    """
+
+    def __init__(self, path: str, observe: Callable[[mujoco.MjModel, mujoco.MjData, float], np.ndarray]):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        so.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises several types for unreadable files
+            raise ValueError(f"cannot load pi_human ONNX artifact {path}: {exc}; export one with afo-export") from exc
+        inp = self.session.get_inputs()[0]
+        self.input_name = inp.name
+        self.output_name = self.session.get_outputs()[0].name
+        width = inp.shape[-1]
+        if isinstance(width, int) and width != 37:
+            raise ValueError(f"{path}: input width {width}, a pi_human takes the 37-dim human observation")
+        self.observe = observe
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        obs = np.asarray(self.observe(model, data, t), dtype=np.float32).reshape(1, -1)
+        out = self.session.run([self.output_name], {self.input_name: obs})[0]
+        return np.clip(np.asarray(out, dtype=float).reshape(-1)[: len(MUSCLES)], 0.0, 1.0)
