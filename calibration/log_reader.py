@@ -68,9 +68,13 @@ def sha256_file(path: Path) -> str:
 
 def _collect(path: Path, allow_truncated: bool) -> tuple[dict[str, list[bytes]], bool]:
     wanted = {SENSORS_TOPIC, ACTION_TOPIC}
-    out: dict[str, list[bytes]] = {SENSORS_TOPIC: [], ACTION_TOPIC: []}
     try:
         with open(path, "rb") as f:
+            fast = _collect_indexed(f, wanted)
+            if fast is not None:
+                return fast, False
+            out: dict[str, list[bytes]] = {SENSORS_TOPIC: [], ACTION_TOPIC: []}
+            f.seek(0)
             reader = make_reader(f)
             for _schema, channel, message in reader.iter_messages(topics=list(wanted), log_time_order=False):
                 out[channel.topic].append(message.data)
@@ -93,6 +97,68 @@ def _collect(path: Path, allow_truncated: bool) -> tuple[dict[str, list[bytes]],
             "Re-run afo-calibrate with --allow-truncated to calibrate from the readable part."
         )
     return out, True
+
+
+_U64 = np.dtype("<u8")
+
+
+def _collect_indexed(f, wanted: set[str]) -> dict[str, list[bytes]] | None:
+    """Message payloads of the wanted topics via the summary's chunk and message indexes.
+
+    Much faster than record-by-record parsing on long logs. Returns None when the file has no chunk
+    or message indexes (the caller then uses the library's generic reader).
+    """
+    summary = make_reader(f).get_summary()
+    if summary is None or not summary.chunk_indexes:
+        return None
+    ids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in wanted}
+    out: dict[str, list[bytes]] = {topic: [] for topic in wanted}
+    for ci in summary.chunk_indexes:
+        if not ci.message_index_offsets:
+            return None
+        need = [cid for cid in ids if cid in ci.message_index_offsets]
+        if not need:
+            continue
+        f.seek(ci.chunk_start_offset)
+        raw = f.read(ci.chunk_length)
+        if len(raw) != ci.chunk_length or raw[0] != 0x06:
+            raise ValueError(f"chunk at byte {ci.chunk_start_offset} is damaged")
+        pos = 9 + 8 + 8
+        size = int.from_bytes(raw[pos: pos + 8], "little")
+        pos += 8 + 4
+        clen = int.from_bytes(raw[pos: pos + 4], "little")
+        compression = raw[pos + 4: pos + 4 + clen].decode()
+        pos += 4 + clen
+        dlen = int.from_bytes(raw[pos: pos + 8], "little")
+        data = raw[pos + 8: pos + 8 + dlen]
+        if compression == "zstd":
+            import zstandard
+
+            buf = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        elif compression == "lz4":
+            import lz4.frame
+
+            buf = lz4.frame.decompress(data)
+        elif compression == "":
+            buf = data
+        else:
+            return None
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        for cid in need:
+            f.seek(ci.message_index_offsets[cid])
+            head = f.read(15)
+            if len(head) != 15 or head[0] != 0x07:
+                raise ValueError("message index is damaged")
+            nbytes = int.from_bytes(head[11:15], "little")
+            entries = np.frombuffer(f.read(nbytes), dtype=_U64).reshape(-1, 2)
+            offs = entries[:, 1].astype(np.int64)
+            if offs.size == 0:
+                continue
+            length = arr[offs[:, None] + 1 + np.arange(8)].copy().view(_U64).ravel().astype(np.int64)
+            starts = (offs + 31).tolist()
+            ends = (offs + 9 + length).tolist()
+            out[ids[cid]].extend([buf[a:b] for a, b in zip(starts, ends)])
+    return out
 
 
 def _stream_messages(f, wanted: set[str]):
@@ -122,10 +188,10 @@ def _decode(raw: list[bytes], topic: str, path: Path) -> list[dict]:
 
 def _column(msgs: list[dict], key: str) -> np.ndarray:
     nan = float("nan")
-    vals = [m.get(key, nan) for m in msgs]
     try:
-        return np.asarray(vals, dtype=float)
-    except (TypeError, ValueError):
+        return np.fromiter((m[key] for m in msgs), dtype=float, count=len(msgs))
+    except (KeyError, TypeError, ValueError):
+        vals = [m.get(key, nan) for m in msgs]
         return np.asarray([v if isinstance(v, (int, float)) else nan for v in vals], dtype=float)
 
 

@@ -50,3 +50,27 @@ def evaluate_map(measured: np.ndarray, reference: np.ndarray, scale: float, offs
     m = np.asarray(measured, dtype=float).ravel()
     r = np.asarray(reference, dtype=float).ravel()
     return _quality(name, scale, offset, m, r, fitted=False, note=note)
+
+
+def shift_profile(profile: np.ndarray, percent: np.ndarray, shift_pct: float) -> np.ndarray:
+    """Periodic profile evaluated at ``percent + shift_pct`` (gait cycle 0..100 %, 100 % = 0 %)."""
+    p = np.asarray(percent, dtype=float)
+    y = np.asarray(profile, dtype=float)
+    return np.interp(p + shift_pct, p[:-1], y[:-1], period=100.0)
+
+
+def phase_alignment(measured: np.ndarray, reference: np.ndarray, percent: np.ndarray,
+                    max_shift_pct: float = 5.0, step_pct: float = 0.05) -> float:
+    """Shift (% of cycle) that best aligns a measured profile with the reference (least squares after an
+    affine fit). Corrects a heel-strike definition that differs from the reference's."""
+    shifts = np.arange(-max_shift_pct, max_shift_pct + step_pct / 2, step_pct)
+    r = np.asarray(reference, dtype=float)
+    best, best_sse = 0.0, np.inf
+    for s in shifts:
+        m = shift_profile(measured, percent, float(s))
+        a = np.column_stack([m, np.ones_like(m)])
+        _, res, *_ = np.linalg.lstsq(a, r, rcond=None)
+        sse = float(res[0]) if res.size else float(np.sum((r - a @ np.linalg.lstsq(a, r, rcond=None)[0]) ** 2))
+        if sse < best_sse:
+            best, best_sse = float(s), sse
+    return best
