@@ -1,0 +1,144 @@
+"""`afo-hil` command line.
+
+    afo-hil demo  --duration S --out DIR [--severity 87.5] [--policy PATH] [--lockstep|--realtime]
+                  [--faults FILE] [--plant auto|mujoco|playback] [--seed N] [--hil-config FILE]
+    afo-hil serve --bus virtual|remote|real [--channel NAME] [--port P] [--interface socketcan]
+                  [--duration S] [--faults FILE]
+
+`demo` runs the simulator and the real device controller over CAN and writes DIR/run.mcap,
+DIR/summary.json and DIR/*.png. `serve` runs the simulator alone (real time) on a named bus for a
+controller started separately (e.g. `afo-device run` with `bus.interface: remote`).
+Exit codes: 0 ok, 1 the run ended with a fault or an error, 2 bad arguments / configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+
+def _fail(msg: str) -> int:
+    print(f"afo-hil: {msg}", file=sys.stderr)
+    return 2
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from hil_sim.demo import DemoError, DemoOptions, run_demo
+    from hil_sim.faults import FaultScriptError
+
+    opts = DemoOptions(duration_s=args.duration, out_dir=Path(args.out), severity_pct=args.severity,
+                       policy=args.policy, mode="realtime" if args.realtime else "lockstep",
+                       faults=args.faults, plant=args.plant, seed=args.seed, hil_config=args.hil_config,
+                       unassisted=not args.no_baseline)
+    try:
+        s = run_demo(opts)
+    except (DemoError, FaultScriptError) as exc:
+        return _fail(str(exc))
+    lat = s["latency_us"]
+    lat_txt = "n/a" if lat["p50"] is None else f"p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} / max {lat['max']:.0f} us"
+    unassisted = s["ankle_rmse_unassisted_deg"]
+    print(f"plant {s['plant']}, policy {s['policy']}")
+    print(f"frames sent {s['frames_sent']}, received {s['frames_received']}, logged {s['frames_logged']}; "
+          f"latency {lat_txt}")
+    print(f"ankle RMSE {s['ankle_rmse_deg']:.2f} deg assisted"
+          + (f", {unassisted:.2f} deg unassisted" if unassisted is not None else "")
+          + f"; peak pHRI {s['peak_phri_bw']:.3f} BW")
+    for f in s["faults"]:
+        tts = f["time_to_safe_s"]
+        print(f"fault {f['label']:<16} at {f['injected_t']:.3f} s -> safe "
+              + ("never" if tts is None else f"after {tts * 1e3:.1f} ms"))
+    print(f"wrote {Path(args.out) / 'run.mcap'}, {Path(args.out) / 'summary.json'}, plots {len(s.get('plots', []))}")
+    ok = s["device"].get("final_state") in ("ARMED", "CONFIGURED") or bool(s["faults"])
+    return 0 if ok else 1
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from hil_sim.demo import DemoError, load_hil_config, make_plant
+    from hil_sim.faults import FaultInjector, FaultScriptError, load_fault_script
+    from hil_sim.mcu import McuEmulator
+    from hil_sim.pacing import RealtimeMcu
+    from hil_sim.sensor_models import SensorSuite
+    from hil_sim.transport import RemoteCanServer, TransportConfig, TransportError, device_bus_dict, open_bus
+
+    try:
+        hil = load_hil_config(args.hil_config)
+        transport = TransportConfig(kind=args.bus, channel=args.channel or hil.bus.channel, host="127.0.0.1",
+                                    port=args.port or 0, interface=args.interface, bitrate=args.bitrate)
+        faults = FaultInjector(load_fault_script(args.faults) if args.faults else [])
+        plant, plant_name = make_plant(args.plant or hil.plant_kind, hil, args.severity, hil.seed)
+    except (DemoError, FaultScriptError, TransportError) as exc:
+        return _fail(str(exc))
+    server = None
+    try:
+        if transport.kind == "remote":
+            server = RemoteCanServer(channel=transport.channel, port=transport.port).start()
+        bus = open_bus(transport, server.url if server else None)
+    except TransportError as exc:
+        if server:
+            server.stop()
+        return _fail(str(exc))
+    mcu = McuEmulator(bus, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, faults)
+    rt = RealtimeMcu(plant, mcu, hil.mcu.rate_hz)
+    print(json.dumps({"serving": plant_name, "device_bus": device_bus_dict(transport, server.url if server else None)}),
+          flush=True)
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    rt.start(args.duration)
+    try:
+        while rt._thread is not None and rt._thread.is_alive() and not stop.is_set():
+            rt.join(0.2)
+    finally:
+        rt.stop()
+        bus.shutdown()
+        if server:
+            server.stop()
+    print(json.dumps({"mcu": mcu.stats.__dict__, "ticks": rt.stats.ticks, "missed": rt.stats.missed,
+                      "faults": [r.to_dict() for r in faults.records]}), flush=True)
+    return 1 if rt.error else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="afo-hil", description="HIL simulator for the orthosis controller")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    d = sub.add_parser("demo", help="simulator + device controller over CAN, with plots and a summary")
+    d.add_argument("--duration", type=float, default=10.0, help="seconds of walking (sim time)")
+    d.add_argument("--out", default="out/demo", help="output directory")
+    d.add_argument("--severity", type=float, default=87.5, help="soleus weakness, percent")
+    d.add_argument("--policy", default=None, help="ONNX policy (default: the shipped one)")
+    m = d.add_mutually_exclusive_group()
+    m.add_argument("--lockstep", action="store_true", help="deterministic lockstep (default)")
+    m.add_argument("--realtime", action="store_true", help="wall-clock paced, controller free-running")
+    d.add_argument("--faults", default=None, help="YAML fault script")
+    d.add_argument("--plant", choices=("auto", "mujoco", "playback"), default=None)
+    d.add_argument("--seed", type=int, default=None)
+    d.add_argument("--hil-config", default=None, help="HIL YAML (default hil_sim/default_hil.yaml)")
+    d.add_argument("--no-baseline", action="store_true", help="skip the unassisted baseline pass")
+    d.set_defaults(func=cmd_demo)
+    s = sub.add_parser("serve", help="the simulator alone on a named bus (real time)")
+    s.add_argument("--bus", choices=("virtual", "remote", "real"), default="remote")
+    s.add_argument("--channel", default=None, help="virtual channel / real interface channel (e.g. can0)")
+    s.add_argument("--port", type=int, default=0, help="remote: loopback port (0 = pick one, printed)")
+    s.add_argument("--interface", default="socketcan", help="real: python-can interface (socketcan, pcan, slcan)")
+    s.add_argument("--bitrate", type=int, default=None)
+    s.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    s.add_argument("--severity", type=float, default=87.5)
+    s.add_argument("--faults", default=None)
+    s.add_argument("--plant", choices=("auto", "mujoco", "playback"), default=None)
+    s.add_argument("--hil-config", default=None)
+    s.set_defaults(func=cmd_serve)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
