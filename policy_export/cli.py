@@ -90,10 +90,9 @@ def _export(a: argparse.Namespace) -> int:
     from policy_export.contract import ContractError
     from policy_export.export import ExportError, export_sac
 
-    severity = a.severity if a.severity is not None else (87.5 if a.stage == "orthosis" else 0.0)
     try:
         report = export_sac(
-            a.checkpoint, a.out, stage=a.stage, severity=severity, muscle=a.muscle,
+            a.checkpoint, a.out, stage=a.stage, severity=a.severity, muscle=a.muscle,
             control_period_s=a.control_period, vecnormalize=a.vecnormalize, training_config=a.training_config,
             batched=a.batched, parity_samples=a.parity_samples, tol=a.tol, seed=a.seed, progress=True,
         )

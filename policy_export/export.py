@@ -47,6 +47,7 @@ from policy_export.parity import ParityResult, check_parity
 OPSET = 17
 PARITY_SAMPLES = 10_000
 PARITY_TOL = 1e-5
+DEFAULT_SEVERITY_PCT = 87.5
 
 
 class ExportError(RuntimeError):
@@ -231,7 +232,7 @@ def export_sac(
     out: str | Path,
     *,
     stage: str = "orthosis",
-    severity: float = 87.5,
+    severity: float | None = None,
     muscle: str = "soleus_r",
     control_period_s: float = DEFAULT_CONTROL_PERIOD_S,
     vecnormalize: Any = None,
@@ -248,7 +249,8 @@ def export_sac(
     """Export the SAC checkpoint ``checkpoint`` (SB3 .zip) to ``out`` (.onnx) plus ``<out stem>.json``.
 
     ``severity``: percent of ``muscle`` force removed in the model variant the policy was trained on
-    (orthosis stage; the human stage is the healthy model, severity 0). ``control_period_s``: policy
+    (orthosis stage, default 87.5 = the paper's moderate case; the human stage is the healthy model,
+    severity 0 or None). ``control_period_s``: policy
     period of the training env (s). ``vecnormalize``: VecNormalize object or file (baked into the
     graph). ``training_config``: the training YAML; its sha256 goes into the contract (if None, the
     sha256 of the checkpoint's ``data`` member, which holds SB3's hyperparameters, is used and marked
@@ -267,7 +269,8 @@ def export_sac(
             raise ExportError("the human stage is the healthy model: pass --severity 0 (or leave it out)")
         variant = ModelVariant(muscle="soleus_r", strength_pct=100.0, soleus_weakness_pct=0.0)
     else:
-        if severity is None or not 0.0 <= float(severity) < 100.0:
+        severity = DEFAULT_SEVERITY_PCT if severity is None else severity
+        if not 0.0 <= float(severity) < 100.0:
             raise ExportError(f"--severity must be the percent of force removed, in [0, 100), got {severity}")
         weak = float(severity) if muscle == "soleus_r" else 0.0
         variant = ModelVariant(muscle=muscle, strength_pct=100.0 - float(severity), soleus_weakness_pct=weak)
