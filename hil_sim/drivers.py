@@ -95,6 +95,31 @@ class CoordinateMap:
         return j
 
 
+def ground_alignment(model: mujoco.MjModel, reference: ReferenceGait, foot_geoms_r: Sequence[int],
+                     foot_geoms_l: Sequence[int], samples: int = 120) -> tuple[float, float]:
+    """(pelvis_ty offset m, ground speed m/s) that put the (treadmill) reference on this model's floor.
+
+    Offset: median over one cycle of the lowest foot-sphere bottom (one foot is always down). Speed: the
+    mean backward speed of the right heel sphere (first of `foot_geoms_r`) relative to the pelvis over
+    10-35 % of the cycle (foot flat on the belt) - the subject's treadmill speed.
+    """
+    cm = CoordinateMap(model)
+    d = mujoco.MjData(model)
+    pelvis = model.body("pelvis").id
+    geoms = list(foot_geoms_r) + list(foot_geoms_l)
+    ts = np.linspace(0.0, reference.period, samples, endpoint=False)
+    lowest, heel_rel = [], []
+    for t in ts:
+        d.qpos[:] = model.qpos0
+        cm.set_state(d, reference.q(t)[cm.ref_index], reference.qd(t)[cm.ref_index])
+        mujoco.mj_kinematics(model, d)
+        lowest.append(min(d.geom_xpos[g][2] - model.geom_size[g][0] for g in geoms))
+        heel_rel.append(d.geom_xpos[foot_geoms_r[0]][0] - d.xpos[pelvis][0])
+    v = np.gradient(np.array(heel_rel), ts)
+    sel = (ts >= 0.10 * reference.period) & (ts <= 0.35 * reference.period)
+    return -float(np.median(lowest)), -float(np.mean(v[sel]))
+
+
 # ----------------------------------------------------------------------------- bounded least squares
 def bounded_least_squares(a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                           x0: np.ndarray | None = None, iterations: int = 60) -> np.ndarray:

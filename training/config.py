@@ -1,0 +1,126 @@
+"""Training configuration: typed dataclasses, loaded from YAML once (yaml.safe_load) and validated."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A training YAML is missing, has an unknown key or a value out of range."""
+
+
+@dataclass(frozen=True)
+class SacConfig:
+    """Table II hyperparameters (learning rate decays linearly from `learning_rate` to 0)."""
+
+    learning_rate: float = 7.3e-4
+    gamma: float = 0.99
+    net_arch: tuple[int, ...] = (16, 16)
+    tau: float = 0.01
+    train_freq: int = 32
+    gradient_steps: int = 32
+    batch_size: int = 256
+    buffer_size: int = 50_000
+    learning_starts: int = 1000
+    ent_coef: str = "auto"
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    control_dt: float = 0.005            # s, policy period
+    physics_dt: float = 0.0025           # s, physics step (control_dt must be a multiple)
+    max_episode_s: float = 3.7           # s (three gait cycles)
+    random_init_phase: bool = True       # reference state initialisation along the cycle
+    fall_height_m: float = 0.6           # pelvis height below which the episode ends
+    residual_scale: float = 1.0          # pelvis residual support of the human driver / Stage 1 helper
+    obs_delay_s: float = 0.0             # Stage 2 observation delay
+    actuator_delay_s: float = 0.0        # Stage 2 pure actuator delay
+    actuator_time_constant_s: float = 0.05
+    actuator_max_force_n: float = 1000.0
+    soleus_weakness_pct: float = 87.5    # Stage 2 severity (overridden by --severity)
+    muscle: str = "soleus_r"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    stage: str = "stage2"
+    total_steps: int = 200_000
+    checkpoint_every: int = 10_000
+    seed: int = 0
+    run_dir: str = "runs/stage2"
+    sac: SacConfig = field(default_factory=SacConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    bc: dict[str, Any] = field(default_factory=dict)        # Stage 1 fast path: behaviour cloning
+    anneal_residual_steps: int = 0                           # residual_scale 1 -> 0 over these steps
+    source_sha256: str = ""
+
+
+def _build(cls, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(names)}")
+    kw = {}
+    for k, v in data.items():
+        f = names[k]
+        if k == "net_arch":
+            if not (isinstance(v, list) and v and all(isinstance(x, int) and x > 0 for x in v)):
+                raise ConfigError(f"{where}.net_arch: a list of positive layer widths, got {v!r}")
+            v = tuple(v)
+        elif f.type in ("float",) and isinstance(v, (int, float)) and not isinstance(v, bool):
+            v = float(v)
+        elif f.type == "int" and not (isinstance(v, int) and not isinstance(v, bool)):
+            raise ConfigError(f"{where}.{k}: integer expected, got {v!r}")
+        kw[k] = v
+    return cls(**kw)
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Read and validate a training YAML. `overrides` replaces env keys (e.g. soleus_weakness_pct)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config {p} not found; the shipped ones are in training/configs/")
+    raw_bytes = p.read_bytes()
+    try:
+        raw = yaml.safe_load(raw_bytes) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
+    raw = dict(raw)
+    sac = _build(SacConfig, raw.pop("sac", {}), "sac")
+    env_raw = dict(raw.pop("env", {}))
+    env_raw.update(overrides or {})
+    env = _build(EnvConfig, env_raw, "env")
+    cfg = _build(RunConfig, raw, str(p))
+    cfg = dataclasses.replace(cfg, sac=sac, env=env, source_sha256=hashlib.sha256(raw_bytes).hexdigest())
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: RunConfig) -> None:
+    e, s = cfg.env, cfg.sac
+    if cfg.stage not in ("stage1", "stage2"):
+        raise ConfigError(f"stage must be stage1 or stage2, got {cfg.stage!r}")
+    ratio = e.control_dt / e.physics_dt
+    if e.physics_dt <= 0 or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ConfigError(f"env.control_dt ({e.control_dt}) must be a whole multiple of physics_dt ({e.physics_dt})")
+    if not 0.0 <= e.soleus_weakness_pct < 100.0:
+        raise ConfigError(f"env.soleus_weakness_pct must be in [0, 100), got {e.soleus_weakness_pct}")
+    if e.obs_delay_s < 0 or e.actuator_delay_s < 0:
+        raise ConfigError("delays must be >= 0 s")
+    if not 0.0 <= e.residual_scale <= 1.0:
+        raise ConfigError(f"env.residual_scale must be in [0, 1], got {e.residual_scale}")
+    for k in ("train_freq", "gradient_steps", "batch_size", "buffer_size"):
+        if getattr(s, k) <= 0:
+            raise ConfigError(f"sac.{k} must be positive")
+    if not 0 < s.gamma < 1 or not 0 < s.tau <= 1 or s.learning_rate <= 0:
+        raise ConfigError("sac.gamma in (0,1), sac.tau in (0,1], sac.learning_rate > 0 required")
+    if cfg.checkpoint_every <= 0 or cfg.total_steps <= 0:
+        raise ConfigError("total_steps and checkpoint_every must be positive")

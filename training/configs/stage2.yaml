@@ -1,0 +1,30 @@
+# Stage 2 (orthosis policy), Table II Stage 2 hyperparameters. Severity: afo-train stage2 --severity W
+stage: stage2
+total_steps: 150000
+checkpoint_every: 10000
+seed: 0
+run_dir: runs/stage2
+sac:
+  learning_rate: 7.3e-4      # linear schedule from this value
+  gamma: 0.99
+  net_arch: [16, 16]
+  tau: 0.01
+  train_freq: 32
+  gradient_steps: 32
+  batch_size: 256
+  buffer_size: 50000
+  learning_starts: 1000
+  ent_coef: auto
+env:
+  control_dt: 0.005
+  physics_dt: 0.0025
+  max_episode_s: 3.7
+  random_init_phase: true
+  fall_height_m: 0.6
+  residual_scale: 1.0        # pelvis residual support of the tracking human driver (reported)
+  obs_delay_s: 0.0
+  actuator_delay_s: 0.0
+  actuator_time_constant_s: 0.05
+  actuator_max_force_n: 1000.0
+  soleus_weakness_pct: 87.5
+  muscle: soleus_r
