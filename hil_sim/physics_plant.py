@@ -1,0 +1,261 @@
+"""`MujocoPlant`: the human + orthosis MuJoCo model as a `hil_sim.plant.Plant` (INTERFACES.md §2).
+
+One physics step (dt = model timestep, default 5 ms):
+  mj_step1 (kinematics, velocities) -> foot Hunt-Crossley forces and cuff EFM forces into
+  `data.xfrc_applied` -> muscle activations from the driver into `data.ctrl[:18]` -> pneumatic actuator
+  -> `data.ctrl[18]` -> mj_step2 (actuation, constraint solve, implicit-fast integration).
+
+Drivers: any object with `act(model, data, t) -> np.ndarray(18)` (activations 0..1, `MUSCLES` order) and
+optionally `reset(model, data)`. A driver may write `data.qfrc_applied` (e.g. pelvis residual support);
+the plant owns only the `xfrc_applied` rows of the contact bodies, which it overwrites every step.
+
+Raw, allocation-free views for training: `qpos`, `qvel`, `foot_forces` (6,3) world N in
+`FOOT_SPHERES` order, `cuff_force_local` (fx, fy, mz) on the human in the orthosis frame.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+
+import mujoco
+import numpy as np
+
+from hil_sim.actuator import PneumaticActuator, PneumaticParams
+from hil_sim.contact import HuntCrossleyParams, contact_points, hertz_depth_for_load, hunt_crossley_forces
+from hil_sim.model import FOOT_SPHERES, MUSCLES, ModelVariant, build_model, neutral_qpos
+from hil_sim.orthosis import EFM_PARAMS, OrthosisGeometry, cuff_efm
+from hil_sim.plant import SensorTruth
+
+GRAVITY = 9.81
+
+
+class ZeroActivationDriver:
+    """All muscles off (a passive human); the simplest driver."""
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        return np.zeros(len(MUSCLES))
+
+
+class PoseHoldDriver:
+    """Muscles off; stiff joint springs hold the anatomical joints at the reset pose (a static check).
+
+    The springs are written into the model's own passive elements (`jnt_stiffness`, `qpos_spring`,
+    `dof_damping` of hip/knee/ankle, optionally the pelvis) at `reset`, so MuJoCo integrates their
+    damping implicitly. Hip/knee/ankle springs are internal: the ground must carry the whole weight.
+    Mutates the plant's model; use it only with a plant built for the check.
+    """
+
+    JOINTS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
+
+    def __init__(self, stiffness: float = 2000.0, damping: float = 100.0, support_pelvis: bool = False):
+        self.stiffness, self.damping, self.support_pelvis = stiffness, damping, support_pelvis
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        names = self.JOINTS + (("pelvis_tx", "pelvis_ty", "pelvis_tilt") if self.support_pelvis else ())
+        for n in names:
+            j = model.joint(n)
+            model.jnt_stiffness[j.id] = self.stiffness
+            model.qpos_spring[j.qposadr[0]] = data.qpos[j.qposadr[0]]
+            model.dof_damping[j.dofadr[0]] = self.damping
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        return np.zeros(len(MUSCLES))
+
+
+class MujocoPlant:
+    """The MuJoCo human (+ orthosis) plant. `variant`: `ModelVariant` (default: healthy with orthosis).
+
+    `seed`: reset perturbation seed; `init_noise_rad`: std of random joint-angle offsets at reset.
+    `gait_period_s`: period used for `gait_phase` when the driver has no `phase(t)`.
+    """
+
+    def __init__(self, variant: ModelVariant | None = None, driver=None, seed: int | None = None,
+                 actuator: PneumaticParams | None = None, contact: HuntCrossleyParams | None = None,
+                 efm_params: dict | None = None, init_noise_rad: float = 0.0, gait_period_s: float = 1.12):
+        self.variant = variant or ModelVariant()
+        self.model = build_model(self.variant)
+        self.data = mujoco.MjData(self.model)
+        m, d = self.model, self.data
+        self.dt = float(m.opt.timestep)
+        self.driver = driver if driver is not None else ZeroActivationDriver()
+        self.contact_params = contact or HuntCrossleyParams()
+        self.efm_params = dict(EFM_PARAMS if efm_params is None else efm_params)
+        self.init_noise_rad = float(init_noise_rad)
+        self.gait_period_s = float(gait_period_s)
+        self.body_weight = float(m.body_subtreemass[0]) * GRAVITY
+        act_params = actuator or PneumaticParams(max_force=self.variant.actuator_max_force)
+        self.actuator = PneumaticActuator(act_params, self.dt)
+        self.has_orthosis = self.variant.orthosis
+
+        # --- ids and views (precomputed once) ---
+        self._sphere_geoms = np.array([m.geom(f"hc_{fs.name}").id for fs in FOOT_SPHERES])
+        self._sphere_bodies = m.geom_bodyid[self._sphere_geoms]
+        self._sphere_radii = m.geom_size[self._sphere_geoms, 0].copy()
+        self._root = m.body_rootid[self._sphere_bodies[0]]
+        self._foot_bodies = np.unique(self._sphere_bodies)
+        self._sum = (self._sphere_bodies[None, :] == self._foot_bodies[:, None]).astype(float)   # body x sphere
+        self.foot_forces = np.zeros((len(FOOT_SPHERES), 3))
+        self._wrench = np.zeros((len(FOOT_SPHERES), 6))
+        self.qpos, self.qvel = d.qpos, d.qvel
+        self._ankle_q = m.joint("ankle_angle_r").qposadr[0]
+        self._ankle_v = m.joint("ankle_angle_r").dofadr[0]
+        self._muscle_ctrl = slice(0, len(MUSCLES))
+        self.cuff_force_local = np.zeros(3)
+        if self.has_orthosis:
+            self._orth_q = m.joint("orthosis_joint").qposadr[0]
+            self._orth_v = m.joint("orthosis_joint").dofadr[0]
+            self._act_id = m.actuator("orthosis_actuator").id
+            self._lower = m.body("orthosis_lower").id
+            self._tibia = m.body("tibia_r").id
+            self._shin_geoms = np.array([m.geom(f"efm_shin_{i}").id for i in range(2)])
+            self._shin_radius = float(m.geom_size[self._shin_geoms[0], 0])
+            self._cuff_origin = m.site("orthosis_cuff_origin").id
+            self._efm = cuff_efm(OrthosisGeometry(), self.efm_params)
+            self._shin_radii = m.geom_size[self._shin_geoms, 0].copy()
+            self._two_tibia = np.array([self._tibia, self._tibia])
+            self._two_lower = np.array([self._lower, self._lower])
+            self._w_rel = np.zeros((2, 3))
+        self._pelvis_ty = m.joint("pelvis_ty").qposadr[0]
+        self._pelvis_body = m.body("pelvis").id
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ Plant protocol
+    def reset(self, seed: int | None = None) -> None:
+        """Neutral standing pose resting on the foot spheres (static Hertz depth), actuator empty."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        q = neutral_qpos(m)
+        rng = np.random.default_rng(seed)
+        if self.init_noise_rad > 0:
+            for name in ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l",
+                         "ankle_angle_l"):
+                q[m.joint(name).qposadr[0]] += rng.normal(0.0, self.init_noise_rad)
+        if self.has_orthosis:
+            q[self._orth_q] = q[self._ankle_q]
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        bottoms = d.geom_xpos[self._sphere_geoms, 2] - self._sphere_radii
+        rest = hertz_depth_for_load(self.body_weight / 6.0, float(self._sphere_radii.mean()), self.contact_params)
+        d.qpos[self._pelvis_ty] -= bottoms.min() + rest
+        mujoco.mj_forward(m, d)
+        self.actuator.reset()
+        self.time = 0.0
+        self._steps = 0
+        self.foot_forces[:] = 0.0
+        self.cuff_force_local[:] = 0.0
+        self.seed = seed
+        reset = getattr(self.driver, "reset", None)
+        if callable(reset):
+            n_args = len(inspect.signature(reset).parameters)
+            reset(m, d) if n_args >= 2 else reset()
+
+    def set_actuator_command(self, u: float) -> None:
+        self.actuator.command(u)
+
+    def vent(self) -> None:
+        self.actuator.vent()
+        if self.has_orthosis:
+            self.data.ctrl[self._act_id] = 0.0
+
+    def step(self, n: int = 1) -> None:
+        m, d = self.model, self.data
+        act = self.actuator
+        drv = self.driver
+        for _ in range(n):
+            mujoco.mj_step1(m, d)
+            self._apply_foot_contact()
+            if self.has_orthosis:
+                self._apply_cuff_contact()
+            d.ctrl[self._muscle_ctrl] = drv.act(m, d, self.time)
+            if self.has_orthosis:
+                d.ctrl[self._act_id] = act.step()
+            mujoco.mj_step2(m, d)
+            self._steps += 1
+            self.time = self._steps * self.dt
+
+    def truth(self) -> SensorTruth:
+        d = self.data
+        ff = self.foot_forces
+        if self.has_orthosis:
+            th, thd = float(d.qpos[self._orth_q]), float(d.qvel[self._orth_v])
+            cable = -float(d.actuator_force[self._act_id])
+            assist = float(d.qfrc_actuator[self._orth_v])
+            fx, fy, mz = (float(v) for v in self.cuff_force_local)
+        else:
+            th = thd = cable = assist = fx = fy = mz = 0.0
+        phase_fn = getattr(self.driver, "phase", None)
+        phase = float(phase_fn(self.time)) if callable(phase_fn) else (self.time % self.gait_period_s) / self.gait_period_s
+        return SensorTruth(
+            time=self.time, orthosis_angle=th, orthosis_velocity=thd,
+            ankle_angle_r=float(d.qpos[self._ankle_q]), ankle_velocity_r=float(d.qvel[self._ankle_v]),
+            cable_force=max(0.0, cable), cuff_fx=fx, cuff_fy=fy, cuff_mz=mz,
+            grf_r_heel=float(ff[0, 2]), grf_r_fore=float(ff[1, 2] + ff[2, 2]),
+            grf_l_heel=float(ff[3, 2]), grf_l_fore=float(ff[4, 2] + ff[5, 2]),
+            grf_r=(float(ff[:3, 0].sum()), float(ff[:3, 2].sum())),
+            grf_l=(float(ff[3:, 0].sum()), float(ff[3:, 2].sum())),
+            assist_torque=assist, body_weight=self.body_weight, gait_phase=phase, fallen=self.fallen,
+        )
+
+    # ------------------------------------------------------------------ raw access
+    @property
+    def fallen(self) -> bool:
+        """Pelvis below 0.6 m, or the state is no longer finite."""
+        z = self.data.xpos[self._pelvis_body, 2]
+        return bool(not math.isfinite(z) or z < 0.6 or not np.isfinite(self.data.qvel).all())
+
+    def grf(self) -> np.ndarray:
+        """(2, 2) [[right horizontal, right vertical], [left ...]] N."""
+        ff = self.foot_forces
+        return np.array([[ff[:3, 0].sum(), ff[:3, 2].sum()], [ff[3:, 0].sum(), ff[3:, 2].sum()]])
+
+    def phri_bw(self) -> tuple[float, float]:
+        """pHRI (fx, fy) in body weights, orthosis local frame (force on the human)."""
+        return float(self.cuff_force_local[0] / self.body_weight), float(self.cuff_force_local[1] / self.body_weight)
+
+    # ------------------------------------------------------------------ forces
+    def _point_velocity(self, bodies: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """World velocity (n,3) of material points of `bodies` at world `points` (planar model: omega || y)."""
+        d = self.data
+        cv = d.cvel[bodies]
+        r = points - d.subtree_com[self._root]
+        v = cv[:, 3:].copy()
+        wy = cv[:, 1]
+        v[:, 0] += wy * r[:, 2]
+        v[:, 2] -= wy * r[:, 0]
+        return v
+
+    def _apply_foot_contact(self) -> None:
+        d = self.data
+        centers = d.geom_xpos[self._sphere_geoms]
+        depth, pts = contact_points(centers, self._sphere_radii)
+        vel = self._point_velocity(self._sphere_bodies, pts)
+        f = hunt_crossley_forces(depth, self._sphere_radii, vel, self.contact_params, out=self.foot_forces)
+        w = self._wrench
+        w[:, :3] = f
+        r = pts - d.xipos[self._sphere_bodies]
+        w[:, 4] = r[:, 2] * f[:, 0] - r[:, 0] * f[:, 2]     # y torque about each body's COM (planar)
+        d.xfrc_applied[self._foot_bodies] = self._sum @ w
+
+    def _apply_cuff_contact(self) -> None:
+        """EFM between the cuff mesh (Lower) and the two shin spheres, applied to tibia and Lower."""
+        d = self.data
+        R = d.xmat[self._lower].reshape(3, 3)
+        o = d.site_xpos[self._cuff_origin]          # cuff-mesh frame origin (axes = the Lower's)
+        centers = d.geom_xpos[self._shin_geoms]
+        v_rel = self._point_velocity(self._two_tibia, centers) - self._point_velocity(self._two_lower, centers)
+        self._w_rel[:, 1] = d.cvel[self._tibia, 1] - d.cvel[self._lower, 1]
+        res = self._efm.contact((centers - o) @ R, self._shin_radii, v_rel @ R, self._w_rel @ R, np.zeros(3))
+        f_w = res.force @ R.T                        # on each shin sphere (the human), world, N
+        tot = f_w.sum(axis=0)
+        tq = R @ res.torque.sum(axis=0)              # about the cuff origin, world, N*m
+        xf = d.xfrc_applied
+        # wrench about each body's COM: moment about o shifted by (o - com) x F
+        xf[self._tibia, :3] = tot
+        xf[self._tibia, 3:] = tq + np.cross(o - d.xipos[self._tibia], tot)
+        xf[self._lower, :3] = -tot
+        xf[self._lower, 3:] = -(tq + np.cross(o - d.xipos[self._lower], tot))
+        fl = res.force.sum(axis=0)
+        self.cuff_force_local[0] = fl[0]
+        self.cuff_force_local[1] = fl[1]
+        self.cuff_force_local[2] = res.torque.sum(axis=0)[2]
