@@ -1,0 +1,320 @@
+"""MCAP logger that keeps all file work off the control thread.
+
+The control loop calls `McapLogger.log(topic, t_mono_ns, message)`: a dict look-up and a deque
+append (no lock, no I/O, never blocks). When the bounded queue is full the message is dropped and
+counted. A writer thread drains the queue, encodes JSON, and writes MCAP with small chunks through an
+unbuffered file descriptor, so every finished chunk is in the OS page cache at once: a SIGKILL loses
+at most the chunk being filled. Chunks are also closed after `max_chunk_age_s` so a quiet log is
+durable too. The writer yields the GIL after every message to keep control-thread wake-up latency low.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from mcap.writer import CompressionType, Writer
+
+from device.logging.encode import encode_message
+from device.logging.schemas import STANDARD_TOPICS, check_schema, generic_schema
+
+_COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+PROFILE = "afo-device"
+
+
+class LogError(RuntimeError):
+    """The log file cannot be created or written; the message says what to change."""
+
+
+class UnknownTopic(ValueError):
+    """`log()` on a topic that was never registered."""
+
+
+@dataclass
+class LogStats:
+    """Per-topic message counts and writer totals.
+
+    accepted: queued by `log()`; dropped: refused because the queue was full or the log closed;
+    written: handed to the MCAP writer; errors: could not be encoded (first reason in `first_error`);
+    sanitized: had NaN/inf written as null; durable: messages inside chunks already written to the OS.
+    """
+
+    accepted: dict[str, int] = field(default_factory=dict)
+    dropped: dict[str, int] = field(default_factory=dict)
+    written: dict[str, int] = field(default_factory=dict)
+    errors: dict[str, int] = field(default_factory=dict)
+    sanitized: dict[str, int] = field(default_factory=dict)
+    chunks: int = 0
+    durable: int = 0
+    bytes_written: int = 0
+    first_error: Optional[str] = None
+    writer_failed: Optional[str] = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
+
+    def format(self) -> str:
+        dropped = sum(self.dropped.values())
+        lines = [f"log: {sum(self.written.values())} messages written, {dropped} dropped, "
+                 f"{sum(self.errors.values())} unencodable, {self.chunks} chunks, {self.bytes_written} bytes"]
+        for t in sorted(self.accepted):
+            lines.append(f"  {t:16s} accepted {self.accepted[t]:8d}  written {self.written.get(t, 0):8d}  "
+                         f"dropped {self.dropped.get(t, 0):6d}")
+        return "\n".join(lines)
+
+
+class _FdStream:
+    """Write-through file: every write goes to the OS immediately (mcap needs write/tell/flush)."""
+
+    def __init__(self, path: Path, fsync: bool) -> None:
+        try:
+            self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as e:
+            raise LogError(f"cannot create log file {path}: {e.strerror}; choose a writable log directory") from None
+        self.pos = 0
+        self.fsync = fsync
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self.fd, view)
+            view = view[n:]
+        self.pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        if self.fsync:
+            os.fsync(self.fd)
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+class McapLogger:
+    """Non-blocking MCAP logger (JSON messages, jsonschema schemas). Open = started; call `close()`.
+
+    path: output ``.mcap`` file (created/truncated). topics: extra ``{topic: schema}`` besides the
+    standard ones. queue_size: messages buffered before drops. chunk_size: bytes per MCAP chunk
+    (what a SIGKILL can lose). max_chunk_age_s: close a chunk at the latest this long after its first
+    message. compression: ``none`` | ``lz4`` | ``zstd``. fsync: also fsync each chunk (power loss).
+    metadata: strings stored in the file's ``afo_run`` metadata record.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        topics: Optional[Mapping[str, dict]] = None,
+        queue_size: int = 65536,
+        chunk_size: int = 64 * 1024,
+        max_chunk_age_s: float = 1.0,
+        compression: str = "none",
+        fsync: bool = False,
+        metadata: Optional[Mapping[str, str]] = None,
+        poll_s: float = 0.002,
+    ) -> None:
+        if compression not in _COMPRESSION:
+            raise LogError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
+        if queue_size < 1 or chunk_size < 1024 or not max_chunk_age_s > 0:
+            raise LogError("queue_size must be >= 1, chunk_size >= 1024 bytes, max_chunk_age_s > 0")
+        self.path = Path(path)
+        self._schemas: dict[str, dict] = dict(STANDARD_TOPICS)
+        for t, s in (topics or {}).items():
+            self._schemas[t] = check_schema(t, s)
+        self._cap = queue_size
+        self._queue: deque = deque()
+        self._stats = LogStats()
+        self._accepted = self._stats.accepted
+        self._dropped = self._stats.dropped
+        for t in self._schemas:
+            self._accepted[t] = 0
+            self._dropped[t] = 0
+        self._closed = False
+        self._stop = threading.Event()
+        self._idle = threading.Event()
+        self._flush_request = threading.Event()
+        self._chunk_age = max_chunk_age_s
+        self._poll = poll_s
+        self._stream = _FdStream(self.path, fsync)
+        try:
+            self._writer = Writer(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+            self._writer.start(profile=PROFILE, library="afo-controller device.logging")
+            meta = {
+                "wall_time_ns_at_open": str(time.time_ns()),
+                "monotonic_ns_at_open": str(time.monotonic_ns()),
+                "host": socket.gethostname(),
+                "pid": str(os.getpid()),
+            }
+            meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
+            self._writer.add_metadata("afo_run", meta)
+        except Exception as e:
+            self._stream.close()
+            raise LogError(f"cannot start the MCAP log {self.path}: {e}") from e
+        self._channels: dict[str, int] = {}
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ control-thread API
+    def log(self, topic: str, t_mono_ns: int, message: dict) -> bool:
+        """Queue one message (never blocks). False = dropped (queue full or closed), counted.
+
+        The dict is handed over: do not change it afterwards. A message without ``t_mono`` gets
+        ``t_mono = t_mono_ns``. An unregistered topic raises `UnknownTopic`.
+        """
+        acc = self._accepted
+        if topic not in acc:
+            raise UnknownTopic(f"log topic {topic!r} is not registered; call register_topic({topic!r}, schema) "
+                               f"first (registered: {sorted(acc)})")
+        if self._closed or len(self._queue) >= self._cap:
+            self._dropped[topic] += 1
+            return False
+        self._queue.append((topic, t_mono_ns, message))
+        acc[topic] += 1
+        return True
+
+    def register_topic(self, topic: str, schema: Optional[dict] = None) -> None:
+        """Add a topic (with its JSON schema, or a permissive one). Idempotent for the same schema."""
+        schema = check_schema(topic, schema if schema is not None else generic_schema(topic))
+        old = self._schemas.get(topic)
+        if old is not None and old != schema:
+            raise ValueError(f"topic {topic} is already registered with a different schema")
+        self._schemas[topic] = schema
+        self._accepted.setdefault(topic, 0)
+        self._dropped.setdefault(topic, 0)
+
+    def counts(self) -> dict[str, int]:
+        """Messages logged (accepted into the log) per topic; dropped ones are not counted here."""
+        return dict(self._accepted)
+
+    def stats(self) -> LogStats:
+        """A snapshot of all counters."""
+        s = self._stats
+        return LogStats(**{k: (dict(v) if isinstance(v, dict) else v) for k, v in s.__dict__.items()})
+
+    @property
+    def topics(self) -> dict[str, dict]:
+        return dict(self._schemas)
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until everything queued so far is written and its chunk closed. False on timeout."""
+        if self._closed or not self._thread.is_alive():
+            return self._closed
+        self._idle.clear()
+        self._flush_request.set()
+        return self._idle.wait(timeout)
+
+    def close(self, timeout: float = 10.0) -> LogStats:
+        """Stop accepting, write what is queued, finish the MCAP file (summary, footer). Idempotent."""
+        if not self._closed:
+            self._closed = True
+            self._stop.set()
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                self._stats.writer_failed = self._stats.writer_failed or f"writer did not finish within {timeout} s"
+        return self.stats()
+
+    def __enter__(self) -> McapLogger:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ writer thread
+    def _channel(self, topic: str) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            import json
+
+            schema = self._schemas[topic]
+            sid = self._writer.register_schema(
+                name=str(schema.get("title", topic)), encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+            ch = self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+        return ch
+
+    def _write_one(self, topic: str, t_ns: int, message: Any) -> None:
+        st = self._stats
+        try:
+            if not isinstance(message, dict):
+                raise TypeError(f"message must be a dict, got {type(message).__name__}")
+            if "t_mono" not in message:
+                message = {"t_mono": t_ns, **message}
+            data, sanitized = encode_message(message)
+            t = int(t_ns)
+            if t < 0:
+                raise ValueError(f"t_mono_ns must be >= 0 (monotonic ns), got {t_ns!r}")
+        except Exception as e:  # noqa: BLE001 - one bad message must not stop the log
+            st.errors[topic] = st.errors.get(topic, 0) + 1
+            if st.first_error is None:
+                st.first_error = f"{topic}: {type(e).__name__}: {e}"
+            return
+        if sanitized:
+            st.sanitized[topic] = st.sanitized.get(topic, 0) + 1
+        before = self._stream.pos
+        self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
+        st.written[topic] = st.written.get(topic, 0) + 1
+        self._pending += 1
+        if self._pending == 1:
+            self._chunk_opened = time.monotonic()
+        if self._stream.pos != before:  # the chunk (including this message) went to the file
+            self._chunk_done()
+
+    def _chunk_done(self) -> None:
+        st = self._stats
+        st.chunks += 1
+        st.durable += self._pending
+        st.bytes_written = self._stream.pos
+        self._pending = 0
+        self._stream.flush()
+
+    def _close_chunk(self) -> None:
+        if self._pending:
+            self._writer.flush()
+            self._chunk_done()
+
+    def _run(self) -> None:
+        q = self._queue
+        pop = q.popleft
+        self._pending = 0
+        self._chunk_opened = 0.0
+        try:
+            while True:
+                while q:
+                    self._write_one(*pop())
+                    time.sleep(0)  # give the GIL back to the control thread
+                if self._pending and time.monotonic() - self._chunk_opened >= self._chunk_age:
+                    self._close_chunk()
+                if self._flush_request.is_set() and not q:
+                    self._flush_request.clear()
+                    self._close_chunk()
+                    self._idle.set()
+                if self._stop.is_set() and not q:
+                    break
+                self._stop.wait(self._poll)
+            self._close_chunk()
+            self._writer.add_metadata("afo_log_stats", {k: str(v) for k, v in self._stats.as_dict().items()})
+            self._writer.finish()
+            self._stats.bytes_written = self._stream.pos
+        except Exception as e:  # noqa: BLE001 - disk full etc.: report, keep what is written
+            self._stats.writer_failed = f"{type(e).__name__}: {e}"
+            self._closed = True
+        finally:
+            self._stream.close()
+            self._idle.set()
+
+
+def open_run_logger(path: str | Path, **options: Any) -> McapLogger:
+    """The device's run log: standard topics, 64 KiB chunks (see `McapLogger` for the options)."""
+    return McapLogger(path, **options)
