@@ -38,12 +38,12 @@ __all__ = [
 
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
 
-#: Quantities `safety.sensor_limits` may bound: SI sensor values (rad, rad/s, N, N*m) and the
-#: observation channels (GRF in body weights, BW).
+#: Quantities `safety.sensor_limits` may bound. Observation names are checked on the observation
+#: (rad, rad/s, GRF in body weights BW); the others on the physical SI values (rad, N, N*m).
 LIMITABLE_QUANTITIES = (
     "orthosis_angle", "orthosis_velocity", "ankle_angle_r", "ankle_velocity_r",
     "cable_force", "cuff_fx", "cuff_fy", "cuff_mz",
-    "grf_r_heel", "grf_r_fore", "grf_l_heel", "grf_l_fore",
+    "grf_r_heel", "grf_r_fore", "grf_l_heel", "grf_l_fore", "grf_r_total", "grf_l_total",
     "grf_r_vertical", "grf_r_horizontal", "grf_l_vertical", "grf_l_horizontal",
 )  # fmt: skip
 
@@ -79,10 +79,12 @@ class BusConfig:
 
 @dataclass(frozen=True)
 class PolicyRef:
-    """ONNX policy artifact and the sha256 (hex) it must have; `sha256: null` skips the check."""
+    """ONNX policy artifact, the sha256 (hex) it must have (`null` skips the check) and the control
+    period (s) it must have been trained at. The loop evaluates the (memoryless) policy every cycle."""
 
-    path: Path = Path("policies/orthosis_moderate.onnx")
+    path: Path = Path("policies/example_orthosis_untrained.onnx")
     sha256: Union[str, None] = None
+    control_period_s: float = field(default=0.005, metadata=_check(gt=0, le=0.1))
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,8 @@ class SensorConfig:
     """Sensor-model parameters and the observation fill rules (INTERFACES.md §6)."""
 
     body_weight_n: float = field(default=706.3, metadata=_check(gt=0))
+    encoder_zero_rad: float = 0.0
+    encoder_sign: Literal[1, -1] = 1
     fsr_f_half_n: float = field(default=600.0, metadata=_check(gt=0))
     loadcell_zero_code: int = 0
     velocity_cutoff_hz: float = field(default=15.0, metadata=_check(gt=0))
@@ -118,6 +122,7 @@ class SafetyConfig:
     fade_out_s: float = field(default=0.3, metadata=_check(ge=0))
     stale_timeout_s: float = field(default=0.02, metadata=_check(gt=0))
     heartbeat_timeout_s: float = field(default=0.05, metadata=_check(gt=0))
+    mcu_active_grace_s: float = field(default=0.1, metadata=_check(gt=0))
     e2e_error_budget: int = field(default=5, metadata=_check(ge=0))
     e2e_error_window_s: float = field(default=1.0, metadata=_check(gt=0))
     bus_error_budget: int = field(default=3, metadata=_check(ge=0))
@@ -127,7 +132,7 @@ class SafetyConfig:
     sensor_limits: dict[str, tuple[float, float]] = field(
         default_factory=lambda: {
             "orthosis_angle": (-0.9, 0.7),
-            "cable_force": (-100.0, 3000.0),
+            "cable_force": (-100.0, 830.0),
             "grf_r_vertical": (-0.1, 3.0),
             "grf_l_vertical": (-0.1, 3.0),
         }

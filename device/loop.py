@@ -132,7 +132,9 @@ class Controller:
         self.counters = CounterChecker()
         self.stats = TimingStats()
         self._inp = CycleInputs()
-        self._limits = config.safety.sensor_limits
+        lim = config.safety.sensor_limits
+        self._obs_limits = {k: v for k, v in lim.items() if k in OBSERVATION_NAMES}
+        self._si_limits = {k: v for k, v in lim.items() if k not in OBSERVATION_NAMES}
         # ids
         fid = codec.frame_id
         self._id_status = fid("MCU_STATUS")
@@ -357,7 +359,9 @@ class Controller:
                 if not math.isfinite(v):
                     inp.non_finite = f"observation {OBSERVATION_NAMES[i]}"
                     break
-        inp.out_of_range = first_limit_violation(si, self._limits)
+        inp.out_of_range = first_limit_violation(self.observation.named, self._obs_limits) or (
+            first_limit_violation(si, self._si_limits)
+        )
         inp.policy_error = None
         raw = 0.0
         if inp.non_finite is None:
@@ -501,3 +505,65 @@ def _logged_count(logger: Any, topic: str) -> int:
     if isinstance(counts, dict):
         return int(counts.get(topic, 0))
     return 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# Building a controller from the config (the CLI and the HIL demo use this).
+
+
+class SetupError(RuntimeError):
+    """The controller cannot be built: the message names the config field or file and the fix."""
+
+
+def load_calibration_for(config: DeviceConfig) -> Calibration:
+    """The calibration the config names, or the identity calibration with `sensors.body_weight_n`."""
+    from device.calibration import CalibrationFileError, load_calibration
+
+    if config.calibration.path is None:
+        return Calibration(body_weight_n=config.sensors.body_weight_n)
+    try:
+        return load_calibration(config.calibration.path)
+    except CalibrationFileError as exc:
+        raise SetupError(f"calibration.path: {exc}") from exc
+
+
+def load_policy_for(config: DeviceConfig) -> Any:
+    """Open and verify the policy artifact against the config (observations, period, sha256)."""
+    from device.policy import ExpectedContract, PolicyError, PolicyRunner
+
+    expected = ExpectedContract(
+        control_period_s=config.policy.control_period_s, sha256=config.policy.sha256
+    )
+    try:
+        return PolicyRunner.load(config.policy.path, expected)
+    except PolicyError as exc:
+        raise SetupError(f"policy.path: {exc}") from exc
+
+
+def open_bus(config: DeviceConfig) -> can.BusABC:
+    """`can.Bus(**config.bus.bus_kwargs())`; any python-can interface is configuration only."""
+    kwargs = config.bus.bus_kwargs()
+    try:
+        return can.Bus(**kwargs)
+    except Exception as exc:  # noqa: BLE001 - interfaces raise many types
+        raise SetupError(
+            f"bus: cannot open {kwargs} ({type(exc).__name__}: {exc}); check bus.interface / bus.channel "
+            "and that the interface (or the remote server) is up"
+        ) from exc
+
+
+def build_controller(
+    config: DeviceConfig,
+    bus: Optional[can.BusABC] = None,
+    logger: Optional[Logger] = None,
+    policy: Optional[Policy] = None,
+    clock: Callable[[], int] = time.monotonic_ns,
+) -> Controller:
+    """A controller wired from `config`; pass `bus` / `logger` / `policy` to override them."""
+    from device.protocol import load_contract
+
+    calibration = load_calibration_for(config)
+    policy = policy if policy is not None else load_policy_for(config)
+    codec = load_contract()
+    bus = bus if bus is not None else open_bus(config)
+    return Controller(config, bus, policy, codec, calibration=calibration, logger=logger, clock=clock)

@@ -5,7 +5,8 @@ Pipeline, one consistent MCU sample at a time:
 1. `SampleAssembler` collects decoded sensor frames by their 12-bit `SampleId` and releases a sample
    only when every required frame of that id has arrived; older incomplete samples are dropped.
 2. `sample_to_si` turns the DBC-decoded values into physical SI quantities (rad, N, N*m) with the
-   nominal sensor models (FSR conductance law, load-cell zero, FSR zero codes from calibration).
+   sensor models of `device.sensors` (FSR conductance law, load-cell zero, FSR zero codes from the
+   calibration).
 3. `ObservationBuilder` derives what the hardware lacks (velocities by a 2nd-order low-pass
    differentiator; ankle = orthosis; left GRF mirrored, zero or measured; horizontal GRF = 0),
    normalises GRF by body weight (BW) and applies the calibration ``obs = scale * si + offset``.
@@ -22,6 +23,7 @@ from typing import Optional
 
 from device.calibration import Calibration
 from device.config import SensorConfig
+from device.sensors import SensorModelConfig, cable_force, cuff_wrench, encoder_angle, fsr_force
 
 __all__ = [
     "OBSERVATION_NAMES",
@@ -30,8 +32,8 @@ __all__ = [
     "Sample",
     "SampleAssembler",
     "StrideTracker",
-    "fsr_force",
     "sample_to_si",
+    "sensor_model_for",
 ]
 
 OBSERVATION_NAMES: tuple[str, ...] = (
@@ -46,7 +48,6 @@ OBSERVATION_NAMES: tuple[str, ...] = (
 )
 
 SAMPLE_ID_MOD = 4096
-_FSR_FULL_SCALE = 4095
 
 
 @dataclass(frozen=True)
@@ -111,39 +112,39 @@ class SampleAssembler:
         return Sample(sample_id, t_ns, frames)
 
 
-def fsr_force(code: float, zero_code: int, f_half_n: float) -> float:
-    """FSR ADC code -> force (N) by the inverse conductance law ``F = F_half * c / (4095 - c)``.
+def sensor_model_for(sensors: SensorConfig, calibration: Calibration) -> SensorModelConfig:
+    """The `device.sensors` model parameters from the config plus the calibration's FSR zero codes."""
+    return SensorModelConfig(
+        encoder_zero_rad=sensors.encoder_zero_rad,
+        encoder_sign=sensors.encoder_sign,
+        loadcell_zero_code=sensors.loadcell_zero_code,
+        fsr_f_half_n=sensors.fsr_f_half_n,
+        fsr_zero_heel_code=calibration.fsr.zero_heel_code,
+        fsr_zero_fore_code=calibration.fsr.zero_fore_code,
+    )
 
-    The unloaded `zero_code` is subtracted first; the code is clipped to 0..4094.
-    """
-    c = code - zero_code
-    if c < 0.0:
-        c = 0.0
-    elif c > _FSR_FULL_SCALE - 1:
-        c = _FSR_FULL_SCALE - 1
-    return f_half_n * c / (_FSR_FULL_SCALE - c)
 
-
-def sample_to_si(sample: Sample, sensors: SensorConfig, calibration: Calibration) -> dict[str, float]:
-    """Physical SI values of one sample: rad, N, N*m (FSR forces per channel, vertical, N)."""
+def sample_to_si(sample: Sample, model: SensorModelConfig) -> dict[str, float]:
+    """Physical SI values of one sample via `device.sensors`: rad, N, N*m (vertical GRF per FSR
+    channel and per foot, N). Channels of absent optional frames are left out."""
     f = sample.frames
-    si: dict[str, float] = {"orthosis_angle": f["ENCODER"]["EncCount"]}
+    si: dict[str, float] = {"orthosis_angle": encoder_angle(f["ENCODER"]["EncCount"], model)}
     lc = f.get("LOADCELL")
     if lc is not None:
-        si["cable_force"] = lc["LcCode"] - sensors.loadcell_zero_code * 1e-4
+        si["cable_force"] = cable_force(lc["LcCode"], model)
     ft = f.get("FT_CUFF")
     if ft is not None:
-        si["cuff_fx"] = ft["FxCode"]
-        si["cuff_fy"] = ft["FyCode"]
-        si["cuff_mz"] = ft["MzCode"]
-    zh, zf, fh = calibration.fsr.zero_heel_code, calibration.fsr.zero_fore_code, sensors.fsr_f_half_n
+        si["cuff_fx"], si["cuff_fy"], si["cuff_mz"] = cuff_wrench(ft["FxCode"], ft["FyCode"], ft["MzCode"], model)
+    fh = model.fsr_f_half_n
     r = f["FSR_RIGHT"]
-    si["grf_r_heel"] = fsr_force(r["HeelCode"], zh, fh)
-    si["grf_r_fore"] = fsr_force(r["ForeCode"], zf, fh)
+    si["grf_r_heel"] = heel = fsr_force(r["HeelCode"], fh, model.fsr_zero_heel_code)
+    si["grf_r_fore"] = fore = fsr_force(r["ForeCode"], fh, model.fsr_zero_fore_code)
+    si["grf_r_total"] = heel + fore
     left = f.get("FSR_LEFT")
     if left is not None:
-        si["grf_l_heel"] = fsr_force(left["HeelCode"], zh, fh)
-        si["grf_l_fore"] = fsr_force(left["ForeCode"], zf, fh)
+        si["grf_l_heel"] = heel = fsr_force(left["HeelCode"], fh, model.fsr_zero_heel_code)
+        si["grf_l_fore"] = fore = fsr_force(left["ForeCode"], fh, model.fsr_zero_fore_code)
+        si["grf_l_total"] = heel + fore
     return si
 
 
@@ -259,13 +260,15 @@ class ObservationBuilder:
     """Turns consecutive samples into the 8-element observation (as a list of floats).
 
     `update()` must see every consistent sample in order (the velocity filter integrates them).
-    `si` holds the last SI values plus the derived quantities, for logging and range checks.
+    `si` holds the last physical SI values (rad, rad/s, N, N*m) plus the derived orthosis velocity;
+    `named` maps the observation names to the last observation values (rad, rad/s, BW).
     """
 
     def __init__(self, sensors: SensorConfig, calibration: Calibration) -> None:
         self.sensors = sensors
         self.calibration = calibration
         self.body_weight_n = calibration.body_weight_n
+        self.model = sensor_model_for(sensors, calibration)
         self._vel = LowPassDifferentiator(sensors.velocity_cutoff_hz)
         self.stride = StrideTracker(sensors.heel_strike_bw, sensors.default_stride_s)
         self._mirror = _Mirror()
@@ -277,6 +280,7 @@ class ObservationBuilder:
         self._affine = [(ch(n).scale, ch(n).offset) for n in OBSERVATION_NAMES]
         self.si: dict[str, float] = {}
         self.values: list[float] = [0.0] * len(OBSERVATION_NAMES)
+        self.named: dict[str, float] = dict.fromkeys(OBSERVATION_NAMES, 0.0)
         self.t_s = 0.0
 
     def _advance_time(self, sample: Sample) -> float:
@@ -295,18 +299,18 @@ class ObservationBuilder:
 
     def update(self, sample: Sample) -> list[float]:
         """Consume one consistent sample; returns the observation in INTERFACES.md §3 order."""
-        si = sample_to_si(sample, self.sensors, self.calibration)
+        si = sample_to_si(sample, self.model)
         dt = self._advance_time(sample)
         t = self.t_s = self._t_s
         angle = si["orthosis_angle"]
         vel = self._vel.update(angle, dt)
         si["orthosis_velocity"] = vel
         bw = self.body_weight_n
-        grf_r = (si["grf_r_heel"] + si["grf_r_fore"]) / bw
+        grf_r = si["grf_r_total"] / bw
         self.stride.update(t, grf_r)
         mode = self.sensors.left_grf
         if mode == "fsr":
-            grf_l = (si["grf_l_heel"] + si["grf_l_fore"]) / bw
+            grf_l = si["grf_l_total"] / bw
         elif mode == "mirror":
             grf_l = self._mirror.push_and_get(t, grf_r, 0.5 * self.stride.stride_s)
         else:
@@ -314,14 +318,10 @@ class ObservationBuilder:
         raw = (angle, vel, angle, vel, grf_r, 0.0, grf_l, 0.0)
         aff = self._affine
         out = self.values
+        named = self.named
         for i in range(8):
             s, o = aff[i]
-            out[i] = s * raw[i] + o
-        si["ankle_angle_r"] = out[0]
-        si["ankle_velocity_r"] = out[1]
-        si["grf_r_vertical"] = out[4]
-        si["grf_r_horizontal"] = out[5]
-        si["grf_l_vertical"] = out[6]
-        si["grf_l_horizontal"] = out[7]
+            out[i] = v = s * raw[i] + o
+            named[OBSERVATION_NAMES[i]] = v
         self.si = si
         return out

@@ -133,6 +133,13 @@ def first_limit_violation(values: dict[str, float], limits: dict[str, tuple[floa
     return None
 
 
+def _mcu_name(value: int) -> str:
+    try:
+        return McuState(value).name
+    except ValueError:
+        return f"unknown ({value})"
+
+
 class SafetySupervisor:
     """Lifecycle + safe-state shaping of the policy command (clamp, rate limit, soft start, fade-out)."""
 
@@ -155,6 +162,7 @@ class SafetySupervisor:
         self._reset_count: Optional[int] = None
         self._stale_ns = int(cfg.stale_timeout_s * 1e9)
         self._heartbeat_ns = int(cfg.heartbeat_timeout_s * 1e9)
+        self._grace_ns = int(cfg.mcu_active_grace_s * 1e9)
 
     # ---------------------------------------------------------------- lifecycle requests
     def _go(self, t_ns: int, to: State, reason: str) -> None:
@@ -242,6 +250,13 @@ class SafetySupervisor:
                 return f"stale sensors: no consistent sample for > {self.cfg.stale_timeout_s * 1e3:g} ms"
             if inp.last_mcu_status_ns is None or now - inp.last_mcu_status_ns > self._heartbeat_ns:
                 return f"MCU heartbeat lost: no MCU_STATUS for > {self.cfg.heartbeat_timeout_s * 1e3:g} ms"
+            if (
+                self.state is not State.ARMED
+                and inp.mcu_state is not None
+                and inp.mcu_state != McuState.ACTIVE
+                and now - self._t_start > self._grace_ns
+            ):
+                return f"MCU not driving: McuState {_mcu_name(inp.mcu_state)} while {self.state.name}"
             if (
                 self._reset_count is not None
                 and inp.mcu_reset_count is not None

@@ -24,9 +24,10 @@ __all__ = ["DeadlinePacer", "TimingStats", "TimingSummary", "apply_realtime"]
 class DeadlinePacer:
     """Absolute deadlines ``start_ns + k * period_ns``.
 
-    `wait()` blocks until the next deadline and returns the wake time. If the caller is already past
-    one or more deadlines, those are counted as missed (`missed`) and the pacer moves on to the next
-    future deadline instead of bursting to catch up; the grid itself never shifts.
+    `wait()` blocks until the next deadline and returns the wake time. If the caller is already a
+    whole period or more behind, the older passed deadlines are counted as missed (`missed`) and the
+    cycle runs at once for the latest passed one, instead of bursting to catch up; the grid itself
+    never shifts.
     """
 
     def __init__(

@@ -1,0 +1,153 @@
+"""`afo-device` command line.
+
+    afo-device run   --config PATH [--duration S] [--cycles N] [--scripted-mcu]
+    afo-device check --config PATH
+
+`check` validates the config, the policy artifact (contract, period, sha256) and the calibration
+without touching a bus: exit 0 and a one-line summary, or exit 2 and one line naming the problem.
+`run` runs the paced loop; it prints the timing statistics and "frames received = N, frames logged = N"
+at exit. Exit codes: 0 clean stop, 1 the run ended in a fault, 2 bad config / artifact / bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+__all__ = ["main"]
+
+
+def _fail(msg: str) -> int:
+    print(f"afo-device: {msg}", file=sys.stderr)
+    return 2
+
+
+def _load(path: str):
+    from device.config import ConfigError, load_config
+
+    try:
+        return load_config(path), None
+    except ConfigError as exc:
+        return None, f"config {path}: {exc}"
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from device.loop import SetupError, load_calibration_for, load_policy_for
+
+    cfg, err = _load(args.config)
+    if err:
+        return _fail(err)
+    try:
+        cal = load_calibration_for(cfg)
+        runner = load_policy_for(cfg)
+    except SetupError as exc:
+        return _fail(str(exc))
+    desc = runner.describe() if hasattr(runner, "describe") else {}
+    print(
+        f"ok: config {args.config}; policy {cfg.policy.path.name} sha256 {desc.get('sha256', '?')[:12]} "
+        f"({desc.get('stage', '?')}, {len(desc.get('observations', []))} obs); calibration "
+        f"{cfg.calibration.path or 'identity'} (body weight {cal.body_weight_n:g} N, "
+        f"delay {cal.actuator.delay_s * 1e3:g} ms); {cfg.rate_hz:g} Hz, delay mode {cfg.delay.mode}; "
+        f"bus {cfg.bus.interface}:{cfg.bus.channel} (not opened)"
+    )
+    return 0
+
+
+def open_logger(cfg: Any, run_name: str) -> tuple[Optional[Any], str]:
+    """The MCAP logger for this run (device.logging), or None with the reason."""
+    if not cfg.logging.enabled:
+        return None, "logging disabled (logging.enabled: false)"
+    try:
+        from device.logging import open_run_logger  # provided by the logging owner
+    except ImportError as exc:
+        return None, f"MCAP logging unavailable ({exc})"
+    path = Path(cfg.logging.dir) / f"{run_name}.mcap"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return open_run_logger(path), str(path)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from device.loop import SetupError, build_controller, open_bus
+
+    cfg, err = _load(args.config)
+    if err:
+        return _fail(err)
+    mcu = None
+    mcu_bus = None
+    try:
+        bus = open_bus(cfg)
+        if args.scripted_mcu:
+            import can
+
+            from device.scripted_mcu import ScriptedMcu
+
+            if cfg.bus.interface != "virtual":
+                bus.shutdown()
+                return _fail("--scripted-mcu needs bus.interface: virtual (it joins the same in-process bus)")
+            mcu_bus = can.Bus(**cfg.bus.bus_kwargs())
+            mcu = ScriptedMcu(mcu_bus, rate_hz=cfg.sensors.mcu_rate_hz or cfg.rate_hz)
+        logger, where = open_logger(cfg, time.strftime("device_%Y%m%dT%H%M%S"))
+        print(f"afo-device: log {where}", file=sys.stderr)
+        ctl = build_controller(cfg, bus=bus, logger=logger)
+    except SetupError as exc:
+        return _fail(str(exc))
+    if mcu is not None:
+        mcu.start()
+    try:
+        summary = ctl.run(duration_s=args.duration, cycles=args.cycles, install_signal_handlers=True)
+    finally:
+        if mcu is not None:
+            mcu.stop()
+            mcu_bus.shutdown()
+        bus.shutdown()
+    if logger is not None:
+        try:
+            logger.log("/run/summary", time.monotonic_ns(), summary.as_dict())
+            logger.close()
+        except Exception as exc:  # noqa: BLE001
+            print(f"afo-device: closing the log failed: {exc}", file=sys.stderr)
+        from device.loop import _logged_count
+
+        summary.frames_logged = _logged_count(logger, "/can/rx")
+    if summary.timing is not None:
+        print(summary.timing.format())
+    print(f"final state {summary.final_state} ({summary.final_reason}); e2e errors {summary.e2e_errors}, "
+          f"bus errors {summary.bus_errors}, samples {summary.samples}, frames sent {summary.frames_sent}")
+    print(f"frames received = {summary.frames_received}, frames logged = {summary.frames_logged}")
+    if args.json:
+        print(json.dumps(summary.as_dict()))
+    return 1 if summary.faults else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="afo-device", description="AFO device controller")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run the control loop")
+    r.add_argument("--config", required=True, help="device config YAML")
+    r.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C)")
+    r.add_argument("--cycles", type=int, default=None, help="stop after N control periods")
+    r.add_argument("--scripted-mcu", action="store_true",
+                   help="also run the scripted MCU on the same virtual bus (dry run without hardware)")
+    r.add_argument("--json", action="store_true", help="print the run summary as JSON last")
+    r.set_defaults(func=cmd_run)
+    c = sub.add_parser("check", help="validate config, policy artifact and calibration (no bus)")
+    c.add_argument("--config", required=True, help="device config YAML")
+    c.set_defaults(func=cmd_check)
+    return p
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "duration", None) is not None and args.duration <= 0:
+        return _fail(f"--duration: must be > 0 s, got {args.duration:g}")
+    if getattr(args, "cycles", None) is not None and args.cycles <= 0:
+        return _fail(f"--cycles: must be > 0, got {args.cycles}")
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
