@@ -49,6 +49,10 @@ class LogReader:
     def __next__(self) -> tuple[str, int, dict[str, Any]]:
         return next(self._iter)
 
+    def read_all(self) -> list[tuple[str, int, dict[str, Any]]]:
+        """The remaining messages as a list (the attributes are final afterwards)."""
+        return list(self._iter)
+
     def report(self) -> str:
         """One line: what was read and whether the file was complete."""
         state = "complete" if self.complete else f"TRUNCATED ({self.error})" if self.truncated else "not read"

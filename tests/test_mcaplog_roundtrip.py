@@ -1,0 +1,163 @@
+"""MCAP logger: messages read back with the mcap library, counts, drops, errors, custom topics."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from device.logging import LogError, McapLogger, UnknownTopic, open_run_logger, read_log
+
+SAMPLE = {
+    "/can/rx": {"id": 0x101, "data": "f113013901000000", "ok": True, "error": None},
+    "/can/tx": {"id": 0x90, "data": "00" * 8},
+    "/sensors": {"sample_id": 17, "orthosis_angle": 0.12, "grf_r_heel": 300.5},
+    "/observation": {"sample_id": 17, "values": [0.1] * 8, "names": [f"o{i}" for i in range(8)]},
+    "/action": {"sample_id": 17, "raw": 0.7, "command": 0.5},
+    "/safety/state": {"state": "RUNNING", "reason": "armed and enabled"},
+    "/timing": {"cycle": 3, "period_error_us": 4.5, "compute_us": 21.0, "overrun": False},
+    "/run/summary": {"frames_received": 10, "frames_logged": 10, "frames_sent": 5, "timing": None},
+}
+
+
+def test_every_standard_topic_round_trips(tmp_path):
+    path = tmp_path / "run.mcap"
+    lg = open_run_logger(path, metadata={"config": "default.yaml"})
+    t0 = time.monotonic_ns()
+    for i, (topic, msg) in enumerate(SAMPLE.items()):
+        assert lg.log(topic, t0 + i, dict(msg)) is True
+    stats = lg.close()
+    assert stats.writer_failed is None
+    assert stats.accepted == stats.written | {t: 0 for t in stats.accepted if t not in stats.written}
+    assert lg.counts() == {t: 1 for t in SAMPLE}
+    got = list(r := read_log(path))
+    assert r.complete and not r.truncated and r.error is None
+    assert [(t, ts) for t, ts, _ in got] == [(t, t0 + i) for i, t in enumerate(SAMPLE)]
+    for topic, ts, msg in got:
+        assert msg == {"t_mono": ts, **SAMPLE[topic]}  # t_mono filled from the log time
+    assert r.metadata["afo_run"]["config"] == "default.yaml"
+    assert int(r.metadata["afo_run"]["monotonic_ns_at_open"]) <= t0
+    assert set(r.schemas) == set(SAMPLE) and r.schemas["/can/rx"]["required"] == ["t_mono", "id", "data", "ok"]
+
+    # the standard mcap reader (seeking, with summary) sees the same file: json + jsonschema
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(SAMPLE)
+        enc = {(c.topic, c.message_encoding, summary.schemas[c.schema_id].encoding)
+               for c in summary.channels.values()}
+        assert enc == {(t, "json", "jsonschema") for t in SAMPLE}
+        for schema, _channel, message in reader.iter_messages():
+            assert json.loads(message.data)["t_mono"] == message.log_time == message.publish_time
+            assert json.loads(schema.data)["type"] == "object"
+
+
+def test_non_finite_numpy_and_bad_messages(tmp_path):
+    path = tmp_path / "odd.mcap"
+    with McapLogger(path) as lg:
+        lg.log("/sensors", 1, {"sample_id": 1, "a": float("nan"), "b": np.float32(2.5), "c": -math.inf})
+        lg.log("/observation", 2, {"sample_id": 1, "values": np.arange(8.0), "names": ["x"] * 8})
+        lg.log("/sensors", 3, {"sample_id": 2, "bad": object()})
+        lg.log("/timing", -5, {"cycle": 1, "period_error_us": 0, "compute_us": 0, "overrun": False})
+        lg.log("/action", 4, "not a dict")
+    st = lg.stats()
+    assert st.written == {"/sensors": 1, "/observation": 1}
+    assert st.errors == {"/sensors": 1, "/timing": 1, "/action": 1}
+    assert st.sanitized == {"/sensors": 1}
+    assert "object" in st.first_error
+    msgs = [m for _, _, m in read_log(path)]
+    assert msgs[0] == {"t_mono": 1, "sample_id": 1, "a": None, "b": 2.5, "c": None}
+    assert msgs[1]["values"] == list(range(8))
+
+
+def test_unknown_topic_and_registration(tmp_path):
+    path = tmp_path / "topics.mcap"
+    schema = {"type": "object", "properties": {"x": {"type": "number"}}, "title": "my.Topic"}
+    lg = McapLogger(path, topics={"/extra": schema})
+    with pytest.raises(UnknownTopic, match=r"register_topic\('/mine'"):
+        lg.log("/mine", 1, {"x": 1})
+    lg.register_topic("/mine")
+    lg.register_topic("/mine")  # idempotent
+    with pytest.raises(ValueError, match="different schema"):
+        lg.register_topic("/mine", schema)
+    with pytest.raises(ValueError, match="starting with '/'"):
+        lg.register_topic("mine2", schema)
+    assert lg.log("/mine", 5, {"x": 1}) and lg.log("/extra", 6, {"x": 2.0})
+    lg.close()
+    r = read_log(path)
+    assert [(t, m["x"]) for t, _, m in r] == [("/mine", 1), ("/extra", 2.0)]
+    assert r.schemas["/extra"] == schema
+
+
+def test_full_queue_drops_are_counted_never_block(tmp_path):
+    path = tmp_path / "drops.mcap"
+    lg = McapLogger(path, queue_size=50)
+    n = 20000
+    results = [lg.log("/timing", i + 1, {"cycle": i, "period_error_us": 0.0, "compute_us": 0.0,
+                                         "overrun": False}) for i in range(n)]
+    st = lg.close()
+    accepted, dropped = st.accepted["/timing"], st.dropped["/timing"]
+    assert accepted + dropped == n and dropped == results.count(False) > 0
+    assert st.written["/timing"] == accepted == lg.counts()["/timing"]
+    cycles = [m["cycle"] for _, _, m in read_log(path)]
+    assert len(cycles) == accepted and cycles == sorted(cycles)  # in order, exactly the accepted ones
+    assert [i for i, ok in enumerate(results) if ok] == cycles
+    assert lg.log("/timing", 1, {}) is False and lg.stats().dropped["/timing"] == dropped + 1  # after close
+
+
+def test_quiet_log_is_durable_before_close(tmp_path):
+    path = tmp_path / "quiet.mcap"
+    lg = McapLogger(path, max_chunk_age_s=0.05)
+    lg.log("/safety/state", 10, {"state": "FAULT", "reason": "e-stop"})
+    deadline = time.monotonic() + 5.0
+    while lg.stats().durable < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    r = read_log(path)  # the file is still open: no footer yet, but the chunk is there
+    assert [m["reason"] for _, _, m in r] == ["e-stop"] and not r.complete
+    assert lg.flush() is True
+    lg.close()
+    r = read_log(path)
+    assert r.read_all() == [("/safety/state", 10, {"t_mono": 10, "state": "FAULT", "reason": "e-stop"})]
+    assert r.complete
+
+
+def test_truncated_copies_yield_complete_chunks_only(tmp_path):
+    path = tmp_path / "full.mcap"
+    lg = McapLogger(path, chunk_size=4096)
+    for i in range(3000):
+        lg.log("/can/rx", i + 1, {"id": 0x101, "data": f"{i:016x}", "ok": True, "error": None})
+    st = lg.close()
+    assert st.chunks > 20
+    raw = path.read_bytes()
+    full = [m["data"] for _, _, m in read_log(path)]
+    assert len(full) == 3000
+    previous = -1
+    for cut in range(0, len(raw), max(1, len(raw) // 97)):
+        p = tmp_path / "cut.mcap"
+        p.write_bytes(raw[:cut])
+        r = read_log(p)
+        got = [m["data"] for _, _, m in r]
+        assert got == full[: len(got)]  # a prefix, in order, nothing invented
+        assert len(got) >= previous  # more file, never fewer messages
+        previous = len(got)
+        assert r.truncated and not r.complete and r.error
+    # flipping a byte inside a chunk: stops at the last good chunk, no garbage
+    bad = bytearray(raw)
+    bad[len(raw) // 2] ^= 0xFF
+    p.write_bytes(bytes(bad))
+    r = read_log(p)
+    got = [m["data"] for _, _, m in r]
+    assert r.truncated and 0 < len(got) < 3000 and got == full[: len(got)]
+
+
+def test_bad_paths_and_options(tmp_path):
+    with pytest.raises(LogError, match="writable log directory"):
+        McapLogger(tmp_path / "no" / "such" / "dir" / "x.mcap")
+    with pytest.raises(LogError, match="compression"):
+        McapLogger(tmp_path / "x.mcap", compression="gzip")
+    with pytest.raises(FileNotFoundError, match="cannot open log"):
+        list(read_log(tmp_path / "missing.mcap"))

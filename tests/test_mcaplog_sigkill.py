@@ -1,0 +1,78 @@
+"""SIGKILL durability: a process logging at a high rate is killed; the file keeps every finished chunk."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+from mcap.stream_reader import StreamReader
+
+from device.logging import read_log
+
+CHILD = textwrap.dedent(
+    """
+    import sys, time
+    from device.logging import McapLogger
+    lg = McapLogger(sys.argv[1], chunk_size=64 * 1024, queue_size=1_000_000)
+    i = 0
+    last = -1
+    while True:
+        for _ in range(20):
+            lg.log("/can/rx", time.monotonic_ns(), {"id": 0x101, "data": "%016x" % i, "ok": True,
+                                                   "error": None, "seq": i})
+            i += 1
+        d = lg.stats().durable
+        if d != last:
+            print("durable", d, flush=True)
+            last = d
+        time.sleep(0.001)  # ~20 k messages/s
+    """
+)
+
+
+def test_sigkill_keeps_all_but_the_last_chunk(tmp_path: Path):
+    path = tmp_path / "killed.mcap"
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True,
+                            env=env, cwd=root)
+    durable = 0
+    try:
+        deadline = time.monotonic() + 60
+        assert proc.stdout is not None
+        while durable < 6000 and time.monotonic() < deadline:  # at least a few 64 KiB chunks on disk
+            line = proc.stdout.readline()
+            if not line:
+                break
+            durable = max(durable, int(line.split()[1]))
+        assert durable >= 6000, "the child never got several chunks to the file"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        rest, _ = proc.communicate(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    for line in rest.splitlines():  # everything the child reported before it died
+        durable = max(durable, int(line.split()[1]))
+
+    r = read_log(path)
+    seqs = [m["seq"] for t, _, m in r]
+    assert r.truncated and not r.complete, r.report()
+    assert seqs == list(range(len(seqs))), "messages must be a gap-free prefix"
+    assert len(seqs) >= durable, f"read {len(seqs)}, but {durable} were reported durable before the kill"
+    # at most the chunk in progress (plus what was still queued) is lost: one 64 KiB chunk holds < 1000
+    # of these messages, and the child never queued far ahead at this rate
+    assert r.chunks >= 3
+
+    # mcap's own stream reader opens the file and reads the same complete chunks before the damage
+    n = 0
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                n += type(rec).__name__ == "Message"
+        except Exception:  # noqa: BLE001 - the torn tail
+            pass
+    assert n == len(seqs)
