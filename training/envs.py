@@ -84,10 +84,10 @@ class _Base(gym.Env):
 class Stage1Env(_Base):
     """Stage 1: the agent drives the 18 muscles of the healthy model."""
 
-    def __init__(self, cfg: EnvConfig = EnvConfig(soleus_weakness_pct=0.0),
-                 weights: HumanRewardWeights = HumanRewardWeights()):
+    def __init__(self, cfg: EnvConfig | None = None, weights: HumanRewardWeights | None = None):
+        cfg = cfg or EnvConfig(soleus_weakness_pct=0.0)
         super().__init__(cfg, orthosis=False, weakness_pct=0.0)
-        self.weights = weights
+        self.weights = weights or HumanRewardWeights()
         self.residual_scale = cfg.residual_scale
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(37,), dtype=np.float32)
         self.action_space = gym.spaces.Box(0.0, 1.0, shape=(18,), dtype=np.float32)
@@ -142,9 +142,11 @@ class Stage1Env(_Base):
 class Stage2Env(_Base):
     """Stage 2: the agent commands the orthosis actuator of the weakened model (1 action, 0..1)."""
 
-    def __init__(self, cfg: EnvConfig = EnvConfig(), weights: OrthosisRewardWeights = OrthosisRewardWeights(),
+    def __init__(self, cfg: EnvConfig | None = None, weights: OrthosisRewardWeights | None = None,
                  human_driver=None, gains: TrackingGains | None = None):
+        cfg = cfg or EnvConfig()
         super().__init__(cfg, orthosis=True, weakness_pct=cfg.soleus_weakness_pct)
+        weights = weights or OrthosisRewardWeights()
         self.weights = weights
         sim = self.sim
         gains = gains or TrackingGains(residual_scale=cfg.residual_scale)

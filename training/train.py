@@ -1,0 +1,195 @@
+"""SAC training of either stage: checkpoints every N steps, resume from the latest after any stop,
+TensorBoard logs, tqdm progress (reward, episode length), deterministic seeds.
+
+Layout of a run directory (git-ignored `runs/`):
+    RUN/checkpoints/sac_<steps>_steps.zip      policy + optimiser state
+    RUN/checkpoints/replay_buffer_<steps>.pkl  replay buffer beside it (never committed)
+    RUN/tb/                                    TensorBoard event files
+    RUN/config.yaml                            the config used (copied at start)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import get_linear_fn, set_random_seed
+from tqdm import tqdm
+
+from training.config import RunConfig
+from training.envs import Stage1Env, make_env
+
+_CKPT = re.compile(r"sac_(\d+)_steps\.zip$")
+
+
+def latest_checkpoint(run_dir: str | Path) -> tuple[Path, int] | None:
+    """(path, steps) of the newest checkpoint in RUN/checkpoints, or None."""
+    d = Path(run_dir) / "checkpoints"
+    found = [(p, int(m.group(1))) for p in d.glob("sac_*_steps.zip") if (m := _CKPT.search(p.name))]
+    return max(found, key=lambda x: x[1]) if found else None
+
+
+class CheckpointAndProgress(BaseCallback):
+    """Save model + replay buffer every `every` steps (atomic rename); tqdm bar with reward/length;
+    anneal the env's residual support from its start value to 0 over `anneal_steps`."""
+
+    def __init__(self, run_dir: Path, every: int, total: int, anneal_steps: int = 0, start_scale: float = 1.0):
+        super().__init__()
+        self.dir = run_dir / "checkpoints"
+        self.every = every
+        self.total = total
+        self.anneal_steps = anneal_steps
+        self.start_scale = start_scale
+        self.bar: tqdm | None = None
+        self.ep_rewards: list[float] = []
+        self.ep_lengths: list[int] = []
+
+    def _on_training_start(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.bar = tqdm(total=self.total, initial=self.num_timesteps, unit="step", dynamic_ncols=True)
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", []):
+            ep = info.get("episode")
+            if ep:
+                self.ep_rewards.append(float(ep["r"]))
+                self.ep_lengths.append(int(ep["l"]))
+        if self.bar is not None:
+            self.bar.update(1)
+            if self.ep_rewards and self.num_timesteps % 200 == 0:
+                self.bar.set_postfix(reward=f"{np.mean(self.ep_rewards[-10:]):.1f}",
+                                     ep_len=f"{np.mean(self.ep_lengths[-10:]):.0f}")
+        if self.anneal_steps > 0:
+            scale = self.start_scale * max(0.0, 1.0 - self.num_timesteps / self.anneal_steps)
+            env = self.training_env.envs[0].unwrapped
+            env.residual_scale = scale
+            if hasattr(env, "driver"):
+                env.driver.residual_scale = scale
+            self.logger.record("train/residual_scale", scale)
+        if self.num_timesteps % self.every == 0:
+            self.save()
+        return True
+
+    def save(self) -> Path:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        path = self.dir / f"sac_{self.num_timesteps}_steps.zip"
+        tmp = self.dir / f"tmp_{self.num_timesteps}.zip"
+        self.model.save(tmp)
+        tmp.replace(path)
+        buf_tmp = self.dir / f"tmp_buffer_{self.num_timesteps}.pkl"
+        self.model.save_replay_buffer(buf_tmp)
+        buf_tmp.replace(self.dir / f"replay_buffer_{self.num_timesteps}.pkl")
+        for old in self.dir.glob("replay_buffer_*.pkl"):        # keep only the newest buffer
+            if old.name != f"replay_buffer_{self.num_timesteps}.pkl":
+                old.unlink()
+        return path
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def build_sac(cfg: RunConfig, env) -> SAC:
+    s = cfg.sac
+    return SAC(
+        "MlpPolicy", env, learning_rate=get_linear_fn(s.learning_rate, 0.0, 1.0), gamma=s.gamma, tau=s.tau,
+        train_freq=s.train_freq, gradient_steps=s.gradient_steps, batch_size=s.batch_size,
+        buffer_size=s.buffer_size, learning_starts=s.learning_starts, ent_coef=s.ent_coef,
+        policy_kwargs={"net_arch": list(s.net_arch), "activation_fn": torch.nn.ReLU,
+                       "optimizer_class": torch.optim.Adam},
+        tensorboard_log=str(Path(cfg.run_dir) / "tb"), seed=cfg.seed, verbose=0, device="cpu",
+    )
+
+
+def behaviour_clone(model: SAC, cfg: RunConfig, env: Stage1Env) -> dict:
+    """Fast path: fit the actor's deterministic output to TrackingDriver excitations on its own rollouts."""
+    from hil_sim.drivers import TrackingDriver, TrackingGains
+
+    bc = cfg.bc
+    n = int(bc.get("steps", 5000))
+    drv = TrackingDriver(env.sim.model, env.ref, TrackingGains(residual_scale=1.0), ground_offset=env.ground_offset,
+                         ground_speed=env.ground_speed, control_dt=cfg.env.control_dt)
+    obs_l, act_l = [], []
+    o, _ = env.reset(seed=cfg.seed)
+    drv.reset()
+    for _ in tqdm(range(n), desc="BC rollouts", unit="step"):
+        a = drv.act(env.sim.model, env.sim.data, env.t)
+        obs_l.append(o)
+        act_l.append(a)
+        residual = env.sim.data.qfrc_applied.copy()      # keep the driver's pelvis residual this step
+        env.sim.step(a, env.substeps)
+        env.sim.data.qfrc_applied[:] = residual
+        env.t += cfg.env.control_dt
+        env.steps += 1
+        o = env.observation()
+        if env._fallen() or env.steps >= env.max_steps:
+            o, _ = env.reset()
+            drv.reset()
+            env.sim.data.qfrc_applied[:] = 0.0
+    obs = torch.as_tensor(np.array(obs_l), dtype=torch.float32)
+    target = torch.as_tensor(2.0 * np.array(act_l) - 1.0, dtype=torch.float32)     # actor's [-1, 1] space
+    actor = model.policy.actor
+    opt = torch.optim.Adam(actor.parameters(), lr=float(bc.get("learning_rate", 1e-3)))
+    bs = int(bc.get("batch_size", 512))
+    g = torch.Generator().manual_seed(cfg.seed)
+    loss = torch.tensor(0.0)
+    for _ in tqdm(range(int(bc.get("epochs", 10))), desc="BC epochs"):
+        perm = torch.randperm(obs.shape[0], generator=g)
+        for i in range(0, obs.shape[0], bs):
+            idx = perm[i:i + bs]
+            pred = actor(obs[idx], deterministic=True)
+            loss = torch.mean((pred - target[idx]) ** 2)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return {"bc_pairs": n, "bc_final_mse": float(loss.detach())}
+
+
+def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: int | None = None) -> Path:
+    """Train (or resume) a run; returns the path of the final checkpoint."""
+    run = Path(cfg.run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    if config_path is not None:
+        shutil.copyfile(config_path, run / "config.yaml")
+    set_random_seed(cfg.seed)
+    env = Monitor(make_env(cfg.stage, cfg.env))
+    env.reset(seed=cfg.seed)
+    env.action_space.seed(cfg.seed)
+    total = int(total_steps or cfg.total_steps)
+    latest = latest_checkpoint(run)
+    if latest is not None:
+        model = SAC.load(latest[0], env=env, device="cpu")
+        buf = run / "checkpoints" / f"replay_buffer_{latest[1]}.pkl"
+        if buf.is_file():
+            model.load_replay_buffer(buf)
+        reset = False
+    else:
+        model = build_sac(cfg, env)
+        if cfg.stage == "stage1" and cfg.bc:
+            info = behaviour_clone(model, cfg, env.unwrapped)
+            (run / "bc.json").write_text(__import__("json").dumps(info))
+        reset = True
+    remaining = total - model.num_timesteps
+    cb = CheckpointAndProgress(run, cfg.checkpoint_every, total, cfg.anneal_residual_steps,
+                               cfg.env.residual_scale)
+    if remaining > 0:
+        model.learn(remaining, callback=CallbackList([cb]), reset_num_timesteps=reset, tb_log_name="sac",
+                    progress_bar=False)
+    cb.model = model
+    cb.num_timesteps = model.num_timesteps
+    final = cb.save() if remaining > 0 or latest is None else latest[0]
+    return final
+
+
+def with_severity(cfg: RunConfig, severity: float | None) -> RunConfig:
+    if severity is None:
+        return cfg
+    env = dataclasses.replace(cfg.env, soleus_weakness_pct=float(severity))
+    return dataclasses.replace(cfg, env=env)
