@@ -23,6 +23,12 @@ Units: SI (m, m/s, rad/s, N, N*m, J). Everything is in the mesh frame with the m
 mesh pass the relative motion: `velocity` = v_sphere(c) - v_mesh(c) (the mesh body's material point at
 the sphere centre) and `angular_velocity` = w_sphere - w_mesh, both expressed in the mesh frame.
 
+Using it from MuJoCo (cuff body M, shank body S, world quantities; R_M, x_M the cuff frame's rotation and
+origin): centre c = R_M^T (c_w - x_M); velocity = R_M^T (v_S(c_w) - v_M(c_w)) with v_B(x) = v_B + w_B x
+(x - x_B); angular_velocity = R_M^T (w_S - w_M); ref_point = R_M^T (xipos_S - x_M). Then the shank gets
+force R_M F and torque R_M T about its COM (xfrc_applied), the cuff gets -R_M F and, about its own COM,
+-R_M `shift_torque`(T, F, ref_point, cuff COM in the mesh frame).
+
 `elastic_foundation_force` is the pure reference function. `EfmMesh` caches centroids, normals and areas
 and evaluates several spheres per call, with force, torque about a given point and application point; it
 runs a small C kernel (built once with the system C compiler into a cache folder) and falls back to an
@@ -143,6 +149,23 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     return centroids, cross / twice_area[:, None], 0.5 * twice_area
 
 
+_YZX = np.array([1, 2, 0])
+_ZXY = np.array([2, 0, 1])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (K, 3) arrays (np.cross costs ~15 µs of overhead per call)."""
+    return a[:, _YZX] * b[:, _ZXY] - a[:, _ZXY] * b[:, _YZX]
+
+
+def shift_torque(torque, force, from_point, to_point) -> np.ndarray:
+    """Moment of a wrench about `to_point` given its moment about `from_point` (any matching shapes,
+    (..., 3), N*m, N, m): T_to = T_from + (from - to) x F."""
+    t, f = np.asarray(torque, float), np.asarray(force, float)
+    arm = np.asarray(from_point, float) - np.asarray(to_point, float)
+    return t + np.cross(arm, f)
+
+
 def _vec3(x, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (3,) or not np.all(np.isfinite(a)):
@@ -173,7 +196,7 @@ def _spring_terms(
     points = center + radius * u
     vel = np.broadcast_to(velocity, u.shape)
     if omega is not None:
-        vel = vel + np.cross(omega, radius * u)
+        vel = vel + _cross(np.broadcast_to(omega, u.shape), radius * u)
     vn = np.einsum("ij,ij->i", vel, u)
     f = p.stiffness * area * depth * (1.0 + p.dissipation * vn)
     keep = f > 0.0
@@ -257,9 +280,11 @@ _N_OUT = 11  # per sphere: force(3) torque(3) point(3) energy(1) n_springs(1)
 
 _KERNEL_SOURCE = r"""
 #include <math.h>
-/* EFM springs of one fixed mesh against n_spheres spheres; see hil_sim/efm.py for the law and layout.
+/* EFM springs of one fixed mesh against n_spheres spheres; the law and layouts are in hil_sim/efm.py.
    in:  per sphere c[3] r v[3] w[3] ref[3];  par: k c_d mu_s mu_d mu_v v_tr;
-   out: per sphere F[3] T[3] P[3] E n. Returns the total number of force-carrying springs. */
+   out: per sphere F[3] T[3] P[3] E n.
+   Returns the number of force-carrying springs, or -(s+1) if sphere s has a non-finite input or r <= 0
+   (then nothing is written for it or any later sphere). */
 int efm_contact(int n_faces, const double *cen, const double *area, const double *lo, const double *hi,
                 int n_spheres, const double *in, const double *par, double *out)
 {
@@ -268,6 +293,9 @@ int efm_contact(int n_faces, const double *cen, const double *area, const double
     for (int s = 0; s < n_spheres; ++s) {
         const double *q = in + 13 * s;
         double *o = out + 11 * s;
+        for (int j = 0; j < 13; ++j)
+            if (!isfinite(q[j])) return -(s + 1);
+        if (!(q[3] > 0.0)) return -(s + 1);
         const double cx = q[0], cy = q[1], cz = q[2], r = q[3], r2 = q[3] * q[3];
         double F[3] = {0, 0, 0}, T[3] = {0, 0, 0}, P[3] = {0, 0, 0}, wsum = 0, E = 0;
         int n = 0;
@@ -365,6 +393,57 @@ def compiled_kernel_available() -> bool:
     return _load_kernel() is not None
 
 
+class EfmBatch:
+    """Preallocated inputs and outputs for S spheres on one `EfmMesh`: the allocation-free per-step path.
+
+    Write the input views (mesh frame, SI), call `run()`, read the output views; the views stay valid and
+    are overwritten by the next `run()`. Inputs: `centers` (S, 3) m, `radii` (S,) m, `velocities` (S, 3)
+    m/s, `angular_velocities` (S, 3) rad/s (relative to the mesh), `ref_points` (S, 3) m (torque about).
+    Outputs: `force`, `torque`, `point` (S, 3), `potential_energy` (S,), `springs` (S,) float counts.
+    """
+
+    def __init__(self, mesh: EfmMesh, n_spheres: int) -> None:
+        if not (isinstance(n_spheres, int) and n_spheres >= 1):
+            raise ValueError(f"n_spheres must be an int >= 1, got {n_spheres!r}")
+        self.mesh = mesh
+        self.n_spheres = n_spheres
+        self.inputs = np.zeros((n_spheres, _N_IN))
+        self.outputs = np.zeros((n_spheres, _N_OUT))
+        i, o = self.inputs, self.outputs
+        self.centers, self.radii, self.velocities = i[:, 0:3], i[:, 3], i[:, 4:7]
+        self.angular_velocities, self.ref_points = i[:, 7:10], i[:, 10:13]
+        self.force, self.torque, self.point = o[:, 0:3], o[:, 3:6], o[:, 6:9]
+        self.potential_energy, self.springs = o[:, 9], o[:, 10]
+        if mesh._fn is not None:
+            m = mesh
+            self._args = (m.n_faces, m._addr_cen, m._addr_area, m._addr_lo, m._addr_hi, n_spheres,
+                          i.ctypes.data, m._addr_par, o.ctypes.data)
+
+    def run(self) -> int:
+        """Evaluate all spheres; returns the number of force-carrying springs. Raises ValueError (naming
+        the sphere) on a non-finite input or a radius <= 0, leaving the outputs zero."""
+        fn = self.mesh._fn
+        if fn is not None:
+            total = fn(*self._args)
+            if total >= 0:
+                return total
+            self.outputs[:] = 0.0
+            self._raise_bad(-total - 1)
+        bad = ~np.all(np.isfinite(self.inputs), axis=1) | ~(self.inputs[:, 3] > 0.0)
+        if np.any(bad):
+            self.outputs[:] = 0.0
+            self._raise_bad(int(np.flatnonzero(bad)[0]))
+        self.outputs[:] = self.mesh._contact_numpy(self.inputs)
+        return int(self.springs.sum())
+
+    def _raise_bad(self, s: int) -> None:
+        raise ValueError(
+            f"EFM sphere {s}: inputs must be finite with radius > 0 m, got centre {self.centers[s].tolist()}, "
+            f"radius {float(self.radii[s])!r}, velocity {self.velocities[s].tolist()}, angular velocity "
+            f"{self.angular_velocities[s].tolist()}, ref point {self.ref_points[s].tolist()}; check the physics state"
+        )
+
+
 class EfmMesh:
     """A fixed EFM mesh with cached spring data (centroids, normals, areas) and its material parameters.
 
@@ -385,11 +464,12 @@ class EfmMesh:
         self.centroids = np.ascontiguousarray(centroids)
         self.normals = np.ascontiguousarray(normals)
         self.areas = np.ascontiguousarray(areas)
-        for a in (self.vertices, self.centroids, self.normals, self.areas):
-            a.setflags(write=False)
         self._lo = np.ascontiguousarray(self.centroids.min(axis=0))
         self._hi = np.ascontiguousarray(self.centroids.max(axis=0))
+        self._pp = np.einsum("ij,ij->i", self.centroids, self.centroids)
         self._par = self.params.as_array()
+        for a in (self.vertices, self.centroids, self.normals, self.areas, self._lo, self._hi, self._pp, self._par):
+            a.setflags(write=False)
         choice = (backend or os.environ.get("AFO_EFM_BACKEND") or "auto").lower()
         if choice not in ("auto", "c", "numpy"):
             raise ValueError(f"EFM backend must be 'auto', 'c' or 'numpy', got {choice!r}")
@@ -400,21 +480,21 @@ class EfmMesh:
             warnings.warn(f"EFM C kernel unavailable ({_KERNEL_ERROR}); using the slower numpy path", stacklevel=2)
         self.backend = "c" if kernel is not None else "numpy"
         self._fn = kernel.efm_contact if kernel is not None else None
-        self._bufs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # Buffer addresses, looked up once (numpy's .ctypes.data costs about a microsecond per access).
+        self._addr_cen, self._addr_area = self.centroids.ctypes.data, self.areas.ctypes.data
+        self._addr_lo, self._addr_hi, self._addr_par = self._lo.ctypes.data, self._hi.ctypes.data, self._par.ctypes.data
+        self._batches: dict[int, EfmBatch] = {}
 
     @property
     def n_faces(self) -> int:
         return int(self.faces.shape[0])
 
-    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        bufs = self._bufs.get(n)
-        if bufs is None:
-            bufs = (np.zeros((n, _N_IN)), np.zeros((n, _N_OUT)))
-            self._bufs[n] = bufs
-        return bufs
+    def batch(self, n_spheres: int) -> EfmBatch:
+        """A new preallocated batch for `n_spheres` spheres (see `EfmBatch`)."""
+        return EfmBatch(self, n_spheres)
 
     def contact(self, centers, radii, velocities, angular_velocities=None, ref_point=None) -> EfmContact:
-        """EFM on S spheres at once, mesh frame, SI.
+        """EFM on S spheres at once, mesh frame, SI; returns fresh arrays.
 
         centers (S, 3) m; radii (S,) or scalar m; velocities (S, 3) m/s of the centres relative to the
         mesh; angular_velocities (S, 3) rad/s relative to the mesh or None; ref_point (3,) or (S, 3) m,
@@ -424,52 +504,77 @@ class EfmMesh:
         if c.ndim == 1:
             c = c[None, :]
         n = c.shape[0]
-        buf_in, buf_out = self._buffers(n)
+        b = self._batches.get(n)
+        if b is None:
+            b = self._batches[n] = EfmBatch(self, n)
         try:
-            buf_in[:, 0:3] = c
-            buf_in[:, 3] = radii
-            buf_in[:, 4:7] = velocities
-            buf_in[:, 7:10] = 0.0 if angular_velocities is None else angular_velocities
-            buf_in[:, 10:13] = c if ref_point is None else ref_point
+            b.centers[:] = c
+            b.radii[:] = radii
+            b.velocities[:] = velocities
+            b.angular_velocities[:] = 0.0 if angular_velocities is None else angular_velocities
+            b.ref_points[:] = c if ref_point is None else ref_point
         except ValueError as exc:
             raise ValueError(
                 f"EFM contact inputs must be centers (S,3), radii (S,), velocities (S,3), angular_velocities "
                 f"(S,3), ref_point (3,) or (S,3) with S={n}: {exc}"
             ) from exc
-        if not np.all(np.isfinite(buf_in)):
-            raise ValueError("EFM contact inputs contain NaN or inf; check the physics state")
-        if np.any(buf_in[:, 3] <= 0.0):
-            raise ValueError(f"sphere radii must be > 0 m, got {buf_in[:, 3].tolist()}")
-        if self._fn is not None:
-            self._fn(
-                self.n_faces, self.centroids.ctypes.data, self.areas.ctypes.data, self._lo.ctypes.data,
-                self._hi.ctypes.data, n, buf_in.ctypes.data, self._par.ctypes.data, buf_out.ctypes.data,
-            )
-            out = buf_out.copy()
-        else:
-            out = self._contact_numpy(buf_in)
+        b.run()
+        out = b.outputs.copy()
         return EfmContact(
             force=out[:, 0:3], torque=out[:, 3:6], point=out[:, 6:9],
             n_springs=out[:, 10].astype(np.int64), potential_energy=out[:, 9],
         )
 
-    def _contact_numpy(self, buf_in: np.ndarray) -> np.ndarray:
-        out = np.zeros((buf_in.shape[0], _N_OUT))
-        for s, row in enumerate(buf_in):
-            c, r = row[0:3], row[3]
-            out[s, 6:9] = c
-            if np.any(c + r <= self._lo) or np.any(c - r >= self._hi):
-                continue
-            omega = row[7:10] if np.any(row[7:10]) else None
-            forces, points, energy = _spring_terms(self.centroids, self.areas, c, r, row[4:7], omega, self.params)
-            out[s, 9] = energy
-            if forces.shape[0] == 0:
-                continue
-            out[s, 0:3] = forces.sum(axis=0)
-            out[s, 3:6] = np.cross(points - row[10:13], forces).sum(axis=0)
-            mag = np.linalg.norm(forces, axis=1)
-            out[s, 6:9] = (mag @ points) / mag.sum()
-            out[s, 10] = forces.shape[0]
+    def _contact_numpy(self, inputs: np.ndarray) -> np.ndarray:
+        """Vectorised numpy twin of the C kernel over all spheres at once: (S, 13) -> (S, 11)."""
+        n = inputs.shape[0]
+        c, r, vel, omega, ref = inputs[:, 0:3], inputs[:, 3], inputs[:, 4:7], inputs[:, 7:10], inputs[:, 10:13]
+        out = np.zeros((n, _N_OUT))
+        out[:, 6:9] = c
+        # Broad phase on the expanded |p - c|^2 with a margin; the exact test follows on the survivors.
+        approx = self._pp[:, None] - 2.0 * (self.centroids @ c.T) + np.einsum("ij,ij->i", c, c)[None, :]
+        fi, si = np.nonzero(approx < (r * r)[None, :] * (1.0 + 1e-9) + 1e-12)
+        if fi.size == 0:
+            return out
+        rel = self.centroids[fi] - c[si]
+        d2 = np.einsum("ij,ij->i", rel, rel)
+        ok = (d2 < (r * r)[si]) & (d2 > 0.0)
+        fi, si, rel, d2 = fi[ok], si[ok], rel[ok], d2[ok]
+        if fi.size == 0:
+            return out
+        p = self.params
+        rs = r[si]
+        dist = np.sqrt(d2)
+        u = rel / dist[:, None]
+        depth = rs - dist
+        area = self.areas[fi]
+        onehot = (si[None, :] == np.arange(n)[:, None]).astype(np.float64)  # (S, K) sums per sphere
+        out[:, 9] = onehot @ (0.5 * p.stiffness * area * depth * depth)
+        arm = rs[:, None] * u
+        v = vel[si] + _cross(omega[si], arm)
+        vn = np.einsum("ij,ij->i", v, u)
+        f = p.stiffness * area * depth * (1.0 + p.dissipation * vn)
+        keep = f > 0.0
+        if not np.any(keep):
+            return out
+        si, u, v, vn, f, arm, onehot = si[keep], u[keep], v[keep], vn[keep], f[keep], arm[keep], onehot[:, keep]
+        vt = v - vn[:, None] * u
+        slip = np.sqrt(np.einsum("ij,ij->i", vt, vt))
+        x = slip / p.transition_velocity
+        mu = np.minimum(x, 1.0) * (
+            p.dynamic_friction + 2.0 * (p.static_friction - p.dynamic_friction) / (1.0 + x * x)
+        ) + p.viscous_friction * slip
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.where(slip > 0.0, f * mu / slip, 0.0)
+        forces = -f[:, None] * u - ratio[:, None] * vt
+        points = c[si] + arm
+        out[:, 0:3] = onehot @ forces
+        out[:, 3:6] = onehot @ _cross(points - ref[si], forces)
+        mag = np.sqrt(np.einsum("ij,ij->i", forces, forces))
+        wsum = onehot @ mag
+        touched = wsum > 0.0
+        out[touched, 6:9] = (onehot @ (mag[:, None] * points))[touched] / wsum[touched, None]
+        out[:, 10] = onehot.sum(axis=1)
         return out
 
     def force(self, center, radius: float, velocity, angular_velocity=None) -> np.ndarray:

@@ -16,6 +16,7 @@ from hil_sim.efm import (
     compiled_kernel_available,
     elastic_foundation_force,
     face_geometry,
+    shift_torque,
 )
 
 P = TABLE_I_EFM
@@ -196,7 +197,7 @@ def test_torque_transfers_between_reference_points_and_point_on_surface():
     p2 = np.array([-0.05, -0.1, 0.02])
     a = mesh.contact(centres, [0.05, 0.05], vel, omega, p1)
     b = mesh.contact(centres, [0.05, 0.05], vel, omega, p2)
-    np.testing.assert_allclose(b.torque, a.torque + np.cross(p1 - p2, a.force), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(b.torque, shift_torque(a.torque, a.force, p1, p2), rtol=1e-10, atol=1e-10)
     assert np.all(a.n_springs > 0)
     dist = np.linalg.norm(a.point - centres, axis=1)
     assert np.all(dist <= 0.05 + 1e-12) and np.all(dist > 0.045)  # inside the sphere, near its surface
@@ -258,11 +259,11 @@ def test_bad_geometry_and_state_are_rejected():
     with pytest.raises(ValueError, match="sphere_radius"):
         elastic_foundation_force(v, f, [0, 0, 0], -0.01, [0, 0, 0], PARAMS)
     mesh = EfmMesh(v, f)
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="sphere 0: inputs must be finite"):
         mesh.contact([[0, 0, 0]], 0.01, [[0, math.inf, 0]])
     with pytest.raises(ValueError, match="centers"):
         mesh.contact([[0, 0, 0], [0, 0, 0]], 0.01, [[0, 0, 0], [0, 0, 0], [0, 0, 0]])
-    with pytest.raises(ValueError, match="radii"):
+    with pytest.raises(ValueError, match="radius > 0"):
         mesh.contact([[0, 0, 0]], 0.0, [[0, 0, 0]])
     with pytest.raises(ValueError, match="backend"):
         EfmMesh(v, f, backend="fortran")
@@ -296,3 +297,31 @@ def test_without_a_compiler_the_numpy_path_takes_over(tmp_path):
     env.pop("AFO_EFM_BACKEND", None)
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+@pytest.mark.parametrize("backend", ["numpy", "c"])
+def test_batch_views_are_the_allocation_free_path(backend):
+    if backend == "c" and not compiled_kernel_available():
+        pytest.skip("no C compiler here")
+    v, f = CUFF
+    mesh = EfmMesh(v, f, backend=backend)
+    batch = mesh.batch(2)
+    centres = shank_sphere_centers(SPEC, 0.05, preload=0.002)
+    batch.centers[:] = centres
+    batch.radii[:] = 0.05
+    batch.velocities[:] = [[0.0, 0.1, 0.0], [0.01, -0.3, 0.02]]
+    batch.angular_velocities[:] = [[0.0, 0.0, 1.0], [2.0, 0.0, 0.0]]
+    batch.ref_points[:] = [0.0, 0.0, 0.0]
+    total = batch.run()
+    ref = mesh.contact(centres, 0.05, batch.velocities, batch.angular_velocities, [0.0, 0.0, 0.0])
+    assert total == ref.n_springs.sum() > 0
+    np.testing.assert_array_equal(batch.force, ref.force)
+    np.testing.assert_array_equal(batch.torque, ref.torque)
+    batch.centers[1, 0] -= 0.01  # pull sphere 1 away from the wall: its outputs update in place
+    batch.run()
+    assert batch.springs[1] == 0 and np.array_equal(batch.force[1], np.zeros(3))
+    np.testing.assert_array_equal(batch.point[1], batch.centers[1])
+    batch.velocities[1, 2] = math.nan
+    with pytest.raises(ValueError, match="EFM sphere 1"):
+        batch.run()
+    assert not np.any(batch.outputs)  # a failed step leaves no stale force behind
