@@ -45,6 +45,11 @@ SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
 MCU_TX_FRAMES = SENSOR_FRAMES + ("MCU_STATUS",)
 PC_TX_FRAMES = ("PC_CONTROL", "ACT_COMMAND", "PC_HEARTBEAT")
 EVENTS = ("heel_strike", "toe_off")
+#: Sensor frame -> its raw signals (FSR_LEFT has the FSR_RIGHT layout).
+FRAME_SIGNALS: dict[str, tuple[str, ...]] = {
+    "ENCODER": ("EncCount",), "LOADCELL": ("LcCode",), "FT_CUFF": ("FxCode", "FyCode", "MzCode"),
+    "FSR_RIGHT": ("HeelCode", "ForeCode"), "FSR_LEFT": ("HeelCode", "ForeCode"),
+}
 _ALLOWED_KEYS = {"kind", "at", "duration_s", "frames", "frame", "signal", "delay_s", "jump", "error_frames",
                  "boot_s", "name"}
 
@@ -174,11 +179,11 @@ def parse_faults(doc) -> list[FaultSpec]:
             kw["frames"] = tuple(frames)
         if kind in SENSOR_KINDS:
             frame = entry.get("frame", "ENCODER")
-            signal = entry.get("signal", next(s for s, (f, _, _) in SIGNAL_FIELDS.items() if f == frame)
-                               if frame in SENSOR_FRAMES else None)
-            if signal not in SIGNAL_FIELDS or SIGNAL_FIELDS[signal][0] != frame:
-                valid = [s for s, (f, _, _) in SIGNAL_FIELDS.items() if f == frame]
-                raise FaultScriptError(f"{where}: signal {signal!r} is not in frame {frame!r}; valid: {valid or list(SIGNAL_FIELDS)}")
+            if frame not in FRAME_SIGNALS:
+                raise FaultScriptError(f"{where}: frame {frame!r} carries no sensor signal; use one of {list(FRAME_SIGNALS)}")
+            signal = entry.get("signal", FRAME_SIGNALS[frame][0])
+            if signal not in FRAME_SIGNALS[frame]:
+                raise FaultScriptError(f"{where}: signal {signal!r} is not in frame {frame!r}; valid: {list(FRAME_SIGNALS[frame])}")
             kw["frame"], kw["signal"] = frame, signal
         specs.append(FaultSpec(**kw))
     return specs
@@ -207,8 +212,8 @@ class GaitEventDetector:
 
     def update(self, truth: SensorTruth) -> list[tuple[str, int]]:
         fz = truth.grf_r[1]
-        if self.contact is None:
-            self.contact = fz > self.on_n
+        if self.contact is None:      # a start in early stance is not a heel strike
+            self.contact = fz > self.off_n
             return []
         if not self.contact and fz > self.on_n:
             self.contact = True
@@ -361,7 +366,11 @@ class FaultInjector:
                 now.append((fid, name, data))
         out.extend(now)
         if allow_reorder:
-            # The previous sample's held frames go out after this sample's: a one-sample swap.
-            out.extend(self._reorder_buffer)
-            self._reorder_buffer = reorder_now
+            # Hold one sample's frames and send them after the next sample's: pairwise swaps.
+            if reorder_now and not self._reorder_buffer:
+                self._reorder_buffer = reorder_now
+            else:
+                out.extend(reorder_now)
+                out.extend(self._reorder_buffer)
+                self._reorder_buffer = []
         return bool(reorder_now)
