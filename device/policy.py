@@ -11,6 +11,7 @@ Any problem (load or run) raises :class:`PolicyError`; the loop turns that into 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from dataclasses import dataclass
@@ -113,12 +114,13 @@ class PolicyRunner:
         self.sha256 = sha256
         self.n_obs = len(contract.observations)
         self.n_act = contract.action.size
-        self._in = np.zeros((1, self.n_obs), dtype=np.float32)
-        self._out = np.zeros((1, self.n_act), dtype=np.float32)
-        self._in_flat = self._in.reshape(-1)
-        self._out_flat = self._out.reshape(-1)
-        self._in_ort = ort.OrtValue.ortvalue_from_numpy(self._in)
-        self._out_ort = ort.OrtValue.ortvalue_from_numpy(self._out)
+        # one contiguous buffer [obs | action]: a single dot product checks both for NaN/inf
+        self._buf = np.zeros(self.n_obs + self.n_act, dtype=np.float32)
+        self._ones = np.ones_like(self._buf)
+        self._in_flat = self._buf[: self.n_obs]
+        self._out_flat = self._buf[self.n_obs:]
+        self._in_ort = ort.OrtValue.ortvalue_from_numpy(self._in_flat.reshape(1, self.n_obs))
+        self._out_ort = ort.OrtValue.ortvalue_from_numpy(self._out_flat.reshape(1, self.n_act))
         self._binding = session.io_binding()
         self._binding.bind_ortvalue_input(contract.input_name, self._in_ort)
         self._binding.bind_ortvalue_output(contract.output_name, self._out_ort)
@@ -195,7 +197,7 @@ class PolicyRunner:
         """Action (float32, shape (action.size,)) for one raw observation vector (contract order/units).
 
         Returns a new array each call. Raises PolicyError on a wrong-sized or non-finite input, or a
-        non-finite output.
+        non-finite output (the policy still ran; its output is discarded).
         """
         inp = self._in_flat
         try:
@@ -203,10 +205,8 @@ class PolicyRunner:
         except (ValueError, TypeError) as e:
             raise PolicyError(
                 f"observation must be {self.n_obs} numbers in the order {list(self.contract.observation_names)}; "
-                f"got {np.shape(obs)}: {e}"
+                f"got shape {np.shape(obs)}: {e}"
             ) from e
-        if not math.isfinite(float(inp.sum())):
-            raise PolicyError(f"non-finite observation {inp.tolist()}; refusing to run the policy")
         if self._host_norm is not None:
             mean, std, clip = self._host_norm
             np.clip((inp - mean) / std, -clip, clip, out=inp)
@@ -214,10 +214,16 @@ class PolicyRunner:
             self._run_bound()
         except Exception as e:
             raise PolicyError(f"ONNX Runtime failed running the policy: {e}") from e
-        out = self._out_flat.copy()
-        if not math.isfinite(float(out.sum())):
-            raise PolicyError(f"policy produced a non-finite action {out.tolist()} for observation {inp.tolist()}")
-        return out
+        # NaN/inf anywhere in [obs | action] makes the dot product non-finite (so do values ~1e38)
+        if not math.isfinite(self._buf.dot(self._ones)):
+            raise self._nonfinite_error()
+        return self._out_flat.copy()
+
+    def _nonfinite_error(self) -> PolicyError:
+        inp, out = self._in_flat.tolist(), self._out_flat.tolist()
+        if not all(math.isfinite(v) and abs(v) < 1e37 for v in inp):
+            return PolicyError(f"non-finite observation {inp}; refusing to use the policy output")
+        return PolicyError(f"policy produced a non-finite action {out} for observation {inp}")
 
     def run_plain(self, obs) -> np.ndarray:
         """Reference path through ``InferenceSession.run`` (slower; for checks and benchmarks)."""
@@ -252,19 +258,13 @@ def _bound_runner(session: ort.InferenceSession, binding: ort.IOBinding):
     """
     sess, raw = getattr(session, "_sess", None), getattr(binding, "_iobinding", None)
     if sess is not None and raw is not None and hasattr(sess, "run_with_iobinding"):
-        def run_fast() -> None:
-            sess.run_with_iobinding(raw, None)
-
+        run_fast = functools.partial(sess.run_with_iobinding, raw, None)
         try:
             run_fast()
             return run_fast
         except Exception:
             pass
-
-    def run_public() -> None:
-        session.run_with_iobinding(binding)
-
-    return run_public
+    return functools.partial(session.run_with_iobinding, binding)
 
 
 def _check_expected(path: Path, c: PolicyContract, e: ExpectedContract) -> None:

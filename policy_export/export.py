@@ -3,7 +3,7 @@
 The graph computes, for a raw observation ``obs`` (float32, shape [1, n_obs]):
 ``clip((obs - mean) / std, -clip, clip)`` (only when a VecNormalize is given), the actor's
 ``latent_pi`` MLP, ``mu``, ``tanh``, then the rescale to the action space
-``low + 0.5 * (a + 1) * (high - low)``. Output: float32 [1, action_size].
+``low + 0.5 * (a + 1) * (high - low)`` (written as ``a * half_span + centre``). Output: float32 [1, action_size].
 
 Export refuses (``ExportError``) unless: the checkpoint is an SB3 SAC model whose spaces match the
 stage's canonical layout; ``onnx.checker`` passes; ONNX Runtime agrees with the torch actor on
@@ -142,13 +142,19 @@ class _ActorGraph:
     @staticmethod
     def build(policy, low: np.ndarray, high: np.ndarray, norm: _Normalizer | None):
         import torch
+        from stable_baselines3.common.torch_layers import FlattenExtractor
+
+        # a flatten of a [batch, n] Box observation is the identity: leave it out of the graph
+        flat_box = isinstance(policy.actor.features_extractor, FlattenExtractor) and len(
+            policy.observation_space.shape) == 1
 
         class DeterministicActor(torch.nn.Module):
             def __init__(self) -> None:
                 super().__init__()
                 self.actor = policy.actor
-                self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).reshape(1, -1))
-                self.register_buffer("span", torch.as_tensor(high - low, dtype=torch.float32).reshape(1, -1))
+                # low + 0.5 * (a + 1) * (high - low) == a * half_span + centre: one Mul, one Add
+                self.register_buffer("centre", torch.as_tensor(0.5 * (low + high), dtype=torch.float32).reshape(1, -1))
+                self.register_buffer("half_span", torch.as_tensor(0.5 * (high - low), dtype=torch.float32).reshape(1, -1))
                 self.normalize = norm is not None
                 if norm is not None:
                     self.register_buffer("mean", torch.as_tensor(norm.mean).reshape(1, -1))
@@ -159,9 +165,10 @@ class _ActorGraph:
                 x = obs
                 if self.normalize:
                     x = torch.clamp((x - self.mean) / self.std, -self.clip, self.clip)
-                features = self.actor.extract_features(x, self.actor.features_extractor)
-                squashed = torch.tanh(self.actor.mu(self.actor.latent_pi(features)))
-                return self.low + 0.5 * (squashed + 1.0) * self.span
+                if not flat_box:
+                    x = self.actor.extract_features(x, self.actor.features_extractor)
+                squashed = torch.tanh(self.actor.mu(self.actor.latent_pi(x)))
+                return squashed * self.half_span + self.centre
 
         return DeterministicActor().eval()
 
