@@ -48,11 +48,12 @@ class PoseHoldDriver:
 
     JOINTS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
 
-    def __init__(self, stiffness: float = 2000.0, damping: float = 100.0, support_pelvis: bool = False):
-        self.stiffness, self.damping, self.support_pelvis = stiffness, damping, support_pelvis
+    def __init__(self, stiffness: float = 2000.0, damping: float = 100.0,
+                 support: tuple[str, ...] = ()):
+        self.stiffness, self.damping, self.support = stiffness, damping, tuple(support)
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        names = self.JOINTS + (("pelvis_tx", "pelvis_ty", "pelvis_tilt") if self.support_pelvis else ())
+        names = self.JOINTS + self.support
         for n in names:
             j = model.joint(n)
             model.jnt_stiffness[j.id] = self.stiffness
@@ -68,17 +69,24 @@ class MujocoPlant:
 
     `seed`: reset perturbation seed; `init_noise_rad`: std of random joint-angle offsets at reset.
     `gait_period_s`: period used for `gait_phase` when the driver has no `phase(t)`.
+    `soleus_weakness_pct`: shorthand for `ModelVariant.soleus(pct)` when no variant is given.
+    The driver is called every round(driver.control_dt / dt) steps when it has `control_dt` (its
+    activations are held in between), else every step.
     """
 
     def __init__(self, variant: ModelVariant | None = None, driver=None, seed: int | None = None,
                  actuator: PneumaticParams | None = None, contact: HuntCrossleyParams | None = None,
-                 efm_params: dict | None = None, init_noise_rad: float = 0.0, gait_period_s: float = 1.12):
+                 efm_params: dict | None = None, init_noise_rad: float = 0.0, gait_period_s: float = 1.12,
+                 soleus_weakness_pct: float | None = None):
+        if variant is None and soleus_weakness_pct is not None:
+            variant = ModelVariant.soleus(float(soleus_weakness_pct))
         self.variant = variant or ModelVariant()
         self.model = build_model(self.variant)
         self.data = mujoco.MjData(self.model)
         m, d = self.model, self.data
         self.dt = float(m.opt.timestep)
         self.driver = driver if driver is not None else ZeroActivationDriver()
+        self.control_every = max(1, int(round(getattr(self.driver, "control_dt", self.dt) / self.dt)))
         self.contact_params = contact or HuntCrossleyParams()
         self.efm_params = dict(EFM_PARAMS if efm_params is None else efm_params)
         self.init_noise_rad = float(init_noise_rad)
@@ -115,10 +123,28 @@ class MujocoPlant:
             self._shin_radii = m.geom_size[self._shin_geoms, 0].copy()
             self._two_tibia = np.array([self._tibia, self._tibia])
             self._two_lower = np.array([self._lower, self._lower])
-            self._w_rel = np.zeros((2, 3))
+            self._setup_efm_kernel()
         self._pelvis_ty = m.joint("pelvis_ty").qposadr[0]
         self._pelvis_body = m.body("pelvis").id
         self.reset(seed)
+
+    def _setup_efm_kernel(self) -> None:
+        """Preallocated buffers for `hil_sim.efm`'s compiled kernel (same law as `EfmMesh.contact`,
+        without its per-call allocation); None when the EFM runs on numpy."""
+        import hil_sim.efm as efm_mod
+
+        e = self._efm
+        fn = getattr(e, "_fn", None)
+        self._efm_kernel = None
+        if fn is None or not hasattr(efm_mod, "_N_IN"):
+            return
+        self._efm_in = np.zeros((2, efm_mod._N_IN))
+        self._efm_out = np.zeros((2, efm_mod._N_OUT))
+        self._efm_in[:, 3] = self._shin_radii        # reference point columns 10:13 stay 0 (cuff origin)
+        self._efm_args = (e.n_faces, e.centroids.ctypes.data, e.areas.ctypes.data, e._lo.ctypes.data,
+                          e._hi.ctypes.data, 2, self._efm_in.ctypes.data, e._par.ctypes.data,
+                          self._efm_out.ctypes.data)
+        self._efm_kernel = fn
 
     # ------------------------------------------------------------------ Plant protocol
     def reset(self, seed: int | None = None) -> None:
@@ -139,6 +165,7 @@ class MujocoPlant:
         rest = hertz_depth_for_load(self.body_weight / 6.0, float(self._sphere_radii.mean()), self.contact_params)
         d.qpos[self._pelvis_ty] -= bottoms.min() + rest
         mujoco.mj_forward(m, d)
+        self._bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         self.actuator.reset()
         self.time = 0.0
         self._steps = 0
@@ -167,7 +194,8 @@ class MujocoPlant:
             self._apply_foot_contact()
             if self.has_orthosis:
                 self._apply_cuff_contact()
-            d.ctrl[self._muscle_ctrl] = drv.act(m, d, self.time)
+            if self._steps % self.control_every == 0:
+                d.ctrl[self._muscle_ctrl] = drv.act(m, d, self.time)
             if self.has_orthosis:
                 d.ctrl[self._act_id] = act.step()
             mujoco.mj_step2(m, d)
@@ -200,9 +228,11 @@ class MujocoPlant:
     # ------------------------------------------------------------------ raw access
     @property
     def fallen(self) -> bool:
-        """Pelvis below 0.6 m, or the state is no longer finite."""
-        z = self.data.xpos[self._pelvis_body, 2]
-        return bool(not math.isfinite(z) or z < 0.6 or not np.isfinite(self.data.qvel).all())
+        """Pelvis below 0.6 m, the state not finite, or MuJoCo reset a diverged step (bad qacc)."""
+        d = self.data
+        z = d.xpos[self._pelvis_body, 2]
+        diverged = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > self._bad_qacc
+        return bool(diverged or not math.isfinite(z) or z < 0.6 or not np.isfinite(d.qvel).all())
 
     def grf(self) -> np.ndarray:
         """(2, 2) [[right horizontal, right vertical], [left ...]] N."""
@@ -214,8 +244,11 @@ class MujocoPlant:
         return float(self.cuff_force_local[0] / self.body_weight), float(self.cuff_force_local[1] / self.body_weight)
 
     # ------------------------------------------------------------------ forces
+    # The model is planar: every joint rotates about world y or slides in the x-z plane, so body angular
+    # velocities are (0, w_y, 0) and only Fx, Fz and the y torque act (out-of-plane parts would be
+    # absorbed by the joint structure anyway). cvel is [w; v] of each body at the root's subtree COM.
     def _point_velocity(self, bodies: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """World velocity (n,3) of material points of `bodies` at world `points` (planar model: omega || y)."""
+        """World velocity (n,3) of material points of `bodies` at world `points` (planar: omega || y)."""
         d = self.data
         cv = d.cvel[bodies]
         r = points - d.subtree_com[self._root]
@@ -234,8 +267,20 @@ class MujocoPlant:
         w = self._wrench
         w[:, :3] = f
         r = pts - d.xipos[self._sphere_bodies]
-        w[:, 4] = r[:, 2] * f[:, 0] - r[:, 0] * f[:, 2]     # y torque about each body's COM (planar)
+        w[:, 4] = r[:, 2] * f[:, 0] - r[:, 0] * f[:, 2]     # y torque about each body's COM
         d.xfrc_applied[self._foot_bodies] = self._sum @ w
+
+    def _efm_contact(self, c_loc: np.ndarray, v_loc: np.ndarray, w_loc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """EFM force (2,3) on the shin spheres and moment (3,) about the cuff origin, cuff frame."""
+        if self._efm_kernel is not None:
+            bi, bo = self._efm_in, self._efm_out
+            bi[:, 0:3] = c_loc
+            bi[:, 4:7] = v_loc
+            bi[:, 7:10] = w_loc
+            self._efm_kernel(*self._efm_args)
+            return bo[:, 0:3], bo[:, 3:6].sum(axis=0)
+        res = self._efm.contact(c_loc, self._shin_radii, v_loc, w_loc, np.zeros(3))
+        return res.force, res.torque.sum(axis=0)
 
     def _apply_cuff_contact(self) -> None:
         """EFM between the cuff mesh (Lower) and the two shin spheres, applied to tibia and Lower."""
@@ -243,19 +288,23 @@ class MujocoPlant:
         R = d.xmat[self._lower].reshape(3, 3)
         o = d.site_xpos[self._cuff_origin]          # cuff-mesh frame origin (axes = the Lower's)
         centers = d.geom_xpos[self._shin_geoms]
-        v_rel = self._point_velocity(self._two_tibia, centers) - self._point_velocity(self._two_lower, centers)
-        self._w_rel[:, 1] = d.cvel[self._tibia, 1] - d.cvel[self._lower, 1]
-        res = self._efm.contact((centers - o) @ R, self._shin_radii, v_rel @ R, self._w_rel @ R, np.zeros(3))
-        f_w = res.force @ R.T                        # on each shin sphere (the human), world, N
-        tot = f_w.sum(axis=0)
-        tq = R @ res.torque.sum(axis=0)              # about the cuff origin, world, N*m
+        cv = d.cvel[self._tibia] - d.cvel[self._lower]
+        r = centers - d.subtree_com[self._root]
+        v = np.empty((2, 3))
+        v[:, 0] = cv[3] + cv[1] * r[:, 2]
+        v[:, 1] = cv[4]
+        v[:, 2] = cv[5] - cv[1] * r[:, 0]
+        f_loc, m_loc = self._efm_contact((centers - o) @ R, v @ R, cv[1] * R[1])
+        fl = f_loc.sum(axis=0)
+        tot = R @ fl                                 # total force on the human (shin), world, N
+        ty = (R @ m_loc)[1]                          # y moment about the cuff origin, world
         xf = d.xfrc_applied
-        # wrench about each body's COM: moment about o shifted by (o - com) x F
+        rt = o - d.xipos[self._tibia]
+        rl = o - d.xipos[self._lower]
         xf[self._tibia, :3] = tot
-        xf[self._tibia, 3:] = tq + np.cross(o - d.xipos[self._tibia], tot)
+        xf[self._tibia, 4] = ty + rt[2] * tot[0] - rt[0] * tot[2]
         xf[self._lower, :3] = -tot
-        xf[self._lower, 3:] = -(tq + np.cross(o - d.xipos[self._lower], tot))
-        fl = res.force.sum(axis=0)
+        xf[self._lower, 4] = -(ty + rl[2] * tot[0] - rl[0] * tot[2])
         self.cuff_force_local[0] = fl[0]
         self.cuff_force_local[1] = fl[1]
-        self.cuff_force_local[2] = res.torque.sum(axis=0)[2]
+        self.cuff_force_local[2] = m_loc[2]

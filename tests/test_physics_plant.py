@@ -1,0 +1,116 @@
+"""MujocoPlant: Plant protocol, static force balance, stability, actuator -> assist torque -> pHRI."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from hil_sim.model import ModelVariant
+from hil_sim.physics_plant import MujocoPlant, PoseHoldDriver, ZeroActivationDriver
+from hil_sim.plant import Plant, SensorTruth
+
+UPRIGHT = ("pelvis_tx", "pelvis_tilt")     # held; the vertical stays free
+
+
+@pytest.fixture(scope="module")
+def standing():
+    p = MujocoPlant(ModelVariant.soleus(87.5), driver=PoseHoldDriver(support=UPRIGHT))
+    p.step(int(1.0 / p.dt))
+    return p
+
+
+def test_is_a_plant_and_truth_is_finite(standing):
+    assert isinstance(standing, Plant)
+    tr = standing.truth()
+    assert isinstance(tr, SensorTruth)
+    vals = [v for v in vars(tr).values() if isinstance(v, float)]
+    assert np.isfinite(vals).all()
+    assert tr.body_weight == pytest.approx(standing.model.body_subtreemass[0] * 9.81)
+
+
+def test_static_standing_vertical_grf_sums_to_body_weight(standing):
+    tr = standing.truth()
+    total = tr.grf_r[1] + tr.grf_l[1]
+    assert total == pytest.approx(tr.body_weight, rel=0.01)
+    assert tr.grf_r_heel + tr.grf_r_fore == pytest.approx(tr.grf_r[1])
+    assert abs(tr.grf_r[1] - tr.grf_l[1]) < 0.15 * tr.body_weight    # both feet carry weight
+    assert not tr.fallen
+
+
+def test_no_nan_no_deep_penetration_over_a_stretch():
+    p = MujocoPlant(ModelVariant(), driver=PoseHoldDriver(support=UPRIGHT), init_noise_rad=0.03, seed=3)
+    m, d = p.model, p.data
+    feet = p._sphere_geoms
+    worst = 0.0
+    for _ in range(40):
+        p.step(25)                                   # 2.5 s in all
+        assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+        worst = max(worst, float((p._sphere_radii - d.geom_xpos[feet, 2]).max()))
+    assert worst < 0.03                              # spheres sink at most a few mm to cm
+    # no body origin below the floor
+    assert d.xpos[1:, 2].min() > -0.01
+    assert not p.fallen
+    assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
+
+
+def test_actuator_delay_assist_torque_and_phri_signs(standing):
+    p = standing
+    p.set_actuator_command(1.0)
+    n_delay = int(round(p.actuator.params.delay_s / p.dt))
+    p.step(n_delay - 1)
+    assert p.truth().cable_force == 0.0
+    p.step(int(0.5 / p.dt))
+    tr = p.truth()
+    assert tr.cable_force == pytest.approx(p.variant.actuator_max_force, rel=0.02)
+    assert tr.assist_torque < -0.05 * tr.cable_force          # plantarflexion, moment arm > 5 cm
+    assert tr.assist_torque > -0.12 * tr.cable_force
+    # the cuff pushes the shin backwards (paper: -x), and carries the torque about the ankle axis
+    assert tr.cuff_fx < -50.0
+    fx_bw, _ = p.phri_bw()
+    assert fx_bw == pytest.approx(tr.cuff_fx / tr.body_weight)
+    # the orthosis stays on the shank: its angle follows the ankle within a few degrees
+    assert abs(tr.orthosis_angle - tr.ankle_angle_r) < 0.05
+    p.vent()
+    p.step(2)
+    assert p.truth().cable_force == 0.0
+    p.set_actuator_command(float("nan"))
+    p.step(int(0.3 / p.dt))
+    assert p.truth().cable_force == 0.0
+
+
+def test_reset_is_repeatable_and_seeded():
+    p = MujocoPlant(ModelVariant(orthosis=False), driver=ZeroActivationDriver(), init_noise_rad=0.05)
+    p.reset(seed=7)
+    a = p.data.qpos.copy()
+    p.step(10)
+    p.reset(seed=7)
+    assert np.array_equal(a, p.data.qpos) and p.time == 0.0
+    p.reset(seed=8)
+    assert not np.array_equal(a, p.data.qpos)
+
+
+def test_truth_without_orthosis_reports_zero_orthosis_quantities():
+    p = MujocoPlant(ModelVariant(orthosis=False), driver=PoseHoldDriver(support=UPRIGHT))
+    p.step(40)
+    tr = p.truth()
+    assert tr.cable_force == tr.cuff_fx == tr.assist_torque == 0.0
+    assert tr.grf_r[1] > 0
+
+
+@pytest.mark.slow
+def test_thirty_seconds_of_tracking_walk_with_orthosis_is_stable():
+    from hil_sim.drivers import TrackingDriver, ground_alignment
+    from hil_sim.reference import ReferenceGait
+
+    variant = ModelVariant.soleus(87.5)
+    probe = MujocoPlant(variant)
+    ref = ReferenceGait()
+    feet = [probe.model.geom(f"hc_{n}").id for n in ("r_heel", "r_fore", "r_toe", "l_heel", "l_fore", "l_toe")]
+    off, speed = ground_alignment(probe.model, ref, feet[:3], feet[3:])
+    drv = TrackingDriver(probe.model, ref, ground_offset=off, ground_speed=speed)
+    p = MujocoPlant(variant, driver=drv)
+    d = p.data
+    for _ in range(300):
+        p.step(int(0.1 / p.dt))
+        assert np.isfinite(d.qpos).all()
+        assert (p._sphere_radii - d.geom_xpos[p._sphere_geoms, 2]).max() < 0.04
+    assert not p.fallen
