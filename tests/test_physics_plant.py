@@ -38,7 +38,7 @@ def test_static_standing_vertical_grf_sums_to_body_weight(standing):
 
 def test_no_nan_no_deep_penetration_over_a_stretch():
     p = MujocoPlant(ModelVariant(), driver=PoseHoldDriver(support=UPRIGHT), init_noise_rad=0.03, seed=3)
-    m, d = p.model, p.data
+    d = p.data
     feet = p._sphere_geoms
     worst = 0.0
     for _ in range(40):
