@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hil_sim.cuff_mesh import load_cuff_mesh
-from hil_sim.efm import EfmMesh, EfmParams, elastic_foundation_force
+from hil_sim.efm import EfmMesh, EfmParams, elastic_foundation_force, shift_torque
 
 FIXTURE_DIR = Path(__file__).resolve().parent / "fixtures" / "efm"
 RTOL = 1e-6  # agreement target on forces (observed: ~1e-12 at worst)
@@ -35,27 +35,39 @@ def rel_err(ours: np.ndarray, theirs: np.ndarray, floor: float) -> float:
     return float(np.linalg.norm(np.asarray(ours) - theirs) / max(float(np.linalg.norm(theirs)), floor))
 
 
+def in_mesh_frame(case: dict) -> tuple[np.ndarray, ...]:
+    """Sphere centre, relative velocity, relative angular velocity and torque reference point in the mesh
+    frame, and the mesh rotation R (mesh -> ground), following the recipe in hil_sim.efm's docstring."""
+    c_w, v_s = np.array(case["sphere_center"]), np.array(case["sphere_velocity"])
+    w_s, origin = np.array(case["angular_velocity"]), np.array(case["body_origin"])
+    if "mesh_rotation" not in case:  # mesh fixed to ground: mesh frame = ground
+        return c_w, v_s, w_s, origin, np.eye(3)
+    rot, x_m = np.array(case["mesh_rotation"]), np.array(case["mesh_origin"])
+    v_m, w_m = np.array(case["mesh_velocity"]), np.array(case["mesh_angular_velocity"])
+    v_mesh_at_centre = v_m + np.cross(w_m, c_w - x_m)
+    return rot.T @ (c_w - x_m), rot.T @ (v_s - v_mesh_at_centre), rot.T @ (w_s - w_m), rot.T @ (origin - x_m), rot
+
+
 def check_case(case: dict) -> None:
     v, f = MESHES[case["mesh"]]
     params = EfmParams(**case["params"])
     force_ref = np.array(case["force_on_sphere"])
-    pure = elastic_foundation_force(
-        v, f, case["sphere_center"], case["radius"], case["sphere_velocity"], case["params"],
-        case["angular_velocity"],
-    )
-    res = EfmMesh(v, f, params).contact(
-        np.array([case["sphere_center"]]), case["radius"], np.array([case["sphere_velocity"]]),
-        np.array([case["angular_velocity"]]), case["body_origin"],
-    )
+    centre, vel, omega, origin, rot = in_mesh_frame(case)
+    pure = rot @ elastic_foundation_force(v, f, centre, case["radius"], vel, case["params"], omega)
+    res = EfmMesh(v, f, params).contact(centre[None], case["radius"], vel[None], omega[None], origin)
+    force, torque = rot @ res.force[0], rot @ res.torque[0]
     if np.linalg.norm(force_ref) == 0.0:
-        assert np.linalg.norm(pure) == 0.0 and np.linalg.norm(res.force) == 0.0, case["name"]
+        assert np.linalg.norm(pure) == 0.0 and np.linalg.norm(force) == 0.0, case["name"]
     else:
         assert rel_err(pure, force_ref, 1e-9) <= RTOL, case["name"]
-        assert rel_err(res.force[0], force_ref, 1e-9) <= RTOL, case["name"]
+        assert rel_err(force, force_ref, 1e-9) <= RTOL, case["name"]
         # The mesh gets the opposite force (Newton's third law in OpenSim's record too).
         np.testing.assert_allclose(case["force_on_mesh"], -force_ref, rtol=1e-12)
     torque_ref = np.array(case["torque_on_body_about_origin"])
-    assert rel_err(res.torque[0], torque_ref, 1e-9) <= RTOL, case["name"]
+    assert rel_err(torque, torque_ref, 1e-9) <= RTOL, case["name"]
+    if "torque_on_mesh_about_origin" in case:  # the reaction on the moving cuff, about its origin
+        mesh_torque = -rot @ shift_torque(res.torque[0], res.force[0], origin, np.zeros(3))
+        assert rel_err(mesh_torque, np.array(case["torque_on_mesh_about_origin"]), 1e-9) <= RTOL, case["name"]
     assert abs(res.potential_energy[0] - case["potential_energy"]) <= RTOL * max(case["potential_energy"], 1e-12)
 
 
@@ -73,7 +85,7 @@ def test_fixture_covers_the_regimes():
     by_cat = {}
     for c in cases:
         by_cat.setdefault(c["category"], []).append(c)
-    for cat in ("no_contact", "normal", "dissipation", "friction", "spin", "edge", "multi", "box", "random"):
+    for cat in ("no_contact", "normal", "dissipation", "friction", "spin", "edge", "multi", "box", "random", "moving_mesh"):
         assert by_cat.get(cat), f"no OpenSim case of category {cat!r}"
     slips = [np.linalg.norm(c["sphere_velocity"]) for c in by_cat["friction"]]
     tv = cases[0]["params"]["transition_velocity"]
