@@ -4,9 +4,11 @@
 
 Paths (same artifact, same observations; ONNX Runtime single-thread session from device.policy):
   runner_run        PolicyRunner.run: copy-in, finite checks, IOBinding run, copy-out (what the loop calls)
+  runner_in_place   PolicyRunner.run_in_place on an observation written into runner.obs_buffer
   iobinding_bare    the runner's bound IOBinding call alone (no copies, no checks)
   iobinding_public  InferenceSession.run_with_iobinding(binding) (public Python wrapper)
   ort_values        InferenceSession.run_with_ort_values with a preallocated input OrtValue
+  ort_values_bare   the C++ session's run_with_ort_values (skips the Python wrapper's validation)
   session_run       InferenceSession.run with a numpy input
   numpy_forward     the same weights evaluated with numpy (Gemm/ReLU/Tanh/rescale read from the file)
   timer_floor       an empty call, the cost of the timing itself
@@ -18,6 +20,7 @@ path alike. Prints a table, then ONE JSON object as the last line (p50/p99/mean 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
 import time
@@ -95,6 +98,9 @@ def main(argv: list[str] | None = None) -> dict:
     # all paths must compute the same thing before their speed means anything
     for x in obs_pool[:32]:
         r = runner.run(x)
+        runner.obs_buffer[:] = x
+        if np.abs(runner.run_in_place() - r).max() > 0:
+            raise SystemExit("run_in_place disagrees with run")
         x2d[0] = x
         sess.run_with_iobinding(binding)
         for other in (runner.run_plain(x), out_val.numpy()[0],
@@ -108,9 +114,12 @@ def main(argv: list[str] | None = None) -> dict:
     bare = runner._run_bound
     paths = {
         "runner_run": lambda: runner.run(obs),
+        "runner_in_place": runner.run_in_place,
         "iobinding_bare": bare,
         "iobinding_public": lambda: sess.run_with_iobinding(binding),
         "ort_values": lambda: sess.run_with_ort_values(out_names, {in_name: in_val}),
+        "ort_values_bare": functools.partial(sess._sess.run_with_ort_values, {in_name: in_val._get_c_value()},
+                                             out_names, None),
         "session_run": lambda: sess.run(out_names, {in_name: x2d}),
         "numpy_forward": lambda: fwd(x2d),
         "timer_floor": noop,
@@ -118,6 +127,7 @@ def main(argv: list[str] | None = None) -> dict:
     per_round = max(1, a.calls // a.rounds)
     samples = {k: np.empty(per_round * a.rounds, dtype=np.int64) for k in paths}
     clock = time.perf_counter_ns
+    runner.obs_buffer[:] = obs
     for f in paths.values():  # warm-up
         for _ in range(500):
             f()

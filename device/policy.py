@@ -219,6 +219,26 @@ class PolicyRunner:
             raise self._nonfinite_error()
         return self._out_flat.copy()
 
+    @property
+    def obs_buffer(self) -> np.ndarray:
+        """The runner's float32 input vector (shape (n_obs,)): write an observation here, then call
+        :meth:`run_in_place` to skip the copy that :meth:`run` makes."""
+        return self._in_flat
+
+    def run_in_place(self) -> np.ndarray:
+        """Like :meth:`run` on the observation already in :attr:`obs_buffer` (which it may normalise in
+        place when the contract asks for host-side normalisation)."""
+        if self._host_norm is not None:
+            mean, std, clip = self._host_norm
+            np.clip((self._in_flat - mean) / std, -clip, clip, out=self._in_flat)
+        try:
+            self._run_bound()
+        except Exception as e:
+            raise PolicyError(f"ONNX Runtime failed running the policy: {e}") from e
+        if not math.isfinite(self._buf.dot(self._ones)):
+            raise self._nonfinite_error()
+        return self._out_flat.copy()
+
     def _nonfinite_error(self) -> PolicyError:
         inp, out = self._in_flat.tolist(), self._out_flat.tolist()
         if not all(math.isfinite(v) and abs(v) < 1e37 for v in inp):

@@ -240,3 +240,15 @@ def test_device_policy_imports_neither_torch_nor_mujoco_nor_onnx():
             "bad = [m for m in ('torch', 'mujoco', 'onnx', 'stable_baselines3') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+def test_run_in_place_equals_run(exported):
+    model, _, out = exported
+    r = PolicyRunner.load(out, ExpectedContract())
+    x = np.linspace(-0.5, 0.5, 8).astype(np.float32)
+    want = r.run(x)
+    r.obs_buffer[:] = x
+    np.testing.assert_array_equal(r.run_in_place(), want)
+    r.obs_buffer[3] = np.nan
+    with pytest.raises(PolicyError, match="non-finite observation"):
+        r.run_in_place()
