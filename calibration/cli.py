@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="reference profile JSON (default: hil_sim reference gait, else the shipped profiles)")
     ap.add_argument("--min-cycles", type=int, default=GaitEventConfig.min_cycles,
                     help="fewest valid gait cycles to accept (default %(default)s)")
+    ap.add_argument("--fsr-f-half-n", type=float, default=600.0,
+                    help="FSR half-scale force of the device config, N (default %(default)s)")
     ap.add_argument("--max-delay-s", type=float, default=0.3, help="longest actuator delay searched (s)")
     ap.add_argument("--allow-truncated", action="store_true",
                     help="use the readable part of a truncated log instead of stopping")
@@ -46,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     opts = CalibrationOptions(
         body_weight_n=args.body_weight_n, reference_path=args.reference,
         gait=GaitEventConfig(min_cycles=args.min_cycles), max_delay_s=args.max_delay_s,
-        allow_truncated=args.allow_truncated,
+        allow_truncated=args.allow_truncated, fsr_f_half_n=args.fsr_f_half_n,
     )
     try:
         result = calibrate_logs(args.logs, opts, progress=not args.quiet)

@@ -18,20 +18,25 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from calibration.errors import CalibrationError
+from calibration.signals import FSR_F_HALF_N, fsr_code
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SENSORS_TOPIC = "/sensors"
 ACTION_TOPIC = "/action"
 
-# Logical sensor channel -> accepted /sensors keys (first present wins). The DBC signal names come
-# first; frame-qualified names distinguish the two FSR insoles.
+# Logical sensor channel -> accepted /sensors keys (first present wins): the device logger's SI names
+# (device.observation.sample_to_si) first, then raw DBC signal names (frame-qualified for the FSRs).
 SENSOR_KEYS: dict[str, tuple[str, ...]] = {
-    "angle": ("EncCount", "ENCODER.EncCount", "orthosis_angle"),
-    "force": ("LcCode", "LOADCELL.LcCode", "cable_force"),
-    "heel_r": ("FSR_RIGHT.HeelCode", "FSR_RIGHT_HeelCode", "HeelCode_R", "HeelCode"),
-    "fore_r": ("FSR_RIGHT.ForeCode", "FSR_RIGHT_ForeCode", "ForeCode_R", "ForeCode"),
-    "heel_l": ("FSR_LEFT.HeelCode", "FSR_LEFT_HeelCode", "HeelCode_L"),
-    "fore_l": ("FSR_LEFT.ForeCode", "FSR_LEFT_ForeCode", "ForeCode_L"),
+    "angle": ("orthosis_angle", "EncCount", "ENCODER.EncCount"),
+    "force": ("cable_force", "LcCode", "LOADCELL.LcCode"),
+    "heel_r": ("FSR_RIGHT.HeelCode", "FSR_RIGHT_HeelCode", "HeelCode"),
+    "fore_r": ("FSR_RIGHT.ForeCode", "FSR_RIGHT_ForeCode", "ForeCode"),
+    "heel_l": ("FSR_LEFT.HeelCode", "FSR_LEFT_HeelCode"),
+    "fore_l": ("FSR_LEFT.ForeCode", "FSR_LEFT_ForeCode"),
+}
+# FSR channels the device logs as forces (N, nominal law, zero code 0): converted back to ADC codes.
+FSR_FORCE_KEYS: dict[str, str] = {
+    "heel_r": "grf_r_heel", "fore_r": "grf_r_fore", "heel_l": "grf_l_heel", "fore_l": "grf_l_fore",
 }
 REQUIRED_SENSORS = ("angle", "heel_r", "fore_r")
 
@@ -195,8 +200,20 @@ def _column(msgs: list[dict], key: str) -> np.ndarray:
         return np.asarray([v if isinstance(v, (int, float)) else nan for v in vals], dtype=float)
 
 
-def read_trial(path: str | Path, allow_truncated: bool = False) -> TrialLog:
-    """Read one device log. Raises CalibrationError for a missing, non-MCAP, truncated or incomplete file."""
+def _time_scale(t: np.ndarray) -> float:
+    """Factor to seconds for ``t_mono``: integer-nanosecond stamps (steps > 100 "s") get 1e-9."""
+    if t.size > 1 and float(np.nanmedian(np.abs(np.diff(t)))) > 100.0:
+        return 1e-9
+    return 1.0
+
+
+def read_trial(path: str | Path, allow_truncated: bool = False, fsr_f_half_n: float = FSR_F_HALF_N) -> TrialLog:
+    """Read one device log. Raises CalibrationError for a missing, non-MCAP, truncated or incomplete file.
+
+    FSR channels logged as forces (device SI names) are mapped back to ADC codes with the FSR law of
+    half-scale force ``fsr_f_half_n`` (N) and zero code 0 (a log recorded without FSR zero calibration).
+    Times ``t_mono`` in integer nanoseconds (the device logger) are converted to seconds.
+    """
     p = Path(path)
     if not p.is_file():
         raise CalibrationError(f"{p}: log file not found; pass the .mcap files written by afo-device")
@@ -223,6 +240,9 @@ def read_trial(path: str | Path, allow_truncated: bool = False) -> TrialLog:
         key = next((k for k in keys if k in present), None)
         if key is not None:
             sensors[logical] = _column(sensors_msgs, key)
+        elif FSR_FORCE_KEYS.get(logical) in present:
+            force = _column(sensors_msgs, FSR_FORCE_KEYS[logical])
+            sensors[logical] = fsr_code(np.nan_to_num(force, nan=0.0), 0.0, fsr_f_half_n)
     missing = [c for c in REQUIRED_SENSORS if c not in sensors]
     if missing:
         wanted = {c: SENSOR_KEYS[c] for c in missing}
@@ -231,12 +251,16 @@ def read_trial(path: str | Path, allow_truncated: bool = False) -> TrialLog:
             f"{sorted(present)}); record with the encoder and the right FSR insole connected"
         )
     t = _column(sensors_msgs, "t_mono")
+    to_s = _time_scale(t)
+    t = t * to_s
     order = np.argsort(t, kind="stable")
     t = t[order]
     sensors = {k: v[order] for k, v in sensors.items()}
     if action_msgs:
-        at = _column(action_msgs, "t_mono")
+        at = _column(action_msgs, "t_mono") * to_s
         cmd = _column(action_msgs, "command")
+        if "valve" in action_msgs[0]:  # valve 0 = vented: the actuator sees no command
+            cmd = cmd * (_column(action_msgs, "valve") > 0.5)
         o = np.argsort(at, kind="stable")
         at, cmd = at[o], cmd[o]
     else:

@@ -22,7 +22,7 @@ from calibration.gait_events import GaitCycles, GaitEventConfig, detect_gait_cyc
 from calibration.log_reader import TrialLog, read_trial
 from calibration.profile_fit import ChannelFit, evaluate_map, fit_scale_offset, phase_alignment, shift_profile
 from calibration.reference import N_POINTS, ReferenceProfiles, load_reference
-from calibration.signals import fsr_force, uniform_grid, zero_order_hold
+from calibration.signals import FSR_F_HALF_N, fsr_force, uniform_grid, zero_order_hold
 from calibration.standing import StandingConfig, StandingEstimate, find_quiet_standing, swing_zero_code
 from device.calibration import (
     DEFAULT_BODY_WEIGHT_N,
@@ -47,6 +47,7 @@ class CalibrationOptions:
     max_delay_s: float = 0.3
     n_bootstrap: int = 200
     allow_truncated: bool = False
+    fsr_f_half_n: float = FSR_F_HALF_N   # the device config's FSR half-scale force, N
     seed: int = 0
 
 
@@ -99,10 +100,10 @@ def _prepare_trial(log: TrialLog, opts: CalibrationOptions) -> TrialSignals:
     strike_after = cycles.heel_strikes[np.clip(nxt, 0, cycles.heel_strikes.size - 1)]
     zh = swing_zero_code(t, heel, cycles.toe_off[ok], strike_after[ok])
     zf = swing_zero_code(t, fore, cycles.toe_off[ok], strike_after[ok])
-    force_r = fsr_force(heel, zh) + fsr_force(fore, zf)
+    force_r = fsr_force(heel, zh, opts.fsr_f_half_n) + fsr_force(fore, zf, opts.fsr_f_half_n)
     force_l = None
     if log.has_left_fsr:
-        force_l = fsr_force(s["heel_l"], zh) + fsr_force(s["fore_l"], zf)
+        force_l = fsr_force(s["heel_l"], zh, opts.fsr_f_half_n) + fsr_force(s["fore_l"], zf, opts.fsr_f_half_n)
     return TrialSignals(log, t, s["angle"], force_r, force_l, cycles, zh, zf)
 
 
@@ -256,5 +257,5 @@ def calibrate_logs(paths: Sequence[str | Path], opts: CalibrationOptions = Calib
             it = tqdm(it, desc="reading logs", unit="log")
         except ImportError:
             pass
-    logs = [read_trial(p, allow_truncated=opts.allow_truncated) for p in it]
+    logs = [read_trial(p, allow_truncated=opts.allow_truncated, fsr_f_half_n=opts.fsr_f_half_n) for p in it]
     return calibrate_trials(logs, opts)
