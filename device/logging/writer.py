@@ -5,7 +5,10 @@ append (no lock, no I/O, never blocks). When the bounded queue is full the messa
 counted. A writer thread drains the queue, encodes JSON, and writes MCAP with small chunks through an
 unbuffered file descriptor, so every finished chunk is in the OS page cache at once: a SIGKILL loses
 at most the chunk being filled. Chunks are also closed after `max_chunk_age_s` so a quiet log is
-durable too. The writer yields the GIL after every message to keep control-thread wake-up latency low.
+durable too. The writer gives the GIL back (``time.sleep(0)``) after at most `yield_after_us` of work,
+so the control thread waits at most about that long for the GIL when it wakes. (Without that, a busy
+thread keeps the GIL up to ``sys.getswitchinterval()``, 5 ms by default; a real-time loop should also
+lower that interval.)
 """
 
 from __future__ import annotations
@@ -109,7 +112,8 @@ class McapLogger:
     standard ones. queue_size: messages buffered before drops. chunk_size: bytes per MCAP chunk
     (what a SIGKILL can lose). max_chunk_age_s: close a chunk at the latest this long after its first
     message. compression: ``none`` | ``lz4`` | ``zstd``. fsync: also fsync each chunk (power loss).
-    metadata: strings stored in the file's ``afo_run`` metadata record.
+    metadata: strings stored in the file's ``afo_run`` metadata record. poll_s: writer's idle wait.
+    yield_after_us: longest stretch of writer work between GIL hand-backs.
     """
 
     def __init__(
@@ -124,6 +128,7 @@ class McapLogger:
         fsync: bool = False,
         metadata: Optional[Mapping[str, str]] = None,
         poll_s: float = 0.002,
+        yield_after_us: float = 100.0,
     ) -> None:
         if compression not in _COMPRESSION:
             raise LogError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
@@ -147,6 +152,7 @@ class McapLogger:
         self._flush_request = threading.Event()
         self._chunk_age = max_chunk_age_s
         self._poll = poll_s
+        self._yield_ns = int(yield_after_us * 1000)
         self._stream = _FdStream(self.path, fsync)
         try:
             self._writer = Writer(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
@@ -287,13 +293,18 @@ class McapLogger:
     def _run(self) -> None:
         q = self._queue
         pop = q.popleft
+        clock = time.perf_counter_ns
+        slice_ns = self._yield_ns
         self._pending = 0
         self._chunk_opened = 0.0
         try:
             while True:
+                t_yield = clock()
                 while q:
                     self._write_one(*pop())
-                    time.sleep(0)  # give the GIL back to the control thread
+                    if clock() - t_yield >= slice_ns:
+                        time.sleep(0)  # give the GIL back to the control thread
+                        t_yield = clock()
                 if self._pending and time.monotonic() - self._chunk_opened >= self._chunk_age:
                     self._close_chunk()
                 if self._flush_request.is_set() and not q:
