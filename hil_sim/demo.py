@@ -325,7 +325,7 @@ def _safe_time(transitions, t0_ns: int, after_s: float) -> float | None:
 
     for tr in transitions:
         t = (tr.t_ns - t0_ns) * 1e-9
-        if t >= after_s - 1e-9 and tr.to_state not in (State.RUNNING, State.STOPPING):
+        if t >= after_s - 1e-9 and tr.to_state is State.FAULT:   # not the graceful stop at the end
             return t
     return None
 
@@ -427,6 +427,7 @@ def _run_lockstep(ctl, plant, mcu, clock, cfg, hil, duration_s, trace, injector,
     while ctl.safety.state in (State.RUNNING, State.STOPPING) and t < t_end:
         t += 0.01
         loop.advance(t)
+    mcu.drain(loop.result.sim_time_s)     # the MCU reads the device's last frames too
 
 
 def _run_realtime(ctl, plant, mcu, cfg, hil, duration_s, trace, injector, progress) -> dict:

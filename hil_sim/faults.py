@@ -11,7 +11,7 @@ seconds (`2.0` or `{time_s: 2.0}`) or a gait event of the right foot (`{heel_str
 | duplicate | matching frames are sent twice | frames |
 | reorder | frames of one MCU sample are sent after the next sample's | frames |
 | bad_crc | the CRC byte of matching frames is corrupted | frames |
-| counter_jump | the alive counter of matching frames skips `jump` values (once) | frames, jump |
+| counter_jump | the alive counter of every matching frame skips `jump` values | frames, jump |
 | stuck_sensor | the signal's code freezes at its value at injection | frame, signal |
 | saturated_sensor | the signal's code sits at its field maximum | frame, signal |
 | nan_code | the signal carries the 0x7FFF-style sentinel (max positive code) | frame, signal |
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
@@ -233,7 +233,6 @@ class _Active:
     record: FaultRecord
     until: float
     stuck_code: int | None = None
-    jump_pending: set[str] = field(default_factory=set)
 
 
 Frame = tuple[int, str, bytes]   # (arbitration id, frame name, 8 data bytes)
@@ -269,14 +268,12 @@ class FaultInjector:
             if fire:
                 self.pending.remove(spec)
                 rec = FaultRecord(kind=spec.kind, label=spec.label, trigger=tr.describe(), injected_t=t)
-                act = _Active(spec=spec, record=rec, until=t + spec.duration_s,
-                              jump_pending=set(spec.frames) if spec.kind == "counter_jump" else set())
+                act = _Active(spec=spec, record=rec, until=t + spec.duration_s)
                 self.records.append(rec)
                 self.active.append(act)
                 self.started.append(act)
         for act in list(self.active):
-            instantaneous = act.spec.kind in ("mcu_reset", "counter_jump")
-            if t >= act.until and not (instantaneous and act.jump_pending):
+            if t >= act.until and act not in self.started:   # a 0 s fault still hits one sample
                 act.record.cleared_t = t
                 self.active.remove(act)
 
@@ -310,11 +307,10 @@ class FaultInjector:
         return RawSample(frames=frames)
 
     def counter_skip(self, name: str) -> int:
-        """Extra alive-counter increments to apply to the next `name` frame (once per fault)."""
+        """Extra alive-counter increments for the next `name` frame (every frame while active)."""
         skip = 0
         for a in self.active:
-            if a.spec.kind == "counter_jump" and name in a.jump_pending:
-                a.jump_pending.discard(name)
+            if a.spec.kind == "counter_jump" and name in a.spec.frames:
                 skip += a.spec.jump
         return skip
 

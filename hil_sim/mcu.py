@@ -160,6 +160,13 @@ class McuEmulator:
         self._send(f.tx(t, frames))
         self._tick_index += 1
 
+    def drain(self, t: float) -> None:
+        """Read and apply what the PC sent, without sampling or sending (end of a lockstep run)."""
+        self._now = t
+        self._receive(t, self.faults.is_active("bus_off"))
+        self._supervise(t)
+        self._actuate(t)
+
     # ------------------------------------------------------------------ receive side
     def _receive(self, t: float, bus_off: bool) -> None:
         batch: list[Frame] = []
