@@ -24,8 +24,8 @@ mesh pass the relative motion: `velocity` = v_sphere(c) - v_mesh(c) (the mesh bo
 the sphere centre) and `angular_velocity` = w_sphere - w_mesh, both expressed in the mesh frame.
 
 Using it from MuJoCo (cuff body M, shank body S, world quantities; R_M, x_M the cuff frame's rotation and
-origin): centre c = R_M^T (c_w - x_M); velocity = R_M^T (v_S(c_w) - v_M(c_w)) with v_B(x) = v_B + w_B x
-(x - x_B); angular_velocity = R_M^T (w_S - w_M); ref_point = R_M^T (xipos_S - x_M). Then the shank gets
+origin): centre c = R_M^T (c_w - x_M); velocity = R_M^T (v_S(c_w) - v_M(c_w)) with
+v_B(x) = v_B + cross(w_B, x - x_B); angular_velocity = R_M^T (w_S - w_M); ref_point = R_M^T (xipos_S - x_M). Then the shank gets
 force R_M F and torque R_M T about its COM (xfrc_applied), the cuff gets -R_M F and, about its own COM,
 -R_M `shift_torque`(T, F, ref_point, cuff COM in the mesh frame).
 
@@ -41,6 +41,7 @@ import ctypes
 import hashlib
 import math
 import os
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -365,15 +366,16 @@ def _load_kernel() -> ctypes.CDLL | None:
         cache.mkdir(parents=True, exist_ok=True)
         lib_path = cache / f"efm_kernel_{tag}.so"
         if not lib_path.is_file():
-            compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-            if compiler is None:
+            cc_env = shlex.split(os.environ.get("CC", ""))
+            compiler = cc_env or [c for c in (shutil.which("cc") or shutil.which("gcc"),) if c]
+            if not compiler:
                 raise RuntimeError("no C compiler (cc/gcc) on PATH")
             with tempfile.TemporaryDirectory(dir=cache) as tmp:
                 src = Path(tmp) / "efm_kernel.c"
                 src.write_text(_KERNEL_SOURCE)
                 tmp_lib = Path(tmp) / lib_path.name
                 subprocess.run(
-                    [compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
+                    [*compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
                     check=True, capture_output=True, timeout=120,
                 )
                 os.replace(tmp_lib, lib_path)  # atomic: concurrent builders never see a partial file
