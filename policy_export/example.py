@@ -20,24 +20,10 @@ from policy_export.contract import (
     canonical_observations,
 )
 from policy_export.export import ExportReport, export_sac
+from policy_export.parity import nominal_range
 
 ORTHOSIS_NET_ARCH = (16, 16)  # Table II, Stage 2
 HUMAN_EXAMPLE_NET_ARCH = (64, 64)  # smaller than Table II's (400, 300): examples must be quick to build
-
-
-def nominal_range(spec: ObservationSpec) -> tuple[float, float]:
-    """A plausible walking range for one observation (its training range in the example env)."""
-    if spec.unit == "1":
-        return 0.0, 1.0
-    if spec.unit == "rad":
-        return (-0.6, 0.6) if "ankle" in spec.name or "orthosis" in spec.name else (-1.5, 1.5)
-    if spec.unit == "rad/s":
-        return -10.0, 10.0
-    if spec.unit == "m/s":
-        return 0.0, 2.5
-    if spec.unit == "BW":
-        return (0.0, 1.5) if "vertical" in spec.name else (-0.4, 0.4)
-    return -1.0, 1.0
 
 
 def make_layout_env(stage: str, observations: Sequence[ObservationSpec] | None = None):

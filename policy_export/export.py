@@ -358,7 +358,7 @@ def export_sac(
         return np.asarray(act, dtype=np.float32).reshape(len(obs), -1)
 
     parity = check_parity(
-        fixed, batch, reference, obs_space, norm_mean=None if norm is None else norm.mean,
+        fixed, batch, reference, obs_space, specs=obs_specs, norm_mean=None if norm is None else norm.mean,
         norm_std=None if norm is None else norm.std, n=parity_samples, tol=tol, seed=seed, progress=progress,
     )
     if not parity.passed:

@@ -1,16 +1,18 @@
 """Numerical parity of an exported policy graph: ONNX Runtime vs the torch actor vs onnx.reference.
 
 Observations are drawn inside the training range (the observation space bounds where finite, else
-mean +- 3 std of the normalisation, else [-1, 1]), outside it (some elements 1x..10x the half-width
+mean +- 3 std of the normalisation, else the nominal walking range of each observation), outside it (some elements 1x..10x the half-width
 beyond the range) and far outside (10x..30x), so the clip / saturation paths are covered too.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from policy_export.contract import ObservationSpec
 
 REFERENCE_SAMPLES = 200
 
@@ -43,8 +45,26 @@ class ParityResult:
         )
 
 
-def training_range(obs_space, norm_mean=None, norm_std=None) -> tuple[np.ndarray, np.ndarray]:
-    """Per-element (low, high) of the training range of observations (see module doc)."""
+def nominal_range(spec: ObservationSpec) -> tuple[float, float]:
+    """A plausible walking range for one observation (its training range in the example env)."""
+    if spec.unit == "1":
+        return 0.0, 1.0
+    if spec.unit == "rad":
+        return (-0.6, 0.6) if "ankle" in spec.name or "orthosis" in spec.name else (-1.5, 1.5)
+    if spec.unit == "rad/s":
+        return -10.0, 10.0
+    if spec.unit == "m/s":
+        return 0.0, 2.5
+    if spec.unit == "BW":
+        return (0.0, 1.5) if "vertical" in spec.name else (-0.4, 0.4)
+    return -1.0, 1.0
+
+
+def training_range(obs_space, specs: Sequence[ObservationSpec] | None = None, norm_mean=None,
+                   norm_std=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-element (low, high) of the training range of observations: the observation space bounds
+    where finite; else mean +- 3 std of the normalisation; else the nominal walking range of the
+    observation spec (``nominal_range``); else [-1, 1]."""
     n = int(np.prod(obs_space.shape))
     lo = np.asarray(obs_space.low, dtype=np.float64).reshape(n).copy()
     hi = np.asarray(obs_space.high, dtype=np.float64).reshape(n).copy()
@@ -52,6 +72,9 @@ def training_range(obs_space, norm_mean=None, norm_std=None) -> tuple[np.ndarray
     if norm_mean is not None and norm_std is not None:
         m, s = np.asarray(norm_mean, np.float64), np.asarray(norm_std, np.float64)
         lo[bad], hi[bad] = m[bad] - 3 * s[bad], m[bad] + 3 * s[bad]
+    elif specs is not None and len(specs) == n:
+        nominal = np.array([nominal_range(s) for s in specs], dtype=np.float64)
+        lo[bad], hi[bad] = nominal[bad, 0], nominal[bad, 1]
     else:
         lo[bad], hi[bad] = -1.0, 1.0
     return lo, hi
@@ -95,6 +118,7 @@ def check_parity(
     reference: Callable[[np.ndarray], np.ndarray],
     obs_space,
     *,
+    specs: Sequence[ObservationSpec] | None = None,
     norm_mean=None,
     norm_std=None,
     n: int = 10_000,
@@ -107,7 +131,7 @@ def check_parity(
     from onnx import load_from_string
     from onnx.reference import ReferenceEvaluator
 
-    lo, hi = training_range(obs_space, norm_mean, norm_std)
+    lo, hi = training_range(obs_space, specs, norm_mean, norm_std)
     obs, n_in, n_out = sample_observations(lo, hi, n, seed)
     expected = np.asarray(reference(obs), dtype=np.float32)
 

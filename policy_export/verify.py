@@ -32,7 +32,7 @@ def verify_artifact(path: str | Path, expected: ExpectedContract | None = None, 
     import onnx
     from onnx.reference import ReferenceEvaluator
 
-    from policy_export.example import nominal_range
+    from policy_export.parity import nominal_range
 
     path = Path(path)
     try:

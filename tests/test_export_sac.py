@@ -155,3 +155,48 @@ def test_parity_failure_refuses_and_writes_nothing(ckpt, tmp_path):
     with pytest.raises(ExportError, match="parity check failed, nothing written: ORT vs torch max"):
         export_sac(path, out, tol=0.0)  # float32 kernels differ in the last bits: zero tolerance fails
     assert not out.exists() and not out.with_suffix(".json").exists()
+
+
+def test_parity_samples_cover_inside_and_outside_the_training_range():
+    import gymnasium as gym
+
+    from policy_export.contract import ORTHOSIS_OBSERVATIONS
+    from policy_export.parity import nominal_range, sample_observations, training_range
+
+    unbounded = gym.spaces.Box(-np.inf, np.inf, (8,), np.float32)
+    lo, hi = training_range(unbounded, ORTHOSIS_OBSERVATIONS)
+    assert (lo[1], hi[1]) == nominal_range(ORTHOSIS_OBSERVATIONS[1]) == (-10.0, 10.0)
+    assert (lo[4], hi[4]) == (0.0, 1.5)  # vertical GRF in BW
+    lo_n, hi_n = training_range(unbounded, ORTHOSIS_OBSERVATIONS, norm_mean=np.ones(8), norm_std=np.full(8, 2.0))
+    np.testing.assert_allclose(lo_n, -5.0)
+    np.testing.assert_allclose(hi_n, 7.0)
+
+    obs, n_in, n_out = sample_observations(lo, hi, 10_000, seed=0)
+    assert obs.shape == (10_000, 8) and obs.dtype == np.float32
+    inside = (obs >= lo.astype(np.float32)) & (obs <= hi.astype(np.float32))
+    assert inside[:n_in].all()
+    assert (~inside[n_in:]).any(axis=1).all()  # every "outside" sample leaves the range somewhere
+    half = 0.5 * (hi - lo)
+    far = np.abs(obs[n_in + n_out:] - 0.5 * (lo + hi)) > 10 * half - 1e-3
+    assert far.any(axis=1).all()
+
+
+def test_export_from_an_unbounded_observation_space(tmp_path):
+    """The training envs declare Box(-inf, inf): parity then draws from the nominal walking ranges."""
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+
+    class Unbounded(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (8,), np.float32)
+        action_space = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(8, np.float32), {}
+
+        def step(self, a):
+            return np.zeros(8, np.float32), 0.0, False, False, {}
+
+    ckpt = tmp_path / "u.zip"
+    SAC("MlpPolicy", Unbounded(), buffer_size=100, policy_kwargs={"net_arch": [16, 16]}, seed=0).save(ckpt)
+    rep = export_sac(ckpt, tmp_path / "u.onnx", severity=75.0)
+    assert rep.parity.passed and rep.parity.n_samples == 10_000
