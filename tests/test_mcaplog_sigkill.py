@@ -76,3 +76,22 @@ def test_sigkill_keeps_all_but_the_last_chunk(tmp_path: Path):
         except Exception:  # noqa: BLE001 - the torn tail
             pass
     assert n == len(seqs)
+
+
+def test_normal_exit_without_close_finishes_the_file(tmp_path: Path):
+    path = tmp_path / "exit.mcap"
+    root = Path(__file__).resolve().parent.parent
+    code = textwrap.dedent(
+        """
+        import sys
+        from device.logging import open_run_logger
+        lg = open_run_logger(sys.argv[1])
+        for i in range(500):
+            lg.log("/action", i + 1, {"sample_id": i, "raw": 0.5, "command": 0.25})
+        """
+    )
+    subprocess.run([sys.executable, "-c", code, str(path)], check=True, cwd=root, timeout=60,
+                   env={**os.environ, "PYTHONPATH": str(root)})
+    r = read_log(path)
+    assert [m["sample_id"] for _, _, m in r] == list(range(500))
+    assert r.complete and int(r.metadata["afo_log_stats"]["chunks"]) >= 1

@@ -6,6 +6,7 @@ times of a message are the same value. Extra fields are allowed on every topic.
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 _T = {"type": "integer", "description": "PC monotonic clock, ns"}
@@ -105,4 +106,8 @@ def check_schema(topic: str, schema: Any) -> dict[str, Any]:
         raise ValueError(f"topic must be a string starting with '/', got {topic!r}")
     if not isinstance(schema, dict) or schema.get("type") != "object":
         raise ValueError(f"schema of {topic} must be a JSON schema dict with \"type\": \"object\"")
+    try:
+        json.dumps(schema)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"schema of {topic} is not JSON-serialisable ({e}); use dicts, lists, strings, numbers") from None
     return schema

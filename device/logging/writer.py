@@ -13,10 +13,12 @@ lower that interval.)
 
 from __future__ import annotations
 
+import atexit
 import os
 import socket
 import threading
 import time
+import weakref
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -30,6 +32,14 @@ from device.logging.schemas import STANDARD_TOPICS, check_schema, generic_schema
 
 _COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
 PROFILE = "afo-device"
+_OPEN: weakref.WeakSet[McapLogger] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_loggers() -> None:
+    """At interpreter exit, finish every log that was not closed (queued messages, footer)."""
+    for lg in list(_OPEN):
+        lg.close(timeout=5.0)
 
 
 class LogError(RuntimeError):
@@ -171,10 +181,13 @@ class McapLogger:
         self._channels: dict[str, int] = {}
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
+        _OPEN.add(self)
 
     # ------------------------------------------------------------------ control-thread API
     def log(self, topic: str, t_mono_ns: int, message: dict) -> bool:
         """Queue one message (never blocks). False = dropped (queue full or closed), counted.
+
+        Meant for one producer thread (the control loop); counts from concurrent producers may be off.
 
         The dict is handed over: do not change it afterwards. A message without ``t_mono`` gets
         ``t_mono = t_mono_ns``. An unregistered topic raises `UnknownTopic`.
