@@ -252,9 +252,10 @@ class EfmContact:
     force:            (S, 3) N, total EFM force on each sphere.
     torque:           (S, 3) N*m, moment of that sphere's spring forces about the reference point.
     point:            (S, 3) m, application point: force-magnitude-weighted mean of the spring contact
-                      points (on the sphere surface); the sphere centre when nothing touches. The force
-                      applied there reproduces `torque` only up to the (small) friction couple; apply
-                      force + torque about the body's own reference point for an exact wrench.
+                      points (which lie on the sphere surface; the mean lies a little inside it on a
+                      curved patch); the sphere centre when nothing touches. It is a centre of pressure
+                      for display and logging; for dynamics apply `force` with `torque` taken about the
+                      body's own reference point, which is exact.
     n_springs:        (S,) number of springs that carry force.
     potential_energy: (S,) J, 0.5 k A d^2 summed over compressed springs.
     """
