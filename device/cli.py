@@ -71,48 +71,47 @@ def open_logger(cfg: Any, run_name: str) -> tuple[Optional[Any], str]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    import can
+
     from device.loop import SetupError, build_controller, open_bus
 
     cfg, err = _load(args.config)
     if err:
         return _fail(err)
+    if args.scripted_mcu and cfg.bus.interface != "virtual":
+        return _fail("--scripted-mcu needs bus.interface: virtual (it joins the same in-process bus)")
+    opened: list[can.BusABC] = []
+    logger = None
     mcu = None
-    mcu_bus = None
     try:
-        bus = open_bus(cfg)
-        if args.scripted_mcu:
-            import can
-
-            from device.scripted_mcu import ScriptedMcu
-
-            if cfg.bus.interface != "virtual":
-                bus.shutdown()
-                return _fail("--scripted-mcu needs bus.interface: virtual (it joins the same in-process bus)")
-            mcu_bus = can.Bus(**cfg.bus.bus_kwargs())
-            mcu = ScriptedMcu(mcu_bus, rate_hz=cfg.sensors.mcu_rate_hz or cfg.rate_hz)
-        logger, where = open_logger(cfg, time.strftime("device_%Y%m%dT%H%M%S"))
-        print(f"afo-device: log {where}", file=sys.stderr)
-        ctl = build_controller(cfg, bus=bus, logger=logger)
-    except SetupError as exc:
-        return _fail(str(exc))
-    if mcu is not None:
-        mcu.start()
-    try:
-        summary = ctl.run(duration_s=args.duration, cycles=args.cycles, install_signal_handlers=True)
-    finally:
-        if mcu is not None:
-            mcu.stop()
-            mcu_bus.shutdown()
-        bus.shutdown()
-    if logger is not None:
         try:
-            logger.log("/run/summary", time.monotonic_ns(), summary.as_dict())
-            logger.close()
-        except Exception as exc:  # noqa: BLE001
-            print(f"afo-device: closing the log failed: {exc}", file=sys.stderr)
-        from device.loop import _logged_count
+            bus = open_bus(cfg)
+            opened.append(bus)
+            if args.scripted_mcu:
+                from device.scripted_mcu import ScriptedMcu
 
-        summary.frames_logged = _logged_count(logger, "/can/rx")
+                mcu_bus = can.Bus(**cfg.bus.bus_kwargs())
+                opened.append(mcu_bus)
+                mcu = ScriptedMcu(mcu_bus, rate_hz=cfg.sensors.mcu_rate_hz or cfg.rate_hz)
+            ctl = build_controller(cfg, bus=bus)
+            logger, where = open_logger(cfg, time.strftime("device_%Y%m%dT%H%M%S"))
+        except SetupError as exc:
+            return _fail(str(exc))
+        except Exception as exc:  # noqa: BLE001 - e.g. the log directory is not writable
+            return _fail(f"logging.dir: cannot open the run log ({type(exc).__name__}: {exc})")
+        ctl.logger = logger
+        print(f"afo-device: log {where}", file=sys.stderr)
+        if mcu is not None:
+            mcu.start()
+        try:
+            ctl.run(duration_s=args.duration, cycles=args.cycles, install_signal_handlers=True)
+        finally:
+            if mcu is not None:
+                mcu.stop()
+        summary = ctl.finish()
+    finally:
+        for b in opened:
+            b.shutdown()
     if summary.timing is not None:
         print(summary.timing.format())
     print(f"final state {summary.final_state} ({summary.final_reason}); e2e errors {summary.e2e_errors}, "

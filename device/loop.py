@@ -32,11 +32,24 @@ from device.protocol import Contract, CounterChecker, FrameError
 from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
 from device.timing import DeadlinePacer, TimingStats, TimingSummary, apply_realtime
 
-__all__ = ["Controller", "CycleOutput", "Logger", "Policy", "RunSummary"]
+__all__ = [
+    "Controller",
+    "CycleOutput",
+    "Logger",
+    "Policy",
+    "RunSummary",
+    "SetupError",
+    "build_controller",
+    "load_calibration_for",
+    "load_policy_for",
+    "open_bus",
+]
 
 HEARTBEAT_PERIOD_NS = 10_000_000  # PC_HEARTBEAT at 100 Hz
 CONTROL_PERIOD_NS = 100_000_000  # PC_CONTROL refresh at 10 Hz (plus on change)
+MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
+_NAMES = list(OBSERVATION_NAMES)  # shared by every /observation message (the logger does not mutate it)
 
 
 class Policy(Protocol):
@@ -164,6 +177,7 @@ class Controller:
         self._last_ctl: Optional[tuple[int, int, int]] = None
         self._reset_pulse = False
         self._reset_pending = False
+        self._ignore_mcu_fault_until = 0
         self._estop_request = False
         self._stop_request = threading.Event()
         self._pending_overrun = False
@@ -171,6 +185,7 @@ class Controller:
         self.cycle = 0
         self.last_output = CycleOutput(0.0, 0, self.safety.state, 0)
         self.realtime_notes: list[str] = []
+        self._pacer: Optional[DeadlinePacer] = None
 
     # ------------------------------------------------------------------ external requests
     def request_estop(self) -> None:
@@ -220,27 +235,38 @@ class Controller:
             self._log("/can/tx", now_ns, {"t_mono": now_ns, "id": arb_id, "data": data.hex(), "error": str(exc)})
             return
         self.frames_sent += 1
-        self._log("/can/tx", now_ns, {"t_mono": now_ns, "id": arb_id, "data": data.hex()})
+        if self.logger is not None:
+            self._log("/can/tx", now_ns, {"t_mono": now_ns, "id": arb_id, "data": data.hex()})
 
     def _next_counter(self, arb_id: int) -> int:
         c = self._tx_counter[arb_id]
         self._tx_counter[arb_id] = (c + 1) & 0xF
         return c
 
+    def _rx_error(self, now_ns: int, arb: int, data: bytes, error: str, inp: CycleInputs, e2e: bool) -> None:
+        if e2e:
+            inp.e2e_errors += 1
+            self.e2e_errors += 1
+        else:
+            inp.bus_errors += 1
+            self.bus_errors += 1
+        if self.logger is not None:
+            self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
+                                          "error": error})
+
     def _drain(self, now_ns: int, inp: CycleInputs) -> Optional[Sample]:
         """Receive everything queued (bounded per period); returns the newest completed sample."""
         latest: Optional[Sample] = None
         recv = self.bus.recv
         decode = self.codec.decode
-        counters = self.counters
+        check = self.counters.check
+        sensor_ids = self._sensor_ids
+        logging = self.logger is not None
         for _ in range(self.config.realtime.max_frames_per_cycle):
             try:
                 msg = recv(timeout=0)
             except (can.CanError, OSError) as exc:
-                inp.bus_errors += 1
-                self.bus_errors += 1
-                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": -1, "data": "", "ok": False,
-                                              "error": f"bus error: {exc}"})
+                self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
                 break
             if msg is None:
                 break
@@ -248,42 +274,36 @@ class Controller:
             data = bytes(msg.data)
             arb = msg.arbitration_id
             if msg.is_error_frame:
-                inp.bus_errors += 1
-                self.bus_errors += 1
-                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
-                                              "error": "CAN error frame"})
+                self._rx_error(now_ns, arb, data, "CAN error frame", inp, e2e=False)
                 continue
             try:
                 dec = decode(arb, data)
             except FrameError as exc:
-                inp.e2e_errors += 1
-                self.e2e_errors += 1
-                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
-                                              "error": f"{type(exc).__name__}: {exc}"})
+                self._rx_error(now_ns, arb, data, f"{type(exc).__name__}: {exc}", inp, e2e=True)
                 continue
-            verdict = counters.check(arb, dec.counter)
+            verdict = check(arb, dec.counter)
             if not verdict.ok:
-                inp.e2e_errors += 1
-                self.e2e_errors += 1
                 err = f"counter {verdict.kind}" + (f" ({verdict.lost} lost)" if verdict.lost else "")
-                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
-                                              "error": err})
+                self._rx_error(now_ns, arb, data, err, inp, e2e=True)
                 if verdict.kind == "repeated":
                     continue
-            else:
+            elif logging:
                 self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": True,
                                               "error": None})
-            if arb in self._sensor_ids:
+            if arb in sensor_ids:
                 sample = self.assembler.add(dec.name, dec.sample_id, dec.signals, now_ns)
                 if sample is not None:
                     self._consume_sample(sample, inp)
                     latest = sample
             elif arb == self._id_status:
                 sig = dec.signals
+                state = int(sig["McuState"])
+                if state == 4 and now_ns < self._ignore_mcu_fault_until:
+                    continue  # sent before the MCU saw our ResetFault pulse
                 inp.last_mcu_status_ns = now_ns
-                inp.mcu_state = int(sig["McuState"])
+                inp.mcu_state = state
                 inp.mcu_reset_count = int(sig["ResetCount"])
-            elif arb == self._id_pc_control:  # another node (operator panel) asserting e-stop
+            elif arb == self._id_pc_control:  # another node (an operator panel) asserting e-stop
                 if dec.signals.get("EStop", 0) >= 0.5:
                     self._estop_request = True
         return latest
@@ -293,10 +313,10 @@ class Controller:
         self.samples += 1
         self.sample_id = sample.sample_id
         inp.last_sample_ns = sample.t_ns
-        si = self.observation.si
-        msg = {"t_mono": sample.t_ns, "sample_id": sample.sample_id}
-        msg.update(si)
-        self._log("/sensors", sample.t_ns, msg)
+        if self.logger is not None:
+            msg = {"t_mono": sample.t_ns, "sample_id": sample.sample_id}
+            msg.update(self.observation.si)
+            self._log("/sensors", sample.t_ns, msg)
         self.obs = obs
         self.obs_policy = self.delay.apply(self.observation.t_s, obs)
 
@@ -320,10 +340,16 @@ class Controller:
                 if safety.reset(now_ns):
                     self._reset_pulse = True
                     self.counters.reset()
+                    # the MCU clears its own fault on our ResetFault pulse: forget its last status and
+                    # ignore FAULT reports already in flight for a moment, then arm on a fresh status
+                    inp.mcu_state = None
+                    inp.last_mcu_status_ns = None
+                    self._ignore_mcu_fault_until = now_ns + MCU_RESET_GRACE_NS
             new = self._drain(now_ns, inp)
             if new is not None:
                 self._evaluate(now_ns, inp)
-            inp.estop = self._estop_request
+            inp.estop = self._estop_request  # an event: the fault it causes is what latches
+            self._estop_request = False
             if self.config.safety.auto_start and not self._stop_request.is_set():
                 if safety.state is State.CONFIGURED:
                     safety.arm(inp)
@@ -375,9 +401,9 @@ class Controller:
                     raw = 0.0
         inp.raw_command = raw
         self.raw_action = raw
-        sid = self.sample_id
-        self._log("/observation", now_ns, {"t_mono": now_ns, "sample_id": sid, "values": list(obs),
-                                           "names": list(OBSERVATION_NAMES), "policy_input": list(pol_obs)})
+        if self.logger is not None:
+            self._log("/observation", now_ns, {"t_mono": now_ns, "sample_id": self.sample_id, "values": list(obs),
+                                               "names": _NAMES, "policy_input": list(pol_obs)})
 
     def _transmit(self, now_ns: int, command: float, valve: int) -> None:
         safety = self.safety
@@ -385,8 +411,9 @@ class Controller:
         code = {"Command": command, "Valve": valve}
         act = self._enc_act(code, self._next_counter(self._id_act), sid)
         self._send(self._id_act, act, now_ns)
-        self._log("/action", now_ns, {"t_mono": now_ns, "sample_id": sid, "raw": self.raw_action,
-                                      "command": command, "valve": valve, "state": safety.state.name})
+        if self.logger is not None:
+            self._log("/action", now_ns, {"t_mono": now_ns, "sample_id": sid, "raw": self.raw_action,
+                                          "command": command, "valve": valve, "state": safety.state.name})
         if now_ns >= self._next_hb:
             self._next_hb += HEARTBEAT_PERIOD_NS
             if self._next_hb <= now_ns:
@@ -426,7 +453,7 @@ class Controller:
                 print(f"afo-device: {note}", file=sys.stderr)
         clock = self.clock
         period = self.period_ns
-        pacer = DeadlinePacer(period, spin_ns=int(self.config.realtime.spin_us * 1e3), clock=clock)
+        pacer = self._pacer = DeadlinePacer(period, spin_ns=int(self.config.realtime.spin_us * 1e3), clock=clock)
         end_ns = None if duration_s is None else pacer.start_ns + int(duration_s * 1e9)
         stop_deadline: Optional[int] = None
         stats = self.stats
@@ -448,7 +475,8 @@ class Controller:
                 self._pending_overrun = overrun
                 lateness = wake - pacer.deadline_ns
                 stats.record(lateness, compute, overrun)
-                self._log("/timing", wake, {"t_mono": wake, "cycle": self.cycle, "period_error_us": lateness * 1e-3,
+                if self.logger is not None:
+                    self._log("/timing", wake, {"t_mono": wake, "cycle": self.cycle, "period_error_us": lateness * 1e-3,
                                             "compute_us": compute * 1e-3, "overrun": overrun})
                 n += 1
                 if stop_deadline is not None and (
@@ -476,6 +504,24 @@ class Controller:
         except Exception as exc:  # noqa: BLE001
             print(f"afo-device: could not send the final safe frames: {exc}", file=sys.stderr)
         self._flush_transitions()
+
+    def finish(self, close_logger: bool = True) -> RunSummary:
+        """End of run: log `/run/summary`, close the logger (if asked) and return the final summary.
+
+        `frames_logged` is re-read after the close, so it counts every `/can/rx` message the log took.
+        """
+        missed = self._pacer.missed if self._pacer is not None else 0
+        summary = self.summary(missed)
+        logger = self.logger
+        if logger is not None:
+            self._log("/run/summary", self.clock(), summary.as_dict())
+            if close_logger:
+                try:
+                    logger.close()
+                except Exception as exc:  # noqa: BLE001
+                    print(f"afo-device: closing the log failed: {exc}", file=sys.stderr)
+            summary.frames_logged = _logged_count(logger, "/can/rx")
+        return summary
 
     def summary(self, missed_deadlines: int = 0) -> RunSummary:
         """Counts so far; `frames_logged` is what the logger accepted on `/can/rx`."""

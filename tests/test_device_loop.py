@@ -1,0 +1,269 @@
+"""The control loop end to end: scripted MCU on a real python-can virtual bus, a real ONNX Runtime
+policy, the real codec, and the MCAP log read back with the mcap library."""
+
+from __future__ import annotations
+
+import json
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+from mcap.reader import make_reader
+from test_device_support import make_policy_onnx
+
+from device.config import config_from_dict
+from device.logging import open_run_logger
+from device.loop import Controller, build_controller
+from device.protocol import load_contract
+from device.safety import State
+from device.scripted_mcu import GaitScript, ScriptedMcu
+
+DT = 0.002
+T0 = 10_000_000_000
+
+
+@pytest.fixture(scope="module")
+def policy_path(tmp_path_factory) -> Path:
+    return make_policy_onnx(tmp_path_factory.mktemp("policy") / "tiny.onnx")
+
+
+@pytest.fixture(scope="module")
+def nan_policy_path(tmp_path_factory) -> Path:
+    return make_policy_onnx(tmp_path_factory.mktemp("policy") / "nan.onnx", nan=True)
+
+
+class Rig:
+    """Controller + scripted MCU on one virtual channel, stepped in lockstep every 2 ms."""
+
+    def __init__(self, policy: Path, tmp: Path, log: bool = False, script: GaitScript | None = None,
+                 **overrides) -> None:
+        channel = f"afo-{uuid.uuid4().hex}"
+        data = {"policy": {"path": str(policy)}, "bus": {"channel": channel}, **overrides}
+        self.cfg = config_from_dict(data, tmp)
+        self.buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
+        self.mcu = ScriptedMcu(self.buses[1], script or GaitScript())
+        self.panel = self.buses[2]  # a third node (operator panel) on the same bus
+        self.log_path = tmp / f"{channel}.mcap"
+        self.logger = open_run_logger(self.log_path) if log else None
+        self.ctl: Controller = build_controller(self.cfg, bus=self.buses[0], logger=self.logger)
+        self.k = 0
+        self.outputs = []
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            t = self.k * DT
+            self.mcu.step(t)
+            out = self.ctl.step(T0 + int(round(t * 1e9)))
+            self.outputs.append((out.command, out.valve, out.state, out.sample_id))
+            self.k += 1
+
+    def step_until(self, cond, limit: int = 2000) -> int:
+        for i in range(limit):
+            self.step()
+            if cond():
+                return i
+        raise AssertionError("condition not reached")
+
+    def close(self) -> None:
+        for b in self.buses:
+            b.shutdown()
+
+
+@pytest.fixture
+def rigs():
+    made = []
+    yield made
+    for r in made:
+        r.close()
+
+
+def make_rig(rigs, *a, **kw) -> Rig:
+    r = Rig(*a, **kw)
+    rigs.append(r)
+    return r
+
+
+def last_mcu_command(rig: Rig):
+    rig.mcu.poll(rig.k * DT)
+    return rig.mcu.commands[-1]
+
+
+def read_mcap(path: Path) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            out.setdefault(channel.topic, []).append(json.loads(message.data))
+    return out
+
+
+def test_end_to_end_with_mcap_read_back(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path, log=True)
+    rig.step(1100)  # 2.2 s of gait: two strides
+    summary = rig.ctl.finish()
+    assert summary.frames_received > 4 * 1100 and summary.frames_received == summary.frames_logged
+    assert summary.faults == 0 and summary.e2e_errors == 0 and summary.samples == 1100
+    log = read_mcap(rig.log_path)
+    assert len(log["/can/rx"]) == summary.frames_received
+    assert len(log["/can/tx"]) == summary.frames_sent
+    assert all(m["ok"] for m in log["/can/rx"])
+    assert len(log["/sensors"]) == 1100 and len(log["/observation"]) == 1100
+    assert [m["state"] for m in log["/safety/state"]] == ["ARMED", "RUNNING"]
+    assert log["/observation"][0]["names"][4] == "grf_r_vertical"
+    assert log["/run/summary"][0]["frames_received"] == summary.frames_received
+    # every period one ACT_COMMAND, tagged with the sample id it was computed from
+    cmds = rig.mcu.commands
+    assert len(cmds) >= 1099
+    sids = [c[3] for c in cmds[-100:]]
+    assert sids == sorted(sids) and len(set(sids)) == 100
+    # the policy assists during stance with a high ankle angle: the actuator pulled the cable
+    act = [m["command"] for m in log["/action"]]
+    assert max(act) > 0.5 and min(act[600:]) < 0.05
+    assert max(m["cable_force"] for m in log["/sensors"]) > 100.0
+    # 100 Hz PC heartbeat and 10 Hz PC_CONTROL (+ changes) reached the MCU
+    names = [n for n, _ in rig.mcu.received]
+    assert 215 <= names.count("PC_HEARTBEAT") <= 225
+    assert 22 <= names.count("PC_CONTROL") <= 26
+
+
+def test_lockstep_is_deterministic(policy_path, tmp_path, rigs):
+    a = make_rig(rigs, policy_path, tmp_path)
+    b = make_rig(rigs, policy_path, tmp_path)
+    a.step(600)
+    b.step(600)
+    assert a.outputs == b.outputs
+    assert any(c > 0.1 for c, *_ in a.outputs)
+
+
+def test_crc_errors_beyond_budget_vent_in_the_same_period(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path, safety={"e2e_error_budget": 5})
+    rig.step_until(lambda: rig.outputs[-1][0] > 0.2)
+    rig.mcu.corrupt_next_crc = 6  # 4 sensor frames this sample + 2 of the next
+    rig.step()
+    assert rig.outputs[-1][2] is State.RUNNING  # 4 errors: within budget
+    rig.step()
+    command, valve, state, _ = rig.outputs[-1]
+    assert state is State.FAULT and (command, valve) == (0.0, 0)
+    assert "E2E errors" in rig.ctl.safety.reason
+    t, cmd, v, _ = last_mcu_command(rig)
+    assert (cmd, v) == (0.0, 0)  # the frame of that very period already vents
+    # 6 bad CRCs, plus the counter jumps they leave on the next good FT_CUFF and FSR_RIGHT frames
+    assert rig.ctl.e2e_errors == 8
+
+
+def test_silent_mcu_is_a_stale_sensor_fault_within_timeout(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path)
+    rig.step(100)
+    rig.mcu.silent = True
+    n = rig.step_until(lambda: rig.outputs[-1][2] is State.FAULT, limit=50)
+    assert "stale sensors" in rig.ctl.safety.reason
+    assert n * DT <= rig.cfg.safety.stale_timeout_s + DT
+    assert last_mcu_command(rig)[1:3] == (0.0, 0)
+
+
+def test_missing_mcu_status_is_a_heartbeat_fault(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path)
+    rig.step(100)
+    rig.mcu.status_silent = True
+    n = rig.step_until(lambda: rig.outputs[-1][2] is State.FAULT, limit=100)
+    assert "MCU heartbeat lost" in rig.ctl.safety.reason
+    assert n * DT <= rig.cfg.safety.heartbeat_timeout_s + 0.01 + DT
+
+
+def test_estop_from_another_node_and_reset(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path)
+    rig.step(300)
+    assert rig.outputs[-1][2] is State.RUNNING
+    codec = load_contract()
+    frame = codec.encode("PC_CONTROL", {"Enable": 0, "EStop": 1, "ResetFault": 0}, counter=0)
+    rig.panel.send(can.Message(arbitration_id=codec.frame_id("PC_CONTROL"), data=frame, is_extended_id=False))
+    rig.step()
+    assert rig.outputs[-1][:3] == (0.0, 0, State.FAULT) and "e-stop" in rig.ctl.safety.reason
+    rig.step(50)
+    assert rig.outputs[-1][2] is State.FAULT  # latched
+    rig.ctl.request_reset()
+    rig.step()
+    assert rig.ctl.safety.state is State.CONFIGURED
+    n = rig.step_until(lambda: rig.ctl.safety.state is State.RUNNING, limit=20)  # auto re-arm
+    assert n <= 6  # as soon as a fresh MCU_STATUS (100 Hz) shows the MCU out of its fault
+    rig.step()
+    assert rig.mcu.state == 2  # and the MCU drives again
+    resets = [s for n, s in rig.mcu.received if n == "PC_CONTROL" and s["ResetFault"] >= 0.5]
+    assert len(resets) == 1
+
+
+def test_operator_estop_request(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path)
+    rig.step(200)
+    rig.ctl.request_estop()
+    rig.step()
+    assert rig.outputs[-1][:3] == (0.0, 0, State.FAULT)
+    rig.mcu.poll(rig.k * DT)
+    assert rig.mcu.state == 4  # the MCU saw PC_CONTROL.EStop in that same period and faulted too
+
+
+def test_policy_error_at_run_time_is_a_fault(nan_policy_path, tmp_path, rigs):
+    script = GaitScript(angle_amplitude_rad=0.6)  # goes below -0.5 rad, where the policy yields NaN
+    rig = make_rig(rigs, nan_policy_path, tmp_path, script=script)
+    rig.step_until(lambda: rig.outputs[-1][2] is State.FAULT, limit=1000)
+    assert "policy error" in rig.ctl.safety.reason and "non-finite" in rig.ctl.safety.reason
+    assert rig.outputs[-1][:2] == (0.0, 0)
+
+
+def test_out_of_range_sensor_is_a_fault(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path, script=GaitScript(angle_amplitude_rad=0.8))
+    rig.step_until(lambda: rig.outputs[-1][2] is State.FAULT, limit=1000)
+    assert "sensor out of range: orthosis_angle" in rig.ctl.safety.reason
+
+
+class ExplodingPolicy:
+    def __init__(self, inner, after: int) -> None:
+        self.inner, self.after, self.calls = inner, after, 0
+
+    def run(self, obs):
+        self.calls += 1
+        if self.calls > self.after:
+            raise MemoryError("simulated allocator failure")
+        return self.inner.run(obs)
+
+
+def test_nothing_raises_past_the_loop(policy_path, tmp_path, rigs):
+    from device.loop import load_policy_for
+
+    rig = make_rig(rigs, policy_path, tmp_path)
+    rig.ctl.policy = ExplodingPolicy(load_policy_for(rig.cfg), after=150)
+    rig.step(200)
+    assert rig.ctl.safety.state is State.FAULT and "MemoryError" in rig.ctl.safety.reason
+    rig.buses[0].shutdown()  # the controller's own bus dies under it
+    rig.step(10)
+    assert rig.ctl.bus_errors > 0 and rig.outputs[-1][:2] == (0.0, 0)
+
+
+def test_bus_errors_fault(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path, safety={"bus_error_budget": 0})
+    rig.step(200)
+    rig.buses[0].shutdown()
+    rig.step()
+    assert rig.ctl.safety.state is State.FAULT and "bus errors" in rig.ctl.safety.reason
+
+
+def test_paced_run_stops_with_fade_out_and_vents(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path, log=True,
+                   safety={"overrun_burst": 1000, "stale_timeout_s": 0.5, "heartbeat_timeout_s": 0.5,
+                           "mcu_active_grace_s": 0.5})
+    rig.mcu.start()
+    try:
+        summary = rig.ctl.run(cycles=150, realtime=False)
+    finally:
+        rig.mcu.stop()
+    summary = rig.ctl.finish()
+    assert summary.timing is not None and summary.timing.cycles >= 150
+    assert summary.frames_received == summary.frames_logged > 0
+    log = read_mcap(rig.log_path)
+    assert len(log["/timing"]) == summary.timing.cycles
+    assert {"cycle", "period_error_us", "compute_us", "overrun"} <= set(log["/timing"][0])
+    rig.mcu.poll(0.0)
+    last = [s for n, s in rig.mcu.received if n == "ACT_COMMAND"][-1]
+    assert last["Command"] == 0.0 and last["Valve"] == 0
+    ctl = [s for n, s in rig.mcu.received if n == "PC_CONTROL"][-1]
+    assert ctl["Enable"] == 0
