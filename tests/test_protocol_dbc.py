@@ -110,3 +110,14 @@ def test_contract_rejects_frames_without_e2e_header(tmp_path):
 def test_missing_file_is_a_clear_error(tmp_path):
     with pytest.raises(DbcError, match="cannot read DBC file"):
         load_dbc(tmp_path / "nope.dbc")
+
+
+def test_device_codec_logger_and_sensors_import_no_heavy_or_dev_modules():
+    import json
+    import subprocess
+    import sys
+
+    code = ("import sys, json, device.protocol, device.logging, device.sensors; device.protocol.load_contract(); "
+            "print(json.dumps([m for m in ('torch', 'mujoco', 'cantools', 'hypothesis') if m in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    assert json.loads(out.stdout) == []
