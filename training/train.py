@@ -20,7 +20,7 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.utils import get_linear_fn, set_random_seed
+from stable_baselines3.common.utils import LinearSchedule, set_random_seed
 from tqdm import tqdm
 
 from training.config import RunConfig
@@ -99,7 +99,7 @@ class CheckpointAndProgress(BaseCallback):
 def build_sac(cfg: RunConfig, env) -> SAC:
     s = cfg.sac
     return SAC(
-        "MlpPolicy", env, learning_rate=get_linear_fn(s.learning_rate, 0.0, 1.0), gamma=s.gamma, tau=s.tau,
+        "MlpPolicy", env, learning_rate=LinearSchedule(s.learning_rate, 0.0, 1.0), gamma=s.gamma, tau=s.tau,
         train_freq=s.train_freq, gradient_steps=s.gradient_steps, batch_size=s.batch_size,
         buffer_size=s.buffer_size, learning_starts=s.learning_starts, ent_coef=s.ent_coef,
         policy_kwargs={"net_arch": list(s.net_arch), "activation_fn": torch.nn.ReLU,
@@ -154,6 +154,7 @@ def behaviour_clone(model: SAC, cfg: RunConfig, env: Stage1Env) -> dict:
 
 def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: int | None = None) -> Path:
     """Train (or resume) a run; returns the path of the final checkpoint."""
+    torch.set_num_threads(1)            # small nets: one thread is fastest and leaves the other core free
     run = Path(cfg.run_dir)
     run.mkdir(parents=True, exist_ok=True)
     if config_path is not None:

@@ -1,6 +1,6 @@
 # Stage 2 (orthosis policy), Table II Stage 2 hyperparameters. Severity: afo-train stage2 --severity W
 stage: stage2
-total_steps: 150000
+total_steps: 100000
 checkpoint_every: 10000
 seed: 0
 run_dir: runs/stage2
