@@ -3,6 +3,8 @@
 import json
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from policy_export.contract import (
     HUMAN_ACTION,
@@ -162,3 +164,26 @@ def test_observation_diff_explains_order_and_membership():
     msg = observation_diff(names, names[:7] + ["cuff_fx"])
     assert "missing ['grf_l_horizontal']" in msg and "unexpected ['cuff_fx']" in msg
     assert "expected 8 observations, artifact has 7" in observation_diff(names, names[:7])
+
+_finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    period=st.floats(min_value=1e-4, max_value=1.0, allow_nan=False),
+    weakness=st.floats(min_value=0.0, max_value=99.0, allow_nan=False),
+    mean=st.lists(_finite, min_size=8, max_size=8),
+    std=st.lists(st.floats(min_value=1e-6, max_value=1e6), min_size=8, max_size=8),
+    clip=st.floats(min_value=1e-3, max_value=100.0),
+    in_graph=st.booleans(),
+    extra=st.dictionaries(st.text(min_size=1, max_size=8), st.integers() | st.booleans() | st.text(max_size=8),
+                          max_size=3),
+)
+def test_any_valid_contract_round_trips_through_metadata(period, weakness, mean, std, clip, in_graph, extra):
+    c = make_contract(
+        control_period_s=period,
+        model_variant=ModelVariant("soleus_r", 100.0 - weakness, weakness),
+        obs_normalization=ObsNormalization(tuple(mean), tuple(std), clip, in_graph),
+        extra=extra,
+    )
+    assert PolicyContract.from_metadata(c.to_metadata()) == c
