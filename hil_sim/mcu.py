@@ -90,13 +90,18 @@ class McuEmulator:
         self.faults = faults or FaultInjector()
         self.db = contract or load_contract()
         self._ids = {f.name: f.frame_id for f in self.db.frames}
+        self._id_act = self._ids["ACT_COMMAND"]
         self._enc = {n: (self._ids[n], self._raw_encoder(n)) for n in self.SENSOR_FRAMES + ("MCU_STATUS",)}
         self._status_every = max(1, int(round(self.cfg.rate_hz / self.cfg.status_rate_hz)))
         self.stats = McuStats()
         self.reset_count = 0
-        #: sample id -> perf_counter_ns when its last sensor frame was sent (for end-to-end latency)
-        self.sent_ns: dict[int, int] = {}
+        #: sample id -> wall time (time.time(), s) its last sensor frame was sent. End-to-end latency =
+        #: bus timestamp of the ACT_COMMAND carrying that sample id (time.time() at the PC's send on
+        #: virtual / remote buses) minus this; `poll_latencies_ns` is measured when this MCU reads it.
+        self.sent_wall: dict[int, float] = {}
         self.latencies_ns: list[int] = []
+        self.poll_latencies_ns: list[int] = []
+        self._rx_stamp: dict[bytes, float] = {}
         self.command_log: list[tuple[float, int, float, int]] = []   # (t, sample_id, command, valve)
         self._power_up(0.0)
         self.reset_count = 0
@@ -177,7 +182,10 @@ class McuEmulator:
             self.stats.frames_received += 1
             if bus_off or msg.is_error_frame:
                 continue
-            batch.append((msg.arbitration_id, "", bytes(msg.data)))
+            data = bytes(msg.data)
+            if msg.arbitration_id == self._id_act:
+                self._rx_stamp[data] = msg.timestamp
+            batch.append((msg.arbitration_id, "", data))
         named = []
         for fid, _, data in batch:
             try:
@@ -211,10 +219,13 @@ class McuEmulator:
         elif dec.name == "PC_CONTROL":
             self._control(t, bool(s["Enable"]), bool(s["EStop"]), bool(s["ResetFault"]))
         else:
-            sent = self.sent_ns.get(dec.sample_id)
+            stamp = self._rx_stamp.pop(data, None)
+            sent = self.sent_wall.pop(dec.sample_id, None)
             if sent is not None:
-                self.latencies_ns.append(time.perf_counter_ns() - sent)
-                del self.sent_ns[dec.sample_id]
+                now = time.time()
+                self.poll_latencies_ns.append(int((now - sent) * 1e9))
+                if stamp and sent <= stamp <= now:
+                    self.latencies_ns.append(int((stamp - sent) * 1e9))
             self.last_command_t = t
             self.command = float(s["Command"])
             self.valve = int(s["Valve"])
@@ -314,6 +325,8 @@ class McuEmulator:
             if name in self.SENSOR_FRAMES:
                 last_sensor_sid = (data[1] >> 4) | (data[2] << 4)
         if last_sensor_sid is not None:
-            self.sent_ns[last_sensor_sid] = time.perf_counter_ns()
-            if len(self.sent_ns) > 4096:
-                self.sent_ns.pop(next(iter(self.sent_ns)))
+            self.sent_wall[last_sensor_sid] = time.time()
+            if len(self.sent_wall) > 4096:
+                self.sent_wall.pop(next(iter(self.sent_wall)))
+        if len(self._rx_stamp) > 256:
+            self._rx_stamp.clear()

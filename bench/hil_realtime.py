@@ -1,0 +1,118 @@
+"""Real-time HIL benchmark: the MCU emulator on wall-clock deadlines and the real device controller
+free-running (its own paced `run()` in another thread), over a python-can virtual bus.
+
+For each rate (500 Hz and 1 kHz; MCU rate = control rate) it runs DURATION seconds and reports the
+achieved rates, deadline misses on both sides and the end-to-end latency distribution (last sensor
+frame of a sample sent by the MCU -> the ACT_COMMAND computed from it on the bus).
+
+    python -m bench.hil_realtime            # 60 s per rate
+    python -m bench.hil_realtime --quick    # 5 s per rate
+
+The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import threading
+import time
+
+import numpy as np
+
+
+def _pct(values, scale: float = 1.0) -> dict:
+    if len(values) == 0:
+        return {"n": 0}
+    a = np.asarray(values, dtype=float) * scale
+    p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
+    return {"n": int(a.size), "p50": round(float(p50), 1), "p99": round(float(p99), 1),
+            "p999": round(float(p999), 1), "max": round(float(a.max()), 1)}
+
+
+def run_rate(rate_hz: float, duration_s: float) -> dict:
+    import can
+
+    from device.loop import build_controller
+    from device.protocol import load_contract
+    from hil_sim.demo import (
+        RulePolicy,
+        _peek_device_config,
+        load_device_config,
+        load_hil_config,
+        resolve_policy,
+    )
+    from hil_sim.faults import FaultInjector
+    from hil_sim.mcu import McuEmulator
+    from hil_sim.pacing import RealtimeMcu
+    from hil_sim.plant import ReferencePlaybackPlant
+    from hil_sim.sensor_models import SensorSuite
+
+    hil = load_hil_config()
+    channel = f"bench-rt-{int(rate_hz)}"
+    policy_path, policy_desc = resolve_policy(None, _peek_device_config())
+    cfg = load_device_config({"interface": "virtual", "channel": channel}, policy_path, _peek_device_config().logging.dir)
+    cfg = dataclasses.replace(cfg, rate_hz=rate_hz, sensors=dataclasses.replace(cfg.sensors, mcu_rate_hz=rate_hz))
+    plant = ReferencePlaybackPlant(dataclasses.replace(hil.playback, dt=min(hil.playback.dt, 0.5 / rate_hz)))
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    mcu = McuEmulator(sim_bus, plant, SensorSuite(hil.sensors, hil.seed), dataclasses.replace(hil.mcu, rate_hz=rate_hz),
+                      FaultInjector(), contract=load_contract())
+    ctl = build_controller(cfg, policy=RulePolicy() if policy_path is None else None)
+    rt = RealtimeMcu(plant, mcu, rate_hz)
+    out: dict = {}
+    th = threading.Thread(target=lambda: out.setdefault("summary", ctl.run(duration_s=duration_s)), name="device")
+    rt.start(duration_s + cfg.safety.fade_out_s + 0.3)
+    th.start()
+    th.join()
+    rt.stop()
+    ctl.bus.shutdown()
+    sim_bus.shutdown()
+    s = out["summary"]
+    timing = s.timing.as_dict() if s.timing else {}
+    running = [t for t in ctl.safety.transitions if t.to_state.name == "FAULT"]
+    return {
+        "rate_hz": rate_hz,
+        "duration_s": duration_s,
+        "policy": policy_desc,
+        "mcu": {"ticks": rt.stats.ticks, "achieved_hz": round(rt.stats.achieved_rate_hz, 2),
+                "missed_deadlines": rt.stats.missed, "lateness_us": _pct(rt.stats.lateness_us),
+                "tick_compute_us": _pct(rt.stats.compute_us)},
+        "device": {"cycles": timing.get("cycles"),
+                   "achieved_hz": round(timing.get("cycles", 0) / (duration_s + cfg.safety.fade_out_s), 2),
+                   "missed_deadlines": timing.get("missed_deadlines"), "overruns": timing.get("overruns"),
+                   "period_error_us": timing.get("period_error_us"), "compute_us": timing.get("compute_us"),
+                   "final_state": s.final_state, "faults": [t.reason for t in running][:3]},
+        "frames": {"mcu_sent": mcu.stats.frames_sent, "device_received": s.frames_received,
+                   "device_sent": s.frames_sent, "mcu_received": mcu.stats.frames_received,
+                   "e2e_errors": s.e2e_errors},
+        "latency_us": _pct(mcu.latencies_ns, 1e-3),
+        "latency_mcu_poll_us": _pct(mcu.poll_latencies_ns, 1e-3),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m bench.hil_realtime", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="5 s per rate instead of 60 s")
+    ap.add_argument("--duration", type=float, default=None, help="seconds per rate (overrides --quick)")
+    ap.add_argument("--rates", default="500,1000", help="comma-separated rates in Hz")
+    args = ap.parse_args(argv)
+    duration = args.duration or (5.0 if args.quick else 60.0)
+    from tqdm import tqdm
+
+    results = []
+    t0 = time.time()
+    for rate in tqdm([float(r) for r in args.rates.split(",")], desc="hil_realtime", unit="rate"):
+        r = run_rate(rate, duration)
+        results.append(r)
+        print(f"{rate:6.0f} Hz: MCU {r['mcu']['achieved_hz']} Hz ({r['mcu']['missed_deadlines']} missed), "
+              f"device {r['device']['achieved_hz']} Hz ({r['device']['missed_deadlines']} missed, "
+              f"{r['device']['overruns']} overruns), latency p50 {r['latency_us'].get('p50')} "
+              f"p99 {r['latency_us'].get('p99')} max {r['latency_us'].get('max')} us", flush=True)
+    print(json.dumps({"bench": "hil_realtime", "machine": platform.platform(), "python": platform.python_version(),
+                      "duration_s_per_rate": duration, "wall_s": round(time.time() - t0, 1), "results": results}))
+
+
+if __name__ == "__main__":
+    main()
