@@ -30,6 +30,7 @@ class GaitEventConfig:
     duration_tolerance: float = 0.20      # reject cycles beyond +-20 % of the median duration
     stance_fraction_range: tuple[float, float] = (0.40, 0.85)
     min_cycles: int = 5
+    max_gap_s: float = 0.05               # cycles with a logging gap longer than this are rejected
 
 
 @dataclass(frozen=True)
@@ -143,6 +144,12 @@ def detect_gait_cycles(t: np.ndarray, force: np.ndarray, config: GaitEventConfig
         sf = (to - start) / dur
         lo_sf, hi_sf = config.stance_fraction_range
         plausible &= (sf >= lo_sf) & (sf <= hi_sf)
+    gaps = np.flatnonzero(np.diff(t) > config.max_gap_s)
+    if gaps.size:
+        g0, g1 = t[gaps], t[gaps + 1]
+        first = np.searchsorted(g1, start, side="right")   # first gap ending after the cycle start
+        hit = (first < g0.size) & (g0[np.clip(first, 0, max(g0.size - 1, 0))] < end)
+        plausible &= ~hit
     n_ok = int(plausible.sum())
     if n_ok < config.min_cycles:
         raise CalibrationError(

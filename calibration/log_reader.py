@@ -200,6 +200,38 @@ def _column(msgs: list[dict], key: str) -> np.ndarray:
         return np.asarray([v if isinstance(v, (int, float)) else nan for v in vals], dtype=float)
 
 
+def sample_times(t_arrival: np.ndarray, sample_id: np.ndarray, modulus: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Acquisition times (s) from the MCU's 12-bit sample ids, anchored to the arrival times.
+
+    Arrival stamps are coarse (several samples can arrive in one control cycle); the sample id counts
+    MCU samples exactly. The MCU period is estimated from short steps, wraps are resolved with the
+    arrival times (also across gaps longer than one wrap). Returns (times, keep mask: drops
+    repeated sample ids and non-finite entries).
+    """
+    ok = np.isfinite(t_arrival) & np.isfinite(sample_id)
+    t = t_arrival[ok]
+    sid = sample_id[ok].astype(np.int64)
+    keep = ok.copy()
+    if t.size < 3:
+        return t_arrival[ok], keep
+    d = np.mod(np.diff(sid), modulus)
+    dt_arr = np.diff(t)
+    short = (d > 0) & (d < modulus // 8) & (dt_arr < 0.5)
+    if not short.any() or d[short].sum() == 0 or dt_arr[short].sum() <= 0:
+        return t, keep
+    period = float(dt_arr[short].sum() / d[short].sum())
+    wraps = np.maximum(np.round((dt_arr / period - d) / modulus), 0.0)
+    steps = d + modulus * wraps.astype(np.int64)
+    idx = np.concatenate(([0], np.cumsum(steps)))
+    fresh = np.concatenate(([True], steps > 0))
+    times = t - period * idx
+    t0 = float(np.median(times))
+    out = (t0 + period * idx)[fresh]
+    kept = np.flatnonzero(ok)
+    keep[kept[~fresh]] = False
+    return out, keep
+
+
 def _time_scale(t: np.ndarray) -> float:
     """Factor to seconds for ``t_mono``: integer-nanosecond stamps (steps > 100 "s") get 1e-9."""
     if t.size > 1 and float(np.nanmedian(np.abs(np.diff(t)))) > 100.0:
@@ -265,6 +297,11 @@ def read_trial(path: str | Path, allow_truncated: bool = False, fsr_f_half_n: fl
         at, cmd = at[o], cmd[o]
     else:
         at, cmd = np.empty(0), np.empty(0)
+    if "sample_id" in present:
+        sid = _column(sensors_msgs, "sample_id")[order]
+        t, keep = sample_times(t, sid)
+        if not keep.all():
+            sensors = {k: v[keep] for k, v in sensors.items()}
     good = np.isfinite(t)
     if not good.all():
         t = t[good]

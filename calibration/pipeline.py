@@ -63,6 +63,7 @@ class TrialSignals:
     cycles: GaitCycles
     zero_heel: int
     zero_fore: int
+    assisted: np.ndarray        # per accepted cycle: the actuator was commanded during (or just before) it
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ class CalibrationResult:
     trials: list[TrialSignals]
     warnings: list[str]
     phase_shift_pct: float = 0.0          # cycle-start alignment applied to the measured profiles
+    profile_cycles: int = 0               # cycles the profile fits used
 
     @property
     def n_cycles(self) -> int:
@@ -104,30 +106,71 @@ def _prepare_trial(log: TrialLog, opts: CalibrationOptions) -> TrialSignals:
     force_l = None
     if log.has_left_fsr:
         force_l = fsr_force(s["heel_l"], zh, opts.fsr_f_half_n) + fsr_force(s["fore_l"], zf, opts.fsr_f_half_n)
-    return TrialSignals(log, t, s["angle"], force_r, force_l, cycles, zh, zf)
+    return TrialSignals(log, t, s["angle"], force_r, force_l, cycles, zh, zf, _assisted_cycles(log, t, cycles))
 
 
-def _actuator_segment(tr: TrialSignals) -> ActuatorSegment | None:
+def _assisted_cycles(log: TrialLog, t: np.ndarray, cycles: GaitCycles, threshold: float = 0.02,
+                     lead_s: float = 0.3, force_response_n: float = 10.0) -> np.ndarray:
+    """True for cycles in which the actuator assisted.
+
+    With a load cell: the cable force rose more than ``force_response_n`` above the trial's baseline
+    in the cycle (a command the valve did not act on is no assistance). Without one: a command above
+    ``threshold`` in [start - lead_s, end) (the actuator delay).
+    """
+    if "force" in log.sensors:
+        f = np.nan_to_num(log.sensors["force"], nan=0.0)
+        base = float(np.percentile(f, 1.0))
+        i0 = np.searchsorted(t, cycles.start)
+        i1 = np.searchsorted(t, cycles.end)
+        peak = np.array([f[a:max(b, a + 1)].max() if a < f.size else base for a, b in zip(i0, i1)])
+        return peak - base > force_response_n
+    if log.action_t.size == 0:
+        return np.zeros(cycles.n, dtype=bool)
+    cmd = np.nan_to_num(log.command, nan=0.0)
+    # the command holding at the window start counts too (zero-order hold)
+    i0 = np.clip(np.searchsorted(log.action_t, cycles.start - lead_s, side="right") - 1, 0, None)
+    i1 = np.searchsorted(log.action_t, cycles.end, side="left")
+    peak = np.array([cmd[a:max(b, a + 1)].max() for a, b in zip(i0, i1)])
+    return peak > threshold
+
+
+def _actuator_segments(tr: TrialSignals, min_len_s: float) -> list[ActuatorSegment]:
+    """Command and load-cell force on uniform grids, one per gap-free stretch of the log."""
     log = tr.log
     if "force" not in log.sensors or log.action_t.size < 2:
-        return None
+        return []
     cmd = np.nan_to_num(log.command, nan=0.0)
     if np.ptp(cmd) < 0.02:
-        return None
-    sel = tr.t >= log.action_t[0]
-    t = tr.t[sel]
-    grid, dt = uniform_grid(t)
-    f = np.interp(grid, t, log.sensors["force"][sel])
-    u = zero_order_hold(log.action_t, cmd, grid + 1e-3 * dt)  # tolerate float jitter of equal stamps
-    i0 = np.searchsorted(grid, tr.cycles.start)
-    i1 = np.searchsorted(grid, tr.cycles.end)
-    keep = (i0 > 0) & (i1 < grid.size)
-    return ActuatorSegment(u, f, dt, float(grid[0]), np.column_stack([i0[keep], i1[keep]]))
+        return []
+    t_all = tr.t
+    f_all = log.sensors["force"]
+    dt_nom = float(np.median(np.diff(t_all)))
+    breaks = np.flatnonzero(np.diff(t_all) > 5.0 * dt_nom) + 1
+    out = []
+    for idx in np.split(np.arange(t_all.size), breaks):
+        t = t_all[idx]
+        t = t[t >= log.action_t[0]]
+        if t.size < 2 or t[-1] - t[0] < min_len_s:
+            continue
+        sel = idx[-t.size:]
+        grid, dt = uniform_grid(t)
+        f = np.interp(grid, t, f_all[sel])
+        u = zero_order_hold(log.action_t, cmd, grid + 1e-3 * dt)  # tolerate float jitter of equal stamps
+        if np.ptp(u) < 0.02 or np.percentile(f, 99.5) - np.percentile(f, 0.5) < 10.0:
+            continue  # no command change, or the actuator did not respond (vented / unassisted pass)
+        i0 = np.searchsorted(grid, tr.cycles.start)
+        i1 = np.searchsorted(grid, tr.cycles.end)
+        keep = (i0 > 0) & (i1 < grid.size) & (tr.cycles.start >= grid[0]) & (tr.cycles.end <= grid[-1])
+        out.append(ActuatorSegment(u, f, dt, float(grid[0]), np.column_stack([i0[keep], i1[keep]])))
+    return out
 
 
-def _profiles(trials: list[TrialSignals], name: str, bw: float) -> np.ndarray | None:
+def _profiles(trials: list[TrialSignals], name: str, bw: float, use_assisted: bool) -> np.ndarray | None:
     rows = []
     for tr in trials:
+        sel = np.ones(tr.cycles.n, dtype=bool) if use_assisted else ~tr.assisted
+        if not sel.any():
+            continue
         if name == "angle":
             x = tr.angle
         elif name == "grf_r":
@@ -136,7 +179,7 @@ def _profiles(trials: list[TrialSignals], name: str, bw: float) -> np.ndarray | 
             x = tr.force_l / bw
         else:
             continue
-        rows.append(normalise_cycles(tr.t, x, tr.cycles.start, tr.cycles.end, N_POINTS))
+        rows.append(normalise_cycles(tr.t, x, tr.cycles.start[sel], tr.cycles.end[sel], N_POINTS))
     return np.vstack(rows) if rows else None
 
 
@@ -172,9 +215,15 @@ def calibrate_trials(logs: Sequence[TrialLog], opts: CalibrationOptions = Calibr
     measured: dict[str, np.ndarray] = {}
     measured_std: dict[str, np.ndarray] = {}
     fits: dict[str, ChannelFit] = {}
-    ang = _profiles(trials, "angle", bw)
-    grf_r = _profiles(trials, "grf_r", bw)
-    grf_l = _profiles(trials, "grf_l", bw)
+    # assistance changes the gait: match profiles on unassisted cycles when there are enough
+    n_free = int(sum((~tr.assisted).sum() for tr in trials))
+    use_assisted = n_free < opts.gait.min_cycles
+    if use_assisted:
+        warnings.append(f"only {n_free} unassisted gait cycles: sensor profiles were matched on assisted walking "
+                        "too (record a trial with assistance off for a cleaner sensor calibration)")
+    ang = _profiles(trials, "angle", bw, use_assisted)
+    grf_r = _profiles(trials, "grf_r", bw, use_assisted)
+    grf_l = _profiles(trials, "grf_l", bw, use_assisted)
     mean_dur = float(np.mean(np.concatenate([tr.cycles.durations for tr in trials])))
     # align the cycle start with the reference's heel-strike definition, using the right GRF shape
     shift = phase_alignment(grf_r.mean(axis=0), ref.profile("grf_r_vertical"), ref.percent)
@@ -212,7 +261,7 @@ def calibrate_trials(logs: Sequence[TrialLog], opts: CalibrationOptions = Calibr
         if f.fitted and f.r2 < 0.8:
             warnings.append(f"{key}: poor profile match (r2 = {f.r2:.2f}); check the sensor or the reference")
 
-    segments = [s for tr in trials if (s := _actuator_segment(tr)) is not None]
+    segments = [s for tr in trials for s in _actuator_segments(tr, 2.0 * opts.max_delay_s + 1.0)]
     actuator_fit = None
     if segments:
         dt0 = segments[0].dt
@@ -243,7 +292,7 @@ def calibrate_trials(logs: Sequence[TrialLog], opts: CalibrationOptions = Calibr
         created_utc=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), generator=GENERATOR,
     )
     return CalibrationResult(cal, fits, measured, measured_std, ref, actuator_fit, segments, standing, trials,
-                             warnings, shift)
+                             warnings, shift, int(ang.shape[0]))
 
 
 def calibrate_logs(paths: Sequence[str | Path], opts: CalibrationOptions = CalibrationOptions(),

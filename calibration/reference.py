@@ -57,7 +57,21 @@ def load_reference_file(path: str | Path) -> ReferenceProfiles:
     bad = [k for k, v in profiles.items() if v.shape != percent.shape or not np.isfinite(v).all()]
     if bad:
         raise CalibrationError(f"{p}: profiles {bad} do not match 'percent' ({percent.size} points) or are not finite")
-    return ReferenceProfiles(percent, profiles, bw, dur, str(p))
+    for need in ("ankle_angle_r", "grf_r_vertical"):
+        if need not in profiles:
+            raise CalibrationError(f"{p}: the reference needs a {need!r} profile; it has {sorted(profiles)}")
+    return ReferenceProfiles(percent, complete_profiles(profiles, percent, dur), bw, dur, str(p))
+
+
+def complete_profiles(profiles: dict[str, np.ndarray], percent: np.ndarray, cycle_s: float) -> dict[str, np.ndarray]:
+    """Fill derived profiles a reference may omit: orthosis angle = ankle angle, velocities = the time
+    derivative of the angle (rad/s over a cycle of ``cycle_s`` seconds)."""
+    out = dict(profiles)
+    out.setdefault("orthosis_angle", out["ankle_angle_r"])
+    vel = np.gradient(out["ankle_angle_r"], percent) * 100.0 / cycle_s
+    out.setdefault("ankle_velocity_r", vel)
+    out.setdefault("orthosis_velocity", out["ankle_velocity_r"])
+    return out
 
 
 def reference_from_hil_sim() -> ReferenceProfiles | None:
@@ -95,3 +109,32 @@ def load_reference(path: str | Path | None = None) -> ReferenceProfiles:
         return load_reference_file(path)
     ref = reference_from_hil_sim()
     return ref if ref is not None else load_reference_file(SHIPPED_PROFILES)
+
+
+def profiles_from_cycles(t: np.ndarray, start: np.ndarray, end: np.ndarray, signals: dict[str, np.ndarray],
+                         body_weight_n: float, source: str) -> ReferenceProfiles:
+    """Reference profiles as the mean gait cycle of simulated signals (e.g. a simulator's truth).
+
+    ``signals`` maps observation names to time series at ``t`` (s) in observation units; cycles run
+    from ``start[i]`` to ``end[i]`` (right heel strikes).
+    """
+    pct = np.linspace(0.0, 100.0, N_POINTS)
+    frac = pct / 100.0
+    tq = start[:, None] + (end - start)[:, None] * frac[None, :]
+    profiles = {k: np.interp(tq.ravel(), t, np.asarray(v, dtype=float)).reshape(tq.shape).mean(axis=0)
+                for k, v in signals.items()}
+    dur = float(np.mean(end - start))
+    return ReferenceProfiles(pct, complete_profiles(profiles, pct, dur), float(body_weight_n), dur, source)
+
+
+def save_reference_file(ref: ReferenceProfiles, path: str | Path) -> Path:
+    """Write profiles in the reference_profiles.json layout (readable by load_reference_file)."""
+    p = Path(path)
+    p.write_text(json.dumps({
+        "description": ref.source,
+        "body_weight_n": ref.body_weight_n,
+        "cycle_duration_s": ref.cycle_duration_s,
+        "percent": ref.percent.tolist(),
+        "profiles": {k: np.asarray(v).tolist() for k, v in ref.profiles.items()},
+    }, indent=1) + "\n")
+    return p
