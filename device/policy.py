@@ -165,7 +165,8 @@ class PolicyRunner:
             more = f" ({hint})" if hint else ""
             raise PolicyError(
                 f"policy {path} could not be loaded by ONNX Runtime: the file is truncated, corrupt or "
-                f"not an ONNX model{more}; re-copy or re-export it. ORT said: {str(e).splitlines()[0][:300]}"
+                f"not an ONNX model{more} (or uses operators this onnxruntime {ort.__version__} lacks); re-copy or "
+                f"re-export it. ORT said: {str(e).splitlines()[0][:300]}"
             ) from e
         try:
             contract = PolicyContract.from_metadata(session.get_modelmeta().custom_metadata_map)
