@@ -123,7 +123,9 @@ class McapLogger:
     (what a SIGKILL can lose). max_chunk_age_s: close a chunk at the latest this long after its first
     message. compression: ``none`` | ``lz4`` | ``zstd``. fsync: also fsync each chunk (power loss).
     metadata: strings stored in the file's ``afo_run`` metadata record. poll_s: writer's idle wait.
-    yield_after_us: longest stretch of writer work between GIL hand-backs.
+    yield_after_us: longest stretch of writer work between GIL hand-backs. writer_nice: nice increment
+    of the writer thread only (Linux). Default 0: a de-prioritised writer can be preempted while it
+    holds the GIL, which then delays the control thread (priority inversion).
     """
 
     def __init__(
@@ -139,6 +141,7 @@ class McapLogger:
         metadata: Optional[Mapping[str, str]] = None,
         poll_s: float = 0.002,
         yield_after_us: float = 100.0,
+        writer_nice: int = 0,
     ) -> None:
         if compression not in _COMPRESSION:
             raise LogError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
@@ -163,6 +166,8 @@ class McapLogger:
         self._chunk_age = max_chunk_age_s
         self._poll = poll_s
         self._yield_ns = int(yield_after_us * 1000)
+        self._nice = writer_nice
+        self.nice_note: Optional[str] = None
         self._stream = _FdStream(self.path, fsync)
         try:
             self._writer = Writer(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
@@ -303,7 +308,17 @@ class McapLogger:
             self._writer.flush()
             self._chunk_done()
 
+    def _lower_priority(self) -> None:
+        if not self._nice or not hasattr(os, "setpriority"):
+            return
+        try:  # on Linux PRIO_PROCESS with a thread id changes that thread only
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + self._nice)
+        except OSError as e:
+            self.nice_note = f"writer thread priority unchanged: {e.strerror}"
+
     def _run(self) -> None:
+        self._lower_priority()
         q = self._queue
         pop = q.popleft
         clock = time.perf_counter_ns
