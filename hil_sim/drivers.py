@@ -120,6 +120,32 @@ def ground_alignment(model: mujoco.MjModel, reference: ReferenceGait, foot_geoms
     return -float(np.median(lowest)), -float(np.mean(v[sel]))
 
 
+def healthy_internal_model(plant_model: mujoco.MjModel, timestep: float | None = None,
+                           sphere_prefix: str = "hc_") -> mujoco.MjModel:
+    """The driver's internal model for a `hil_sim.model` plant: the same scaled human, healthy, no
+    orthosis, with MuJoCo constraint contacts at the plant's foot spheres (so that the linearised
+    dynamics the tracking controller uses knows that a loaded foot pushes the body up).
+    Muscle length ranges are copied from the plant."""
+    from hil_sim.model import ModelVariant, build_spec
+
+    dt = float(timestep or plant_model.opt.timestep)
+    spec = build_spec(ModelVariant(weakness={}, orthosis=False, timestep=dt))
+    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    floor = spec.geom("ground-plane")
+    floor.contype, floor.conaffinity = 1, 1
+    for g in spec.geoms:
+        if g.name.startswith(sphere_prefix):
+            g.contype, g.conaffinity = 1, 0
+            g.friction = [0.8, 0.005, 0.0001]
+            g.solref = [max(0.01, 2 * dt), 1.0]
+    for e in spec.equalities:
+        e.solref = [2 * dt, 1.0]
+    im = spec.compile()
+    for n in MUSCLES:
+        im.actuator_lengthrange[im.actuator(n).id] = plant_model.actuator_lengthrange[plant_model.actuator(n).id]
+    return im
+
+
 # ----------------------------------------------------------------------------- bounded least squares
 def bounded_least_squares(a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                           x0: np.ndarray | None = None, iterations: int = 60) -> np.ndarray:
@@ -173,28 +199,57 @@ class TrackingDriver:
 
     def __init__(self, model: mujoco.MjModel, reference: ReferenceGait, gains: TrackingGains = TrackingGains(),
                  ground_offset: float = 0.0, ground_speed: float = 0.0,
-                 healthy_gainprm: np.ndarray | None = None, control_dt: float = 0.005):
+                 healthy_gainprm: np.ndarray | None = None, control_dt: float = 0.005,
+                 internal_model: mujoco.MjModel | None = None):
         self.reference = reference
         self.control_dt = control_dt
         self.gains = gains
         self.residual_scale = gains.residual_scale
         self.ground_offset = ground_offset
         self.ground_speed = ground_speed
-        self.coords = CoordinateMap(model)
+        self.coords = CoordinateMap(model)                 # the plant's coordinates
         self.muscle_ids = np.array([model.actuator(n).id for n in MUSCLES])
-        prm = model.actuator_gainprm if healthy_gainprm is None else healthy_gainprm
-        self._prm = np.array(prm[self.muscle_ids, :9], dtype=float)    # healthy, frozen
-        self._lr = model.actuator_lengthrange[self.muscle_ids].copy()
-        self._acc0 = model.actuator_acc0[self.muscle_ids].copy()
-        self._dyn = model.actuator_dynprm[self.muscle_ids, :2].copy()
+        # The model the driver *thinks with*: the plant itself, or a separate healthy internal model
+        # (e.g. with constraint contacts at the plant's foot spheres, see healthy_internal_model).
+        self.internal = internal_model
+        im = internal_model if internal_model is not None else model
+        self._im = im
+        self._icoords = CoordinateMap(im) if internal_model is not None else self.coords
+        if self._icoords.names != self.coords.names:
+            raise ValueError(f"internal model coordinates {self._icoords.names} differ from the plant's {self.coords.names}")
+        self._imuscles = np.array([im.actuator(n).id for n in MUSCLES])
+        # healthy muscle parameters, frozen now (rows indexed like the internal model's actuators)
+        prm = im.actuator_gainprm if healthy_gainprm is None else healthy_gainprm
+        self._prm = np.array(prm[self._imuscles, :9], dtype=float)
+        self._lr = im.actuator_lengthrange[self._imuscles].copy()
+        self._acc0 = im.actuator_acc0[self._imuscles].copy()
+        self._dyn = im.actuator_dynprm[self._imuscles, :2].copy()
         self._pelvis = np.array([self.coords.index(n) for n in PELVIS_DOFS])
         self._legs = np.array([self.coords.index(n) for n in LEG_DOFS])
-        self._moment = np.zeros((model.nu, model.nv))
+        self._moment = np.zeros((im.nu, im.nv))
         self._residual_applied = np.zeros(model.nv)
-        self._scratch = mujoco.MjData(model)
+        self._scratch = mujoco.MjData(im)
         self._last_a = np.full(len(MUSCLES), gains.min_activation)
         self.last_residual = np.zeros(3)          # pelvis residual force/torque applied (N, N, N*m)
         self.last_unmatched = np.zeros(len(self.coords.names))   # acceleration error left (rad/s^2)
+
+    def _load_scratch(self, model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjData:
+        """Copy the plant state into the driver's scratch data (muscle activations zeroed)."""
+        s = self._scratch
+        if self.internal is None:
+            s.qpos[:] = data.qpos
+            s.qvel[:] = data.qvel
+            s.act[:] = data.act
+            s.ctrl[:] = data.ctrl
+            s.qfrc_applied[:] = data.qfrc_applied - self._residual_applied
+            s.xfrc_applied[:] = data.xfrc_applied
+        else:
+            c = self.coords
+            s.qpos[:] = self._im.qpos0
+            s.qvel[:] = 0.0
+            self._icoords.set_state(s, data.qpos[c.qadr], data.qvel[c.dadr])
+        s.act[self._imuscles] = 0.0
+        return s
 
     def reset(self) -> None:
         self._residual_applied[:] = 0.0
@@ -218,7 +273,7 @@ class TrackingDriver:
     def _muscle_gain_bias(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         gain = np.empty(len(self.muscle_ids))
         bias = np.empty(len(self.muscle_ids))
-        for k, i in enumerate(self.muscle_ids):
+        for k, i in enumerate(self._imuscles):
             ln, vel = data.actuator_length[i], data.actuator_velocity[i]
             gain[k] = mujoco.mju_muscleGain(ln, vel, self._lr[k], self._acc0[k], self._prm[k])
             bias[k] = mujoco.mju_muscleBias(ln, self._lr[k], self._acc0[k], self._prm[k])
@@ -236,28 +291,23 @@ class TrackingDriver:
         acc_des = qdd_ref + kp * (q_ref - q) + kd * (qd_ref - qd)
         # Linearised forward dynamics with contacts: qacc = qacc0 + B f, f = generalized force on the
         # independent coordinates. qacc0: muscles passive only (act = 0), no residual of ours.
-        s = self._scratch
-        s.qpos[:] = data.qpos
-        s.qvel[:] = data.qvel
-        s.act[:] = data.act
-        s.act[self.muscle_ids] = 0.0
-        s.ctrl[:] = data.ctrl
-        s.qfrc_applied[:] = data.qfrc_applied - self._residual_applied
-        s.xfrc_applied[:] = data.xfrc_applied
-        mujoco.mj_forward(model, s)
-        acc0 = s.qacc[c.dadr].copy()
+        im = self._im
+        ic = self._icoords
+        s = self._load_scratch(model, data)
+        mujoco.mj_forward(im, s)
+        acc0 = s.qacc[ic.dadr].copy()
         n_ind = len(c.names)
         bmat = np.empty((n_ind, n_ind))
         delta = 10.0
-        for k, dof in enumerate(c.dadr):
+        for k, dof in enumerate(ic.dadr):
             s.qfrc_applied[dof] += delta
-            mujoco.mj_forwardSkip(model, s, mujoco.mjtStage.mjSTAGE_VEL, 1)
-            bmat[:, k] = (s.qacc[c.dadr] - acc0) / delta
+            mujoco.mj_forwardSkip(im, s, mujoco.mjtStage.mjSTAGE_VEL, 1)
+            bmat[:, k] = (s.qacc[ic.dadr] - acc0) / delta
             s.qfrc_applied[dof] -= delta
-        jac = c.jacobian(s)
+        jac = ic.jacobian(s)
         mujoco.mju_sparse2dense(self._moment, s.actuator_moment, s.moment_rownnz, s.moment_rowadr,
                                 s.moment_colind)
-        arm = self._moment[self.muscle_ids] @ jac                          # (18, n_ind), healthy geometry
+        arm = self._moment[self._imuscles] @ jac                           # (18, n_ind), healthy geometry
         gain, _bias = self._muscle_gain_bias(s)                            # healthy strength
         torque_per_act = arm.T * gain[None, :]                             # (n_ind, 18)
         n = len(self.muscle_ids)
