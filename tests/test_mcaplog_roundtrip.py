@@ -161,3 +161,16 @@ def test_bad_paths_and_options(tmp_path):
         McapLogger(tmp_path / "x.mcap", compression="gzip")
     with pytest.raises(FileNotFoundError, match="cannot open log"):
         list(read_log(tmp_path / "missing.mcap"))
+
+
+def test_writer_nice_lowers_only_the_writer_thread(tmp_path):
+    import os
+    import threading
+
+    me = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    lg = McapLogger(tmp_path / "nice.mcap", writer_nice=3)
+    assert lg.flush()
+    assert lg.writer_tid is not None and lg.nice_note is None
+    assert os.getpriority(os.PRIO_PROCESS, lg.writer_tid) == min(19, me + 3)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == me
+    lg.close()

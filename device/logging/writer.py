@@ -168,6 +168,7 @@ class McapLogger:
         self._yield_ns = int(yield_after_us * 1000)
         self._nice = writer_nice
         self.nice_note: Optional[str] = None
+        self.writer_tid: Optional[int] = None
         self._stream = _FdStream(self.path, fsync)
         try:
             self._writer = Writer(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
@@ -309,10 +310,11 @@ class McapLogger:
             self._chunk_done()
 
     def _lower_priority(self) -> None:
+        self.writer_tid = threading.get_native_id()
         if not self._nice or not hasattr(os, "setpriority"):
             return
         try:  # on Linux PRIO_PROCESS with a thread id changes that thread only
-            tid = threading.get_native_id()
+            tid = self.writer_tid
             os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + self._nice)
         except OSError as e:
             self.nice_note = f"writer thread priority unchanged: {e.strerror}"
