@@ -45,6 +45,9 @@ class EnvConfig:
     actuator_max_force_n: float = 1000.0
     soleus_weakness_pct: float = 87.5    # Stage 2 severity (overridden by --severity)
     muscle: str = "soleus_r"
+    # Stage 2: Eq. 7 as printed is always <= -9 per step (w_sd = -10 times exp(variance) >= 1), so early
+    # termination would pay; a fall therefore costs the worst reward for ever: w_sd / (1 - gamma).
+    fall_penalty: float = -1000.0
 
 
 @dataclass(frozen=True)

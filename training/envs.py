@@ -205,6 +205,8 @@ class Stage2Env(_Base):
         reward, terms = orthosis_reward(q_ref[self._ankle], s.q()[self._ankle], qd_ref[self._ankle],
                                         s.qd()[self._ankle], np.array(self._actions), self.weights)
         fallen = self._fallen()
+        if fallen:
+            reward += self.cfg.fall_penalty
         info = {"terms": terms, "assist_torque": s.assist_torque(), "time_walked": self.steps * self.cfg.control_dt,
                 "residual": getattr(self.driver, "last_residual", np.zeros(3)).copy()}
         return self._observe(), reward, fallen, self.steps >= self.max_steps, info

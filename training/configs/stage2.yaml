@@ -28,3 +28,4 @@ env:
   actuator_max_force_n: 1000.0
   soleus_weakness_pct: 87.5
   muscle: soleus_r
+  fall_penalty: -1000.0      # = w_sd / (1 - gamma): falling never beats walking under Eq. 7 as printed
