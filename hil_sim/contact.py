@@ -55,16 +55,24 @@ def contact_points(centers: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, 
 
 
 def hunt_crossley_forces(depth: np.ndarray, radii: np.ndarray, point_velocity: np.ndarray,
-                         params: HuntCrossleyParams, out: np.ndarray | None = None) -> np.ndarray:
+                         params: HuntCrossleyParams, out: np.ndarray | None = None,
+                         max_damping: float | None = None) -> np.ndarray:
     """Ground reaction on each sphere (n,3) N, world frame; zero where depth <= 0.
 
     depth: (n,) m; radii: (n,) m; point_velocity: (n,3) m/s of the sphere's material point at the
     contact point. `out` may be a preallocated (n,3) array.
+    max_damping (N*s/m, None = the exact law): numerical guard for explicit time stepping. The
+    velocity slopes of the dissipation (1.5 c fH) and of the friction (f mu / v_slip) are capped at
+    this value, so an impact spike cannot make the explicit step unstable. With the plant's default
+    (10 kg / dt) it only acts above ~1 kN per sphere, i.e. not in normal gait.
     """
     k = params.effective_stiffness
     x = np.maximum(depth, 0.0)
     fh = (4.0 / 3.0) * k * x * np.sqrt(radii * k * x)
-    f = fh * (1.0 + 1.5 * params.dissipation * (-point_velocity[:, 2]))
+    slope = 1.5 * params.dissipation * fh
+    if max_damping is not None:
+        np.minimum(slope, max_damping, out=slope)
+    f = fh - slope * point_velocity[:, 2]
     np.maximum(f, 0.0, out=f)
     vx = point_velocity[:, 0]
     vy = point_velocity[:, 1]
@@ -73,6 +81,8 @@ def hunt_crossley_forces(depth: np.ndarray, radii: np.ndarray, point_velocity: n
     us, ud, uv = params.static_friction, params.dynamic_friction, params.viscous_friction
     mu = np.minimum(vrel, 1.0) * (ud + 2.0 * (us - ud) / (1.0 + vrel * vrel)) + uv * vs
     scale = np.divide(f * mu, vs, out=np.zeros_like(vs), where=vs > 0.0)
+    if max_damping is not None:
+        np.minimum(scale, max_damping, out=scale)
     if out is None:
         out = np.empty((depth.shape[0], 3))
     out[:, 0] = -scale * vx

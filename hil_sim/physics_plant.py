@@ -64,6 +64,65 @@ class PoseHoldDriver:
         return np.zeros(len(MUSCLES))
 
 
+class SpringTrackingDriver:
+    """Muscles off; joint springs pull hip/knee/ankle to the reference gait (a kinematic-ish walk).
+
+    Pelvis tilt and forward position are sprung to the reference moving at `ground_speed` (m/s); the
+    vertical is left to the feet (or, with `vertical_support` N/m, softly sprung to the reference
+    height: an external residual), so every stride loads the Hunt-Crossley contacts for real. For
+    stability checks, renders and benchmarks of the physics; not a model of human control (that is
+    `hil_sim.drivers.TrackingDriver`). Writes the model's spring references each call.
+    """
+
+    LEGS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
+
+    def __init__(self, model: mujoco.MjModel, reference=None, ground_offset: float | None = None,
+                 ground_speed: float | None = None, stiffness: float = 3000.0, damping: float = 150.0,
+                 vertical_support: float = 0.0):
+        from hil_sim.drivers import CoordinateMap, ground_alignment
+        from hil_sim.reference import ReferenceGait
+
+        self.reference = reference if reference is not None else ReferenceGait()
+        if ground_offset is None or ground_speed is None:
+            feet = [model.geom(f"hc_{fs.name}").id for fs in FOOT_SPHERES]
+            off, speed = ground_alignment(model, self.reference, feet[:3], feet[3:])
+            ground_offset = off if ground_offset is None else ground_offset
+            ground_speed = speed if ground_speed is None else ground_speed
+        self.ground_offset, self.ground_speed = float(ground_offset), float(ground_speed)
+        self.coords = CoordinateMap(model)
+        self.stiffness, self.damping, self.vertical_support = stiffness, damping, vertical_support
+        names = self.LEGS + ("pelvis_tx", "pelvis_tilt") + (("pelvis_ty",) if vertical_support > 0 else ())
+        self._jnt = np.array([model.joint(n).id for n in names])
+        self._qadr = model.jnt_qposadr[self._jnt]
+        self._idx = np.array([self.coords.index(n) for n in names])
+        self._tx = self.coords.index("pelvis_tx")
+        self._ty = self.coords.index("pelvis_ty")
+
+    def target(self, t: float) -> tuple[np.ndarray, np.ndarray, None]:
+        """Reference (q, qd, None) of the independent coordinates at t, on this model's floor."""
+        q = self.reference.q(t)[self.coords.ref_index].copy()
+        qd = self.reference.qd(t)[self.coords.ref_index].copy()
+        q[self._tx] += self.ground_speed * t
+        qd[self._tx] += self.ground_speed
+        q[self._ty] += self.ground_offset
+        return q, qd, None
+
+    def phase(self, t: float) -> float:
+        return float(self.reference.phase(t))
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        model.jnt_stiffness[self._jnt] = self.stiffness
+        model.dof_damping[model.jnt_dofadr[self._jnt]] = self.damping
+        if self.vertical_support > 0:
+            ty = model.joint("pelvis_ty").id
+            model.jnt_stiffness[ty] = self.vertical_support
+            model.dof_damping[model.jnt_dofadr[ty]] = 0.1 * self.vertical_support
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        model.qpos_spring[self._qadr] = self.target(t)[0][self._idx]
+        return np.zeros(len(MUSCLES))
+
+
 class MujocoPlant:
     """The MuJoCo human (+ orthosis) plant. `variant`: `ModelVariant` (default: healthy with orthosis).
 
@@ -90,6 +149,8 @@ class MujocoPlant:
         self.contact_params = contact or HuntCrossleyParams()
         self.efm_params = dict(EFM_PARAMS if efm_params is None else efm_params)
         self.init_noise_rad = float(init_noise_rad)
+        #: explicit-step guard on the contact's velocity slopes (N*s/m), see `hunt_crossley_forces`
+        self.contact_damping_cap = 10.0 / float(self.model.opt.timestep)
         self.gait_period_s = float(gait_period_s)
         self.body_weight = float(m.body_subtreemass[0]) * GRAVITY
         act_params = actuator or PneumaticParams(max_force=self.variant.actuator_max_force)
@@ -153,17 +214,25 @@ class MujocoPlant:
         mujoco.mj_resetData(m, d)
         q = neutral_qpos(m)
         rng = np.random.default_rng(seed)
-        if self.init_noise_rad > 0:
+        if self.init_noise_rad > 0:   # applied to the neutral pose (not to a driver's reference state)
             for name in ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l",
                          "ankle_angle_l"):
                 q[m.joint(name).qposadr[0]] += rng.normal(0.0, self.init_noise_rad)
-        if self.has_orthosis:
-            q[self._orth_q] = q[self._ankle_q]
         d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        bottoms = d.geom_xpos[self._sphere_geoms, 2] - self._sphere_radii
-        rest = hertz_depth_for_load(self.body_weight / 6.0, float(self._sphere_radii.mean()), self.contact_params)
-        d.qpos[self._pelvis_ty] -= bottoms.min() + rest
+        target = getattr(self.driver, "target", None)
+        coords = getattr(self.driver, "coords", None)
+        if callable(target) and coords is not None:
+            # a tracking driver: start on its reference state at t = 0 (already aligned to the floor)
+            q_ref, qd_ref, _ = target(0.0)
+            coords.set_state(d, q_ref, qd_ref)
+        else:
+            mujoco.mj_kinematics(m, d)
+            bottoms = d.geom_xpos[self._sphere_geoms, 2] - self._sphere_radii
+            rest = hertz_depth_for_load(self.body_weight / 6.0, float(self._sphere_radii.mean()), self.contact_params)
+            d.qpos[self._pelvis_ty] -= bottoms.min() + rest
+        if self.has_orthosis:
+            d.qpos[self._orth_q] = d.qpos[self._ankle_q]
+            d.qvel[self._orth_v] = d.qvel[self._ankle_v]
         mujoco.mj_forward(m, d)
         self._bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         self.actuator.reset()
@@ -263,7 +332,8 @@ class MujocoPlant:
         centers = d.geom_xpos[self._sphere_geoms]
         depth, pts = contact_points(centers, self._sphere_radii)
         vel = self._point_velocity(self._sphere_bodies, pts)
-        f = hunt_crossley_forces(depth, self._sphere_radii, vel, self.contact_params, out=self.foot_forces)
+        f = hunt_crossley_forces(depth, self._sphere_radii, vel, self.contact_params, out=self.foot_forces,
+                                 max_damping=self.contact_damping_cap)
         w = self._wrench
         w[:, :3] = f
         r = pts - d.xipos[self._sphere_bodies]

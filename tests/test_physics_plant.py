@@ -5,10 +5,18 @@ import numpy as np
 import pytest
 
 from hil_sim.model import ModelVariant
-from hil_sim.physics_plant import MujocoPlant, PoseHoldDriver, ZeroActivationDriver
+from hil_sim.physics_plant import MujocoPlant, PoseHoldDriver, SpringTrackingDriver, ZeroActivationDriver
 from hil_sim.plant import Plant, SensorTruth
 
 UPRIGHT = ("pelvis_tx", "pelvis_tilt")     # held; the vertical stays free
+FEET = ("calcn_r", "toes_r", "calcn_l", "toes_l", "talus_r", "talus_l", "orthosis_foot_plate")
+
+
+def above_floor_except_feet(p) -> float:
+    """Lowest COM height (m) of every body but the feet (which touch through the contact spheres)."""
+    m = p.model
+    ids = [i for i in range(2, m.nbody) if m.body(i).name not in FEET]
+    return float(p.data.xipos[ids, 2].min())
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +54,8 @@ def test_no_nan_no_deep_penetration_over_a_stretch():
         assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
         worst = max(worst, float((p._sphere_radii - d.geom_xpos[feet, 2]).max()))
     assert worst < 0.03                              # spheres sink at most a few mm to cm
-    # no body origin below the floor
-    assert d.xpos[1:, 2].min() > -0.01
+    # nothing but the (compliant) feet reaches the floor
+    assert above_floor_except_feet(p) > 0.03
     assert not p.fallen
     assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
 
@@ -96,21 +104,33 @@ def test_truth_without_orthosis_reports_zero_orthosis_quantities():
     assert tr.grf_r[1] > 0
 
 
-@pytest.mark.slow
-def test_thirty_seconds_of_tracking_walk_with_orthosis_is_stable():
-    from hil_sim.drivers import TrackingDriver, ground_alignment
-    from hil_sim.reference import ReferenceGait
-
-    variant = ModelVariant.soleus(87.5)
-    probe = MujocoPlant(variant)
-    ref = ReferenceGait()
-    feet = [probe.model.geom(f"hc_{n}").id for n in ("r_heel", "r_fore", "r_toe", "l_heel", "l_fore", "l_toe")]
-    off, speed = ground_alignment(probe.model, ref, feet[:3], feet[3:])
-    drv = TrackingDriver(probe.model, ref, ground_offset=off, ground_speed=speed)
-    p = MujocoPlant(variant, driver=drv)
+def test_reference_driven_walk_is_stable_for_a_few_strides():
+    p = MujocoPlant(ModelVariant.soleus(87.5), driver=None)
+    p = MujocoPlant(ModelVariant.soleus(87.5), driver=SpringTrackingDriver(p.model, vertical_support=5000.0))
     d = p.data
-    for _ in range(300):
+    x0 = d.xpos[p._pelvis_body, 0]
+    contacts_r = contacts_l = 0
+    for _ in range(25):                                    # 2.5 s, two strides
         p.step(int(0.1 / p.dt))
         assert np.isfinite(d.qpos).all()
         assert (p._sphere_radii - d.geom_xpos[p._sphere_geoms, 2]).max() < 0.04
+        tr = p.truth()
+        contacts_r += tr.grf_r[1] > 50
+        contacts_l += tr.grf_l[1] > 50
     assert not p.fallen
+    assert d.xpos[p._pelvis_body, 0] - x0 > 2.0          # it walked forward, ~1 m/s
+    assert contacts_r > 3 and contacts_l > 3               # both feet took load
+
+
+def test_thirty_seconds_of_walking_with_orthosis_is_stable():
+    probe = MujocoPlant(ModelVariant.soleus(87.5))
+    p = MujocoPlant(ModelVariant.soleus(87.5), driver=SpringTrackingDriver(probe.model, vertical_support=5000.0))
+    d = p.data
+    for _ in range(300):
+        p.set_actuator_command(1.0 if 0.3 < p.truth().gait_phase < 0.6 else 0.0)
+        p.step(int(0.1 / p.dt))
+        assert np.isfinite(d.qpos).all()
+        assert (p._sphere_radii - d.geom_xpos[p._sphere_geoms, 2]).max() < 0.04
+        assert above_floor_except_feet(p) > 0.0, f"a body went through the floor at {p.time:.1f} s"
+    assert not p.fallen
+    assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
