@@ -1,0 +1,164 @@
+"""Stage 1 / Stage 2 environments: layouts, termination, delays, and the training/eval round trips."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from policy_export.contract import HUMAN_OBSERVATION_NAMES, ORTHOSIS_OBSERVATION_NAMES
+from training.config import ConfigError, EnvConfig, load_config
+from training.envs import Stage1Env, Stage2Env
+
+
+def test_stage1_observation_layout_matches_the_contract():
+    env = Stage1Env(EnvConfig(soleus_weakness_pct=0.0, random_init_phase=False))
+    obs, _ = env.reset(seed=1)
+    assert env.observation_space.shape == (37,) and env.action_space.shape == (18,)
+    assert len(HUMAN_OBSERVATION_NAMES) == 37
+    obs, r, term, trunc, info = env.step(np.full(18, 0.1))
+    s = env.sim
+    names = list(HUMAN_OBSERVATION_NAMES)
+    assert np.allclose(obs[:18], s.data.act[s.muscle_ids], atol=1e-6)
+    q = s.q()
+    assert obs[names.index("knee_angle_r")] == pytest.approx(q[env._ang][2], abs=1e-6)
+    assert obs[names.index("pelvis_velocity_x")] == pytest.approx(s.pelvis_velocity(), abs=1e-5)
+    gr, _gl = s.grf()
+    assert obs[names.index("grf_r_vertical")] == pytest.approx(gr[1] / s.body_weight_n, abs=1e-5)
+    assert 0.0 < r <= 1.0 and not term and set(info["terms"]) == {"pos", "vel", "pelvis_vel", "activation"}
+
+
+def test_stage2_layout_action_and_healthy_driver():
+    env = Stage2Env(EnvConfig(random_init_phase=False))
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.shape == (8,) and env.action_space.shape == (1,)
+    assert env.action_space.low[0] == 0.0 and env.action_space.high[0] == 1.0
+    assert len(ORTHOSIS_OBSERVATION_NAMES) == 8 and info["driver"] == "TrackingDriver"
+    assert obs[0] == pytest.approx(env.sim.q()[env._ankle], abs=1e-6)
+    # the plant is weakened, the driver's muscle model is healthy
+    i = env.sim.model.actuator("soleus_r").id
+    assert env.sim.model.actuator_gainprm[i, 2] == pytest.approx(0.125 * env.sim.healthy_gain[i])
+    k = list(env.driver.muscle_ids).index(i)
+    assert env.driver._prm[k, 2] == pytest.approx(env.sim.healthy_gain[i])
+    obs, r, term, trunc, info = env.step([0.5])
+    assert r <= 1.0 - 10.0 + 1e-9 and info["terms"]["smooth"] >= 1.0
+
+
+def test_termination_on_fall_with_penalty():
+    env = Stage2Env(EnvConfig(random_init_phase=False, fall_height_m=5.0))   # any pose counts as fallen
+    env.reset(seed=0)
+    _obs, r, term, _trunc, _ = env.step([0.0])
+    assert term and r < -900.0
+    e1 = Stage1Env(EnvConfig(soleus_weakness_pct=0.0, fall_height_m=5.0))
+    e1.reset(seed=0)
+    _obs, r1, term1, _t, _ = e1.step(np.zeros(18))
+    assert term1 and r1 == 0.0
+
+
+def test_truncation_after_max_episode():
+    env = Stage2Env(EnvConfig(random_init_phase=False, max_episode_s=0.02))
+    env.reset(seed=0)
+    flags = [env.step([0.0])[3] for _ in range(4)]
+    assert flags == [False, False, False, True]
+
+
+def test_observation_delay_returns_older_samples():
+    env = Stage2Env(EnvConfig(random_init_phase=False, obs_delay_s=0.01))    # 2 control periods
+    env.reset(seed=0)
+    truths = []
+    for _ in range(5):
+        obs, *_ = env.step([0.0])
+        truths.append(env.true_observation())
+        if len(truths) >= 3:
+            assert np.allclose(obs, truths[-3], atol=1e-6)
+
+
+def test_actuator_delay_and_lag():
+    env = Stage2Env(EnvConfig(random_init_phase=False, actuator_delay_s=0.02))
+    env.reset(seed=0)
+    torques = [env.step([1.0])[4]["assist_torque"] for _ in range(8)]
+    assert all(t == 0.0 for t in torques[:3])                 # 20 ms pure delay
+    assert torques[-1] < -1.0                                 # then plantarflexion torque builds up
+
+
+def test_config_validation_errors(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("stage: stage2\nsac: {gama: 0.9}\n")
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_config(p)
+    p.write_text("stage: stage2\nenv: {control_dt: 0.005, physics_dt: 0.003}\n")
+    with pytest.raises(ConfigError, match="multiple"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.yaml")
+    for name in ("stage1", "stage1_fast", "stage2"):
+        cfg = load_config(f"training/configs/{name}.yaml")
+        assert cfg.sac.learning_rate == pytest.approx(7.3e-4)
+    s1, s2 = load_config("training/configs/stage1.yaml").sac, load_config("training/configs/stage2.yaml").sac
+    assert (s1.gamma, s1.net_arch, s1.tau, s1.train_freq, s1.gradient_steps, s1.batch_size, s1.buffer_size) == \
+        (0.98, (400, 300), 0.02, 64, 64, 256, 300000)
+    assert (s2.gamma, s2.net_arch, s2.tau, s2.train_freq, s2.gradient_steps, s2.batch_size, s2.buffer_size) == \
+        (0.99, (16, 16), 0.01, 32, 32, 256, 50000)
+
+
+def _tiny_config(tmp_path, stage, **extra):
+    base = yaml.safe_load(open(f"training/configs/{stage if stage == 'stage2' else 'stage1_fast'}.yaml"))
+    base.update({"total_steps": 300, "checkpoint_every": 100, "run_dir": str(tmp_path / "run")})
+    base["sac"].update({"learning_starts": 50, "buffer_size": 2000, "batch_size": 32})
+    if stage == "stage1":
+        base["sac"].update({"net_arch": [32, 32], "train_freq": 16, "gradient_steps": 4})
+        base["bc"] = {"steps": 100, "epochs": 2, "batch_size": 50}
+        base["anneal_residual_steps"] = 200
+    base.update(extra)
+    p = tmp_path / f"{stage}.yaml"
+    p.write_text(yaml.safe_dump(base))
+    return p
+
+
+def test_stage2_checkpoint_resume_round_trip_and_eval(tmp_path):
+    from stable_baselines3 import SAC
+
+    from training.cli import main
+    from training.train import latest_checkpoint, train
+
+    p = _tiny_config(tmp_path, "stage2")
+    cfg = load_config(p)
+    first = train(cfg, p, total_steps=200)
+    assert latest_checkpoint(cfg.run_dir)[1] >= 200
+    buf = list((tmp_path / "run" / "checkpoints").glob("replay_buffer_*.pkl"))
+    assert len(buf) == 1
+    before = SAC.load(first, device="cpu")
+    final = train(cfg, p)                                     # resumes, reaches 300
+    after = SAC.load(final, device="cpu")
+    assert after.num_timesteps >= 300 and after.num_timesteps > before.num_timesteps
+    assert any((tmp_path / "run" / "tb").rglob("events.out.tfevents*"))
+    out = tmp_path / "eval"
+    assert main(["eval", "stage2", str(final), "--severity", "87.5", "--out", str(out), "--duration", "0.3"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    for k in ("ankle_rmse_deg", "ankle_rmse_unassisted_deg", "seconds_walked", "peak_phri_bw", "masking_relevance"):
+        assert k in rep
+    assert set(rep["masking_relevance"]) == set(ORTHOSIS_OBSERVATION_NAMES)
+    assert (out / "stage2_gait.png").stat().st_size > 1000
+
+
+def test_stage1_fast_path_smoke_and_eval(tmp_path):
+    from training.cli import main
+
+    p = _tiny_config(tmp_path, "stage1")
+    assert main(["stage1", "--config", str(p), "--steps", "150"]) == 0
+    bc = json.loads((tmp_path / "run" / "bc.json").read_text())
+    assert bc["bc_pairs"] == 100 and np.isfinite(bc["bc_final_mse"])
+    ckpt = sorted((tmp_path / "run" / "checkpoints").glob("sac_*_steps.zip"))[-1]
+    out = tmp_path / "eval1"
+    assert main(["eval", "stage1", str(ckpt), "--out", str(out), "--duration", "0.2"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert {"seconds_walked", "joint_rmse_deg", "grf_vertical_corr"} <= set(rep)
+
+
+def test_cli_reports_bad_config_clearly(tmp_path, capsys):
+    from training.cli import main
+
+    assert main(["stage2", "--config", str(tmp_path / "none.yaml")]) == 1
+    assert "not found" in capsys.readouterr().err
+    assert main(["stage1", "--config", "training/configs/stage2.yaml"]) == 1
+    assert "use afo-train stage2" in capsys.readouterr().err
