@@ -1,0 +1,78 @@
+"""Training-speed benchmark: env steps/s of both stages, and SAC training steps/s, side by side.
+
+    python -m bench.training [--quick]
+
+Measures on this machine, in one run: Stage 2 env (tracking human driver + orthosis) stepping with
+random actions; Stage 2 SAC learning (Table II Stage 2 settings) steps/s; Stage 1 env steps/s; the
+TrackingDriver behaviour-cloning rollout rate. The last line is one JSON object; `stage2_sac_vs_goal`
+is the SAC rate over the issue's goal of 250 env steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+
+def _env_rate(env, steps: int, seed: int = 0) -> float:
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _o, _r, term, trunc, _ = env.step(rng.uniform(0, 1, env.action_space.shape))
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer steps (under a minute)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    from hil_sim.drivers import TrackingDriver
+    from training.config import load_config
+    from training.envs import Stage1Env, Stage2Env
+    from training.train import build_sac
+
+    n_env = 600 if args.quick else 3000
+    n_sac = 1500 if args.quick else 6000
+    cfg2 = load_config("training/configs/stage2.yaml")
+    s2 = Stage2Env(cfg2.env)
+    stage2_env = _env_rate(s2, n_env)
+    s1 = Stage1Env(load_config("training/configs/stage1.yaml").env)
+    stage1_env = _env_rate(s1, n_env)
+    drv = TrackingDriver(s1.sim.model, s1.ref, ground_offset=s1.ground_offset, ground_speed=s1.ground_speed)
+    s1.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(n_env):
+        s1.sim.step(drv.act(s1.sim.model, s1.sim.data, s1.t), s1.substeps)
+        s1.t += s1.cfg.control_dt
+    bc_rate = n_env / (time.perf_counter() - t0)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = dataclasses.replace(cfg2, run_dir=tmp, sac=dataclasses.replace(cfg2.sac, learning_starts=200))
+        model = build_sac(cfg, Stage2Env(cfg.env))
+        model.learn(200)                                   # warm-up (no gradient steps yet)
+        t0 = time.perf_counter()
+        model.learn(n_sac, reset_num_timesteps=False)
+        sac_rate = n_sac / (time.perf_counter() - t0)
+    res = {
+        "bench": "training", "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "quick": args.quick, "stage2_env_steps_per_s": round(stage2_env, 1),
+        "stage2_sac_steps_per_s": round(sac_rate, 1), "stage2_sac_vs_goal": round(sac_rate / 250.0, 3),
+        "stage1_env_steps_per_s": round(stage1_env, 1), "tracking_driver_bc_steps_per_s": round(bc_rate, 1),
+        "stage2_env_over_sac": round(stage2_env / sac_rate, 3), "human_driver": s2.driver_name,
+    }
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
