@@ -27,8 +27,11 @@ def _fail(msg: str) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from device.loop import SetupError
     from hil_sim.demo import DemoError, DemoOptions, run_demo
     from hil_sim.faults import FaultScriptError
+    from hil_sim.pacing import PacingError
+    from hil_sim.transport import TransportError
 
     opts = DemoOptions(duration_s=args.duration, out_dir=Path(args.out), severity_pct=args.severity,
                        policy=args.policy, mode="realtime" if args.realtime else "lockstep",
@@ -36,7 +39,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                        unassisted=not args.no_baseline)
     try:
         s = run_demo(opts)
-    except (DemoError, FaultScriptError) as exc:
+    except (DemoError, FaultScriptError, PacingError, TransportError, SetupError) as exc:
         return _fail(str(exc))
     lat = s["latency_us"]
     lat_txt = "n/a" if lat["p50"] is None else f"p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} / max {lat['max']:.0f} us"

@@ -125,26 +125,57 @@ def load_hil_config(path: str | Path | None = None) -> HilConfig:
 
 
 # ----------------------------------------------------------------------------- plant + policy choice
-def make_plant(kind: str, hil: HilConfig, severity_pct: float, seed: int):
-    """(plant, name). `auto` tries the MuJoCo plant and falls back to playback with a notice."""
-    params = dataclasses.replace(hil.playback, severity_pct=severity_pct)
-    if kind in ("auto", "mujoco"):
-        try:
-            from hil_sim.physics_plant import MujocoPlant  # the physics owner's plant
+def choose_plant_kind(kind: str, hil: HilConfig, severity_pct: float, seed: int) -> str:
+    """Resolve `auto`: `mujoco` if the MuJoCo plant stands the walking probe, else `playback` (said so)."""
+    if kind == "playback":
+        return kind
+    try:
+        from hil_sim.physics_plant import MujocoPlant  # the physics owner's plant
 
-            plant = _construct_mujoco(MujocoPlant, severity_pct, hil)
-            plant.reset(seed)
-            plant.truth()
-            return plant, "mujoco"
-        except Exception as exc:   # noqa: BLE001 - any failure: say why, use playback
-            if kind == "mujoco":
-                raise DemoError(f"--plant mujoco: the MuJoCo plant is not usable ({type(exc).__name__}: {exc}); "
-                                "use --plant playback") from exc
-            say(f"notice: MuJoCo plant unavailable ({type(exc).__name__}: {str(exc)[:160]}); "
-                "falling back to the kinematic playback plant")
-    plant = ReferencePlaybackPlant(params)
+        problem = probe_plant(_construct_mujoco(MujocoPlant, severity_pct, hil), seed)
+    except Exception as exc:   # noqa: BLE001 - any failure: say why
+        if kind == "mujoco":
+            raise DemoError(f"--plant mujoco: the MuJoCo plant is not usable ({type(exc).__name__}: {exc}); "
+                            "use --plant playback") from exc
+        problem = f"{type(exc).__name__}: {str(exc)[:160]}"
+    if problem is None:
+        return "mujoco"
+    if kind == "mujoco":
+        say(f"warning: the MuJoCo plant fails the walking probe ({problem}); running it as asked")
+        return "mujoco"
+    say(f"notice: MuJoCo plant not usable for walking yet ({problem}); falling back to the kinematic "
+        "playback plant")
+    return "playback"
+
+
+def make_plant(kind: str, hil: HilConfig, severity_pct: float, seed: int):
+    """(plant, name) for kind `mujoco` or `playback` (`auto` is resolved by `choose_plant_kind`)."""
+    if kind == "auto":
+        kind = choose_plant_kind(kind, hil, severity_pct, seed)
+    if kind == "mujoco":
+        from hil_sim.physics_plant import MujocoPlant
+
+        plant = _construct_mujoco(MujocoPlant, severity_pct, hil)
+    else:
+        plant = ReferencePlaybackPlant(dataclasses.replace(hil.playback, severity_pct=severity_pct))
     plant.reset(seed)
-    return plant, "playback"
+    return plant, kind
+
+
+def probe_plant(plant, seed: int, probe_s: float = 1.0) -> str | None:
+    """None if the plant walks `probe_s` seconds unassisted without falling or blowing up, else why."""
+    plant.reset(seed)
+    plant.set_actuator_command(0.0)
+    n = max(1, int(round(0.05 / plant.dt)))
+    while plant.time < probe_s:
+        plant.step(n)
+        tr = plant.truth()
+        vals = (tr.ankle_angle_r, tr.orthosis_angle, tr.grf_r[1], tr.grf_l[1], tr.cuff_fx)
+        if tr.fallen:
+            return f"fell at t={tr.time:.2f} s"
+        if not all(math.isfinite(v) for v in vals) or abs(tr.ankle_angle_r) > 1.5:
+            return f"unstable state at t={tr.time:.2f} s"
+    return None
 
 
 def _construct_mujoco(cls, severity_pct: float, hil: HilConfig):
@@ -164,7 +195,10 @@ def resolve_policy(explicit: str | None, cfg) -> tuple[Path | None, str]:
             raise DemoError(f"--policy {p}: no such file; pass an exported .onnx policy")
         return p.resolve(), f"{p} (from --policy)"
     if cfg is not None and Path(cfg.policy.path).is_file():
-        return Path(cfg.policy.path), f"{cfg.policy.path} (shipped, from the device config)"
+        p = Path(cfg.policy.path)
+        untrained = p.resolve() == UNTRAINED_POLICY.resolve() or "untrained" in p.name
+        kind = "UNTRAINED example named by the device config" if untrained else "shipped, from the device config"
+        return p, f"{p} ({kind})"
     if UNTRAINED_POLICY.is_file():
         return UNTRAINED_POLICY, f"{UNTRAINED_POLICY} (UNTRAINED example: no trained policy is shipped yet)"
     return None, "built-in rule policy (no ONNX policy found; the paper's angle/GRF rule)"
@@ -483,7 +517,7 @@ def run_demo(opts: DemoOptions) -> dict:
         raise DemoError(f"mode must be lockstep or realtime, got {opts.mode!r}")
     hil = load_hil_config(opts.hil_config)
     seed = hil.seed if opts.seed is None else opts.seed
-    plant_kind = opts.plant or hil.plant_kind
+    plant_kind = choose_plant_kind(opts.plant or hil.plant_kind, hil, opts.severity_pct, seed)
     faults = load_fault_script(opts.faults) if opts.faults else []
     out = Path(opts.out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -9,8 +9,10 @@ times are simulated and two runs with the same seed give identical logs.
 Real time: an MCU thread ticks on absolute wall-clock deadlines (time.perf_counter_ns), the
 controller free-runs its own paced loop in another thread or process.
 
-In both, each MCU period advances the physics by `substeps = mcu_period / plant.dt` steps, so the
-physics step is independent of the CAN rate.
+In both, the physics step is independent of the CAN rate: before each MCU sample at time t the plant
+is advanced by however many whole steps of `plant.dt` fit up to t (several per sample when the
+physics is finer than the MCU period, one every few samples when it is coarser: the MCU then samples
+the latest physics state, a zero-order hold).
 """
 
 from __future__ import annotations
@@ -30,14 +32,23 @@ class PacingError(ValueError):
     """Rates and physics step do not fit together; the message says which to change."""
 
 
-def substeps_per_tick(mcu_rate_hz: float, plant_dt: float) -> int:
-    """Physics steps per MCU period; the period must be a whole number of physics steps."""
-    ratio = 1.0 / (mcu_rate_hz * plant_dt)
-    n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > 1e-6 * max(1.0, ratio):
-        raise PacingError(f"MCU period 1/{mcu_rate_hz:g} s is not a whole number of physics steps of "
-                          f"{plant_dt:g} s; choose mcu_rate_hz so that 1/(rate*dt) is an integer")
-    return n
+class PhysicsClock:
+    """Keeps the plant at the last physics step at or before the sample time `t` (s)."""
+
+    def __init__(self, plant: Plant):
+        if not plant.dt > 0:
+            raise PacingError(f"plant.dt must be > 0 s, got {plant.dt!r}")
+        self.plant = plant
+        self.steps = 0
+
+    def advance_to(self, t: float) -> int:
+        """Step the plant up to sim time t; returns the number of physics steps taken."""
+        target = int(t / self.plant.dt + 1e-6)
+        n = target - self.steps
+        if n > 0:
+            self.plant.step(n)
+            self.steps = target
+        return max(0, n)
 
 
 class SimClock:
@@ -70,7 +81,7 @@ class Lockstep:
         if control_rate_hz <= 0 or control_rate_hz > mcu_rate_hz:
             raise PacingError(f"control rate {control_rate_hz:g} Hz must be in (0, mcu rate {mcu_rate_hz:g} Hz]")
         self.plant, self.mcu, self.step_fn, self.clock = plant, mcu, controller_step, clock
-        self.substeps = substeps_per_tick(mcu_rate_hz, plant.dt)
+        self.physics = PhysicsClock(plant)
         self.mcu_period_ns = int(round(1e9 / mcu_rate_hz))
         self.control_period_ns = int(round(1e9 / control_rate_hz))
         self.on_tick = on_tick
@@ -87,8 +98,7 @@ class Lockstep:
         while self.t_ctl_ns <= end_ns:
             if self.t_mcu_ns <= self.t_ctl_ns:
                 t = self.t_mcu_ns * 1e-9
-                if self.t_mcu_ns > 0:
-                    plant.step(self.substeps)
+                self.physics.advance_to(t)
                 truth = plant.truth()
                 mcu.tick(t, truth)
                 if self.on_tick is not None:
@@ -128,7 +138,7 @@ class RealtimeMcu:
     def __init__(self, plant: Plant, mcu: McuEmulator, mcu_rate_hz: float, on_tick: TickHook | None = None,
                  lock: threading.Lock | None = None):
         self.plant, self.mcu = plant, mcu
-        self.substeps = substeps_per_tick(mcu_rate_hz, plant.dt)
+        self.physics = PhysicsClock(plant)
         self.period_ns = int(round(1e9 / mcu_rate_hz))
         self.on_tick = on_tick
         self.stats = RealtimeStats()
@@ -171,10 +181,9 @@ class RealtimeMcu:
                 if late > period:
                     st.missed += 1
                 with self.lock:
-                    if k:
-                        self.plant.step(self.substeps)
-                    truth = self.plant.truth()
                     t = k * period * 1e-9
+                    self.physics.advance_to(t)
+                    truth = self.plant.truth()
                     self.mcu.tick(t, truth)
                     if self.on_tick is not None:
                         self.on_tick(t, truth)
