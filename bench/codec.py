@@ -119,6 +119,8 @@ def main(argv: list[str] | None = None) -> dict:
     if "cantools_decode_no_e2e" in results:
         c = results["cantools_decode_no_e2e"]["median_us"]
         out["ratio_ours_decode_e2e_vs_cantools_decode"] = round(results["ours_decode_e2e"]["median_us"] / c, 3)
+        out["ratio_min_ours_decode_e2e_vs_cantools_decode"] = round(
+            results["ours_decode_e2e"]["min_us"] / results["cantools_decode_no_e2e"]["min_us"], 3)
         ce = results["cantools_encode_no_e2e"]["median_us"]
         out["ratio_ours_encode_e2e_vs_cantools_encode"] = round(results["ours_encode_e2e"]["median_us"] / ce, 3)
     for k, v in results.items():
