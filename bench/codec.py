@@ -43,8 +43,8 @@ def _time_pass(fn, repeats: int, n: int) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=9000, help="frames per timed pass (all ids, round robin)")
-    ap.add_argument("--repeats", type=int, default=15, help="timed passes per variant")
+    ap.add_argument("--frames", type=int, default=900, help="frames per timed pass (all ids, round robin)")
+    ap.add_argument("--repeats", type=int, default=151, help="timed passes per variant (short passes: fewer preemptions)")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
 
