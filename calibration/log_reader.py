@@ -224,8 +224,10 @@ def sample_times(t_arrival: np.ndarray, sample_id: np.ndarray, modulus: int = 40
     steps = d + modulus * wraps.astype(np.int64)
     idx = np.concatenate(([0], np.cumsum(steps)))
     fresh = np.concatenate(([True], steps > 0))
-    times = t - period * idx
-    t0 = float(np.median(times))
+    # refine the period on every sample (least squares against the coarse arrival stamps)
+    x = idx - idx.mean()
+    period = float(np.dot(x, t - t.mean()) / np.dot(x, x)) if np.dot(x, x) > 0 else period
+    t0 = float(np.median(t - period * idx))
     out = (t0 + period * idx)[fresh]
     kept = np.flatnonzero(ok)
     keep[kept[~fresh]] = False
@@ -234,7 +236,8 @@ def sample_times(t_arrival: np.ndarray, sample_id: np.ndarray, modulus: int = 40
 
 def _time_scale(t: np.ndarray) -> float:
     """Factor to seconds for ``t_mono``: integer-nanosecond stamps (steps > 100 "s") get 1e-9."""
-    if t.size > 1 and float(np.nanmedian(np.abs(np.diff(t)))) > 100.0:
+    good = t[np.isfinite(t)]
+    if good.size > 1 and (good.max() - good.min()) / (good.size - 1) > 100.0:
         return 1e-9
     return 1.0
 
