@@ -41,14 +41,15 @@ def test_stage2_layout_action_and_healthy_driver():
     k = list(env.driver.muscle_ids).index(i)
     assert env.driver._prm[k, 2] == pytest.approx(env.sim.healthy_gain[i])
     obs, r, term, trunc, info = env.step([0.5])
-    assert r <= 1.0 - 10.0 + 1e-9 and info["terms"]["smooth"] >= 1.0
+    assert info["reward_eq7"] <= 1.0 - 10.0 + 1e-9 and info["terms"]["smooth"] >= 1.0
+    assert r == pytest.approx(info["reward_eq7"] + 10.0)        # documented offset (= -w_sd)
 
 
 def test_termination_on_fall_with_penalty():
-    env = Stage2Env(EnvConfig(random_init_phase=False, fall_height_m=5.0))   # any pose counts as fallen
+    env = Stage2Env(EnvConfig(random_init_phase=False, fall_height_m=5.0, fall_penalty=-50.0))  # always 'fallen'
     env.reset(seed=0)
-    _obs, r, term, _trunc, _ = env.step([0.0])
-    assert term and r < -900.0
+    _obs, r, term, _trunc, info = env.step([0.0])
+    assert term and r == pytest.approx(info["reward_eq7"] + 10.0 - 50.0)
     e1 = Stage1Env(EnvConfig(soleus_weakness_pct=0.0, fall_height_m=5.0))
     e1.reset(seed=0)
     _obs, r1, term1, _t, _ = e1.step(np.zeros(18))

@@ -46,8 +46,10 @@ class EnvConfig:
     soleus_weakness_pct: float = 87.5    # Stage 2 severity (overridden by --severity)
     muscle: str = "soleus_r"
     # Stage 2: Eq. 7 as printed is always <= -9 per step (w_sd = -10 times exp(variance) >= 1), so early
-    # termination would pay; a fall therefore costs the worst reward for ever: w_sd / (1 - gamma).
-    fall_penalty: float = -1000.0
+    # termination would pay. A constant offset (default -w_sd = 10) is added to the per-step reward: the
+    # optimal policy of a fixed-length episode is unchanged, and surviving is worth more than falling.
+    reward_offset: float = 10.0
+    fall_penalty: float = 0.0            # extra reward on the falling step (<= 0)
 
 
 @dataclass(frozen=True)

@@ -205,9 +205,9 @@ class Stage2Env(_Base):
         reward, terms = orthosis_reward(q_ref[self._ankle], s.q()[self._ankle], qd_ref[self._ankle],
                                         s.qd()[self._ankle], np.array(self._actions), self.weights)
         fallen = self._fallen()
-        if fallen:
-            reward += self.cfg.fall_penalty
-        info = {"terms": terms, "assist_torque": s.assist_torque(), "time_walked": self.steps * self.cfg.control_dt,
+        eq7 = reward
+        reward = eq7 + self.cfg.reward_offset + (self.cfg.fall_penalty if fallen else 0.0)
+        info = {"terms": terms, "reward_eq7": eq7, "assist_torque": s.assist_torque(), "time_walked": self.steps * self.cfg.control_dt,
                 "residual": getattr(self.driver, "last_residual", np.zeros(3)).copy()}
         return self._observe(), reward, fallen, self.steps >= self.max_steps, info
 

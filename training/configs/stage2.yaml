@@ -28,4 +28,5 @@ env:
   actuator_max_force_n: 1000.0
   soleus_weakness_pct: 87.5
   muscle: soleus_r
-  fall_penalty: -1000.0      # = w_sd / (1 - gamma): falling never beats walking under Eq. 7 as printed
+  reward_offset: 10.0        # Eq. 7 as printed is <= -9 per step; +10 (= -w_sd) makes walking beat falling
+  fall_penalty: 0.0
