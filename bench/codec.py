@@ -15,7 +15,6 @@ import statistics
 import time
 
 from device.protocol import DEFAULT_DBC, load_contract
-from device.protocol.layout import HEADER_NAMES, _raw_limits
 
 
 def _frames(db, n: int, seed: int) -> list[tuple[str, int, dict, int, int, bytes]]:
@@ -24,7 +23,7 @@ def _frames(db, n: int, seed: int) -> list[tuple[str, int, dict, int, int, bytes
     specs = db.frames
     for i in range(n):
         spec = specs[i % len(specs)]
-        codes = {s.name: rng.randint(*_raw_limits(s)) for s in spec.signals if s.name not in HEADER_NAMES}
+        codes = {s.name: rng.randint(*s.encode_limits) for s in spec.payload}
         counter, sid = rng.randrange(16), rng.randrange(4096)
         data = db.encode_raw(spec.name, codes, counter, sid)
         si = db.decode(spec.frame_id, data).signals

@@ -19,7 +19,6 @@ from device.protocol import (
     frame_crc,
     load_contract,
 )
-from device.protocol.layout import HEADER_NAMES, _raw_limits
 
 DB = load_contract()
 REF = cantools.database.load_file(str(DEFAULT_DBC))
@@ -28,11 +27,11 @@ SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[Heal
 
 
 def payload(name):
-    return [s for s in DB.frame(name).signals if s.name not in HEADER_NAMES]
+    return DB.frame(name).payload
 
 
 def raw_codes(name):
-    return st.fixed_dictionaries({s.name: st.integers(*_raw_limits(s)) for s in payload(name)})
+    return st.fixed_dictionaries({s.name: st.integers(*s.encode_limits) for s in payload(name)})
 
 
 def si_values(name):

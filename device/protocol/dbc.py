@@ -41,6 +41,18 @@ class SignalSpec:
         """Largest raw value the bit field holds."""
         return (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1
 
+    @property
+    def encode_limits(self) -> tuple[int, int]:
+        """Raw range accepted on encode: the DBC [min|max] in raw units, within the bit field.
+
+        A DBC range of [0|0] means "none given": the whole bit field.
+        """
+        if self.minimum == 0 and self.maximum == 0:
+            return self.raw_min, self.raw_max
+        a = round((self.minimum - self.offset) / self.factor)
+        b = round((self.maximum - self.offset) / self.factor)
+        return max(min(a, b), self.raw_min), min(max(a, b), self.raw_max)
+
 
 @dataclass(frozen=True)
 class FrameSpec:
@@ -53,6 +65,11 @@ class FrameSpec:
     signals: tuple[SignalSpec, ...]
     comment: str = ""
     cycle_time_ms: int | None = None
+
+    @property
+    def payload(self) -> tuple[SignalSpec, ...]:
+        """The signals after the E2E header (everything but CRC, Counter, SampleId)."""
+        return tuple(s for s in self.signals if s.name not in ("CRC", "Counter", "SampleId"))
 
     def signal(self, name: str) -> SignalSpec:
         """The signal called `name`; KeyError names the available ones."""

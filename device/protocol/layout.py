@@ -62,16 +62,6 @@ def check_header(spec: FrameSpec) -> None:
             raise DbcError(f"frame {spec.name}: payload signal {s.name} starts inside the E2E header (bit < 24)")
 
 
-def _raw_limits(s: SignalSpec) -> tuple[int, int]:
-    """Raw range allowed on encode: the DBC [min|max] converted to raw, intersected with the bit field."""
-    a = round((s.minimum - s.offset) / s.factor)
-    b = round((s.maximum - s.offset) / s.factor)
-    lo, hi = min(a, b), max(a, b)
-    if s.minimum == 0 and s.maximum == 0:  # DBC convention: no range given
-        lo, hi = s.raw_min, s.raw_max
-    return max(lo, s.raw_min), min(hi, s.raw_max)
-
-
 def _extract(s: SignalSpec, signed_chunks: set[str]) -> str:
     """Python expression for the raw value of `s` from the chunk variables."""
     end = s.start + s.length
@@ -121,7 +111,7 @@ def _gen_source(spec: FrameSpec) -> tuple[str, dict[str, Any]]:
     for i, s in enumerate(payload):
         env[f"F{i}"] = s.factor
         env[f"O{i}"] = s.offset
-        env[f"LO{i}"], env[f"HI{i}"] = _raw_limits(s)
+        env[f"LO{i}"], env[f"HI{i}"] = s.encode_limits
     env["FMT"] = fmt
     n = len(payload)
     crc = "K ^ T12[w12] ^ TA[a] ^ TB[b] ^ TC[d]"
