@@ -174,3 +174,20 @@ def test_writer_nice_lowers_only_the_writer_thread(tmp_path):
     assert os.getpriority(os.PRIO_PROCESS, lg.writer_tid) == min(19, me + 3)
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == me
     lg.close()
+
+
+def test_inspector_cli(tmp_path, capsys):
+    from device.logging.__main__ import main
+
+    path = tmp_path / "cli.mcap"
+    with McapLogger(path) as lg:
+        for i in range(3):
+            lg.log("/action", i + 1, {"sample_id": i, "raw": 0.1, "command": 0.1})
+    assert main([str(path), "--print", "1"]) == 0
+    out = capsys.readouterr().out
+    assert '"topic": "/action"' in out and "complete" in out and "/action" in out.splitlines()[-2]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-40])
+    assert main([str(cut)]) == 2
+    assert "TRUNCATED" in capsys.readouterr().out
+    assert main([str(tmp_path / "none.mcap")]) == 1
