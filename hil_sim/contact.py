@@ -16,6 +16,7 @@ Frames: world, z up. Units: N, m, m/s.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,6 +90,33 @@ def hunt_crossley_forces(depth: np.ndarray, radii: np.ndarray, point_velocity: n
     out[:, 1] = -scale * vy
     out[:, 2] = f
     return out
+
+
+def hunt_crossley_scalar(depth: float, radius: float, vx: float, vy: float, vz: float, k_eff: float,
+                         dissipation: float, us: float, ud: float, uv: float, vt: float,
+                         max_damping: float = math.inf) -> tuple[float, float, float]:
+    """One sphere, plain floats (the plant's per-step fast path; same law as `hunt_crossley_forces`).
+
+    k_eff = `HuntCrossleyParams.effective_stiffness`; returns (fx, fy, fz) N on the sphere, world.
+    """
+    if depth <= 0.0:
+        return 0.0, 0.0, 0.0
+    fh = 1.3333333333333333 * k_eff * depth * math.sqrt(radius * k_eff * depth)
+    slope = 1.5 * dissipation * fh
+    if slope > max_damping:
+        slope = max_damping
+    f = fh - slope * vz
+    if f <= 0.0:
+        return 0.0, 0.0, 0.0
+    vs = math.sqrt(vx * vx + vy * vy)
+    if vs == 0.0:
+        return 0.0, 0.0, f
+    x = vs / vt
+    mu = (x if x < 1.0 else 1.0) * (ud + 2.0 * (us - ud) / (1.0 + x * x)) + uv * vs
+    scale = f * mu / vs
+    if scale > max_damping:
+        scale = max_damping
+    return -scale * vx, -scale * vy, f
 
 
 def hertz_depth_for_load(load: float, radius: float, params: HuntCrossleyParams) -> float:

@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from hil_sim.actuator import PneumaticActuator, PneumaticParams
-from hil_sim.contact import HuntCrossleyParams, contact_points, hertz_depth_for_load, hunt_crossley_forces
+from hil_sim.contact import HuntCrossleyParams, hertz_depth_for_load, hunt_crossley_scalar
 from hil_sim.model import FOOT_SPHERES, MUSCLES, ModelVariant, build_model, neutral_qpos
 from hil_sim.orthosis import EFM_PARAMS, OrthosisGeometry, cuff_efm
 from hil_sim.plant import SensorTruth
@@ -163,9 +163,14 @@ class MujocoPlant:
         self._sphere_radii = m.geom_size[self._sphere_geoms, 0].copy()
         self._root = m.body_rootid[self._sphere_bodies[0]]
         self._foot_bodies = np.unique(self._sphere_bodies)
-        self._sum = (self._sphere_bodies[None, :] == self._foot_bodies[:, None]).astype(float)   # body x sphere
+        self._sphere_slot = [int(np.searchsorted(self._foot_bodies, b)) for b in self._sphere_bodies]
+        self._radii_l = self._sphere_radii.tolist()
+        cp = self.contact_params
+        self._hc = (cp.effective_stiffness, cp.dissipation, cp.static_friction, cp.dynamic_friction,
+                    cp.viscous_friction, cp.transition_velocity)
+        self._ff = [[0.0, 0.0, 0.0] for _ in FOOT_SPHERES]
+        self._wr = [[0.0] * 6 for _ in self._foot_bodies]
         self.foot_forces = np.zeros((len(FOOT_SPHERES), 3))
-        self._wrench = np.zeros((len(FOOT_SPHERES), 6))
         self.qpos, self.qvel = d.qpos, d.qvel
         self._ankle_q = m.joint("ankle_angle_r").qposadr[0]
         self._ankle_v = m.joint("ankle_angle_r").dofadr[0]
@@ -328,53 +333,97 @@ class MujocoPlant:
         return v
 
     def _apply_foot_contact(self) -> None:
+        """Hunt-Crossley on the six foot spheres -> xfrc_applied of calcn/toes (plain-float loop: for six
+        spheres it is several times faster than small-array numpy)."""
         d = self.data
-        centers = d.geom_xpos[self._sphere_geoms]
-        depth, pts = contact_points(centers, self._sphere_radii)
-        vel = self._point_velocity(self._sphere_bodies, pts)
-        f = hunt_crossley_forces(depth, self._sphere_radii, vel, self.contact_params, out=self.foot_forces,
-                                 max_damping=self.contact_damping_cap)
-        w = self._wrench
-        w[:, :3] = f
-        r = pts - d.xipos[self._sphere_bodies]
-        w[:, 4] = r[:, 2] * f[:, 0] - r[:, 0] * f[:, 2]     # y torque about each body's COM
-        d.xfrc_applied[self._foot_bodies] = self._sum @ w
+        centers = d.geom_xpos[self._sphere_geoms].tolist()
+        cvel = d.cvel[self._sphere_bodies].tolist()
+        com = d.subtree_com[self._root].tolist()
+        xipos = d.xipos[self._sphere_bodies].tolist()
+        k, c, us, ud, uv, vt = self._hc
+        cap = self.contact_damping_cap
+        ff = self._ff
+        wr = self._wr
+        for row in wr:
+            row[0] = row[1] = row[2] = row[4] = 0.0
+        for i in range(6):
+            cx, cy, cz = centers[i]
+            r = self._radii_l[i]
+            depth = r - cz
+            w = wr[self._sphere_slot[i]]
+            if depth <= 0.0:
+                ff[i][0] = ff[i][1] = ff[i][2] = 0.0
+                continue
+            pz = 0.5 * (cz - r)                         # middle of the overlap
+            cv = cvel[i]
+            wy = cv[1]
+            vx = cv[3] + wy * (pz - com[2])
+            vz = cv[5] - wy * (cx - com[0])
+            fx, fy, fz = hunt_crossley_scalar(depth, r, vx, cv[4], vz, k, c, us, ud, uv, vt, cap)
+            ff[i][0], ff[i][1], ff[i][2] = fx, fy, fz
+            xi = xipos[i]
+            w[0] += fx
+            w[1] += fy
+            w[2] += fz
+            w[4] += (pz - xi[2]) * fx - (cx - xi[0]) * fz
+        self.foot_forces[:] = ff
+        d.xfrc_applied[self._foot_bodies] = wr
 
-    def _efm_contact(self, c_loc: np.ndarray, v_loc: np.ndarray, w_loc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """EFM force (2,3) on the shin spheres and moment (3,) about the cuff origin, cuff frame."""
+    def _efm_contact(self, c_loc: list, v_loc: list, w_loc: list) -> tuple[list, list]:
+        """EFM forces on the two shin spheres [[fx, fy, fz] x2] and their summed moment [mx, my, mz] about
+        the cuff origin, all in the cuff frame (inputs: local centres, velocities, angular velocity)."""
         if self._efm_kernel is not None:
             bi, bo = self._efm_in, self._efm_out
             bi[:, 0:3] = c_loc
             bi[:, 4:7] = v_loc
             bi[:, 7:10] = w_loc
             self._efm_kernel(*self._efm_args)
-            return bo[:, 0:3], bo[:, 3:6].sum(axis=0)
-        res = self._efm.contact(c_loc, self._shin_radii, v_loc, w_loc, np.zeros(3))
-        return res.force, res.torque.sum(axis=0)
+            out = bo[:, 0:6].tolist()
+            return [out[0][0:3], out[1][0:3]], [out[0][3] + out[1][3], out[0][4] + out[1][4], out[0][5] + out[1][5]]
+        res = self._efm.contact(np.array(c_loc), self._shin_radii, np.array(v_loc), np.array(w_loc), np.zeros(3))
+        return res.force.tolist(), res.torque.sum(axis=0).tolist()
 
     def _apply_cuff_contact(self) -> None:
-        """EFM between the cuff mesh (Lower) and the two shin spheres, applied to tibia and Lower."""
+        """EFM between the cuff mesh (Lower) and the two shin spheres, applied to tibia and Lower.
+
+        Plain-float arithmetic (2 spheres); the per-face work runs in `hil_sim.efm`'s kernel."""
         d = self.data
-        R = d.xmat[self._lower].reshape(3, 3)
-        o = d.site_xpos[self._cuff_origin]          # cuff-mesh frame origin (axes = the Lower's)
-        centers = d.geom_xpos[self._shin_geoms]
-        cv = d.cvel[self._tibia] - d.cvel[self._lower]
-        r = centers - d.subtree_com[self._root]
-        v = np.empty((2, 3))
-        v[:, 0] = cv[3] + cv[1] * r[:, 2]
-        v[:, 1] = cv[4]
-        v[:, 2] = cv[5] - cv[1] * r[:, 0]
-        f_loc, m_loc = self._efm_contact((centers - o) @ R, v @ R, cv[1] * R[1])
-        fl = f_loc.sum(axis=0)
-        tot = R @ fl                                 # total force on the human (shin), world, N
-        ty = (R @ m_loc)[1]                          # y moment about the cuff origin, world
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = d.xmat[self._lower].tolist()
+        ox, oy, oz = d.site_xpos[self._cuff_origin].tolist()   # cuff-mesh frame origin (axes = Lower's)
+        (c0x, c0y, c0z), (c1x, c1y, c1z) = d.geom_xpos[self._shin_geoms].tolist()
+        ct = d.cvel[self._tibia].tolist()
+        cl = d.cvel[self._lower].tolist()
+        gx, _, gz = d.subtree_com[self._root].tolist()
+        wy = ct[1] - cl[1]
+        dvx, dvy, dvz = ct[3] - cl[3], ct[4] - cl[4], ct[5] - cl[5]
+        # relative velocity (shin minus cuff material point) at each sphere centre, world (planar)
+        v0 = (dvx + wy * (c0z - gz), dvy, dvz - wy * (c0x - gx))
+        v1 = (dvx + wy * (c1z - gz), dvy, dvz - wy * (c1x - gx))
+        p0 = (c0x - ox, c0y - oy, c0z - oz)
+        p1 = (c1x - ox, c1y - oy, c1z - oz)
+        # world -> local: x_loc = R^T x
+        c_loc = [[r00 * p[0] + r10 * p[1] + r20 * p[2], r01 * p[0] + r11 * p[1] + r21 * p[2],
+                  r02 * p[0] + r12 * p[1] + r22 * p[2]] for p in (p0, p1)]
+        v_loc = [[r00 * v[0] + r10 * v[1] + r20 * v[2], r01 * v[0] + r11 * v[1] + r21 * v[2],
+                  r02 * v[0] + r12 * v[1] + r22 * v[2]] for v in (v0, v1)]
+        w = [r10 * wy, r11 * wy, r12 * wy]
+        f_loc, m_loc = self._efm_contact(c_loc, v_loc, [w, w])
+        flx = f_loc[0][0] + f_loc[1][0]
+        fly = f_loc[0][1] + f_loc[1][1]
+        flz = f_loc[0][2] + f_loc[1][2]
+        # local -> world: total force on the human (shin), and the y moment about the cuff origin
+        fx = r00 * flx + r01 * fly + r02 * flz
+        fy = r10 * flx + r11 * fly + r12 * flz
+        fz = r20 * flx + r21 * fly + r22 * flz
+        my = r10 * m_loc[0] + r11 * m_loc[1] + r12 * m_loc[2]
+        ti = d.xipos[self._tibia].tolist()
+        li = d.xipos[self._lower].tolist()
+        ty_t = my + (oz - ti[2]) * fx - (ox - ti[0]) * fz     # moment about each body's COM
+        ty_l = my + (oz - li[2]) * fx - (ox - li[0]) * fz
         xf = d.xfrc_applied
-        rt = o - d.xipos[self._tibia]
-        rl = o - d.xipos[self._lower]
-        xf[self._tibia, :3] = tot
-        xf[self._tibia, 4] = ty + rt[2] * tot[0] - rt[0] * tot[2]
-        xf[self._lower, :3] = -tot
-        xf[self._lower, 4] = -(ty + rl[2] * tot[0] - rl[0] * tot[2])
-        self.cuff_force_local[0] = fl[0]
-        self.cuff_force_local[1] = fl[1]
-        self.cuff_force_local[2] = m_loc[2]
+        xf[self._tibia] = (fx, fy, fz, 0.0, ty_t, 0.0)
+        xf[self._lower] = (-fx, -fy, -fz, 0.0, -ty_l, 0.0)
+        cf = self.cuff_force_local
+        cf[0] = flx
+        cf[1] = fly
+        cf[2] = m_loc[2]

@@ -83,3 +83,28 @@ def test_bad_parameters_are_refused():
         HuntCrossleyParams(stiffness=0.0)
     with pytest.raises(ValueError, match="dissipation"):
         HuntCrossleyParams(dissipation=-1.0)
+
+
+def test_scalar_fast_path_equals_the_vectorised_law():
+    from hil_sim.contact import hunt_crossley_scalar
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(-0.005, 0.02, 300)
+    radii = rng.uniform(0.015, 0.04, 300)
+    v = rng.normal(0.0, 0.5, (300, 3))
+    for cap in (None, 3000.0):
+        vec = hunt_crossley_forces(depth, radii, v, P, max_damping=cap)
+        for i in range(300):
+            sc = hunt_crossley_scalar(depth[i], radii[i], *v[i], P.effective_stiffness, P.dissipation,
+                                      P.static_friction, P.dynamic_friction, P.viscous_friction,
+                                      P.transition_velocity, math.inf if cap is None else cap)
+            assert sc == pytest.approx(vec[i], rel=1e-12, abs=1e-9)
+
+
+def test_damping_guard_only_acts_on_large_forces():
+    v = np.array([[0.3, 0.0, -0.5]])
+    small = hunt_crossley_forces(np.array([0.005]), np.array([0.03]), v, P, max_damping=4000.0)
+    assert small == pytest.approx(hunt_crossley_forces(np.array([0.005]), np.array([0.03]), v, P))
+    big = hunt_crossley_forces(np.array([0.04]), np.array([0.03]), v, P, max_damping=4000.0)
+    exact = hunt_crossley_forces(np.array([0.04]), np.array([0.03]), v, P)
+    assert big[0, 2] < exact[0, 2]
