@@ -186,6 +186,7 @@ def test_inspector_cli(tmp_path, capsys):
     assert main([str(path), "--print", "1"]) == 0
     out = capsys.readouterr().out
     assert '"topic": "/action"' in out and "complete" in out and "/action" in out.splitlines()[-2]
+    assert "0 dropped, 0 unencodable, writer failure: None" in out
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:-40])
     assert main([str(cut)]) == 2

@@ -35,7 +35,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {topic:16s} {r.per_topic[topic]:9d}")
     stats = r.metadata.get("afo_log_stats")
     if stats:
-        print(f"  logger: dropped {stats.get('dropped')}, unencodable {stats.get('errors')}")
+        dropped = sum(json.loads(stats.get("dropped", "{}")).values())
+        errors = sum(json.loads(stats.get("errors", "{}")).values())
+        print(f"  logger: {dropped} dropped, {errors} unencodable, writer failure: "
+              f"{json.loads(stats.get('writer_failed', 'null'))}")
     return 0 if r.complete else 2
 
 

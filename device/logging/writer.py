@@ -14,6 +14,7 @@ lower that interval.)
 from __future__ import annotations
 
 import atexit
+import json
 import os
 import socket
 import threading
@@ -260,8 +261,6 @@ class McapLogger:
     def _channel(self, topic: str) -> int:
         ch = self._channels.get(topic)
         if ch is None:
-            import json
-
             schema = self._schemas[topic]
             sid = self._writer.register_schema(
                 name=str(schema.get("title", topic)), encoding="jsonschema", data=json.dumps(schema).encode()
@@ -345,7 +344,8 @@ class McapLogger:
                     break
                 self._stop.wait(self._poll)
             self._close_chunk()
-            self._writer.add_metadata("afo_log_stats", {k: str(v) for k, v in self._stats.as_dict().items()})
+            # values as JSON text (MCAP metadata is string -> string)
+            self._writer.add_metadata("afo_log_stats", {k: json.dumps(v) for k, v in self._stats.as_dict().items()})
             self._writer.finish()
             self._stats.bytes_written = self._stream.pos
         except Exception as e:  # noqa: BLE001 - disk full etc.: report, keep what is written
