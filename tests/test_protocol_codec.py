@@ -147,3 +147,50 @@ def test_unknown_names_and_ids():
         with pytest.raises(UnknownId):
             DB.decode(bad, bytes(8))
     assert issubclass(UnknownId, FrameError)
+
+
+SYNTHETIC = """
+BU_: A B
+
+BO_ 1536 MIXED: 8 A
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" B
+ SG_ Counter : 8|4@1+ (1,0) [0|15] "" B
+ SG_ SampleId : 12|12@1+ (1,0) [0|4095] "" B
+ SG_ Spans : 24|19@1- (0.5,-10) [-131082|131061.5] "m" B
+ SG_ Flag : 43|1@1+ (1,0) [0|1] "" B
+ SG_ Odd : 44|12@1+ (-0.25,3) [-1020.75|3] "" B
+ SG_ Last : 56|8@1- (1,0) [-128|127] "" B
+
+BO_ 1537 ALIGNED: 8 A
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" B
+ SG_ Counter : 8|4@1+ (1,0) [0|15] "" B
+ SG_ SampleId : 12|12@1+ (1,0) [0|4095] "" B
+ SG_ W1 : 24|16@1- (0.01,0) [-327.68|327.67] "" B
+ SG_ W2 : 40|16@1+ (1,100) [100|65635] "" B
+ SG_ B7 : 56|8@1+ (2,0) [0|510] "" B
+"""
+
+
+@pytest.mark.parametrize("name", ["MIXED", "ALIGNED"])
+def test_generic_layouts_vs_cantools(tmp_path, name):
+    """Chunk-spanning, offset, negative-factor and signed-8-bit-at-byte-7 signals compile correctly."""
+    path = tmp_path / "synthetic.dbc"
+    path.write_text(SYNTHETIC)
+    db = load_contract(path)
+    ref = cantools.database.load_file(str(path))
+    frame = db.frame(name)
+
+    @SETTINGS
+    @given(st.fixed_dictionaries({s.name: st.integers(*s.encode_limits) for s in frame.payload}), counters,
+           sample_ids)
+    def check(codes, counter, sample_id):
+        data = db.encode_raw(name, codes, counter, sample_id)
+        got = ref.decode_message(name, data, scaling=False)
+        assert got == {"CRC": frame_crc(frame.frame_id, data), "Counter": counter, "SampleId": sample_id, **codes}
+        msg = db.decode(frame.frame_id, data)
+        scaled = ref.decode_message(name, data)
+        assert msg.signals == {k: scaled[k] for k in codes}
+        assert db.encode(name, msg.signals, counter, sample_id) == data
+
+    check()
+    assert "unpack" in db.source(name)

@@ -1,7 +1,8 @@
 """Compile a `FrameSpec` into fast encode/decode closures (generated once at start-up).
 
 A frame is read with one ``struct.unpack('<BHHHB')``: CRC byte, the 16-bit header word (Counter in
-bits 0-3, SampleId in bits 4-15) and three payload chunks (bytes 3-4, 5-6, 7). Each signal is
+bits 0-3, SampleId in bits 4-15) and three payload chunks (bytes 3-4, 5-6, 7); a chunk that one signed
+signal fills exactly is read signed (``h``/``b``) and used as is. Each signal is
 extracted from the chunks it spans with shifts and masks; the CRC is checked with the per-position
 tables of `device.protocol.crc`. The generated Python source is kept on the result (``source``) so
 the exact code that runs can be read and tested.
@@ -164,7 +165,7 @@ def _gen_source(spec: FrameSpec) -> tuple[str, dict[str, Any]]:
             "    a = p & 65535",
             "    b = (p >> 16) & 65535",
             "    d = p >> 32",
-            f"    return pack({crc.replace('TA[a]', 'TAU[a]').replace('TB[b]', 'TBU[b]')}, w12, a, b, d)",
+            f"    return pack({crc}, w12, a, b, d)",
             "",
         ]
     return "\n".join(lines), env
@@ -225,8 +226,6 @@ def compile_frame(spec: FrameSpec, tables: E2eTables) -> CompiledFrame:
         T12=tables.w12,
         TA=tables.w34,
         TB=tables.w56,
-        TAU=tables.w34,
-        TBU=tables.w56,
         TC=tables.b7,
         tuple_new=tuple.__new__,
         Decoded=Decoded,
