@@ -120,6 +120,32 @@ def ground_alignment(model: mujoco.MjModel, reference: ReferenceGait, foot_geoms
     return -float(np.median(lowest)), -float(np.mean(v[sel]))
 
 
+def ground_height_profile(model: mujoco.MjModel, reference: ReferenceGait, foot_geoms: Sequence[int],
+                          samples: int = 100, smooth: int = 5) -> Callable[[float], float]:
+    """Phase-dependent pelvis_ty offset (m) that keeps the lowest foot sphere on the floor all cycle.
+
+    The reference comes from a differently sized subject: a constant offset leaves the stance foot
+    cm above or below the floor depending on phase. Returns a periodic function of time (s).
+    """
+    from hil_sim.reference import PeriodicCubicSpline
+
+    cm = CoordinateMap(model)
+    d = mujoco.MjData(model)
+    ts = np.linspace(0.0, reference.period, samples, endpoint=False)
+    lowest = []
+    for t in ts:
+        d.qpos[:] = model.qpos0
+        cm.set_state(d, reference.q(t)[cm.ref_index], reference.qd(t)[cm.ref_index])
+        mujoco.mj_kinematics(model, d)
+        lowest.append(min(d.geom_xpos[g][2] - model.geom_size[g][0] for g in foot_geoms))
+    off = -np.array(lowest)
+    if smooth > 1:                                   # circular moving average: no kinks at contact switches
+        k = np.ones(smooth) / smooth
+        off = np.convolve(np.concatenate([off[-smooth:], off, off[:smooth]]), k, mode="same")[smooth:-smooth]
+    spline = PeriodicCubicSpline(ts, off, reference.period)
+    return lambda t: float(spline(t)[0])
+
+
 def healthy_internal_model(plant_model: mujoco.MjModel, timestep: float | None = None,
                            sphere_prefix: str = "hc_") -> mujoco.MjModel:
     """The driver's internal model for a `hil_sim.model` plant: the same scaled human, healthy, no
@@ -187,6 +213,7 @@ class TrackingGains:
     residual_limit: tuple[float, float, float] = (300.0, 1500.0, 300.0)   # |tx| N, |ty| N, |tilt| N*m
     residual_weight: float = 0.01        # penalty per N (N*m) of residual, in rad/s^2 units
     iterations: int = 80                 # projected-gradient iterations of the activation solve
+    pelvis_weight: float = 10.0          # weight of the pelvis acceleration rows against the joints'
     min_activation: float = 0.01
 
 
@@ -267,7 +294,8 @@ class TrackingDriver:
             q[names.index("pelvis_tx")] += self.ground_speed * t
             qd[names.index("pelvis_tx")] += self.ground_speed
         if "pelvis_ty" in names:
-            q[names.index("pelvis_ty")] += self.ground_offset
+            off = self.ground_offset
+            q[names.index("pelvis_ty")] += off(t) if callable(off) else off
         return q, qd, qdd
 
     def _muscle_gain_bias(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
@@ -314,9 +342,11 @@ class TrackingDriver:
         pel = self._pelvis
         # unknowns x = [a (18), r (3 pelvis residual)]
         cols = np.hstack([bmat @ torque_per_act, bmat[:, pel]])
-        rows = [cols, np.hstack([np.sqrt(g.effort_weight) * np.eye(n), np.zeros((n, 3))]),
+        row_w = np.ones(n_ind)
+        row_w[pel] = g.pelvis_weight                      # pelvis accelerations first (m/s^2, rad/s^2)
+        rows = [cols * row_w[:, None], np.hstack([np.sqrt(g.effort_weight) * np.eye(n), np.zeros((n, 3))]),
                 np.hstack([np.zeros((3, n)), g.residual_weight * np.eye(3)])]
-        rhs = [acc_des - acc0, np.zeros(n), np.zeros(3)]
+        rhs = [(acc_des - acc0) * row_w, np.zeros(n), np.zeros(3)]
         if g.excitation_weight > 0:
             rows.append(np.hstack([np.sqrt(g.excitation_weight) * np.eye(n), np.zeros((n, 3))]))
             rhs.append(np.sqrt(g.excitation_weight) * self.reference.excitations(t))

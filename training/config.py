@@ -39,6 +39,7 @@ class EnvConfig:
     random_init_phase: bool = True       # reference state initialisation along the cycle
     fall_height_m: float = 0.6           # pelvis height below which the episode ends
     residual_scale: float = 1.0          # pelvis residual support of the human driver / Stage 1 helper
+    foot_sink_m: float = 0.005           # reference pelvis lowered so the stance foot loads the floor
     obs_delay_s: float = 0.0             # Stage 2 observation delay
     actuator_delay_s: float = 0.0        # Stage 2 pure actuator delay
     actuator_time_constant_s: float = 0.05

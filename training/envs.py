@@ -18,7 +18,7 @@ import dataclasses
 import gymnasium as gym
 import numpy as np
 
-from hil_sim.drivers import TrackingDriver, TrackingGains, ground_alignment
+from hil_sim.drivers import TrackingDriver, TrackingGains, ground_alignment, ground_height_profile
 from hil_sim.reference import COORDINATES, ReferenceGait
 from training.config import EnvConfig
 from training.observations import HUMAN_ANGLE_JOINTS, human_observation, orthosis_observation
@@ -49,7 +49,10 @@ class _Base(gym.Env):
                                  orthosis_params=p, timestep=cfg.physics_dt))
         foot_r = [self.sim.model.geom(f"foot_r_{k}").id for k in range(3)]
         foot_l = [self.sim.model.geom(f"foot_l_{k}").id for k in range(3)]
-        self.ground_offset, self.ground_speed = ground_alignment(self.sim.model, self.ref, foot_r, foot_l)
+        _median, self.ground_speed = ground_alignment(self.sim.model, self.ref, foot_r, foot_l)
+        profile = ground_height_profile(self.sim.model, self.ref, foot_r + foot_l)
+        sink = cfg.foot_sink_m
+        self.ground_offset = lambda t: profile(t) - sink       # pelvis_ty offset (m), phase dependent
         self.substeps = int(round(cfg.control_dt / cfg.physics_dt))
         self.max_steps = int(round(cfg.max_episode_s / cfg.control_dt))
         self._ang = np.array([HUMAN_JOINTS.index(j) for j in HUMAN_ANGLE_JOINTS])
@@ -65,7 +68,7 @@ class _Base(gym.Env):
         qd = self.ref.qd(t)[self._ref_ind]
         q[HUMAN_JOINTS.index("pelvis_tx")] += self.ground_speed * t
         qd[HUMAN_JOINTS.index("pelvis_tx")] += self.ground_speed
-        q[HUMAN_JOINTS.index("pelvis_ty")] += self.ground_offset
+        q[HUMAN_JOINTS.index("pelvis_ty")] += self.ground_offset(t)
         return q, qd
 
     def _reset_pose(self, seed: int | None) -> None:

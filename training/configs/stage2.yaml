@@ -22,6 +22,7 @@ env:
   random_init_phase: true
   fall_height_m: 0.6
   residual_scale: 1.0        # pelvis residual support of the tracking human driver (reported)
+  foot_sink_m: 0.005         # reference pelvis lowered so the stance foot loads the floor
   obs_delay_s: 0.0
   actuator_delay_s: 0.0
   actuator_time_constant_s: 0.05
