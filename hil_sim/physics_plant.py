@@ -5,6 +5,10 @@ One physics step (dt = model timestep, default 5 ms):
   `data.xfrc_applied` -> muscle activations from the driver into `data.ctrl[:18]` -> pneumatic actuator
   -> `data.ctrl[18]` -> mj_step2 (actuation, constraint solve, implicit-fast integration).
 
+Default driver (driver=None): `SpringTrackingDriver` with soft vertical pelvis support - a stable,
+reference-driven walk for the HIL demo and tests; pass `hil_sim.drivers.TrackingDriver` (muscles) or
+an ONNX pi_human driver for muscle-driven gait.
+
 Drivers: any object with `act(model, data, t) -> np.ndarray(18)` (activations 0..1, `MUSCLES` order) and
 optionally `reset(model, data)`. A driver may write `data.qfrc_applied` (e.g. pelvis residual support);
 the plant owns only the `xfrc_applied` rows of the contact bodies, which it overwrites every step.
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import warnings
 
 import mujoco
 import numpy as np
@@ -144,7 +149,7 @@ class MujocoPlant:
         self.data = mujoco.MjData(self.model)
         m, d = self.model, self.data
         self.dt = float(m.opt.timestep)
-        self.driver = driver if driver is not None else ZeroActivationDriver()
+        self.driver = driver if driver is not None else self._default_driver()
         self.control_every = max(1, int(round(getattr(self.driver, "control_dt", self.dt) / self.dt)))
         self.contact_params = contact or HuntCrossleyParams()
         self.efm_params = dict(EFM_PARAMS if efm_params is None else efm_params)
@@ -211,6 +216,15 @@ class MujocoPlant:
                           e._hi.ctypes.data, 2, self._efm_in.ctypes.data, e._par.ctypes.data,
                           self._efm_out.ctypes.data)
         self._efm_kernel = fn
+
+    def _default_driver(self):
+        """The reference-driven spring walk (stable, cheap); a passive human if the reference is missing."""
+        try:
+            return SpringTrackingDriver(self.model, vertical_support=5000.0)
+        except (OSError, ValueError) as exc:
+            warnings.warn(f"reference gait unavailable ({exc}); MujocoPlant falls back to a passive human "
+                          "(ZeroActivationDriver). Pass driver=... to choose one.", stacklevel=3)
+            return ZeroActivationDriver()
 
     # ------------------------------------------------------------------ Plant protocol
     def reset(self, seed: int | None = None) -> None:
