@@ -184,3 +184,20 @@ def test_unassisted_mode_never_drives():
         assert r.mcu.mode is McuMode.ACTIVE and r.plant.truth().cable_force == 0.0
     finally:
         r.close()
+
+
+def test_pc_frames_can_be_faulted_at_the_mcu_receiver():
+    """Dropping ACT_COMMAND at the MCU's receiver trips the command-timeout vent."""
+    from hil_sim.mcu import FLAG_COMMAND_TIMEOUT
+
+    r = Rig(faults=[{"kind": "drop", "at": 0.1, "duration_s": 0.3, "frames": ["ACT_COMMAND"]}])
+    try:
+        r.tick(100, command=0.5)
+        assert r.mcu.mode is McuMode.ACTIVE
+        r.tick(150, command=0.5)
+        assert r.mcu.mode is McuMode.VENTED
+        assert int(r.statuses()[-1].signals["FaultFlags"]) & FLAG_COMMAND_TIMEOUT
+        assert r.plant.truth().cable_force == 0.0
+        assert r.mcu.faults.records[0].mcu_vented_t == pytest.approx(0.201, abs=0.002)
+    finally:
+        r.close()
