@@ -71,6 +71,7 @@ realtime:
   mlockall: false
   gc_freeze: true
   spin_us: 300.0                  # busy-wait this long before each deadline
+  switch_interval_us: 200.0       # Python GIL switch interval (logger thread yields sooner)
   max_frames_per_cycle: 256
 
 logging:

@@ -153,6 +153,7 @@ class Controller:
         self._id_status = fid("MCU_STATUS")
         self._id_pc_control = fid("PC_CONTROL")
         self._sensor_ids = {fid(n) for n in SENSOR_FRAMES}
+        self._decoders = {f.frame_id: codec.decoder(f.frame_id) for f in codec.frames}
         self._enc_act = codec.encoder("ACT_COMMAND")
         self._enc_hb = codec.encoder("PC_HEARTBEAT")
         self._enc_ctl = codec.encoder("PC_CONTROL")
@@ -258,7 +259,7 @@ class Controller:
         """Receive everything queued (bounded per period); returns the newest completed sample."""
         latest: Optional[Sample] = None
         recv = self.bus.recv
-        decode = self.codec.decode
+        decoders = self._decoders
         check = self.counters.check
         sensor_ids = self._sensor_ids
         logging = self.logger is not None
@@ -271,13 +272,13 @@ class Controller:
             if msg is None:
                 break
             self.frames_received += 1
-            data = bytes(msg.data)
+            data = msg.data
             arb = msg.arbitration_id
             if msg.is_error_frame:
                 self._rx_error(now_ns, arb, data, "CAN error frame", inp, e2e=False)
                 continue
             try:
-                dec = decode(arb, data)
+                dec = decoders[arb](data) if arb in decoders else self.codec.decode(arb, data)
             except FrameError as exc:
                 self._rx_error(now_ns, arb, data, f"{type(exc).__name__}: {exc}", inp, e2e=True)
                 continue
@@ -379,12 +380,12 @@ class Controller:
         obs = self.obs
         pol_obs = self.obs_policy
         si = self.observation.si
-        inp.non_finite = first_non_finite(si)
-        if inp.non_finite is None:
-            for i, v in enumerate(pol_obs):
-                if not math.isfinite(v):
-                    inp.non_finite = f"observation {OBSERVATION_NAMES[i]}"
-                    break
+        inp.non_finite = None
+        if not math.isfinite(sum(si.values())):  # one C-level pass; find the name only on failure
+            inp.non_finite = first_non_finite(si)
+        elif not math.isfinite(sum(pol_obs)):
+            i = next(i for i, v in enumerate(pol_obs) if not math.isfinite(v))
+            inp.non_finite = f"observation {OBSERVATION_NAMES[i]}"
         inp.out_of_range = first_limit_violation(self.observation.named, self._obs_limits) or (
             first_limit_violation(si, self._si_limits)
         )
@@ -441,9 +442,14 @@ class Controller:
         cycles: Optional[int] = None,
         install_signal_handlers: bool = False,
         realtime: bool = True,
+        before_step: Optional[Callable[[int], None]] = None,
     ) -> RunSummary:
         """Pace `step()` on absolute deadlines for `duration_s` seconds or `cycles` periods (or until
-        `request_stop()` / SIGINT / SIGTERM), then fade out, vent and return the summary."""
+        `request_stop()` / SIGINT / SIGTERM), then fade out, vent and return the summary.
+
+        `before_step(wake_ns)`, if given, runs right after each wake-up and before `step()` (a
+        co-simulated MCU in benchmarks); its time counts in neither period error nor compute latency.
+        """
         if install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.request_stop())
@@ -468,16 +474,21 @@ class Controller:
                 if self._stop_request.is_set() and stop_deadline is None:
                     stop_deadline = wake + int((self.config.safety.fade_out_s + 0.05) * 1e9)
                 missed_before = pacer.missed
+                start = wake
+                if before_step is not None:
+                    before_step(wake)
+                    start = clock()
                 self.step(wake)
                 done = clock()
-                compute = done - wake
+                compute = done - start
                 overrun = done > pacer.deadline_ns + period or pacer.missed > missed_before
                 self._pending_overrun = overrun
                 lateness = wake - pacer.deadline_ns
                 stats.record(lateness, compute, overrun)
                 if self.logger is not None:
-                    self._log("/timing", wake, {"t_mono": wake, "cycle": self.cycle, "period_error_us": lateness * 1e-3,
-                                            "compute_us": compute * 1e-3, "overrun": overrun})
+                    self._log("/timing", wake, {"t_mono": wake, "cycle": self.cycle,
+                                                "period_error_us": lateness * 1e-3,
+                                                "compute_us": compute * 1e-3, "overrun": overrun})
                 n += 1
                 if stop_deadline is not None and (
                     self.safety.state is not State.RUNNING and self.safety.state is not State.STOPPING

@@ -99,6 +99,8 @@ class WindowCounter:
 
     def add(self, t_ns: int, n: int = 1) -> int:
         """Record `n` events at `t_ns`; returns the count inside the window ending at `t_ns`."""
+        if not n and not self._total:
+            return 0
         if n:
             self._events.append((t_ns, n))
             self._total += n

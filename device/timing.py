@@ -11,6 +11,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import sys
 import time
 from array import array
 from collections.abc import Callable
@@ -179,6 +180,8 @@ def apply_realtime(cfg: RealtimeConfig) -> list[str]:
                 f"mlockall not permitted ({exc}); raise `ulimit -l` or grant CAP_IPC_LOCK, "
                 "or set realtime.mlockall: false"
             )
+    sys.setswitchinterval(cfg.switch_interval_us * 1e-6)
+    notes.append(f"GIL switch interval {cfg.switch_interval_us:g} us (other threads yield sooner)")
     if cfg.gc_freeze:
         gc.collect()
         gc.freeze()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import random
+import sys
 
 import pytest
 
@@ -98,4 +99,10 @@ def test_apply_realtime_reports_instead_of_raising():
     assert any("gc frozen" in n for n in notes)
     assert gc.get_freeze_count() > 0
     gc.unfreeze()
-    assert apply_realtime(RealtimeConfig(gc_freeze=False)) == []
+    before = sys.getswitchinterval()
+    try:
+        notes = apply_realtime(RealtimeConfig(gc_freeze=False, switch_interval_us=250.0))
+        assert sys.getswitchinterval() == pytest.approx(250e-6)
+        assert len(notes) == 1 and "switch interval" in notes[0]
+    finally:
+        sys.setswitchinterval(before)

@@ -1,0 +1,199 @@
+"""Benchmark: control-loop compute latency and period error at 500 Hz and 1 kHz, beside a pure-spin
+loop (this machine's scheduling floor) measured in the same run.
+
+    python -m bench.controller            # >= 60 s per measurement
+    python -m bench.controller --quick    # 5 s per measurement
+
+For each rate:
+* ``spin``: the same `DeadlinePacer`, busy-waiting the whole period (never sleeps), no work: how
+  precisely this machine can hit a deadline at all.
+* ``controller_nolog``: the same without the MCAP logger (its writer thread competes for the GIL).
+* ``controller``: `Controller.run()` unchanged (sleep, then spin the last `realtime.spin_us`) on a
+  python-can virtual bus, with the shipped ONNX policy (ONNX Runtime) and the MCAP logger writing
+  every frame and message on its thread. A scripted MCU is co-simulated in the same thread right
+  after each wake-up (`before_step`); its time counts in neither metric (on the device that work is
+  the MCU's).
+Compute latency = one `step()` (drain + decode + E2E + observation + delay + policy + safety + send +
+logging calls). Period error = wake-up lateness behind each absolute deadline. Also reported: the
+policy's ONNX Runtime call alone and the virtual bus cost per frame. Last line: one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+
+from device.config import config_from_dict
+from device.logging import open_run_logger
+from device.loop import build_controller
+from device.scripted_mcu import ScriptedMcu
+from device.timing import DeadlinePacer, TimingStats
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICY = ROOT / "device" / "policies" / "example_orthosis_untrained.onnx"
+
+
+def spin_floor(rate_hz: float, seconds: float) -> dict:
+    """Period error of a pure busy-wait loop on the same absolute deadline grid."""
+    period = int(round(1e9 / rate_hz))
+    pacer = DeadlinePacer(period, spin_ns=period)
+    stats = TimingStats()
+    for _ in range(int(seconds * rate_hz)):
+        wake = pacer.wait()
+        stats.record(wake - pacer.deadline_ns, 0, False)
+    s = stats.summary(pacer.missed)
+    return {"cycles": s.cycles, "missed_deadlines": s.missed_deadlines, "period_error_us": s.period_error_us}
+
+
+def controller_run(rate_hz: float, seconds: float, log_dir: Path | None) -> dict:
+    """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
+    timing summary and frame counts."""
+    channel = f"bench-{uuid.uuid4().hex}"
+    cfg = config_from_dict(
+        {
+            "rate_hz": rate_hz,
+            "bus": {"interface": "virtual", "channel": channel},
+            "policy": {"path": str(POLICY)},
+            "sensors": {"mcu_rate_hz": rate_hz},
+            # the benchmark must run to the end to measure: faults on timing would stop assistance,
+            # not the loop, but keep the gait going for the whole run
+            "safety": {"overrun_burst": 10**6},
+        },
+        ROOT,
+    )
+    bus = can.Bus(interface="virtual", channel=channel)
+    mcu_bus = can.Bus(interface="virtual", channel=channel)
+    logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz.mcap")
+    try:
+        ctl = build_controller(cfg, bus=bus, logger=logger)
+        mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
+        t0 = time.monotonic_ns()
+        ctl.run(duration_s=seconds, before_step=lambda now: mcu.step((now - t0) * 1e-9))
+        summary = ctl.finish()
+    finally:
+        bus.shutdown()
+        mcu_bus.shutdown()
+    t = summary.timing
+    return {
+        "cycles": t.cycles,
+        "overruns": t.overruns,
+        "missed_deadlines": t.missed_deadlines,
+        "compute_us": t.compute_us,
+        "period_error_us": t.period_error_us,
+        "frames_received": summary.frames_received,
+        "frames_logged": summary.frames_logged,
+        "final_state": summary.final_state,
+        "final_reason": summary.final_reason,
+        "realtime_notes": summary.realtime_notes,
+    }
+
+
+def virtual_bus_us(n: int = 5000) -> dict:
+    """python-can virtual bus cost per frame (send copies the message; recv goes through a queue), µs."""
+    channel = f"bench-{uuid.uuid4().hex}"
+    a = can.Bus(interface="virtual", channel=channel)
+    b = can.Bus(interface="virtual", channel=channel)
+    msg = can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False)
+    clock = time.perf_counter_ns
+    try:
+        t = clock()
+        for _ in range(n):
+            a.send(msg)
+        send = (clock() - t) / n / 1e3
+        t = clock()
+        for _ in range(n):
+            b.recv(timeout=0)
+        recv = (clock() - t) / n / 1e3
+    finally:
+        a.shutdown()
+        b.shutdown()
+    return {"send": send, "recv": recv}
+
+
+def policy_call_us(n: int = 20000) -> dict:
+    """ONNX Runtime call of the shipped policy alone (PolicyRunner.run), µs."""
+    from device.policy import PolicyRunner
+
+    runner = PolicyRunner.load(POLICY)
+    obs = np.array([0.1, 0.5, 0.1, 0.5, 0.8, 0.0, 0.2, 0.0], dtype=np.float32)
+    for _ in range(1000):
+        runner.run(obs)
+    ts = np.empty(n)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        a = clock()
+        runner.run(obs)
+        ts[i] = clock() - a
+    p50, p99 = np.percentile(ts / 1e3, [50, 99])
+    return {"p50": float(p50), "p99": float(p99)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="5 s per measurement instead of 60 s")
+    ap.add_argument("--seconds", type=float, default=None, help="seconds per measurement (default 60)")
+    ap.add_argument("--rates", default="500,1000", help="comma-separated loop rates, Hz")
+    args = ap.parse_args(argv)
+    seconds = args.seconds if args.seconds is not None else (5.0 if args.quick else 60.0)
+    rates = [float(r) for r in args.rates.split(",")]
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is in the dev extras
+        tqdm = None
+    kinds = ("spin", "controller", "controller_nolog")
+    jobs = [(r, kind) for r in rates for kind in kinds]
+    bar = tqdm(total=len(jobs), desc="bench.controller", file=sys.stderr) if tqdm else None
+    results: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as td:
+        for rate, kind in jobs:
+            key = f"{int(rate)}hz"
+            if bar:
+                bar.set_postfix_str(f"{key} {kind} {seconds:g}s")
+            if kind == "spin":
+                r = spin_floor(rate, seconds)
+            else:
+                r = controller_run(rate, seconds, Path(td) if kind == "controller" else None)
+            results.setdefault(key, {})[kind] = r
+            if bar:
+                bar.update(1)
+    if bar:
+        bar.close()
+    pol = policy_call_us()
+    vbus = virtual_bus_us()
+    out = {"bench": "controller", "seconds_per_measurement": seconds, "python": platform.python_version(),
+           "machine": platform.machine(), "policy_call_us": pol, "virtual_bus_frame_us": vbus, "rates": {}}
+    for key, r in results.items():
+        spin_p99 = r["spin"]["period_error_us"]["p99"]
+        c = r["controller"]
+        ratio = c["period_error_us"]["p99"] / spin_p99 if spin_p99 > 0 else float("inf")
+        out["rates"][key] = {
+            **r,
+            "period_error_p99_vs_spin": ratio,
+            "goal_compute_p50_le_50us": c["compute_us"]["p50"] <= 50.0,
+            "goal_period_p99_le_1.5x_spin": ratio <= 1.5,
+        }
+        print(f"{key}: compute p50 {c['compute_us']['p50']:.1f} us p99 {c['compute_us']['p99']:.1f} "
+              f"p99.9 {c['compute_us']['p99.9']:.1f} max {c['compute_us']['max']:.1f}; period error p99 "
+              f"{c['period_error_us']['p99']:.1f} us vs spin {spin_p99:.1f} us (x{ratio:.2f}); "
+              f"overruns {c['overruns']}/{c['cycles']}; frames received {c['frames_received']} "
+              f"logged {c['frames_logged']}")
+        n = r["controller_nolog"]
+        print(f"{key} without MCAP logging: compute p50 {n['compute_us']['p50']:.1f} us p99 "
+              f"{n['compute_us']['p99']:.1f}; period error p99 {n['period_error_us']['p99']:.1f} us")
+    print(f"policy call alone: p50 {pol['p50']:.2f} us, p99 {pol['p99']:.2f} us; virtual bus per frame: "
+          f"send {vbus['send']:.1f} us, recv {vbus['recv']:.1f} us")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
