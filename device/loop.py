@@ -146,7 +146,8 @@ class Controller:
         self.stats = TimingStats()
         self._inp = CycleInputs()
         lim = config.safety.sensor_limits
-        self._obs_limits = {k: v for k, v in lim.items() if k in OBSERVATION_NAMES}
+        self._obs_limits = [(OBSERVATION_NAMES.index(k), lo, hi, k) for k, (lo, hi) in lim.items()
+                            if k in OBSERVATION_NAMES]
         self._si_limits = {k: v for k, v in lim.items() if k not in OBSERVATION_NAMES}
         # ids
         fid = codec.frame_id
@@ -207,9 +208,12 @@ class Controller:
         if lg is not None:
             try:
                 lg.log(topic, t_ns, msg)
-            except Exception as exc:  # the logger must never take the loop down
-                self.logger = None
-                print(f"afo-device: logging disabled after error: {exc!r}", file=sys.stderr)
+            except Exception as exc:  # noqa: BLE001 - the logger must never take the loop down
+                self._logger_failed(exc)
+
+    def _logger_failed(self, exc: BaseException) -> None:
+        self.logger = None
+        print(f"afo-device: logging disabled after error: {exc!r}", file=sys.stderr)
 
     def _flush_transitions(self) -> None:
         tr = self.safety.transitions
@@ -263,6 +267,7 @@ class Controller:
         check = self.counters.check
         sensor_ids = self._sensor_ids
         logging = self.logger is not None
+        lg_log = self.logger.log if logging else None
         for _ in range(self.config.realtime.max_frames_per_cycle):
             try:
                 msg = recv(timeout=0)
@@ -289,8 +294,12 @@ class Controller:
                 if verdict.kind == "repeated":
                     continue
             elif logging:
-                self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": True,
-                                              "error": None})
+                try:
+                    lg_log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": True,
+                                               "error": None})
+                except Exception as exc:  # noqa: BLE001 - the logger must never take the loop down
+                    self._logger_failed(exc)
+                    logging = False
             if arb in sensor_ids:
                 sample = self.assembler.add(dec.name, dec.sample_id, dec.signals, now_ns)
                 if sample is not None:
@@ -386,9 +395,14 @@ class Controller:
         elif not math.isfinite(sum(pol_obs)):
             i = next(i for i, v in enumerate(pol_obs) if not math.isfinite(v))
             inp.non_finite = f"observation {OBSERVATION_NAMES[i]}"
-        inp.out_of_range = first_limit_violation(self.observation.named, self._obs_limits) or (
-            first_limit_violation(si, self._si_limits)
-        )
+        inp.out_of_range = None
+        for i, lo, hi, name in self._obs_limits:
+            v = obs[i]
+            if not lo <= v <= hi:
+                inp.out_of_range = f"{name}={v:.4g} outside [{lo:g}, {hi:g}]"
+                break
+        else:
+            inp.out_of_range = first_limit_violation(si, self._si_limits)
         inp.policy_error = None
         raw = 0.0
         if inp.non_finite is None:

@@ -261,7 +261,7 @@ class ObservationBuilder:
 
     `update()` must see every consistent sample in order (the velocity filter integrates them).
     `si` holds the last physical SI values (rad, rad/s, N, N*m) plus the derived orthosis velocity;
-    `named` maps the observation names to the last observation values (rad, rad/s, BW).
+    `named()` maps the observation names to the last observation values (rad, rad/s, BW).
     """
 
     def __init__(self, sensors: SensorConfig, calibration: Calibration) -> None:
@@ -280,7 +280,6 @@ class ObservationBuilder:
         self._affine = [(ch(n).scale, ch(n).offset) for n in OBSERVATION_NAMES]
         self.si: dict[str, float] = {}
         self.values: list[float] = [0.0] * len(OBSERVATION_NAMES)
-        self.named: dict[str, float] = dict.fromkeys(OBSERVATION_NAMES, 0.0)
         self.t_s = 0.0
 
     def _advance_time(self, sample: Sample) -> float:
@@ -316,12 +315,10 @@ class ObservationBuilder:
         else:
             grf_l = 0.0
         raw = (angle, vel, angle, vel, grf_r, 0.0, grf_l, 0.0)
-        aff = self._affine
-        out = self.values
-        named = self.named
-        for i in range(8):
-            s, o = aff[i]
-            out[i] = v = s * raw[i] + o
-            named[OBSERVATION_NAMES[i]] = v
+        self.values = out = [s * x + o for (s, o), x in zip(self._affine, raw)]
         self.si = si
         return out
+
+    def named(self) -> dict[str, float]:
+        """The last observation by name."""
+        return dict(zip(OBSERVATION_NAMES, self.values))

@@ -107,7 +107,7 @@ def test_observation_fill_rules_calibration_and_bw():
     b = ObservationBuilder(SensorConfig(left_grf="zero"), cal)
     heel, fore = fsr_code(300.0), fsr_code(120.0)
     obs = b.update(Sample(0, 0, frames_for(0.1, heel, fore)))
-    assert len(obs) == 8 and list(b.named) == list(OBSERVATION_NAMES)
+    assert len(obs) == 8 and list(b.named()) == list(OBSERVATION_NAMES)
     angle = b.si["orthosis_angle"]
     grf = b.si["grf_r_total"] / bw
     assert grf == pytest.approx(420.0 / bw, rel=0.01)
