@@ -102,6 +102,15 @@ class SpringTrackingDriver:
         self._idx = np.array([self.coords.index(n) for n in names])
         self._tx = self.coords.index("pelvis_tx")
         self._ty = self.coords.index("pelvis_ty")
+        # one period of the sprung targets, sampled at 1 ms, for a cheap per-step lookup (the reference
+        # pelvis_tx drifts ~3 mm per cycle; the table makes it exactly periodic)
+        self._period = float(self.reference.period)
+        n = max(2, int(round(self._period / 0.001)))
+        ts = np.arange(n + 1) * (self._period / n)
+        tab = np.array([self.target(t)[0][self._idx] for t in ts])
+        k_tx = int(np.flatnonzero(self._idx == self._tx)[0])
+        tab[:, k_tx] -= self.ground_speed * ts                 # the treadmill drift is added back in act
+        self._tab, self._n, self._k_tx = tab, n, k_tx
 
     def target(self, t: float) -> tuple[np.ndarray, np.ndarray, None]:
         """Reference (q, qd, None) of the independent coordinates at t, on this model's floor."""
@@ -124,8 +133,15 @@ class SpringTrackingDriver:
             model.dof_damping[model.jnt_dofadr[ty]] = 0.1 * self.vertical_support
 
     def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
-        model.qpos_spring[self._qadr] = self.target(t)[0][self._idx]
-        return np.zeros(len(MUSCLES))
+        x = (t % self._period) / self._period * self._n
+        i = min(int(x), self._n - 1)
+        f = x - i
+        q = self._tab[i] * (1.0 - f) + self._tab[i + 1] * f
+        q[self._k_tx] += self.ground_speed * t
+        model.qpos_spring[self._qadr] = q
+        return self._zeros
+
+    _zeros = np.zeros(len(MUSCLES))
 
 
 class MujocoPlant:
