@@ -4,6 +4,8 @@ free-running (its own paced `run()` in another thread), over a python-can virtua
 For each rate (500 Hz and 1 kHz; MCU rate = control rate) it runs DURATION seconds and reports the
 achieved rates, deadline misses on both sides and the end-to-end latency distribution (last sensor
 frame of a sample sent by the MCU -> the ACT_COMMAND computed from it on the bus).
+`--transport remote` puts the simulator in a second process (`afo-hil serve --bus remote`, loopback
+python-can-remote) instead of a second thread.
 
     python -m bench.hil_realtime            # 60 s per rate
     python -m bench.hil_realtime --quick    # 5 s per rate
@@ -92,11 +94,57 @@ def run_rate(rate_hz: float, duration_s: float) -> dict:
     }
 
 
+def run_rate_remote(rate_hz: float, duration_s: float) -> dict:
+    """Simulator in a child process over python-can-remote on 127.0.0.1; device controller here."""
+    import subprocess
+    import sys
+
+    from device.loop import build_controller
+    from hil_sim.demo import RulePolicy, _peek_device_config, load_device_config, resolve_policy
+
+    base = _peek_device_config()
+    policy_path, policy_desc = resolve_policy(None, base)
+    serve_s = duration_s + base.safety.fade_out_s + 8.0
+    proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "serve", "--bus", "remote", "--plant", "playback",
+                             "--rate", str(rate_hz), "--duration", str(serve_s)],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        bus = json.loads(proc.stdout.readline())["device_bus"]
+        cfg = load_device_config(bus, policy_path, base.logging.dir)
+        cfg = dataclasses.replace(cfg, rate_hz=rate_hz, sensors=dataclasses.replace(cfg.sensors, mcu_rate_hz=rate_hz))
+        ctl = build_controller(cfg, policy=RulePolicy() if policy_path is None else None)
+        s = ctl.run(duration_s=duration_s)
+        ctl.bus.shutdown()
+        out, _ = proc.communicate(timeout=serve_s + 30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    mcu = json.loads(out.strip().splitlines()[-1])
+    timing = s.timing.as_dict() if s.timing else {}
+    return {
+        "rate_hz": rate_hz, "duration_s": duration_s, "transport": "remote", "policy": policy_desc,
+        "mcu": {"ticks": mcu["ticks"], "achieved_hz": round(mcu["achieved_hz"], 2),
+                "missed_deadlines": mcu["missed"], "lateness_us": mcu["lateness_us"]},
+        "device": {"cycles": timing.get("cycles"),
+                   "achieved_hz": round(timing.get("cycles", 0) / (duration_s + cfg.safety.fade_out_s), 2),
+                   "missed_deadlines": timing.get("missed_deadlines"), "overruns": timing.get("overruns"),
+                   "period_error_us": timing.get("period_error_us"), "compute_us": timing.get("compute_us"),
+                   "final_state": s.final_state, "faults": [s.final_reason] if s.faults else []},
+        "frames": {"mcu_sent": mcu["mcu"]["frames_sent"], "device_received": s.frames_received,
+                   "device_sent": s.frames_sent, "mcu_received": mcu["mcu"]["frames_received"],
+                   "e2e_errors": s.e2e_errors},
+        "latency_us": {k: (round(v, 1) if isinstance(v, float) else v) for k, v in mcu["latency_us"].items()},
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.hil_realtime", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="5 s per rate instead of 60 s")
     ap.add_argument("--duration", type=float, default=None, help="seconds per rate (overrides --quick)")
     ap.add_argument("--rates", default="500,1000", help="comma-separated rates in Hz")
+    ap.add_argument("--transport", choices=("thread", "remote"), default="thread",
+                    help="simulator in a second thread (virtual bus) or a second process (python-can-remote)")
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     from tqdm import tqdm
@@ -104,13 +152,13 @@ def main(argv: list[str] | None = None) -> None:
     results = []
     t0 = time.time()
     for rate in tqdm([float(r) for r in args.rates.split(",")], desc="hil_realtime", unit="rate"):
-        r = run_rate(rate, duration)
+        r = run_rate(rate, duration) if args.transport == "thread" else run_rate_remote(rate, duration)
         results.append(r)
         print(f"{rate:6.0f} Hz: MCU {r['mcu']['achieved_hz']} Hz ({r['mcu']['missed_deadlines']} missed), "
               f"device {r['device']['achieved_hz']} Hz ({r['device']['missed_deadlines']} missed, "
               f"{r['device']['overruns']} overruns), latency p50 {r['latency_us'].get('p50')} "
               f"p99 {r['latency_us'].get('p99')} max {r['latency_us'].get('max')} us", flush=True)
-    print(json.dumps({"bench": "hil_realtime", "machine": platform.platform(), "python": platform.python_version(),
+    print(json.dumps({"bench": "hil_realtime", "transport": args.transport, "machine": platform.platform(), "python": platform.python_version(),
                       "duration_s_per_rate": duration, "wall_s": round(time.time() - t0, 1), "results": results}))
 
 

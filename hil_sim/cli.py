@@ -14,6 +14,7 @@ Exit codes: 0 ok, 1 the run ended with a fault or an error, 2 bad arguments / co
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -84,8 +85,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if server:
             server.stop()
         return _fail(str(exc))
-    mcu = McuEmulator(bus, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, faults)
-    rt = RealtimeMcu(plant, mcu, hil.mcu.rate_hz)
+    mcu_cfg = dataclasses.replace(hil.mcu, rate_hz=args.rate) if args.rate else hil.mcu
+    mcu = McuEmulator(bus, plant, SensorSuite(hil.sensors, hil.seed), mcu_cfg, faults)
+    rt = RealtimeMcu(plant, mcu, mcu_cfg.rate_hz)
     print(json.dumps({"serving": plant_name, "device_bus": device_bus_dict(transport, server.url if server else None)}),
           flush=True)
     stop = threading.Event()
@@ -101,7 +103,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         bus.shutdown()
         if server:
             server.stop()
+    from hil_sim.demo import latency_stats_us
+
     print(json.dumps({"mcu": mcu.stats.__dict__, "ticks": rt.stats.ticks, "missed": rt.stats.missed,
+                      "achieved_hz": rt.stats.achieved_rate_hz, "rate_hz": mcu_cfg.rate_hz,
+                      "lateness_us": latency_stats_us([x * 1e3 for x in rt.stats.lateness_us]),
+                      "latency_us": latency_stats_us(mcu.latencies_ns),
                       "faults": [r.to_dict() for r in faults.records]}), flush=True)
     return 1 if rt.error else 0
 
@@ -130,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--interface", default="socketcan", help="real: python-can interface (socketcan, pcan, slcan)")
     s.add_argument("--bitrate", type=int, default=None)
     s.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    s.add_argument("--rate", type=float, default=None, help="MCU rate, Hz (default: the HIL config's)")
     s.add_argument("--severity", type=float, default=87.5)
     s.add_argument("--faults", default=None)
     s.add_argument("--plant", choices=("auto", "mujoco", "playback"), default=None)

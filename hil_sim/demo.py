@@ -371,9 +371,12 @@ def run_pass(name: str, *, duration_s: float, hil: HilConfig, severity_pct: floa
     from device.loop import build_controller
     from device.protocol import load_contract
 
+    transport = hil.bus
+    if mode == "lockstep" and transport.kind != "virtual":
+        raise DemoError(f"lockstep needs the in-process virtual bus (frames must arrive before each step); "
+                        f"bus.kind is {transport.kind!r}: use --realtime, or `afo-hil serve` for a separate controller")
     plant, plant_name = make_plant(plant_kind, hil, severity_pct, seed)
     table = table or load_gait_table(hil.playback)
-    transport = hil.bus
     server = None
     if transport.kind == "virtual":
         _channel_seq[0] += 1
