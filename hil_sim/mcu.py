@@ -111,6 +111,7 @@ class McuEmulator:
         self.mode = McuMode.BOOT
         self.t_boot = t
         self._now = t
+        self._boot_s = self.cfg.boot_s
         self.flags = 0
         self.counters = {n: 0 for n in self._ids}
         self.sample_id = 0
@@ -226,6 +227,8 @@ class McuEmulator:
                 self.poll_latencies_ns.append(int((now - sent) * 1e9))
                 if stamp and sent <= stamp <= now:
                     self.latencies_ns.append(int((stamp - sent) * 1e9))
+            if self.mode is not McuMode.ACTIVE:
+                self.stats.commands_ignored += 1
             self.last_command_t = t
             self.command = float(s["Command"])
             self.valve = int(s["Valve"])
@@ -257,7 +260,7 @@ class McuEmulator:
     # ------------------------------------------------------------------ state machine + actuator
     def _supervise(self, t: float) -> None:
         if self.mode is McuMode.BOOT:
-            if t - self.t_boot >= getattr(self, "_boot_s", self.cfg.boot_s):
+            if t - self.t_boot >= self._boot_s:
                 self.mode = McuMode.READY
             return
         if self.mode is McuMode.ACTIVE:

@@ -86,6 +86,7 @@ def test_sensor_frames_share_sample_ids_at_the_mcu_rate(rig):
 def test_commands_drive_the_actuator_only_when_enabled(rig):
     rig.tick(30, enable=False, command=0.8)
     assert rig.mcu.mode is McuMode.READY and rig.plant.truth().cable_force == 0.0
+    assert rig.mcu.stats.commands_ignored == 30
     rig.tick(100, command=0.8)
     assert rig.mcu.mode is McuMode.ACTIVE
     assert rig.plant.truth().cable_force > 0.5 * 600 * 0.8
