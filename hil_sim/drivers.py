@@ -30,9 +30,13 @@ LEG_DOFS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "
 
 
 class HumanDriver(Protocol):
+    """What `hil_sim.physics_plant.MujocoPlant` and the training envs call."""
+
     def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray: ...
 
-    def reset(self) -> None: ...
+    def reset(self, model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> None: ...
+
+    def phase(self, t: float) -> float: ...
 
 
 # ----------------------------------------------------------------------------- coordinates
@@ -278,7 +282,12 @@ class TrackingDriver:
         s.act[self._imuscles] = 0.0
         return s
 
-    def reset(self) -> None:
+    def phase(self, t: float) -> float:
+        """Gait phase 0..1 of the reference at time t (MujocoPlant reports it as gait_phase)."""
+        return float(self.reference.phase(t))
+
+    def reset(self, model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> None:
+        """Forget the warm start and the residual bookkeeping (the plant zeroes qfrc_applied on reset)."""
         self._residual_applied[:] = 0.0
         self._last_a[:] = self.gains.min_activation
         self.last_residual[:] = 0.0
@@ -389,8 +398,11 @@ class PlaybackDriver:
         self.ground_offset = ground_offset
         self.ground_speed = ground_speed
 
-    def reset(self) -> None:
+    def reset(self, model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> None:
         pass
+
+    def phase(self, t: float) -> float:
+        return float(self.reference.phase(t))
 
     def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return TrackingDriver.target(self, t)  # same offsets/speed handling
@@ -428,7 +440,7 @@ class OnnxPolicyDriver:
             raise ValueError(f"{path}: input width {width}, a pi_human takes the 37-dim human observation")
         self.observe = observe
 
-    def reset(self) -> None:
+    def reset(self, model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> None:
         pass
 
     def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:

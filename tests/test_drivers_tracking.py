@@ -12,6 +12,7 @@ from hil_sim.drivers import (
     bounded_least_squares,
     excitation_for_activation,
     ground_alignment,
+    ground_height_profile,
 )
 from hil_sim.reference import COORDINATES, ReferenceGait
 from training.sim_adapter import Sim, SimConfig
@@ -25,8 +26,9 @@ def ref():
 def _driver(sim, ref, **kw):
     fr = [sim.model.geom(f"foot_r_{k}").id for k in range(3)]
     fl = [sim.model.geom(f"foot_l_{k}").id for k in range(3)]
-    off, spd = ground_alignment(sim.model, ref, fr, fl)
-    return TrackingDriver(sim.model, ref, ground_offset=off, ground_speed=spd, **kw)
+    _off, spd = ground_alignment(sim.model, ref, fr, fl)
+    profile = ground_height_profile(sim.model, ref, fr + fl)
+    return TrackingDriver(sim.model, ref, ground_offset=lambda t: profile(t) - 0.005, ground_speed=spd, **kw)
 
 
 def test_bounded_least_squares_matches_known_solutions():
@@ -119,7 +121,9 @@ def test_tracking_driver_30_seconds_contact_stability(ref):
     sim = Sim(SimConfig(orthosis=True))
     drv = _driver(sim, ref)
     t, err = _walk(sim, drv, 30.0)
-    assert t == pytest.approx(30.0)
+    assert t == pytest.approx(30.0), f"fell after {t:.2f} s"
+    ankle = drv.coords.index("ankle_angle_r")
+    assert np.rad2deg(np.sqrt(np.mean(err[:, ankle] ** 2))) < 15.0
 
 
 def test_residual_scale_zero_applies_no_support(ref):
@@ -168,3 +172,31 @@ def test_onnx_policy_driver_runs_a_real_session(tmp_path):
     bad.write_bytes(b"not onnx")
     with pytest.raises(ValueError, match="afo-export"):
         OnnxPolicyDriver(str(bad), observe=lambda m, d, t: np.zeros(37))
+
+
+def test_tracking_driver_runs_inside_the_physics_plant(ref):
+    """Interop with hil_sim.physics_plant.MujocoPlant (Hunt-Crossley feet, EFM cuff, pneumatic actuator):
+    the driver thinks with a healthy internal model, the plant is weakened."""
+    from hil_sim.drivers import healthy_internal_model
+    from hil_sim.model import ModelVariant
+    from hil_sim.physics_plant import MujocoPlant
+
+    plant = MujocoPlant(ModelVariant.soleus(87.5))
+    m, d = plant.model, plant.data
+    fr = [m.geom(f"hc_r_{n}").id for n in ("heel", "fore", "toe")]
+    fl = [m.geom(f"hc_l_{n}").id for n in ("heel", "fore", "toe")]
+    _off, spd = ground_alignment(m, ref, fr, fl)
+    profile = ground_height_profile(m, ref, fr + fl)
+    im = healthy_internal_model(m)
+    soleus = im.actuator("soleus_r").id
+    assert im.actuator_gainprm[soleus, 2] == pytest.approx(m.actuator_gainprm[m.actuator("soleus_r").id, 2] / 0.125)
+    drv = TrackingDriver(m, ref, ground_offset=lambda t: profile(t) - 0.003, ground_speed=spd, internal_model=im,
+                         control_dt=plant.dt)
+    plant.driver = drv
+    q, qd, _ = drv.target(0.0)
+    drv.coords.set_state(d, q, qd)
+    d.qpos[m.joint("orthosis_joint").qposadr[0]] = d.qpos[m.joint("ankle_angle_r").qposadr[0]]
+    mujoco.mj_forward(m, d)
+    plant.step(100)
+    assert np.isfinite(d.qpos).all() and not plant.fallen
+    assert plant.truth().gait_phase == pytest.approx(ref.phase(plant.time))
