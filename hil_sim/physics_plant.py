@@ -216,22 +216,12 @@ class MujocoPlant:
         self.reset(seed)
 
     def _setup_efm_kernel(self) -> None:
-        """Preallocated buffers for `hil_sim.efm`'s compiled kernel (same law as `EfmMesh.contact`,
-        without its per-call allocation); None when the EFM runs on numpy."""
-        import hil_sim.efm as efm_mod
+        """Allocation-free EFM evaluation of both shin spheres (`hil_sim.efm.EfmBatch`)."""
+        from hil_sim.efm import EfmBatch
 
-        e = self._efm
-        fn = getattr(e, "_fn", None)
-        self._efm_kernel = None
-        if fn is None or not hasattr(efm_mod, "_N_IN"):
-            return
-        self._efm_in = np.zeros((2, efm_mod._N_IN))
-        self._efm_out = np.zeros((2, efm_mod._N_OUT))
-        self._efm_in[:, 3] = self._shin_radii        # reference point columns 10:13 stay 0 (cuff origin)
-        self._efm_args = (e.n_faces, e.centroids.ctypes.data, e.areas.ctypes.data, e._lo.ctypes.data,
-                          e._hi.ctypes.data, 2, self._efm_in.ctypes.data, e._par.ctypes.data,
-                          self._efm_out.ctypes.data)
-        self._efm_kernel = fn
+        self._efm_batch = EfmBatch(self._efm, 2)
+        self._efm_batch.radii[:] = self._shin_radii
+        self._efm_batch.ref_points[:] = 0.0          # moments about the cuff-frame origin
 
     def _default_driver(self):
         """The reference-driven spring walk (stable, cheap); a passive human if the reference is missing."""
@@ -402,16 +392,13 @@ class MujocoPlant:
     def _efm_contact(self, c_loc: list, v_loc: list, w_loc: list) -> tuple[list, list]:
         """EFM forces on the two shin spheres [[fx, fy, fz] x2] and their summed moment [mx, my, mz] about
         the cuff origin, all in the cuff frame (inputs: local centres, velocities, angular velocity)."""
-        if self._efm_kernel is not None:
-            bi, bo = self._efm_in, self._efm_out
-            bi[:, 0:3] = c_loc
-            bi[:, 4:7] = v_loc
-            bi[:, 7:10] = w_loc
-            self._efm_kernel(*self._efm_args)
-            out = bo[:, 0:6].tolist()
-            return [out[0][0:3], out[1][0:3]], [out[0][3] + out[1][3], out[0][4] + out[1][4], out[0][5] + out[1][5]]
-        res = self._efm.contact(np.array(c_loc), self._shin_radii, np.array(v_loc), np.array(w_loc), np.zeros(3))
-        return res.force.tolist(), res.torque.sum(axis=0).tolist()
+        b = self._efm_batch
+        b.centers[:] = c_loc
+        b.velocities[:] = v_loc
+        b.angular_velocities[:] = w_loc
+        b.run()
+        out = b.outputs[:, 0:6].tolist()
+        return [out[0][0:3], out[1][0:3]], [out[0][3] + out[1][3], out[0][4] + out[1][4], out[0][5] + out[1][5]]
 
     def _apply_cuff_contact(self) -> None:
         """EFM between the cuff mesh (Lower) and the two shin spheres, applied to tibia and Lower.
