@@ -107,7 +107,7 @@ class SensorConfig:
     left_grf: Literal["mirror", "zero", "fsr"] = "mirror"
     default_stride_s: float = field(default=1.1, metadata=_check(gt=0.2, le=5.0))
     heel_strike_bw: float = field(default=0.2, metadata=_check(gt=0))
-    mcu_rate_hz: Union[float, None] = field(default=None, metadata=_check(gt=0))
+    mcu_rate_hz: Union[float, None] = field(default=None, metadata=_check(gt=0))  # null: estimated
     required_frames: tuple[str, ...] = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT")
 
 

@@ -25,7 +25,7 @@ sensors:
   left_grf: mirror                # mirror | zero | fsr
   default_stride_s: 1.1           # stride period until heel strikes measure it
   heel_strike_bw: 0.2
-  mcu_rate_hz: null               # null: sample spacing from arrival times
+  mcu_rate_hz: null               # MCU sample rate; null: estimated from arrival times
   required_frames: [ENCODER, LOADCELL, FT_CUFF, FSR_RIGHT]
 
 safety:

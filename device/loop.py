@@ -132,8 +132,8 @@ class Controller:
         sensors = config.sensors
         optional = tuple(f for f in SENSOR_FRAMES if f not in sensors.required_frames)
         self.assembler = SampleAssembler(sensors.required_frames, optional)
-        self.observation = ObservationBuilder(sensors, self.calibration)
         nominal_dt = 1.0 / (sensors.mcu_rate_hz or config.rate_hz)
+        self.observation = ObservationBuilder(sensors, self.calibration, nominal_dt)
         self.delay: DelayCompensator = make_compensator(
             config.delay,
             self.calibration.actuator.delay_s,
@@ -380,8 +380,7 @@ class Controller:
             safety.fault(now_ns, f"internal error while sending: {type(exc).__name__}: {exc}")
         self._flush_transitions()
         self.cycle += 1
-        out = self.last_output
-        out.command, out.valve, out.state, out.sample_id = command, valve, safety.state, self.sample_id
+        out = self.last_output = CycleOutput(command, valve, safety.state, self.sample_id)
         return out
 
     def _evaluate(self, now_ns: int, inp: CycleInputs) -> None:
@@ -407,7 +406,13 @@ class Controller:
         raw = 0.0
         if inp.non_finite is None:
             try:
-                raw = float(self.policy.run(pol_obs)[0])
+                policy = self.policy
+                buf = getattr(policy, "obs_buffer", None)
+                if buf is not None:  # device.policy.PolicyRunner: write in place, skip a copy
+                    buf[:] = pol_obs
+                    raw = float(policy.run_in_place()[0])
+                else:
+                    raw = float(policy.run(pol_obs)[0])
             except Exception as exc:  # noqa: BLE001 - any policy failure is a fault, not a crash
                 inp.policy_error = f"{type(exc).__name__}: {exc}"
             else:

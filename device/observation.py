@@ -264,7 +264,7 @@ class ObservationBuilder:
     `named()` maps the observation names to the last observation values (rad, rad/s, BW).
     """
 
-    def __init__(self, sensors: SensorConfig, calibration: Calibration) -> None:
+    def __init__(self, sensors: SensorConfig, calibration: Calibration, nominal_dt_s: float = 0.002) -> None:
         self.sensors = sensors
         self.calibration = calibration
         self.body_weight_n = calibration.body_weight_n
@@ -273,6 +273,9 @@ class ObservationBuilder:
         self.stride = StrideTracker(sensors.heel_strike_bw, sensors.default_stride_s)
         self._mirror = _Mirror()
         self._mcu_dt = None if sensors.mcu_rate_hz is None else 1.0 / sensors.mcu_rate_hz
+        self._nominal_dt = nominal_dt_s
+        self._period_est: Optional[float] = None
+        self._est_from: tuple[int, int] = (0, 0)
         self._last_id: Optional[int] = None
         self._t_s = 0.0
         self._last_t_ns: Optional[int] = None
@@ -283,16 +286,32 @@ class ObservationBuilder:
         self.t_s = 0.0
 
     def _advance_time(self, sample: Sample) -> float:
-        """Sample time (s since the first sample) and spacing dt (s)."""
+        """Advance the sample clock; returns the spacing dt (s) to the previous sample.
+
+        dt = (sample-id steps) x MCU sample period. The period is `sensors.mcu_rate_hz` when set,
+        else estimated from arrival times over sample-id steps (samples drained in the same control
+        period arrive together, so arrival-time differences alone would read 0 for all but one).
+        """
+        sid, t_ns = sample.sample_id, sample.t_ns
         if self._last_t_ns is None:
-            self._last_t_ns, self._last_id = sample.t_ns, sample.sample_id
+            self._last_t_ns, self._last_id, self._est_from = t_ns, sid, (t_ns, 0)
             return 0.0
-        if self._mcu_dt is not None:
-            steps = (sample.sample_id - self._last_id) % SAMPLE_ID_MOD
-            dt = steps * self._mcu_dt
-        else:
-            dt = (sample.t_ns - self._last_t_ns) * 1e-9
-        self._last_t_ns, self._last_id = sample.t_ns, sample.sample_id
+        steps = (sid - self._last_id) % SAMPLE_ID_MOD
+        self._last_t_ns, self._last_id = t_ns, sid
+        period = self._mcu_dt
+        if period is None:
+            t_from, n_from = self._est_from
+            n = n_from + steps
+            span = t_ns - t_from
+            if span >= 20_000_000 and n > 0:  # re-estimate over >= 20 ms of samples
+                measured = span * 1e-9 / n
+                est = self._period_est
+                self._period_est = measured if est is None else 0.9 * est + 0.1 * measured
+                self._est_from = (t_ns, 0)
+            else:
+                self._est_from = (t_from, n)
+            period = self._period_est if self._period_est is not None else self._nominal_dt
+        dt = steps * period
         self._t_s += dt
         return dt
 

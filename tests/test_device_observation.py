@@ -172,3 +172,19 @@ def test_stride_tracker():
             strikes.append(t)
     assert np.allclose(np.diff(strikes), 1.2, atol=0.003)
     assert tr.stride_s == pytest.approx(1.2, abs=0.003)
+
+
+def test_sample_clock_from_ids_when_samples_arrive_in_batches():
+    # a 1 kHz MCU read by a 500 Hz loop: two samples per drain share one arrival time
+    b = ObservationBuilder(SensorConfig(velocity_cutoff_hz=15.0), Calibration(), nominal_dt_s=0.002)
+    w = 2 * math.pi * 1.0
+    lag = math.sqrt(2) / (2 * math.pi * 15.0)
+    errs = []
+    for k in range(4000):
+        t = k * 0.001
+        arrival = (k // 2) * 2_000_000 + 1_500_000
+        obs = b.update(Sample(k % 4096, arrival, frames_for(0.3 * math.sin(w * t), 0, 0, sid=k % 4096)))
+        if k > 2000:
+            errs.append(obs[3] - 0.3 * w * math.cos(w * (t - lag)))
+    assert b.t_s == pytest.approx(3.999, abs=0.03)  # keeps real time (the first 20 ms use the nominal)
+    assert np.max(np.abs(errs)) < 0.03 * 0.3 * w
