@@ -140,6 +140,9 @@ def test_stage2_checkpoint_resume_round_trip_and_eval(tmp_path):
         assert k in rep
     assert set(rep["masking_relevance"]) == set(ORTHOSIS_OBSERVATION_NAMES)
     assert (out / "stage2_gait.png").stat().st_size > 1000
+    assert len(rep["gait_cycle"]["assist_torque_nm"]) == 50
+    fig = tmp_path / "sev.png"
+    assert main(["figure", str(out / "report.json"), "--out", str(fig)]) == 0 and fig.stat().st_size > 1000
 
 
 def test_stage1_fast_path_smoke_and_eval(tmp_path):

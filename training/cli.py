@@ -4,6 +4,7 @@
     afo-train stage2 --severity 87.5 --config training/configs/stage2.yaml [--steps N] [--run-dir DIR]
     afo-train eval stage1 POLICY --out DIR [--duration 10]
     afo-train eval stage2 POLICY --severity 87.5 --out DIR [--duration 10]
+    afo-train figure REPORT.json [REPORT.json ...] --out severities.png
 
 Training resumes from the newest checkpoint in the run directory. Errors exit 1 with a message.
 """
@@ -34,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--severity", type=float, default=87.5)
     e.add_argument("--duration", type=float, default=10.0)
     e.add_argument("--config", default=None, help="training YAML whose env settings to evaluate with")
+    f = sub.add_parser("figure", help="one Fig. 6/8/9-style figure across Stage 2 severities")
+    f.add_argument("reports", nargs="+", help="Stage 2 report.json files")
+    f.add_argument("--out", required=True, help="PNG to write")
     return p
 
 
@@ -59,6 +63,12 @@ def main(argv: list[str] | None = None) -> int:
             final = train(cfg, args.config, args.steps)
             print(json.dumps({"ok": True, "checkpoint": str(final), "run_dir": cfg.run_dir}))
             return 0
+        if args.cmd == "figure":
+            from training.evaluate import plot_severities
+
+            plot_severities(args.reports, args.out)
+            print(json.dumps({"ok": True, "figure": args.out}))
+            return 0
         from training.evaluate import evaluate_stage1, evaluate_stage2
 
         env_cfg = load_config(args.config).env if args.config else None
@@ -68,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             rep = evaluate_stage1(args.policy, args.out, args.duration, env_cfg)
         print(json.dumps({k: v for k, v in rep.items() if not isinstance(v, dict)}))
         return 0
-    except (ConfigError, FileNotFoundError, ValueError) as exc:
+    except (ConfigError, FileNotFoundError, ValueError, KeyError) as exc:
         print(f"afo-train: error: {exc}", file=sys.stderr)
         return 1
 

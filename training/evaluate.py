@@ -128,8 +128,16 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
             np.mean(assisted["residual"], axis=0).tolist() if assisted["t"].size else None),
         "model": "training.sim_adapter stand-in (MuJoCo soft foot contact, cable-equivalent orthosis, no EFM)",
         "masking_relevance": relevance,
+        "gait_cycle": {                     # 50 phase bins (0..98 %), NaN where no sample
+            "ankle_deg": np.rad2deg(_phase_bins(assisted["phase"], assisted["ankle"])).tolist() if assisted["t"].size else [],
+            "ankle_unassisted_deg": np.rad2deg(_phase_bins(unassisted["phase"], unassisted["ankle"])).tolist() if unassisted["t"].size else [],
+            "assist_torque_nm": torque_bins.tolist() if assisted["t"].size else [],
+            "phri_x_bw": _phase_bins(assisted["phase"], assisted["phri_x"]).tolist() if assisted["t"].size else [],
+            "phri_y_bw": _phase_bins(assisted["phase"], assisted["phri_y"]).tolist() if assisted["t"].size else [],
+            "action": _phase_bins(assisted["phase"], assisted["action"]).tolist() if assisted["t"].size else [],
+        },
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True).replace("NaN", "null"))
     _plot_stage2(out, env, assisted, unassisted)
     return report
 
@@ -201,3 +209,35 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
               "grf_vertical_corr": corr, "residual_support": 0.0}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def plot_severities(report_paths, out_png: str | Path) -> None:
+    """One figure across severities (Fig. 6/8/9 style) from Stage 2 report.json files."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hil_sim.reference import ReferenceGait
+
+    ref = ReferenceGait()
+    ph = np.linspace(0, 100, 50, endpoint=False)
+    fig, ax = plt.subplots(1, 4, figsize=(18, 4))
+    ax[0].plot(ph, [np.rad2deg(ref.at_phase(p / 100).joint("ankle_angle_r")) for p in ph], "k--", label="reference")
+    ax[1].plot(ph, [ref.at_phase(p / 100).moments[2] for p in ph], "k--", label="healthy ankle moment (ID)")
+    for path in report_paths:
+        rep = json.loads(Path(path).read_text())
+        gc, w = rep["gait_cycle"], rep["soleus_weakness_pct"]
+        f = lambda v: np.array([np.nan if x is None else x for x in v], dtype=float)  # noqa: E731
+        line, = ax[0].plot(ph, f(gc["ankle_deg"]), label=f"assisted w={w:g}%")
+        ax[0].plot(ph, f(gc["ankle_unassisted_deg"]), ":", color=line.get_color(), label=f"no assistance w={w:g}%")
+        ax[1].plot(ph, f(gc["assist_torque_nm"]), color=line.get_color(), label=f"assist w={w:g}%")
+        ax[2].plot(ph, f(gc["phri_x_bw"]), color=line.get_color(), label=f"x, w={w:g}%")
+        ax[3].plot(ph, f(gc["action"]), color=line.get_color(), label=f"w={w:g}%")
+    for a, title, yl in zip(ax, ("Right ankle (Fig. 6)", "Assistive torque (Fig. 8)", "pHRI x (Fig. 9)", "Action"),
+                            ("deg", "N*m", "BW", "0..1")):
+        a.set(title=title, xlabel="gait cycle %", ylabel=yl)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
