@@ -519,6 +519,9 @@ def run_demo(opts: DemoOptions) -> dict:
     if opts.mode not in ("lockstep", "realtime"):
         raise DemoError(f"mode must be lockstep or realtime, got {opts.mode!r}")
     hil = load_hil_config(opts.hil_config)
+    if opts.mode == "lockstep" and hil.bus.kind != "virtual":
+        raise DemoError(f"lockstep needs the in-process virtual bus; the HIL config's bus.kind is "
+                        f"{hil.bus.kind!r}: use --realtime, or `afo-hil serve` for a separate controller")
     seed = hil.seed if opts.seed is None else opts.seed
     plant_kind = choose_plant_kind(opts.plant or hil.plant_kind, hil, opts.severity_pct, seed)
     faults = load_fault_script(opts.faults) if opts.faults else []

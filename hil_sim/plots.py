@@ -55,7 +55,8 @@ def gait_cycle_plots(assisted: dict[str, np.ndarray], unassisted: dict[str, np.n
         ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
         fig.tight_layout()
         p = out_dir / name
         fig.savefig(p, dpi=110)
@@ -74,7 +75,8 @@ def gait_cycle_plots(assisted: dict[str, np.ndarray], unassisted: dict[str, np.n
     ax2 = ax.twinx()
     _band(ax2, split_cycles(assisted, "command"), "command (0..1)", "tab:gray", 1.0, ":")
     ax2.set_ylabel("actuator command")
-    ax2.legend(fontsize=8, loc="lower right")
+    if ax2.get_legend_handles_labels()[0]:
+        ax2.legend(fontsize=8, loc="lower right")
     finish(fig, ax, "assist_torque.png", "torque (N*m, plantarflexion -)", "Assistive torque and orthosis action")
 
     fig, ax = plt.subplots(figsize=(6, 4))
