@@ -166,3 +166,17 @@ def test_cli_reports_bad_config_clearly(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["stage1", "--config", "training/configs/stage2.yaml"]) == 1
     assert "use afo-train stage2" in capsys.readouterr().err
+
+
+def test_reset_clears_forces_left_by_the_previous_episode():
+    env = Stage2Env(EnvConfig(random_init_phase=False))
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step([0.2])
+    assert np.any(env.sim.data.qfrc_applied != 0.0)          # the driver's pelvis residual is applied
+    env.reset(seed=0)
+    assert np.all(env.sim.data.qfrc_applied == 0.0) and env.sim.assist_torque() == 0.0
+    first = [env.step([0.0])[0] for _ in range(5)]
+    env.reset(seed=0)
+    again = [env.step([0.0])[0] for _ in range(5)]
+    assert np.allclose(first, again)                         # episodes are reproducible after a reset

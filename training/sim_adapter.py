@@ -171,7 +171,10 @@ class Sim:
         if act is not None:
             d.act[self.muscle_ids] = act
         d.ctrl[:] = 0.0
+        d.qfrc_applied[:] = 0.0          # no stale residual / support forces from a previous episode
+        d.xfrc_applied[:] = 0.0
         self._cmd_queue.clear()
+        self._cmd_pending = 0.0
         self.orthosis_state = 0.0
         mujoco.mj_forward(self.model, d)
 
