@@ -38,7 +38,7 @@ def test_is_a_plant_and_truth_is_finite(standing):
 def test_static_standing_vertical_grf_sums_to_body_weight(standing):
     tr = standing.truth()
     total = tr.grf_r[1] + tr.grf_l[1]
-    assert total == pytest.approx(tr.body_weight, rel=0.01)
+    assert total == pytest.approx(tr.body_weight, rel=0.005)
     assert tr.grf_r_heel + tr.grf_r_fore == pytest.approx(tr.grf_r[1])
     assert abs(tr.grf_r[1] - tr.grf_l[1]) < 0.15 * tr.body_weight    # both feet carry weight
     assert not tr.fallen
