@@ -135,11 +135,15 @@ def main(argv: list[str] | None = None) -> int:
     held = MujocoPlant(variant, driver=PoseHoldDriver(support=HOLD_PELVIS))
     same = time_plant(held, spring_s)
 
-    from hil_sim.drivers import TrackingDriver
+    import hil_sim.drivers as drivers
 
     probe = MujocoPlant(variant)
     ref = SpringTrackingDriver(probe.model)
-    tracking = TrackingDriver(probe.model, ref.reference, ground_offset=ref.ground_offset, ground_speed=ref.ground_speed)
+    extra = {}
+    if hasattr(drivers, "healthy_internal_model"):      # the driver's contact-aware internal model
+        extra["internal_model"] = drivers.healthy_internal_model(probe.model)
+    tracking = drivers.TrackingDriver(probe.model, ref.reference, ground_offset=ref.ground_offset,
+                                      ground_speed=ref.ground_speed, **extra)
     full_plant = MujocoPlant(variant, driver=tracking)
     full = time_plant(full_plant, ours_s)
 
