@@ -52,8 +52,39 @@ class _Stats:
     sst: float
 
 
-def _lag_stats(segments: list[tuple[np.ndarray, np.ndarray]], alpha: float, lags: np.ndarray,
-               max_lag: int) -> _Stats:
+_TAIL = 1e-12  # impulse-response truncation of the first-order lag (relative weight left out)
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """One segment ready for fast lag scans: ``corr[L] = sum_k f[k] u[k - L]`` over the fit window
+    k in [max_lag, n), with u[j < 0] = u[0] (the lag starts in steady state)."""
+
+    u: np.ndarray
+    sf: float
+    sff: float
+    n: int
+    corr: np.ndarray
+
+
+def _prepare(u: np.ndarray, f: np.ndarray, max_lag: int, max_memory: int) -> _Prepared:
+    nn = u.size
+    fw = np.zeros(nn)
+    fw[max_lag:] = f[max_lag:]
+    pad = max_lag + max_memory
+    u_ext = np.concatenate((np.full(pad, u[0]), u))
+    size = 1 << int(np.ceil(np.log2(u_ext.size + nn)))
+    # c[m] = sum_j fw[j] u_ext[j + m'] ... computed as the correlation of fw with u_ext, then re-indexed
+    spec = np.fft.rfft(fw, size) * np.conj(np.fft.rfft(u_ext, size))
+    c = np.fft.irfft(spec, size)
+    # sum_k fw[k] u_ext[k + pad - L] = c[-(pad - L)] (circular index)
+    lags = np.arange(pad)
+    corr = c[(lags - pad) % size]
+    fv = f[max_lag:]
+    return _Prepared(u, float(fv.sum()), float(fv @ fv), int(fv.size), corr)
+
+
+def _lag_stats(prepared: list[_Prepared], alpha: float, lags: np.ndarray, max_lag: int) -> _Stats:
     """SSE, gain and offset of the LS fit F ~ K y[k - d] + c for each lag d (samples), all segments."""
     nl = lags.size
     n = 0.0
@@ -61,18 +92,25 @@ def _lag_stats(segments: list[tuple[np.ndarray, np.ndarray]], alpha: float, lags
     sy = np.zeros(nl)
     syy = np.zeros(nl)
     sfy = np.zeros(nl)
-    for u, f in segments:
-        y = first_order_lowpass(u, alpha, y0=float(u[0]))
-        fw = f[max_lag:]
-        n += fw.size
-        sf += float(fw.sum())
-        sff += float(fw @ fw)
+    for p in prepared:
+        u = p.u
         nn = u.size
-        for j, d in enumerate(lags):
-            yd = y[max_lag - d: nn - d]
-            sy[j] += yd.sum()
-            syy[j] += yd @ yd
-            sfy[j] += fw @ yd
+        y = first_order_lowpass(u, alpha, y0=float(u[0]))
+        n += p.n
+        sf += p.sf
+        sff += p.sff
+        # window sums of y[k - d] and y[k - d]^2 over k in [max_lag, nn) from cumulative sums
+        c1 = np.concatenate(([0.0], np.cumsum(y)))
+        c2 = np.concatenate(([0.0], np.cumsum(y * y)))
+        lo = max_lag - lags
+        hi = nn - lags
+        sy += c1[hi] - c1[lo]
+        syy += c2[hi] - c2[lo]
+        # sum_k f[k] y[k - d] = sum_m h[m] corr[d + m], h the lag's impulse response
+        m = min(p.corr.size - int(lags.max()), int(np.ceil(np.log(_TAIL) / np.log(alpha))) + 1 if alpha > 0 else 1)
+        h = (1.0 - alpha) * alpha ** np.arange(m)
+        win = np.lib.stride_tricks.sliding_window_view(p.corr, m)
+        sfy += win[lags] @ h
     var_y = syy - sy * sy / n
     cov = sfy - sf * sy / n
     sst = sff - sf * sf / n
@@ -123,8 +161,9 @@ def fit_actuator(segments: list[ActuatorSegment], max_delay_s: float = 0.3,
     # coarse: block means at ~5 ms, tau on a log grid, all lags
     q = max(1, int(round(0.005 / dt)))
     dtc = dt * q
-    coarse = [(_block_mean(s.u, q), _block_mean(s.f, q)) for s in segments]
     max_lag_c = int(np.ceil(max_delay_s / dtc))
+    mem_c = int(np.ceil(-np.log(_TAIL) * tau_range_s[1] / dtc)) + 1
+    coarse = [_prepare(_block_mean(s.u, q), _block_mean(s.f, q), max_lag_c, mem_c) for s in segments]
     lags_c = np.arange(max_lag_c + 1)
     taus = np.geomspace(tau_range_s[0], tau_range_s[1], 28)
     best = (np.inf, 0, 0)
@@ -139,7 +178,7 @@ def fit_actuator(segments: list[ActuatorSegment], max_delay_s: float = 0.3,
     half = int(np.ceil(2 * q + 0.01 / dt))
     lags = np.arange(max(0, d_center - half), d_center + half + 1)
     max_lag = int(lags.max())
-    full = [(s.u, s.f) for s in segments]
+    full = [_prepare(s.u, s.f, max_lag, int(np.ceil(-np.log(_TAIL) * tau_range_s[1] / dt)) + 1) for s in segments]
 
     def evaluate(tau: float) -> tuple[float, _Stats]:
         st = _lag_stats(full, float(np.exp(-dt / tau)), lags, max_lag)

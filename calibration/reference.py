@@ -7,6 +7,7 @@ data are installed; else the profile file shipped beside this module (made by
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,8 +75,9 @@ def complete_profiles(profiles: dict[str, np.ndarray], percent: np.ndarray, cycl
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def reference_from_hil_sim() -> ReferenceProfiles | None:
-    """Profiles sampled from hil_sim.reference.ReferenceGait, or None when it is not available."""
+    """Profiles sampled from hil_sim.reference.ReferenceGait, or None when it is not available (cached)."""
     try:
         from hil_sim.reference import ReferenceGait  # optional: the simulator package
     except ImportError:

@@ -36,10 +36,11 @@ def zero_order_hold(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray, be
     return out.astype(float)
 
 
-def first_order_lowpass(x: np.ndarray, alpha: float, y0: float = 0.0, block: int = 64) -> np.ndarray:
+def first_order_lowpass(x: np.ndarray, alpha: float, y0: float = 0.0, block: int | None = None) -> np.ndarray:
     """y[k] = alpha * y[k-1] + (1 - alpha) * x[k] (y[-1] = y0), vectorised in blocks.
 
-    Discrete first-order lag; for a time constant tau and step dt, alpha = exp(-dt / tau).
+    Discrete first-order lag; for a time constant tau and step dt, alpha = exp(-dt / tau). The block
+    length keeps alpha^-block below e^40 (default: as long as that allows, 8..2048 samples).
     """
     x = np.asarray(x, dtype=float)
     n = x.size
@@ -49,6 +50,8 @@ def first_order_lowpass(x: np.ndarray, alpha: float, y0: float = 0.0, block: int
         raise ValueError(f"alpha must be in [0, 1), got {alpha}")
     if alpha == 0.0:
         return x.copy()
+    if block is None:
+        block = int(np.clip(40.0 / -np.log(alpha), 8, 2048))
     nb = -(-n // block)
     xp = np.zeros(nb * block)
     xp[:n] = x

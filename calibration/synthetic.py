@@ -155,8 +155,13 @@ def _schema(fields: dict[str, str]) -> bytes:
 
 
 def write_synthetic_log(path: str | Path, cfg: SyntheticTrialConfig = SyntheticTrialConfig(),
-                        ref: ReferenceProfiles | None = None) -> SyntheticTruth:
-    """Write a synthetic trial as an MCAP device log; returns the ground truth."""
+                        ref: ReferenceProfiles | None = None, compression: str = "zstd",
+                        chunk_size: int = 1 << 20) -> SyntheticTruth:
+    """Write a synthetic trial as an MCAP device log; returns the ground truth.
+
+    ``compression`` (zstd | lz4 | none) and ``chunk_size`` (bytes) choose the MCAP chunking; the device
+    logger writes uncompressed 64 KiB chunks.
+    """
     truth, sensors, at, u = generate_signals(cfg, ref)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -166,7 +171,8 @@ def write_synthetic_log(path: str | Path, cfg: SyntheticTrialConfig = SyntheticT
     n = t.size
     sample_ids = np.arange(n) % 4096
     with open(p, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
+        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        w = Writer(f, compression=kinds[compression], chunk_size=chunk_size)
         w.start(profile="", library="afo-calibration synthetic")
         sid = w.register_schema("afo.Sensors", "jsonschema",
                                 _schema({"t_mono": "number", "sample_id": "integer", **{k: "number" for k in names}}))

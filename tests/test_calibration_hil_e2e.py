@@ -35,7 +35,7 @@ def _replay(log: Path, calibration):
     """Device observations from the logged CAN frames, through device.observation with `calibration`."""
     from device.config import SensorConfig
     from device.logging import read_log
-    from device.observation import SampleAssembler, ObservationBuilder
+    from device.observation import ObservationBuilder, SampleAssembler
     from device.protocol import FrameError, load_contract
 
     db = load_contract()
