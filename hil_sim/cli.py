@@ -8,7 +8,9 @@
 `demo` runs the simulator and the real device controller over CAN and writes DIR/run.mcap,
 DIR/summary.json and DIR/*.png. `serve` runs the simulator alone (real time) on a named bus for a
 controller started separately (e.g. `afo-device run` with `bus.interface: remote`).
-Exit codes: 0 ok, 1 the run ended with a fault or an error, 2 bad arguments / configuration.
+Exit codes: 0 ok (demo: the run completed, whatever the device's end state, which is printed),
+1 `demo --strict` and the device faulted without an injected fault / `serve` failed, 2 bad arguments
+or configuration.
 """
 
 from __future__ import annotations
@@ -56,8 +58,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"fault {f['label']:<16} at {f['injected_t']:.3f} s -> safe "
               + ("never" if tts is None else f"after {tts * 1e3:.1f} ms"))
     print(f"wrote {Path(args.out) / 'run.mcap'}, {Path(args.out) / 'summary.json'}, plots {len(s.get('plots', []))}")
-    ok = s["device"].get("final_state") in ("ARMED", "CONFIGURED") or bool(s["faults"])
-    return 0 if ok else 1
+    dev = s["device"]
+    unexpected = dev.get("final_state") == "FAULT" and not s["faults"]
+    if unexpected:
+        print(f"device ended in FAULT ({dev.get('final_reason')}): command 0, vented (the safe state); "
+              "see safety_transitions in summary.json")
+    return 1 if (unexpected and args.strict) else 0
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -129,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=None)
     d.add_argument("--hil-config", default=None, help="HIL YAML (default hil_sim/default_hil.yaml)")
     d.add_argument("--no-baseline", action="store_true", help="skip the unassisted baseline pass")
+    d.add_argument("--strict", action="store_true", help="exit 1 if the device faulted without an injected fault")
     d.set_defaults(func=cmd_demo)
     s = sub.add_parser("serve", help="the simulator alone on a named bus (real time)")
     s.add_argument("--bus", choices=("virtual", "remote", "real"), default="remote")

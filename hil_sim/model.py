@@ -13,7 +13,8 @@ Edits, all through `mujoco.MjSpec` (no string surgery):
   maximal isometric forces too).
 * bone-mesh contacts removed (MuJoCo contact disabled); three visual contact spheres per foot
   (heel on calcn, two forefoot: metatarsal heads on calcn, toe tip on toes) whose Hunt-Crossley forces
-  `hil_sim.contact` computes.
+  `hil_sim.contact` computes; after the 18 muscles (and the orthosis actuator) come six
+  `hc_friction_*` damper actuators through which the plant applies the friction implicitly.
 * muscle strength variants: any muscle at any strength (`weakness` in percent lost).
 * optionally the orthosis of the paper's Fig. 2 (`hil_sim.orthosis.attach_orthosis`).
 
@@ -226,12 +227,34 @@ def _generic_muscle_lengths() -> tuple[float, ...]:
 
 
 def _add_foot_spheres(spec: mujoco.MjSpec) -> None:
+    """Visual sphere geoms `hc_<name>` and, per sphere, a site `hc_point_<name>` the plant keeps at the
+    contact point (it moves the site every step)."""
     for fs in FOOT_SPHERES:
         body = spec.body(fs.body)
         s = _scale_of(body)
+        pos = np.asarray(fs.center) * s
         body.add_geom(name=f"hc_{fs.name}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[fs.radius * s, 0, 0],
-                      pos=np.asarray(fs.center) * s, contype=0, conaffinity=0, mass=0, density=0,
-                      rgba=[0.2, 0.4, 0.9, 0.6], group=1)
+                      pos=pos, contype=0, conaffinity=0, mass=0, density=0, rgba=[0.2, 0.4, 0.9, 0.6], group=1)
+        body.add_site(name=f"hc_point_{fs.name}", pos=pos - np.array([0.0, fs.radius * s, 0.0]),
+                      size=[0.003, 0, 0], group=4)
+
+
+def _add_friction_dampers(spec: mujoco.MjSpec) -> None:
+    """One actuator per foot sphere: a horizontal (world x) damper at its contact-point site,
+    force = biasprm[2] * (site x-velocity). The plant writes biasprm[2] = -(Hunt-Crossley friction
+    force / slip speed) every step, so the friction is integrated implicitly (implicitfast)."""
+    spec.worldbody.add_site(name="hc_ground_frame", pos=[0, 0, 0], size=[0.003, 0, 0], group=4)
+    for fs in FOOT_SPHERES:
+        act = spec.add_actuator(name=f"hc_friction_{fs.name}", trntype=mujoco.mjtTrn.mjTRN_SITE,
+                                target=f"hc_point_{fs.name}", refsite="hc_ground_frame")
+        act.gear = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+        act.gainprm = np.zeros(10)
+        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+        act.biasprm = np.zeros(10)
+        act.dyntype = mujoco.mjtDyn.mjDYN_NONE
+        act.ctrllimited = True
+        act.ctrlrange = [0.0, 1.0]
 
 
 def build_spec(variant: ModelVariant | None = None, **kw) -> mujoco.MjSpec:
@@ -256,6 +279,7 @@ def build_spec(variant: ModelVariant | None = None, **kw) -> mujoco.MjSpec:
 
         attach_orthosis(spec, max_force=variant.actuator_max_force,
                         scale={k: v[0] for k, v in SUBJECT01_SEGMENTS.items()} if variant.scaled else None)
+    _add_friction_dampers(spec)
     return spec
 
 

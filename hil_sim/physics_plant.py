@@ -190,6 +190,12 @@ class MujocoPlant:
         self._hc = (cp.effective_stiffness, cp.dissipation, cp.static_friction, cp.dynamic_friction,
                     cp.viscous_friction, cp.transition_velocity)
         self._ff = [[0.0, 0.0, 0.0] for _ in FOOT_SPHERES]
+        self._fric_act = np.array([m.actuator(f"hc_friction_{fs.name}").id for fs in FOOT_SPHERES])
+        self._contact_sites = np.array([m.site(f"hc_point_{fs.name}").id for fs in FOOT_SPHERES])
+        self._center_local = m.geom_pos[self._sphere_geoms].tolist()
+        self._site_local = m.site_pos[self._contact_sites].tolist()
+        self._site_local0 = m.site_pos[self._contact_sites].copy()
+        self._slopes = [0.0] * len(FOOT_SPHERES)
         self._wr = [[0.0] * 6 for _ in self._foot_bodies]
         self.foot_forces = np.zeros((len(FOOT_SPHERES), 3))
         self.qpos, self.qvel = d.qpos, d.qvel
@@ -237,6 +243,8 @@ class MujocoPlant:
         """Neutral standing pose resting on the foot spheres (static Hertz depth), actuator empty."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
+        m.site_pos[self._contact_sites] = self._site_local0
+        m.actuator_biasprm[self._fric_act, 2] = 0.0
         q = neutral_qpos(m)
         rng = np.random.default_rng(seed)
         if self.init_noise_rad > 0:   # applied to the neutral pose (not to a driver's reference state)
@@ -353,41 +361,58 @@ class MujocoPlant:
         return v
 
     def _apply_foot_contact(self) -> None:
-        """Hunt-Crossley on the six foot spheres -> xfrc_applied of calcn/toes (plain-float loop: for six
-        spheres it is several times faster than small-array numpy)."""
-        d = self.data
+        """Hunt-Crossley on the six foot spheres.
+
+        Normal force (Hertz + Hunt-Crossley dissipation): explicit, into `xfrc_applied` of calcn/toes.
+        Friction: the law's force over the slip speed (its secant slope, N*s/m) is written into the
+        `hc_friction_*` damper actuators, so MuJoCo applies -slope * v at the contact point and
+        integrates it implicitly (explicit friction at this slope chatters at dt = 5 ms). Each sphere's
+        contact-point site is moved to the current contact point for the next step. Plain-float loop:
+        for six spheres it is several times faster than small-array numpy."""
+        d, m = self.data, self.model
         centers = d.geom_xpos[self._sphere_geoms].tolist()
         cvel = d.cvel[self._sphere_bodies].tolist()
         com = d.subtree_com[self._root].tolist()
         xipos = d.xipos[self._sphere_bodies].tolist()
+        down = d.xmat[self._sphere_bodies][:, 6:9].tolist()     # world z axis in each body frame
         k, c, us, ud, uv, vt = self._hc
+        b0 = (ud + 2.0 * (us - ud)) / vt + uv                    # friction slope / normal force at v -> 0
         cap = self.contact_damping_cap
         ff = self._ff
         wr = self._wr
+        slopes = self._slopes
+        sites = self._site_local
         for row in wr:
-            row[0] = row[1] = row[2] = row[4] = 0.0
+            row[2] = row[4] = 0.0
         for i in range(6):
             cx, cy, cz = centers[i]
             r = self._radii_l[i]
             depth = r - cz
-            w = wr[self._sphere_slot[i]]
+            a = r - 0.5 * depth if depth > 0.0 else r
+            cl, dz = self._center_local[i], down[i]
+            sites[i] = [cl[0] - a * dz[0], cl[1] - a * dz[1], cl[2] - a * dz[2]]
             if depth <= 0.0:
                 ff[i][0] = ff[i][1] = ff[i][2] = 0.0
+                slopes[i] = 0.0
                 continue
-            pz = 0.5 * (cz - r)                         # middle of the overlap
+            pz = cz - a                                 # middle of the overlap
             cv = cvel[i]
             wy = cv[1]
             vx = cv[3] + wy * (pz - com[2])
+            vy = cv[4]
             vz = cv[5] - wy * (cx - com[0])
-            fx, fy, fz = hunt_crossley_scalar(depth, r, vx, cv[4], vz, k, c, us, ud, uv, vt, cap)
-            ff[i][0], ff[i][1], ff[i][2] = fx, fy, fz
-            xi = xipos[i]
-            w[0] += fx
-            w[1] += fy
+            fx, fy, fz = hunt_crossley_scalar(depth, r, vx, vy, vz, k, c, us, ud, uv, vt, cap)
+            vs = (vx * vx + vy * vy) ** 0.5
+            slope = (fx * fx + fy * fy) ** 0.5 / vs if vs > 1e-9 else fz * b0
+            slopes[i] = slope
+            ff[i][0], ff[i][1], ff[i][2] = -slope * vx, -slope * vy, fz
+            w = wr[self._sphere_slot[i]]
             w[2] += fz
-            w[4] += (pz - xi[2]) * fx - (cx - xi[0]) * fz
+            w[4] -= (cx - xipos[i][0]) * fz             # y moment of the normal force about the COM
         self.foot_forces[:] = ff
         d.xfrc_applied[self._foot_bodies] = wr
+        m.actuator_biasprm[self._fric_act, 2] = [-x for x in slopes]
+        m.site_pos[self._contact_sites] = sites
 
     def _efm_contact(self, c_loc: list, v_loc: list, w_loc: list) -> tuple[list, list]:
         """EFM forces on the two shin spheres [[fx, fy, fz] x2] and their summed moment [mx, my, mz] about

@@ -10,6 +10,7 @@ shank). Vertical GRFs point up; `grf_r` / `grf_l` are [horizontal (forward +), v
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -217,49 +218,40 @@ def _heel_share(progress: np.ndarray, contact: np.ndarray, heel_until: float, fo
 
 
 def load_gait_table(params: PlaybackParams, step: float = 0.001) -> GaitTable:
-    """Build the periodic right-cycle table from the OpenSim reference files (IK, ID, GRF)."""
+    """The periodic right-cycle table from the reference gait (`hil_sim.reference.ReferenceGait`, IK
+    kinematics, inverse-dynamics moments, measured GRF). Cached per reference folder and parameters;
+    the arrays are read-only."""
+    return _gait_table(params.reference_dir or "", params.grf_threshold_n, params.heel_until, params.fore_from, step)
+
+
+@functools.lru_cache(maxsize=8)
+def _gait_table(reference_dir: str, threshold_n: float, heel_until: float, fore_from: float,
+                step: float) -> GaitTable:
     from hil_sim import reference as ref
 
-    ref_dir = Path(params.reference_dir) if params.reference_dir else ref.DEFAULT_REFERENCE_DIR
-    grf = ref.read_storage(ref_dir / "subject01_walk_grf.mot")
-    ik = ref.read_storage(ref_dir / "subject01_walk_IK.mot")
-    inv = ref.read_storage(ref_dir / "subject01_walk_ID.sto")
-    strikes = ref.heel_strikes(grf.time, grf.column("ground_force_vy"), params.grf_threshold_n)
-    lo, hi = max(ik.time[0], inv.time[0]), min(ik.time[-1], inv.time[-1])
-    strikes = strikes[(strikes >= lo) & (strikes <= hi)]
-    if strikes.size < 2:
-        raise ref.ReferenceDataError(f"need two right heel strikes in [{lo}, {hi}] s of {ref_dir}")
-    t0, t1 = float(strikes[0]), float(strikes[1])
-    period = t1 - t0
+    ref_dir = Path(reference_dir) if reference_dir else ref.DEFAULT_REFERENCE_DIR
+    gait = ref.ReferenceGait(ref_dir, kinematics="ik", grf_threshold_n=threshold_n)
+    period = gait.period
     n = int(round(period / step))
     step = period / n
-    grid = t0 + step * np.arange(n + 1)
-
-    def periodic_spline(time: np.ndarray, y: np.ndarray, knots: int = 100) -> ref.PeriodicCubicSpline:
-        kt = t0 + period * np.arange(knots) / knots
-        vals = np.interp(np.append(kt, t1), time, y)
-        vals = vals[:-1] - (vals[-1] - vals[0]) * (kt - t0) / period   # remove the end mismatch
-        return ref.PeriodicCubicSpline(kt - t0, vals, period)
-
-    ankle_deg = ik.column("ankle_angle_r")
-    ankle_rad = np.deg2rad(ankle_deg) if ik.in_degrees else ankle_deg
-    sp = periodic_spline(ik.time, ankle_rad)
-    ankle = sp(grid - t0)[:, 0]
-    ankle_vel = sp(grid - t0, 1)[:, 0]
-    moment = periodic_spline(inv.time, inv.column("ankle_angle_r_moment"))(grid - t0)[:, 0]
-    cols = [grf.column(c) for c in ("ground_force_vx", "ground_force_vy", "1_ground_force_vx", "1_ground_force_vy")]
-    g = np.column_stack([np.interp(grid, grf.time, c) for c in cols])
-    g[-1] = g[0]
-    contact_r = g[:-1, 1] > params.grf_threshold_n
-    contact_l = g[:-1, 3] > params.grf_threshold_n
-    hr = _heel_share(_stance_progress(contact_r), contact_r, params.heel_until, params.fore_from)
-    hl = _heel_share(_stance_progress(contact_l), contact_l, params.heel_until, params.fore_from)
-    g = np.where(np.column_stack([np.append(contact_r, contact_r[0])] * 2 + [np.append(contact_l, contact_l[0])] * 2),
-                 g, 0.0)
-    bw = float(np.mean(g[:-1, 1] + g[:-1, 3]))
-    return GaitTable(period=period, step=step, ankle=ankle, ankle_vel=ankle_vel, ankle_moment=moment,
-                     grf_r=g[:, :2].copy(), grf_l=g[:, 2:].copy(), heel_share_r=np.append(hr, hr[0]),
-                     heel_share_l=np.append(hl, hl[0]), body_weight=bw)
+    ia = ref.COORDINATES.index("ankle_angle_r")
+    im = ref.MOMENTS.index("ankle_angle_r")
+    rows = [gait.at(k * step) for k in range(n + 1)]          # k = n wraps onto k = 0
+    ankle = np.array([r.q[ia] for r in rows])
+    ankle_vel = np.array([r.qd[ia] for r in rows])
+    moment = np.array([r.moments[im] for r in rows])
+    g = np.array([np.concatenate([r.grf_r, r.grf_l]) for r in rows])
+    contact_r = g[:-1, 1] > threshold_n
+    contact_l = g[:-1, 3] > threshold_n
+    hr = _heel_share(_stance_progress(contact_r), contact_r, heel_until, fore_from)
+    hl = _heel_share(_stance_progress(contact_l), contact_l, heel_until, fore_from)
+    mask = np.column_stack([np.append(contact_r, contact_r[0])] * 2 + [np.append(contact_l, contact_l[0])] * 2)
+    g = np.where(mask, g, 0.0)
+    arrays = dict(ankle=ankle, ankle_vel=ankle_vel, ankle_moment=moment, grf_r=g[:, :2].copy(),
+                  grf_l=g[:, 2:].copy(), heel_share_r=np.append(hr, hr[0]), heel_share_l=np.append(hl, hl[0]))
+    for a in arrays.values():
+        a.setflags(write=False)
+    return GaitTable(period=period, step=step, body_weight=float(gait.body_weight_n), **arrays)
 
 
 class ReferencePlaybackPlant:
