@@ -32,7 +32,7 @@ from hil_sim.model import FOOT_SPHERES, SUBJECT01_SEGMENTS, ModelVariant
 from hil_sim.physics_plant import MujocoPlant, PoseHoldDriver, SpringTrackingDriver
 
 HOLD_PELVIS = ("pelvis_tx", "pelvis_tilt")     # held upright; the vertical is left to the feet
-OSIM_MODEL = Path(os.environ.get("AFO_OSIM_DIR", "/work/shared/data/gait10dof18musc/osim")) / "subject01.osim"
+OSIM_MODEL = Path(os.environ.get("AFO_OSIM_DIR", Path(__file__).resolve().parents[1] / "hil_sim" / "assets" / "gait10dof18musc" / "osim")) / "subject01.osim"
 
 
 def _assist_pattern(plant: MujocoPlant) -> None:

@@ -1,4 +1,4 @@
-"""Generate ``calibration/reference_profiles.json`` from the OpenSim reference gait in /work/shared/data.
+"""Generate ``calibration/reference_profiles.json`` from the OpenSim reference gait vendored in hil_sim/assets/gait10dof18musc/reference.
 
 Run: ``python -m calibration.make_reference_profiles [--data DIR] [-o FILE]``.
 
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_DATA = Path("/work/shared/data/gait10dof18musc/reference")
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / "hil_sim" / "assets" / "gait10dof18musc" / "reference"
 DEFAULT_OUT = Path(__file__).with_name("reference_profiles.json")
 CONTACT_N = 20.0  # vertical force threshold for foot contact in the force-plate data, N
 N_POINTS = 101

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_REFERENCE_DIR = Path("/work/shared/data/gait10dof18musc/reference")
+DEFAULT_REFERENCE_DIR = Path(__file__).resolve().parent / "assets" / "gait10dof18musc" / "reference"
 
 #: Kinematic coordinates of the reference, in storage-file order.
 COORDINATES: tuple[str, ...] = (

@@ -19,7 +19,7 @@ from hil_sim.model import (
 )
 from hil_sim.orthosis import FOOT_PLATE_MASS, LOWER_MASS, UPPER_MASS
 
-OSIM = Path("/work/shared/data/gait10dof18musc/osim")
+OSIM = Path(__file__).resolve().parents[1] / "hil_sim" / "assets" / "gait10dof18musc" / "osim"
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ import numpy as np
 
 from hil_sim.reference import COORDINATES, MUSCLES
 
-MJCF = Path("/work/shared/data/gait10dof18musc/mjcf/gait10dof18musc_cvt3.xml")
+MJCF = Path(__file__).resolve().parents[1] / "hil_sim" / "assets" / "gait10dof18musc" / "gait10dof18musc_cvt3.xml"
 HUMAN_JOINTS = tuple(c for c in COORDINATES if c != "lumbar_extension")   # the 9 DOF
 
 # Foot spheres: (body, position in body frame (m), radius (m)); calcn frame: x forward, y up.
