@@ -187,6 +187,7 @@ class Controller:
         self.cycle = 0
         self.last_output = CycleOutput(0.0, 0, self.safety.state, 0)
         self.realtime_notes: list[str] = []
+        self._log_failure: Optional[str] = None  # the logger broke: latched fault (see _watch)
         self._pacer: Optional[DeadlinePacer] = None
 
     # ------------------------------------------------------------------ external requests
@@ -213,7 +214,26 @@ class Controller:
 
     def _logger_failed(self, exc: BaseException) -> None:
         self.logger = None
+        self._log_failure = f"logger raised {exc!r}"
         print(f"afo-device: logging disabled after error: {exc!r}", file=sys.stderr)
+
+    def _watch(self, now_ns: int) -> None:
+        """Faults no frame shows: the verified policy file replaced on disk, and a log that is no longer
+        written (disk full, I/O error). Each is the safe state, latched; while its cause persists a
+        reset faults again at once."""
+        changed = getattr(self.policy, "artifact_changed", None)
+        if changed is not None:
+            why = changed()
+            if why is not None:
+                self.safety.fault(now_ns, f"policy artifact changed: {why}")
+        why = self._log_failure
+        if why is None and self.logger is not None:
+            why = getattr(self.logger, "failure", None)
+            if why is not None:
+                self._log_failure = why
+                print(f"afo-device: log write failed ({why}): safe state, latched", file=sys.stderr)
+        if why is not None:
+            self.safety.fault(now_ns, f"log write failed: {why}")
 
     def _flush_transitions(self) -> None:
         tr = self.safety.transitions
@@ -367,6 +387,7 @@ class Controller:
                     safety.start(inp)
             if self._stop_request.is_set():
                 safety.stop(now_ns)
+            self._watch(now_ns)
             command, valve = safety.update(inp)
         except Exception as exc:  # noqa: BLE001 - the loop must never raise
             safety.fault(now_ns, f"internal error: {type(exc).__name__}: {exc}")

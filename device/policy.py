@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,6 +113,9 @@ class PolicyRunner:
         self.contract = contract
         self.path = path
         self.sha256 = sha256
+        self._stat_sig = _stat_signature(path)
+        self._bad_sig: tuple | None = None
+        self._bad_reason: str | None = None
         self.n_obs = len(contract.observations)
         self.n_act = contract.action.size
         # one contiguous buffer [obs | action]: a single dot product checks both for NaN/inf
@@ -192,6 +196,38 @@ class PolicyRunner:
                 f"action range [{lo.tolist()}, {hi.tolist()}]; the export is broken, re-export it"
             )
 
+    # ------------------------------------------------------------------ artifact watch
+
+    def artifact_changed(self) -> str | None:
+        """None while the file on disk is still the artifact that was verified and loaded, else why not.
+
+        One ``os.stat`` per call (about 1 us); the file is re-hashed only when its inode, size or
+        mtime changed, and a file whose bytes still have the loaded sha256 (touched, or restored) is
+        accepted again. Meant to be called every control period: a policy file replaced mid-run (the
+        running session no longer matches what the config pins) must lead to the safe state.
+        """
+        sig = _stat_signature(self.path)
+        if sig == self._stat_sig:
+            return None
+        if sig is not None and sig == self._bad_sig:
+            return self._bad_reason
+        if sig is None:
+            reason = f"policy file {self.path} disappeared while running"
+        else:
+            try:
+                sha = file_sha256(self.path)
+            except OSError as e:
+                sha, reason = None, f"policy file {self.path} unreadable while running ({e.strerror})"
+            if sha == self.sha256:
+                self._stat_sig = sig
+                self._bad_sig = self._bad_reason = None
+                return None
+            if sha is not None:
+                reason = (f"policy file {self.path} replaced while running: sha256 {sha[:12]}... differs from "
+                          f"the loaded {self.sha256[:12]}...; restart with a verified artifact")
+        self._bad_sig, self._bad_reason = sig, reason
+        return reason
+
     # ------------------------------------------------------------------ inference
 
     def run(self, obs) -> np.ndarray:
@@ -268,6 +304,14 @@ class PolicyRunner:
                               "soleus_weakness_pct": c.model_variant.soleus_weakness_pct},
             "untrained": bool(c.extra.get("untrained", False)),
         }
+
+
+def _stat_signature(path: Path) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 def _bound_runner(session: ort.InferenceSession, binding: ort.IOBinding):

@@ -230,6 +230,12 @@ class McapLogger:
         return LogStats(**{k: (dict(v) if isinstance(v, dict) else v) for k, v in s.__dict__.items()})
 
     @property
+    def failure(self) -> Optional[str]:
+        """Why the writer stopped writing the file (e.g. ``OSError: [Errno 28] No space left on
+        device``), or None while it works. Cheap: the control loop reads it every period."""
+        return self._stats.writer_failed
+
+    @property
     def topics(self) -> dict[str, dict]:
         return dict(self._schemas)
 

@@ -1,0 +1,137 @@
+"""Device behaviours the reliability campaign needed (issue 9): a policy file replaced mid-run and a
+log that can no longer be written both lead to the safe state within one period, latched; the
+controller runs a real ONNX Runtime policy against the scripted MCU on a python-can virtual bus."""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+from test_device_support import make_policy_onnx
+
+from device.config import config_from_dict
+from device.logging import open_run_logger, read_log
+from device.loop import build_controller
+from device.policy import PolicyRunner
+from device.safety import State
+from device.scripted_mcu import GaitScript, ScriptedMcu
+
+T0 = 10_000_000_000
+
+
+class Rig:
+    def __init__(self, policy: Path, tmp: Path, logger=None):
+        channel = f"rel-{uuid.uuid4().hex}"
+        self.cfg = config_from_dict({"policy": {"path": str(policy)}, "bus": {"channel": channel}}, tmp)
+        self.buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+        self.mcu = ScriptedMcu(self.buses[1], GaitScript())
+        self.ctl = build_controller(self.cfg, bus=self.buses[0], logger=logger)
+        self.dt = 1.0 / self.cfg.rate_hz
+        self.k = 0
+
+    def step(self, n: int = 1):
+        out = None
+        for _ in range(n):
+            t = self.k * self.dt
+            self.mcu.step(t)
+            out = self.ctl.step(T0 + int(round(t * 1e9)))
+            self.k += 1
+        return out
+
+    def run_until_running(self, limit: int = 1000) -> None:
+        for _ in range(limit):
+            if self.step().state is State.RUNNING:
+                return
+        raise AssertionError(f"never RUNNING: {self.ctl.safety.state.name} ({self.ctl.safety.reason})")
+
+    def close(self):
+        for b in self.buses:
+            b.shutdown()
+
+
+@pytest.fixture
+def policy_copy(tmp_path) -> Path:
+    src = make_policy_onnx(tmp_path / "orig.onnx")
+    dst = tmp_path / "policy.onnx"
+    shutil.copy(src, dst)
+    return dst
+
+
+def test_artifact_changed_only_when_the_bytes_differ(policy_copy, tmp_path):
+    runner = PolicyRunner.load(policy_copy)
+    assert runner.artifact_changed() is None
+    os.utime(policy_copy, ns=(1, 1))                      # touched: same bytes -> accepted again
+    assert runner.artifact_changed() is None
+    other = make_policy_onnx(tmp_path / "other.onnx", angle_threshold=0.3)
+    os.replace(other, policy_copy)                        # atomic replacement by another file
+    why = runner.artifact_changed()
+    assert why is not None and "replaced while running" in why
+    assert runner.artifact_changed() == why               # cached: no re-hash per period
+    policy_copy.unlink()
+    assert "disappeared" in runner.artifact_changed()
+
+
+def test_policy_replaced_mid_run_is_a_latched_fault_in_the_same_period(policy_copy, tmp_path):
+    log = tmp_path / "run.mcap"
+    logger = open_run_logger(log)
+    rig = Rig(policy_copy, tmp_path, logger)
+    try:
+        rig.run_until_running()
+        rig.step(50)
+        saved = policy_copy.read_bytes()
+        policy_copy.write_bytes(make_policy_onnx(tmp_path / "evil.onnx", angle_threshold=0.0).read_bytes())
+        out = rig.step()                                  # the very next period is safe
+        assert out.state is State.FAULT and out.command == 0.0 and out.valve == 0
+        assert "policy artifact changed" in rig.ctl.safety.reason
+        rig.step(100)
+        assert rig.ctl.safety.state is State.FAULT        # latched
+        rig.ctl.request_reset()
+        rig.step(20)
+        assert rig.ctl.safety.state is State.FAULT        # the cause persists: the reset faults again
+        policy_copy.write_bytes(saved)                    # the verified artifact is back
+        rig.ctl.request_reset()
+        rig.run_until_running()                           # recovers only after the explicit reset
+    finally:
+        rig.close()
+        rig.ctl.finish()
+    reasons = [m["reason"] for t, _, m in read_log(log) if t == "/safety/state" and m["state"] == "FAULT"]
+    assert reasons and reasons[0].startswith("policy artifact changed")
+
+
+def test_log_write_failure_is_the_safe_state(policy_copy, tmp_path, capsys):
+    logger = open_run_logger(tmp_path / "run.mcap")
+    rig = Rig(policy_copy, tmp_path, logger)
+    try:
+        rig.run_until_running()
+        real_write = os.write
+
+        def full(fd, data):
+            if fd == logger._stream.fd:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return real_write(fd, data)
+
+        os.write = full
+        try:
+            for _ in range(200):                          # the writer thread hits ENOSPC on its next chunk
+                rig.step()
+                logger.flush(timeout=0.2)
+                if logger.failure is not None:
+                    break
+            assert logger.failure is not None and "No space left" in logger.failure
+            assert rig.ctl.safety.state is not State.FAULT or "log write failed" in rig.ctl.safety.reason
+            out = rig.step()
+        finally:
+            os.write = real_write
+        assert out.state is State.FAULT and out.command == 0.0 and out.valve == 0
+        assert rig.ctl.safety.reason.startswith("log write failed")
+        rig.ctl.request_reset()
+        rig.step(50)
+        assert rig.ctl.safety.state is State.FAULT        # no running without a log
+    finally:
+        rig.close()
+    assert "log write failed" in capsys.readouterr().err
