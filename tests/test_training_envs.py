@@ -180,3 +180,46 @@ def test_reset_clears_forces_left_by_the_previous_episode():
     env.reset(seed=0)
     again = [env.step([0.0])[0] for _ in range(5)]
     assert np.allclose(first, again)                         # episodes are reproducible after a reset
+
+
+def test_stage2_driver_is_blind_to_the_orthosis_torque():
+    """The fixed human driver must not see (and cancel) the assist: same state -> same excitations."""
+    env = Stage2Env(EnvConfig(random_init_phase=False))
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step([0.0])
+    d, drv, oid = env.sim.data, env.driver, env.sim.orthosis_id
+    pulling = d.ctrl[oid] = 1.0                                 # the cable pulls with full force now
+    snap = (d.qfrc_applied.copy(), drv._last_a.copy(), drv._residual_applied.copy(), drv.last_residual.copy())
+
+    def restore():
+        d.qfrc_applied[:] = snap[0]
+        drv._last_a[:], drv._residual_applied[:], drv.last_residual[:] = snap[1], snap[2], snap[3]
+
+    blind = env._human_act()
+    assert d.ctrl[oid] == pulling                               # restored after the driver call
+    restore()
+    d.ctrl[oid] = 0.0
+    unloaded = drv.act(env.sim.model, d, env.t)
+    restore()
+    d.ctrl[oid] = pulling
+    seeing = drv.act(env.sim.model, d, env.t)                  # what the old env did
+    restore()
+    assert np.allclose(blind, unloaded, atol=1e-9)
+    assert seeing[8] > blind[8] + 0.2                           # a seeing driver fights with tib_ant_r
+
+
+def test_stage2_constant_assist_reduces_the_weakened_ankle_error():
+    """Pipeline sanity: plantarflexion assist must pull the collapsed (dorsiflexed) ankle back."""
+    def mean_error(u):
+        env = Stage2Env(EnvConfig(random_init_phase=False, soleus_weakness_pct=87.5))
+        env.reset(seed=0)
+        err = []
+        for _ in range(200):                                   # 1 s
+            env.step([u])
+            q_ref, _ = env.reference_state(env.t)
+            err.append(env.sim.q()[env._ankle] - q_ref[env._ankle])
+        return float(np.mean(err))
+    none, assisted = mean_error(0.0), mean_error(1.0)
+    assert none > np.deg2rad(10.0)                              # the weakened ankle collapses
+    assert assisted < 0.5 * none

@@ -195,11 +195,30 @@ class Stage2Env(_Base):
             self._obs_buf.appendleft(self._obs_buf[0])
         return o, {"phase": float(self.ref.phase(self.t)), "driver": self.driver_name}
 
+    def _human_act(self) -> np.ndarray:
+        """The fixed human driver's excitations, computed BLIND to the orthosis torque.
+
+        The TrackingDriver predicts accelerations from a copy of the plant state including data.ctrl;
+        with the orthosis cable's ctrl in it, the driver 'sees' the assist torque and cancels it with
+        tib_ant (measured: u = 1 gave -60 N*m and tib_ant rose to +62 N*m, the ankle did not move).
+        A fixed pi_human observes kinematics only, and hil_sim's driver internal model has no orthosis,
+        so the cable ctrl is hidden from the driver's prediction (it is re-applied by Sim.step before
+        every physics step, so the physics is unchanged).
+        """
+        s = self.sim
+        d = s.data
+        saved = float(d.ctrl[s.orthosis_id])
+        d.ctrl[s.orthosis_id] = 0.0
+        try:
+            return self.driver.act(s.model, d, self.t)
+        finally:
+            d.ctrl[s.orthosis_id] = saved
+
     def step(self, action):
         u = float(np.clip(np.asarray(action, dtype=float).reshape(-1)[0], 0.0, 1.0))
         s = self.sim
         s.set_orthosis_command(u)
-        excit = self.driver.act(s.model, s.data, self.t)
+        excit = self._human_act()
         s.step(excit, self.substeps)
         self.t += self.cfg.control_dt
         self.steps += 1
