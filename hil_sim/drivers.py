@@ -9,7 +9,8 @@
   data.qfrc_applied, scaled by `residual_scale` (anneal it to 0). The muscle model used for the
   optimisation is the *healthy* one, frozen at construction: a weakened muscle is not compensated.
 - `PlaybackDriver`: kinematic playback; writes qpos/qvel from the reference, returns its excitations.
-- `OnnxPolicyDriver`: a pi_human ONNX artifact run with onnxruntime on a 37-dim observation.
+- `OnnxPolicyDriver` (driver (a)): a pi_human ONNX artifact (default the shipped
+  `hil_sim/policies/pi_human.onnx`) run with onnxruntime on the 37-dim observation (`HumanObserver`).
 
 Units: rad, rad/s, m, N, N*m; time t in s since a right heel strike of the reference.
 """
@@ -415,16 +416,77 @@ class PlaybackDriver:
 
 
 # ----------------------------------------------------------------------------- ONNX policy driver
-class OnnxPolicyDriver:
-    """Runs a pi_human ONNX artifact (onnxruntime, CPU) on the 37-dim human observation.
+#: the shipped pi_human artifact (Stage 1, afo-export --stage human); see training/reports/stage1/
+PI_HUMAN_ONNX = __import__("pathlib").Path(__file__).resolve().parent / "policies" / "pi_human.onnx"
 
-    `observe(model, data, t) -> np.ndarray(37)` builds the observation in the contract's order (the
-    training package provides it: training.observations.HumanObserver). Output clipped to 0..1.
+HUMAN_ANGLE_JOINTS = ("pelvis_tilt", "hip_flexion_r", "knee_angle_r", "ankle_angle_r",
+                      "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
+
+
+class HumanObserver:
+    """The 37-dim pi_human observation (policy contract order, policy_export.contract) from MuJoCo state:
+    18 muscle activations, 7 angles, 7 angular velocities, pelvis forward velocity, GRFs in body weights
+    (right vertical, right horizontal, left vertical, left horizontal).
+
+    `grf`: callable () -> (2, 2) [[right horizontal, right vertical], [left ...]] N on the feet; for a
+    `MujocoPlant` pass `plant.grf` (its Hunt-Crossley forces, computed before the driver is called).
+    Default: MuJoCo contact forces between the floor and the geoms of the foot bodies (calcn, toes).
     """
 
-    def __init__(self, path: str, observe: Callable[[mujoco.MjModel, mujoco.MjData, float], np.ndarray]):
+    def __init__(self, model: mujoco.MjModel, grf: Callable[[], np.ndarray] | None = None):
+        self.muscles = np.array([model.actuator(n).id for n in MUSCLES])
+        self.qadr = np.array([model.joint(n).qposadr[0] for n in HUMAN_ANGLE_JOINTS])
+        self.dadr = np.array([model.joint(n).dofadr[0] for n in HUMAN_ANGLE_JOINTS])
+        self.tx = int(model.joint("pelvis_tx").dofadr[0])
+        self.body_weight = float(model.body_subtreemass[0]) * float(-model.opt.gravity[2])
+        self.grf = grf
+        self._feet = {side: {model.body(f"{b}_{side}").id for b in ("calcn", "toes")} for side in "rl"}
+        self._floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "ground-plane")
+        self._f6 = np.zeros(6)
+
+    def contact_grf(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        out = np.zeros((2, 2))
+        for i in range(data.ncon):
+            c = data.contact[i]
+            if self._floor not in (c.geom1, c.geom2):
+                continue
+            g = c.geom2 if c.geom1 == self._floor else c.geom1
+            body = model.geom_bodyid[g]
+            row = 0 if body in self._feet["r"] else 1 if body in self._feet["l"] else None
+            if row is None:
+                continue
+            mujoco.mj_contactForce(model, data, i, self._f6)
+            world = c.frame.reshape(3, 3).T @ self._f6[:3]
+            if c.geom1 != self._floor:
+                world = -world
+            out[row] += (world[0], world[2])
+        return out
+
+    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        g = np.asarray(self.grf(), dtype=float) if self.grf is not None else self.contact_grf(model, data)
+        bw = self.body_weight
+        return np.concatenate([
+            data.act[self.muscles], data.qpos[self.qadr], data.qvel[self.dadr], [data.qvel[self.tx]],
+            [g[0, 1] / bw, g[0, 0] / bw, g[1, 1] / bw, g[1, 0] / bw]]).astype(np.float32)
+
+
+class OnnxPolicyDriver:
+    """Driver (a): a pi_human ONNX artifact run with onnxruntime (CPU, one thread) on the 37-dim human
+    observation; output clipped to 0..1 (MUSCLES order).
+
+    `observe(model, data, t) -> np.ndarray(37)`: default a `HumanObserver` built on the first call
+    (MuJoCo contact GRFs); `attach(plant)` makes it read a `MujocoPlant`'s Hunt-Crossley GRFs.
+    `reference` (a ReferenceGait) + `model`: the driver also offers `target(t)` / `coords`, so
+    `MujocoPlant.reset` starts the human on the reference state at t = 0 on that model's floor, as the
+    policy was trained (reference state initialisation). `control_dt`: the policy period (5 ms).
+    """
+
+    def __init__(self, path: str | None = None, observe: Callable[[mujoco.MjModel, mujoco.MjData, float], np.ndarray] | None = None,
+                 reference: ReferenceGait | None = None, model: mujoco.MjModel | None = None,
+                 control_dt: float = 0.005, foot_sink_m: float = 0.005):
         import onnxruntime as ort
 
+        path = str(path or PI_HUMAN_ONNX)
         so = ort.SessionOptions()
         so.intra_op_num_threads = 1
         so.inter_op_num_threads = 1
@@ -438,12 +500,41 @@ class OnnxPolicyDriver:
         width = inp.shape[-1]
         if isinstance(width, int) and width != 37:
             raise ValueError(f"{path}: input width {width}, a pi_human takes the 37-dim human observation")
+        self.path = path
         self.observe = observe
+        self.control_dt = control_dt
+        self.reference = reference
+        if reference is not None:
+            if model is None:
+                raise ValueError("OnnxPolicyDriver: a reference needs the plant's model (for the floor alignment)")
+            self.coords = CoordinateMap(model)
+            feet = [g for g in range(model.ngeom) if (model.geom(g).name or "").startswith(("hc_", "foot_"))]
+            feet_r = [g for g in feet if model.geom(g).name.endswith("_r") or "_r_" in model.geom(g).name]
+            feet_l = [g for g in feet if g not in feet_r]
+            _off, self.ground_speed = ground_alignment(model, reference, feet_r, feet_l)
+            profile = ground_height_profile(model, reference, feet)
+            self.ground_offset = lambda t: profile(t) - foot_sink_m
+
+    def attach(self, plant) -> OnnxPolicyDriver:
+        """Read the GRFs of `plant` (a MujocoPlant: `plant.grf()`); returns self."""
+        self.observe = HumanObserver(plant.model, grf=plant.grf)
+        return self
+
+    def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.reference is None:
+            raise AttributeError("target: this OnnxPolicyDriver was built without a reference")
+        return TrackingDriver.target(self, t)
+
+    def phase(self, t: float) -> float:
+        """Reference gait phase at t (without a reference: MujocoPlant's default 1.12 s cycle)."""
+        return float(self.reference.phase(t)) if self.reference is not None else (t % 1.12) / 1.12
 
     def reset(self, model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> None:
         pass
 
     def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        if self.observe is None:
+            self.observe = HumanObserver(model)
         obs = np.asarray(self.observe(model, data, t), dtype=np.float32).reshape(1, -1)
         out = self.session.run([self.output_name], {self.input_name: obs})[0]
         return np.clip(np.asarray(out, dtype=float).reshape(-1)[: len(MUSCLES)], 0.0, 1.0)

@@ -18,6 +18,7 @@ import numpy as np
 from training.config import EnvConfig
 from training.envs import Stage1Env, Stage2Env
 from training.observations import HUMAN_ANGLE_JOINTS
+from training.sim_adapter import HUMAN_JOINTS
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
@@ -95,6 +96,34 @@ def masking_relevance(policy: Policy, observations: np.ndarray, names) -> dict[s
     return out
 
 
+def torque_timing(env: Stage2Env, rec: dict, threshold: float = 0.2) -> dict:
+    """When the assist acts: phase bins (50) where |torque| >= threshold * its peak, split into the
+    reference's right stance (measured right vertical GRF > 5 % of its peak) and swing; pHRI peaks per
+    part. Phases in 0..1 of the gait cycle (0 = right heel strike)."""
+    if not rec["t"].size:
+        return {}
+    bins = np.abs(_phase_bins(rec["phase"], rec["torque"]))
+    ph = np.arange(len(bins)) / len(bins)
+    grf = np.array([env.ref.at_phase(p).grf_r[1] for p in ph])
+    stance = grf > 0.05 * grf.max()
+    peak = float(np.nanmax(bins)) if np.isfinite(bins).any() else 0.0
+    on = np.isfinite(bins) & (bins >= threshold * peak) & (peak > 0)
+    phri = np.sqrt(rec["phri_x"] ** 2 + rec["phri_y"] ** 2)
+    st = np.interp(rec["phase"], ph, stance.astype(float), period=1.0) > 0.5
+    total = float(np.nansum(bins))
+    return {
+        "threshold_of_peak": threshold,
+        "active_phases": [round(float(p), 3) for p in ph[on]],
+        "active_fraction_stance": float(on[stance].mean()) if stance.any() else None,
+        "active_fraction_swing": float(on[~stance].mean()) if (~stance).any() else None,
+        "torque_share_swing": float(np.nansum(bins[~stance]) / total) if total > 0 else 0.0,
+        "reference_toe_off_phase": float(ph[stance][-1] + 1.0 / len(ph)) if stance.any() else None,
+        "peak_torque_phase": float(ph[int(np.nanargmax(bins))]) if peak > 0 else None,
+        "_peak_phri_stance_bw": float(phri[st].max()) if st.any() else 0.0,
+        "_peak_phri_swing_bw": float(phri[~st].max()) if (~st).any() else 0.0,
+    }
+
+
 def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, duration_s: float = 10.0,
                     env_cfg: EnvConfig | None = None) -> dict:
     from policy_export.contract import ORTHOSIS_OBSERVATION_NAMES
@@ -114,6 +143,7 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
     torque_bins = _phase_bins(assisted["phase"], assisted["torque"])
     sub = assisted["obs"][:: max(1, len(assisted["obs"]) // 400)]
     relevance = masking_relevance(policy, sub, ORTHOSIS_OBSERVATION_NAMES) if len(sub) else {}
+    timing = torque_timing(env, assisted)
     report = {
         "stage": "stage2", "policy": str(policy_path), "soleus_weakness_pct": float(severity),
         "duration_s": duration_s, "seconds_walked": assisted["walked"],
@@ -124,6 +154,12 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
         "peak_assist_torque_nm": float(np.min(assisted["torque"])) if assisted["t"].size else 0.0,
         "peak_assist_phase": float(np.nanargmin(torque_bins) / len(torque_bins)) if np.isfinite(torque_bins).any() else None,
         "mean_action": float(np.mean(assisted["action"])) if assisted["t"].size else 0.0,
+        "torque_timing": timing,
+        "peak_phri_stance_bw": timing.pop("_peak_phri_stance_bw", None),
+        "peak_phri_swing_bw": timing.pop("_peak_phri_swing_bw", None),
+        "ankle_mean_error_deg": float(np.rad2deg(np.mean(assisted["ankle"] - assisted["ankle_ref"]))) if assisted["t"].size else None,
+        "ankle_mean_error_unassisted_deg": float(np.rad2deg(np.mean(unassisted["ankle"] - unassisted["ankle_ref"]))) if unassisted["t"].size else None,
+        "obs_delay_s": cfg.obs_delay_s, "actuator_delay_s": cfg.actuator_delay_s,
         "human_driver": env.driver_name, "human_driver_residual_mean_abs": (
             np.mean(assisted["residual"], axis=0).tolist() if assisted["t"].size else None),
         "model": "training.sim_adapter stand-in (MuJoCo soft foot contact, cable-equivalent orthosis, no EFM)",
@@ -174,41 +210,120 @@ def _plot_stage2(out: Path, env: Stage2Env, a: dict, u: dict) -> None:
 
 
 def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float = 10.0,
-                    env_cfg: EnvConfig | None = None) -> dict:
+                    env_cfg: EnvConfig | None = None, residual_scale: float = 0.0) -> dict:
+    """Forward-simulate pi_human for `duration_s` from the reference state at phase 0 with NO pelvis
+    support (unless `residual_scale` > 0, reported as such); write report.json + stage1_gait.png."""
+    from hil_sim.reference import MOMENTS
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = dataclasses.replace(env_cfg or EnvConfig(), soleus_weakness_pct=0.0, random_init_phase=False,
-                              residual_scale=0.0, max_episode_s=duration_s + 1.0)
+                              residual_scale=float(residual_scale), max_episode_s=duration_s + 1.0)
     policy = load_policy(policy_path)
     env = Stage1Env(cfg)
     obs, _ = env.reset(seed=0)
-    q_l, qr_l, ph_l, grf_l = [], [], [], []
+    mom_dof = env.sim.dadr[[HUMAN_JOINTS.index(j) for j in MOMENTS]]
+    rec: dict[str, list] = {k: [] for k in ("q", "q_ref", "phase", "grf_r", "grf_l", "moment", "reward")}
     walked = 0.0
+    fell = False
     for _ in range(int(round(duration_s / cfg.control_dt))):
-        obs, _r, term, _tr, _info = env.step(policy(obs))
+        obs, r, term, _tr, _info = env.step(policy(obs))
         if term:
+            fell = True
             break
         walked = env.steps * cfg.control_dt
         q_ref, _ = env.reference_state(env.t)
-        q_l.append(env.sim.q()[env._ang])
-        qr_l.append(q_ref[env._ang])
-        ph_l.append(float(env.ref.phase(env.t)))
-        grf_l.append(env.sim.grf()[0][1])
-    q, qr, ph, grf = (np.array(x) for x in (q_l, qr_l, ph_l, grf_l))
+        rec["q"].append(env.sim.q()[env._ang])
+        rec["q_ref"].append(q_ref[env._ang])
+        rec["phase"].append(float(env.ref.phase(env.t)))
+        gr, gl = env.sim.grf()
+        rec["grf_r"].append(gr)
+        rec["grf_l"].append(gl)
+        rec["moment"].append(env.sim.data.qfrc_actuator[mom_dof].copy())     # muscle joint moments
+        rec["reward"].append(r)
+    R = {k: np.array(v) for k, v in rec.items()}
+    q, qr, ph = R["q"], R["q_ref"], R["phase"]
     per_joint = {j: float(np.rad2deg(np.sqrt(np.mean((q[:, i] - qr[:, i]) ** 2)))) if len(q) else float("nan")
                  for i, j in enumerate(HUMAN_ANGLE_JOINTS)}
+    grid = np.linspace(0, 1, 50, endpoint=False)
+    meas_r = np.array([env.ref.at_phase(p).grf_r for p in grid])           # (50, 2) [horizontal, vertical]
     corr = float("nan")
+    sim_grf_bins = _phase_bins(ph, R["grf_r"]) if len(ph) else np.full((50, 2), np.nan)
     if len(ph) > 20:
-        sim_bins = _phase_bins(ph, grf)
-        meas = np.array([env.ref.at_phase(p).grf_r[1] for p in np.linspace(0, 1, 50, endpoint=False)])
-        ok = np.isfinite(sim_bins)
-        if ok.sum() > 5 and np.std(sim_bins[ok]) > 0:
-            corr = float(np.corrcoef(sim_bins[ok], meas[ok])[0, 1])
+        ok = np.isfinite(sim_grf_bins[:, 1])
+        if ok.sum() > 5 and np.std(sim_grf_bins[ok, 1]) > 0:
+            corr = float(np.corrcoef(sim_grf_bins[ok, 1], meas_r[ok, 1])[0, 1])
+    bw = env.sim.body_weight_n
+    gait = {}
+    if len(ph):
+        gait = {
+            "angles_deg": {j: np.rad2deg(_phase_bins(ph, q[:, i])).tolist() for i, j in enumerate(HUMAN_ANGLE_JOINTS)},
+            "moments_nm": {j: _phase_bins(ph, R["moment"][:, i]).tolist() for i, j in enumerate(MOMENTS)},
+            "grf_r_bw": (sim_grf_bins / bw).tolist(), "grf_l_bw": (_phase_bins(ph, R["grf_l"]) / bw).tolist(),
+            "bins_filled": int(np.isfinite(sim_grf_bins[:, 1]).sum()),
+        }
     report = {"stage": "stage1", "policy": str(policy_path), "duration_s": duration_s, "seconds_walked": walked,
-              "joint_rmse_deg": float(np.nanmean(list(per_joint.values()))), "joint_rmse_deg_per_joint": per_joint,
-              "grf_vertical_corr": corr, "residual_support": 0.0}
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+              "fell": fell, "joint_rmse_deg": float(np.nanmean(list(per_joint.values()))),
+              "joint_rmse_deg_per_joint": per_joint, "grf_vertical_corr": corr,
+              "residual_support": float(residual_scale),
+              "mean_reward_eq2": float(np.mean(R["reward"])) if len(R["reward"]) else 0.0,
+              "model": "training.sim_adapter stand-in (MuJoCo soft foot contact)",
+              "done_when": {"walks_10s": bool(walked >= 10.0 - 1e-9 and not fell),
+                            "rmse_le_5deg": bool(np.nanmean(list(per_joint.values())) <= 5.0),
+                            "grf_corr_ge_0_9": bool(corr >= 0.9), "no_residual": float(residual_scale) == 0.0},
+              "gait_cycle": gait}
+    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True).replace("NaN", "null"))
+    if len(ph):
+        _plot_stage1(out, env, R, bw)
     return report
+
+
+def _plot_stage1(out: Path, env: Stage1Env, R: dict, bw: float) -> None:
+    """Fig. 5-like gait-cycle plots: joint angles, joint moments, GRFs against reference / measured."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hil_sim.reference import MOMENTS
+
+    grid = np.linspace(0, 1, 50, endpoint=False)
+    ref = [env.ref.at_phase(p) for p in grid]
+    x = grid * 100
+    ph = R["phase"]
+    fig, ax = plt.subplots(3, 7, figsize=(24, 9))
+    for i, j in enumerate(HUMAN_ANGLE_JOINTS):
+        a = ax[0, i]
+        a.plot(x, np.rad2deg([r.joint(j) for r in ref]), "k--", label="reference (CMC)")
+        a.plot(x, np.rad2deg(_phase_bins(ph, R["q"][:, i])), label="pi_human")
+        a.set(title=f"{j} angle", xlabel="gait cycle %", ylabel="deg")
+    ax[0, 0].legend(fontsize=7)
+    for i, j in enumerate(MOMENTS):
+        a = ax[1, i]
+        a.plot(x, [r.moments[i] for r in ref], "k--", label="inverse dynamics")
+        a.plot(x, _phase_bins(ph, R["moment"][:, i]), label="pi_human (muscles)")
+        a.set(title=f"{j} moment", xlabel="gait cycle %", ylabel="N*m")
+    ax[1, 0].legend(fontsize=7)
+    ax[1, 6].axis("off")
+    for k, (side, key) in enumerate((("right", "grf_r"), ("left", "grf_l"))):
+        for c, comp in enumerate(("horizontal", "vertical")):
+            a = ax[2, 2 * k + c]
+            a.plot(x, [getattr(r, key)[c] / bw for r in ref], "k--", label="measured (force plate)")
+            a.plot(x, _phase_bins(ph, R[key][:, c]) / bw, label="pi_human")
+            a.set(title=f"{side} GRF {comp}", xlabel="gait cycle %", ylabel="BW")
+    ax[2, 0].legend(fontsize=7)
+    a = ax[2, 4]
+    t = np.arange(len(ph)) * env.cfg.control_dt
+    a.plot(t, R["grf_r"][:, 1] / bw, label="right")
+    a.plot(t, R["grf_l"][:, 1] / bw, label="left")
+    a.set(title="vertical GRF over time", xlabel="s", ylabel="BW")
+    a.legend(fontsize=7)
+    ax[2, 5].axis("off")
+    ax[2, 6].axis("off")
+    fig.suptitle(f"pi_human, {t[-1] if len(t) else 0:.2f} s walked (Fig. 5 style)")
+    fig.tight_layout()
+    fig.savefig(out / "stage1_gait.png", dpi=80)
+    plt.close(fig)
 
 
 def plot_severities(report_paths, out_png: str | Path) -> None:

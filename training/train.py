@@ -109,47 +109,10 @@ def build_sac(cfg: RunConfig, env) -> SAC:
 
 
 def behaviour_clone(model: SAC, cfg: RunConfig, env: Stage1Env) -> dict:
-    """Fast path: fit the actor's deterministic output to TrackingDriver excitations on its own rollouts."""
-    from hil_sim.drivers import TrackingDriver, TrackingGains
+    """Fast path warm start of the actor from driver (b); see training.bc."""
+    from training.bc import behaviour_clone as bc_warm_start
 
-    bc = cfg.bc
-    n = int(bc.get("steps", 5000))
-    drv = TrackingDriver(env.sim.model, env.ref, TrackingGains(residual_scale=1.0), ground_offset=env.ground_offset,
-                         ground_speed=env.ground_speed, control_dt=cfg.env.control_dt)
-    obs_l, act_l = [], []
-    o, _ = env.reset(seed=cfg.seed)
-    drv.reset()
-    for _ in tqdm(range(n), desc="BC rollouts", unit="step"):
-        a = drv.act(env.sim.model, env.sim.data, env.t)
-        obs_l.append(o)
-        act_l.append(a)
-        residual = env.sim.data.qfrc_applied.copy()      # keep the driver's pelvis residual this step
-        env.sim.step(a, env.substeps)
-        env.sim.data.qfrc_applied[:] = residual
-        env.t += cfg.env.control_dt
-        env.steps += 1
-        o = env.observation()
-        if env._fallen() or env.steps >= env.max_steps:
-            o, _ = env.reset()
-            drv.reset()
-            env.sim.data.qfrc_applied[:] = 0.0
-    obs = torch.as_tensor(np.array(obs_l), dtype=torch.float32)
-    target = torch.as_tensor(2.0 * np.array(act_l) - 1.0, dtype=torch.float32)     # actor's [-1, 1] space
-    actor = model.policy.actor
-    opt = torch.optim.Adam(actor.parameters(), lr=float(bc.get("learning_rate", 1e-3)))
-    bs = int(bc.get("batch_size", 512))
-    g = torch.Generator().manual_seed(cfg.seed)
-    loss = torch.tensor(0.0)
-    for _ in tqdm(range(int(bc.get("epochs", 10))), desc="BC epochs"):
-        perm = torch.randperm(obs.shape[0], generator=g)
-        for i in range(0, obs.shape[0], bs):
-            idx = perm[i:i + bs]
-            pred = actor(obs[idx], deterministic=True)
-            loss = torch.mean((pred - target[idx]) ** 2)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    return {"bc_pairs": n, "bc_final_mse": float(loss.detach())}
+    return bc_warm_start(model, cfg, env)
 
 
 def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: int | None = None) -> Path:
@@ -180,8 +143,13 @@ def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: in
     remaining = total - model.num_timesteps
     cb = CheckpointAndProgress(run, cfg.checkpoint_every, total, cfg.anneal_residual_steps,
                                cfg.env.residual_scale)
+    callbacks = [cb]
+    if cfg.stage == "stage1" and int(cfg.bc.get("freeze_actor_steps", 0)) > 0:
+        from training.bc import FreezeActor
+
+        callbacks.append(FreezeActor(int(cfg.bc["freeze_actor_steps"])))
     if remaining > 0:
-        model.learn(remaining, callback=CallbackList([cb]), reset_num_timesteps=reset, tb_log_name="sac",
+        model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=reset, tb_log_name="sac",
                     progress_bar=False)
     cb.model = model
     cb.num_timesteps = model.num_timesteps

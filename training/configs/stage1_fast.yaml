@@ -1,16 +1,24 @@
-# Stage 1 fast path: behaviour cloning of the actor from the TrackingDriver, then SAC fine-tuning with
-# pelvis residual support annealed from 1 to 0. Same Table II Stage 1 hyperparameters.
+# Stage 1 fast path: behaviour cloning of the actor from driver (b) (TrackingDriver, own residual off)
+# under the env's pelvis support, DAgger rounds, then SAC fine-tuning with the support annealed from 1
+# to 0 (training/bc.py). Same Table II Stage 1 SAC hyperparameters except: entropy coefficient auto-tuned
+# from 0.01 (not 1.0, which would swamp the ~1/step reward and erase the warm start) and a short
+# critic warm-up with the actor frozen.
 stage: stage1
-total_steps: 1000000
-checkpoint_every: 25000
+total_steps: 150000
+checkpoint_every: 10000
 seed: 0
 run_dir: runs/stage1_fast
-anneal_residual_steps: 500000
+anneal_residual_steps: 100000
 bc:
-  steps: 20000               # TrackingDriver state/activation pairs to collect
+  steps: 20000               # expert state/excitation pairs (driver (b) under full env support)
   epochs: 30
   batch_size: 512
   learning_rate: 1.0e-3
+  dagger_rounds: 2           # roll out the clone, relabel with the expert, refit
+  dagger_steps: 10000
+  dagger_beta: 0.0
+  log_std: -1.6              # pull the actor's log-std here (std 0.2 before tanh)
+  freeze_actor_steps: 5000   # critic warm-up: actor fixed for the first SAC steps
 sac:
   learning_rate: 7.3e-4
   gamma: 0.98
@@ -20,8 +28,8 @@ sac:
   gradient_steps: 64
   batch_size: 256
   buffer_size: 300000
-  learning_starts: 5000
-  ent_coef: auto
+  learning_starts: 1000
+  ent_coef: auto_0.01
 env:
   control_dt: 0.005
   physics_dt: 0.0025

@@ -1,0 +1,151 @@
+"""Stage 1 (pi_human): fast-path behaviour cloning, critic warm-up, driver (a) observation and plant run,
+the shipped artifact and its eval report."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from training.config import EnvConfig, load_config
+from training.envs import Stage1Env
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def env():
+    return Stage1Env(EnvConfig(soleus_weakness_pct=0.0, random_init_phase=False, residual_scale=1.0))
+
+
+def test_human_observer_matches_the_training_env_observation(env):
+    """Driver (a)'s observation (HumanObserver on MuJoCo state) is the env's 37-vector, element by element."""
+    from hil_sim.drivers import HumanObserver, TrackingDriver
+
+    env.reset(seed=0)
+    drv = TrackingDriver(env.sim.model, env.ref, ground_offset=env.ground_offset, ground_speed=env.ground_speed)
+    obs_fn = HumanObserver(env.sim.model)
+    for _ in range(40):                                   # walk a little so that activations, speeds, GRFs are non-trivial
+        env.step(drv.act(env.sim.model, env.sim.data, env.t))
+    mine = obs_fn(env.sim.model, env.sim.data, env.t)
+    theirs = env.observation()
+    assert mine.shape == (37,) and mine.dtype == np.float32
+    assert np.abs(theirs[33]) > 0.05 or np.abs(theirs[35]) > 0.05          # a foot is loaded
+    np.testing.assert_allclose(mine, theirs, rtol=1e-5, atol=1e-6)
+
+
+def test_bc_collect_labels_every_state_with_the_expert(env):
+    from training.bc import collect, make_expert
+
+    env.residual_scale = 1.0
+    expert = make_expert(env)
+    assert expert.residual_scale == 0.0                          # the env's support carries the pelvis, not the driver
+    calls = []
+    policy = lambda o: (calls.append(1), np.full(18, 0.3))[1]    # noqa: E731
+    d = collect(env, expert, 30, policy=policy, beta=0.0, seed=1)
+    assert d["obs"].shape == (30, 37) and d["act"].shape == (30, 18)
+    assert len(calls) == 30                                      # beta 0: the clone acts, the expert only labels
+    assert not np.allclose(d["act"], 0.3) and (d["act"] >= 0).all() and (d["act"] <= 1).all()
+    # label of a state = what the expert outputs in that state (reset to the same start)
+    env.reset(seed=1)
+    fresh = make_expert(env)
+    np.testing.assert_allclose(fresh.act(env.sim.model, env.sim.data, env.t), d["act"][0], atol=1e-6)
+
+
+def test_fit_actor_reduces_error_and_sets_log_std():
+    from training.bc import actor_policy, fit_actor
+    from training.train import build_sac
+
+    cfg = load_config(ROOT / "training/configs/stage1_fast.yaml")
+    cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, net_arch=(32, 32), buffer_size=1000))
+    model = build_sac(cfg, Stage1Env(cfg.env))
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(512, 37)).astype(np.float32)
+    act = (1.0 / (1.0 + np.exp(-obs[:, :18]))).astype(np.float32)        # a smooth target in (0, 1)
+    actor = model.policy.actor
+    pol = actor_policy(actor)
+    before = np.mean([(pol(o) - a) ** 2 for o, a in zip(obs[:64], act[:64])])
+    mse = fit_actor(actor, obs, act, epochs=60, batch_size=128, lr=3e-3, log_std=-1.6)
+    after = np.mean([(pol(o) - a) ** 2 for o, a in zip(obs[:64], act[:64])])
+    assert after < 0.25 * before and mse < 0.05
+    with torch.no_grad():
+        _m, lstd, _ = actor.get_action_dist_params(torch.as_tensor(obs[:64]))
+    assert abs(float(lstd.mean()) + 1.6) < 0.3
+
+
+def test_freeze_actor_keeps_actor_fixed_then_releases(tmp_path):
+    from training.bc import FreezeActor
+    from training.train import build_sac
+
+    cfg = load_config(ROOT / "training/configs/stage1_fast.yaml")
+    sac = dataclasses.replace(cfg.sac, net_arch=(16, 16), buffer_size=1000, learning_starts=20, train_freq=8,
+                              gradient_steps=4, batch_size=16)
+    cfg = dataclasses.replace(cfg, sac=sac, run_dir=str(tmp_path))
+    model = build_sac(cfg, Stage1Env(cfg.env))
+    w0 = [p.detach().clone() for p in model.actor.parameters()]
+    q0 = [p.detach().clone() for p in model.critic.parameters()]
+    model.learn(60, callback=FreezeActor(100))
+    assert all(torch.equal(a, b) for a, b in zip(w0, model.actor.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(q0, model.critic.parameters()))   # critic trained
+    model.learn(80, callback=FreezeActor(100), reset_num_timesteps=False)
+    assert not all(torch.equal(a, b) for a, b in zip(w0, model.actor.parameters()))
+
+
+def test_onnx_driver_runs_in_the_physics_plant(tmp_path):
+    """Driver (a) with an (untrained) human artifact inside MujocoPlant: starts on the reference state,
+    reads the plant's Hunt-Crossley GRFs, outputs 18 excitations in 0..1."""
+    from hil_sim.drivers import OnnxPolicyDriver
+    from hil_sim.model import ModelVariant, build_model
+    from hil_sim.physics_plant import MujocoPlant
+    from hil_sim.reference import ReferenceGait
+    from policy_export.example import generate_example_artifact
+
+    art = tmp_path / "h.onnx"
+    generate_example_artifact(art, stage="human", seed=0)
+    variant = ModelVariant(weakness={}, orthosis=False)
+    ref = ReferenceGait()
+    drv = OnnxPolicyDriver(str(art), reference=ref, model=build_model(variant))
+    plant = MujocoPlant(variant, driver=drv)
+    drv.attach(plant)
+    plant.reset()
+    q0, _qd0, _ = drv.target(0.0)
+    np.testing.assert_allclose(plant.data.qpos[drv.coords.qadr], q0, atol=1e-9)
+    plant.step(8)
+    obs = drv.observe(plant.model, plant.data, plant.time)
+    g = plant.grf()
+    assert obs[33] == pytest.approx(g[0, 1] / plant.body_weight, rel=1e-5)
+    a = plant.data.ctrl[:18]
+    assert (a >= 0).all() and (a <= 1).all() and np.isfinite(plant.data.qpos).all()
+    assert 0.0 <= plant.truth().gait_phase < 1.0
+
+
+SHIPPED = ROOT / "hil_sim/policies/pi_human.onnx"
+REPORT = ROOT / "training/reports/stage1/report.json"
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped pi_human yet")
+def test_shipped_pi_human_artifact_and_report():
+    from hil_sim.drivers import PI_HUMAN_ONNX, OnnxPolicyDriver
+    from policy_export.cli import main as export_main
+
+    assert PI_HUMAN_ONNX == SHIPPED
+    assert export_main(["verify", str(SHIPPED), "--stage", "human", "--control-period", "0.005"]) == 0
+    rep = json.loads(REPORT.read_text())
+    for k in ("seconds_walked", "joint_rmse_deg", "grf_vertical_corr", "residual_support", "training"):
+        assert k in rep
+    assert rep["residual_support"] == 0.0
+    assert (REPORT.parent / "stage1_gait.png").stat().st_size > 10_000
+    env = Stage1Env(EnvConfig(soleus_weakness_pct=0.0, random_init_phase=False, residual_scale=0.0))
+    obs, _ = env.reset(seed=0)
+    drv = OnnxPolicyDriver()                                  # default path = the shipped artifact
+    walked = 0
+    for _ in range(40):
+        obs, _r, term, _t, _ = env.step(drv.act(env.sim.model, env.sim.data, env.t))
+        if term:
+            break
+        walked += 1
+    assert walked == min(40, round(rep["seconds_walked"] / 0.005))

@@ -1,0 +1,169 @@
+"""Stage 1 fast path: behaviour cloning of the SAC actor from the tracking-controller driver (driver (b)).
+
+Pipeline (`behaviour_clone`, called by `training.train.train` when the config has a `bc:` block):
+
+1. Expert rollouts in the Stage1Env itself, with the env's own pelvis support at its start scale
+   (`env.residual_scale`, the value SAC fine-tuning starts from and anneals to 0) and the
+   TrackingDriver's own residual OFF (`residual_scale=0`): the expert's (observation, excitation)
+   pairs come from exactly the states and support the SAC run starts in. The driver reads the env
+   support from `data.qfrc_applied`, so its internal dynamics know about it.
+2. DAgger rounds (`bc.dagger_rounds`): roll out the cloned actor (optionally mixed with the expert,
+   `bc.dagger_beta`), label every visited state with the expert's excitation, refit on the union.
+3. Fit: MSE between the actor's deterministic (tanh-squashed) output and the expert excitation mapped
+   to the actor's [-1, 1] space, plus a pull of the actor's log-std towards `bc.log_std` so that SAC's
+   first samples are near the cloned behaviour (an untrained log-std of 0 means std 1 before tanh:
+   near-random actions that throw the warm start away).
+
+`FreezeActor`: callback that keeps the actor's weights fixed for the first `bc.freeze_actor_steps`
+SAC steps (critic warm-up on the cloned policy's data before the policy gradient may move it).
+
+Driver (b) alone does not walk without support on this model (falls after ~0.35 s at residual 0;
+see BENCHMARKS.md `training_stage1`), which bounds what cloning alone can reach.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from hil_sim.drivers import TrackingDriver, TrackingGains
+
+TARGET_CLIP = 0.98          # keep targets off the tanh asymptotes (activation 0.01 .. 0.99)
+
+
+def make_expert(env) -> TrackingDriver:
+    """Driver (b) on the env's model, own residual off (the env's support carries the pelvis)."""
+    return TrackingDriver(env.sim.model, env.ref, TrackingGains(residual_scale=0.0),
+                          ground_offset=env.ground_offset, ground_speed=env.ground_speed,
+                          control_dt=env.cfg.control_dt)
+
+
+def collect(env, expert: TrackingDriver, steps: int, policy=None, beta: float = 1.0,
+            rng: np.random.Generator | None = None, seed: int | None = None) -> dict[str, Any]:
+    """Roll out in `env` for `steps` control periods; label each visited state with the expert.
+
+    The executed action is the expert's with probability `beta` (per episode), else `policy(obs)`.
+    Returns obs (n, 37) float32, act (n, 18) expert excitations, and episode lengths (s).
+    """
+    rng = rng or np.random.default_rng(0)
+    obs_l, act_l, lengths = [], [], []
+    o, _ = env.reset(seed=seed)
+    expert.reset()
+    use_expert = policy is None or rng.random() < beta
+    for _ in range(steps):
+        label = expert.act(env.sim.model, env.sim.data, env.t)
+        obs_l.append(o)
+        act_l.append(label)
+        a = label if use_expert else policy(o)
+        o, _r, term, trunc, _info = env.step(a)
+        if term or trunc:
+            lengths.append(env.steps * env.cfg.control_dt)
+            o, _ = env.reset()
+            expert.reset()
+            use_expert = policy is None or rng.random() < beta
+    lengths.append(env.steps * env.cfg.control_dt)
+    return {"obs": np.asarray(obs_l, dtype=np.float32), "act": np.asarray(act_l, dtype=np.float32),
+            "episode_s": lengths}
+
+
+def fit_actor(actor, obs: np.ndarray, act: np.ndarray, epochs: int, batch_size: int, lr: float,
+              log_std: float | None, seed: int = 0) -> float:
+    """Supervised fit of an SB3 SAC actor; returns the final epoch's mean action MSE ([-1, 1] space)."""
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    y = torch.as_tensor(np.clip(2.0 * act - 1.0, -TARGET_CLIP, TARGET_CLIP), dtype=torch.float32)
+    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    last = float("nan")
+    for _ in range(epochs):
+        perm = torch.randperm(x.shape[0], generator=g)
+        total, count = 0.0, 0
+        for i in range(0, x.shape[0], batch_size):
+            idx = perm[i:i + batch_size]
+            mean, lstd, _ = actor.get_action_dist_params(x[idx])
+            pred = torch.tanh(mean)
+            mse = torch.mean((pred - y[idx]) ** 2)
+            loss = mse + (torch.mean((lstd - log_std) ** 2) * 0.1 if log_std is not None else 0.0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(mse.detach()) * len(idx)
+            count += len(idx)
+        last = total / max(count, 1)
+    return last
+
+
+def actor_policy(actor):
+    """obs -> excitation (0..1) from the actor's deterministic output (for DAgger rollouts)."""
+    def run(o: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a = actor(torch.as_tensor(o, dtype=torch.float32).reshape(1, -1), deterministic=True)
+        return (a.numpy().reshape(-1) + 1.0) * 0.5
+    return run
+
+
+def behaviour_clone(model, cfg, env) -> dict[str, Any]:
+    """Warm-start `model.policy.actor` from driver (b) (see module doc). Returns a summary dict."""
+    bc = dict(cfg.bc)
+    t0 = time.perf_counter()
+    steps = int(bc.get("steps", 20000))
+    epochs = int(bc.get("epochs", 30))
+    bs = int(bc.get("batch_size", 512))
+    lr = float(bc.get("learning_rate", 1e-3))
+    log_std = bc.get("log_std", -1.6)
+    log_std = None if log_std is None else float(log_std)
+    rounds = int(bc.get("dagger_rounds", 0))
+    dagger_steps = int(bc.get("dagger_steps", steps // 2))
+    beta = float(bc.get("dagger_beta", 0.0))
+    rng = np.random.default_rng(cfg.seed)
+    env.residual_scale = cfg.env.residual_scale
+    expert = make_expert(env)
+    data = collect(env, expert, steps, rng=rng, seed=cfg.seed)
+    expert_ep = [float(x) for x in data["episode_s"]]
+    actor = model.policy.actor
+    mse = fit_actor(actor, data["obs"], data["act"], epochs, bs, lr, log_std, cfg.seed)
+    history = [{"round": 0, "pairs": int(len(data["obs"])), "mse": mse, "episode_s_mean": float(np.mean(expert_ep))}]
+    obs, act = data["obs"], data["act"]
+    for r in range(1, rounds + 1):
+        more = collect(env, expert, dagger_steps, policy=actor_policy(actor), beta=beta, rng=rng)
+        obs = np.concatenate([obs, more["obs"]])
+        act = np.concatenate([act, more["act"]])
+        mse = fit_actor(actor, obs, act, max(1, epochs // 2), bs, lr, log_std, cfg.seed + r)
+        history.append({"round": r, "pairs": int(len(obs)), "mse": mse,
+                        "episode_s_mean": float(np.mean(more["episode_s"]))})
+    # the SB3 actor and its copy used for target computation share weights (no actor target in SAC)
+    return {"bc_pairs": int(len(obs)), "bc_final_mse": mse, "bc_wall_s": time.perf_counter() - t0,
+            "expert_episode_s_mean": float(np.mean(expert_ep)), "rounds": history,
+            "support_scale": float(cfg.env.residual_scale)}
+
+
+class FreezeActor(BaseCallback):
+    """Skip actor optimiser steps until `until` env steps (critic warm-up on the cloned policy).
+
+    The actor optimiser's `step` is shadowed by a no-op instance attribute while frozen; releasing
+    removes it (also at the end of every `learn`, so a frozen optimiser never outlives the call)."""
+
+    def __init__(self, until: int):
+        super().__init__()
+        self.until = int(until)
+
+    def _noop(self, *args, **kwargs) -> None:
+        return None
+
+    def _release(self) -> None:
+        self.model.actor.optimizer.__dict__.pop("step", None)
+
+    def _on_training_start(self) -> None:
+        if self.num_timesteps < self.until:
+            self.model.actor.optimizer.step = self._noop
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.until:
+            self._release()
+        return True
+
+    def _on_training_end(self) -> None:
+        self._release()
