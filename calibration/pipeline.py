@@ -109,21 +109,45 @@ def _prepare_trial(log: TrialLog, opts: CalibrationOptions) -> TrialSignals:
     return TrialSignals(log, t, s["angle"], force_r, force_l, cycles, zh, zf, _assisted_cycles(log, t, cycles))
 
 
+def _smoothed_force(f: np.ndarray, window: int = 25) -> tuple[np.ndarray, float]:
+    """Moving average of the load-cell force (N, NaN as 0) and the noise std left in it (N).
+
+    The raw noise is estimated from first differences (robust: median absolute deviation), so a
+    noisy load cell on an unassisted trial is not mistaken for an actuator response.
+    """
+    f = np.nan_to_num(np.asarray(f, dtype=float), nan=0.0)
+    if f.size < 2:
+        return f, 0.0
+    d = np.diff(f)
+    sigma = float(np.median(np.abs(d - np.median(d)))) / 0.6745 / np.sqrt(2.0)
+    w = int(max(1, min(window, f.size)))
+    c = np.concatenate(([0.0], np.cumsum(f)))
+    out = np.empty_like(f)
+    out[w - 1:] = (c[w:] - c[:-w]) / w
+    out[: w - 1] = out[w - 1]
+    return out, sigma / np.sqrt(w)
+
+
+def _response_threshold(noise_n: float, force_response_n: float) -> float:
+    """Force rise (N) that counts as an actuator response: the floor, or 8 noise stds of the smoothed force."""
+    return max(force_response_n, 8.0 * noise_n)
+
+
 def _assisted_cycles(log: TrialLog, t: np.ndarray, cycles: GaitCycles, threshold: float = 0.02,
                      lead_s: float = 0.3, force_response_n: float = 10.0) -> np.ndarray:
     """True for cycles in which the actuator assisted.
 
-    With a load cell: the cable force rose more than ``force_response_n`` above the trial's baseline
-    in the cycle (a command the valve did not act on is no assistance). Without one: a command above
-    ``threshold`` in [start - lead_s, end) (the actuator delay).
+    With a load cell: the (smoothed) cable force rose more than ``force_response_n`` (or 8 noise stds)
+    above the trial's baseline in the cycle (a command the valve did not act on is no assistance).
+    Without one: a command above ``threshold`` in [start - lead_s, end) (the actuator delay).
     """
     if "force" in log.sensors:
-        f = np.nan_to_num(log.sensors["force"], nan=0.0)
+        f, noise = _smoothed_force(log.sensors["force"])
         base = float(np.percentile(f, 1.0))
         i0 = np.searchsorted(t, cycles.start)
         i1 = np.searchsorted(t, cycles.end)
         peak = np.array([f[a:max(b, a + 1)].max() if a < f.size else base for a, b in zip(i0, i1)])
-        return peak - base > force_response_n
+        return peak - base > _response_threshold(noise, force_response_n)
     if log.action_t.size == 0:
         return np.zeros(cycles.n, dtype=bool)
     cmd = np.nan_to_num(log.command, nan=0.0)
@@ -156,7 +180,8 @@ def _actuator_segments(tr: TrialSignals, min_len_s: float) -> list[ActuatorSegme
         grid, dt = uniform_grid(t)
         f = np.interp(grid, t, f_all[sel])
         u = zero_order_hold(log.action_t, cmd, grid + 1e-3 * dt)  # tolerate float jitter of equal stamps
-        if np.ptp(u) < 0.02 or np.percentile(f, 99.5) - np.percentile(f, 0.5) < 10.0:
+        fs, noise = _smoothed_force(f)
+        if np.ptp(u) < 0.02 or np.percentile(fs, 99.5) - np.percentile(fs, 0.5) < _response_threshold(noise, 10.0):
             continue  # no command change, or the actuator did not respond (vented / unassisted pass)
         i0 = np.searchsorted(grid, tr.cycles.start)
         i1 = np.searchsorted(grid, tr.cycles.end)
@@ -254,8 +279,14 @@ def calibrate_trials(logs: Sequence[TrialLog], opts: CalibrationOptions = Calibr
                                                   "grf_l_vertical")
     else:
         g = fits["grf_r_vertical"]
-        fits["grf_l_vertical"] = ChannelFit("grf_l_vertical", g.scale, g.offset, g.r2, g.residual, False,
-                                            "no left insole: mirrored from the right foot, same map")
+        note = "no left insole: mirrored from the right foot, same map"
+        if "grf_l_vertical" in ref.profiles:
+            # the device mirrors the right foot half a cycle earlier: quality of that against the reference
+            mirrored = shift_profile(measured["grf_r_vertical"], ref.percent, 50.0)
+            fits["grf_l_vertical"] = evaluate_map(mirrored, ref.profile("grf_l_vertical"), g.scale, g.offset,
+                                                  "grf_l_vertical", note)
+        else:
+            fits["grf_l_vertical"] = ChannelFit("grf_l_vertical", g.scale, g.offset, g.r2, g.residual, False, note)
     for key in ("ankle_angle_r", "grf_r_vertical", "grf_l_vertical"):
         f = fits[key]
         if f.fitted and f.r2 < 0.8:

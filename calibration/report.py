@@ -38,8 +38,54 @@ def summary(result: CalibrationResult) -> dict:
     }
 
 
+def channel_profiles(result: CalibrationResult) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
+    """Per calibrated channel with a reference profile: (reference, before, before std, note).
+
+    "before" is the uncalibrated device value (identity map) over the gait cycle. A left foot without
+    an insole is mirrored by the device from the right foot half a cycle earlier: its "before" is the
+    right foot's profile shifted by 50 %.
+    """
+    from calibration.profile_fit import shift_profile
+
+    ref = result.reference
+    out = {}
+    for name in result.fits:
+        if name not in ref.profiles:
+            continue
+        if name in result.measured:
+            out[name] = (ref.profile(name), result.measured[name], result.measured_std[name], "")
+        elif name == "grf_l_vertical" and "grf_r_vertical" in result.measured:
+            m = shift_profile(result.measured["grf_r_vertical"], ref.percent, 50.0)
+            sd = shift_profile(result.measured_std["grf_r_vertical"], ref.percent, 50.0)
+            out[name] = (ref.profile(name), m, sd, "mirrored from the right foot")
+    return out
+
+
+def _profile_axes(ax, pct, name, fit, reference, m, sd, ref_label, note, small=False):
+    after = fit.scale * m + fit.offset
+    ax.plot(pct, reference, "k-", lw=2, label=ref_label)
+    ax.plot(pct, m, "C1--", label="before (uncalibrated)")
+    ax.fill_between(pct, m - sd, m + sd, color="C1", alpha=0.15)
+    ax.plot(pct, after, "C0-", label=f"after: {fit.scale:.3f} x {fit.offset:+.3f}")
+    ax.fill_between(pct, after - abs(fit.scale) * sd, after + abs(fit.scale) * sd, color="C0", alpha=0.15)
+    ax.set_xlabel("gait cycle (%)")
+    ax.set_ylabel(f"{name} ({UNITS.get(name, '')})")
+    res = reference - after
+    sst = float(np.sum((reference - reference.mean()) ** 2))
+    r2 = 1.0 - float(np.sum(res ** 2)) / sst if sst > 0 else 0.0
+    extra = "; ".join(x for x in (fit.note, note) if x)
+    ax.set_title(f"{name}: r2 {r2:.3f}, RMS {np.sqrt(np.mean(res ** 2)):.3g}" + (f"\n({extra})" if extra else ""),
+                 fontsize=8 if small else 9)
+    ax.legend(fontsize=7 if small else 8)
+
+
 def write_report(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
-    """Write PNG plots and summary.json into ``out_dir``; returns the files written."""
+    """Write PNG plots and summary.json into ``out_dir``; returns the files written.
+
+    ``profile_<channel>.png``: before/after gait-cycle profile of every calibrated channel against the
+    reference; ``profiles.png``: the same on one page; ``actuator_fit.png``: command, load-cell force and
+    the identified model, and the delay scan.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -50,27 +96,31 @@ def write_report(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
     files: list[Path] = []
     ref = result.reference
     pct = ref.percent
-    for name in PLOTTED:
-        if name not in result.measured:
-            continue
-        fit = result.fits[name]
-        m = result.measured[name]
-        sd = result.measured_std[name]
-        after = fit.scale * m + fit.offset
+    ref_label = f"reference ({ref.source.split('/')[-1]})"
+    chans = channel_profiles(result)
+    for name, (reference, m, sd, note) in chans.items():
         fig, ax = plt.subplots(figsize=(7, 4))
-        ax.plot(pct, ref.profile(name), "k-", lw=2, label=f"reference ({ref.source.split('/')[-1]})")
-        ax.plot(pct, m, "C1--", label="before (uncalibrated)")
-        ax.fill_between(pct, m - sd, m + sd, color="C1", alpha=0.15)
-        ax.plot(pct, after, "C0-", label=f"after: {fit.scale:.3f} x + {fit.offset:+.3f}")
-        ax.fill_between(pct, after - abs(fit.scale) * sd, after + abs(fit.scale) * sd, color="C0", alpha=0.15)
-        ax.set_xlabel("gait cycle (%)")
-        ax.set_ylabel(f"{name} ({UNITS.get(name, '')})")
-        ax.set_title(f"{name}: r2 {fit.r2:.3f}, residual {fit.residual:.3g}" + (f" ({fit.note})" if fit.note else ""),
-                     fontsize=9)
-        ax.legend(fontsize=8)
+        _profile_axes(ax, pct, name, result.fits[name], reference, m, sd, ref_label, note)
         fig.tight_layout()
         path = out / f"profile_{name}.png"
         fig.savefig(path, dpi=100)
+        plt.close(fig)
+        files.append(path)
+    overview = [n for n in PLOTTED if n in chans]
+    if overview:
+        ncol = 2
+        nrow = -(-len(overview) // ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(9, 3.2 * nrow), squeeze=False)
+        for ax, name in zip(axes.ravel(), overview):
+            reference, m, sd, note = chans[name]
+            _profile_axes(ax, pct, name, result.fits[name], reference, m, sd, "reference", note, small=True)
+        for ax in axes.ravel()[len(overview):]:
+            ax.set_visible(False)
+        fig.suptitle(f"calibration: {result.profile_cycles} gait cycles, phase shift {result.phase_shift_pct:+.2f} %",
+                     fontsize=9)
+        fig.tight_layout()
+        path = out / "profiles.png"
+        fig.savefig(path, dpi=80)
         plt.close(fig)
         files.append(path)
     act = result.actuator

@@ -89,3 +89,26 @@ def test_calibration_improves_observations_against_truth(tmp_path):
     err_after = np.sqrt(np.mean((cal.apply("ankle_angle_r", raw) - truth.ankle_angle[walk]) ** 2))
     print(f"ankle angle RMSE vs truth: uncalibrated {err_before:.4f} rad, calibrated {err_after:.4f} rad")
     assert err_after < 0.25 * err_before
+
+
+def test_noisy_load_cell_on_unassisted_trial_is_not_assistance(tmp_path):
+    """A noisy load cell (3 N std) on a trial with assistance off: its cycles count as unassisted and its
+    flat force is kept out of the actuator fit (it would drag the delay and time constant)."""
+    free = SyntheticTrialConfig(duration_s=30.0, seed=21, assist=False, force_noise_n=3.0, standing_s=0.0,
+                                delay_s=0.12, tau_s=0.07)
+    helped = SyntheticTrialConfig(duration_s=30.0, seed=22, force_noise_n=3.0, standing_s=0.0, delay_s=0.12,
+                                  tau_s=0.07)
+    write_synthetic_log(tmp_path / "free.mcap", free)
+    write_synthetic_log(tmp_path / "helped.mcap", helped)
+    result = calibrate_logs([tmp_path / "free.mcap", tmp_path / "helped.mcap"])
+    free_tr, helped_tr = result.trials
+    print(f"assisted cycles: unassisted trial {int(free_tr.assisted.sum())}/{free_tr.cycles.n}, assisted trial "
+          f"{int(helped_tr.assisted.sum())}/{helped_tr.cycles.n}; actuator segments {len(result.actuator_segments)}; "
+          f"delay {result.calibration.actuator.delay_s * 1e3:.1f} ms, tau "
+          f"{result.calibration.actuator.time_constant_s * 1e3:.1f} ms (true 120, 70)")
+    assert not free_tr.assisted.any()
+    assert helped_tr.assisted.mean() > 0.8
+    assert len(result.actuator_segments) == 1
+    assert not any("unassisted gait cycles" in w for w in result.warnings)
+    assert abs(result.calibration.actuator.delay_s - 0.12) < 0.005
+    assert result.calibration.actuator.time_constant_s == pytest.approx(0.07, rel=0.15)
