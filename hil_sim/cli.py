@@ -2,6 +2,7 @@
 
     afo-hil demo  --duration S --out DIR [--severity 87.5] [--policy PATH] [--lockstep|--realtime]
                   [--faults FILE] [--plant auto|mujoco|playback] [--seed N] [--hil-config FILE]
+    afo-hil faultmatrix --out DIR [--repeats N] [--kinds a,b,...]
     afo-hil serve --bus virtual|remote|real [--channel NAME] [--port P] [--interface socketcan]
                   [--duration S] [--faults FILE]
 
@@ -119,6 +120,24 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 1 if rt.error else 0
 
 
+def cmd_faultmatrix(args: argparse.Namespace) -> int:
+    """Every fault kind against the real controller: DIR/fault_matrix.json + DIR/fault_matrix.md."""
+    from hil_sim.fault_matrix import ALL_KINDS, MatrixOptions, run_matrix
+
+    kinds = tuple(k.strip() for k in args.kinds.split(",")) if args.kinds else ALL_KINDS
+    bad = [k for k in kinds if k not in ALL_KINDS]
+    if bad or args.repeats < 1:
+        return _fail(f"--kinds {bad} unknown (valid: {','.join(ALL_KINDS)})" if bad else "--repeats must be >= 1")
+    opts = MatrixOptions(repeats=args.repeats, kinds=kinds)
+    report = run_matrix(args.out, opts, progress=lambda r: print(
+        f"{r.kind:<17} #{r.repeat}: safe after "
+        + ("never" if r.safe_t is None else f"{(r.safe_t - r.injected_t) * 1e3:.1f} ms")
+        + f" ({r.reason or '-'})", file=sys.stderr, flush=True))
+    print((Path(args.out) / "fault_matrix.md").read_text())
+    bad = [k for k, v in report["kinds"].items() if v["crashes"]]
+    return 1 if bad else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="afo-hil", description="HIL simulator for the orthosis controller")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -137,6 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-baseline", action="store_true", help="skip the unassisted baseline pass")
     d.add_argument("--strict", action="store_true", help="exit 1 if the device faulted without an injected fault")
     d.set_defaults(func=cmd_demo)
+    fm = sub.add_parser("faultmatrix", help="every fault kind vs the real controller: time to safe state, "
+                        "latching, reset, reason in the MCAP log")
+    fm.add_argument("--out", default="out/faultmatrix", help="output directory")
+    fm.add_argument("--repeats", type=int, default=5, help="runs per kind, injected at different gait phases")
+    fm.add_argument("--kinds", default=None, help="comma-separated subset (default: all)")
+    fm.set_defaults(func=cmd_faultmatrix)
     s = sub.add_parser("serve", help="the simulator alone on a named bus (real time)")
     s.add_argument("--bus", choices=("virtual", "remote", "real"), default="remote")
     s.add_argument("--channel", default=None, help="virtual channel / real interface channel (e.g. can0)")

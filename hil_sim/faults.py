@@ -370,3 +370,64 @@ class FaultInjector:
                 out.extend(self._reorder_buffer)
                 self._reorder_buffer = []
         return bool(reorder_now)
+
+
+# ----------------------------------------------------------------------------- host-side faults
+#: Faults of the controller's host rather than the bus or the MCU (`hil_sim.fault_matrix` injects them).
+HOST_KINDS = ("policy_replaced", "log_disk_full", "overrun_burst")
+
+
+class FullDisk:
+    """A filesystem at capacity, for the device's log file only: while installed, `os.write` on the log's
+    descriptor fails with ENOSPC, except for the space freed by deleting files (the logger's
+    ``<log>.reserve``), which later writes may use up, partial writes included, as on a real disk.
+
+    Process-wide (patches `os.write`); `remove()` restores it. Use as a context manager or install /
+    remove around the faulty interval.
+    """
+
+    def __init__(self, fd: int, freed_by: tuple = ()):
+        import os as _os
+
+        self._os = _os
+        self.fd = fd
+        self.watch = [(p, _os.path.getsize(p)) for p in freed_by if _os.path.exists(p)]
+        self.free = 0
+        self.refused = 0
+        self.written = 0
+        self._real = None
+
+    def install(self) -> FullDisk:
+        import errno
+
+        os_ = self._os
+        real = self._real = os_.write
+
+        def write(fd, data):
+            if fd != self.fd:
+                return real(fd, data)
+            for item in list(self.watch):           # deleted since: its blocks are free again
+                if not os_.path.exists(item[0]):
+                    self.free += item[1]
+                    self.watch.remove(item)
+            if self.free <= 0:
+                self.refused += 1
+                raise OSError(errno.ENOSPC, os_.strerror(errno.ENOSPC))
+            n = real(fd, bytes(memoryview(data)[: self.free]))
+            self.free -= n
+            self.written += n
+            return n
+
+        os_.write = write
+        return self
+
+    def remove(self) -> None:
+        if self._real is not None:
+            self._os.write = self._real
+            self._real = None
+
+    def __enter__(self) -> FullDisk:
+        return self.install()
+
+    def __exit__(self, *exc) -> None:
+        self.remove()

@@ -14,6 +14,7 @@ lower that interval.)
 from __future__ import annotations
 
 import atexit
+import errno
 import json
 import os
 import socket
@@ -34,6 +35,8 @@ from device.logging.schemas import STANDARD_TOPICS, check_schema, generic_schema
 _COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
 PROFILE = "afo-device"
 _OPEN: weakref.WeakSet[McapLogger] = weakref.WeakSet()
+#: Topics still accepted once the disk is full and the writer lives on its reserve (see `reserve_bytes`).
+ESSENTIAL_TOPICS = frozenset({"/safety/state", "/run/summary"})
 
 
 @atexit.register
@@ -85,20 +88,57 @@ class LogStats:
 
 
 class _FdStream:
-    """Write-through file: every write goes to the OS immediately (mcap needs write/tell/flush)."""
+    """Write-through file: every write goes to the OS immediately (mcap needs write/tell/flush).
 
-    def __init__(self, path: Path, fsync: bool) -> None:
+    With `reserve_bytes` > 0 a sibling file ``<log>.reserve`` of that size holds disk space: the first
+    ENOSPC deletes it and the write is retried, so the record in flight is not torn and the log can
+    still take the reason of the fault and its footer (`disk_full` says this happened).
+    """
+
+    def __init__(self, path: Path, fsync: bool, reserve_bytes: int = 0) -> None:
         try:
             self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         except OSError as e:
             raise LogError(f"cannot create log file {path}: {e.strerror}; choose a writable log directory") from None
         self.pos = 0
         self.fsync = fsync
+        self.disk_full: Optional[str] = None
+        self.reserve: Optional[Path] = None
+        if reserve_bytes > 0:
+            rp = path.with_name(path.name + ".reserve")
+            try:
+                rfd = os.open(rp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+                try:
+                    os.posix_fallocate(rfd, 0, reserve_bytes)
+                finally:
+                    os.close(rfd)
+                self.reserve = rp
+            except OSError:   # no space even for the reserve, or no fallocate: run without one
+                try:
+                    rp.unlink()
+                except OSError:
+                    pass
+
+    def _release_reserve(self, exc: OSError) -> bool:
+        self.disk_full = self.disk_full or f"{type(exc).__name__}: {exc}"
+        if self.reserve is None:
+            return False
+        try:
+            self.reserve.unlink()
+        except OSError:
+            pass
+        self.reserve = None
+        return True
 
     def write(self, data: bytes) -> int:
         view = memoryview(data)
         while view:
-            n = os.write(self.fd, view)
+            try:
+                n = os.write(self.fd, view)
+            except OSError as e:
+                if e.errno in (errno.ENOSPC, errno.EDQUOT) and self._release_reserve(e):
+                    continue
+                raise
             view = view[n:]
         self.pos += len(data)
         return len(data)
@@ -114,6 +154,12 @@ class _FdStream:
         if self.fd >= 0:
             os.close(self.fd)
             self.fd = -1
+        if self.reserve is not None:
+            try:
+                self.reserve.unlink()
+            except OSError:
+                pass
+            self.reserve = None
 
 
 class McapLogger:
@@ -124,7 +170,10 @@ class McapLogger:
     (what a SIGKILL can lose). max_chunk_age_s: close a chunk at the latest this long after its first
     message. compression: ``none`` | ``lz4`` | ``zstd``. fsync: also fsync each chunk (power loss).
     metadata: strings stored in the file's ``afo_run`` metadata record. poll_s: writer's idle wait.
-    yield_after_us: longest stretch of writer work between GIL hand-backs. writer_nice: nice increment
+    yield_after_us: longest stretch of writer work between GIL hand-backs. reserve_bytes: disk space held
+    in ``<path>.reserve`` for a full disk: once used, only `ESSENTIAL_TOPICS` are accepted (the rest are
+    counted as dropped) and `failure` reports it, so the loop goes safe and the log still shows why.
+    writer_nice: nice increment
     of the writer thread only (Linux). Default 0: a de-prioritised writer can be preempted while it
     holds the GIL, which then delays the control thread (priority inversion).
     """
@@ -143,6 +192,7 @@ class McapLogger:
         poll_s: float = 0.002,
         yield_after_us: float = 100.0,
         writer_nice: int = 0,
+        reserve_bytes: int = 0,
     ) -> None:
         if compression not in _COMPRESSION:
             raise LogError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
@@ -170,7 +220,7 @@ class McapLogger:
         self._nice = writer_nice
         self.nice_note: Optional[str] = None
         self.writer_tid: Optional[int] = None
-        self._stream = _FdStream(self.path, fsync)
+        self._stream = _FdStream(self.path, fsync, reserve_bytes)
         try:
             self._writer = Writer(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
             self._writer.start(profile=PROFILE, library="afo-controller device.logging")
@@ -203,7 +253,9 @@ class McapLogger:
         if topic not in acc:
             raise UnknownTopic(f"log topic {topic!r} is not registered; call register_topic({topic!r}, schema) "
                                f"first (registered: {sorted(acc)})")
-        if self._closed or len(self._queue) >= self._cap:
+        if self._closed or len(self._queue) >= self._cap or (
+            self._stream.disk_full is not None and topic not in ESSENTIAL_TOPICS
+        ):
             self._dropped[topic] += 1
             return False
         self._queue.append((topic, t_mono_ns, message))
@@ -233,7 +285,9 @@ class McapLogger:
     def failure(self) -> Optional[str]:
         """Why the writer stopped writing the file (e.g. ``OSError: [Errno 28] No space left on
         device``), or None while it works. Cheap: the control loop reads it every period."""
-        return self._stats.writer_failed
+        return self._stats.writer_failed or (
+            None if self._stream.disk_full is None else f"disk full ({self._stream.disk_full}); writing on the reserve"
+        )
 
     @property
     def topics(self) -> dict[str, dict]:
@@ -363,5 +417,6 @@ class McapLogger:
 
 
 def open_run_logger(path: str | Path, **options: Any) -> McapLogger:
-    """The device's run log: standard topics, 64 KiB chunks (see `McapLogger` for the options)."""
+    """The device's run log: standard topics, 64 KiB chunks, 1 MiB disk reserve (see `McapLogger`)."""
+    options.setdefault("reserve_bytes", 1 << 20)
     return McapLogger(path, **options)
