@@ -168,6 +168,7 @@ class Controller:
         self.frames_sent = 0
         self.e2e_errors = 0
         self.bus_errors = 0
+        self.foreign_frames = 0  # frames with ids outside the contract (ignored)
         self.samples = 0
         self.sample_id = 0
         self.obs: Optional[list[float]] = None
@@ -302,8 +303,17 @@ class Controller:
             if msg.is_error_frame:
                 self._rx_error(now_ns, arb, data, "CAN error frame", inp, e2e=False)
                 continue
+            decode = decoders.get(arb)
+            if decode is None or msg.is_extended_id:
+                # another node's frame (not in the contract, or a 29-bit id): counted, logged, never
+                # decoded; foreign traffic on a shared bus is not an E2E error of ours
+                self.foreign_frames += 1
+                if logging:
+                    self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
+                                                  "error": "foreign id (not in the CAN contract)"})
+                continue
             try:
-                dec = decoders[arb](data) if arb in decoders else self.codec.decode(arb, data)
+                dec = decode(data)
             except FrameError as exc:
                 self._rx_error(now_ns, arb, data, f"{type(exc).__name__}: {exc}", inp, e2e=True)
                 continue
