@@ -51,7 +51,9 @@ def cmd_check(args: argparse.Namespace) -> int:
         f"ok: config {args.config}; policy {cfg.policy.path.name} sha256 {desc.get('sha256', '?')[:12]} "
         f"({desc.get('stage', '?')}, {len(desc.get('observations', []))} obs); calibration "
         f"{cfg.calibration.path or 'identity'} (body weight {cal.body_weight_n:g} N, "
-        f"delay {cal.actuator.delay_s * 1e3:g} ms); {cfg.rate_hz:g} Hz, delay mode {cfg.delay.mode}; "
+        f"delay {cal.actuator.delay_s * 1e3:g} ms); loop {cfg.rate_hz:g} Hz, policy every "
+        f"{cfg.policy.control_period_s * 1e3:g} ms ({1 / cfg.policy.control_period_s:g} Hz), "
+        f"delay mode {cfg.delay.mode}; "
         f"bus {cfg.bus.interface}:{cfg.bus.channel} (not opened)"
     )
     return 0

@@ -80,7 +80,9 @@ class BusConfig:
 @dataclass(frozen=True)
 class PolicyRef:
     """ONNX policy artifact, the sha256 (hex) it must have (`null` skips the check) and the control
-    period (s) it must have been trained at. The loop evaluates the (memoryless) policy every cycle."""
+    period (s) it must have been trained at (compared with the artifact's contract, 5 % tolerance).
+    The loop evaluates the (memoryless) policy on its own grid at this period and holds the action in
+    between (device/loop.py); `rate_hz` must be at least 1 / control_period_s."""
 
     path: Path = Path("policies/example_orthosis_untrained.onnx")
     sha256: Union[str, None] = None
@@ -361,6 +363,12 @@ def _validate(cfg: DeviceConfig) -> None:
             raise ConfigError(f"policy.sha256: must be 64 hex digits, got {cfg.policy.sha256!r}")
     if cfg.config_version != 1:
         raise ConfigError(f"config_version: this device reads version 1, got {cfg.config_version}")
+    policy_hz = 1.0 / cfg.policy.control_period_s
+    if cfg.rate_hz < policy_hz * (1.0 - 0.05):
+        raise ConfigError(
+            f"rate_hz: must be >= the policy rate 1 / policy.control_period_s = {policy_hz:g} Hz (the loop "
+            f"cannot evaluate the policy faster than it runs), got {cfg.rate_hz:g}"
+        )
     min_spin_period_us = 1e6 / cfg.rate_hz
     if cfg.realtime.spin_us >= min_spin_period_us:
         raise ConfigError(

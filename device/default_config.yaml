@@ -12,7 +12,7 @@ bus:                              # passed to can.Bus(interface=, channel=, bitr
 policy:
   path: policies/example_orthosis_untrained.onnx   # UNTRAINED example: use a trained artifact
   sha256: null                    # pin the artifact: 64 hex digits
-  control_period_s: 0.005         # the artifact must have been trained at this period
+  control_period_s: 0.005         # trained period (artifact checked, 5 %); the policy runs at it, action held
 
 calibration:
   path: null                      # calibration YAML from afo-calibrate; null = identity

@@ -6,6 +6,15 @@ apply safety, and send ACT_COMMAND (every period, tagged with the sample id it w
 PC_HEARTBEAT (100 Hz) and PC_CONTROL (on change and at 10 Hz). `run()` paces `step()` on absolute
 deadlines; a HIL lockstep driver calls `step()` directly with its own clock.
 
+Two rates. The loop rate (`rate_hz`) drives everything per sample and per period: decoding, the
+observation (velocity filters integrate every sample), delay compensation, the NaN / range checks,
+safety (rate limits, timeouts) and the command frame. The policy runs at the period it was trained at
+(`policy.control_period_s`, e.g. 0.005 s = 200 Hz) on its own absolute grid, at the loop period
+nearest each policy deadline (within half a loop period before it), and its action is held (zero-order
+hold, as in training) in between. With a 2 ms loop and a 5 ms policy that is 4 / 6 ms alternately,
+200 Hz on average, never drifting; with a 1 ms loop exactly every 5th period. A policy period no longer
+than the loop period (within 5 %) evaluates every period.
+
 Nothing raises out of `step()` or `run()`: any exception becomes a latched fault with the safe output
 (command 0, Valve = 0 vent) in the same period, and is logged.
 Times: host monotonic clock, integer ns. Commands: activation 0..1.
@@ -142,6 +151,13 @@ class Controller:
             sensors.default_stride_s,
         )
         self.safety = SafetySupervisor(config.safety, 1.0 / config.rate_hz)
+        # policy decimation (see the module docstring): absolute policy deadlines, action held between
+        self.policy_period_ns = int(round(config.policy.control_period_s * 1e9))
+        self._policy_every_cycle = self.policy_period_ns <= 1.05 * self.period_ns
+        self._policy_slack_ns = self.period_ns // 2
+        self._next_policy_ns: Optional[int] = None
+        self.policy_evaluations = 0
+        self.policy_evaluated = False  # whether the last step() evaluated the policy
         self.counters = CounterChecker()
         self.stats = TimingStats()
         self._inp = CycleInputs()
@@ -361,8 +377,12 @@ class Controller:
         self.obs_policy = self.delay.apply(self.observation.t_s, obs)
 
     # ------------------------------------------------------------------ one control period
-    def step(self, now_ns: int) -> CycleOutput:
-        """One control period at time `now_ns`. Never raises; returns what was sent."""
+    def step(self, now_ns: int, deadline_ns: Optional[int] = None) -> CycleOutput:
+        """One control period at time `now_ns`. Never raises; returns what was sent.
+
+        `deadline_ns` (the paced loop passes it) is the period's deadline on the loop grid; the policy
+        schedule uses it, so wake-up jitter never moves a policy evaluation to another period.
+        """
         inp = self._inp
         inp.now_ns = now_ns
         inp.e2e_errors = 0
@@ -387,7 +407,10 @@ class Controller:
                     self._ignore_mcu_fault_until = now_ns + MCU_RESET_GRACE_NS
             new = self._drain(now_ns, inp)
             if new is not None:
-                self._evaluate(now_ns, inp)
+                self._check(now_ns, inp)
+            self.policy_evaluated = False
+            if self.obs_policy is not None and self._policy_due(now_ns if deadline_ns is None else deadline_ns):
+                self._run_policy(inp)
             inp.estop = self._estop_request  # an event: the fault it causes is what latches
             self._estop_request = False
             if self.config.safety.auto_start and not self._stop_request.is_set():
@@ -414,8 +437,22 @@ class Controller:
         out = self.last_output = CycleOutput(command, valve, safety.state, self.sample_id)
         return out
 
-    def _evaluate(self, now_ns: int, inp: CycleInputs) -> None:
-        """Policy on the newest observation, plus NaN and range checks."""
+    def _policy_due(self, t_ns: int) -> bool:
+        """Whether the policy runs this period (time `t_ns` on the loop grid); advances its schedule."""
+        if self._policy_every_cycle:
+            return True
+        nxt = self._next_policy_ns
+        slack = self._policy_slack_ns
+        if nxt is not None and t_ns < nxt - slack:
+            return False
+        nxt = (t_ns if nxt is None else nxt) + self.policy_period_ns
+        if nxt - slack <= t_ns:  # more than a policy period behind (missed deadlines): re-anchor
+            nxt = t_ns + self.policy_period_ns
+        self._next_policy_ns = nxt
+        return True
+
+    def _check(self, now_ns: int, inp: CycleInputs) -> None:
+        """NaN/inf and range checks of the newest sample and observation (every sample)."""
         obs = self.obs
         pol_obs = self.obs_policy
         si = self.observation.si
@@ -433,28 +470,37 @@ class Controller:
                 break
         else:
             inp.out_of_range = first_limit_violation(si, self._si_limits)
-        inp.policy_error = None
-        raw = 0.0
-        if inp.non_finite is None:
-            try:
-                policy = self.policy
-                buf = getattr(policy, "obs_buffer", None)
-                if buf is not None:  # device.policy.PolicyRunner: write in place, skip a copy
-                    buf[:] = pol_obs
-                    raw = float(policy.run_in_place()[0])
-                else:
-                    raw = float(policy.run(pol_obs)[0])
-            except Exception as exc:  # noqa: BLE001 - any policy failure is a fault, not a crash
-                inp.policy_error = f"{type(exc).__name__}: {exc}"
-            else:
-                if not math.isfinite(raw):
-                    inp.non_finite = "policy action"
-                    raw = 0.0
-        inp.raw_command = raw
-        self.raw_action = raw
         if self.logger is not None:
             self._log("/observation", now_ns, {"t_mono": now_ns, "sample_id": self.sample_id, "values": list(obs),
                                                "names": _NAMES, "policy_input": list(pol_obs)})
+
+    def _run_policy(self, inp: CycleInputs) -> None:
+        """The policy on the newest (delay-compensated) observation; its action is held until the next
+        evaluation. A non-finite observation is never fed to it (the safety check already faults)."""
+        inp.policy_error = None
+        if inp.non_finite is not None:
+            inp.raw_command = self.raw_action = 0.0
+            return
+        raw = 0.0
+        try:
+            policy = self.policy
+            buf = getattr(policy, "obs_buffer", None)
+            if buf is not None:  # device.policy.PolicyRunner: write in place, skip a copy
+                buf[:] = self.obs_policy
+                raw = float(policy.run_in_place()[0])
+            else:
+                raw = float(policy.run(self.obs_policy)[0])
+        except Exception as exc:  # noqa: BLE001 - any policy failure is a fault, not a crash
+            inp.policy_error = f"{type(exc).__name__}: {exc}"
+            raw = 0.0
+        else:
+            if not math.isfinite(raw):
+                inp.non_finite = "policy action"
+                raw = 0.0
+        self.policy_evaluations += 1
+        self.policy_evaluated = True
+        inp.raw_command = raw
+        self.raw_action = raw
 
     def _transmit(self, now_ns: int, command: float, valve: int) -> None:
         safety = self.safety
@@ -464,7 +510,8 @@ class Controller:
         self._send(self._id_act, act, now_ns)
         if self.logger is not None:
             self._log("/action", now_ns, {"t_mono": now_ns, "sample_id": sid, "raw": self.raw_action,
-                                          "command": command, "valve": valve, "state": safety.state.name})
+                                          "command": command, "valve": valve, "state": safety.state.name,
+                                          "policy_evaluated": self.policy_evaluated})
         if now_ns >= self._next_hb:
             self._next_hb += HEARTBEAT_PERIOD_NS
             if self._next_hb <= now_ns:
@@ -528,7 +575,7 @@ class Controller:
                 if before_step is not None:
                     before_step(wake)
                     start = clock()
-                self.step(wake)
+                self.step(wake, pacer.deadline_ns)
                 done = clock()
                 compute = done - start
                 overrun = done > pacer.deadline_ns + period or pacer.missed > missed_before

@@ -36,10 +36,11 @@ def nan_policy_path(tmp_path_factory) -> Path:
 class Rig:
     """Controller + scripted MCU on one virtual channel, stepped in lockstep every 2 ms."""
 
-    def __init__(self, policy: Path, tmp: Path, log: bool = False, script: GaitScript | None = None,
+    def __init__(self, policy_file: Path, tmp: Path, log: bool = False, script: GaitScript | None = None,
                  **overrides) -> None:
         channel = f"afo-{uuid.uuid4().hex}"
-        data = {"policy": {"path": str(policy)}, "bus": {"channel": channel}, **overrides}
+        data = {"bus": {"channel": channel}, **overrides,
+                "policy": {"path": str(policy_file), **overrides.get("policy", {})}}
         self.cfg = config_from_dict(data, tmp)
         self.buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
         self.mcu = ScriptedMcu(self.buses[1], script or GaitScript())
@@ -47,14 +48,20 @@ class Rig:
         self.log_path = tmp / f"{channel}.mcap"
         self.logger = open_run_logger(self.log_path) if log else None
         self.ctl: Controller = build_controller(self.cfg, bus=self.buses[0], logger=self.logger)
+        self.dt = 1.0 / self.cfg.rate_hz
         self.k = 0
         self.outputs = []
 
-    def step(self, n: int = 1) -> None:
+    def step(self, n: int = 1, jitter=None) -> None:
+        """`n` periods; `jitter(k)` (s) delays each wake-up behind its deadline, as a paced loop would."""
         for _ in range(n):
-            t = self.k * DT
+            t = self.k * self.dt
             self.mcu.step(t)
-            out = self.ctl.step(T0 + int(round(t * 1e9)))
+            deadline = T0 + int(round(t * 1e9))
+            if jitter is None:
+                out = self.ctl.step(deadline)
+            else:
+                out = self.ctl.step(deadline + int(jitter(self.k) * 1e9), deadline_ns=deadline)
             self.outputs.append((out.command, out.valve, out.state, out.sample_id))
             self.k += 1
 
@@ -85,7 +92,7 @@ def make_rig(rigs, *a, **kw) -> Rig:
 
 
 def last_mcu_command(rig: Rig):
-    rig.mcu.poll(rig.k * DT)
+    rig.mcu.poll(rig.k * rig.dt)
     return rig.mcu.commands[-1]
 
 
@@ -231,7 +238,7 @@ def test_nothing_raises_past_the_loop(policy_path, tmp_path, rigs):
     from device.loop import load_policy_for
 
     rig = make_rig(rigs, policy_path, tmp_path)
-    rig.ctl.policy = ExplodingPolicy(load_policy_for(rig.cfg), after=150)
+    rig.ctl.policy = ExplodingPolicy(load_policy_for(rig.cfg), after=60)  # 200 Hz: 80 calls in 200 periods
     rig.step(200)
     assert rig.ctl.safety.state is State.FAULT and "MemoryError" in rig.ctl.safety.reason
     rig.buses[0].shutdown()  # the controller's own bus dies under it
@@ -267,3 +274,91 @@ def test_paced_run_stops_with_fade_out_and_vents(policy_path, tmp_path, rigs):
     assert last["Command"] == 0.0 and last["Valve"] == 0
     ctl = [s for n, s in rig.mcu.received if n == "PC_CONTROL"][-1]
     assert ctl["Enable"] == 0
+
+
+class RecordingPolicy:
+    """Wraps a policy; records the period index of every evaluation and what it returned."""
+
+    def __init__(self, inner, rig: Rig) -> None:
+        self.inner, self.rig, self.calls = inner, rig, []
+
+    def run(self, obs):
+        a = self.inner.run(obs)
+        self.calls.append((self.rig.k, float(a[0])))
+        return a
+
+
+@pytest.mark.parametrize("rate_hz, intervals_ms", [(500, {4, 6}), (1000, {5})])
+def test_policy_runs_at_its_trained_period_and_its_action_is_held(policy_path, tmp_path, rigs, rate_hz,
+                                                                  intervals_ms):
+    """A policy trained at 5 ms in a 2 ms / 1 ms loop: evaluated on its own 200 Hz grid (4 / 6 ms
+    alternately at 500 Hz, every 5th period at 1 kHz), the action held in between; sensors, the
+    observation (velocity filter), safety and the command frame still run every loop period."""
+    from device.loop import load_policy_for
+
+    rig = make_rig(rigs, policy_path, tmp_path, log=True, rate_hz=rate_hz, sensors={"mcu_rate_hz": rate_hz})
+    rec = rig.ctl.policy = RecordingPolicy(load_policy_for(rig.cfg), rig)
+    raws, evaluated = [], []
+    for _ in range(int(2.2 * rate_hz)):  # two strides
+        rig.step()
+        raws.append(rig.ctl.raw_action)
+        evaluated.append(rig.ctl.policy_evaluated)
+    ks = [k for k, _ in rec.calls]
+    gaps_ms = {round((b - a) * 1000 / rate_hz) for a, b in zip(ks, ks[1:])}
+    assert gaps_ms == intervals_ms
+    span_s = (ks[-1] - ks[0]) / rate_hz
+    assert (len(ks) - 1) / span_s == pytest.approx(200.0, rel=0.01)  # the trained rate, no drift
+    assert rig.ctl.policy_evaluations == len(ks) == sum(evaluated)
+    # zero-order hold: between evaluations the raw action is the last evaluated one
+    last = None
+    calls = dict(rec.calls)
+    for k, (raw, ev) in enumerate(zip(raws, evaluated)):
+        if ev:
+            last = calls[k]
+        assert raw == (0.0 if last is None else last)
+    assert max(raws) > 0.5  # it did assist
+    # everything else at the loop rate
+    n = len(raws)
+    assert rig.ctl.samples == n
+    summary = rig.ctl.finish()
+    log = read_mcap(rig.log_path)
+    assert len(log["/observation"]) == n and len(log["/action"]) == n
+    assert sum(m["policy_evaluated"] for m in log["/action"]) == len(ks)
+    vel = [m["values"][3] for m in log["/observation"]]
+    assert sum(a != b for a, b in zip(vel, vel[1:])) > 0.95 * n  # the velocity filter ticks per sample
+    assert len([c for c in rig.mcu.commands]) >= n - 1  # one ACT_COMMAND per loop period
+    assert summary.faults == 0
+
+
+def test_policy_schedule_follows_the_deadline_grid_not_the_wake_jitter(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path, rate_hz=1000, sensors={"mcu_rate_hz": 1000},
+                   safety={"stale_timeout_s": 0.05})
+    rec = rig.ctl.policy = RecordingPolicy(rig.ctl.policy, rig)
+    rng = __import__("random").Random(3)
+    rig.step(1000, jitter=lambda k: rng.uniform(0.0, 0.0009))  # wake up to 0.9 ms late
+    ks = [k for k, _ in rec.calls]
+    assert {b - a for a, b in zip(ks, ks[1:])} == {5}
+
+
+def test_policy_schedule_reanchors_after_missed_deadlines(policy_path, tmp_path, rigs):
+    rig = make_rig(rigs, policy_path, tmp_path, rate_hz=1000, sensors={"mcu_rate_hz": 1000})
+    rec = rig.ctl.policy = RecordingPolicy(rig.ctl.policy, rig)
+    rig.step(100)
+    ctl = rig.ctl
+    t_late = T0 + 150_000_000  # the loop stalled for 50 ms: one evaluation now, no catch-up burst
+    before = len(rec.calls)
+    ctl.step(t_late)
+    ctl.step(t_late + 1_000_000)
+    assert len(rec.calls) == before + 1
+    for i in range(2, 12):
+        ctl.step(t_late + i * 1_000_000)
+    assert len(rec.calls) == before + 3  # at +5 ms and +10 ms
+
+
+def test_policy_period_equal_to_loop_period_evaluates_every_period(tmp_path, rigs):
+    fast = make_policy_onnx(tmp_path / "fast.onnx", control_period_s=0.002)
+    rig = make_rig(rigs, fast, tmp_path, policy={"control_period_s": 0.002})
+    rec = rig.ctl.policy = RecordingPolicy(rig.ctl.policy, rig)
+    rig.step(100)
+    ks = [k for k, _ in rec.calls]
+    assert ks == list(range(ks[0], 100))

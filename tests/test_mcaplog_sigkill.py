@@ -95,3 +95,47 @@ def test_normal_exit_without_close_finishes_the_file(tmp_path: Path):
     r = read_log(path)
     assert [m["sample_id"] for _, _, m in r] == list(range(500))
     assert r.complete and int(r.metadata["afo_log_stats"]["chunks"]) >= 1
+
+
+def test_device_run_killed_with_sigkill_leaves_a_readable_log(tmp_path: Path):
+    """`afo-device run` (scripted MCU, real loop and logger) SIGKILLed mid-run: the MCAP file reads
+    back up to its last complete chunk, and what it holds is a gap-free prefix of the run."""
+    import yaml
+
+    root = Path(__file__).resolve().parent.parent
+    data = yaml.safe_load((root / "device" / "default_config.yaml").read_text())
+    data["policy"]["path"] = str(root / "device" / "policies" / "example_orthosis_untrained.onnx")
+    data["logging"]["dir"] = str(tmp_path / "logs")
+    data["bus"]["channel"] = f"sigkill-{os.getpid()}"
+    cfg = tmp_path / "device.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "device", "run", "--config", str(cfg), "--scripted-mcu", "--duration", "60"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+    )
+    try:
+        deadline = time.monotonic() + 60
+        logs: list[Path] = []
+        while time.monotonic() < deadline and proc.poll() is None:
+            logs = list((tmp_path / "logs").glob("*.mcap"))
+            if logs and logs[0].stat().st_size > 6 * 64 * 1024:  # several finished 64 KiB chunks
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        assert logs and logs[0].stat().st_size > 6 * 64 * 1024, "the run never wrote several chunks"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    r = read_log(logs[0])
+    msgs = list(r)
+    assert r.truncated and not r.complete, r.report()
+    assert "afo_run" in r.metadata and "afo_log_stats" not in r.metadata  # opened, never closed
+    topics = {t for t, _, _ in msgs}
+    assert {"/can/rx", "/can/tx", "/sensors", "/observation", "/action", "/timing"} <= topics
+    cycles = [m["cycle"] for t, _, m in msgs if t == "/timing"]
+    assert len(cycles) > 100 and cycles == list(range(cycles[0], cycles[0] + len(cycles)))
+    assert all(m["ok"] for t, _, m in msgs if t == "/can/rx")
+    # more than 6 x 64 KiB were on disk at the kill: all of it but the chunk in progress reads back
+    assert r.chunks >= 5
