@@ -128,7 +128,8 @@ def detect_gait_cycles(t: np.ndarray, force: np.ndarray, config: GaitEventConfig
     if heel_strikes.size < 2:
         raise CalibrationError(
             f"{source}: no gait cycles found ({heel_strikes.size} heel strike(s) in "
-            f"{t[-1] - t[0]:.1f} s); the log must contain walking with the right FSR insole"
+            f"{t[-1] - t[0]:.1f} s); the log must contain walking with the right FSR insole connected: "
+            "record walking trials (30 steps or more)"
         )
     start, end = heel_strikes[:-1], heel_strikes[1:]
     # toe off of each cycle: the first toe off after its heel strike, before the next heel strike

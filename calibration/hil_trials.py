@@ -144,6 +144,7 @@ def run_hil_pass(inj: HilInjection, out_dir: Path, name: str, assist: bool, dura
     from hil_sim import demo
     from hil_sim.faults import parse_faults
 
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
     hil = demo.hil_config_from_dict(inj.hil_config(channel or f"afo-calib-hil-{inj.seed}"))
     specs = parse_faults(inj.fault_script()) if faults and inj.missed_steps else []
     original = demo.load_device_config

@@ -95,6 +95,12 @@ def _collect(path: Path, allow_truncated: bool) -> tuple[dict[str, list[bytes]],
     except Exception:  # noqa: BLE001 - reading stops at the first damaged record, as intended
         pass
     n = len(out[SENSORS_TOPIC])
+    if n == 0:
+        raise CalibrationError(
+            f"{path}: the MCAP file is truncated or damaged ({type(first_error).__name__}: {first_error}) and "
+            "0 /sensors messages are readable before the damage; nothing can be recovered: copy the log again "
+            "from the device or re-record the trial"
+        )
     if not allow_truncated:
         raise CalibrationError(
             f"{path}: the MCAP file is truncated or damaged ({type(first_error).__name__}: {first_error}); "

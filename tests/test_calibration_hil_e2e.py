@@ -1,5 +1,7 @@
-"""End to end with the HIL simulator: its sensors carry known errors; calibrate from its device logs,
-load the file into the device's observation pipeline, and compare observations with the simulator's truth.
+"""End to end with the HIL simulator (slow): its sensors carry known errors; the device records uncalibrated
+logs; `afo-calibrate` (the CLI) fits a calibration file from them; the device loads that file (its config's
+``calibration.path``) and the demo is run again. The device's logged observations are compared with the
+simulator's ground truth, uncalibrated (the recording passes) against calibrated (the repeat passes).
 
 The reference profiles are the simulation's own mean gait cycle (truth of the unassisted pass), i.e. the
 "simulation profiles" the observations must match; calibration sees only the device logs.
@@ -7,6 +9,7 @@ The reference profiles are the simulation's own mean gait cycle (truth of the un
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -14,105 +17,102 @@ import pytest
 
 pytest.importorskip("hil_sim.demo")
 
+from calibration.hil_trials import HilInjection, left_grf_truth, record_trial, run_hil_pass  # noqa: E402
+
 pytestmark = pytest.mark.slow
 
-HIL = {
-    "hil_version": 1, "seed": 3,
-    "mcu": {"rate_hz": 1000.0, "send_fsr_left": True},
-    "plant": {"kind": "playback",
-              "actuator": {"delay_s": 0.08, "time_constant_s": 0.05, "max_force_n": 600.0, "moment_arm_m": 0.10}},
-    "sensors": {"encoder": {"offset_rad": 0.05, "noise_counts": 0.5},
-                "loadcell": {"zero_code": 0, "noise_n": 0.3},
-                "fsr_heel": {"f_half_n": 480.0, "zero_code": 30, "noise_codes": 2.0},
-                "fsr_fore": {"f_half_n": 480.0, "zero_code": 20, "noise_codes": 2.0},
-                "fsr_left": True},
-    "bus": {"kind": "virtual", "channel": "afo-hil-calib-e2e"},
-    "demo": {"unassisted_baseline": False},
-}
+INJ = HilInjection(seed=3, angle_scale=1.12, encoder_offset_rad=0.05, fsr_f_half_n=480.0, fsr_zero_heel=30,
+                   fsr_zero_fore=20, delay_s=0.08, tau_s=0.05, missed_steps=(5,))
+DURATION_S = 15.0
+CHANNELS = ("ankle_angle_r", "ankle_velocity_r", "grf_r_vertical", "grf_l_vertical")
+SIM_CLOCK_START_NS = 1_000_000_000   # hil_sim.pacing.SimClock: lockstep device time = this + sim time
 
 
-def _replay(log: Path, calibration):
-    """Device observations from the logged CAN frames, through device.observation with `calibration`."""
-    from device.config import SensorConfig
+def _observations(log: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The device's /observation topic: sim time (s) and values per observation name."""
     from device.logging import read_log
-    from device.observation import ObservationBuilder, SampleAssembler
-    from device.protocol import FrameError, load_contract
 
-    db = load_contract()
-    sensors = SensorConfig(mcu_rate_hz=1000.0)
-    asm = SampleAssembler(sensors.required_frames, ("FSR_LEFT",))
-    ob = ObservationBuilder(sensors, calibration)
-    ts, vals = [], []
-    for _topic, _t, m in read_log(log, topics={"/can/rx"}):
-        if not m.get("ok") or m["id"] < 0:
-            continue
-        try:
-            d = db.decode(m["id"], bytes.fromhex(m["data"]))
-        except FrameError:
-            continue
-        if d.name in ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT"):
-            s = asm.add(d.name, d.sample_id, d.signals, m["t_mono"])
-            if s is not None:
-                ts.append(s.t_ns * 1e-9)
-                vals.append(list(ob.update(s)))
-    return np.array(ts), np.array(vals)
+    ts, rows, names = [], [], None
+    for _topic, _t, m in read_log(log, topics={"/observation"}):
+        names = names or m["names"]
+        ts.append((m["t_mono"] - SIM_CLOCK_START_NS) * 1e-9)
+        rows.append([np.nan if v is None else v for v in m["values"]])
+    vals = np.asarray(rows, dtype=float)
+    return np.asarray(ts), {n: vals[:, i] for i, n in enumerate(names)}
 
 
-def _rmse(a):
-    return float(np.sqrt(np.mean(np.square(a))))
+def _truth(trace: dict[str, np.ndarray], table) -> dict[str, np.ndarray]:
+    bw = trace["body_weight"]
+    return {"ankle_angle_r": trace["ankle"],
+            "ankle_velocity_r": np.gradient(trace["ankle"], trace["t"]),
+            "grf_r_vertical": trace["grf_r_v"] / bw,
+            "grf_l_vertical": left_grf_truth(trace, table) / bw}
 
 
-def test_hil_calibration_end_to_end(tmp_path):
-    from calibration.pipeline import CalibrationOptions, calibrate_logs
-    from calibration.reference import profiles_from_cycles, save_reference_file
-    from device.calibration import Calibration, load_calibration, save_calibration
-    from hil_sim.demo import hil_config_from_dict, run_pass
+def _errors(log: Path, trace: dict[str, np.ndarray], table) -> dict[str, float]:
+    """RMS error of each observation against the truth at the observation's time, walking only (t > 1 s),
+    after the best common latency (0..20 ms: acquisition + transport + control period) on the angle."""
+    t, obs = _observations(log)
+    truth = _truth(trace, table)
+    keep = (t > 1.0) & (t < trace["t"][-1] - 0.05)
+    t = t[keep]
+    lags = np.arange(0.0, 0.0205, 0.0005)
+    a = obs["ankle_angle_r"][keep]
+    corr = [np.corrcoef(np.interp(t - lag, trace["t"], truth["ankle_angle_r"]), a)[0, 1] for lag in lags]
+    lag = float(lags[int(np.argmax(corr))])
+    out = {}
+    for name in CHANNELS:
+        ref = np.interp(t - lag, trace["t"], truth[name])
+        out[name] = float(np.sqrt(np.nanmean((obs[name][keep] - ref) ** 2)))
+    out["lag_ms"] = lag * 1e3
+    return out
 
-    hil = hil_config_from_dict(HIL)
-    runs = {}
-    for name, assist in (("unassisted", False), ("assisted", True)):
-        runs[name] = run_pass(name, duration_s=20.0, hil=hil, severity_pct=87.5, policy_path=None, faults=[],
-                              mode="lockstep", plant_kind="playback", assist=assist,
-                              log_path=tmp_path / f"{name}.mcap", seed=3)
-    truth = runs["unassisted"].trace
-    bw_true = float(truth["body_weight"][0])
-    strikes = truth["t"][1:][np.diff(truth["phase"]) < -0.5]
-    ref = profiles_from_cycles(truth["t"], strikes[:-1], strikes[1:],
-                               {"ankle_angle_r": truth["ankle"], "grf_r_vertical": truth["grf_r_v"] / bw_true},
-                               bw_true, "HIL unassisted truth")
-    save_reference_file(ref, tmp_path / "sim_profiles.json")
 
-    result = calibrate_logs([tmp_path / "unassisted.mcap", tmp_path / "assisted.mcap"],
-                            CalibrationOptions(reference_path=tmp_path / "sim_profiles.json"))
-    cal_path = save_calibration(result.calibration, tmp_path / "calibration.yaml")
-    cal = load_calibration(cal_path)                     # what the device loads
+def test_hil_calibration_end_to_end(tmp_path, capsys):
+    from calibration.cli import main
+    from device.calibration import load_calibration
+    from hil_sim.demo import hil_config_from_dict
+    from hil_sim.plant import load_gait_table
 
+    trial = record_trial(INJ, tmp_path / "record", unassisted_s=DURATION_S, assisted_s=DURATION_S)
+    cal_path = tmp_path / "calibration.yaml"
+    rc = main([*map(str, trial.logs), "-o", str(cal_path), "--report", str(tmp_path / "report"),
+               "--reference", str(trial.reference_path)])
+    cli_out = capsys.readouterr().out
+    assert rc == 0, cli_out
+    cal = load_calibration(cal_path)                      # the device's loader
     ang, grf = cal.channel("ankle_angle_r"), cal.channel("grf_r_vertical")
-    g_expected = 480.0 / 600.0 * cal.body_weight_n / bw_true
-    print(f"\nangle scale {ang.scale:.4f} offset {ang.offset:+.4f} (true 1, -0.05); grf scale {grf.scale:.4f} "
-          f"(true {g_expected:.4f}); FSR zero {cal.fsr.zero_heel_code}/{cal.fsr.zero_fore_code} (true 30/20); "
-          f"delay {cal.actuator.delay_s * 1e3:.1f} ms tau {cal.actuator.time_constant_s * 1e3:.1f} ms (true 80/50)")
-    assert ang.scale == pytest.approx(1.0, rel=0.02)
-    assert abs(ang.offset + 0.05) < 0.02 * np.ptp(ref.profile("ankle_angle_r"))
-    assert grf.scale == pytest.approx(g_expected, rel=0.02)
-    assert abs(cal.fsr.zero_heel_code - 30) <= 1 and abs(cal.fsr.zero_fore_code - 20) <= 1
-    assert abs(cal.actuator.delay_s - 0.08) < 0.005
+    g_true = INJ.grf_scale(cal.body_weight_n, trial.body_weight_true_n)
+    report = {p.name for p in (tmp_path / "report").iterdir()}
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
 
-    for name in ("unassisted", "assisted"):
-        tr = runs[name].trace
-        t_raw, v_raw = _replay(tmp_path / f"{name}.mcap", Calibration())
-        t_cal, v_cal = _replay(tmp_path / f"{name}.mcap", cal)
-        assert np.array_equal(t_raw, t_cal)
-        # the device clock and the simulation clock differ by a constant: find it on the raw angle
-        rel = t_raw - t_raw[0]
-        lags = np.arange(-0.1, 1.5, 0.001)
-        corr = [np.corrcoef(np.interp(rel + lag, tr["t"], tr["ankle"]), v_raw[:, 0])[0, 1] for lag in lags]
-        lag = lags[int(np.argmax(corr))]
-        ankle = np.interp(rel + lag, tr["t"], tr["ankle"])
-        grf_bw = np.interp(rel + lag, tr["t"], tr["grf_r_v"] / tr["body_weight"])
-        e = {k: (_rmse(v_raw[:, i] - x), _rmse(v_cal[:, i] - x)) for k, i, x in
-             (("ankle_angle_r", 0, ankle), ("grf_r_vertical", 4, grf_bw))}
-        print(f"{name}: ankle RMSE {e['ankle_angle_r'][0]:.4f} -> {e['ankle_angle_r'][1]:.4f} rad; "
-              f"GRF RMSE {e['grf_r_vertical'][0]:.4f} -> {e['grf_r_vertical'][1]:.4f} BW (uncalibrated -> calibrated)")
-        assert e["ankle_angle_r"][1] < 0.5 * e["ankle_angle_r"][0]
-        assert e["grf_r_vertical"][1] < 0.2 * e["grf_r_vertical"][0]
+    table = load_gait_table(hil_config_from_dict(INJ.hil_config()).playback)
+    rows = {}
+    for name, assist in (("unassisted", False), ("assisted", True)):
+        rerun = run_hil_pass(INJ, tmp_path / "calibrated", name, assist, DURATION_S, calibration_path=cal_path)
+        rows[name] = (_errors(trial.logs[0 if name == "unassisted" else 1], trial.traces[name], table),
+                      _errors(tmp_path / "calibrated" / f"{name}.mcap", rerun.trace, table))
+    with capsys.disabled():
+        print(f"\n{cli_out.rstrip()}")
+        print(f"truth: angle scale {INJ.true_angle_scale:.4f} offset {INJ.true_angle_offset:+.4f}; GRF scale "
+              f"{g_true:.4f}; FSR zero {INJ.fsr_zero_heel}/{INJ.fsr_zero_fore}; delay {INJ.delay_s * 1e3:.0f} ms, "
+              f"tau {INJ.tau_s * 1e3:.0f} ms")
+        print("device /observation vs simulator truth, RMS error: uncalibrated -> calibrated (device loads the file)")
+        for name, (raw, calib) in rows.items():
+            print(f"  {name:10s} " + "; ".join(
+                f"{k} {raw[k]:.4f} -> {calib[k]:.4f} ({calib[k] / raw[k] * 100:.0f} %)" for k in CHANNELS)
+                + f"  [latency {raw['lag_ms']:.1f}/{calib['lag_ms']:.1f} ms]")
+
+    assert ang.scale == pytest.approx(INJ.true_angle_scale, rel=0.02)
+    assert abs(ang.offset - INJ.true_angle_offset) < 0.02 * np.ptp(trial.reference.profile("ankle_angle_r"))
+    assert grf.scale == pytest.approx(g_true, rel=0.02)
+    assert abs(cal.fsr.zero_heel_code - INJ.fsr_zero_heel) <= 1 and abs(cal.fsr.zero_fore_code - INJ.fsr_zero_fore) <= 1
+    assert abs(cal.actuator.delay_s - INJ.delay_s) < 0.005
+    assert {"profiles.png", "actuator_fit.png", "summary.json"} <= report
+    assert {f"profile_{c}.png" for c in cal.channels} <= report       # before/after plot per calibrated channel
+    assert summary["calibration"]["source_logs"] == cal.to_dict()["source_logs"]
+    for name, (raw, calib) in rows.items():
+        assert calib["ankle_angle_r"] < 0.3 * raw["ankle_angle_r"], name
+        assert calib["ankle_velocity_r"] < raw["ankle_velocity_r"], name
+        assert calib["grf_r_vertical"] < 0.3 * raw["grf_r_vertical"], name
+        assert calib["grf_l_vertical"] < raw["grf_l_vertical"], name

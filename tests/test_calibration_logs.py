@@ -186,3 +186,52 @@ def test_multiple_logs_pool_cycles(tmp_path, good_log):
     assert len(res.calibration.source_logs) == 2
     assert res.n_cycles == sum(tr.cycles.n for tr in res.trials) >= 25
     assert yaml.safe_load(yaml.safe_dump(res.calibration.to_dict()))["source_logs"][1]["path"] == str(other)
+
+
+def _bad_logs(tmp_path, good_log):
+    """Each kind of unusable log, with the words its error must contain."""
+    cases = {}
+    write_synthetic_log(tmp_path / "stand.mcap", SyntheticTrialConfig(duration_s=12.0, standing_s=12.0, seed=3))
+    cases["no gait cycles"] = (tmp_path / "stand.mcap", ["no gait cycles found", "record walking trials"])
+    write_synthetic_log(tmp_path / "short.mcap", SyntheticTrialConfig(duration_s=5.0, standing_s=0.5, seed=3,
+                                                                       missed_steps=0))
+    cases["too few steps"] = (tmp_path / "short.mcap", ["too few steps", "need at least 5", "longer walking trial"])
+    msgs = [{"t_mono": i * 1e-3, "sample_id": i % 4096, "EncCount": 0.1, "LcCode": 0.0} for i in range(3000)]
+    _write_plain(tmp_path / "noFSR.mcap", {"/sensors": msgs})
+    cases["missing channels"] = (tmp_path / "noFSR.mcap", ["lacks channel(s) ['heel_r', 'fore_r']", "right FSR insole"])
+    _write_plain(tmp_path / "noSensors.mcap", {"/action": [{"t_mono": 0.0, "command": 0.0}]})
+    cases["no sensor topic"] = (tmp_path / "noSensors.mcap", ["no /sensors messages"])
+    data = good_log.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
+    cases["truncated"] = (tmp_path / "cut.mcap", ["truncated or damaged", "--allow-truncated"])
+    (tmp_path / "head.mcap").write_bytes(data[:40])
+    cases["truncated in the header"] = (tmp_path / "head.mcap", ["truncated or damaged", "0 /sensors messages",
+                                                                 "nothing can be recovered"])
+    _write_plain(tmp_path / "tiny.mcap", {"/sensors": [{**m, "HeelCode": 0, "ForeCode": 0} for m in msgs[:50]]})
+    cases["too short"] = (tmp_path / "tiny.mcap", ["only 50 sensor samples", "longer trial"])
+    (tmp_path / "notes.txt").write_text("walk 1: 30 steps\n")
+    cases["not an MCAP file"] = (tmp_path / "notes.txt", ["not an MCAP file"])
+    cases["missing file"] = (tmp_path / "nope.mcap", ["log file not found"])
+    return cases
+
+
+def test_cli_every_bad_log_error(tmp_path, good_log, capsys, request):
+    """Every unusable log gives exit code 2, one clear message naming the file and the fix, and no output."""
+    cases = _bad_logs(tmp_path, good_log)
+    for kind, (path, words) in cases.items():
+        out = tmp_path / f"cal_{kind.replace(' ', '_')}.yaml"
+        rc = main([str(path), "-o", str(out), "--report", str(tmp_path / "rep"), "-q"])
+        err = capsys.readouterr().err
+        if request.config.getoption("capture") == "no":      # -s: show the messages
+            with capsys.disabled():
+                print(f"\n{kind}: {err.strip()}")
+        assert rc == 2, kind
+        assert err.startswith("afo-calibrate: error: ") and err.count("\n") == 1, (kind, err)
+        assert str(path) in err, (kind, err)
+        for w in words:
+            assert w in err, (kind, w, err)
+        assert "Traceback" not in err
+        assert not out.exists() and not (tmp_path / "rep").exists(), kind
+    # a good log next to a bad one fails the whole run (the file would claim both as sources)
+    assert main([str(good_log), str(cases["truncated"][0]), "-o", str(tmp_path / "x.yaml"), "-q"]) == 2
+    assert "truncated" in capsys.readouterr().err and not (tmp_path / "x.yaml").exists()
