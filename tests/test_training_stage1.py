@@ -135,9 +135,11 @@ def test_shipped_pi_human_artifact_and_report():
     assert PI_HUMAN_ONNX == SHIPPED
     assert export_main(["verify", str(SHIPPED), "--stage", "human", "--control-period", "0.005"]) == 0
     rep = json.loads(REPORT.read_text())
-    for k in ("seconds_walked", "joint_rmse_deg", "grf_vertical_corr", "residual_support", "training"):
+    for k in ("seconds_walked", "joint_rmse_deg", "grf_vertical_corr", "residual_support", "hil_plant_check"):
         assert k in rep
     assert rep["residual_support"] == 0.0
+    train = json.loads((REPORT.parent / "training.json").read_text())
+    assert train["shipped"] == "hil_sim/policies/pi_human.onnx" and "sac_steps" in train
     assert (REPORT.parent / "stage1_gait.png").stat().st_size > 10_000
     env = Stage1Env(EnvConfig(soleus_weakness_pct=0.0, random_init_phase=False, residual_scale=0.0))
     obs, _ = env.reset(seed=0)

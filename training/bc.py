@@ -23,6 +23,7 @@ see BENCHMARKS.md `training_stage1`), which bounds what cloning alone can reach.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -105,8 +106,38 @@ def actor_policy(actor):
     return run
 
 
+def _cache_key(cfg) -> str:
+    import hashlib
+    import json
+
+    keep = {k: v for k, v in dict(cfg.bc).items() if k != "freeze_actor_steps"}
+    blob = json.dumps({"bc": keep, "env": dataclasses.asdict(cfg.env), "arch": list(cfg.sac.net_arch),
+                       "seed": cfg.seed}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
 def behaviour_clone(model, cfg, env) -> dict[str, Any]:
-    """Warm-start `model.policy.actor` from driver (b) (see module doc). Returns a summary dict."""
+    """Warm-start `model.policy.actor` from driver (b) (see module doc). Returns a summary dict.
+
+    The cloned actor is cached as RUN/bc_actor_<key>.pt (weights only, loaded with weights_only=True)
+    with its summary RUN/bc_<key>.json; a restarted run with the same BC/env settings reuses it."""
+    import json
+    from pathlib import Path
+
+    run = Path(cfg.run_dir)
+    key = _cache_key(cfg)
+    cached_w, cached_i = run / f"bc_actor_{key}.pt", run / f"bc_{key}.json"
+    if cached_w.is_file() and cached_i.is_file():
+        model.policy.actor.load_state_dict(torch.load(cached_w, weights_only=True))
+        return json.loads(cached_i.read_text()) | {"cached": True}
+    info = _behaviour_clone(model, cfg, env)
+    run.mkdir(parents=True, exist_ok=True)
+    torch.save(model.policy.actor.state_dict(), cached_w)
+    cached_i.write_text(json.dumps(info))
+    return info
+
+
+def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
     bc = dict(cfg.bc)
     t0 = time.perf_counter()
     steps = int(bc.get("steps", 20000))

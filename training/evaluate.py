@@ -210,7 +210,8 @@ def _plot_stage2(out: Path, env: Stage2Env, a: dict, u: dict) -> None:
 
 
 def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float = 10.0,
-                    env_cfg: EnvConfig | None = None, residual_scale: float = 0.0) -> dict:
+                    env_cfg: EnvConfig | None = None, residual_scale: float = 0.0,
+                    plant_check_s: float = 2.0) -> dict:
     """Forward-simulate pi_human for `duration_s` from the reference state at phase 0 with NO pelvis
     support (unless `residual_scale` > 0, reported as such); write report.json + stage1_gait.png."""
     from hil_sim.reference import MOMENTS
@@ -272,10 +273,39 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
                             "rmse_le_5deg": bool(np.nanmean(list(per_joint.values())) <= 5.0),
                             "grf_corr_ge_0_9": bool(corr >= 0.9), "no_residual": float(residual_scale) == 0.0},
               "gait_cycle": gait}
+    if Path(policy_path).suffix == ".onnx" and plant_check_s > 0:
+        report["hil_plant_check"] = plant_check(policy_path, plant_check_s)
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True).replace("NaN", "null"))
     if len(ph):
         _plot_stage1(out, env, R, bw)
     return report
+
+
+def plant_check(policy_path: str | Path, duration_s: float = 2.0) -> dict:
+    """Driver (a) in the HIL physics (hil_sim MujocoPlant: Hunt-Crossley feet, healthy, no orthosis),
+    started on the reference state, no support: seconds before `plant.fallen`, wall time."""
+    import time
+
+    from hil_sim.drivers import OnnxPolicyDriver
+    from hil_sim.model import ModelVariant, build_model
+    from hil_sim.physics_plant import MujocoPlant
+    from training.envs import shared_reference
+
+    variant = ModelVariant(weakness={}, orthosis=False)
+    drv = OnnxPolicyDriver(str(policy_path), reference=shared_reference(), model=build_model(variant))
+    plant = MujocoPlant(variant, driver=drv)
+    drv.attach(plant)
+    plant.reset()
+    n = int(round(duration_s / plant.dt))
+    t0 = time.perf_counter()
+    steps = 0
+    while steps < n and not plant.fallen:
+        plant.step(1)
+        steps += 1
+    k = steps
+    return {"plant": "hil_sim.physics_plant.MujocoPlant (healthy, no orthosis)", "duration_s": duration_s,
+            "seconds_before_fall": round(k * plant.dt, 4), "fell": bool(plant.fallen),
+            "wall_s": round(time.perf_counter() - t0, 2)}
 
 
 def _plot_stage1(out: Path, env: Stage1Env, R: dict, bw: float) -> None:
