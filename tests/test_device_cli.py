@@ -126,3 +126,18 @@ def test_device_sources_never_mention_torch_or_mujoco_imports():
         text = path.read_text()
         for mod in ("torch", "mujoco"):
             assert f"import {mod}" not in text and f"from {mod}" not in text, path
+
+
+def test_check_compares_the_artifact_with_the_policy_period_not_the_loop_period(tmp_path, capsys):
+    """The 5 ms artifact passes in a 1 kHz (and a 500 Hz) loop: its period is compared with
+    policy.control_period_s; a config asking for a 2 ms policy is refused, naming both periods."""
+    for rate in (500, 1000):
+        assert main(["check", "--config", str(write_config(tmp_path, rate_hz=rate))]) == 0
+        assert f"loop {rate} Hz, policy every 5 ms (200 Hz)" in capsys.readouterr().out
+    bad = write_config(tmp_path, rate_hz=1000, policy={"control_period_s": 0.002})
+    assert main(["check", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "trained at control period 0.005 s" in err and "every 0.002 s" in err
+    slow = write_config(tmp_path, rate_hz=100)
+    assert main(["check", "--config", str(slow)]) == 2
+    assert "rate_hz: must be >= the policy rate" in capsys.readouterr().err

@@ -8,6 +8,7 @@ import uuid
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from test_device_support import make_policy_onnx
@@ -362,3 +363,42 @@ def test_policy_period_equal_to_loop_period_evaluates_every_period(tmp_path, rig
     rig.step(100)
     ks = [k for k, _ in rec.calls]
     assert ks == list(range(ks[0], 100))
+
+
+def best_lead_s(ref: np.ndarray, out: np.ndarray, skip_s: float, max_s: float = 0.15) -> float:
+    """The lead (s) that best aligns `out` with `ref` later: argmin_lag mean |out[k] - ref[k + lag]|."""
+    k0, m = int(skip_s / DT), int(max_s / DT)
+    n = len(ref) - m
+    errs = [np.mean(np.abs(out[k0:n] - ref[k0 + lag:n + lag])) for lag in range(m + 1)]
+    return int(np.argmin(errs)) * DT
+
+
+@pytest.mark.parametrize("method, tol_s", [("phase", 0.002), ("poly", 0.012)])
+def test_predictive_delay_mode_in_the_loop_advances_the_command_by_tau(policy_path, tmp_path, rigs, method,
+                                                                       tol_s):
+    """The same scripted gait through two controllers, one without compensation and one in the
+    predictive mode (tau = 80 ms from config): the policy input is the measured observation tau later,
+    and the policy's (decimated, held) action leads the uncompensated one by tau."""
+    tau = 0.08
+    plain = make_rig(rigs, policy_path, tmp_path, delay={"mode": "none"})
+    pred = make_rig(rigs, policy_path, tmp_path, log=True,
+                    delay={"mode": "predictive", "predictive": {"method": method, "tau_s": tau}})
+    raw_plain, raw_pred = [], []
+    for _ in range(int(5.5 / DT)):  # five strides
+        plain.step()
+        pred.step()
+        raw_plain.append(plain.ctl.raw_action)
+        raw_pred.append(pred.ctl.raw_action)
+    assert pred.ctl.delay.tau_s == tau
+    if method == "phase":
+        assert pred.ctl.delay.used_template
+    pred.ctl.finish()
+    obs = read_mcap(pred.log_path)["/observation"]
+    for i in (2, 4):  # orthosis angle, right vertical GRF
+        measured = np.array([m["values"][i] for m in obs])
+        fed = np.array([m["policy_input"][i] for m in obs])
+        assert best_lead_s(measured, fed, skip_s=2.5) == pytest.approx(tau, abs=tol_s)
+    lead = best_lead_s(np.array(raw_plain), np.array(raw_pred), skip_s=2.5)
+    assert lead == pytest.approx(tau, abs=tol_s + 0.006)  # + the 4 / 6 ms policy grid
+    assert max(raw_pred[1250:]) > 0.5
+    assert plain.ctl.safety.fault_count == pred.ctl.safety.fault_count == 0

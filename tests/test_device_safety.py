@@ -204,3 +204,62 @@ def test_window_counter_and_value_checks():
     assert first_limit_violation({"x": 0.5}, lim) is None
     assert "x=1.5" in first_limit_violation({"x": 1.5}, lim)
     assert first_limit_violation({"y": 9.0}, lim) is None
+
+
+def _in_state(state: State) -> tuple[SafetySupervisor, int]:
+    """A supervisor brought to `state` through the public lifecycle, and the time (ns) it is at."""
+    s = SafetySupervisor(SafetyConfig(soft_start_s=0.0, fade_out_s=1.0, max_rate_per_s=1e6), PERIOD * 1e-9)
+    t = 200 * MS
+    if state is State.CONFIGURED:
+        return s, t
+    assert s.arm(healthy(t))
+    if state is State.ARMED:
+        return s, t
+    assert s.start(healthy(t))
+    for _ in range(60):  # past the MCU-active grace (0.1 s) after the start
+        t += PERIOD
+        s.update(healthy(t, raw=0.8))
+    if state is State.STOPPING:
+        s.stop(t)
+        t += PERIOD
+        assert s.update(healthy(t, raw=0.8))[1] == 1
+    assert s.state is state
+    return s, t
+
+
+#: fault inputs that fault in every state (the rest need a started device, see below)
+ANY_STATE = {"estop", "mcu_fault", "nan", "policy", "range"}
+ERROR_BURSTS = {
+    "e2e": (dict(e2e_errors=SafetyConfig().e2e_error_budget + 1), "E2E errors"),
+    "bus": (dict(bus_errors=SafetyConfig().bus_error_budget + 1), "bus errors"),
+    "overrun": (dict(overrun=True), "overrun burst"),
+}
+
+
+@pytest.mark.parametrize("state", [State.CONFIGURED, State.ARMED, State.RUNNING, State.STOPPING])
+@pytest.mark.parametrize("case", sorted(FAULT_CASES) + sorted(ERROR_BURSTS))
+def test_every_state_by_every_fault(state, case):
+    """The transition matrix: each fault kind from each non-fault state. Where it applies the very
+    update that sees it returns the safe output and enters FAULT (latched); stale-sensor / heartbeat
+    are not faults before arming (nothing armed yet), MCU ACTIVE is only required once running."""
+    s, t = _in_state(state)
+    kw, reason = FAULT_CASES[case] if case in FAULT_CASES else ERROR_BURSTS[case]
+    t += PERIOD
+    if case == "overrun":
+        for _ in range(SafetyConfig().overrun_burst - 1):
+            s.update(healthy(t, raw=0.8, **kw))
+            t += PERIOD
+    out = s.update(healthy(t, raw=0.8, **kw))
+    applies = (
+        case in ANY_STATE or case in ERROR_BURSTS
+        or (case in ("stale", "heartbeat", "mcu_reset") and state is not State.CONFIGURED)
+        or (case == "mcu_vented" and state in (State.RUNNING, State.STOPPING))
+    )
+    if applies:
+        assert out == (0.0, 0) and s.state is State.FAULT and reason in s.reason
+        assert s.transitions[-1].from_state is state
+        t += PERIOD
+        assert s.update(healthy(t, raw=0.8)) == (0.0, 0) and s.state is State.FAULT  # latched
+        assert s.reset(t) and s.state is State.CONFIGURED
+    else:
+        assert s.state is state
