@@ -274,16 +274,20 @@ def _convert(value: Any, tp: Any, where: str, base: Path) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: must be a number, got {value!r}")
-        if not math.isfinite(value):
+        try:
+            f = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise ConfigError(f"{where}: must be finite, got an integer of {len(str(abs(value)))} digits") from None
+        if not math.isfinite(f):
             raise ConfigError(f"{where}: must be finite, got {value!r}")
-        return float(value)
+        return f
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: must be a string, got {value!r}")
         return value
     if tp is Path:
-        if not isinstance(value, str) or not value:
-            raise ConfigError(f"{where}: must be a path string, got {value!r}")
+        if not isinstance(value, str) or not value or "\x00" in value:
+            raise ConfigError(f"{where}: must be a path string (no NUL), got {value!r}")
         p = Path(value).expanduser()
         return p if p.is_absolute() else (base / p).resolve()
     raise ConfigError(f"{where}: unsupported type {_type_name(tp)}")  # pragma: no cover
@@ -391,6 +395,8 @@ def load_config(path: Union[str, Path]) -> DeviceConfig:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read config file ({exc.strerror}); pass an existing YAML file") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text ({exc.reason} at byte {exc.start}); save the config as UTF-8") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

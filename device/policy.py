@@ -173,7 +173,12 @@ class PolicyRunner:
                 f"re-export it. ORT said: {str(e).splitlines()[0][:300]}"
             ) from e
         try:
-            contract = PolicyContract.from_metadata(session.get_modelmeta().custom_metadata_map)
+            meta = session.get_modelmeta().custom_metadata_map
+        except Exception as e:  # noqa: BLE001 - e.g. metadata strings that are not UTF-8
+            raise PolicyError(f"policy {path}: its metadata cannot be read ({type(e).__name__}: {e}); "
+                              "the file is corrupt, re-copy or re-export it") from None
+        try:
+            contract = PolicyContract.from_metadata(meta)
         except ContractError as e:
             raise PolicyError(f"policy {path} has missing or invalid contract metadata: {e}") from e
         if expected is not None:

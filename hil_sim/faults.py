@@ -195,9 +195,11 @@ def load_fault_script(path: str | Path) -> list[FaultSpec]:
     if not p.is_file():
         raise FaultScriptError(f"fault script {p} not found; pass --faults with a YAML file")
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
         raise FaultScriptError(f"{p}: not valid YAML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FaultScriptError(f"{p}: cannot read the fault script as UTF-8 text ({exc})") from None
     return parse_faults(doc)
 
 
