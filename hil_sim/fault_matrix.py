@@ -241,7 +241,8 @@ def run_lockstep_case(kind: str, out: Path, opts: MatrixOptions, repeat: int = 0
                 res.detectable_t = t
             elif kind == "log_disk_full":
                 fd = logger._stream.fd
-                host["disk"] = FullDisk(fd, freed_by=(str(log_path) + ".reserve",)).install()
+                reserve = logger._stream.reserve
+                host["disk"] = FullDisk(fd, freed_by=(str(reserve),) if reserve else ()).install()
                 logger.flush(timeout=5.0)   # the writer meets the full disk now (wall time, not sim)
                 if logger.failure is not None:
                     res.detectable_t = t

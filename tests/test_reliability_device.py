@@ -135,3 +135,43 @@ def test_log_write_failure_is_the_safe_state(policy_copy, tmp_path, capsys):
     finally:
         rig.close()
     assert "log write failed" in capsys.readouterr().err
+
+
+def test_log_disk_reserve_lifecycle(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".old.mcap.reserve-{dead.pid}"
+    stale.write_bytes(b"\0" * 10)
+    lg = open_run_logger(tmp_path / "run.mcap")
+    mine = tmp_path / f".run.mcap.reserve-{os.getpid()}"
+    assert mine.stat().st_size == 1 << 20 and not stale.exists()   # a killed run's reserve is reclaimed
+    lg.close()
+    assert not mine.exists()
+
+
+def test_full_disk_uses_the_reserve_for_the_reason_and_the_footer(tmp_path):
+    from hil_sim.faults import FullDisk
+
+    path = tmp_path / "run.mcap"
+    lg = open_run_logger(path)
+    for i in range(2000):
+        lg.log("/can/rx", i + 1, {"id": 257, "data": "00" * 8, "ok": True, "error": None})
+    lg.flush()
+    with FullDisk(lg._stream.fd, freed_by=(str(lg._stream.reserve),)) as disk:
+        for i in range(2000):
+            lg.log("/can/rx", 10_000 + i, {"id": 257, "data": "00" * 8, "ok": True, "error": None})
+        lg.flush()
+        assert lg.failure is not None and lg.failure.startswith("disk full")
+        assert not lg.log("/can/rx", 20_000, {"id": 257, "data": "00", "ok": True, "error": None})  # refused
+        assert lg.log("/safety/state", 20_001, {"state": "FAULT", "from": "RUNNING", "reason": "log write failed"})
+        stats = lg.close()
+        assert disk.refused >= 1 and disk.written > 0
+    assert stats.writer_failed is None and stats.dropped["/can/rx"] >= 1
+    r = read_log(path)
+    msgs = r.read_all()
+    assert r.complete, r.report()                            # footer written from the reserve
+    assert msgs[-1][0] == "/safety/state" and msgs[-1][2]["reason"] == "log write failed"
+    assert sum(t == "/can/rx" for t, _, _ in msgs) == stats.accepted["/can/rx"]

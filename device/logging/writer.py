@@ -87,10 +87,32 @@ class LogStats:
         return "\n".join(lines)
 
 
+def _remove_stale_reserves(directory: Path) -> None:
+    """Delete disk reserves left by killed processes (``.<log>.reserve-<pid>`` whose pid is gone)."""
+    try:
+        stale = list(directory.glob(".*.reserve-*"))
+    except OSError:
+        return
+    for p in stale:
+        try:
+            pid = int(p.name.rsplit("-", 1)[1])
+            os.kill(pid, 0)
+        except ValueError:
+            continue
+        except ProcessLookupError:
+            try:
+                p.unlink()
+            except OSError:
+                pass
+        except OSError:   # alive (EPERM: someone else's process)
+            continue
+
+
 class _FdStream:
     """Write-through file: every write goes to the OS immediately (mcap needs write/tell/flush).
 
-    With `reserve_bytes` > 0 a sibling file ``<log>.reserve`` of that size holds disk space: the first
+    With `reserve_bytes` > 0 a hidden sibling ``.<log>.reserve-<pid>`` of that size holds disk space
+    (deleted at close; one left by a killed process is removed by the next logger in that directory): the first
     ENOSPC deletes it and the write is retried, so the record in flight is not torn and the log can
     still take the reason of the fault and its footer (`disk_full` says this happened).
     """
@@ -105,7 +127,8 @@ class _FdStream:
         self.disk_full: Optional[str] = None
         self.reserve: Optional[Path] = None
         if reserve_bytes > 0:
-            rp = path.with_name(path.name + ".reserve")
+            _remove_stale_reserves(path.parent)
+            rp = path.with_name(f".{path.name}.reserve-{os.getpid()}")
             try:
                 rfd = os.open(rp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
                 try:
@@ -171,7 +194,7 @@ class McapLogger:
     message. compression: ``none`` | ``lz4`` | ``zstd``. fsync: also fsync each chunk (power loss).
     metadata: strings stored in the file's ``afo_run`` metadata record. poll_s: writer's idle wait.
     yield_after_us: longest stretch of writer work between GIL hand-backs. reserve_bytes: disk space held
-    in ``<path>.reserve`` for a full disk: once used, only `ESSENTIAL_TOPICS` are accepted (the rest are
+    in a hidden sibling file for a full disk: once used, only `ESSENTIAL_TOPICS` are accepted (the rest are
     counted as dropped) and `failure` reports it, so the loop goes safe and the log still shows why.
     writer_nice: nice increment
     of the writer thread only (Linux). Default 0: a de-prioritised writer can be preempted while it
