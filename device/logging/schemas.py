@@ -64,7 +64,9 @@ STANDARD_TOPICS: dict[str, dict[str, Any]] = {
     ),
     "/action": _obj(
         "afo.Action", "Policy output and the command sent after safety (0..1 activation)",
-        {"sample_id": {"type": "integer"}, "raw": _NUM, "command": _NUM},
+        {"sample_id": {"type": "integer"}, "raw": _NUM, "command": _NUM,
+         "policy_evaluated": {"type": "boolean",
+                              "description": "the policy ran this period (else raw is the held action)"}},
         ["sample_id", "raw", "command"],
     ),
     "/safety/state": _obj(
