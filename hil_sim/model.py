@@ -14,7 +14,8 @@ Edits, all through `mujoco.MjSpec` (no string surgery):
 * bone-mesh contacts removed (MuJoCo contact disabled); three visual contact spheres per foot
   (heel on calcn, two forefoot: metatarsal heads on calcn, toe tip on toes) whose Hunt-Crossley forces
   `hil_sim.contact` computes; after the 18 muscles (and the orthosis actuator) come six
-  `hc_friction_*` damper actuators through which the plant applies the friction implicitly.
+  `hc_friction_*` and six `hc_normal_*` damper actuators through which the plant applies the friction
+  and the normal (Hunt-Crossley) dissipation implicitly.
 * muscle strength variants: any muscle at any strength (`weakness` in percent lost).
 * optionally the orthosis of the paper's Fig. 2 (`hil_sim.orthosis.attach_orthosis`).
 
@@ -240,21 +241,28 @@ def _add_foot_spheres(spec: mujoco.MjSpec) -> None:
 
 
 def _add_friction_dampers(spec: mujoco.MjSpec) -> None:
-    """One actuator per foot sphere: a horizontal (world x) damper at its contact-point site,
-    force = biasprm[2] * (site x-velocity). The plant writes biasprm[2] = -(Hunt-Crossley friction
-    force / slip speed) every step, so the friction is integrated implicitly (implicitfast)."""
+    """Two actuators per foot sphere at its contact-point site: a horizontal (world x) damper
+    `hc_friction_*`, force = biasprm[2] * (site x-velocity), and a vertical (world z) damper
+    `hc_normal_*`, force = biasprm[2] * (site z-velocity). Every step the plant writes biasprm[2] =
+    -(Hunt-Crossley friction force / slip speed) and -(Hunt-Crossley dissipation slope 1.5 c fH), so
+    the friction and the normal dissipation are integrated implicitly (implicitfast)."""
     spec.worldbody.add_site(name="hc_ground_frame", pos=[0, 0, 0], size=[0.003, 0, 0], group=4)
-    for fs in FOOT_SPHERES:
-        act = spec.add_actuator(name=f"hc_friction_{fs.name}", trntype=mujoco.mjtTrn.mjTRN_SITE,
-                                target=f"hc_point_{fs.name}", refsite="hc_ground_frame")
-        act.gear = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
-        act.gainprm = np.zeros(10)
-        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        act.biasprm = np.zeros(10)
-        act.dyntype = mujoco.mjtDyn.mjDYN_NONE
-        act.ctrllimited = True
-        act.ctrlrange = [0.0, 1.0]
+    for kind, gear in (("friction", [1.0, 0.0, 0.0]), ("normal", [0.0, 0.0, 1.0])):
+        for fs in FOOT_SPHERES:
+            _add_damper(spec, f"hc_{kind}_{fs.name}", f"hc_point_{fs.name}", gear)
+
+
+def _add_damper(spec: mujoco.MjSpec, name: str, site: str, gear: list[float]) -> None:
+    """A site actuator with force = biasprm[2] * velocity along `gear` (world frame); the plant sets the slope."""
+    act = spec.add_actuator(name=name, trntype=mujoco.mjtTrn.mjTRN_SITE, target=site, refsite="hc_ground_frame")
+    act.gear = [*gear, 0.0, 0.0, 0.0]
+    act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+    act.gainprm = np.zeros(10)
+    act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+    act.biasprm = np.zeros(10)
+    act.dyntype = mujoco.mjtDyn.mjDYN_NONE
+    act.ctrllimited = True
+    act.ctrlrange = [0.0, 1.0]
 
 
 def build_spec(variant: ModelVariant | None = None, **kw) -> mujoco.MjSpec:

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from hil_sim.actuator import PneumaticActuator, PneumaticParams
-from hil_sim.contact import HuntCrossleyParams, hertz_depth_for_load, hunt_crossley_scalar
+from hil_sim.contact import HuntCrossleyParams, hertz_depth_for_load
 from hil_sim.model import FOOT_SPHERES, MUSCLES, ModelVariant, build_model, neutral_qpos
 from hil_sim.orthosis import EFM_PARAMS, OrthosisGeometry, cuff_efm
 from hil_sim.plant import SensorTruth
@@ -77,12 +77,16 @@ class SpringTrackingDriver:
     height: an external residual), so every stride loads the Hunt-Crossley contacts for real. For
     stability checks, renders and benchmarks of the physics; not a model of human control (that is
     `hil_sim.drivers.TrackingDriver`). Writes the model's spring references each call.
+    Default springs (1500 N*m/rad, 100 N*m*s/rad): stiffer legs (3000 / 150) drive the feet into the
+    floor at loading response, with vertical GRF peaks of 4-9 body weights (the device's range check
+    trips at 3); these keep the peaks under ~1.8 BW with the right ankle within ~3 deg RMS of the
+    reference.
     """
 
     LEGS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
 
     def __init__(self, model: mujoco.MjModel, reference=None, ground_offset: float | None = None,
-                 ground_speed: float | None = None, stiffness: float = 3000.0, damping: float = 150.0,
+                 ground_speed: float | None = None, stiffness: float = 1500.0, damping: float = 100.0,
                  vertical_support: float = 0.0):
         from hil_sim.drivers import CoordinateMap, ground_alignment
         from hil_sim.reference import ReferenceGait
@@ -170,8 +174,6 @@ class MujocoPlant:
         self.contact_params = contact or HuntCrossleyParams()
         self.efm_params = dict(EFM_PARAMS if efm_params is None else efm_params)
         self.init_noise_rad = float(init_noise_rad)
-        #: explicit-step guard on the contact's velocity slopes (N*s/m), see `hunt_crossley_forces`
-        self.contact_damping_cap = 10.0 / float(self.model.opt.timestep)
         self.gait_period_s = float(gait_period_s)
         self.body_weight = float(m.body_subtreemass[0]) * GRAVITY
         act_params = actuator or PneumaticParams(max_force=self.variant.actuator_max_force)
@@ -191,11 +193,13 @@ class MujocoPlant:
                     cp.viscous_friction, cp.transition_velocity)
         self._ff = [[0.0, 0.0, 0.0] for _ in FOOT_SPHERES]
         self._fric_act = np.array([m.actuator(f"hc_friction_{fs.name}").id for fs in FOOT_SPHERES])
+        self._norm_act = np.array([m.actuator(f"hc_normal_{fs.name}").id for fs in FOOT_SPHERES])
+        self._damper_act = np.concatenate([self._fric_act, self._norm_act])
         self._contact_sites = np.array([m.site(f"hc_point_{fs.name}").id for fs in FOOT_SPHERES])
         self._center_local = m.geom_pos[self._sphere_geoms].tolist()
         self._site_local = m.site_pos[self._contact_sites].tolist()
         self._site_local0 = m.site_pos[self._contact_sites].copy()
-        self._slopes = [0.0] * len(FOOT_SPHERES)
+        self._slopes = [0.0] * (2 * len(FOOT_SPHERES))      # friction slopes, then normal dissipation slopes
         self._wr = [[0.0] * 6 for _ in self._foot_bodies]
         self.foot_forces = np.zeros((len(FOOT_SPHERES), 3))
         self.qpos, self.qvel = d.qpos, d.qvel
@@ -244,7 +248,7 @@ class MujocoPlant:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         m.site_pos[self._contact_sites] = self._site_local0
-        m.actuator_biasprm[self._fric_act, 2] = 0.0
+        m.actuator_biasprm[self._damper_act, 2] = 0.0
         q = neutral_qpos(m)
         rng = np.random.default_rng(seed)
         if self.init_noise_rad > 0:   # applied to the neutral pose (not to a driver's reference state)
@@ -363,12 +367,15 @@ class MujocoPlant:
     def _apply_foot_contact(self) -> None:
         """Hunt-Crossley on the six foot spheres.
 
-        Normal force (Hertz + Hunt-Crossley dissipation): explicit, into `xfrc_applied` of calcn/toes.
-        Friction: the law's force over the slip speed (its secant slope, N*s/m) is written into the
-        `hc_friction_*` damper actuators, so MuJoCo applies -slope * v at the contact point and
-        integrates it implicitly (explicit friction at this slope chatters at dt = 5 ms). Each sphere's
-        contact-point site is moved to the current contact point for the next step. Plain-float loop:
-        for six spheres it is several times faster than small-array numpy."""
+        Normal force: the Hertz part fH explicitly, into `xfrc_applied` of calcn/toes; the Hunt-Crossley
+        dissipation (slope 1.5 c fH, N*s/m) into the `hc_normal_*` vertical damper actuators, so MuJoCo
+        applies -slope * vz at the contact point and integrates it implicitly (applied explicitly, this
+        slope chatters with period 2 under a loaded forefoot). A sphere whose law force would be <= 0
+        at the current approach speed (leaving faster than the dissipation allows) carries nothing.
+        Friction: the law's force over the slip speed (its secant slope) goes into the `hc_friction_*`
+        horizontal dampers the same way. Each sphere's contact-point site is moved to the current
+        contact point for the next step. `foot_forces` reports the law at the current velocities.
+        Plain-float loop: for six spheres it is several times faster than small-array numpy."""
         d, m = self.data, self.model
         centers = d.geom_xpos[self._sphere_geoms].tolist()
         cvel = d.cvel[self._sphere_bodies].tolist()
@@ -377,11 +384,11 @@ class MujocoPlant:
         down = d.xmat[self._sphere_bodies][:, 6:9].tolist()     # world z axis in each body frame
         k, c, us, ud, uv, vt = self._hc
         b0 = (ud + 2.0 * (us - ud)) / vt + uv                    # friction slope / normal force at v -> 0
-        cap = self.contact_damping_cap
         ff = self._ff
         wr = self._wr
         slopes = self._slopes
         sites = self._site_local
+        k43 = 1.3333333333333333 * k
         for row in wr:
             row[2] = row[4] = 0.0
         for i in range(6):
@@ -393,7 +400,7 @@ class MujocoPlant:
             sites[i] = [cl[0] - a * dz[0], cl[1] - a * dz[1], cl[2] - a * dz[2]]
             if depth <= 0.0:
                 ff[i][0] = ff[i][1] = ff[i][2] = 0.0
-                slopes[i] = 0.0
+                slopes[i] = slopes[i + 6] = 0.0
                 continue
             pz = cz - a                                 # middle of the overlap
             cv = cvel[i]
@@ -401,17 +408,28 @@ class MujocoPlant:
             vx = cv[3] + wy * (pz - com[2])
             vy = cv[4]
             vz = cv[5] - wy * (cx - com[0])
-            fx, fy, fz = hunt_crossley_scalar(depth, r, vx, vy, vz, k, c, us, ud, uv, vt, cap)
+            fh = k43 * depth * math.sqrt(r * k * depth)
+            damp = 1.5 * c * fh
+            fz = fh - damp * vz
+            if fz <= 0.0:
+                ff[i][0] = ff[i][1] = ff[i][2] = 0.0
+                slopes[i] = slopes[i + 6] = 0.0
+                continue
             vs = (vx * vx + vy * vy) ** 0.5
-            slope = (fx * fx + fy * fy) ** 0.5 / vs if vs > 1e-9 else fz * b0
+            if vs > 1e-9:
+                x = vs / vt
+                slope = fz * ((x if x < 1.0 else 1.0) * (ud + 2.0 * (us - ud) / (1.0 + x * x)) + uv * vs) / vs
+            else:
+                slope = fz * b0
             slopes[i] = slope
+            slopes[i + 6] = damp
             ff[i][0], ff[i][1], ff[i][2] = -slope * vx, -slope * vy, fz
             w = wr[self._sphere_slot[i]]
-            w[2] += fz
-            w[4] -= (cx - xipos[i][0]) * fz             # y moment of the normal force about the COM
+            w[2] += fh
+            w[4] -= (cx - xipos[i][0]) * fh             # y moment of the Hertz force about the COM
         self.foot_forces[:] = ff
         d.xfrc_applied[self._foot_bodies] = wr
-        m.actuator_biasprm[self._fric_act, 2] = [-x for x in slopes]
+        m.actuator_biasprm[self._damper_act, 2] = [-x for x in slopes]
         m.site_pos[self._contact_sites] = sites
 
     def _efm_contact(self, c_loc: list, v_loc: list, w_loc: list) -> tuple[list, list]:
