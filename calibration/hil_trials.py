@@ -108,6 +108,16 @@ class HilTrial:
     reference_path: Path
     body_weight_true_n: float
     wall_s: dict[str, float] = field(default_factory=dict)
+    fault_windows: dict[str, list[tuple[float, float]]] = field(default_factory=dict)   # sim s, per pass
+
+
+def fault_windows(pass_result) -> list[tuple[float, float]]:
+    """(injected, cleared) sim times (s) of the faults a pass injected (missed steps)."""
+    out = []
+    for f in pass_result.faults:
+        t1 = f.get("cleared_t")
+        out.append((float(f["injected_t"]), float("inf") if t1 is None else float(t1)))
+    return out
 
 
 def left_grf_truth(trace: dict[str, np.ndarray], table) -> np.ndarray:
@@ -172,12 +182,13 @@ def record_trial(inj: HilInjection, out_dir: str | Path, unassisted_s: float = 1
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     table = load_gait_table(hil_config_from_dict(inj.hil_config()).playback)
-    traces, logs, wall = {}, [], {}
+    traces, logs, wall, windows = {}, [], {}, {}
     for name, assist, dur in (("unassisted", False, unassisted_s), ("assisted", True, assisted_s)):
         r = run_hil_pass(inj, out, name, assist, dur)
         traces[name] = r.trace
         logs.append(out / f"{name}.mcap")
         wall[name] = r.wall_s
+        windows[name] = fault_windows(r)
     ref = reference_from_trace(traces["unassisted"], table, f"HIL seed {inj.seed} unassisted truth")
     ref_path = save_reference_file(ref, out / "sim_profiles.json")
-    return HilTrial(inj, logs, traces, ref, ref_path, float(traces["unassisted"]["body_weight"][0]), wall)
+    return HilTrial(inj, logs, traces, ref, ref_path, float(traces["unassisted"]["body_weight"][0]), wall, windows)

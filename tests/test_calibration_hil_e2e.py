@@ -17,14 +17,23 @@ import pytest
 
 pytest.importorskip("hil_sim.demo")
 
-from calibration.hil_trials import HilInjection, left_grf_truth, record_trial, run_hil_pass  # noqa: E402
+from calibration.hil_trials import (  # noqa: E402
+    HilInjection,
+    fault_windows,
+    left_grf_truth,
+    record_trial,
+    run_hil_pass,
+)
 
 pytestmark = pytest.mark.slow
 
 INJ = HilInjection(seed=3, angle_scale=1.12, encoder_offset_rad=0.05, fsr_f_half_n=480.0, fsr_zero_heel=30,
                    fsr_zero_fore=20, delay_s=0.08, tau_s=0.05, missed_steps=(5,))
 DURATION_S = 15.0
-CHANNELS = ("ankle_angle_r", "ankle_velocity_r", "grf_r_vertical", "grf_l_vertical")
+CHANNELS = ("ankle_angle_r", "orthosis_angle", "ankle_velocity_r", "orthosis_velocity", "grf_r_vertical",
+            "grf_l_vertical")
+UNITS = {"ankle_angle_r": "rad", "orthosis_angle": "rad", "ankle_velocity_r": "rad/s", "orthosis_velocity": "rad/s",
+         "grf_r_vertical": "BW", "grf_l_vertical": "BW"}
 SIM_CLOCK_START_NS = 1_000_000_000   # hil_sim.pacing.SimClock: lockstep device time = this + sim time
 
 
@@ -41,24 +50,45 @@ def _observations(log: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     return np.asarray(ts), {n: vals[:, i] for i, n in enumerate(names)}
 
 
-def _truth(trace: dict[str, np.ndarray], table) -> dict[str, np.ndarray]:
+def _truth(trace: dict[str, np.ndarray], table, strap_compliance: float) -> dict[str, np.ndarray]:
+    """Ground truth in observation units. The orthosis angle is the ankle plus the strap's give under the
+    assist torque (the playback plant's law); the device has no ankle sensor, so its ankle_angle_r is
+    the orthosis angle and differs from the true ankle by that give under assistance. Velocity truths are
+    the true angles through the device's own velocity filter (device.observation.LowPassDifferentiator at
+    the configured cutoff): the filter's lag is no sensor error, calibration cannot (and need not) remove it."""
+    from device.config import SensorConfig
+    from device.observation import LowPassDifferentiator
+
     bw = trace["body_weight"]
-    return {"ankle_angle_r": trace["ankle"],
-            "ankle_velocity_r": np.gradient(trace["ankle"], trace["t"]),
-            "grf_r_vertical": trace["grf_r_v"] / bw,
+    t = trace["t"]
+    ankle = trace["ankle"]
+    orthosis = ankle + strap_compliance * trace["assist_torque"]
+    dts = np.diff(t, prepend=t[0])
+
+    def filtered_derivative(x):
+        diff = LowPassDifferentiator(SensorConfig().velocity_cutoff_hz)
+        diff.reset(float(x[0]))
+        return np.array([diff.update(float(a), float(dt)) for a, dt in zip(x, dts)])
+
+    return {"ankle_angle_r": ankle, "orthosis_angle": orthosis, "ankle_velocity_r": filtered_derivative(ankle),
+            "orthosis_velocity": filtered_derivative(orthosis), "grf_r_vertical": trace["grf_r_v"] / bw,
             "grf_l_vertical": left_grf_truth(trace, table) / bw}
 
 
-def _errors(log: Path, trace: dict[str, np.ndarray], table) -> dict[str, float]:
-    """RMS error of each observation against the truth at the observation's time, walking only (t > 1 s),
-    after the best common latency (0..20 ms: acquisition + transport + control period) on the angle."""
+def _errors(log: Path, trace: dict[str, np.ndarray], table, faults: list[tuple[float, float]],
+            strap_compliance: float) -> dict[str, float]:
+    """RMS error of each observation against the truth at the observation's time, walking (t > 1 s) and
+    outside the injected missed steps (a frozen insole is a sensor fault, not a calibration error), after
+    the best common latency (-20..20 ms) on the angle."""
     t, obs = _observations(log)
-    truth = _truth(trace, table)
+    truth = _truth(trace, table, strap_compliance)
     keep = (t > 1.0) & (t < trace["t"][-1] - 0.05)
+    for t0, t1 in faults:
+        keep &= ~((t >= t0 - 0.05) & (t <= t1 + 0.3))
     t = t[keep]
-    lags = np.arange(0.0, 0.0205, 0.0005)
-    a = obs["ankle_angle_r"][keep]
-    corr = [np.corrcoef(np.interp(t - lag, trace["t"], truth["ankle_angle_r"]), a)[0, 1] for lag in lags]
+    lags = np.arange(-0.02, 0.0205, 0.0005)
+    a = obs["orthosis_angle"][keep]
+    corr = [np.corrcoef(np.interp(t - lag, trace["t"], truth["orthosis_angle"]), a)[0, 1] for lag in lags]
     lag = float(lags[int(np.argmax(corr))])
     out = {}
     for name in CHANNELS:
@@ -86,12 +116,15 @@ def test_hil_calibration_end_to_end(tmp_path, capsys):
     report = {p.name for p in (tmp_path / "report").iterdir()}
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())
 
-    table = load_gait_table(hil_config_from_dict(INJ.hil_config()).playback)
+    playback = hil_config_from_dict(INJ.hil_config()).playback
+    table = load_gait_table(playback)
+    give = playback.strap_compliance_rad_per_nm
     rows = {}
     for name, assist in (("unassisted", False), ("assisted", True)):
         rerun = run_hil_pass(INJ, tmp_path / "calibrated", name, assist, DURATION_S, calibration_path=cal_path)
-        rows[name] = (_errors(trial.logs[0 if name == "unassisted" else 1], trial.traces[name], table),
-                      _errors(tmp_path / "calibrated" / f"{name}.mcap", rerun.trace, table))
+        rows[name] = (_errors(trial.logs[0 if name == "unassisted" else 1], trial.traces[name], table,
+                              trial.fault_windows[name], give),
+                      _errors(tmp_path / "calibrated" / f"{name}.mcap", rerun.trace, table, fault_windows(rerun), give))
     with capsys.disabled():
         print(f"\n{cli_out.rstrip()}")
         print(f"truth: angle scale {INJ.true_angle_scale:.4f} offset {INJ.true_angle_offset:+.4f}; GRF scale "
@@ -99,9 +132,9 @@ def test_hil_calibration_end_to_end(tmp_path, capsys):
               f"tau {INJ.tau_s * 1e3:.0f} ms")
         print("device /observation vs simulator truth, RMS error: uncalibrated -> calibrated (device loads the file)")
         for name, (raw, calib) in rows.items():
-            print(f"  {name:10s} " + "; ".join(
-                f"{k} {raw[k]:.4f} -> {calib[k]:.4f} ({calib[k] / raw[k] * 100:.0f} %)" for k in CHANNELS)
-                + f"  [latency {raw['lag_ms']:.1f}/{calib['lag_ms']:.1f} ms]")
+            print(f"  {name} pass (latency {raw['lag_ms']:.1f}/{calib['lag_ms']:.1f} ms):")
+            for k in CHANNELS:
+                print(f"    {k:18s} {raw[k]:8.4f} -> {calib[k]:8.4f} {UNITS[k]:5s} ({calib[k] / raw[k] * 100:5.1f} %)")
 
     assert ang.scale == pytest.approx(INJ.true_angle_scale, rel=0.02)
     assert abs(ang.offset - INJ.true_angle_offset) < 0.02 * np.ptp(trial.reference.profile("ankle_angle_r"))
@@ -112,7 +145,9 @@ def test_hil_calibration_end_to_end(tmp_path, capsys):
     assert {f"profile_{c}.png" for c in cal.channels} <= report       # before/after plot per calibrated channel
     assert summary["calibration"]["source_logs"] == cal.to_dict()["source_logs"]
     for name, (raw, calib) in rows.items():
-        assert calib["ankle_angle_r"] < 0.3 * raw["ankle_angle_r"], name
-        assert calib["ankle_velocity_r"] < raw["ankle_velocity_r"], name
+        for k in CHANNELS:                               # every calibrated observation gets closer to the truth
+            assert calib[k] < raw[k], (name, k)
+        assert calib["orthosis_angle"] < 0.3 * raw["orthosis_angle"], name
         assert calib["grf_r_vertical"] < 0.3 * raw["grf_r_vertical"], name
-        assert calib["grf_l_vertical"] < raw["grf_l_vertical"], name
+        assert calib["orthosis_velocity"] < 0.5 * raw["orthosis_velocity"], name
+    assert rows["unassisted"][1]["ankle_angle_r"] < 0.3 * rows["unassisted"][0]["ankle_angle_r"]
