@@ -151,3 +151,68 @@ def test_shipped_pi_human_artifact_and_report():
             break
         walked += 1
     assert walked == min(40, round(rep["seconds_walked"] / 0.005))
+
+
+@pytest.fixture(scope="module")
+def plant_env():
+    from training.envs import make_env
+
+    return make_env("stage1", EnvConfig(soleus_weakness_pct=0.0, random_init_phase=True, residual_scale=0.0,
+                                        physics="hil"))
+
+
+def test_hil_physics_stage1_env_layout_reset_reward_and_fall(plant_env):
+    from hil_sim.physics_plant import MujocoPlant
+    from policy_export.contract import HUMAN_OBSERVATION_NAMES
+    from training.rewards import human_reward
+
+    env = plant_env
+    assert isinstance(env.plant, MujocoPlant) and env.plant.model.opt.timestep == pytest.approx(0.0025)
+    assert env.observation_space.shape == (37,) and env.action_space.shape == (18,)
+    assert len(HUMAN_OBSERVATION_NAMES) == 37
+    obs, info = env.reset(seed=3)
+    t0 = env.t
+    assert 0.0 <= info["phase"] < 1.0 and t0 > 0.0                  # reference state initialisation
+    q_ref, qd_ref = env.reference_state(t0)
+    np.testing.assert_allclose(env.q(), q_ref, atol=1e-9)
+    np.testing.assert_allclose(obs[:18], env.ref.excitations(t0), atol=1e-6)       # activations
+    np.testing.assert_allclose(obs[18:25], q_ref[env._ang], atol=1e-6)              # angles
+    np.testing.assert_allclose(obs[25:32], qd_ref[env._ang], atol=1e-5)             # velocities
+    a = env.ref.excitations(t0)
+    obs, r, term, trunc, _ = env.step(a)
+    assert env.t == pytest.approx(t0 + 0.005) and env.plant._steps == 2              # 2 physics steps of 2.5 ms
+    g = env.plant.grf()
+    assert obs[33] == pytest.approx(g[0, 1] / env.body_weight_n, rel=1e-5)
+    q_ref, qd_ref = env.reference_state(env.t)
+    expect, _ = human_reward(q_ref[env._ang], env.q()[env._ang], qd_ref[env._ang], env.qd()[env._ang],
+                             qd_ref[env._tx], env.qd()[env._tx], env.ref.excitations(env.t),
+                             env.data.act[env.muscle_ids])
+    assert r == pytest.approx(expect) and 0.0 < r <= 1.0 and not term
+    env.reset(seed=0)
+    for _ in range(400):                                        # muscles off, no support: the body collapses
+        _o, r, term, _tr, _ = env.step(np.zeros(18))
+        if term:
+            break
+    assert term and r == 0.0 and env.steps < 400
+
+
+def test_hil_physics_env_support_carries_the_pelvis(plant_env):
+    env = plant_env
+    env.residual_scale = 1.0
+    env.reset(seed=0)
+    for _ in range(200):
+        _o, _r, term, _tr, _ = env.step(np.zeros(18))
+        assert not term
+    env.residual_scale = 0.0
+
+
+def test_config_rejects_unknown_physics(tmp_path):
+    from training.config import ConfigError
+
+    p = tmp_path / "c.yaml"
+    p.write_text("stage: stage1\nenv: {physics: opensim}\n")
+    with pytest.raises(ConfigError, match="physics"):
+        load_config(p)
+    p.write_text("stage: stage2\nenv: {physics: hil}\n")
+    with pytest.raises(ConfigError, match="stage1 only"):
+        load_config(p)

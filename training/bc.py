@@ -36,9 +36,14 @@ from hil_sim.drivers import TrackingDriver, TrackingGains
 TARGET_CLIP = 0.98          # keep targets off the tanh asymptotes (activation 0.01 .. 0.99)
 
 
-def make_expert(env) -> TrackingDriver:
-    """Driver (b) on the env's model, own residual off (the env's support carries the pelvis)."""
-    return TrackingDriver(env.sim.model, env.ref, TrackingGains(residual_scale=0.0),
+def make_expert(env, gains: dict | None = None) -> TrackingDriver:
+    """Driver (b) on the env's model, own residual off (the env's support carries the pelvis).
+    An env with its own `expert()` (the HIL-physics env: contact-aware internal model) provides it.
+    `gains`: TrackingGains fields to override (bc.expert_gains in the YAML)."""
+    g = dataclasses.replace(TrackingGains(), **dict(gains or {}), residual_scale=0.0)
+    if hasattr(env, "expert"):
+        return env.expert(g)
+    return TrackingDriver(env.sim.model, env.ref, g,
                           ground_offset=env.ground_offset, ground_speed=env.ground_speed,
                           control_dt=env.cfg.control_dt)
 
@@ -151,7 +156,7 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
     beta = float(bc.get("dagger_beta", 0.0))
     rng = np.random.default_rng(cfg.seed)
     env.residual_scale = cfg.env.residual_scale
-    expert = make_expert(env)
+    expert = make_expert(env, bc.get("expert_gains"))
     data = collect(env, expert, steps, rng=rng, seed=cfg.seed)
     expert_ep = [float(x) for x in data["episode_s"]]
     actor = model.policy.actor

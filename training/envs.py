@@ -236,6 +236,10 @@ class Stage2Env(_Base):
 
 def make_env(stage: str, cfg: EnvConfig):
     if stage == "stage1":
+        if cfg.physics == "hil":                       # Stage 1 on the HIL physics (MujocoPlant)
+            from training.envs_plant import PlantStage1Env
+
+            return PlantStage1Env(dataclasses.replace(cfg, soleus_weakness_pct=0.0))
         return Stage1Env(dataclasses.replace(cfg, soleus_weakness_pct=0.0))
     if stage == "stage2":
         return Stage2Env(cfg)

@@ -221,7 +221,9 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
     cfg = dataclasses.replace(env_cfg or EnvConfig(), soleus_weakness_pct=0.0, random_init_phase=False,
                               residual_scale=float(residual_scale), max_episode_s=duration_s + 1.0)
     policy = load_policy(policy_path)
-    env = Stage1Env(cfg)
+    from training.envs import make_env
+
+    env = make_env("stage1", cfg)
     obs, _ = env.reset(seed=0)
     mom_dof = env.sim.dadr[[HUMAN_JOINTS.index(j) for j in MOMENTS]]
     rec: dict[str, list] = {k: [] for k in ("q", "q_ref", "phase", "grf_r", "grf_l", "moment", "reward")}
@@ -268,7 +270,8 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
               "joint_rmse_deg_per_joint": per_joint, "grf_vertical_corr": corr,
               "residual_support": float(residual_scale),
               "mean_reward_eq2": float(np.mean(R["reward"])) if len(R["reward"]) else 0.0,
-              "model": "training.sim_adapter stand-in (MuJoCo soft foot contact)",
+              "model": ("hil_sim.physics_plant.MujocoPlant (Hunt-Crossley feet, healthy, no orthosis)"
+                        if cfg.physics == "hil" else "training.sim_adapter stand-in (MuJoCo soft foot contact)"),
               "done_when": {"walks_10s": bool(walked >= 10.0 - 1e-9 and not fell),
                             "rmse_le_5deg": bool(np.nanmean(list(per_joint.values())) <= 5.0),
                             "grf_corr_ge_0_9": bool(corr >= 0.9), "no_residual": float(residual_scale) == 0.0},

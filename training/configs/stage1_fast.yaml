@@ -4,11 +4,11 @@
 # from 0.01 (not 1.0, which would swamp the ~1/step reward and erase the warm start) and a short
 # critic warm-up with the actor frozen.
 stage: stage1
-total_steps: 36000
-checkpoint_every: 3000
+total_steps: 30000
+checkpoint_every: 2500
 seed: 0
 run_dir: runs/stage1_fast
-anneal_residual_steps: 24000   # support 1 -> 0 over these SAC steps, then 12k steps without
+anneal_residual_steps: 20000   # support 1 -> 0 over these SAC steps, then 10k steps without
 bc:
   steps: 20000               # expert state/excitation pairs (driver (b) under full env support)
   epochs: 30
@@ -18,7 +18,7 @@ bc:
   dagger_steps: 10000
   dagger_beta: 0.0
   log_std: -1.6              # pull the actor's log-std here (std 0.2 before tanh)
-  freeze_actor_steps: 3000   # critic warm-up: actor fixed for the first SAC steps
+  freeze_actor_steps: 2500   # critic warm-up: actor fixed for the first SAC steps
 sac:
   learning_rate: 7.3e-4
   gamma: 0.98
@@ -38,3 +38,4 @@ env:
   fall_height_m: 0.6
   residual_scale: 1.0
   soleus_weakness_pct: 0.0
+  physics: standin           # or hil: hil_sim MujocoPlant (training/envs_plant.py)
