@@ -223,7 +223,21 @@ class MujocoPlant:
             self._setup_efm_kernel()
         self._pelvis_ty = m.joint("pelvis_ty").qposadr[0]
         self._pelvis_body = m.body("pelvis").id
+        self._setup_contact_kernel()
         self.reset(seed)
+
+    def _setup_contact_kernel(self) -> None:
+        """Both contact passes in one compiled call (`hil_sim.plant_kernel`) when it can be built, else
+        the Python methods (same arithmetic). `contact_backend` says which."""
+        from hil_sim import plant_kernel
+
+        self._kernel = None
+        if plant_kernel.available() and (not self.has_orthosis or self._efm.backend == "c"):
+            try:
+                self._kernel = plant_kernel.PlantKernel(self)
+            except RuntimeError as exc:
+                warnings.warn(f"compiled contact kernel not used ({exc}); Python contact path", stacklevel=3)
+        self.contact_backend = "c" if self._kernel is not None else "python"
 
     def _setup_efm_kernel(self) -> None:
         """Allocation-free EFM evaluation of both shin spheres (`hil_sim.efm.EfmBatch`)."""
@@ -295,11 +309,15 @@ class MujocoPlant:
         m, d = self.model, self.data
         act = self.actuator
         drv = self.driver
+        kernel = self._kernel
         for _ in range(n):
             mujoco.mj_step1(m, d)
-            self._apply_foot_contact()
-            if self.has_orthosis:
-                self._apply_cuff_contact()
+            if kernel is not None:
+                kernel.run()
+            else:
+                self._apply_foot_contact()
+                if self.has_orthosis:
+                    self._apply_cuff_contact()
             if self._steps % self.control_every == 0:
                 d.ctrl[self._muscle_ctrl] = drv.act(m, d, self.time)
             if self.has_orthosis:
