@@ -83,7 +83,7 @@ def random_value(rng: random.Random, depth: int = 0):
         if rng.random() < 0.5:
             return [random_value(rng, depth + 1) for _ in range(rng.randrange(4))]
         return {rng.choice(("a", "rate_hz", "path", "", "1")): random_value(rng, depth + 1) for _ in range(rng.randrange(3))}
-    return rng.choice(_VALUES)
+    return copy.deepcopy(rng.choice(_VALUES))   # never share (and so never mutate) the pool's lists
 
 
 def _paths(tree, prefix=()):

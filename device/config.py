@@ -305,7 +305,8 @@ def _check_bounds(value: Any, rules: dict[str, Any], where: str) -> None:
     for key, bound in rules.items():
         ok, sym = ops[key]
         if not ok(value, bound):
-            raise ConfigError(f"{where}: must be {sym} {bound:g}, got {value:g}")
+            shown = f"{value:g}" if isinstance(value, float) else (str(value) if abs(value) < 10**15 else f"an integer of {len(str(abs(value)))} digits")
+            raise ConfigError(f"{where}: must be {sym} {bound:g}, got {shown}")
 
 
 def _build(cls: type, data: Any, where: str, base: Path) -> Any:

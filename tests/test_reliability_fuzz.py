@@ -57,7 +57,8 @@ def test_one_and_two_bit_errors_are_always_caught(frame, bits):
 
 
 JSONISH = st.recursive(
-    st.one_of(st.none(), st.booleans(), st.integers(), st.integers(min_value=10**309, max_value=10**400), st.floats(),
+    st.one_of(st.none(), st.booleans(), st.integers(), st.integers(min_value=10**309, max_value=10**400),
+              st.integers(min_value=-(10**400), max_value=-(10**309)), st.floats(),
               st.text(max_size=20), st.just("\x00"), st.just("../../etc/passwd")),
     lambda kids: st.lists(kids, max_size=3) | st.dictionaries(st.text(max_size=8), kids, max_size=3),
     max_leaves=6)
