@@ -5,6 +5,10 @@ push-off command every cycle, written as the device logger writes (uncompressed 
 Then times ``calibrate_logs`` end to end (read + fit), its parts, and, side by side, the mcap
 library's generic per-message reader on the same file (what the indexed fast path replaces).
 
+``calibrate_s`` is wall time (best of the repeats); ``calibrate_cpu_s`` the process CPU time of that
+run (single-threaded work, so on an idle core wall ~ CPU; on a loaded machine compare CPU time and
+see ``load_avg``).
+
 Run: ``python -m bench.calibration [--minutes 10] [--repeats 3]``. Last line: one JSON object.
 """
 
@@ -12,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
@@ -48,12 +53,15 @@ def main(argv: list[str] | None = None) -> int:
         write_synthetic_log(log, cfg, compression="none", chunk_size=64 * 1024)
         gen_s = time.perf_counter() - t0
         opts = CalibrationOptions()
-        totals, reads, fits = [], [], []
+        totals, cpus, reads, fits = [], [], [], []
         result = None
+        load_before = os.getloadavg()[0]
         for _ in range(args.repeats):
             t0 = time.perf_counter()
+            c0 = time.process_time()
             result = calibrate_logs([log], opts)
             totals.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
             t0 = time.perf_counter()
             trial = read_trial(log)
             reads.append(time.perf_counter() - t0)
@@ -72,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         "gait_cycles": result.n_cycles,
         "calibrate_s": round(best, 3),
         "calibrate_s_all": [round(x, 3) for x in totals],
+        "calibrate_cpu_s": round(cpus[totals.index(best)], 3),
+        "calibrate_cpu_s_min": round(min(cpus), 3),
         "read_s": round(min(reads), 3),
         "fit_s": round(min(fits), 3),
         "goal_s": 5.0,
@@ -83,10 +93,13 @@ def main(argv: list[str] | None = None) -> int:
         "delay_true_ms": cfg.delay_s * 1e3,
         "angle_scale": round(cal.channel("ankle_angle_r").scale, 4),
         "angle_scale_true": cfg.angle_scale,
+        "load_avg": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+        "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "machine": platform.machine(),
     }
-    print(f"calibrated a {args.minutes:g}-minute log in {best:.2f} s (read {min(reads):.2f} s, fit {min(fits):.2f} s)")
+    print(f"calibrated a {args.minutes:g}-minute log in {best:.2f} s wall, {out['calibrate_cpu_s']:.2f} s CPU "
+          f"(read {min(reads):.2f} s, fit {min(fits):.2f} s; load average {out['load_avg']})")
     print(json.dumps(out))
     return 0
 

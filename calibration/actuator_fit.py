@@ -52,6 +52,7 @@ class _Stats:
     sst: float
 
 
+_XCORR_WINDOW_S = 120.0   # the cross-correlation delay (report only) uses the first 2 min of data
 _TAIL = 1e-12  # impulse-response truncation of the first-order lag (relative weight left out)
 
 
@@ -205,7 +206,8 @@ def fit_actuator(segments: list[ActuatorSegment], max_delay_s: float = 0.3,
     d_samples = lags[0] + _parabola_min(st.sse, j)
     r2 = 1.0 - float(st.sse[j]) / st.sst if st.sst > 0 else 0.0
     unc, n_cycles = _bootstrap_delay(segments, float(np.exp(-dt / tau)), lags, st, n_bootstrap, seed)
-    xc = xcorr_delay(segments[0].u, segments[0].f, dt, max_delay_s)
+    n_xc = min(segments[0].u.size, int(round(_XCORR_WINDOW_S / dt)))   # a comparison figure: 2 min suffice
+    xc = xcorr_delay(segments[0].u[:n_xc], segments[0].f[:n_xc], dt, max_delay_s)
     return ActuatorFit(
         delay_s=float(d_samples * dt), time_constant_s=tau, gain_n=float(st.gain[j]),
         offset_n=float(st.offset[j]), r2=r2,

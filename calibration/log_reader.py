@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import operator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -200,7 +201,7 @@ def _decode(raw: list[bytes], topic: str, path: Path) -> list[dict]:
 def _column(msgs: list[dict], key: str) -> np.ndarray:
     nan = float("nan")
     try:
-        return np.fromiter((m[key] for m in msgs), dtype=float, count=len(msgs))
+        return np.fromiter(map(operator.itemgetter(key), msgs), dtype=float, count=len(msgs))
     except (KeyError, TypeError, ValueError):
         vals = [m.get(key, nan) for m in msgs]
         return np.asarray([v if isinstance(v, (int, float)) else nan for v in vals], dtype=float)

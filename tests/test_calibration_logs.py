@@ -159,7 +159,11 @@ def test_cli_writes_calibration_and_report(tmp_path, good_log, capsys):
     assert cal.channel("ankle_angle_r").r2 > 0.95
     assert cal.source_logs[0].path == str(good_log)
     files = {p.name for p in (tmp_path / "rep").iterdir()}
-    assert {"profile_ankle_angle_r.png", "profile_grf_r_vertical.png", "actuator_fit.png", "summary.json"} <= files
+    assert {"profile_ankle_angle_r.png", "profile_grf_r_vertical.png", "actuator_fit.png", "summary.json",
+            "profiles.png"} <= files
+    # a before/after gait-cycle plot for every channel the file calibrates (the left foot is mirrored here)
+    assert {f"profile_{c}.png" for c in cal.channels} <= files
+    assert all((tmp_path / "rep" / f).stat().st_size > 5000 for f in files if f.endswith(".png"))
     summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
     assert summary["actuator"]["delay_s"] == pytest.approx(cal.actuator.delay_s)
     assert summary["cycles"][0]["rejected"] >= 1
