@@ -433,3 +433,57 @@ class FullDisk:
 
     def __exit__(self, *exc) -> None:
         self.remove()
+
+
+class ForeignTraffic:
+    """Floods a bus with frames of other nodes (ids outside the CAN contract, 11- and 29-bit) at
+    `rate_hz` frames per second from a thread, on an absolute schedule (a late wake-up sends the frames
+    that are due). `sent` counts them; `start()` / `stop()`."""
+
+    def __init__(self, bus, rate_hz: float = 5000.0, contract_ids=(), seed: int = 0, extended_share: float = 0.2):
+        import random
+        import threading
+
+        self.bus, self.rate_hz = bus, rate_hz
+        self.sent = 0
+        self.errors = 0
+        self._rng = random.Random(seed)
+        taken = set(contract_ids)
+        self._ids = [i for i in range(0x200, 0x7FF) if i not in taken]
+        self._ext = extended_share
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="foreign-traffic", daemon=True)
+        self.wall_s = 0.0
+
+    def start(self) -> ForeignTraffic:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        import time
+
+        import can
+
+        rng = self._rng
+        msgs = []
+        for _ in range(256):
+            ext = rng.random() < self._ext
+            msgs.append(can.Message(arbitration_id=rng.randrange(1 << 29) if ext else rng.choice(self._ids),
+                                    is_extended_id=ext, data=bytes(rng.randrange(256) for _ in range(8))))
+        t0 = time.perf_counter()
+        k = 0
+        while not self._stop.is_set():
+            due = int((time.perf_counter() - t0) * self.rate_hz)
+            while k < due:
+                try:
+                    self.bus.send(msgs[k & 255])
+                    self.sent += 1
+                except Exception:  # noqa: BLE001 - counted; a flood must not stop on one error
+                    self.errors += 1
+                k += 1
+            time.sleep(0.001)
+        self.wall_s = time.perf_counter() - t0

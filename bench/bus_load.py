@@ -1,0 +1,131 @@
+"""Bus load (issue 9): `python -m bench.bus_load [--flood-hz 5000] [--duration 60] [--baseline 20]`.
+
+The real controller (shipped config, its own paced `run()` at 500 Hz, MCAP logging on) against the
+HIL MCU emulator in real time (1 kHz, 5 sensor frames per sample + MCU_STATUS: about 5.1 k own
+frames/s) on a python-can virtual bus, while `hil_sim.faults.ForeignTraffic` floods the bus with
+frames of other nodes (ids outside the CAN contract, 20 % of them 29-bit) at `--flood-hz`. A
+baseline phase without the flood runs first in the same process, as this machine's reference.
+
+Per phase: achieved control rate, period error and compute latency percentiles, overruns and missed
+deadlines, safety state; frames: own frames the MCU sent vs own frames the controller took in (after
+the MCU and the flood stop, the controller runs on `--drain-s` to take in what is still queued),
+foreign frames sent vs rejected by the controller (never decoded), and /can/rx messages in the MCAP log
+(read back with the mcap library) vs frames received. Last line: one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+
+def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path) -> dict:
+    from device.logging import open_run_logger
+    from device.loop import build_controller
+    from device.protocol import load_contract
+    from hil_sim.demo import count_mcap, load_device_config, load_hil_config, make_plant, resolve_policy
+    from hil_sim.faults import FaultInjector, ForeignTraffic
+    from hil_sim.mcu import McuEmulator
+    from hil_sim.pacing import RealtimeMcu
+    from hil_sim.sensor_models import SensorSuite
+    from hil_sim.transport import device_bus_dict, open_bus
+
+    hil = load_hil_config()
+    codec = load_contract()
+    transport = dataclasses.replace(hil.bus, channel=f"busload-{uuid.uuid4().hex[:8]}")
+    sim_bus = open_bus(transport, None)
+    flood_bus = open_bus(transport, None)
+    plant, _ = make_plant("playback", hil, 87.5, hil.seed)
+    mcu = McuEmulator(sim_bus, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, FaultInjector([]), contract=codec)
+    policy, _ = resolve_policy(None, None)
+    cfg = load_device_config(device_bus_dict(transport, None), policy, out)
+    log_path = out / f"{name}.mcap"
+    logger = open_run_logger(log_path)
+    ctl = build_controller(cfg, logger=logger)
+    flood = ForeignTraffic(flood_bus, flood_hz, [f.frame_id for f in codec.frames]) if flood_hz > 0 else None
+    rt = RealtimeMcu(plant, mcu, hil.mcu.rate_hz)
+    box: dict = {}
+
+    def controller() -> None:
+        box["summary"] = ctl.run(duration_s=duration_s + drain_s)
+
+    th = threading.Thread(target=controller, name="device-loop", daemon=True)
+    t0 = time.perf_counter()
+    rt.start(duration_s)
+    if flood is not None:
+        flood.start()
+    th.start()
+    time.sleep(duration_s)
+    if flood is not None:
+        flood.stop()
+    rt.join(5)
+    rt.stop()
+    th.join(duration_s + 30)
+    wall = time.perf_counter() - t0
+    summary = ctl.finish()
+    ctl.bus.shutdown()
+    sim_bus.shutdown()
+    flood_bus.shutdown()
+    tm = summary.timing.as_dict() if summary.timing else {}
+    logged = count_mcap(log_path).get("/can/rx", 0)
+    own_received = summary.frames_received - ctl.foreign_frames
+    res = {
+        "phase": name, "duration_s": duration_s, "wall_s": wall,
+        "flood_hz_target": flood_hz,
+        "flood_sent": flood.sent if flood else 0,
+        "flood_hz_achieved": (flood.sent / flood.wall_s) if flood and flood.wall_s else 0.0,
+        "bus_frames_per_s": ((flood.sent if flood else 0) + mcu.stats.frames_sent) / duration_s,
+        "mcu_frames_sent": mcu.stats.frames_sent,
+        "mcu_achieved_hz": rt.stats.achieved_rate_hz, "mcu_missed": rt.stats.missed,
+        "own_frames_received": own_received,
+        "own_frames_lost": mcu.stats.frames_sent - own_received,
+        "foreign_rejected": ctl.foreign_frames,
+        "foreign_unaccounted": (flood.sent if flood else 0) - ctl.foreign_frames,
+        "e2e_errors": summary.e2e_errors,
+        "frames_received": summary.frames_received, "frames_logged_mcap": logged,
+        "log_dropped": summary.frames_received - summary.frames_logged,
+        "control_cycles": len(ctl.stats.compute_us),
+        "control_rate_hz": len(ctl.stats.compute_us) / (duration_s + drain_s),
+        "timing": tm,
+        "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
+        "transitions": [(round((t.t_ns - ctl.safety.transitions[0].t_ns) * 1e-9, 3), t.to_state.name, t.reason)
+                        for t in ctl.safety.transitions][:12],
+    }
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.bus_load", description=__doc__.split("\n")[0])
+    ap.add_argument("--flood-hz", type=float, default=5000.0, help="foreign frames per second")
+    ap.add_argument("--duration", type=float, default=60.0, help="flood phase, s")
+    ap.add_argument("--baseline", type=float, default=20.0, help="baseline phase without the flood, s (0: skip)")
+    ap.add_argument("--drain-s", type=float, default=0.3, help="controller keeps running after the MCU stops")
+    ap.add_argument("--out", default=None, help="keep the MCAP logs here")
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as td:
+        out = Path(a.out) if a.out else Path(td)
+        out.mkdir(parents=True, exist_ok=True)
+        phases = []
+        if a.baseline > 0:
+            phases.append(phase("baseline", a.baseline, 0.0, a.drain_s, out))
+            print(f"bus_load: baseline: {json.dumps(phases[-1])}", file=sys.stderr, flush=True)
+        phases.append(phase("flood", a.duration, a.flood_hz, a.drain_s, out))
+    fl = phases[-1]
+    res = {"bench": "bus_load", "flood_hz": a.flood_hz, "duration_s": a.duration, "phases": phases,
+           "ok": {"bus_ge_4000_fps_for_60s": fl["flood_hz_achieved"] >= 4000 and a.duration >= 60,
+                  "no_own_frames_lost": fl["own_frames_lost"] == 0,
+                  "all_foreign_rejected": fl["foreign_unaccounted"] == 0 and fl["e2e_errors"] == 0,
+                  "every_frame_logged": fl["frames_logged_mcap"] == fl["frames_received"]}}
+    print(json.dumps(res))
+    return 0 if all(res["ok"].values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,176 @@
+"""Log durability under SIGKILL (issue 9): `python -m bench.sigkill [--runs 24] [--seed 0]`.
+
+Each run starts the real controller as its own process (`python -m device run --scripted-mcu`, the
+shipped config with only the log directory, the policy path and the duration changed), waits until its
+MCAP log exists, and SIGKILLs it at a random moment (uniform in `--min-s`..`--max-s` after that). Then:
+
+- the file is opened with the mcap library (`mcap.stream_reader.StreamReader`, CRCs checked) and with
+  the device's reader; every complete chunk must read; what follows the last complete record (the torn
+  tail) must be smaller than one chunk plus its index records (at most the last chunk is lost);
+- the readable part must be gap-free: the ENCODER frames logged on /can/rx carry consecutive sample ids
+  (mod 4096) from the first to the last;
+- lost frames are counted: the frames the controller received after its last logged /can/rx message,
+  up to the kill, estimated from the MCU's frame rate measured in the readable part of the same log
+  (the kill time and the log both use CLOCK_MONOTONIC).
+
+Last line: one JSON object with per-run rows and totals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+CHUNK_SIZE = 64 * 1024
+ENCODER_ID = 0x101
+
+
+def _config(run_dir: Path) -> Path:
+    doc = yaml.safe_load((ROOT / "device" / "default_config.yaml").read_text())
+    doc["policy"]["path"] = str(ROOT / "device" / "policies" / "example_orthosis_untrained.onnx")
+    doc["logging"]["dir"] = str(run_dir)
+    p = run_dir / "config.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return p
+
+
+def analyse(path: Path, t_kill_ns: int) -> dict:
+    from mcap.records import Channel, Chunk, Footer
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    from device.logging import read_log
+
+    size = path.stat().st_size
+    good_end = 0
+    chunks = 0
+    footer = False
+    mcap_error = None
+    with open(path, "rb") as f:
+        reader = StreamReader(f, validate_crcs=True, emit_chunks=True)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Chunk):
+                    breakup_chunk(rec, validate_crc=True)
+                    chunks += 1
+                elif isinstance(rec, Footer):
+                    footer = True
+                elif isinstance(rec, Channel):
+                    pass
+                good_end = f.tell()
+        except Exception as e:  # noqa: BLE001 - the torn tail
+            mcap_error = f"{type(e).__name__}: {e}"
+    r = read_log(path)
+    rx_t, enc_sids = [], []
+    topics: dict[str, int] = {}
+    for topic, t, msg in r:
+        topics[topic] = topics.get(topic, 0) + 1
+        if topic == "/can/rx":
+            rx_t.append(t)
+            if msg.get("id") == ENCODER_ID and msg.get("ok"):
+                d = bytes.fromhex(msg["data"])
+                enc_sids.append((d[1] >> 4) | (d[2] << 4))
+    gaps = sum(1 for a, b in zip(enc_sids, enc_sids[1:]) if (b - a) % 4096 != 1)
+    rate = None
+    lost_s = lost = None
+    if len(rx_t) > 100:
+        rate = (len(rx_t) - 1) / ((rx_t[-1] - rx_t[0]) * 1e-9)
+        lost_s = max(0.0, (t_kill_ns - rx_t[-1]) * 1e-9)
+        lost = round(rate * lost_s)
+    return {
+        "bytes": size, "readable_bytes": good_end, "torn_tail_bytes": size - good_end,
+        "chunks": chunks, "footer": footer, "mcap_error": mcap_error,
+        "messages": r.messages, "reader_chunks": r.chunks, "truncated": r.truncated,
+        "can_rx_logged": len(rx_t), "encoder_sample_gaps": gaps,
+        "rx_rate_hz": rate, "lost_s": lost_s, "lost_frames": lost, "topics": topics,
+        "at_most_last_chunk_lost": (size - good_end) < 2 * CHUNK_SIZE and (lost_s is not None and lost_s < 1.5),
+    }
+
+
+def one_run(i: int, rng: random.Random, base: Path, min_s: float, max_s: float) -> dict:
+    run_dir = base / f"run{i:02d}"
+    run_dir.mkdir(parents=True)
+    cfg = _config(run_dir)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "device", "run", "--config", str(cfg), "--scripted-mcu",
+                             "--duration", "120"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    log = None
+    while time.monotonic() < deadline and proc.poll() is None:
+        logs = list(run_dir.glob("*.mcap"))
+        if logs:
+            log = logs[0]
+            break
+        time.sleep(0.02)
+    if log is None:
+        proc.kill()
+        err = proc.communicate(timeout=30)[1].decode(errors="replace")
+        return {"run": i, "error": f"no log appeared (rc {proc.returncode}): {err[-500:]}"}
+    delay = rng.uniform(min_s, max_s)
+    time.sleep(delay)
+    t_kill = time.monotonic_ns()
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=30)
+    row = {"run": i, "kill_after_s": round(delay, 3), "returncode": proc.returncode}
+    row.update(analyse(log, t_kill))
+    row["stale_reserves"] = len(list(run_dir.glob(".*.reserve-*")))
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.sigkill", description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=int, default=24)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--min-s", type=float, default=0.5, help="earliest kill after the log appears (s)")
+    ap.add_argument("--max-s", type=float, default=4.0, help="latest kill after the log appears (s)")
+    ap.add_argument("--keep", default=None, help="keep the logs under this directory")
+    a = ap.parse_args(argv)
+    rng = random.Random(a.seed)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as td:
+        base = Path(a.keep) if a.keep else Path(td)
+        rows = []
+        for i in range(a.runs):
+            row = one_run(i, rng, base, a.min_s, a.max_s)
+            rows.append(row)
+            if "error" in row:
+                print(f"sigkill: run {i}: {row['error']}", file=sys.stderr, flush=True)
+                continue
+            print(f"sigkill: run {i:2d}: killed after {row['kill_after_s']:.2f} s, {row['messages']} messages in "
+                  f"{row['chunks']} chunks, torn tail {row['torn_tail_bytes']} B, lost {row['lost_frames']} frames "
+                  f"({(row['lost_s'] or 0) * 1e3:.0f} ms), gaps {row['encoder_sample_gaps']}", file=sys.stderr,
+                  flush=True)
+    ok = [r for r in rows if "error" not in r]
+    lost = [r["lost_frames"] for r in ok if r["lost_frames"] is not None]
+    res = {
+        "bench": "sigkill", "runs": a.runs, "completed": len(ok), "errors": len(rows) - len(ok),
+        "killed_by_sigkill": sum(r["returncode"] == -signal.SIGKILL for r in ok),
+        "all_open_with_mcap": all(r["chunks"] > 0 and r["messages"] > 0 for r in ok) and len(ok) == a.runs,
+        "all_at_most_last_chunk_lost": all(r["at_most_last_chunk_lost"] for r in ok) and len(ok) == a.runs,
+        "all_gap_free": all(r["encoder_sample_gaps"] == 0 for r in ok),
+        "lost_frames_total": sum(lost), "lost_frames_median": statistics.median(lost) if lost else None,
+        "lost_frames_max": max(lost) if lost else None,
+        "lost_ms_max": max((r["lost_s"] or 0) * 1e3 for r in ok) if ok else None,
+        "torn_tail_bytes_max": max(r["torn_tail_bytes"] for r in ok) if ok else None,
+        "stale_reserves_left": sum(r["stale_reserves"] for r in ok),
+        "wall_s": time.perf_counter() - t0,
+        "rows": rows,
+    }
+    print(json.dumps(res))
+    return 0 if res["all_open_with_mcap"] and res["all_at_most_last_chunk_lost"] and res["all_gap_free"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,27 @@
+"""Short forms of the load and SIGKILL benches (issue 9); the full runs are `python -m bench.bus_load`
+(>= 4000 foreign frames/s for 60 s) and `python -m bench.sigkill` (24 kills), see RELIABILITY.md."""
+
+from __future__ import annotations
+
+import signal
+
+from bench import bus_load, sigkill
+
+
+def test_foreign_flood_loses_no_own_frames_and_logs_everything(tmp_path):
+    r = bus_load.phase("flood", 2.0, 4000.0, 0.3, tmp_path)
+    assert r["flood_sent"] > 6000
+    assert r["own_frames_lost"] == 0 and r["own_frames_received"] == r["mcu_frames_sent"] > 5000
+    assert r["foreign_rejected"] == r["flood_sent"] and r["e2e_errors"] == 0
+    assert r["frames_logged_mcap"] == r["frames_received"] == r["mcu_frames_sent"] + r["flood_sent"]
+
+
+def test_sigkilled_controller_leaves_a_readable_gap_free_log(tmp_path):
+    import random
+
+    row = sigkill.one_run(0, random.Random(1), tmp_path, 0.6, 1.2)
+    assert "error" not in row, row
+    assert row["returncode"] == -signal.SIGKILL
+    assert row["chunks"] >= 1 and row["can_rx_logged"] > 100
+    assert row["encoder_sample_gaps"] == 0 and row["at_most_last_chunk_lost"]
+    assert row["lost_frames"] is not None
