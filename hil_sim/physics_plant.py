@@ -77,17 +77,17 @@ class SpringTrackingDriver:
     height: an external residual), so every stride loads the Hunt-Crossley contacts for real. For
     stability checks, renders and benchmarks of the physics; not a model of human control (that is
     `hil_sim.drivers.TrackingDriver`). Writes the model's spring references each call.
-    Default springs (1500 N*m/rad, 100 N*m*s/rad): stiffer legs (3000 / 150) drive the feet into the
-    floor at loading response, with vertical GRF peaks of 4-9 body weights (the device's range check
-    trips at 3); these keep the peaks under ~1.8 BW with the right ankle within ~3 deg RMS of the
-    reference.
+    Default leg springs 2000 N*m/rad, 120 N*m*s/rad (pelvis tx / tilt: 3000, 150): stiffer legs
+    (3000 / 150) drive the feet into the floor at loading response, with vertical GRF peaks of 4-9 body
+    weights (the device's range check trips at 3); with these the peaks stay under ~1.7 BW (hip and
+    knee within ~14 deg RMS, ankles ~3 deg, of the reference).
     """
 
     LEGS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
 
     def __init__(self, model: mujoco.MjModel, reference=None, ground_offset: float | None = None,
-                 ground_speed: float | None = None, stiffness: float = 1500.0, damping: float = 100.0,
-                 vertical_support: float = 0.0):
+                 ground_speed: float | None = None, stiffness: float = 2000.0, damping: float = 120.0,
+                 vertical_support: float = 0.0, pelvis_stiffness: float = 3000.0, pelvis_damping: float = 150.0):
         from hil_sim.drivers import CoordinateMap, ground_alignment
         from hil_sim.reference import ReferenceGait
 
@@ -100,6 +100,7 @@ class SpringTrackingDriver:
         self.ground_offset, self.ground_speed = float(ground_offset), float(ground_speed)
         self.coords = CoordinateMap(model)
         self.stiffness, self.damping, self.vertical_support = stiffness, damping, vertical_support
+        self.pelvis_stiffness, self.pelvis_damping = pelvis_stiffness, pelvis_damping
         names = self.LEGS + ("pelvis_tx", "pelvis_tilt") + (("pelvis_ty",) if vertical_support > 0 else ())
         self._jnt = np.array([model.joint(n).id for n in names])
         self._qadr = model.jnt_qposadr[self._jnt]
@@ -129,8 +130,11 @@ class SpringTrackingDriver:
         return float(self.reference.phase(t))
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        model.jnt_stiffness[self._jnt] = self.stiffness
-        model.dof_damping[model.jnt_dofadr[self._jnt]] = self.damping
+        legs, pelvis = self._jnt[:len(self.LEGS)], self._jnt[len(self.LEGS):len(self.LEGS) + 2]
+        model.jnt_stiffness[legs] = self.stiffness
+        model.dof_damping[model.jnt_dofadr[legs]] = self.damping
+        model.jnt_stiffness[pelvis] = self.pelvis_stiffness             # pelvis_tx (N/m), pelvis_tilt
+        model.dof_damping[model.jnt_dofadr[pelvis]] = self.pelvis_damping
         if self.vertical_support > 0:
             ty = model.joint("pelvis_ty").id
             model.jnt_stiffness[ty] = self.vertical_support

@@ -1,6 +1,6 @@
 """Offscreen pictures of the human + orthosis model (MuJoCo `Renderer`; set MUJOCO_GL=egl headless).
 
-    python -m hil_sim.render --out docs/img/walking_orthosis.png [--time 2.0] [--width 640 --height 720]
+    python -m hil_sim.render --out docs/img/walking_orthosis.png [--time 2.5] [--width 640 --height 720]
 
 Runs the plant walking (reference-driven `SpringTrackingDriver`, orthosis assisting in 30-60 % of the
 cycle) for `--time` seconds and saves a two-panel PNG: the whole body from the right, and a close-up of
@@ -51,7 +51,7 @@ def render_views(plant: MujocoPlant, width: int = 480, height: int = 720) -> np.
     return np.concatenate([body, close], axis=1)
 
 
-def render_walking(out: Path, sim_time: float = 2.0, width: int = 480, height: int = 720) -> Path:
+def render_walking(out: Path, sim_time: float = 2.5, width: int = 480, height: int = 720) -> Path:
     """Walk for `sim_time` s and save the two-panel PNG to `out`."""
     import matplotlib.image as mpimg
 
@@ -71,7 +71,7 @@ def render_walking(out: Path, sim_time: float = 2.0, width: int = 480, height: i
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/img/walking_orthosis.png"))
-    ap.add_argument("--time", type=float, default=2.0, help="simulated walking time before the frame, s")
+    ap.add_argument("--time", type=float, default=2.5, help="simulated walking time before the frame, s")
     ap.add_argument("--width", type=int, default=480)
     ap.add_argument("--height", type=int, default=720)
     args = ap.parse_args(argv)
