@@ -13,16 +13,24 @@ For each rate:
   every frame and message on its thread. A scripted MCU is co-simulated in the same thread right
   after each wake-up (`before_step`); its time counts in neither metric (on the device that work is
   the MCU's).
+* ``lockstep``: `step()` back to back on a simulated clock (20 000 periods, with logging): the code's
+  own cost per period with warm caches.
 Compute latency = one `step()` (drain + decode + E2E + observation + delay + policy + safety + send +
-logging calls). Period error = wake-up lateness behind each absolute deadline. Also reported: the
-policy's ONNX Runtime call alone and the virtual bus cost per frame. Last line: one JSON object.
+logging calls), wall clock, as the loop measures it. Period error = wake-up lateness behind each
+absolute deadline. Also reported, to tell work from preemption on a shared machine: the same
+`step()` in thread CPU time (`time.thread_time_ns`, excludes time the thread was not running), the
+control thread's involuntary context switches, and the load average at the start and end of each
+measurement; the policy's ONNX Runtime call alone and the virtual bus cost per frame.
+Last line: one JSON object.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import resource
 import sys
 import tempfile
 import time
@@ -47,11 +55,32 @@ def spin_floor(rate_hz: float, seconds: float) -> dict:
     period = int(round(1e9 / rate_hz))
     pacer = DeadlinePacer(period, spin_ns=period)
     stats = TimingStats()
+    load_start = _load()
     for _ in range(int(seconds * rate_hz)):
         wake = pacer.wait()
         stats.record(wake - pacer.deadline_ns, 0, False)
     s = stats.summary(pacer.missed)
-    return {"cycles": s.cycles, "missed_deadlines": s.missed_deadlines, "period_error_us": s.period_error_us}
+    return {"cycles": s.cycles, "missed_deadlines": s.missed_deadlines, "period_error_us": s.period_error_us,
+            "load_start_end": [load_start, _load()]}
+
+
+def _load() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:  # pragma: no cover
+        return []
+
+
+def _invol_switches() -> int:
+    try:
+        return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return -1
+
+
+def _percentiles(values: np.ndarray) -> dict:
+    p50, p99, p999 = np.percentile(values, [50.0, 99.0, 99.9])
+    return {"p50": float(p50), "p99": float(p99), "p99.9": float(p999), "max": float(values.max())}
 
 
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None) -> dict:
@@ -76,14 +105,31 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None) -> dict
     try:
         ctl = build_controller(cfg, bus=bus, logger=logger)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
+        cpu_ns: list[int] = []
+        step = ctl.step
+        thread_ns = time.thread_time_ns
+
+        def cpu_timed_step(now_ns, deadline_ns=None):  # the loop calls self.step: this, for the bench
+            c = thread_ns()
+            out = step(now_ns, deadline_ns)
+            cpu_ns.append(thread_ns() - c)
+            return out
+
+        ctl.step = cpu_timed_step
+        load_start, switches = _load(), _invol_switches()
         t0 = time.monotonic_ns()
         ctl.run(duration_s=seconds, before_step=lambda now: mcu.step((now - t0) * 1e-9))
+        switches = _invol_switches() - switches
         summary = ctl.finish()
     finally:
         bus.shutdown()
         mcu_bus.shutdown()
     t = summary.timing
     return {
+        "load_start_end": [load_start, _load()],
+        "involuntary_context_switches": switches,
+        "compute_cpu_us": _percentiles(np.asarray(cpu_ns, dtype=np.float64) * 1e-3),
+        "policy_evaluations": ctl.policy_evaluations,
         "cycles": t.cycles,
         "overruns": t.overruns,
         "missed_deadlines": t.missed_deadlines,
@@ -95,6 +141,36 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None) -> dict
         "final_reason": summary.final_reason,
         "realtime_notes": summary.realtime_notes,
     }
+
+
+def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path) -> dict:
+    """`step()` called back to back on a simulated clock (no sleeping, so caches stay warm and the
+    thread is rarely preempted), same config, policy, bus and logger as `controller`: the code's own
+    cost per period, for comparison with the paced figures on a loaded machine."""
+    channel = f"bench-{uuid.uuid4().hex}"
+    cfg = config_from_dict({"rate_hz": rate_hz, "bus": {"interface": "virtual", "channel": channel},
+                            "policy": {"path": str(POLICY)}, "sensors": {"mcu_rate_hz": rate_hz},
+                            "safety": {"overrun_burst": 10**6}}, ROOT)
+    bus = can.Bus(interface="virtual", channel=channel)
+    mcu_bus = can.Bus(interface="virtual", channel=channel)
+    logger = open_run_logger(log_dir / f"lockstep_{int(rate_hz)}hz.mcap")
+    wall = np.empty(cycles)
+    clock = time.perf_counter_ns
+    try:
+        ctl = build_controller(cfg, bus=bus, logger=logger)
+        mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
+        period = int(round(1e9 / rate_hz))
+        t0 = 10**10
+        for k in range(cycles):
+            mcu.step(k * period * 1e-9)
+            a = clock()
+            ctl.step(t0 + k * period)
+            wall[k] = clock() - a
+        ctl.finish()
+    finally:
+        bus.shutdown()
+        mcu_bus.shutdown()
+    return {"cycles": cycles, "final_state": ctl.safety.state.name, "step_us": _percentiles(wall[1000:] * 1e-3)}
 
 
 def virtual_bus_us(n: int = 5000) -> dict:
@@ -165,12 +241,14 @@ def main(argv: list[str] | None = None) -> int:
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
+        lockstep = {f"{int(r)}hz": lockstep_step_us(r, 20000, Path(td)) for r in rates}
     if bar:
         bar.close()
     pol = policy_call_us()
     vbus = virtual_bus_us()
     out = {"bench": "controller", "seconds_per_measurement": seconds, "python": platform.python_version(),
-           "machine": platform.machine(), "policy_call_us": pol, "virtual_bus_frame_us": vbus, "rates": {}}
+           "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
+           "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {}}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]
         c = r["controller"]
@@ -181,14 +259,19 @@ def main(argv: list[str] | None = None) -> int:
             "goal_compute_p50_le_50us": c["compute_us"]["p50"] <= 50.0,
             "goal_period_p99_le_1.5x_spin": ratio <= 1.5,
         }
-        print(f"{key}: compute p50 {c['compute_us']['p50']:.1f} us p99 {c['compute_us']['p99']:.1f} "
+        print(f"{key}: compute p50 {c['compute_us']['p50']:.1f} us (thread CPU p50 {c['compute_cpu_us']['p50']:.1f}) "
+              f"p99 {c['compute_us']['p99']:.1f} "
               f"p99.9 {c['compute_us']['p99.9']:.1f} max {c['compute_us']['max']:.1f}; period error p99 "
               f"{c['period_error_us']['p99']:.1f} us vs spin {spin_p99:.1f} us (x{ratio:.2f}); "
               f"overruns {c['overruns']}/{c['cycles']}; frames received {c['frames_received']} "
               f"logged {c['frames_logged']}")
         n = r["controller_nolog"]
-        print(f"{key} without MCAP logging: compute p50 {n['compute_us']['p50']:.1f} us p99 "
+        print(f"{key} without MCAP logging: compute p50 {n['compute_us']['p50']:.1f} us (thread CPU p50 "
+              f"{n['compute_cpu_us']['p50']:.1f}) p99 "
               f"{n['compute_us']['p99']:.1f}; period error p99 {n['period_error_us']['p99']:.1f} us")
+    for key, r in lockstep.items():
+        print(f"{key} lockstep (warm, back to back): step p50 {r['step_us']['p50']:.1f} us p99 "
+              f"{r['step_us']['p99']:.1f} ({r['final_state']})")
     print(f"policy call alone: p50 {pol['p50']:.2f} us, p99 {pol['p99']:.2f} us; virtual bus per frame: "
           f"send {vbus['send']:.1f} us, recv {vbus['recv']:.1f} us")
     print(json.dumps(out))

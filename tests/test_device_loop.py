@@ -402,3 +402,28 @@ def test_predictive_delay_mode_in_the_loop_advances_the_command_by_tau(policy_pa
     assert lead == pytest.approx(tau, abs=tol_s + 0.006)  # + the 4 / 6 ms policy grid
     assert max(raw_pred[1250:]) > 0.5
     assert plain.ctl.safety.fault_count == pred.ctl.safety.fault_count == 0
+
+
+def test_overrun_burst_in_the_paced_loop_is_a_fault(policy_path, tmp_path, rigs):
+    """Periods that run past their deadline (here: 2.5 ms of co-simulated work in a 2 ms period) are
+    counted as overruns by `run()`; a burst of them latches FAULT and the command frames vent."""
+    import time
+
+    rig = make_rig(rigs, policy_path, tmp_path, safety={"overrun_burst": 5, "overrun_window_s": 0.1})
+    t0 = time.monotonic_ns()
+    slow = {"on": False}
+
+    def before_step(wake_ns: int) -> None:
+        rig.mcu.step((wake_ns - t0) * 1e-9)
+        if rig.ctl.safety.state is State.RUNNING:
+            slow["on"] = True
+        if slow["on"]:
+            time.sleep(0.0025)
+
+    summary = rig.ctl.run(duration_s=2.0, realtime=False, before_step=before_step)
+    assert summary.timing is not None and summary.timing.overruns >= 5
+    assert summary.final_state == "FAULT" and "overrun burst" in summary.final_reason
+    assert [t.to_state for t in rig.ctl.safety.transitions][-1] is State.FAULT
+    rig.mcu.poll(0.0)
+    acts = [s for n, s in rig.mcu.received if n == "ACT_COMMAND"]
+    assert acts[-1]["Command"] == 0.0 and acts[-1]["Valve"] == 0
