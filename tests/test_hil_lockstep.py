@@ -18,9 +18,9 @@ def policy_path():
     return resolve_policy(None, _peek_device_config())[0]
 
 
-def _pass(tmp_path, hil, policy_path, seed, name="run", duration=1.2, faults=()):
+def _pass(tmp_path, hil, policy_path, seed, name="run", duration=1.2, faults=(), plant="playback"):
     return run_pass(name, duration_s=duration, hil=hil, severity_pct=87.5, policy_path=policy_path,
-                    faults=list(faults), mode="lockstep", plant_kind="playback", assist=True,
+                    faults=list(faults), mode="lockstep", plant_kind=plant, assist=True,
                     log_path=tmp_path / f"{name}.mcap", seed=seed)
 
 
@@ -63,3 +63,15 @@ def test_frames_sent_equal_received_equal_logged(tmp_path, hil, policy_path):
     assert r.mcu.stats.frames_received == r.device_summary["frames_sent"]
     assert r.mcu.stats.rx_bad == 0 and r.mcu.stats.rx_repeated == 0
     assert r.mcu.stats.commands_applied > 0
+
+
+def test_same_seed_gives_identical_device_logs_with_the_mujoco_plant(tmp_path, hil, policy_path):
+    """`make demo`'s plant (MuJoCo human + orthosis, compiled contact pass): same seed, same MCAP."""
+    a = _pass(tmp_path, hil, policy_path, seed=5, name="ma", duration=0.8, plant="mujoco")
+    b = _pass(tmp_path, hil, policy_path, seed=5, name="mb", duration=0.8, plant="mujoco")
+    c = _pass(tmp_path, hil, policy_path, seed=6, name="mc", duration=0.8, plant="mujoco")
+    assert "mujoco" in a.plant_name.lower(), a.plant_name
+    ma, mb, mc = (_without_wall_clock(_messages(r.log_path)) for r in (a, b, c))
+    assert len(ma) > 2000
+    assert ma == mb
+    assert ma != mc
