@@ -192,3 +192,60 @@ def record_trial(inj: HilInjection, out_dir: str | Path, unassisted_s: float = 1
     ref = reference_from_trace(traces["unassisted"], table, f"HIL seed {inj.seed} unassisted truth")
     ref_path = save_reference_file(ref, out / "sim_profiles.json")
     return HilTrial(inj, logs, traces, ref, ref_path, float(traces["unassisted"]["body_weight"][0]), wall, windows)
+
+
+#: The example of docs/img/calibration_*.png (the same true parameters as calibration/example_hil.yaml).
+EXAMPLE = HilInjection(seed=7, angle_scale=1.12, encoder_offset_rad=0.05, fsr_f_half_n=480.0, fsr_zero_heel=30,
+                       fsr_zero_fore=20, delay_s=0.08, tau_s=0.05, missed_steps=(5,))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m calibration.hil_trials --out DIR [--docs docs/img]``: record the example HIL trial
+    (unassisted + assisted demo passes with the EXAMPLE errors), run ``afo-calibrate`` on its logs against
+    the simulation's profiles, print fitted vs true values; ``--docs`` also writes the README figures."""
+    import argparse
+
+    from calibration.cli import main as calibrate_main
+
+    ap = argparse.ArgumentParser(prog="python -m calibration.hil_trials", description=main.__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("out/calib_example"))
+    ap.add_argument("--duration", type=float, default=15.0, help="sim seconds per pass")
+    ap.add_argument("--docs", type=Path, default=None, help="folder for calibration_profiles.png / _actuator.png")
+    args = ap.parse_args(argv)
+    inj = EXAMPLE
+    trial = record_trial(inj, args.out, unassisted_s=args.duration, assisted_s=args.duration)
+    cal_path = args.out / "calibration.yaml"
+    rc = calibrate_main([*map(str, trial.logs), "-o", str(cal_path), "--report", str(args.out / "report"),
+                         "--reference", str(trial.reference_path), "-q"])
+    if rc != 0:
+        return rc
+    from device.calibration import load_calibration
+
+    cal = load_calibration(cal_path)
+    g_true = inj.grf_scale(cal.body_weight_n, trial.body_weight_true_n)
+    a, g = cal.channel("ankle_angle_r"), cal.channel("grf_r_vertical")
+    print(f"angle scale {a.scale:.4f} (true {inj.true_angle_scale:.4f}), offset {a.offset:+.4f} "
+          f"(true {inj.true_angle_offset:+.4f}); GRF scale {g.scale:.4f} (true {g_true:.4f}); FSR zero "
+          f"{cal.fsr.zero_heel_code}/{cal.fsr.zero_fore_code} (true {inj.fsr_zero_heel}/{inj.fsr_zero_fore}); "
+          f"delay {cal.actuator.delay_s * 1e3:.1f} ms (true {inj.delay_s * 1e3:.0f}), time constant "
+          f"{cal.actuator.time_constant_s * 1e3:.1f} ms (true {inj.tau_s * 1e3:.0f})")
+    print(f"wrote {cal_path} and {args.out / 'report'}")
+    if args.docs is not None:
+        import shutil
+        import tempfile
+
+        from calibration.pipeline import CalibrationOptions, calibrate_logs
+        from calibration.report import write_report
+
+        result = calibrate_logs(trial.logs, CalibrationOptions(reference_path=trial.reference_path))
+        args.docs.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            write_report(result, tmp, dpi=90)
+            for src, dst in (("profiles.png", "calibration_profiles.png"), ("actuator_fit.png", "calibration_actuator.png")):
+                shutil.copyfile(Path(tmp) / src, args.docs / dst)
+                print(f"wrote {args.docs / dst}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -245,7 +245,8 @@ def calibrate_trials(logs: Sequence[TrialLog], opts: CalibrationOptions = Calibr
     use_assisted = n_free < opts.gait.min_cycles
     if use_assisted:
         warnings.append(f"only {n_free} unassisted gait cycles: sensor profiles were matched on assisted walking "
-                        "too (record a trial with assistance off for a cleaner sensor calibration)")
+                        "too, so the angle scale/offset also absorb how assistance changes the gait (record a trial "
+                        "with assistance off, or pass --reference profiles of the assisted simulation)")
     ang = _profiles(trials, "angle", bw, use_assisted)
     grf_r = _profiles(trials, "grf_r", bw, use_assisted)
     grf_l = _profiles(trials, "grf_l", bw, use_assisted)

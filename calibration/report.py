@@ -57,7 +57,8 @@ def channel_profiles(result: CalibrationResult) -> dict[str, tuple[np.ndarray, n
         elif name == "grf_l_vertical" and "grf_r_vertical" in result.measured:
             m = shift_profile(result.measured["grf_r_vertical"], ref.percent, 50.0)
             sd = shift_profile(result.measured_std["grf_r_vertical"], ref.percent, 50.0)
-            out[name] = (ref.profile(name), m, sd, "mirrored from the right foot")
+            mirrored = "mirrored" in result.fits[name].note
+            out[name] = (ref.profile(name), m, sd, "" if mirrored else "mirrored from the right foot")
     return out
 
 
@@ -79,7 +80,7 @@ def _profile_axes(ax, pct, name, fit, reference, m, sd, ref_label, note, small=F
     ax.legend(fontsize=7 if small else 8)
 
 
-def write_report(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
+def write_report(result: CalibrationResult, out_dir: str | Path, dpi: int = 100) -> list[Path]:
     """Write PNG plots and summary.json into ``out_dir``; returns the files written.
 
     ``profile_<channel>.png``: before/after gait-cycle profile of every calibrated channel against the
@@ -103,7 +104,7 @@ def write_report(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
         _profile_axes(ax, pct, name, result.fits[name], reference, m, sd, ref_label, note)
         fig.tight_layout()
         path = out / f"profile_{name}.png"
-        fig.savefig(path, dpi=100)
+        fig.savefig(path, dpi=dpi)
         plt.close(fig)
         files.append(path)
     overview = [n for n in PLOTTED if n in chans]
@@ -120,7 +121,7 @@ def write_report(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
                      fontsize=9)
         fig.tight_layout()
         path = out / "profiles.png"
-        fig.savefig(path, dpi=80)
+        fig.savefig(path, dpi=int(dpi * 0.8))
         plt.close(fig)
         files.append(path)
     act = result.actuator
@@ -151,7 +152,7 @@ def write_report(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
         ax2.set_ylabel("sum of squared force error (N^2)")
         fig.tight_layout()
         path = out / "actuator_fit.png"
-        fig.savefig(path, dpi=100)
+        fig.savefig(path, dpi=dpi)
         plt.close(fig)
         files.append(path)
     path = out / "summary.json"

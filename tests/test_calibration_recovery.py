@@ -112,3 +112,22 @@ def test_noisy_load_cell_on_unassisted_trial_is_not_assistance(tmp_path):
     assert not any("unassisted gait cycles" in w for w in result.warnings)
     assert abs(result.calibration.actuator.delay_s - 0.12) < 0.005
     assert result.calibration.actuator.time_constant_s == pytest.approx(0.07, rel=0.15)
+
+
+def test_example_hil_config_matches_the_example_injection():
+    """calibration/example_hil.yaml (for afo-hil demo) and calibration.hil_trials.EXAMPLE (README figures)
+    describe the same true sensors and actuator."""
+    from pathlib import Path
+
+    import yaml
+
+    from calibration.hil_trials import EXAMPLE
+
+    doc = yaml.safe_load((Path(__file__).parents[1] / "calibration" / "example_hil.yaml").read_text())
+    ref = EXAMPLE.hil_config()
+    assert doc["sensors"]["encoder"]["counts_per_rev"] == ref["sensors"]["encoder"]["counts_per_rev"]
+    assert doc["sensors"]["encoder"]["offset_rad"] == ref["sensors"]["encoder"]["offset_rad"]
+    for k in ("fsr_heel", "fsr_fore"):
+        assert doc["sensors"][k]["f_half_n"] == ref["sensors"][k]["f_half_n"]
+        assert doc["sensors"][k]["zero_code"] == ref["sensors"][k]["zero_code"]
+    assert doc["plant"]["actuator"] == ref["plant"]["actuator"]
