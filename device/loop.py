@@ -37,6 +37,7 @@ from device.calibration import Calibration
 from device.config import DeviceConfig
 from device.delay import DelayCompensator, make_compensator
 from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler
+from device.plausibility import StuckEncoderDetector
 from device.protocol import Contract, CounterChecker, FrameError
 from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
 from device.timing import DeadlinePacer, TimingStats, TimingSummary, apply_realtime
@@ -205,6 +206,8 @@ class Controller:
         self.last_output = CycleOutput(0.0, 0, self.safety.state, 0)
         self.realtime_notes: list[str] = []
         self._log_failure: Optional[str] = None  # the logger broke: latched fault (see _watch)
+        self._stuck = StuckEncoderDetector(self.calibration.body_weight_n)
+        self._stuck_reason: Optional[str] = None
         self._pacer: Optional[DeadlinePacer] = None
 
     # ------------------------------------------------------------------ external requests
@@ -235,9 +238,12 @@ class Controller:
         print(f"afo-device: logging disabled after error: {exc!r}", file=sys.stderr)
 
     def _watch(self, now_ns: int) -> None:
-        """Faults no frame shows: the verified policy file replaced on disk, and a log that is no longer
-        written (disk full, I/O error). Each is the safe state, latched; while its cause persists a
-        reset faults again at once."""
+        """Faults no frame shows: a stuck encoder (device.plausibility), the verified policy file
+        replaced on disk, and a log that is no longer written (disk full, I/O error). Each is the safe
+        state, latched; while its cause persists a reset faults again."""
+        if self._stuck_reason is not None:
+            self.safety.fault(now_ns, self._stuck_reason)
+            self._stuck_reason = None
         changed = getattr(self.policy, "artifact_changed", None)
         if changed is not None:
             why = changed()
@@ -375,6 +381,10 @@ class Controller:
             self._log("/sensors", sample.t_ns, msg)
         self.obs = obs
         self.obs_policy = self.delay.apply(self.observation.t_s, obs)
+        si = self.observation.si
+        stuck = self._stuck.update(sample.t_ns, si["orthosis_angle"], si["grf_r_total"])
+        if stuck is not None:
+            self._stuck_reason = stuck
 
     # ------------------------------------------------------------------ one control period
     def step(self, now_ns: int, deadline_ns: Optional[int] = None) -> CycleOutput:

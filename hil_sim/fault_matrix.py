@@ -41,7 +41,7 @@ CASES: dict[str, dict] = {
     "reorder": {},
     "bad_crc": {},
     "counter_jump": {"jump": 3},
-    "stuck_sensor": {"frame": "ENCODER"},
+    "stuck_sensor": {"frame": "ENCODER", "duration_s": 0.6},   # the check needs 100 ms frozen + a load change
     "saturated_sensor": {"frame": "ENCODER"},
     "nan_code": {"frame": "FSR_RIGHT", "signal": "HeelCode"},
     "bus_off": {},
@@ -177,6 +177,19 @@ def read_back(path: Path, t0_ns: int) -> dict[str, Any]:
     return out
 
 
+def stuck_rule_time(path: Path, t0_ns: int, after_s: float, body_weight_n: float) -> float | None:
+    """When the stuck-encoder rule (device.plausibility) first holds on the logged /sensors values."""
+    from device.logging import read_log
+    from device.plausibility import StuckEncoderDetector
+
+    det = StuckEncoderDetector(body_weight_n)
+    for _topic, t, m in read_log(path, topics={"/sensors"}):
+        ts = (t - t0_ns) * 1e-9
+        if det.update(t, m["orthosis_angle"], m["grf_r_total"]) is not None and ts >= after_s:
+            return ts
+    return None
+
+
 # ----------------------------------------------------------------------------- one lockstep case
 def _device_parts(out: Path, kind: str, repeat: int):
     from device.policy import file_sha256
@@ -211,15 +224,16 @@ def run_lockstep_case(kind: str, out: Path, opts: MatrixOptions, repeat: int = 0
 
     hil = load_hil_config()
     t_inj = round(opts.t_inject_s + repeat * opts.phase_step_s, 3)
-    t_clear = t_inj + opts.fault_s
+    params = dict(CASES[kind])
+    fault_s = params.pop("duration_s", opts.fault_s)
+    t_clear = t_inj + fault_s
     t_reset = t_clear + opts.hold_s
     t_end = t_reset + opts.tail_s
-    params = CASES[kind]
     policy, sha = _device_parts(out, kind, repeat)
     plant, _ = make_plant("playback", hil, opts.severity_pct, opts.seed + repeat)
     transport = dataclasses.replace(hil.bus, channel=f"faultmatrix-{kind}-{uuid.uuid4().hex[:8]}")
     sim_bus = open_bus(transport, None)
-    specs = parse_faults([{"kind": kind, "at": t_inj, "duration_s": opts.fault_s, **params}]) \
+    specs = parse_faults([{"kind": kind, "at": t_inj, "duration_s": fault_s, **params}]) \
         if kind in FAULT_KINDS else []
     injector = FaultInjector(specs)
     mcu = McuEmulator(sim_bus, plant, SensorSuite(hil.sensors, opts.seed + repeat), hil.mcu, injector,
@@ -288,6 +302,9 @@ def run_lockstep_case(kind: str, out: Path, opts: MatrixOptions, repeat: int = 0
     if kind in FAULT_KINDS:
         d = detectable_after_s(kind, cfg, hil, params)
         res.detectable_t = None if d is None else res.injected_t + d
+    if kind == "stuck_sensor":
+        res.detectable_t = stuck_rule_time(log_path, t0_ns=clock.start_ns, after_s=res.injected_t,
+                                           body_weight_n=ctl.calibration.body_weight_n)
     _finish(res, ctl, t0, summary, log_path, State)
     return res
 

@@ -175,3 +175,20 @@ def test_full_disk_uses_the_reserve_for_the_reason_and_the_footer(tmp_path):
     assert r.complete, r.report()                            # footer written from the reserve
     assert msgs[-1][0] == "/safety/state" and msgs[-1][2]["reason"] == "log write failed"
     assert sum(t == "/can/rx" for t, _, _ in msgs) == stats.accepted["/can/rx"]
+
+
+def test_stuck_encoder_rule():
+    from device.plausibility import StuckEncoderDetector
+
+    bw = 700.0
+    d = StuckEncoderDetector(bw, window_s=0.1, load_change_bw=0.1)
+    ms = 1_000_000
+    # walking: the angle moves every sample, the load swings: never stuck
+    assert all(d.update(k * ms, 0.001 * (k % 50), 350.0 * (k % 2)) is None for k in range(500))
+    # standing still: angle frozen, load steady: nothing concluded
+    assert all(d.update((600 + k) * ms, 0.2, 700.0 + (k % 3)) is None for k in range(300))
+    # frozen while the foot unloads by 0.3 BW: stuck once 100 ms have passed
+    out = [d.update((1000 + k) * ms, 0.2, 700.0 - 2.0 * k) for k in range(150)]
+    first = next(i for i, r in enumerate(out) if r is not None)
+    assert 0 < first <= 101 and "sensor stuck" in out[first]
+    assert d.update(1200 * ms, 0.2001, 300.0) is None           # moving again: cleared

@@ -14,8 +14,8 @@ import pytest
 
 from hil_sim.fault_matrix import ALL_KINDS, NO_RECOVERY, MatrixOptions, run_matrix
 
-#: Faults that leave every frame valid and in range: no device-side check sees them (yet).
-UNDETECTED = {"stuck_sensor", "actuator_stuck"}
+#: A fault that leaves every frame valid and plausible: no device-side check sees it (yet).
+UNDETECTED = {"actuator_stuck"}
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +67,6 @@ def test_disk_full_log_keeps_the_reason_and_its_footer(report):
 
 
 @pytest.mark.parametrize("kind", sorted(UNDETECTED))
-@pytest.mark.xfail(strict=True, reason="frames stay valid and in range; no plausibility check on the device yet")
+@pytest.mark.xfail(strict=True, reason="the valve holds its state; no valve-position feedback or command-vs-force check on the device yet")
 def test_undetected_kinds(report, kind):
     assert report["kinds"][kind]["detected"]

@@ -1,0 +1,47 @@
+"""Plausibility checks on sensor values that are valid and in range but cannot be right.
+
+`StuckEncoderDetector`: the orthosis encoder is stuck (a frozen reading, a slipped magnet, a firmware
+that repeats its last value) when its angle stays bit-identical for `window_s` while the right foot's
+measured load changes by more than `load_change_bw` body weights in that time: the wearer is walking,
+so the orthosis joint must move. While the foot is unloaded (swing) or the wearer stands still, nothing
+is concluded. Pure and clock-injected (integer ns); about 0.3 us per sample.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+__all__ = ["StuckEncoderDetector"]
+
+
+class StuckEncoderDetector:
+    """`update(t_ns, angle_rad, grf_r_n)` per consistent sample; returns the reason once stuck, else None."""
+
+    __slots__ = ("_angle", "_bw", "_hi", "_lo", "_since", "load_change_bw", "window_ns")
+
+    def __init__(self, body_weight_n: float, window_s: float = 0.1, load_change_bw: float = 0.1) -> None:
+        if not (body_weight_n > 0 and window_s > 0 and load_change_bw > 0):
+            raise ValueError("body_weight_n, window_s and load_change_bw must be > 0")
+        self._bw = body_weight_n
+        self.window_ns = int(window_s * 1e9)
+        self.load_change_bw = load_change_bw
+        self._angle: Optional[float] = None
+        self._since = 0
+        self._lo = self._hi = 0.0
+
+    def update(self, t_ns: int, angle_rad: float, grf_r_n: float) -> Optional[str]:
+        if angle_rad != self._angle:
+            self._angle = angle_rad
+            self._since = t_ns
+            self._lo = self._hi = grf_r_n
+            return None
+        if grf_r_n < self._lo:
+            self._lo = grf_r_n
+        elif grf_r_n > self._hi:
+            self._hi = grf_r_n
+        held = t_ns - self._since
+        change = (self._hi - self._lo) / self._bw
+        if held >= self.window_ns and change > self.load_change_bw:
+            return (f"sensor stuck: orthosis encoder at {angle_rad:.4f} rad for {held * 1e-6:.0f} ms while the "
+                    f"right foot load changed by {change:.2f} BW")
+        return None
