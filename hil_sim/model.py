@@ -153,6 +153,9 @@ def _load_base_spec() -> mujoco.MjSpec:
         raise ModelBuildError(f"model file {MJCF_PATH} is missing; reinstall the package (hil_sim/assets)")
     spec = mujoco.MjSpec.from_file(str(MJCF_PATH))
     spec.delete(spec.joint("lumbar_extension"))
+    # OpenSim's coordinate range of pelvis_tx (-5..5 m) is a GUI bound, not anatomy: as a MuJoCo joint
+    # limit it stops a walk dead after 5 m (about 4.6 s at 1.07 m/s). The pelvis translates freely.
+    spec.joint("pelvis_tx").limited = mujoco.mjtLimited.mjLIMITED_FALSE
     for key in list(spec.keys):
         spec.delete(key)
     for pair in list(spec.pairs):

@@ -126,11 +126,17 @@ def test_thirty_seconds_of_walking_with_orthosis_is_stable():
     probe = MujocoPlant(ModelVariant.soleus(87.5))
     p = MujocoPlant(ModelVariant.soleus(87.5), driver=SpringTrackingDriver(probe.model, vertical_support=5000.0))
     d = p.data
+    x0 = float(d.xpos[p._pelvis_body, 0])
+    peak_grf = []
     for _ in range(300):
         p.set_actuator_command(1.0 if 0.3 < p.truth().gait_phase < 0.6 else 0.0)
         p.step(int(0.1 / p.dt))
         assert np.isfinite(d.qpos).all()
         assert (p._sphere_radii - d.geom_xpos[p._sphere_geoms, 2]).max() < 0.04
         assert above_floor_except_feet(p) > 0.0, f"a body went through the floor at {p.time:.1f} s"
+        peak_grf.append(float(p.grf()[:, 1].max() / p.body_weight))
     assert not p.fallen
     assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
+    # it kept walking the whole time (OpenSim's +-5 m pelvis_tx range once stopped it after 4.6 s)
+    assert d.xpos[p._pelvis_body, 0] - x0 > 0.9 * p.driver.ground_speed * 30.0
+    assert max(peak_grf[20:]) < 2.5                        # no stumbles: vertical GRF < 2.5 body weights
