@@ -9,6 +9,7 @@ gait-cycle profile of each channel matches the reference profile.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -88,12 +89,29 @@ class CalibrationResult:
         return sum(tr.cycles.n for tr in self.trials)
 
 
-def _prepare_trial(log: TrialLog, opts: CalibrationOptions) -> TrialSignals:
+def _drop_invalid_samples(log: TrialLog) -> TrialLog:
+    """Samples whose encoder or right-FSR value is missing (null / NaN in /sensors) are removed: they
+    become logging gaps, and the cycles they fall in are rejected. Raises when most samples are invalid."""
     s = log.sensors
+    ok = np.isfinite(s["angle"]) & np.isfinite(s["heel_r"]) & np.isfinite(s["fore_r"])
+    if ok.all():
+        return log
+    bad = {c: int((~np.isfinite(s[c])).sum()) for c in ("angle", "heel_r", "fore_r")}
+    if ok.mean() < 0.5:
+        raise CalibrationError(
+            f"{log.path}: {100.0 * (1.0 - ok.mean()):.0f} % of the /sensors samples have no valid encoder or "
+            f"right FSR value (null/NaN counts {bad}); check the sensor cables and re-record the trial"
+        )
+    return dataclasses.replace(log, sensor_t=log.sensor_t[ok], sensors={k: v[ok] for k, v in s.items()})
+
+
+def _prepare_trial(log: TrialLog, opts: CalibrationOptions) -> TrialSignals:
     src = str(log.path)
+    if log.sensor_t.size < 100:
+        raise CalibrationError(f"{src}: only {log.sensor_t.size} sensor samples; record a longer trial")
+    log = _drop_invalid_samples(log)
+    s = log.sensors
     t = log.sensor_t
-    if t.size < 100:
-        raise CalibrationError(f"{src}: only {t.size} sensor samples; record a longer trial")
     heel, fore = s["heel_r"], s["fore_r"]
     # events are scale-free: detect on the raw code sum, then zero the insole from the swing phases
     cycles = detect_gait_cycles(t, heel + fore, opts.gait, source=src)

@@ -239,3 +239,35 @@ def test_cli_every_bad_log_error(tmp_path, good_log, capsys, request):
     # a good log next to a bad one fails the whole run (the file would claim both as sources)
     assert main([str(good_log), str(cases["truncated"][0]), "-o", str(tmp_path / "x.yaml"), "-q"]) == 2
     assert "truncated" in capsys.readouterr().err and not (tmp_path / "x.yaml").exists()
+
+
+def test_null_sensor_values_are_dropped_or_refused(tmp_path):
+    """The device logs non-finite numbers as null: a few null encoder/FSR samples become gaps (their cycles
+    are rejected, the fit is unaffected); a log that is mostly null is refused with a clear message."""
+    cfg = SyntheticTrialConfig(duration_s=30.0, seed=13, standing_s=0.0, missed_steps=0)
+    truth, sensors, at, u = generate_signals(cfg)
+    rng = np.random.default_rng(0)
+    holes = np.zeros(truth.t.size, dtype=bool)
+    for start in rng.choice(truth.t.size - 200, size=4, replace=False):
+        holes[start:start + 150] = True                        # four 150 ms stretches of null encoder values
+
+    def messages(null):
+        out = []
+        for i, t in enumerate(truth.t):
+            m = {"t_mono": float(t), "sample_id": i % 4096, **{k: float(v[i]) for k, v in sensors.items()}}
+            if null[i]:
+                m["EncCount"] = None
+            out.append(m)
+        return out
+
+    actions = [{"t_mono": float(t), "command": float(c)} for t, c in zip(at, u)]
+    _write_plain(tmp_path / "holes.mcap", {"/sensors": messages(holes), "/action": actions})
+    res = calibrate_logs([tmp_path / "holes.mcap"])
+    assert res.trials[0].t.size == truth.t.size - holes.sum()
+    assert res.trials[0].cycles.rejected >= 1
+    assert res.calibration.channel("ankle_angle_r").scale == pytest.approx(cfg.angle_scale, rel=0.02)
+    mostly = np.ones(truth.t.size, dtype=bool)
+    mostly[:5000] = False
+    _write_plain(tmp_path / "dead.mcap", {"/sensors": messages(mostly), "/action": actions})
+    with pytest.raises(CalibrationError, match=r"83 % of the /sensors samples have no valid encoder.*sensor cables"):
+        calibrate_logs([tmp_path / "dead.mcap"])
