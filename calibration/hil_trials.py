@@ -16,7 +16,9 @@ Each trial is an unassisted pass and an assisted pass (the device's MCAP logs, r
 in the field) plus the simulator's truth. The reference profiles are the simulation's own mean gait
 cycle of the unassisted pass (what the observations must match); the calibration sees only the logs.
 
-Imports ``hil_sim`` (tests, benchmarks and examples only; the calibration pipeline never does).
+Imports ``hil_sim`` inside its functions (tests and the example only; ``afo-calibrate`` itself needs no
+simulator). ``run_hil_pass`` loads a calibration into the device by wrapping
+``hil_sim.demo.load_device_config`` for the pass (the demo has no calibration option).
 """
 
 from __future__ import annotations
