@@ -410,6 +410,7 @@ class Controller:
                 if safety.reset(now_ns):
                     self._reset_pulse = True
                     self.counters.reset()
+                    self.assembler.reset()  # sample ids restart when the MCU reboots
                     # the MCU clears its own fault on our ResetFault pulse: forget its last status and
                     # ignore FAULT reports already in flight for a moment, then arm on a fresh status
                     inp.mcu_state = None

@@ -79,6 +79,12 @@ class SampleAssembler:
         self.dropped_partial = 0
         self.stale_frames = 0
 
+    def reset(self) -> None:
+        """Forget the sample-id history (after a fault reset: a rebooted MCU restarts its ids at 0,
+        which would otherwise read as stale until they pass the old ones, up to 2 s)."""
+        self._pending.clear()
+        self.last_id = None
+
     @staticmethod
     def _older(a: int, b: int) -> bool:
         """Whether sample id `a` is strictly older than `b` (mod 4096, half-range window)."""

@@ -192,3 +192,24 @@ def test_stuck_encoder_rule():
     first = next(i for i, r in enumerate(out) if r is not None)
     assert 0 < first <= 101 and "sensor stuck" in out[first]
     assert d.update(1200 * ms, 0.2001, 300.0) is None           # moving again: cleared
+
+
+def test_sample_ids_restarting_after_an_mcu_reboot_are_accepted_after_a_reset():
+    from device.observation import SampleAssembler
+
+    a = SampleAssembler(("ENCODER", "FSR_RIGHT"))
+    for name in ("ENCODER", "FSR_RIGHT"):
+        s = a.add(name, 1320, {"x": 1.0}, 1)
+    assert s is not None and a.last_id == 1320
+    assert a.add("ENCODER", 0, {"x": 1.0}, 2) is None and a.stale_frames == 1   # reads as old
+    a.reset()                                                                   # the explicit fault reset
+    a.add("ENCODER", 0, {"x": 1.0}, 3)
+    assert a.add("FSR_RIGHT", 0, {"x": 1.0}, 3).sample_id == 0
+
+
+def test_matrix_mcu_reset_recovers_right_after_the_reset_late_in_a_run(tmp_path):
+    """A reboot 1.3 s into the run (sample ids far from 0): back to RUNNING within 20 ms of the reset."""
+    from hil_sim.fault_matrix import MatrixOptions, run_lockstep_case
+
+    res = run_lockstep_case("mcu_reset", tmp_path, MatrixOptions(t_inject_s=1.3, hold_s=0.1, tail_s=0.3))
+    assert res.latched and res.recovered_t is not None and res.recovered_t - res.reset_t < 0.02
