@@ -306,6 +306,11 @@ def calibrate_trials(logs: Sequence[TrialLog], opts: CalibrationOptions = Calibr
                                                   "grf_l_vertical", note)
         else:
             fits["grf_l_vertical"] = ChannelFit("grf_l_vertical", g.scale, g.offset, g.r2, g.residual, False, note)
+    if abs(a.scale - 1.0) > 0.25:
+        warnings.append(f"ankle_angle_r: scale {a.scale:.3f} is far from 1; an absolute encoder's scale is set by its "
+                        "resolution, so this more likely means the walking differs from the reference (assisted or "
+                        "impaired gait vs the reference profiles) than a sensor error: check --reference and record "
+                        "a trial with assistance off")
     for key in ("ankle_angle_r", "grf_r_vertical", "grf_l_vertical"):
         f = fits[key]
         if f.fitted and f.r2 < 0.8:

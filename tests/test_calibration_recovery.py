@@ -131,3 +131,13 @@ def test_example_hil_config_matches_the_example_injection():
         assert doc["sensors"][k]["f_half_n"] == ref["sensors"][k]["f_half_n"]
         assert doc["sensors"][k]["zero_code"] == ref["sensors"][k]["zero_code"]
     assert doc["plant"]["actuator"] == ref["plant"]["actuator"]
+
+
+def test_far_from_unity_angle_scale_is_flagged(tmp_path):
+    """An encoder's scale is fixed by its resolution: a fitted angle scale far from 1 is reported as a
+    probable reference/gait mismatch (the fit is still written); a plausible one is not."""
+    for scale, flagged in ((1.4, True), (1.05, False)):
+        write_synthetic_log(tmp_path / f"s{scale}.mcap", SyntheticTrialConfig(duration_s=25.0, seed=5, angle_scale=scale))
+        res = calibrate_logs([tmp_path / f"s{scale}.mcap"])
+        assert res.calibration.channel("ankle_angle_r").scale == pytest.approx(scale, rel=0.02)
+        assert any("is far from 1" in w for w in res.warnings) is flagged, (scale, res.warnings)
