@@ -450,6 +450,10 @@ def _overrun_once(out: Path, opts: MatrixOptions, repeat: int) -> CaseResult:
         sim_bus.shutdown()
     if rt.error is not None:
         res.crashed = f"MCU thread: {type(rt.error).__name__}: {rt.error}"
+    early = [tr for tr in ctl.safety.transitions
+             if tr.to_state is State.FAULT and (tr.t_ns - t0) * 1e-9 < res.injected_t]
+    if early and not any("before injection" in n for n in res.notes):
+        res.notes.append(f"device faulted before injection: {early[0].reason}")
     _finish(res, ctl, t0, summary, log_path, State)
     res.notes.append(f"{pol.stalls} stalled policy calls of {pol.stall_s * 1e3:g} ms")
     return res
