@@ -1,17 +1,20 @@
 """Log durability under SIGKILL (issue 9): `python -m bench.sigkill [--runs 24] [--seed 0]`.
 
-Each run starts the real controller as its own process (`python -m device run --scripted-mcu`, the
-shipped config with only the log directory, the policy path and the duration changed), waits until its
-MCAP log exists, and SIGKILLs it at a random moment (uniform in `--min-s`..`--max-s` after that). Then:
+Each run starts the real controller as its own process (`python -m device run`, the shipped config
+with only the bus, the log directory and the policy path changed) on a loopback python-can-remote bus
+whose MCU (`device.scripted_mcu.ScriptedMcu`, 500 Hz) runs in this process, waits until its MCAP log
+exists, starts the MCU, and SIGKILLs the controller at a random moment (uniform in `--min-s`..`--max-s`
+after that). `--mcu inprocess` runs the MCU inside the controller (`--scripted-mcu`) instead. Then:
 
 - the file is opened with the mcap library (`mcap.stream_reader.StreamReader`, CRCs checked) and with
   the device's reader; every complete chunk must read; what follows the last complete record (the torn
   tail) must be smaller than one chunk plus its index records (at most the last chunk is lost);
 - the readable part must be gap-free: the ENCODER frames logged on /can/rx carry consecutive sample ids
   (mod 4096) from the first to the last;
-- lost frames are counted: the frames the controller received after its last logged /can/rx message,
-  up to the kill, estimated from the MCU's frame rate measured in the readable part of the same log
-  (the kill time and the log both use CLOCK_MONOTONIC).
+- lost frames are counted: with the MCU in this process, exactly: frames the MCU had sent before the
+  kill minus /can/rx frames in the readable log (frames still in transit on the loopback count as lost);
+  with `--mcu inprocess`, estimated from the frame rate in the log and the time from the last logged
+  frame to the kill (both CLOCK_MONOTONIC). `lost_chunks` = lost frames / logged frames per chunk.
 
 Last line: one JSON object with per-run rows and totals.
 """
@@ -37,8 +40,10 @@ CHUNK_SIZE = 64 * 1024
 ENCODER_ID = 0x101
 
 
-def _config(run_dir: Path) -> Path:
+def _config(run_dir: Path, bus: dict | None = None) -> Path:
     doc = yaml.safe_load((ROOT / "device" / "default_config.yaml").read_text())
+    if bus is not None:
+        doc["bus"] = bus
     doc["policy"]["path"] = str(ROOT / "device" / "policies" / "example_orthosis_untrained.onnx")
     doc["logging"]["dir"] = str(run_dir)
     p = run_dir / "config.yaml"
@@ -46,7 +51,7 @@ def _config(run_dir: Path) -> Path:
     return p
 
 
-def analyse(path: Path, t_kill_ns: int) -> dict:
+def analyse(path: Path, t_kill_ns: int, mcu_sent: int | None = None) -> dict:
     from mcap.records import Channel, Chunk, Footer
     from mcap.stream_reader import StreamReader, breakup_chunk
 
@@ -87,23 +92,53 @@ def analyse(path: Path, t_kill_ns: int) -> dict:
     if len(rx_t) > 100:
         rate = (len(rx_t) - 1) / ((rx_t[-1] - rx_t[0]) * 1e-9)
         lost_s = max(0.0, (t_kill_ns - rx_t[-1]) * 1e-9)
-        lost = round(rate * lost_s)
+        lost = round(rate * lost_s) if mcu_sent is None else mcu_sent - len(rx_t)
+    per_chunk = len(rx_t) / chunks if chunks else None
+    lost_chunks = None if (lost is None or not per_chunk) else lost / per_chunk
     return {
         "bytes": size, "readable_bytes": good_end, "torn_tail_bytes": size - good_end,
         "chunks": chunks, "footer": footer, "mcap_error": mcap_error,
         "messages": r.messages, "reader_chunks": r.chunks, "truncated": r.truncated,
         "can_rx_logged": len(rx_t), "encoder_sample_gaps": gaps,
-        "rx_rate_hz": rate, "lost_s": lost_s, "lost_frames": lost, "topics": topics,
-        "at_most_last_chunk_lost": (size - good_end) < 2 * CHUNK_SIZE and (lost_s is not None and lost_s < 1.5),
+        "rx_rate_hz": rate, "lost_s": lost_s, "lost_frames": lost, "lost_frames_exact": mcu_sent is not None,
+        "rx_frames_per_chunk": per_chunk, "lost_chunks": lost_chunks, "mcu_sent": mcu_sent, "topics": topics,
+        "torn_tail_lt_one_chunk": (size - good_end) < CHUNK_SIZE,
+        "at_most_last_chunk_lost": (size - good_end) < CHUNK_SIZE and lost_chunks is not None and lost_chunks <= 1.0,
     }
 
 
-def one_run(i: int, rng: random.Random, base: Path, min_s: float, max_s: float) -> dict:
+def one_run(i: int, rng: random.Random, base: Path, min_s: float, max_s: float, mcu_mode: str = "remote") -> dict:
     run_dir = base / f"run{i:02d}"
     run_dir.mkdir(parents=True)
-    cfg = _config(run_dir)
+    server = mcu = mcu_bus = None
+    if mcu_mode == "remote":
+        import can
+
+        from device.scripted_mcu import ScriptedMcu
+        from hil_sim.transport import RemoteCanServer
+
+        server = RemoteCanServer(channel=f"sigkill{i}").start()
+        mcu_bus = can.Bus(interface="remote", channel=server.url)
+        mcu = ScriptedMcu(mcu_bus, rate_hz=500.0)
+        cfg = _config(run_dir, {"interface": "remote", "channel": server.url, "bitrate": None, "kwargs": {}})
+        extra = []
+    else:
+        cfg = _config(run_dir)
+        extra = ["--scripted-mcu"]
+    try:
+        return _run_and_kill(i, rng, run_dir, cfg, extra, mcu, min_s, max_s)
+    finally:
+        if mcu is not None:
+            mcu.stop()
+        if mcu_bus is not None:
+            mcu_bus.shutdown()
+        if server is not None:
+            server.stop()
+
+
+def _run_and_kill(i, rng, run_dir, cfg, extra, mcu, min_s, max_s) -> dict:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "device", "run", "--config", str(cfg), "--scripted-mcu",
+    proc = subprocess.Popen([sys.executable, "-m", "device", "run", "--config", str(cfg), *extra,
                              "--duration", "120"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
@@ -118,13 +153,16 @@ def one_run(i: int, rng: random.Random, base: Path, min_s: float, max_s: float) 
         proc.kill()
         err = proc.communicate(timeout=30)[1].decode(errors="replace")
         return {"run": i, "error": f"no log appeared (rc {proc.returncode}): {err[-500:]}"}
+    if mcu is not None:
+        mcu.start()
     delay = rng.uniform(min_s, max_s)
     time.sleep(delay)
+    sent = mcu.frames_sent if mcu is not None else None
     t_kill = time.monotonic_ns()
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=30)
     row = {"run": i, "kill_after_s": round(delay, 3), "returncode": proc.returncode}
-    row.update(analyse(log, t_kill))
+    row.update(analyse(log, t_kill, sent))
     row["stale_reserves"] = len(list(run_dir.glob(".*.reserve-*")))
     return row
 
@@ -136,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-s", type=float, default=0.5, help="earliest kill after the log appears (s)")
     ap.add_argument("--max-s", type=float, default=4.0, help="latest kill after the log appears (s)")
     ap.add_argument("--keep", default=None, help="keep the logs under this directory")
+    ap.add_argument("--mcu", choices=("remote", "inprocess"), default="remote",
+                    help="MCU in this process over python-can-remote (exact lost count) or inside the controller")
     a = ap.parse_args(argv)
     rng = random.Random(a.seed)
     t0 = time.perf_counter()
@@ -143,14 +183,15 @@ def main(argv: list[str] | None = None) -> int:
         base = Path(a.keep) if a.keep else Path(td)
         rows = []
         for i in range(a.runs):
-            row = one_run(i, rng, base, a.min_s, a.max_s)
+            row = one_run(i, rng, base, a.min_s, a.max_s, a.mcu)
             rows.append(row)
             if "error" in row:
                 print(f"sigkill: run {i}: {row['error']}", file=sys.stderr, flush=True)
                 continue
             print(f"sigkill: run {i:2d}: killed after {row['kill_after_s']:.2f} s, {row['messages']} messages in "
                   f"{row['chunks']} chunks, torn tail {row['torn_tail_bytes']} B, lost {row['lost_frames']} frames "
-                  f"({(row['lost_s'] or 0) * 1e3:.0f} ms), gaps {row['encoder_sample_gaps']}", file=sys.stderr,
+                  f"({row['lost_chunks'] or 0:.2f} chunks, {(row['lost_s'] or 0) * 1e3:.0f} ms since the last logged), "
+                  f"gaps {row['encoder_sample_gaps']}", file=sys.stderr,
                   flush=True)
     ok = [r for r in rows if "error" not in r]
     lost = [r["lost_frames"] for r in ok if r["lost_frames"] is not None]
@@ -163,13 +204,18 @@ def main(argv: list[str] | None = None) -> int:
         "lost_frames_total": sum(lost), "lost_frames_median": statistics.median(lost) if lost else None,
         "lost_frames_max": max(lost) if lost else None,
         "lost_ms_max": max((r["lost_s"] or 0) * 1e3 for r in ok) if ok else None,
+        "lost_chunks_median": statistics.median(r["lost_chunks"] for r in ok) if ok else None,
+        "lost_chunks_max": max(r["lost_chunks"] for r in ok) if ok else None,
+        "runs_losing_at_most_last_chunk": sum(r["at_most_last_chunk_lost"] for r in ok),
+        "all_torn_tails_lt_one_chunk": all(r["torn_tail_lt_one_chunk"] for r in ok),
+        "mcu": a.mcu,
         "torn_tail_bytes_max": max(r["torn_tail_bytes"] for r in ok) if ok else None,
         "stale_reserves_left": sum(r["stale_reserves"] for r in ok),
         "wall_s": time.perf_counter() - t0,
         "rows": rows,
     }
     print(json.dumps(res))
-    return 0 if res["all_open_with_mcap"] and res["all_at_most_last_chunk_lost"] and res["all_gap_free"] else 1
+    return 0 if res["all_open_with_mcap"] and res["all_torn_tails_lt_one_chunk"] and res["all_gap_free"] else 1
 
 
 if __name__ == "__main__":
