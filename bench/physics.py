@@ -5,7 +5,9 @@
 Ours (single thread, one process), all on the same model (scaled 9-DOF human + orthosis, soleus -87.5 %):
   * `realtime_factor`: the full plant - MuJoCo + Hunt-Crossley feet + EFM cuff + pneumatic actuator -
     driven by the CMC-like tracking controller `hil_sim.drivers.TrackingDriver` (driver (b)).
-  * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone).
+  * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone);
+    `realtime_factor_physics_dt5ms`: the same at a 5 ms physics step (stable since the Hunt-Crossley
+    dissipation and friction are integrated implicitly).
   * `realtime_factor_standing`: the same plant standing, joints held by springs (`PoseHoldDriver`),
     muscles passive - the scenario OpenSim runs, so `ratio_standing_vs_opensim` is like for like.
   * `realtime_factor_raw_mujoco`: bare `mj_step` on the same compiled model (no Python forces).
@@ -130,6 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     spring = MujocoPlant(variant)
     spring = MujocoPlant(variant, driver=SpringTrackingDriver(spring.model, vertical_support=5000.0))
     physics = time_plant(spring, spring_s)
+    v5 = ModelVariant.soleus(87.5, timestep=0.005)        # the same spring walk at a 5 ms physics step
+    spring5 = MujocoPlant(v5)
+    spring5 = MujocoPlant(v5, driver=SpringTrackingDriver(spring5.model, vertical_support=5000.0))
+    physics5 = time_plant(spring5, spring_s)
     standing = MujocoPlant(variant)                      # its state after reset: standing on the feet
     raw = time_raw(standing.model, standing.data.qpos.copy(), 4000 if args.quick else 20000)
     held = MujocoPlant(variant, driver=PoseHoldDriver(support=HOLD_PELVIS))
@@ -161,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         "us_per_step": round(full["us_per_step"], 1),
         "realtime_factor_physics": round(physics["rtf"], 2),
         "us_per_step_physics": round(physics["us_per_step"], 1),
+        "realtime_factor_physics_dt5ms": round(physics5["rtf"], 2),
+        "us_per_step_physics_dt5ms": round(physics5["us_per_step"], 1),
         "realtime_factor_standing": round(same["rtf"], 2),
         "us_per_step_standing": round(same["us_per_step"], 1),
         "realtime_factor_raw_mujoco": round(raw["rtf"], 1),
@@ -173,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "standing": same["sim_s"],
                         "opensim": osim_s},
         "efm_backend": getattr(full_plant, "_efm", None) and full_plant._efm.backend,
-        "fallen": {"full": full["fallen"], "physics": physics["fallen"]},
+        "contact_backend": getattr(full_plant, "contact_backend", "python"),
+        "fallen": {"full": full["fallen"], "physics": physics["fallen"], "physics_dt5ms": physics5["fallen"]},
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, mujoco {mujoco.__version__}",
     }
     print(json.dumps(result))
