@@ -9,8 +9,9 @@ baseline phase without the flood runs first in the same process, as this machine
 Per phase: achieved control rate, period error and compute latency percentiles, overruns and missed
 deadlines, safety state; frames: own frames the MCU sent vs own frames the controller took in (after
 the MCU and the flood stop, the controller runs on `--drain-s` to take in what is still queued),
-foreign frames sent vs rejected by the controller (never decoded), and /can/rx messages in the MCAP log
-(read back with the mcap library) vs frames received. Last line: one JSON object.
+foreign frames sent vs rejected by the controller (never decoded; the first 100 per second are logged,
+the rest counted), and /can/rx messages in the MCAP log (read back with the mcap library) vs frames
+received. Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     box: dict = {}
 
     def controller() -> None:
-        box["summary"] = ctl.run(duration_s=duration_s + drain_s)
+        box["summary"] = ctl.run()
 
     th = threading.Thread(target=controller, name="device-loop", daemon=True)
     t0 = time.perf_counter()
@@ -67,7 +68,15 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
         flood.stop()
     rt.join(5)
     rt.stop()
-    th.join(duration_s + 30)
+    # the MCU and the flood are quiet: let the controller take in what is still queued, then stop it
+    last, quiet_since, t_stop = -1, time.perf_counter(), time.perf_counter()
+    while time.perf_counter() - quiet_since < drain_s and time.perf_counter() - t_stop < 30:
+        n = ctl.frames_received
+        if n != last:
+            last, quiet_since = n, time.perf_counter()
+        time.sleep(0.02)
+    ctl.request_stop()
+    th.join(30)
     wall = time.perf_counter() - t0
     summary = ctl.finish()
     ctl.bus.shutdown()
@@ -90,9 +99,10 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
         "foreign_unaccounted": (flood.sent if flood else 0) - ctl.foreign_frames,
         "e2e_errors": summary.e2e_errors,
         "frames_received": summary.frames_received, "frames_logged_mcap": logged,
-        "log_dropped": summary.frames_received - summary.frames_logged,
+        "foreign_logged": ctl.foreign_frames - ctl.foreign_unlogged, "foreign_unlogged": ctl.foreign_unlogged,
+        "log_dropped": summary.frames_received - ctl.foreign_unlogged - summary.frames_logged,
         "control_cycles": len(ctl.stats.compute_us),
-        "control_rate_hz": len(ctl.stats.compute_us) / (duration_s + drain_s),
+        "control_rate_hz": len(ctl.stats.compute_us) / wall,
         "timing": tm,
         "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
         "transitions": [(round((t.t_ns - ctl.safety.transitions[0].t_ns) * 1e-9, 3), t.to_state.name, t.reason)
@@ -106,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flood-hz", type=float, default=5000.0, help="foreign frames per second")
     ap.add_argument("--duration", type=float, default=60.0, help="flood phase, s")
     ap.add_argument("--baseline", type=float, default=20.0, help="baseline phase without the flood, s (0: skip)")
-    ap.add_argument("--drain-s", type=float, default=0.3, help="controller keeps running after the MCU stops")
+    ap.add_argument("--drain-s", type=float, default=0.3,
+                    help="after the MCU stops, the controller runs until no frame arrived for this long")
     ap.add_argument("--out", default=None, help="keep the MCAP logs here")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as td:
@@ -122,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
            "ok": {"bus_ge_4000_fps_for_60s": fl["flood_hz_achieved"] >= 4000 and a.duration >= 60,
                   "no_own_frames_lost": fl["own_frames_lost"] == 0,
                   "all_foreign_rejected": fl["foreign_unaccounted"] == 0 and fl["e2e_errors"] == 0,
-                  "every_frame_logged": fl["frames_logged_mcap"] == fl["frames_received"]}}
+                  "every_own_frame_logged": fl["log_dropped"] == 0
+                  and fl["frames_logged_mcap"] == fl["frames_received"] - fl["foreign_unlogged"]}}
     print(json.dumps(res))
     return 0 if all(res["ok"].values()) else 1
 

@@ -57,6 +57,7 @@ __all__ = [
 
 HEARTBEAT_PERIOD_NS = 10_000_000  # PC_HEARTBEAT at 100 Hz
 CONTROL_PERIOD_NS = 100_000_000  # PC_CONTROL refresh at 10 Hz (plus on change)
+FOREIGN_LOG_PER_S = 100  # foreign frames logged per second at most (a flood must not crowd ours out of the log)
 MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
 _NAMES = list(OBSERVATION_NAMES)  # shared by every /observation message (the logger does not mutate it)
@@ -99,6 +100,8 @@ class RunSummary:
     faults: int
     timing: Optional[TimingSummary] = None
     realtime_notes: list[str] = field(default_factory=list)
+    foreign_frames: int = 0  # received with ids outside the contract (ignored)
+    foreign_unlogged: int = 0  # of those, not logged (beyond FOREIGN_LOG_PER_S); received = logged + this
 
     def as_dict(self) -> dict:
         return {
@@ -113,6 +116,8 @@ class RunSummary:
             "faults": self.faults,
             "timing": None if self.timing is None else self.timing.as_dict(),
             "realtime_notes": list(self.realtime_notes),
+            "foreign_frames": self.foreign_frames,
+            "foreign_unlogged": self.foreign_unlogged,
         }
 
 
@@ -186,6 +191,8 @@ class Controller:
         self.e2e_errors = 0
         self.bus_errors = 0
         self.foreign_frames = 0  # frames with ids outside the contract (ignored)
+        self.foreign_unlogged = 0
+        self._foreign_window = (0, 0)  # (second, foreign frames logged in it)
         self.samples = 0
         self.sample_id = 0
         self.obs: Optional[list[float]] = None
@@ -331,8 +338,16 @@ class Controller:
                 # decoded; foreign traffic on a shared bus is not an E2E error of ours
                 self.foreign_frames += 1
                 if logging:
-                    self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
-                                                  "error": "foreign id (not in the CAN contract)"})
+                    sec, n = self._foreign_window
+                    if now_ns // 1_000_000_000 != sec:
+                        sec, n = now_ns // 1_000_000_000, 0
+                    if n < FOREIGN_LOG_PER_S:
+                        self._foreign_window = (sec, n + 1)
+                        self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
+                                                      "error": "foreign id (not in the CAN contract)"})
+                    else:
+                        self._foreign_window = (sec, n)
+                        self.foreign_unlogged += 1
                 continue
             try:
                 dec = decode(data)
@@ -657,6 +672,8 @@ class Controller:
             faults=self.safety.fault_count,
             timing=timing,
             realtime_notes=self.realtime_notes,
+            foreign_frames=self.foreign_frames,
+            foreign_unlogged=self.foreign_unlogged,
         )
 
 

@@ -13,7 +13,10 @@ def test_foreign_flood_loses_no_own_frames_and_logs_everything(tmp_path):
     assert r["flood_sent"] > 6000
     assert r["own_frames_lost"] == 0 and r["own_frames_received"] == r["mcu_frames_sent"] > 5000
     assert r["foreign_rejected"] == r["flood_sent"] and r["e2e_errors"] == 0
-    assert r["frames_logged_mcap"] == r["frames_received"] == r["mcu_frames_sent"] + r["flood_sent"]
+    assert r["frames_received"] == r["mcu_frames_sent"] + r["flood_sent"]
+    # every own frame is logged; of the foreign ones the first 100 per second, the rest counted
+    assert r["log_dropped"] == 0 and 0 < r["foreign_logged"] <= 100 * 4 and r["foreign_unlogged"] > 0
+    assert r["frames_logged_mcap"] == r["frames_received"] - r["foreign_unlogged"]
 
 
 def test_sigkilled_controller_leaves_a_readable_gap_free_log(tmp_path):
@@ -23,5 +26,5 @@ def test_sigkilled_controller_leaves_a_readable_gap_free_log(tmp_path):
     assert "error" not in row, row
     assert row["returncode"] == -signal.SIGKILL
     assert row["chunks"] >= 1 and row["can_rx_logged"] > 100
-    assert row["encoder_sample_gaps"] == 0 and row["at_most_last_chunk_lost"]
+    assert row["encoder_sample_gaps"] == 0 and row["torn_tail_lt_one_chunk"]   # every written chunk reads
     assert row["lost_frames"] is not None
