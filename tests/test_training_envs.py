@@ -223,3 +223,11 @@ def test_stage2_constant_assist_reduces_the_weakened_ankle_error():
     none, assisted = mean_error(0.0), mean_error(1.0)
     assert none > np.deg2rad(10.0)                              # the weakened ankle collapses
     assert assisted < 0.5 * none
+
+
+def test_pelvis_can_walk_past_the_mjcf_5_m_limit():
+    env = Stage2Env(EnvConfig(random_init_phase=False))
+    j = env.sim.model.joint("pelvis_tx")
+    assert not env.sim.model.jnt_limited[j.id]                  # the MJCF's +-5 m range would stop the walk
+    q, qd = env.reference_state(8.0)
+    assert q[1] > 5.0                                           # pelvis_tx of the reference after 8 s

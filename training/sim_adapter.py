@@ -81,6 +81,9 @@ def _build_fallback_spec(cfg: SimConfig) -> mujoco.MjSpec:
     for j in spec.joints:
         if j.name in coupled:
             j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    # the MJCF limits pelvis_tx to +-5 m: at ~1.1 m/s overground the body hit it after ~4.5 s (a 10 s
+    # evaluation 'fell' at 6.3 s, late training episodes were stopped by it); walking distance is unbounded
+    spec.joint("pelvis_tx").limited = mujoco.mjtLimited.mjLIMITED_FALSE
     floor = spec.geom("ground-plane")
     floor.contype = 1
     floor.conaffinity = 1
