@@ -24,6 +24,7 @@ from calibration.hil_trials import (  # noqa: E402
     record_trial,
     run_hil_pass,
 )
+from hil_sim.pacing import SimClock  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -34,7 +35,7 @@ CHANNELS = ("ankle_angle_r", "orthosis_angle", "ankle_velocity_r", "orthosis_vel
             "grf_l_vertical")
 UNITS = {"ankle_angle_r": "rad", "orthosis_angle": "rad", "ankle_velocity_r": "rad/s", "orthosis_velocity": "rad/s",
          "grf_r_vertical": "BW", "grf_l_vertical": "BW"}
-SIM_CLOCK_START_NS = 1_000_000_000   # hil_sim.pacing.SimClock: lockstep device time = this + sim time
+SIM_CLOCK_START_NS = SimClock().start_ns   # lockstep: device time (ns) = this + sim time
 
 
 def _observations(log: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
