@@ -10,7 +10,7 @@ import numpy as np
 from calibration.pipeline import CalibrationResult
 from calibration.signals import first_order_lowpass
 
-PLOTTED = ("ankle_angle_r", "ankle_velocity_r", "grf_r_vertical", "grf_l_vertical")
+PLOTTED = ("ankle_angle_r", "ankle_velocity_r", "grf_r_vertical", "grf_l_vertical")   # the one-page overview
 UNITS = {"ankle_angle_r": "rad", "ankle_velocity_r": "rad/s", "orthosis_angle": "rad",
          "orthosis_velocity": "rad/s", "grf_r_vertical": "BW", "grf_l_vertical": "BW"}
 
@@ -136,11 +136,12 @@ def write_report(result: CalibrationResult, out_dir: str | Path, dpi: int = 100)
         sl = slice(i0, min(i0 + n, seg.u.size))
         tt = np.arange(sl.start, sl.stop) * dt
         fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6))
-        ax1.plot(tt, seg.f[sl], "C7", lw=1, label="load cell (N)")
-        ax1.plot(tt, model[sl], "C3", lw=1.5, label="model: delay + first-order lag")
+        ax1.plot(tt, seg.f[sl], color="0.6", lw=3.5, alpha=0.6, label="load cell (N)")
+        ax1.plot(tt, model[sl], "C3", lw=1.2, label="model: delay + first-order lag")
         ax1b = ax1.twinx()
-        ax1b.step(tt, seg.u[sl], "C0", where="post", lw=1, label="command")
+        ax1b.step(tt, seg.u[sl], "C0", where="post", lw=1, label="command (logged /action)")
         ax1b.set_ylabel("command (0..1)")
+        ax1b.legend(loc="upper right", fontsize=8)
         ax1.set_xlabel("time (s)")
         ax1.set_ylabel("force (N)")
         ax1.set_title(f"delay {act.delay_s * 1e3:.1f} +- {act.delay_uncertainty_s * 1e3:.1f} ms, "
