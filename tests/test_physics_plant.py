@@ -140,3 +140,38 @@ def test_thirty_seconds_of_walking_with_orthosis_is_stable():
     # it kept walking the whole time (OpenSim's +-5 m pelvis_tx range once stopped it after 4.6 s)
     assert d.xpos[p._pelvis_body, 0] - x0 > 0.9 * p.driver.ground_speed * 30.0
     assert max(peak_grf[20:]) < 2.5                        # no stumbles: vertical GRF < 2.5 body weights
+
+
+@pytest.mark.slow
+def test_thirty_seconds_with_driver_b_and_orthosis_contact_stability(capsys):
+    """Driver (b) (`hil_sim.drivers.TrackingDriver`, muscles + pelvis residuals, healthy internal model
+    with contact) on the HIL plant: Hunt-Crossley feet and EFM cuff stay stable for 30 s of walking.
+    (Stability only: the tracking itself is poor on this plant, see the printed RMS errors.)"""
+    from hil_sim.drivers import TrackingDriver, ground_height_profile, healthy_internal_model
+
+    v = ModelVariant.soleus(87.5)
+    probe = MujocoPlant(v)
+    m = probe.model
+    ref = SpringTrackingDriver(m)
+    feet = [m.geom(f"hc_{n}").id for n in ("r_heel", "r_fore", "r_toe", "l_heel", "l_fore", "l_toe")]
+    profile = ground_height_profile(m, ref.reference, feet)
+    drv = TrackingDriver(m, ref.reference, ground_offset=lambda t: profile(t) - 0.003,
+                         ground_speed=ref.ground_speed, internal_model=healthy_internal_model(m))
+    p = MujocoPlant(v, driver=drv)
+    d = p.data
+    x0 = float(d.xpos[p._pelvis_body, 0])
+    err = []
+    for _ in range(300):
+        p.set_actuator_command(1.0 if 0.3 < p.truth().gait_phase < 0.6 else 0.0)
+        p.step(int(0.1 / p.dt))
+        assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+        assert (p._sphere_radii - d.geom_xpos[p._sphere_geoms, 2]).max() < 0.04
+        assert above_floor_except_feet(p) > 0.0, f"a body went through the floor at {p.time:.1f} s"
+        assert not p.fallen, f"fell at {p.time:.1f} s"
+        err.append(d.qpos[drv.coords.qadr] - drv.target(p.time)[0])
+    assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
+    assert d.xpos[p._pelvis_body, 0] - x0 > 0.8 * ref.ground_speed * 30.0
+    rms = np.rad2deg(np.sqrt(np.mean(np.square(err), axis=0)))
+    with capsys.disabled():
+        print("\ndriver (b) on the HIL plant, 30 s, RMS error to the reference (deg):",
+              dict(zip(drv.coords.names[3:], np.round(rms[3:], 1))), "pelvis_tilt", round(float(rms[0]), 1))
