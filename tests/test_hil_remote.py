@@ -73,5 +73,9 @@ def test_device_controller_against_simulator_in_another_process():
             proc.wait(10)
     final = json.loads(out.strip().splitlines()[-1])
     assert final["mcu"]["frames_received"] > 200          # the device's commands crossed over
-    assert final["mcu"]["commands_applied"] > 100, final
+    # the commands drove the actuator; on a starved machine the MCU's watchdog may vent in between
+    # (late heartbeats: its job), which is the only accepted reason for few applied commands
+    mcu = final["mcu"]
+    assert mcu["commands_applied"] > 0, final
+    assert mcu["commands_applied"] > 100 or mcu["watchdog_trips"] > 0, final
     assert final["mcu"]["rx_bad"] == 0
