@@ -53,6 +53,7 @@ class HilInjection:
     missed_steps: tuple[int, ...] = (4,)   # right heel strikes (counted from 1) whose stance is lost
     stuck_s: float = 0.8                   # how long the insole stays frozen (covers one stance phase)
     severity_pct: float = 87.5
+    left_insole: bool = False              # the device reads FSR_LEFT (sensors.left_grf: fsr) instead of mirroring
 
     @property
     def counts_per_rev(self) -> int:
@@ -150,7 +151,8 @@ def run_hil_pass(inj: HilInjection, out_dir: Path, name: str, assist: bool, dura
                  calibration_path: Path | None = None, faults: bool = True, channel: str | None = None):
     """One lockstep demo pass (playback plant, the device's rule policy) logging to OUT/NAME.mcap.
 
-    ``calibration_path`` loads that file into the device (the device config's ``calibration.path``).
+    ``calibration_path`` loads that file into the device (the device config's ``calibration.path``);
+    ``inj.left_insole`` makes the device read the left insole (``sensors.left_grf: fsr``).
     Returns hil_sim.demo.PassResult.
     """
     from hil_sim import demo
@@ -161,12 +163,17 @@ def run_hil_pass(inj: HilInjection, out_dir: Path, name: str, assist: bool, dura
     specs = parse_faults(inj.fault_script()) if faults and inj.missed_steps else []
     original = demo.load_device_config
 
-    def with_calibration(*args, **kwargs):
+    def device_config(*args, **kwargs):
         cfg = original(*args, **kwargs)
-        return dataclasses.replace(cfg, calibration=dataclasses.replace(cfg.calibration, path=calibration_path))
+        if calibration_path is not None:
+            cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(cfg.calibration, path=calibration_path))
+        if inj.left_insole:
+            frames = tuple(cfg.sensors.required_frames) + ("FSR_LEFT",)
+            cfg = dataclasses.replace(cfg, sensors=dataclasses.replace(cfg.sensors, left_grf="fsr",
+                                                                       required_frames=frames))
+        return cfg
 
-    if calibration_path is not None:
-        demo.load_device_config = with_calibration
+    demo.load_device_config = device_config
     try:
         return demo.run_pass(name, duration_s=duration_s, hil=hil, severity_pct=inj.severity_pct, policy_path=None,
                              faults=specs, mode="lockstep", plant_kind="playback", assist=assist,

@@ -25,7 +25,7 @@ INJECTIONS = [
     HilInjection(seed=0, angle_scale=1.15, encoder_offset_rad=0.03, fsr_f_half_n=520.0, fsr_zero_heel=30,
                  fsr_zero_fore=20, delay_s=0.08, tau_s=0.05, missed_steps=(4,)),
     HilInjection(seed=1, angle_scale=0.90, encoder_offset_rad=-0.05, fsr_f_half_n=650.0, fsr_zero_heel=12,
-                 fsr_zero_fore=40, delay_s=0.06, tau_s=0.03, missed_steps=(3, 8)),
+                 fsr_zero_fore=40, delay_s=0.06, tau_s=0.03, missed_steps=(3, 8), left_insole=True),
     HilInjection(seed=2, angle_scale=1.05, encoder_offset_rad=0.0, fsr_f_half_n=480.0, fsr_zero_heel=0,
                  fsr_zero_fore=0, delay_s=0.12, tau_s=0.07, missed_steps=(5,), encoder_noise_counts=1.5,
                  fsr_noise_codes=5.0, loadcell_noise_n=2.0),
@@ -57,7 +57,12 @@ def test_recovers_injected_errors_from_hil_logs(tmp_path):
             "zero": ((cal.fsr.zero_heel_code, cal.fsr.zero_fore_code), (inj.fsr_zero_heel, inj.fsr_zero_fore)),
             "cycles": (result.n_cycles, sum(tr.cycles.rejected for tr in result.trials)),
             "unc": cal.actuator.delay_uncertainty_s,
+            "left": None,
         }
+        if inj.left_insole:          # the device read FSR_LEFT: the left foot has its own fitted map
+            gl = cal.channel("grf_l_vertical")
+            row["left"] = (gl.scale, g_true, abs(gl.scale / g_true - 1.0), abs(gl.offset) / g_range,
+                           result.fits["grf_l_vertical"].fitted)
         rows.append(row)
         checks = {
             "angle scale within 2 %": row["a_scale"][2] < 0.02,
@@ -69,6 +74,8 @@ def test_recovers_injected_errors_from_hil_logs(tmp_path):
             "FSR zero codes within 2 codes": max(abs(a - b) for a, b in zip(*row["zero"])) <= 2,
             "missed steps rejected": row["cycles"][1] >= len(inj.missed_steps),
             "delay uncertainty given, < 5 ms": row["unc"] is not None and row["unc"] < 0.005,
+            "left GRF fitted, scale within 2 %, offset within 2 % of range": row["left"] is None
+            or (row["left"][4] and row["left"][2] < 0.02 and row["left"][3] < 0.02),
             "source logs' sha256": [s.sha256 for s in cal.source_logs]
             == [hashlib.sha256(p.read_bytes()).hexdigest() for p in trial.logs],
         }
@@ -76,7 +83,7 @@ def test_recovers_injected_errors_from_hil_logs(tmp_path):
 
     head = (f"{'seed':>4} | {'angle scale fit/true (err)':>28} | {'angle offset fit/true (%rng)':>30} | "
             f"{'GRF scale fit/true (err)':>26} | {'GRF off (%rng)':>14} | {'delay ms fit/true':>17} | "
-            f"{'tau ms fit/true':>15} | {'FSR zero fit/true':>19} | cycles ok/rej")
+            f"{'tau ms fit/true':>15} | {'FSR zero fit/true':>19} | cycles ok/rej | left GRF scale fit (err)")
     lines = ["", f"HIL recovery (unassisted + assisted pass per seed, {DURATION_S:.0f} s each)", head,
              "-" * len(head)]
     for r in rows:
@@ -86,7 +93,8 @@ def test_recovers_injected_errors_from_hil_logs(tmp_path):
             f"{o[0]:+8.4f}/{o[1]:+.4f} ({o[2] * 100:5.2f} %) | "
             f"{g[0]:7.4f}/{g[1]:.4f} ({g[2] * 100:5.2f} %) | {go[2] * 100:11.2f} % | "
             f"{d[0] * 1e3:6.1f}/{d[1] * 1e3:5.1f} +-{r['unc'] * 1e3:3.1f} | {t[0] * 1e3:6.1f}/{t[1] * 1e3:5.1f} | "
-            f"{str(r['zero'][0]):>9}/{str(r['zero'][1]):<9} | {r['cycles'][0]}/{r['cycles'][1]}")
+            f"{str(r['zero'][0]):>9}/{str(r['zero'][1]):<9} | {r['cycles'][0]:>6}/{r['cycles'][1]:<6} | "
+            + ("mirrored (no left insole)" if r["left"] is None else f"{r['left'][0]:.4f} ({r['left'][2] * 100:.2f} %)"))
     worst = {k: max(r[k][2] for r in rows) for k in ("a_scale", "a_offset", "g_scale", "g_offset", "delay")}
     lines.append(f"worst: angle scale {worst['a_scale'] * 100:.2f} %, angle offset {worst['a_offset'] * 100:.2f} % "
                  f"of range, GRF scale {worst['g_scale'] * 100:.2f} %, GRF offset {worst['g_offset'] * 100:.2f} % "
