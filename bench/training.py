@@ -5,7 +5,8 @@
 Measures on this machine, in one run: Stage 2 env (tracking human driver + orthosis) stepping with
 random actions; Stage 2 SAC learning (Table II Stage 2 settings) steps/s; Stage 1 env steps/s; the
 TrackingDriver behaviour-cloning rollout rate. The last line is one JSON object; `stage2_sac_vs_goal`
-is the SAC rate over the issue's goal of 250 env steps/s.
+is the SAC rate over the issue's goal of 250 env steps/s. On a shared machine wall rates depend on the
+load: per-CPU-second rates (process time) and the 1-min load average are printed beside them.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import tempfile
 import time
@@ -21,15 +23,17 @@ import numpy as np
 import torch
 
 
-def _env_rate(env, steps: int, seed: int = 0) -> float:
+def _env_rate(env, steps: int, seed: int = 0, action: float | None = None) -> tuple[float, float]:
+    """(steps per wall second, steps per CPU second of this process) with random (or constant) actions."""
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
-        _o, _r, term, trunc, _ = env.step(rng.uniform(0, 1, env.action_space.shape))
+        a = rng.uniform(0, 1, env.action_space.shape) if action is None else np.full(env.action_space.shape, action)
+        _o, _r, term, trunc, _ = env.step(a)
         if term or trunc:
             env.reset()
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.perf_counter() - t0), steps / max(1e-9, time.process_time() - c0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,9 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     n_sac = 1500 if args.quick else 6000
     cfg2 = load_config("training/configs/stage2.yaml")
     s2 = Stage2Env(cfg2.env)
-    stage2_env = _env_rate(s2, n_env)
+    stage2_env, stage2_env_cpu = _env_rate(s2, n_env)
+    stage2_env0, _ = _env_rate(s2, n_env, action=0.0)
     s1 = Stage1Env(load_config("training/configs/stage1.yaml").env)
-    stage1_env = _env_rate(s1, n_env)
+    stage1_env, _ = _env_rate(s1, n_env)
     drv = TrackingDriver(s1.sim.model, s1.ref, ground_offset=s1.ground_offset, ground_speed=s1.ground_speed)
     s1.reset(seed=0)
     t0 = time.perf_counter()
@@ -60,13 +65,18 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg2, run_dir=tmp, sac=dataclasses.replace(cfg2.sac, learning_starts=200))
         model = build_sac(cfg, Stage2Env(cfg.env))
         model.learn(200)                                   # warm-up (no gradient steps yet)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model.learn(n_sac, reset_num_timesteps=False)
         sac_rate = n_sac / (time.perf_counter() - t0)
+        sac_rate_cpu = n_sac / max(1e-9, time.process_time() - c0)
     res = {
         "bench": "training", "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "quick": args.quick, "stage2_env_steps_per_s": round(stage2_env, 1),
+        "stage2_env_steps_per_cpu_s": round(stage2_env_cpu, 1), "stage2_env_action0_steps_per_s": round(stage2_env0, 1),
         "stage2_sac_steps_per_s": round(sac_rate, 1), "stage2_sac_vs_goal": round(sac_rate / 250.0, 3),
+        "stage2_sac_steps_per_cpu_s": round(sac_rate_cpu, 1),
+        "cpu_hours_per_100k_sac_steps": round(100_000 / sac_rate_cpu / 3600.0, 3),
+        "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
         "stage1_env_steps_per_s": round(stage1_env, 1), "tracking_driver_bc_steps_per_s": round(bc_rate, 1),
         "stage2_env_over_sac": round(stage2_env / sac_rate, 3), "human_driver": s2.driver_name,
     }
