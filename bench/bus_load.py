@@ -31,7 +31,14 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     from device.logging import open_run_logger
     from device.loop import build_controller
     from device.protocol import load_contract
-    from hil_sim.demo import count_mcap, load_device_config, load_hil_config, make_plant, resolve_policy
+    from hil_sim.demo import (
+        _peek_device_config,
+        count_mcap,
+        load_device_config,
+        load_hil_config,
+        make_plant,
+        resolve_policy,
+    )
     from hil_sim.faults import FaultInjector, ForeignTraffic
     from hil_sim.mcu import McuEmulator
     from hil_sim.pacing import RealtimeMcu
@@ -45,7 +52,7 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     flood_bus = open_bus(transport, None)
     plant, _ = make_plant("playback", hil, 87.5, hil.seed)
     mcu = McuEmulator(sim_bus, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, FaultInjector([]), contract=codec)
-    policy, _ = resolve_policy(None, None)
+    policy, _ = resolve_policy(None, _peek_device_config())     # the shipped policy, as the config pins it
     cfg = load_device_config(device_bus_dict(transport, None), policy, out)
     log_path = out / f"{name}.mcap"
     logger = open_run_logger(log_path)

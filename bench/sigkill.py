@@ -1,7 +1,7 @@
 """Log durability under SIGKILL (issue 9): `python -m bench.sigkill [--runs 24] [--seed 0]`.
 
 Each run starts the real controller as its own process (`python -m device run`, the shipped config
-with only the bus, the log directory and the policy path changed) on a loopback python-can-remote bus
+with only the bus and the log directory changed; the policy path made absolute) on a loopback python-can-remote bus
 whose MCU (`device.scripted_mcu.ScriptedMcu`, 500 Hz) runs in this process, waits until its MCAP log
 exists, starts the MCU, and SIGKILLs the controller at a random moment (uniform in `--min-s`..`--max-s`
 after that). `--mcu inprocess` runs the MCU inside the controller (`--scripted-mcu`) instead. Then:
@@ -44,7 +44,8 @@ def _config(run_dir: Path, bus: dict | None = None) -> Path:
     doc = yaml.safe_load((ROOT / "device" / "default_config.yaml").read_text())
     if bus is not None:
         doc["bus"] = bus
-    doc["policy"]["path"] = str(ROOT / "device" / "policies" / "example_orthosis_untrained.onnx")
+    pol = Path(doc["policy"]["path"])                   # the shipped policy (and its pinned sha256)
+    doc["policy"]["path"] = str(pol if pol.is_absolute() else (ROOT / "device" / pol).resolve())
     doc["logging"]["dir"] = str(run_dir)
     p = run_dir / "config.yaml"
     p.write_text(yaml.safe_dump(doc))
