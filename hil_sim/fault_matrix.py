@@ -95,6 +95,7 @@ class CaseResult:
     internal_errors: list[str] = field(default_factory=list)
     crashed: str | None = None
     period_ms: float = 2.0
+    periods_after_detectable: int | None = None   # overrun case: control periods from the 5th overrun to FAULT
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -110,7 +111,9 @@ class CaseResult:
             after = max(0.0, (self.safe_t - self.detectable_t) * 1e3)
         d.update(time_to_safe_ms=tts, safe_after_detectable_ms=after,
                  detectable_after_ms=None if self.detectable_t is None else (self.detectable_t - self.injected_t) * 1e3,
-                 within_one_period=None if after is None else after <= self.period_ms + 1e-6,
+                 within_one_period=None if after is None else (
+                     after <= self.period_ms + 1e-6 if self.periods_after_detectable is None
+                     else self.periods_after_detectable <= 1),
                  recovers_only_after_reset=(bool(self.latched) and not self.left_fault_without_reset
                                             and self.recovered_t is not None),
                  reason_logged=bool(self.logged_reason) and self.logged_reason == self.reason)
@@ -145,7 +148,8 @@ def read_back(path: Path, t0_ns: int) -> dict[str, Any]:
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
 
-    out: dict[str, Any] = {"transitions": [], "overruns": [], "can_rx": 0, "complete": False, "error": None}
+    out: dict[str, Any] = {"transitions": [], "overruns": [], "cycles": [], "can_rx": 0, "complete": False,
+                           "error": None}
     with open(path, "rb") as fh:
         try:
             it = make_reader(fh).iter_messages(topics=["/safety/state", "/timing", "/can/rx"])
@@ -172,8 +176,10 @@ def read_back(path: Path, t0_ns: int) -> dict[str, Any]:
         ts = (t - t0_ns) * 1e-9
         if topic == "/safety/state":
             out["transitions"].append((ts, msg["state"], msg["reason"]))
-        elif msg.get("overrun"):
-            out["overruns"].append(ts)
+        else:
+            out["cycles"].append(ts)
+            if msg.get("overrun"):
+                out["overruns"].append(ts)
     return out
 
 
@@ -344,6 +350,10 @@ def _finish(res: CaseResult, ctl, t0_ns: int, summary, log_path: Path, State) ->
         if len(after) >= burst:
             # the 5th overrun is known when that period ends: its wake time + the stall
             res.detectable_t = after[burst - 1] + CASES["overrun_burst"]["stall_s"]
+            if res.device_safe_t is not None:
+                # on the wall clock of a loaded machine the next wake-up can be late: count periods too
+                fifth = after[burst - 1]
+                res.periods_after_detectable = sum(1 for t in back["cycles"] if fifth < t <= res.device_safe_t + 1e-9)
 
 
 # ----------------------------------------------------------------------------- overrun burst (real time)
