@@ -119,6 +119,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"final state {summary.final_state} ({summary.final_reason}); e2e errors {summary.e2e_errors}, "
           f"bus errors {summary.bus_errors}, samples {summary.samples}, frames sent {summary.frames_sent}")
     print(f"frames received = {summary.frames_received}, frames logged = {summary.frames_logged}")
+    if summary.foreign_frames:
+        print(f"of those, {summary.foreign_frames} foreign frames (ids outside the CAN contract, ignored); "
+              f"{summary.foreign_unlogged} of them not logged (at most 100/s are)")
     if args.json:
         print(json.dumps(summary.as_dict()))
     return 1 if summary.faults else 0
