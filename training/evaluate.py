@@ -160,6 +160,7 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
         "ankle_mean_error_deg": float(np.rad2deg(np.mean(assisted["ankle"] - assisted["ankle_ref"]))) if assisted["t"].size else None,
         "ankle_mean_error_unassisted_deg": float(np.rad2deg(np.mean(unassisted["ankle"] - unassisted["ankle_ref"]))) if unassisted["t"].size else None,
         "obs_delay_s": cfg.obs_delay_s, "actuator_delay_s": cfg.actuator_delay_s,
+        "body_weight_n": env.sim.body_weight_n,
         "human_driver": env.driver_name, "human_driver_residual_mean_abs": (
             np.mean(assisted["residual"], axis=0).tolist() if assisted["t"].size else None),
         "model": "training.sim_adapter stand-in (MuJoCo soft foot contact, cable-equivalent orthosis, no EFM)",
@@ -171,6 +172,8 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
             "phri_x_bw": _phase_bins(assisted["phase"], assisted["phri_x"]).tolist() if assisted["t"].size else [],
             "phri_y_bw": _phase_bins(assisted["phase"], assisted["phri_y"]).tolist() if assisted["t"].size else [],
             "action": _phase_bins(assisted["phase"], assisted["action"]).tolist() if assisted["t"].size else [],
+            "grf_r_vertical_bw": _phase_bins(assisted["phase"], assisted["grf_r"]).tolist() if assisted["t"].size else [],
+            "grf_r_vertical_unassisted_bw": _phase_bins(unassisted["phase"], unassisted["grf_r"]).tolist() if unassisted["t"].size else [],
         },
     }
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True).replace("NaN", "null"))
@@ -187,7 +190,7 @@ def _plot_stage2(out: Path, env: Stage2Env, a: dict, u: dict) -> None:
     ph = np.linspace(0, 1, 50, endpoint=False)
     ref_ankle = np.array([env.ref.at_phase(p).joint("ankle_angle_r") for p in ph])
     ref_moment = np.array([env.ref.at_phase(p).moments[2] for p in ph])
-    fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+    fig, ax = plt.subplots(1, 4, figsize=(18, 4))
     ax[0].plot(ph * 100, np.rad2deg(ref_ankle), "k--", label="reference")
     for r, lab in ((a, "assisted"), (u, "no assistance")):
         if r["t"].size:
@@ -204,6 +207,13 @@ def _plot_stage2(out: Path, env: Stage2Env, a: dict, u: dict) -> None:
         ax[2].plot(ph * 100, _phase_bins(a["phase"], a["phri_y"]), label="pHRI y")
     ax[2].set(xlabel="gait cycle %", ylabel="BW", title="pHRI (Fig. 9, cable-equivalent)")
     ax[2].legend()
+    bw = env.sim.body_weight_n
+    ax[3].plot(ph * 100, [env.ref.at_phase(p).grf_r[1] / bw for p in ph], "k--", label="measured (reference)")
+    for r, lab in ((a, "assisted"), (u, "no assistance")):
+        if r["t"].size:
+            ax[3].plot(ph * 100, _phase_bins(r["phase"], r["grf_r"]), label=lab)
+    ax[3].set(xlabel="gait cycle %", ylabel="BW", title="Right vertical GRF (Fig. 6)")
+    ax[3].legend()
     fig.tight_layout()
     fig.savefig(out / "stage2_gait.png", dpi=90)
     plt.close(fig)
@@ -370,8 +380,12 @@ def plot_severities(report_paths, out_png: str | Path) -> None:
 
     ref = ReferenceGait()
     ph = np.linspace(0, 100, 50, endpoint=False)
-    fig, ax = plt.subplots(1, 4, figsize=(18, 4))
+    fig, ax = plt.subplots(1, 5, figsize=(22, 4))
     ax[0].plot(ph, [np.rad2deg(ref.at_phase(p / 100).joint("ankle_angle_r")) for p in ph], "k--", label="reference")
+    bw = json.loads(Path(report_paths[0]).read_text()).get("body_weight_n") if report_paths else None
+    grf_ref = np.array([ref.at_phase(p / 100).grf_r[1] for p in ph])
+    ax[4].plot(ph, grf_ref / bw if bw else grf_ref / grf_ref.max(), "k--",
+               label="measured (reference)" if bw else "measured (peak = 1)")
     ax[1].plot(ph, [ref.at_phase(p / 100).moments[2] for p in ph], "k--", label="healthy ankle moment (ID)")
     for path in report_paths:
         rep = json.loads(Path(path).read_text())
@@ -382,8 +396,12 @@ def plot_severities(report_paths, out_png: str | Path) -> None:
         ax[1].plot(ph, f(gc["assist_torque_nm"]), color=line.get_color(), label=f"assist w={w:g}%")
         ax[2].plot(ph, f(gc["phri_x_bw"]), color=line.get_color(), label=f"x, w={w:g}%")
         ax[3].plot(ph, f(gc["action"]), color=line.get_color(), label=f"w={w:g}%")
-    for a, title, yl in zip(ax, ("Right ankle (Fig. 6)", "Assistive torque (Fig. 8)", "pHRI x (Fig. 9)", "Action"),
-                            ("deg", "N*m", "BW", "0..1")):
+        if gc.get("grf_r_vertical_bw"):
+            ax[4].plot(ph, f(gc["grf_r_vertical_bw"]), color=line.get_color(), label=f"assisted w={w:g}%")
+            ax[4].plot(ph, f(gc["grf_r_vertical_unassisted_bw"]), ":", color=line.get_color(),
+                       label=f"no assistance w={w:g}%")
+    for a, title, yl in zip(ax, ("Right ankle (Fig. 6)", "Assistive torque (Fig. 8)", "pHRI x (Fig. 9)", "Action",
+                                 "Right vertical GRF (Fig. 6)"), ("deg", "N*m", "BW", "0..1", "BW")):
         a.set(title=title, xlabel="gait cycle %", ylabel=yl)
         a.legend(fontsize=7)
     fig.tight_layout()
