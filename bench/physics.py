@@ -14,6 +14,9 @@ Ours (single thread, one process), all on the same model (scaled 9-DOF human + o
 OpenSim (`opensim_realtime_factor`): `subject01.osim` (lumbar locked: 9 DOF, 18 Millard muscles,
 passive), the same three spheres per foot and Table I `HuntCrossleyForce`, hip/knee/ankle and pelvis
 tx/tilt held by `SpringGeneralizedForce`s like ours, `osim.Manager` (RK-Merson, accuracy 1e-3).
+`interleaved`: the spring walk, the standing plant and OpenSim timed again in alternating chunks
+(1 s of ours each, 0.1 s of OpenSim, 8 rounds), so that a load change on a shared machine hits both
+sides alike: its ratios are the ones to quote on a loaded machine.
 Last line: one JSON object.
 """
 
@@ -73,6 +76,41 @@ def opensim_forward(sim_seconds: float, pelvis_ty: float, accuracy: float = 1e-3
     `hold`: coordinates given a SpringGeneralizedForce (stiffness N*m/rad or N/m, viscosity) to their
     initial value: the same pose-holding springs as our `PoseHoldDriver`.
     """
+    osim, m, manager = _opensim_manager(pelvis_ty, accuracy, hold, stiffness, damping)
+    t0 = time.perf_counter()
+    final = manager.integrate(sim_seconds)
+    wall = time.perf_counter() - t0
+    m.realizePosition(final)
+    return {"sim_s": sim_seconds, "wall_s": wall, "rtf": sim_seconds / wall, "accuracy": accuracy,
+            "final_pelvis_ty_m": m.getCoordinateSet().get("pelvis_ty").getValue(final),
+            "version": osim.GetVersion()}
+
+
+def interleaved(plants: dict, pelvis_ty: float, rounds: int, plant_chunk_s: float, osim_chunk_s: float,
+                hold: tuple[str, ...]) -> dict:
+    """Realtime factors measured in alternating chunks (each plant, then OpenSim, `rounds` times), so a
+    load change on a shared machine hits both sides alike; ratios of the summed times."""
+    osim, m, manager = _opensim_manager(pelvis_ty, 1e-3, hold, 2000.0, 100.0)
+    sums = {name: [0.0, 0.0] for name in (*plants, "opensim")}
+    t_osim = 0.0
+    for _ in range(rounds):
+        for name, plant in plants.items():
+            r = time_plant(plant, plant_chunk_s)
+            sums[name][0] += r["sim_s"]
+            sums[name][1] += r["wall_s"]
+        t_osim += osim_chunk_s
+        t0 = time.perf_counter()
+        manager.integrate(t_osim)
+        sums["opensim"][0] += osim_chunk_s
+        sums["opensim"][1] += time.perf_counter() - t0
+    rtf = {name: sim / wall for name, (sim, wall) in sums.items()}
+    out = {f"rtf_{name}": round(v, 4 if name == "opensim" else 2) for name, v in rtf.items()}
+    out.update({f"ratio_{name}_vs_opensim": round(rtf[name] / rtf["opensim"], 1) for name in plants})
+    out["rounds"] = rounds
+    return out
+
+
+def _opensim_manager(pelvis_ty: float, accuracy: float, hold: tuple[str, ...], stiffness: float, damping: float):
     import opensim as osim
 
     osim.Logger.setLevelString("error")
@@ -113,13 +151,7 @@ def opensim_forward(sim_seconds: float, pelvis_ty: float, accuracy: float = 1e-3
     manager.setIntegratorAccuracy(accuracy)
     state.setTime(0.0)
     manager.initialize(state)
-    t0 = time.perf_counter()
-    final = manager.integrate(sim_seconds)
-    wall = time.perf_counter() - t0
-    m.realizePosition(final)
-    return {"sim_s": sim_seconds, "wall_s": wall, "rtf": sim_seconds / wall, "accuracy": accuracy,
-            "final_pelvis_ty_m": m.getCoordinateSet().get("pelvis_ty").getValue(final),
-            "version": osim.GetVersion()}
+    return osim, m, manager
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,6 +190,14 @@ def main(argv: list[str] | None = None) -> int:
                                    hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
     except Exception as exc:   # noqa: BLE001 - report why OpenSim could not run, keep our numbers
         osim_res = {"rtf": None, "error": f"{type(exc).__name__}: {exc}"}
+    inter = None
+    if osim_res["rtf"] is not None:
+        spring.reset()
+        held.reset()
+        inter = interleaved({"physics": spring, "standing": held},
+                            pelvis_ty=float(probe.data.qpos[probe.model.joint("pelvis_ty").qposadr[0]]),
+                            rounds=3 if args.quick else 8, plant_chunk_s=1.0, osim_chunk_s=0.1,
+                            hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
 
     result = {
         "bench": "physics",
@@ -178,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         "ratio_full_vs_opensim": None if osim_res["rtf"] is None else round(full["rtf"] / osim_res["rtf"], 1),
         "ratio_physics_vs_opensim": None if osim_res["rtf"] is None else round(physics["rtf"] / osim_res["rtf"], 1),
         "ratio_standing_vs_opensim": None if osim_res["rtf"] is None else round(same["rtf"] / osim_res["rtf"], 1),
+        "interleaved": inter,
         "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "standing": same["sim_s"],
                         "opensim": osim_s},
         "efm_backend": getattr(full_plant, "_efm", None) and full_plant._efm.backend,
