@@ -10,8 +10,9 @@
 DIR/summary.json and DIR/*.png. `serve` runs the simulator alone (real time) on a named bus for a
 controller started separately (e.g. `afo-device run` with `bus.interface: remote`).
 Exit codes: 0 ok (demo: the run completed, whatever the device's end state, which is printed),
-1 `demo --strict` and the device faulted without an injected fault / `serve` failed, 2 bad arguments
-or configuration.
+1 `demo --strict` and the device faulted without an injected fault / `serve` failed / a `faultmatrix`
+run crashed (whether each kind meets its goals is in the table, not the exit code), 2 bad arguments
+or configuration. `faultmatrix` writes DIR/fault_matrix.json and DIR/fault_matrix.md (RELIABILITY.md).
 """
 
 from __future__ import annotations
