@@ -1,0 +1,83 @@
+"""The whole reliability campaign (issue 9) from one command: `python -m bench.reliability --out DIR`.
+
+Runs, one after the other (about 12 min on the shared 2-core VM):
+  1. `afo-hil faultmatrix --out DIR/faultmatrix --repeats 5`   (every fault kind, 5 gait phases)
+  2. `python -m bench.fuzz --n 1000000 --out DIR/fuzz`          (10^6 inputs)
+  3. `python -m bench.sigkill --runs 24`                        (SIGKILL durability)
+  4. `python -m bench.bus_load --duration 60 --baseline 20`     (foreign-id flood)
+  5. `python -m bench.reliability_figures`                      (DIR/figures/*.png)
+Each step's last JSON line is saved as DIR/<step>.json; the last line printed here is one JSON object
+with the headline of each step (the numbers RELIABILITY.md quotes). `--quick` runs a reduced form
+(1 run per kind, 10^4 fuzz inputs, 3 kills, 10 s flood) in about 2 min.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(name: str, cmd: list[str], out: Path) -> dict:
+    print(f"reliability: {name}: {' '.join(cmd[2:])}", file=sys.stderr, flush=True)
+    t = time.perf_counter()
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    (out / f"{name}.log").write_text(p.stdout + "\n--- stderr ---\n" + p.stderr)
+    last = next((ln for ln in reversed(p.stdout.strip().splitlines()) if ln.startswith("{")), None)
+    res = json.loads(last) if last else {}
+    (out / f"{name}.json").write_text(json.dumps(res))
+    return {"returncode": p.returncode, "wall_s": round(time.perf_counter() - t, 1), "result": res}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.reliability", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="out/reliability")
+    ap.add_argument("--quick", action="store_true", help="reduced form (about 2 min)")
+    a = ap.parse_args(argv)
+    out = Path(a.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    py = [sys.executable, "-m"]
+    q = a.quick
+    steps = {}
+    steps["faultmatrix"] = _run("faultmatrix", py + ["hil_sim.cli", "faultmatrix", "--out", str(out / "faultmatrix"),
+                                                     "--repeats", "1" if q else "5"], out)
+    fm = json.loads((out / "faultmatrix" / "fault_matrix.json").read_text()) if (out / "faultmatrix" / "fault_matrix.json").exists() else {}
+    steps["fuzz"] = _run("fuzz", py + ["bench.fuzz", "--n", "10000" if q else "1000000", "--out", str(out / "fuzz")], out)
+    steps["sigkill"] = _run("sigkill", py + ["bench.sigkill", "--runs", "3" if q else "24"], out)
+    steps["bus_load"] = _run("bus_load", py + ["bench.bus_load", "--duration", "10" if q else "60",
+                                               "--baseline", "5" if q else "20"], out)
+    steps["figures"] = _run("figures", py + ["bench.reliability_figures", "--matrix",
+                                             str(out / "faultmatrix" / "fault_matrix.json"), "--sigkill",
+                                             str(out / "sigkill.json"), "--out", str(out / "figures")], out)
+    kinds = fm.get("kinds", {})
+    fz, sk, bl = steps["fuzz"]["result"], steps["sigkill"]["result"], steps["bus_load"]["result"]
+    flood = (bl.get("phases") or [{}])[-1]
+    summary = {
+        "bench": "reliability", "quick": q, "out": str(out),
+        "faultmatrix": {
+            "kinds": len(kinds),
+            "meet_all": sorted(k for k, v in kinds.items() if v["detected"] and v["within_one_period"]
+                               and v["latched"] and v["reason_logged"]
+                               and (v["recovers_only_after_reset"] or not v["recovery_expected"])),
+            "not_detected": sorted(k for k, v in kinds.items() if not v["detected"]),
+            "crashes": sum(len(v["crashes"]) for v in kinds.values()),
+        },
+        "fuzz": {k: fz.get(k) for k in ("inputs", "unhandled", "crashes")},
+        "sigkill": {k: sk.get(k) for k in ("runs", "all_open_with_mcap", "all_gap_free", "lost_frames_median",
+                                           "lost_frames_max", "lost_chunks_max", "runs_losing_at_most_last_chunk")},
+        "bus_load": {"ok": bl.get("ok"), "flood_hz": flood.get("flood_hz_achieved"),
+                     "own_frames_lost": flood.get("own_frames_lost"), "control_rate_hz": flood.get("control_rate_hz")},
+        "wall_s": {k: v["wall_s"] for k, v in steps.items()},
+        "returncodes": {k: v["returncode"] for k, v in steps.items()},
+    }
+    print(json.dumps(summary))
+    return 0 if summary["faultmatrix"]["crashes"] == 0 and not fz.get("unhandled") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
