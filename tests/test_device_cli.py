@@ -22,6 +22,7 @@ def write_config(tmp: Path, **sections) -> Path:
     data = yaml.safe_load(DEFAULT.read_text())
     policy = make_policy_onnx(tmp / "tiny.onnx")
     data["policy"]["path"] = str(policy)
+    data["policy"]["sha256"] = None      # the default's pin belongs to the shipped artifact, not this one
     data["logging"]["dir"] = str(tmp / "logs")
     for k, v in sections.items():
         if isinstance(v, dict):
@@ -34,9 +35,10 @@ def write_config(tmp: Path, **sections) -> Path:
 
 
 def test_check_default_config_ok(capsys):
+    shipped = Path(yaml.safe_load(DEFAULT.read_text())["policy"]["path"]).name
     assert main(["check", "--config", str(DEFAULT)]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("ok:") and "example_orthosis_untrained.onnx" in out and "not opened" in out
+    assert out.startswith("ok:") and shipped in out and "not opened" in out
 
 
 def test_check_pins_sha256(tmp_path, capsys):

@@ -15,7 +15,7 @@ def test_default_config_loads_and_paths_are_relative_to_it():
     cfg = load_config(DEFAULT)
     assert isinstance(cfg, DeviceConfig)
     assert cfg.rate_hz == 500 and cfg.period_ns == 2_000_000
-    assert cfg.policy.path == DEFAULT.parent / "policies" / "example_orthosis_untrained.onnx"
+    assert cfg.policy.path.parent == DEFAULT.parent / "policies"     # relative to the config file
     assert cfg.policy.path.is_file()
     assert cfg.logging.dir == (DEFAULT.parent / ".." / "out" / "device_logs").resolve()
     assert cfg.bus.bus_kwargs() == {"interface": "virtual", "channel": "afo"}

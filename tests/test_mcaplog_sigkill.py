@@ -105,6 +105,7 @@ def test_device_run_killed_with_sigkill_leaves_a_readable_log(tmp_path: Path):
     root = Path(__file__).resolve().parent.parent
     data = yaml.safe_load((root / "device" / "default_config.yaml").read_text())
     data["policy"]["path"] = str(root / "device" / "policies" / "example_orthosis_untrained.onnx")
+    data["policy"]["sha256"] = None
     data["logging"]["dir"] = str(tmp_path / "logs")
     data["bus"]["channel"] = f"sigkill-{os.getpid()}"
     cfg = tmp_path / "device.yaml"
