@@ -216,3 +216,42 @@ def test_config_rejects_unknown_physics(tmp_path):
     p.write_text("stage: stage2\nenv: {physics: hil}\n")
     with pytest.raises(ConfigError, match="stage1 only"):
         load_config(p)
+
+
+def test_stage1_fast_path_resume_reuses_the_cached_bc(tmp_path):
+    """Fast path round trip: BC + DAgger (cached in the run dir), SAC, checkpoint, resume, cache reuse."""
+    import yaml
+    from stable_baselines3 import SAC
+
+    from training.train import latest_checkpoint, train
+
+    base = yaml.safe_load(open(ROOT / "training/configs/stage1_fast.yaml"))
+    base.update({"total_steps": 256, "checkpoint_every": 64, "run_dir": str(tmp_path / "run"),
+                 "anneal_residual_steps": 128})
+    base["sac"].update({"learning_starts": 32, "buffer_size": 2000, "batch_size": 32, "net_arch": [32, 32],
+                        "train_freq": 16, "gradient_steps": 2})
+    base["bc"].update({"steps": 60, "epochs": 2, "dagger_rounds": 1, "dagger_steps": 20, "freeze_actor_steps": 64})
+    p = tmp_path / "s1.yaml"
+    p.write_text(yaml.safe_dump(base))
+    cfg = load_config(p)
+    first = train(cfg, p, total_steps=128)
+    info = json.loads((tmp_path / "run" / "bc.json").read_text())
+    assert info["bc_pairs"] == 80 and len(info["rounds"]) == 2 and "cached" not in info
+    assert len(list((tmp_path / "run").glob("bc_actor_*.pt"))) == 1
+    m1 = SAC.load(first, device="cpu")
+    assert latest_checkpoint(cfg.run_dir)[1] >= 128
+    final = train(cfg, p)                                       # resumes from the checkpoint, no new BC
+    m2 = SAC.load(final, device="cpu")
+    assert m2.num_timesteps >= 256 > m1.num_timesteps
+    # a fresh run dir with the same settings reuses the cached clone (identical actor weights)
+    from training.bc import behaviour_clone
+    from training.train import build_sac
+
+    model = build_sac(cfg, Stage1Env(cfg.env))
+    again = behaviour_clone(model, cfg, Stage1Env(cfg.env))
+    assert again["cached"] is True
+    import torch as _t
+
+    cached = _t.load(next((tmp_path / "run").glob("bc_actor_*.pt")), weights_only=True)
+    for k, v in model.policy.actor.state_dict().items():
+        assert _t.equal(v, cached[k])
