@@ -255,3 +255,23 @@ def test_stage1_fast_path_resume_reuses_the_cached_bc(tmp_path):
     cached = _t.load(next((tmp_path / "run").glob("bc_actor_*.pt")), weights_only=True)
     for k, v in model.policy.actor.state_dict().items():
         assert _t.equal(v, cached[k])
+
+
+def test_support_is_annealed_to_zero_during_sac(tmp_path):
+    from stable_baselines3.common.monitor import Monitor
+
+    from training.train import CheckpointAndProgress, build_sac
+
+    cfg = load_config(ROOT / "training/configs/stage1_fast.yaml")
+    sac = dataclasses.replace(cfg.sac, net_arch=(16, 16), buffer_size=500, learning_starts=10, train_freq=8,
+                              gradient_steps=1, batch_size=8)
+    cfg = dataclasses.replace(cfg, sac=sac, run_dir=str(tmp_path))
+    env = Monitor(Stage1Env(cfg.env))
+    model = build_sac(cfg, env)
+    assert env.unwrapped.residual_scale == 1.0
+    cb = CheckpointAndProgress(tmp_path, every=10_000, total=80, anneal_steps=40, start_scale=1.0)
+    model.learn(20, callback=cb)
+    assert 20 <= model.num_timesteps < 40
+    assert env.unwrapped.residual_scale == pytest.approx(1.0 - model.num_timesteps / 40)
+    model.learn(40, callback=cb, reset_num_timesteps=False)
+    assert env.unwrapped.residual_scale == 0.0
