@@ -46,7 +46,7 @@ class EnvConfig:
     actuator_max_force_n: float = 1000.0
     soleus_weakness_pct: float = 87.5    # Stage 2 severity (overridden by --severity)
     muscle: str = "soleus_r"
-    physics: str = "standin"             # Stage 1: "standin" (training.sim_adapter) or "hil" (MujocoPlant)
+    physics: str = "standin"             # "standin" (training.sim_adapter) or "hil" (MujocoPlant; Stage 2: hybrid driver)
     # Stage 2: Eq. 7 as printed is always <= -9 per step (w_sd = -10 times exp(variance) >= 1), so early
     # termination would pay. A constant offset (default -w_sd = 10) is added to the per-step reward: the
     # optimal policy of a fixed-length episode is unchanged, and surviving is worth more than falling.
@@ -122,8 +122,8 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"env.soleus_weakness_pct must be in [0, 100), got {e.soleus_weakness_pct}")
     if e.obs_delay_s < 0 or e.actuator_delay_s < 0:
         raise ConfigError("delays must be >= 0 s")
-    if e.physics not in ("standin", "hil") or (e.physics == "hil" and cfg.stage != "stage1"):
-        raise ConfigError(f"env.physics must be 'standin' or (stage1 only) 'hil', got {e.physics!r}")
+    if e.physics not in ("standin", "hil"):
+        raise ConfigError(f"env.physics must be 'standin' or 'hil', got {e.physics!r}")
     if not 0.0 <= e.residual_scale <= 1.0:
         raise ConfigError(f"env.residual_scale must be in [0, 1], got {e.residual_scale}")
     for k in ("train_freq", "gradient_steps", "batch_size", "buffer_size"):

@@ -242,5 +242,9 @@ def make_env(stage: str, cfg: EnvConfig):
             return PlantStage1Env(dataclasses.replace(cfg, soleus_weakness_pct=0.0))
         return Stage1Env(dataclasses.replace(cfg, soleus_weakness_pct=0.0))
     if stage == "stage2":
+        if cfg.physics == "hil":                       # Stage 2 on the HIL physics (MujocoPlant, hybrid driver)
+            from training.envs_hil_stage2 import HilStage2Env
+
+            return HilStage2Env(cfg)
         return Stage2Env(cfg)
     raise ValueError(f"stage must be 'stage1' or 'stage2', got {stage!r}")

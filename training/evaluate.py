@@ -133,7 +133,9 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
     cfg = dataclasses.replace(env_cfg or EnvConfig(), soleus_weakness_pct=float(severity), random_init_phase=False,
                               max_episode_s=duration_s + 1.0)
     policy = load_policy(policy_path)
-    env = Stage2Env(cfg)
+    from training.envs import make_env
+
+    env = make_env("stage2", cfg)                   # env.physics: hil -> training.envs_hil_stage2
     assisted = _rollout_stage2(env, policy, duration_s)
     unassisted = _rollout_stage2(env, None, duration_s)
 
@@ -163,7 +165,8 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
         "body_weight_n": env.sim.body_weight_n,
         "human_driver": env.driver_name, "human_driver_residual_mean_abs": (
             np.mean(assisted["residual"], axis=0).tolist() if assisted["t"].size else None),
-        "model": "training.sim_adapter stand-in (MuJoCo soft foot contact, cable-equivalent orthosis, no EFM)",
+        "model": getattr(env, "model_description",
+                         "training.sim_adapter stand-in (MuJoCo soft foot contact, cable-equivalent orthosis, no EFM)"),
         "masking_relevance": relevance,
         "gait_cycle": {                     # 50 phase bins (0..98 %), NaN where no sample
             "ankle_deg": np.rad2deg(_phase_bins(assisted["phase"], assisted["ankle"])).tolist() if assisted["t"].size else [],
