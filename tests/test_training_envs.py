@@ -231,3 +231,17 @@ def test_pelvis_can_walk_past_the_mjcf_5_m_limit():
     assert not env.sim.model.jnt_limited[j.id]                  # the MJCF's +-5 m range would stop the walk
     q, qd = env.reference_state(8.0)
     assert q[1] > 5.0                                           # pelvis_tx of the reference after 8 s
+
+
+def test_stage2_episodes_do_not_depend_on_the_previous_one():
+    """Evaluation runs an assisted rollout, then the unassisted one in the same env: it must not matter."""
+    fresh = Stage2Env(EnvConfig(random_init_phase=False))
+    fresh.reset(seed=0)
+    ref = [fresh.step([0.0])[0] for _ in range(150)]
+    used = Stage2Env(EnvConfig(random_init_phase=False))
+    used.reset(seed=0)
+    for k in range(150):
+        used.step([0.8 if k % 20 < 10 else 0.1])                # a different history first
+    used.reset(seed=0)
+    again = [used.step([0.0])[0] for _ in range(150)]
+    assert np.array_equal(np.array(ref), np.array(again))

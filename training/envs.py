@@ -16,6 +16,7 @@ import collections
 import dataclasses
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from hil_sim.drivers import TrackingDriver, TrackingGains, ground_alignment, ground_height_profile
@@ -187,6 +188,9 @@ class Stage2Env(_Base):
         super().reset(seed=seed)
         self._reset_pose(seed)
         self.driver.reset()
+        scratch = getattr(self.driver, "_scratch", None)        # TrackingDriver's prediction copy: its
+        if scratch is not None:                                 # solver warm start made episodes depend on
+            mujoco.mj_resetData(self.driver._im, scratch)       # the previous one (eval not reproducible)
         self._obs_buf.clear()
         self._actions.clear()
         self._actions.extend([0.0] * self.weights.window)

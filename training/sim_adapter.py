@@ -162,6 +162,7 @@ class Sim:
     def set_pose(self, q: np.ndarray, qd: np.ndarray, act: np.ndarray | None = None) -> None:
         """Set the 9 coordinates (HUMAN_JOINTS order), their speeds, the coupled ones, activations."""
         d = self.data
+        mujoco.mj_resetData(self.model, d)      # also the solver warm start: episodes reproducible
         d.qpos[:] = self.model.qpos0
         d.qvel[:] = 0.0
         d.qpos[self.qadr] = q
