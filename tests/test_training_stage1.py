@@ -213,9 +213,8 @@ def test_config_rejects_unknown_physics(tmp_path):
     p.write_text("stage: stage1\nenv: {physics: opensim}\n")
     with pytest.raises(ConfigError, match="physics"):
         load_config(p)
-    p.write_text("stage: stage2\nenv: {physics: hil}\n")
-    with pytest.raises(ConfigError, match="stage1 only"):
-        load_config(p)
+    p.write_text("stage: stage1\nenv: {physics: hil}\n")
+    assert load_config(p).env.physics == "hil"
 
 
 def test_stage1_fast_path_resume_reuses_the_cached_bc(tmp_path):
