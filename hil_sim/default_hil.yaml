@@ -12,6 +12,8 @@ mcu:
 
 plant:
   kind: auto                  # auto (mujoco if it works, else playback) | mujoco | playback
+  driver: ankle_muscle        # MuJoCo plant human: ankle_muscle (hil_sim.hybrid_driver: springs elsewhere, right
+                              # ankle by its Hill muscles, so the soleus weakness shows) | spring (all joints sprung)
   playback:                   # ReferencePlaybackPlant parameters (hil_sim.plant.PlaybackParams)
     dt: 0.0005
     soleus_share: 0.55

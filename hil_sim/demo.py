@@ -55,6 +55,7 @@ class HilConfig:
     seed: int = 0
     mcu: McuConfig = field(default_factory=McuConfig)
     plant_kind: str = "auto"
+    plant_driver: str = "ankle_muscle"   # MuJoCo plant human driver: spring | ankle_muscle (hil_sim.hybrid_driver)
     playback: PlaybackParams = field(default_factory=PlaybackParams)
     sensors: SensorModels = field(default_factory=SensorModels)
     bus: TransportConfig = field(default_factory=TransportConfig)
@@ -95,10 +96,13 @@ def hil_config_from_dict(doc: Any) -> HilConfig:
     seed = doc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise DemoError(f"HIL config: seed must be an integer, got {seed!r}")
-    plant = _section(doc, "plant", {"kind", "playback", "actuator"})
+    plant = _section(doc, "plant", {"kind", "driver", "playback", "actuator"})
     kind = plant.get("kind", "auto")
     if kind not in ("auto", "mujoco", "playback"):
         raise DemoError(f"HIL config: plant.kind must be auto|mujoco|playback, got {kind!r}")
+    plant_driver = plant.get("driver", HilConfig.plant_driver)
+    if plant_driver not in PLANT_DRIVERS:
+        raise DemoError(f"HIL config: plant.driver must be {'|'.join(PLANT_DRIVERS)}, got {plant_driver!r}")
     actuator = _dataclass_from(ActuatorParams, _section(plant, "actuator"), "plant.actuator")
     playback = _dataclass_from(PlaybackParams, _section(plant, "playback"), "plant.playback", actuator=actuator)
     demo = _section(doc, "demo", {"auto_reset_s", "unassisted_baseline"})
@@ -108,7 +112,7 @@ def hil_config_from_dict(doc: Any) -> HilConfig:
     except ValueError as exc:
         raise DemoError(f"HIL config: {exc}") from None
     return HilConfig(seed=seed, mcu=_dataclass_from(McuConfig, _section(doc, "mcu"), "mcu"), plant_kind=kind,
-                     playback=playback, sensors=sensors, bus=bus,
+                     plant_driver=plant_driver, playback=playback, sensors=sensors, bus=bus,
                      auto_reset_s=float(demo.get("auto_reset_s", 0.3)),
                      unassisted_baseline=bool(demo.get("unassisted_baseline", True)))
 
@@ -178,13 +182,25 @@ def probe_plant(plant, seed: int, probe_s: float = 1.0) -> str | None:
     return None
 
 
+#: human drivers of the MuJoCo plant (`plant.driver` in the HIL config)
+PLANT_DRIVERS = ("spring", "ankle_muscle")
+
+
 def _construct_mujoco(cls, severity_pct: float, hil: HilConfig):
+    plant = None
     for kwargs in ({"severity_pct": severity_pct}, {"soleus_weakness_pct": severity_pct}, {}):
         try:
-            return cls(**kwargs)
+            plant = cls(**kwargs)
+            break
         except TypeError:
             continue
-    return cls()
+    plant = plant if plant is not None else cls()
+    if hil.plant_driver == "ankle_muscle":
+        # springs on pelvis/hips/knees/left ankle, the right ankle by its own (weakened) Hill muscles
+        from hil_sim.hybrid_driver import use_hybrid_driver
+
+        use_hybrid_driver(plant)
+    return plant
 
 
 def resolve_policy(explicit: str | None, cfg) -> tuple[Path | None, str]:

@@ -1,0 +1,106 @@
+"""hil_sim.hybrid_driver: springs elsewhere, the right ankle by its own Hill muscles (short tests)."""
+
+import numpy as np
+import pytest
+
+from hil_sim.hybrid_driver import ANKLE_MUSCLES_R, AnkleMuscleDriver, distribute_torque, use_hybrid_driver
+from hil_sim.model import MUSCLES, ModelVariant
+from hil_sim.physics_plant import MujocoPlant
+
+
+def test_distribute_torque_least_norm_saturation_and_sign():
+    tpa = np.array([-100.0, -200.0, 120.0])          # two plantarflexors, one dorsiflexor (N*m at a = 1)
+    a = distribute_torque(-150.0, tpa)
+    assert tpa @ a == pytest.approx(-150.0)
+    assert a[2] == 0.0                               # the antagonist stays off
+    assert a[1] / a[0] == pytest.approx(2.0)         # least norm: proportional to the torque per activation
+    a = distribute_torque(-250.0, tpa)               # the stronger one saturates, the other takes the rest
+    assert a[1] == pytest.approx(1.0) and tpa @ a == pytest.approx(-250.0)
+    a = distribute_torque(-1000.0, tpa)              # more than they can: both at 1, not met
+    assert a.tolist() == [1.0, 1.0, 0.0]
+    a = distribute_torque(60.0, tpa, floor=0.01)     # floor activations are accounted for
+    assert tpa @ a == pytest.approx(60.0) and a.min() == pytest.approx(0.01)
+
+
+def _plant(omega):
+    p = MujocoPlant(ModelVariant.soleus(omega))
+    drv = use_hybrid_driver(p, seed=0)
+    return p, drv
+
+
+def test_driver_uses_healthy_forces_and_only_right_ankle_muscles():
+    p, drv = _plant(87.5)
+    healthy = MujocoPlant(ModelVariant.soleus(0.0)).model
+    k = drv.muscle_names.index("soleus_r")
+    assert drv.muscle_names == ANKLE_MUSCLES_R
+    assert drv._prm[k, 2] == pytest.approx(healthy.actuator("soleus_r").gainprm[2])       # not the weak 12.5 %
+    assert p.model.actuator("soleus_r").gainprm[2] == pytest.approx(0.125 * healthy.actuator("soleus_r").gainprm[2])
+    # the right ankle is not sprung, the left one is
+    assert p.model.jnt_stiffness[p.model.joint("ankle_angle_r").id] == 0.0
+    assert p.model.jnt_stiffness[p.model.joint("ankle_angle_l").id] > 0.0
+    p.step(40)
+    u = drv.act(p.model, p.data, p.time)
+    others = [i for i, n in enumerate(MUSCLES) if n not in ANKLE_MUSCLES_R]
+    assert np.all(u[others] == 0.0) and np.all((u >= 0) & (u <= 1))
+
+
+def test_driver_is_blind_to_the_orthosis_actuator():
+    """Same state, different cable command: identical excitations (the driver never reads the orthosis)."""
+    p, drv = _plant(87.5)
+    p.step(100)
+    u0 = drv.act(p.model, p.data, p.time).copy()
+    p.data.ctrl[p._act_id] = 1.0
+    p.actuator.command(1.0)
+    u1 = drv.act(p.model, p.data, p.time).copy()
+    assert np.array_equal(u0, u1)
+
+
+def _walk(omega, seconds, assist=None):
+    p, drv = _plant(omega)
+    err, grf = [], []
+    while p.time < seconds:
+        tr = p.truth()
+        q_ref = drv.ankle_reference(p.time)[0]
+        if assist is not None:
+            p.set_actuator_command(assist(tr, q_ref))
+        p.step(2)
+        tr = p.truth()
+        assert not tr.fallen and np.isfinite(tr.ankle_angle_r)
+        err.append(tr.ankle_angle_r - drv.ankle_reference(p.time)[0])
+        if p.time > 0.5:
+            grf.append(max(tr.grf_r[1], tr.grf_l[1]) / tr.body_weight)
+    return float(np.degrees(np.sqrt(np.mean(np.square(err))))), max(grf)
+
+
+def test_weakness_raises_the_ankle_error_and_a_push_off_assist_lowers_it():
+    """4 s per run: healthy < severe weakness unassisted; a hand-made push-off assist reduces it."""
+    from bench.hybrid_driver import PushOffAssist
+
+    healthy, g0 = _walk(0.0, 4.0)
+    weak, g1 = _walk(93.75, 4.0)
+    helped, _ = _walk(93.75, 4.0, PushOffAssist())
+    print(f"ankle RMSE deg: healthy {healthy:.2f}, omega 93.75 {weak:.2f}, with push-off assist {helped:.2f}; "
+          f"GRF peaks {g0:.2f} / {g1:.2f} BW")
+    assert healthy < 3.5
+    assert weak > healthy + 0.3
+    assert helped < weak
+    assert max(g0, g1) < 4.0
+
+
+def test_demo_config_selects_the_driver():
+    from hil_sim.demo import DemoError, hil_config_from_dict, load_hil_config
+
+    assert load_hil_config().plant_driver == "ankle_muscle"
+    assert hil_config_from_dict({"plant": {"driver": "spring"}}).plant_driver == "spring"
+    with pytest.raises(DemoError, match="plant.driver"):
+        hil_config_from_dict({"plant": {"driver": "cmc"}})
+
+
+def test_demo_plant_has_the_chosen_driver():
+    from hil_sim.demo import _construct_mujoco, hil_config_from_dict
+    from hil_sim.physics_plant import SpringTrackingDriver
+
+    p = _construct_mujoco(MujocoPlant, 87.5, hil_config_from_dict({"plant": {"driver": "ankle_muscle"}}))
+    assert isinstance(p.driver, AnkleMuscleDriver) and p.variant.soleus_weakness_pct == 87.5
+    p = _construct_mujoco(MujocoPlant, 87.5, hil_config_from_dict({"plant": {"driver": "spring"}}))
+    assert type(p.driver) is SpringTrackingDriver
