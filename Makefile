@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch first, pinned: the local CPU wheel (an unpinned torch pulls a multi-GB CUDA build)
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e ".[sim,train,dev,remote,validate]"
+	$(BIN)/pip install -q -e ".[sim,train,dev,remote,calib,validate]"
 	touch $(STAMP)
 
 venv: $(STAMP)
