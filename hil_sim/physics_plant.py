@@ -173,6 +173,9 @@ class MujocoPlant:
         self.data = mujoco.MjData(self.model)
         m, d = self.model, self.data
         self.dt = float(m.opt.timestep)
+        # the compiled passive elements: drivers that spring joints write into these at their reset;
+        # every reset restores them first, so a driver swapped in later never inherits another's springs
+        self._passive0 = (m.jnt_stiffness.copy(), m.dof_damping.copy(), m.qpos_spring.copy())
         self.driver = driver if driver is not None else self._default_driver()
         self.control_every = max(1, int(round(getattr(self.driver, "control_dt", self.dt) / self.dt)))
         self.contact_params = contact or HuntCrossleyParams()
@@ -265,6 +268,7 @@ class MujocoPlant:
         """Neutral standing pose resting on the foot spheres (static Hertz depth), actuator empty."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
+        m.jnt_stiffness[:], m.dof_damping[:], m.qpos_spring[:] = self._passive0
         m.site_pos[self._contact_sites] = self._site_local0
         m.actuator_biasprm[self._damper_act, 2] = 0.0
         q = neutral_qpos(m)

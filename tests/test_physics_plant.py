@@ -175,3 +175,17 @@ def test_thirty_seconds_with_driver_b_and_orthosis_contact_stability(capsys):
     with capsys.disabled():
         print("\ndriver (b) on the HIL plant, 30 s, RMS error to the reference (deg):",
               dict(zip(drv.coords.names[3:], np.round(rms[3:], 1))), "pelvis_tilt", round(float(rms[0]), 1))
+
+
+def test_swapped_driver_does_not_inherit_the_spring_drivers_springs():
+    """The default spring walk writes joint springs into the model at reset; after swapping in a
+    driver that springs nothing, a reset must restore the compiled passive elements."""
+    p = MujocoPlant(ModelVariant.soleus(87.5))
+    k0 = p._passive0[0].copy()
+    p.reset(0)
+    hip = p.model.joint("hip_flexion_r").id
+    assert p.model.jnt_stiffness[hip] > 0 and k0[hip] == 0
+    p.driver = ZeroActivationDriver()
+    p.reset(0)
+    np.testing.assert_array_equal(p.model.jnt_stiffness, k0)
+    np.testing.assert_array_equal(p.model.dof_damping, p._passive0[1])
