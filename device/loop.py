@@ -37,7 +37,7 @@ from device.calibration import Calibration
 from device.config import DeviceConfig
 from device.delay import DelayCompensator, make_compensator
 from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler
-from device.plausibility import StuckEncoderDetector
+from device.plausibility import ActuatorVentDetector, StuckEncoderDetector
 from device.protocol import Contract, CounterChecker, FrameError
 from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
 from device.timing import DeadlinePacer, TimingStats, TimingSummary, apply_realtime
@@ -215,6 +215,7 @@ class Controller:
         self._log_failure: Optional[str] = None  # the logger broke: latched fault (see _watch)
         self._stuck = StuckEncoderDetector(self.calibration.body_weight_n)
         self._stuck_reason: Optional[str] = None
+        self._vent_check = ActuatorVentDetector()
         self._pacer: Optional[DeadlinePacer] = None
 
     # ------------------------------------------------------------------ external requests
@@ -251,6 +252,12 @@ class Controller:
         if self._stuck_reason is not None:
             self.safety.fault(now_ns, self._stuck_reason)
             self._stuck_reason = None
+        force = self.observation.si.get("cable_force") if self.samples else None
+        if force is not None:
+            last = self.last_output
+            why = self._vent_check.update(now_ns, last.command, last.valve, force)
+            if why is not None:
+                self.safety.fault(now_ns, why)
         changed = getattr(self.policy, "artifact_changed", None)
         if changed is not None:
             why = changed()

@@ -45,3 +45,34 @@ class StuckEncoderDetector:
             return (f"sensor stuck: orthosis encoder at {angle_rad:.4f} rad for {held * 1e-6:.0f} ms while the "
                     f"right foot load changed by {change:.2f} BW")
         return None
+
+
+class ActuatorVentDetector:
+    """The actuator does not vent (a valve stuck open, a kinked exhaust): the cable force stays above
+    `max_vented_force_n` although the device has commanded ~0 (activation <= `off_command`, or Valve 0)
+    for `window_s`, longer than the actuator's dead time + pressure decay. A valve stuck *closed* (no
+    force when asked) is harmless and not checked here. `update(t_ns, command, valve, cable_force_n)`
+    per period with the command sent in the previous period; returns the reason once, else None."""
+
+    __slots__ = ("_off_since", "max_vented_force_n", "off_command", "window_ns")
+
+    def __init__(self, max_vented_force_n: float = 100.0, window_s: float = 0.3, off_command: float = 0.05) -> None:
+        if not (max_vented_force_n > 0 and window_s > 0 and off_command >= 0):
+            raise ValueError("max_vented_force_n and window_s must be > 0, off_command >= 0")
+        self.max_vented_force_n = max_vented_force_n
+        self.window_ns = int(window_s * 1e9)
+        self.off_command = off_command
+        self._off_since: Optional[int] = None
+
+    def update(self, t_ns: int, command: float, valve: int, cable_force_n: float) -> Optional[str]:
+        if valve and command > self.off_command:
+            self._off_since = None
+            return None
+        if self._off_since is None:
+            self._off_since = t_ns
+            return None
+        off = t_ns - self._off_since
+        if off >= self.window_ns and cable_force_n > self.max_vented_force_n:
+            return (f"actuator not venting: cable force {cable_force_n:.0f} N > {self.max_vented_force_n:g} N "
+                    f"{off * 1e-6:.0f} ms after the command went to ~0 (valve stuck?)")
+        return None

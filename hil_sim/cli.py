@@ -2,7 +2,7 @@
 
     afo-hil demo  --duration S --out DIR [--severity 87.5] [--policy PATH] [--lockstep|--realtime]
                   [--faults FILE] [--plant auto|mujoco|playback] [--seed N] [--hil-config FILE]
-    afo-hil faultmatrix --out DIR [--repeats N] [--kinds a,b,...]
+    afo-hil faultmatrix --out DIR [--repeats N] [--kinds a,b,...] [--policy PATH]
     afo-hil serve --bus virtual|remote|real [--channel NAME] [--port P] [--interface socketcan]
                   [--duration S] [--faults FILE]
 
@@ -129,7 +129,7 @@ def cmd_faultmatrix(args: argparse.Namespace) -> int:
     bad = [k for k in kinds if k not in ALL_KINDS]
     if bad or args.repeats < 1:
         return _fail(f"--kinds {bad} unknown (valid: {','.join(ALL_KINDS)})" if bad else "--repeats must be >= 1")
-    opts = MatrixOptions(repeats=args.repeats, kinds=kinds)
+    opts = MatrixOptions(repeats=args.repeats, kinds=kinds, policy=args.policy)
     report = run_matrix(args.out, opts, progress=lambda r: print(
         f"{r.kind:<17} #{r.repeat}: safe after "
         + ("never" if r.safe_t is None else f"{(r.safe_t - r.injected_t) * 1e3:.1f} ms")
@@ -162,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     fm.add_argument("--out", default="out/faultmatrix", help="output directory")
     fm.add_argument("--repeats", type=int, default=5, help="runs per kind, injected at different gait phases")
     fm.add_argument("--kinds", default=None, help="comma-separated subset (default: all)")
+    fm.add_argument("--policy", default=None, help="ONNX policy (default: the one the device config names)")
     fm.set_defaults(func=cmd_faultmatrix)
     s = sub.add_parser("serve", help="the simulator alone on a named bus (real time)")
     s.add_argument("--bus", choices=("virtual", "remote", "real"), default="remote")

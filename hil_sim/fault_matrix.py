@@ -47,7 +47,7 @@ CASES: dict[str, dict] = {
     "bus_off": {},
     "mcu_reset": {},
     "heartbeat_loss": {},
-    "actuator_stuck": {},
+    "actuator_stuck": {"duration_s": 1.0},   # vent check: force > 100 N 300 ms after the command went to ~0
     "policy_replaced": {},
     "log_disk_full": {},
     "overrun_burst": {"stall_s": 0.008, "rate_hz": 200.0, "mcu_rate_hz": 500.0},
@@ -70,6 +70,7 @@ class MatrixOptions:
     seed: int = 0
     severity_pct: float = 87.5
     kinds: tuple[str, ...] = ALL_KINDS
+    policy: str | None = None      # ONNX artifact (default: the one the shipped device config names)
 
 
 @dataclass
@@ -96,6 +97,7 @@ class CaseResult:
     crashed: str | None = None
     period_ms: float = 2.0
     periods_after_detectable: int | None = None   # overrun case: control periods from the 5th overrun to FAULT
+    condition_arose: bool | None = None   # rule-based kinds: False = the detectable condition never arose
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -196,12 +198,31 @@ def stuck_rule_time(path: Path, t0_ns: int, after_s: float, body_weight_n: float
     return None
 
 
+def vent_rule_time(path: Path, t0_ns: int, after_s: float) -> float | None:
+    """When the actuator-vent rule (device.plausibility) first holds on the logged commands and forces."""
+    from device.logging import read_log
+    from device.plausibility import ActuatorVentDetector
+
+    det = ActuatorVentDetector()
+    force = None
+    last = (0.0, 0)
+    for topic, t, m in read_log(path, topics={"/sensors", "/action"}):
+        if topic == "/sensors":
+            force = m.get("cable_force")
+            continue
+        ts = (t - t0_ns) * 1e-9
+        if force is not None and det.update(t, last[0], last[1], force) is not None and ts >= after_s:
+            return ts
+        last = (m["command"], m["valve"])
+    return None
+
+
 # ----------------------------------------------------------------------------- one lockstep case
-def _device_parts(out: Path, kind: str, repeat: int):
+def _device_parts(out: Path, kind: str, repeat: int, policy: str | None = None):
     from device.policy import file_sha256
     from hil_sim.demo import UNTRAINED_POLICY, _peek_device_config, resolve_policy
 
-    src, _ = resolve_policy(None, _peek_device_config())
+    src, _ = resolve_policy(policy, _peek_device_config())
     src = Path(src or UNTRAINED_POLICY)
     policy = out / f"{kind}-{repeat}.policy.onnx"
     shutil.copy(src, policy)
@@ -235,7 +256,7 @@ def run_lockstep_case(kind: str, out: Path, opts: MatrixOptions, repeat: int = 0
     t_clear = t_inj + fault_s
     t_reset = t_clear + opts.hold_s
     t_end = t_reset + opts.tail_s
-    policy, sha = _device_parts(out, kind, repeat)
+    policy, sha = _device_parts(out, kind, repeat, opts.policy)
     plant, _ = make_plant("playback", hil, opts.severity_pct, opts.seed + repeat)
     transport = dataclasses.replace(hil.bus, channel=f"faultmatrix-{kind}-{uuid.uuid4().hex[:8]}")
     sim_bus = open_bus(transport, None)
@@ -311,6 +332,11 @@ def run_lockstep_case(kind: str, out: Path, opts: MatrixOptions, repeat: int = 0
     if kind == "stuck_sensor":
         res.detectable_t = stuck_rule_time(log_path, t0_ns=clock.start_ns, after_s=res.injected_t,
                                            body_weight_n=ctl.calibration.body_weight_n)
+    elif kind == "actuator_stuck":
+        res.detectable_t = vent_rule_time(log_path, t0_ns=clock.start_ns, after_s=res.injected_t)
+        res.condition_arose = res.detectable_t is not None
+        if not res.condition_arose:
+            res.notes.append("the valve stuck with (almost) no pressure: no cable force, nothing to detect")
     _finish(res, ctl, t0, summary, log_path, State)
     return res
 
@@ -407,7 +433,7 @@ def _overrun_once(out: Path, opts: MatrixOptions, repeat: int) -> CaseResult:
     t_clear, duration = t_inj + opts.fault_s, None
     t_reset = t_clear + opts.hold_s
     duration = t_reset + opts.tail_s
-    policy, sha = _device_parts(out, kind, repeat)
+    policy, sha = _device_parts(out, kind, repeat, opts.policy)
     plant, _ = make_plant("playback", hil, opts.severity_pct, opts.seed + repeat)
     transport = dataclasses.replace(hil.bus, channel=f"faultmatrix-{kind}-{uuid.uuid4().hex[:8]}")
     sim_bus = open_bus(transport, None)
@@ -501,12 +527,27 @@ def summarise(cases: list[CaseResult]) -> dict[str, dict]:
     for c in cases:
         by.setdefault(c.kind, []).append(c.as_dict())
     out = {}
-    for kind, rows in by.items():
+    for kind, all_rows in by.items():
+        rows = [r for r in all_rows if r.get("condition_arose") is not False] or all_rows[:0]
+        if not rows:
+            out[kind] = {"runs": len(all_rows), "runs_evaluated": 0, "detected": False, "safe_by": [],
+                         "detectable_after_ms": None, "time_to_safe_ms_max": None,
+                         "safe_after_detectable_ms_max": None, "within_one_period": False, "latched": False,
+                         "recovers_only_after_reset": False, "recovery_expected": kind not in NO_RECOVERY,
+                         "reason_logged": False, "reason": None,
+                         "frames_received": sum(r["frames_received"] for r in all_rows),
+                         "frames_logged": sum(r["frames_logged_mcap"] for r in all_rows),
+                         "frames_dropped": sum(r["frames_dropped"] for r in all_rows),
+                         "log_complete": all(r["log_complete"] for r in all_rows),
+                         "crashes": [r["crashed"] for r in all_rows if r["crashed"]]}
+            continue
+
         def worst(key, rows=rows):
             v = [r[key] for r in rows if r[key] is not None]
             return max(v) if len(v) == len(rows) else None
         out[kind] = {
-            "runs": len(rows),
+            "runs": len(all_rows),
+            "runs_evaluated": len(rows),
             "detected": all(r["device_safe_t"] is not None or r["mcu_vented_t"] is not None for r in rows),
             "safe_by": sorted({r["safe_by"] for r in rows if r["safe_by"]}),
             "detectable_after_ms": worst("detectable_after_ms"),
@@ -518,11 +559,12 @@ def summarise(cases: list[CaseResult]) -> dict[str, dict]:
             "recovery_expected": kind not in NO_RECOVERY,
             "reason_logged": all(r["reason_logged"] for r in rows),
             "reason": rows[0]["logged_reason"] or rows[0]["reason"],
-            "frames_received": sum(r["frames_received"] for r in rows),
-            "frames_logged": sum(r["frames_logged_mcap"] for r in rows),
-            "frames_dropped": sum(r["frames_dropped"] for r in rows),
-            "log_complete": all(r["log_complete"] for r in rows),
-            "crashes": [r["crashed"] for r in rows if r["crashed"]] + [e for r in rows for e in r["internal_errors"]],
+            "frames_received": sum(r["frames_received"] for r in all_rows),
+            "frames_logged": sum(r["frames_logged_mcap"] for r in all_rows),
+            "frames_dropped": sum(r["frames_dropped"] for r in all_rows),
+            "log_complete": all(r["log_complete"] for r in all_rows),
+            "crashes": [r["crashed"] for r in all_rows if r["crashed"]]
+            + [e for r in all_rows for e in r["internal_errors"]],
         }
     return out
 
@@ -543,6 +585,8 @@ def markdown_table(report: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for kind, k in report["kinds"].items():
+        if k.get("runs_evaluated", k["runs"]) < k["runs"]:
+            kind = f"{kind} ({k['runs_evaluated']} of {k['runs']} runs: in the others the condition never arose)"
         if not k["detected"]:
             lines.append(f"| {kind} | not detectable | never | – | **no** | – | – | – | – | "
                          f"{k['frames_received']} = {k['frames_logged']} | not detected by device or MCU |")

@@ -213,3 +213,19 @@ def test_matrix_mcu_reset_recovers_right_after_the_reset_late_in_a_run(tmp_path)
 
     res = run_lockstep_case("mcu_reset", tmp_path, MatrixOptions(t_inject_s=1.3, hold_s=0.1, tail_s=0.3))
     assert res.latched and res.recovered_t is not None and res.recovered_t - res.reset_t < 0.02
+
+
+def test_actuator_vent_rule():
+    from device.plausibility import ActuatorVentDetector
+
+    d = ActuatorVentDetector(max_vented_force_n=100.0, window_s=0.3, off_command=0.05)
+    ms = 1_000_000
+    assert all(d.update(k * ms, 0.8, 1, 450.0) is None for k in range(500))           # driving: force is fine
+    # the command drops: the force decays within the window (a working valve)
+    assert all(d.update((500 + k) * ms, 0.0, 1, 450.0 * 0.98 ** k) is None for k in range(600))
+    # drive again, then off with the force held (stuck open): stuck once 300 ms have passed
+    d.update(1200 * ms, 0.8, 1, 450.0)
+    out = [d.update((1201 + k) * ms, 0.01, 1, 440.0) for k in range(400)]
+    first = next(i for i, r in enumerate(out) if r is not None)
+    assert 299 <= first <= 301 and "not venting" in out[first]
+    assert d.update(1700 * ms, 0.5, 1, 440.0) is None                                  # commanded again: cleared

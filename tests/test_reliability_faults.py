@@ -14,8 +14,9 @@ import pytest
 
 from hil_sim.fault_matrix import ALL_KINDS, NO_RECOVERY, MatrixOptions, run_matrix
 
-#: A fault that leaves every frame valid and plausible: no device-side check sees it (yet).
-UNDETECTED = {"actuator_stuck"}
+#: Rule-based kinds whose condition may not arise in a given run (a valve stuck while vented pulls
+#: nothing: there is nothing to detect); the full matrix injects at 5 gait phases.
+MAY_NOT_ARISE = {"actuator_stuck"}
 
 
 @pytest.fixture(scope="module")
@@ -35,12 +36,14 @@ def test_report_files_and_every_kind(report, capsys):
     with capsys.disabled():
         print("\n" + md)
     for kind in ALL_KINDS:
-        assert f"| {kind} |" in md
+        assert f"| {kind} " in md
 
 
-@pytest.mark.parametrize("kind", [k for k in ALL_KINDS if k not in UNDETECTED])
+@pytest.mark.parametrize("kind", ALL_KINDS)
 def test_fault_kind(report, kind):
     k = report["kinds"][kind]
+    if kind in MAY_NOT_ARISE and k["runs_evaluated"] == 0:
+        pytest.skip(f"{kind}: the detectable condition never arose in this run (see the full matrix)")
     if kind == "overrun_burst":
         case = next(c for c in report["cases"] if c["kind"] == kind)
         if any("before injection" in n for n in case["notes"]):
@@ -66,7 +69,17 @@ def test_disk_full_log_keeps_the_reason_and_its_footer(report):
     assert case["log_complete"] and case["frames_dropped"] > 0
 
 
-@pytest.mark.parametrize("kind", sorted(UNDETECTED))
-@pytest.mark.xfail(strict=True, reason="the valve holds its state; no valve-position feedback or command-vs-force check on the device yet")
-def test_undetected_kinds(report, kind):
-    assert report["kinds"][kind]["detected"]
+def test_actuator_stuck_pressurised_is_caught(tmp_path):
+    """The valve sticks while the actuator pulls: the first gait phase (of the full matrix's five) where
+    that happens must end in the latched safe state with the reason logged, and recover after reset."""
+    from hil_sim.fault_matrix import run_lockstep_case
+
+    for k in range(5):
+        res = run_lockstep_case("actuator_stuck", tmp_path, MatrixOptions(hold_s=0.2, tail_s=0.5), repeat=k)
+        if res.condition_arose:
+            break
+    else:
+        pytest.skip("the policy never pulled at the five injection phases: nothing to detect")
+    d = res.as_dict()
+    assert d["within_one_period"] and d["latched"] and d["recovers_only_after_reset"] and d["reason_logged"]
+    assert d["logged_reason"].startswith("actuator not venting")
