@@ -245,3 +245,26 @@ def test_stage2_episodes_do_not_depend_on_the_previous_one():
     used.reset(seed=0)
     again = [used.step([0.0])[0] for _ in range(150)]
     assert np.array_equal(np.array(ref), np.array(again))
+
+
+def test_stage2_init_from_warm_starts_a_new_run(tmp_path):
+    import torch
+    from stable_baselines3 import SAC
+
+    from training.train import train
+
+    p = _tiny_config(tmp_path, "stage2")
+    src = train(load_config(p), p, total_steps=120)
+    (tmp_path / "ft").mkdir()
+    (tmp_path / "bad").mkdir()
+    p2 = _tiny_config(tmp_path / "ft", "stage2", init_from=str(src))
+    cfg2 = load_config(p2, {"soleus_weakness_pct": 75.0})
+    assert cfg2.init_from == str(src)
+    out = train(cfg2, p2, total_steps=10)                      # < learning_starts: no gradient step yet
+    a, b = SAC.load(src, device="cpu"), SAC.load(out, device="cpu")
+    assert b.num_timesteps < 50 < a.num_timesteps               # a new run (fresh counter), below learning_starts
+    for (k, va), (_k, vb) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
+        assert torch.equal(va, vb), k
+    bad = _tiny_config(tmp_path / "bad", "stage2", init_from=str(tmp_path / "none.zip"))
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        train(load_config(bad), bad, total_steps=10)

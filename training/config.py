@@ -66,6 +66,7 @@ class RunConfig:
     bc: dict[str, Any] = field(default_factory=dict)        # Stage 1 fast path: behaviour cloning
     anneal_residual_steps: int = 0                           # residual_scale 1 -> 0 over these steps
     source_sha256: str = ""
+    init_from: str = ""          # warm start: SB3 .zip whose weights seed a NEW run (fresh buffer, step 0)
 
 
 def _build(cls, data: dict, where: str):

@@ -136,6 +136,10 @@ def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: in
         reset = False
     else:
         model = build_sac(cfg, env)
+        if cfg.init_from:                     # e.g. fine-tune the moderate policy on another severity
+            if not Path(cfg.init_from).is_file():
+                raise FileNotFoundError(f"init_from {cfg.init_from} not found")
+            model.set_parameters(cfg.init_from, exact_match=True, device="cpu")
         if cfg.stage == "stage1" and cfg.bc:
             info = behaviour_clone(model, cfg, env.unwrapped)
             (run / "bc.json").write_text(__import__("json").dumps(info))
