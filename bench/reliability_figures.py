@@ -28,6 +28,9 @@ def fault_matrix_figure(report: dict, path: Path) -> Path:
         rows = [c for c in report["cases"] if c["kind"] == kind]
         for c in rows:
             tts, det = c["time_to_safe_ms"], c["detectable_after_ms"]
+            if c.get("condition_arose") is False:     # e.g. a valve stuck while vented: nothing to detect
+                ax.plot([500], [i], marker="s", color="lightgray", ms=7)
+                continue
             if tts is None:
                 ax.plot([500], [i], marker="x", color="tab:red", ms=9)
                 continue
@@ -39,7 +42,7 @@ def fault_matrix_figure(report: dict, path: Path) -> Path:
     ax.set_xscale("log")
     ax.set_xlim(0.25, 700)
     ax.set_xlabel("ms after injection (log scale; 0 drawn at 0.3)")
-    ax.set_title("Fault matrix: safe state (o, each run) vs detectable (|); x = never")
+    ax.set_title("Fault matrix: safe state (o, each run) vs detectable (|); x = never; grey = nothing to detect")
     ax.grid(True, axis="x", which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
