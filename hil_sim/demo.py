@@ -123,6 +123,8 @@ def load_hil_config(path: str | Path | None = None) -> HilConfig:
         doc = yaml.safe_load(p.read_text())
     except OSError as exc:
         raise DemoError(f"cannot read HIL config {p}: {exc.strerror}; pass --hil-config with an existing file") from None
+    except UnicodeDecodeError as exc:
+        raise DemoError(f"HIL config {p} is not UTF-8 text (byte {exc.start}); save it as UTF-8 YAML") from None
     except yaml.YAMLError as exc:
         raise DemoError(f"HIL config {p} is not valid YAML: {exc}") from None
     return hil_config_from_dict(doc)

@@ -53,3 +53,12 @@ def test_bad_inputs_fail_with_a_clear_message(tmp_path, capsys):
         hil_config_from_dict({"mcu": {"rate": 5}})
     with pytest.raises(DemoError, match="plant.kind"):
         hil_config_from_dict({"plant": {"kind": "opensim"}})
+
+
+def test_hil_config_that_is_not_utf8_is_a_clear_error(tmp_path):
+    from hil_sim.demo import load_hil_config
+
+    bad = tmp_path / "hil.yaml"
+    bad.write_bytes(b"seed: 0\nmcu: {rate_hz: \xff\xfe}\n")
+    with pytest.raises(DemoError, match="not UTF-8"):
+        load_hil_config(bad)
