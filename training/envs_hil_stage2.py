@@ -203,3 +203,44 @@ class HilStage2Env(gym.Env):
                 "residual": np.zeros(3)}
         obs = self._observe()
         return obs, float(reward), fallen, self.steps >= self.max_steps, info
+
+
+def multi_start_rmse(policy_paths, severity: float, seeds=(11, 12, 13, 14), seconds: float = 6.0,
+                     config: str = "training/configs/stage2_hil.yaml") -> dict:
+    """Right-ankle RMSE (deg) to the reference from several random initial phases (reset seeds), each
+    `seconds` long, without assistance ("none") and with each ONNX/zip policy: a less start-dependent
+    figure than the single phase-0 run of `afo-train eval` (the walk is chaotic: float32 vs float64
+    policies give RMSEs 0.1-0.2 deg apart over 10 s)."""
+    import dataclasses
+
+    from training.config import load_config
+    from training.evaluate import load_policy
+
+    cfg = dataclasses.replace(load_config(config).env, soleus_weakness_pct=float(severity), max_episode_s=seconds)
+    env = HilStage2Env(cfg)
+    out: dict = {"omega_pct": float(severity), "seeds": list(seeds), "seconds": seconds}
+    for name in ["none", *map(str, policy_paths)]:
+        pol = None if name == "none" else load_policy(name)
+        per = []
+        for seed in seeds:
+            o, _ = env.reset(seed=seed)
+            err = []
+            for _ in range(int(round(seconds / cfg.control_dt))):
+                o, _r, term, trunc, _i = env.step(pol(o) if pol is not None else np.zeros(1))
+                err.append(env.plant.data.qpos[env._aq] - env.human.ankle_reference(env.t)[0])
+                if term or trunc:
+                    break
+            per.append(round(float(np.degrees(np.sqrt(np.mean(np.square(err))))), 3))
+        out[name] = {"mean_rmse_deg": round(float(np.mean(per)), 3), "per_start_rmse_deg": per}
+    return out
+
+
+if __name__ == "__main__":
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description="multi-start ankle RMSE on the HIL Stage 2 env")
+    ap.add_argument("--severity", type=float, required=True)
+    ap.add_argument("policies", nargs="*")
+    a = ap.parse_args()
+    print(json.dumps(multi_start_rmse(a.policies, a.severity)))
