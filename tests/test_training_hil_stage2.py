@@ -116,3 +116,18 @@ def _zero_policy(path):
 
 def test_env_config_default_is_still_the_standin():
     assert EnvConfig().physics == "standin"
+
+
+def test_sac_smoke_run_on_the_hil_env(tmp_path):
+    """A few hundred SAC steps with the HIL config: checkpoint written, resume adds steps."""
+    from training.train import latest_checkpoint, train
+
+    cfg = load_config(CONFIG)
+    cfg = dataclasses.replace(cfg, total_steps=200, checkpoint_every=100, run_dir=str(tmp_path / "run"),
+                              sac=dataclasses.replace(cfg.sac, learning_starts=64, batch_size=32),
+                              env=dataclasses.replace(cfg.env, max_episode_s=0.3))
+    final = train(cfg, CONFIG)
+    first = latest_checkpoint(cfg.run_dir)[1]
+    assert final.is_file() and 200 <= first < 200 + 32          # SB3 rounds up to whole train_freq rollouts
+    train(cfg, CONFIG, total_steps=300)
+    assert 300 <= latest_checkpoint(cfg.run_dir)[1] < 300 + 32
