@@ -10,8 +10,8 @@ bus:                              # passed to can.Bus(interface=, channel=, bitr
   kwargs: {}                      # extra interface options, e.g. {receive_own_messages: false}
 
 policy:
-  path: policies/orthosis_w87.5.onnx   # trained Stage 2 orthosis policy, moderate (87.5 % soleus weakness)
-  sha256: 52768eeaa6ec24a558999c0d59b92bb914167f8cf6e7cca7381af9579f924dc7   # pins the artifact
+  path: policies/orthosis_hil_w87.5.onnx   # Stage 2 orthosis policy, moderate (87.5 % soleus weakness), trained on the HIL plant
+  sha256: ea3f79b5c115cf9fabec631b5771bf1e1a1b7a6c372035f1e2fd3b6f52042636   # pins the artifact
   control_period_s: 0.005         # trained period (artifact checked, 5 %); the policy runs at it, action held
 
 calibration:
