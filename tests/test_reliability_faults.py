@@ -9,6 +9,7 @@ read back from the MCAP file with the mcap library, every received frame logged 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -74,12 +75,16 @@ def test_actuator_stuck_pressurised_is_caught(tmp_path):
     that happens must end in the latched safe state with the reason logged, and recover after reset."""
     from hil_sim.fault_matrix import run_lockstep_case
 
+    # a policy that pulls through most of the cycle (the stand-in-trained moderate one), so the valve
+    # sticks pressurised; the shipped default pulls rarely and may never give the condition
+    pulling = str(Path(__file__).resolve().parents[1] / "device" / "policies" / "orthosis_w87.5.onnx")
     for k in range(5):
-        res = run_lockstep_case("actuator_stuck", tmp_path, MatrixOptions(hold_s=0.2, tail_s=0.5), repeat=k)
+        res = run_lockstep_case("actuator_stuck", tmp_path,
+                                MatrixOptions(hold_s=0.2, tail_s=0.5, policy=pulling), repeat=k)
         if res.condition_arose:
             break
     else:
-        pytest.skip("the policy never pulled at the five injection phases: nothing to detect")
+        pytest.fail("the pulling policy never pulled at the five injection phases: nothing was detectable")
     d = res.as_dict()
     assert d["within_one_period"] and d["latched"] and d["recovers_only_after_reset"] and d["reason_logged"]
     assert d["logged_reason"].startswith("actuator not venting")
