@@ -83,7 +83,7 @@ def _percentiles(values: np.ndarray) -> dict:
     return {"p50": float(p50), "p99": float(p99), "p99.9": float(p999), "max": float(values.max())}
 
 
-def controller_run(rate_hz: float, seconds: float, log_dir: Path | None) -> dict:
+def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts."""
     channel = f"bench-{uuid.uuid4().hex}"
@@ -96,6 +96,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None) -> dict
             # the benchmark must run to the end to measure: faults on timing would stop assistance,
             # not the loop, but keep the gait going for the whole run
             "safety": {"overrun_burst": 10**6},
+            **({"realtime": {"spin_us": spin_us}} if spin_us is not None else {}),
         },
         ROOT,
     )
@@ -218,6 +219,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="5 s per measurement instead of 60 s")
     ap.add_argument("--seconds", type=float, default=None, help="seconds per measurement (default 60)")
     ap.add_argument("--rates", default="500,1000", help="comma-separated loop rates, Hz")
+    ap.add_argument("--spin-margin-us", type=float, default=None,
+                    help="dedicated-core mode: busy-wait the whole period except this many us "
+                         "(realtime.spin_us = period - margin; default: the shipped config's spin_us)")
     args = ap.parse_args(argv)
     seconds = args.seconds if args.seconds is not None else (5.0 if args.quick else 60.0)
     rates = [float(r) for r in args.rates.split(",")]
@@ -237,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
             if kind == "spin":
                 r = spin_floor(rate, seconds)
             else:
-                r = controller_run(rate, seconds, Path(td) if kind == "controller" else None)
+                spin = None if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
+                r = controller_run(rate, seconds, Path(td) if kind == "controller" else None, spin)
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
@@ -248,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     vbus = virtual_bus_us()
     out = {"bench": "controller", "seconds_per_measurement": seconds, "python": platform.python_version(),
            "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
-           "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {}}
+           "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {},
+           "spin_margin_us": args.spin_margin_us}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]
         c = r["controller"]

@@ -594,8 +594,13 @@ class Controller:
         stop_deadline: Optional[int] = None
         stats = self.stats
         n = 0
+        # the MCAP writer works while this thread sleeps or spins, and stops 100 us before each deadline
+        window = getattr(self.logger, "write_window", None) if clock is time.monotonic_ns else None
+        guard_ns = 100_000
         try:
             while True:
+                if window is not None:
+                    window(pacer.next_deadline() - guard_ns)
                 if cycles is not None and n >= cycles:
                     self.request_stop()
                 wake = pacer.wait()
@@ -628,6 +633,8 @@ class Controller:
         except BaseException as exc:  # noqa: BLE001 - KeyboardInterrupt etc.: still end vented
             self.safety.fault(clock(), f"loop interrupted: {type(exc).__name__}: {exc}")
         finally:
+            if window is not None:
+                window(None)
             self._final_safe_frames()
         return self.summary(pacer.missed)
 

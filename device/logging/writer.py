@@ -237,6 +237,9 @@ class McapLogger:
         self._stop = threading.Event()
         self._idle = threading.Event()
         self._flush_request = threading.Event()
+        # write window (see `write_window`): None = write whenever there is work
+        self._window_end: Optional[int] = None
+        self._window_open = threading.Event()
         self._chunk_age = max_chunk_age_s
         self._poll = poll_s
         self._yield_ns = int(yield_after_us * 1000)
@@ -324,9 +327,19 @@ class McapLogger:
         self._flush_request.set()
         return self._idle.wait(timeout)
 
+    def write_window(self, until_ns: Optional[int]) -> None:
+        """Let the writer thread work only until `until_ns` (`time.monotonic_ns` clock), then wait for
+        the next window; None lifts the restriction. The paced control loop opens a window each time
+        it goes to sleep and closes it before its next wake-up, so the writer's Python work (JSON, MCAP
+        records) never competes with `step()` for the GIL. A writer kept out for 50 ms writes anyway
+        (the log must not fall behind when the loop stalls)."""
+        self._window_end = until_ns
+        self._window_open.set()
+
     def close(self, timeout: float = 10.0) -> LogStats:
         """Stop accepting, write what is queued, finish the MCAP file (summary, footer). Idempotent."""
         if not self._closed:
+            self.write_window(None)
             self._closed = True
             self._stop.set()
             self._thread.join(timeout)
@@ -410,13 +423,30 @@ class McapLogger:
         self._pending = 0
         self._chunk_opened = 0.0
         try:
+            mono = time.monotonic_ns
+            window = self._window_open
             while True:
                 t_yield = clock()
+                forced_until = 0
                 while q:
+                    end = self._window_end
+                    if end is not None and mono() >= end and clock() >= forced_until:
+                        window.clear()
+                        if self._window_end is not None and mono() >= self._window_end:
+                            # outside the window: no GIL until it opens; kept out 50 ms: write a slice
+                            if not window.wait(0.05):
+                                forced_until = clock() + slice_ns
+                        t_yield = clock()
+                        continue
                     self._write_one(*pop())
                     if clock() - t_yield >= slice_ns:
                         time.sleep(0)  # give the GIL back to the control thread
                         t_yield = clock()
+                end = self._window_end
+                if end is not None and mono() >= end and not self._flush_request.is_set() and not self._stop.is_set():
+                    window.clear()
+                    if window.wait(0.05) or not self._pending:
+                        continue             # (a chunk kept waiting 50 ms may close below)
                 if self._pending and time.monotonic() - self._chunk_opened >= self._chunk_age:
                     self._close_chunk()
                 if self._flush_request.is_set() and not q:
