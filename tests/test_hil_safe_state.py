@@ -1,11 +1,11 @@
 """Every injected fault kind ends in the safe state (command 0, vented) within one control period of
 the moment it becomes detectable; prints the table fault -> time to safe state."""
 
-import math
 
 import pytest
 
 from hil_sim.demo import _peek_device_config, load_hil_config, resolve_policy, run_pass
+from hil_sim.fault_matrix import detectable_after_s
 
 T_INJECT = 0.3
 DURATION = 0.6
@@ -15,27 +15,6 @@ DURATION = 0.6
 def setup():
     cfg = _peek_device_config()
     return load_hil_config(), resolve_policy(None, cfg)[0], cfg
-
-
-def detection_bounds(cfg, hil):
-    """Latest time (s after injection) by which each fault is detectable by the device or the MCU."""
-    mcu_dt = 1.0 / hil.mcu.rate_hz
-    s = cfg.safety
-    frames_per_sample = 5
-    e2e = math.ceil((s.e2e_error_budget + 1) / frames_per_sample) * mcu_dt
-    return {
-        "drop": s.stale_timeout_s + mcu_dt,
-        "delay": s.stale_timeout_s + mcu_dt,
-        "bus_off": s.stale_timeout_s + mcu_dt,
-        "duplicate": e2e,
-        "reorder": e2e + mcu_dt,
-        "bad_crc": e2e,
-        "counter_jump": e2e,
-        "saturated_sensor": mcu_dt,
-        "nan_code": mcu_dt,
-        "mcu_reset": 0.0,                                     # the MCU vents as it reboots
-        "heartbeat_loss": hil.mcu.heartbeat_timeout_s + 0.010 + mcu_dt,   # PC heartbeat every 10 ms
-    }
 
 
 FAULTS = {
@@ -61,7 +40,7 @@ def test_each_fault_kind_reaches_the_safe_state(setup, tmp_path, capsys):
     hil, policy, cfg = setup
     hil = type(hil)(**{**hil.__dict__, "auto_reset_s": 0.0})
     period = 1.0 / cfg.rate_hz
-    bounds = detection_bounds(cfg, hil)
+    bounds = {k: detectable_after_s(k, cfg, hil, FAULTS[k]) for k in FAULTS}
     rows = []
     for kind, params in FAULTS.items():
         spec = {"kind": kind, "at": T_INJECT, "duration_s": 0.1, **params}
