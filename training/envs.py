@@ -22,7 +22,12 @@ import numpy as np
 from hil_sim.drivers import TrackingDriver, TrackingGains, ground_alignment, ground_height_profile
 from hil_sim.reference import COORDINATES, ReferenceGait
 from training.config import EnvConfig
-from training.observations import HUMAN_ANGLE_JOINTS, human_observation, orthosis_observation
+from training.observations import (
+    HUMAN_ANGLE_JOINTS,
+    delayed_observation,
+    human_observation,
+    orthosis_observation,
+)
 from training.rewards import HumanRewardWeights, OrthosisRewardWeights, human_reward, orthosis_reward
 from training.sim_adapter import HUMAN_JOINTS, OrthosisParams, Sim, SimConfig
 
@@ -177,12 +182,7 @@ class Stage2Env(_Base):
                                     s.body_weight_n)
 
     def _observe(self) -> np.ndarray:
-        o = np.nan_to_num(self.true_observation(), nan=0.0, posinf=0.0, neginf=0.0)
-        self._obs_buf.append(o)
-        out = self._obs_buf[0].copy()
-        if self.mask is not None:
-            out = out * self.mask
-        return out
+        return delayed_observation(self._obs_buf, self.true_observation(), self.mask)
 
     def reset(self, *, seed: int | None = None, options=None):
         super().reset(seed=seed)

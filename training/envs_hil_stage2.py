@@ -28,7 +28,7 @@ import numpy as np
 
 from hil_sim.drivers import CoordinateMap
 from training.config import EnvConfig
-from training.observations import orthosis_observation
+from training.observations import delayed_observation, orthosis_observation
 from training.rewards import OrthosisRewardWeights, orthosis_reward
 
 PLANT_DESCRIPTION = ("hil_sim.physics_plant.MujocoPlant (Hunt-Crossley feet, orthosis with EFM cuff, pneumatic "
@@ -152,12 +152,7 @@ class HilStage2Env(gym.Env):
                                     g[0], g[1], self.body_weight_n)
 
     def _observe(self) -> np.ndarray:
-        o = np.nan_to_num(self.true_observation(), nan=0.0, posinf=0.0, neginf=0.0)
-        self._obs_buf.append(o)
-        out = self._obs_buf[0].copy()
-        if self.mask is not None:
-            out = out * self.mask
-        return out
+        return delayed_observation(self._obs_buf, self.true_observation(), self.mask)
 
     def phri_bw(self) -> tuple[float, float]:
         return self.plant.phri_bw()

@@ -32,3 +32,12 @@ def orthosis_observation(ankle: float, ankle_v: float, orth: float, orth_v: floa
     bw = float(body_weight_n)
     return np.array([ankle, ankle_v, orth, orth_v, grf_r[1] / bw, grf_r[0] / bw, grf_l[1] / bw, grf_l[0] / bw],
                     dtype=np.float32)
+
+
+def delayed_observation(buffer, observation: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Observation delay line: append `observation` (NaN/inf -> 0) to `buffer` (a deque whose maxlen is
+    delay steps + 1) and return a copy of its oldest entry, multiplied by `mask` if given (the
+    observation-masking relevance analysis)."""
+    buffer.append(np.nan_to_num(observation, nan=0.0, posinf=0.0, neginf=0.0))
+    out = buffer[0].copy()
+    return out if mask is None else out * mask
