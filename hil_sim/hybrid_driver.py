@@ -154,17 +154,13 @@ class AnkleMuscleDriver(SpringTrackingDriver):
 
     def ankle_reference(self, t: float) -> tuple[float, float, float]:
         """(angle rad, velocity rad/s, mass-scaled ID moment N*m) of the right ankle at t (1 ms table)."""
-        x = (t % self._period) / self._period * self._n
-        i = min(int(x), self._n - 1)
-        f = x - i
+        i, f = self._table_index(t)
         r = self._ank_tab[i] * (1.0 - f) + self._ank_tab[i + 1] * f
         return float(r[0]), float(r[1]), float(r[2])
 
     def _id_at(self, t: float) -> float:
         """Unscaled reference ID ankle moment at time t (table)."""
-        x = (t % self._period) / self._period * self._n
-        i = min(int(x), self._n - 1)
-        f = x - i
+        i, f = self._table_index(t)
         return float(self._ank_tab[i, 2] * (1.0 - f) + self._ank_tab[i + 1, 2] * f) / self._mass_scale
 
     def _ankle_reference_exact(self, t: float) -> tuple[float, float, float]:
@@ -190,9 +186,7 @@ class AnkleMuscleDriver(SpringTrackingDriver):
         return arm * gain, arm * bias
 
     def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
-        x = (t % self._period) / self._period * self._n
-        i = min(int(x), self._n - 1)
-        f = x - i
+        i, f = self._table_index(t)
         q = self._tab[i] * (1.0 - f) + self._tab[i + 1] * f
         q[self._k_tx] += self.ground_speed * t
         model.qpos_spring[self._spring_qadr] = q[self._spring_cols]

@@ -140,10 +140,15 @@ class SpringTrackingDriver:
             model.jnt_stiffness[ty] = self.vertical_support
             model.dof_damping[model.jnt_dofadr[ty]] = 0.1 * self.vertical_support
 
-    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+    def _table_index(self, t: float) -> tuple[int, float]:
+        """(row i, fraction f) of time t in the periodic tables sampled at period / n: value =
+        tab[i] * (1 - f) + tab[i + 1] * f."""
         x = (t % self._period) / self._period * self._n
         i = min(int(x), self._n - 1)
-        f = x - i
+        return i, x - i
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        i, f = self._table_index(t)
         q = self._tab[i] * (1.0 - f) + self._tab[i + 1] * f
         q[self._k_tx] += self.ground_speed * t
         model.qpos_spring[self._qadr] = q
