@@ -17,8 +17,8 @@ in the field) plus the simulator's truth. The reference profiles are the simulat
 cycle of the unassisted pass (what the observations must match); the calibration sees only the logs.
 
 Imports ``hil_sim`` inside its functions (tests and the example only; ``afo-calibrate`` itself needs no
-simulator). ``run_hil_pass`` loads a calibration into the device by wrapping
-``hil_sim.demo.load_device_config`` for the pass (the demo has no calibration option).
+simulator). ``run_hil_pass`` loads a calibration into the device through ``hil_sim.demo.run_pass``'s
+``calibration_path`` (the option behind ``afo-hil demo --calibration FILE``).
 """
 
 from __future__ import annotations
@@ -161,25 +161,18 @@ def run_hil_pass(inj: HilInjection, out_dir: Path, name: str, assist: bool, dura
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     hil = demo.hil_config_from_dict(inj.hil_config(channel or f"afo-calib-hil-{inj.seed}"))
     specs = parse_faults(inj.fault_script()) if faults and inj.missed_steps else []
-    original = demo.load_device_config
 
-    def device_config(*args, **kwargs):
-        cfg = original(*args, **kwargs)
-        if calibration_path is not None:
-            cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(cfg.calibration, path=calibration_path))
-        if inj.left_insole:
-            frames = tuple(cfg.sensors.required_frames) + ("FSR_LEFT",)
-            cfg = dataclasses.replace(cfg, sensors=dataclasses.replace(cfg.sensors, left_grf="fsr",
-                                                                       required_frames=frames))
-        return cfg
+    def left_insole(cfg):
+        if not inj.left_insole:
+            return cfg
+        frames = tuple(cfg.sensors.required_frames) + ("FSR_LEFT",)
+        return dataclasses.replace(cfg, sensors=dataclasses.replace(cfg.sensors, left_grf="fsr",
+                                                                   required_frames=frames))
 
-    demo.load_device_config = device_config
-    try:
-        return demo.run_pass(name, duration_s=duration_s, hil=hil, severity_pct=inj.severity_pct, policy_path=None,
-                             faults=specs, mode="lockstep", plant_kind="playback", assist=assist,
-                             log_path=Path(out_dir) / f"{name}.mcap", seed=inj.seed)
-    finally:
-        demo.load_device_config = original
+    return demo.run_pass(name, duration_s=duration_s, hil=hil, severity_pct=inj.severity_pct, policy_path=None,
+                         faults=specs, mode="lockstep", plant_kind="playback", assist=assist,
+                         log_path=Path(out_dir) / f"{name}.mcap", seed=inj.seed,
+                         calibration_path=calibration_path, configure=left_insole)
 
 
 def record_trial(inj: HilInjection, out_dir: str | Path, unassisted_s: float = 12.0,

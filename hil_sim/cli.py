@@ -2,6 +2,7 @@
 
     afo-hil demo  --duration S --out DIR [--severity 87.5] [--policy PATH] [--lockstep|--realtime]
                   [--faults FILE] [--plant auto|mujoco|playback] [--seed N] [--hil-config FILE]
+                  [--calibration FILE]
     afo-hil faultmatrix --out DIR [--repeats N] [--kinds a,b,...] [--policy PATH]
     afo-hil serve --bus virtual|remote|real [--channel NAME] [--port P] [--interface socketcan]
                   [--duration S] [--faults FILE]
@@ -41,7 +42,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     opts = DemoOptions(duration_s=args.duration, out_dir=Path(args.out), severity_pct=args.severity,
                        policy=args.policy, mode="realtime" if args.realtime else "lockstep",
                        faults=args.faults, plant=args.plant, seed=args.seed, hil_config=args.hil_config,
-                       unassisted=not args.no_baseline)
+                       unassisted=not args.no_baseline, calibration=args.calibration)
     try:
         s = run_demo(opts)
     except (DemoError, FaultScriptError, PacingError, TransportError, SetupError) as exc:
@@ -55,11 +56,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"ankle RMSE {s['ankle_rmse_deg']:.2f} deg assisted"
           + (f", {unassisted:.2f} deg unassisted" if unassisted is not None else "")
           + f"; peak pHRI {s['peak_phri_bw']:.3f} BW")
+    err = s.get("observation_rms_error") or {}
+    if err:
+        from hil_sim.demo import TRUTH_CHANNELS
+
+        parts = [f"{k} {err[k]:.4f} {u}" for k, u in TRUTH_CHANNELS.items() if k in err]
+        print(f"observations vs simulator truth (RMS, {'calibrated: ' + str(s['calibration']) if s['calibration'] else 'uncalibrated'}): "
+              + ", ".join(parts))
     for f in s["faults"]:
         tts = f["time_to_safe_s"]
         print(f"fault {f['label']:<16} at {f['injected_t']:.3f} s -> safe "
               + ("never" if tts is None else f"after {tts * 1e3:.1f} ms"))
-    print(f"wrote {Path(args.out) / 'run.mcap'}, {Path(args.out) / 'summary.json'}, plots {len(s.get('plots', []))}")
+    logs = [Path(args.out) / n for n in ("run.mcap", "unassisted.mcap") if (Path(args.out) / n).is_file()]
+    print(f"wrote {', '.join(map(str, logs))}, {Path(args.out) / 'summary.json'}, plots {len(s.get('plots', []))}")
     dev = s["device"]
     unexpected = dev.get("final_state") == "FAULT" and not s["faults"]
     if unexpected:
@@ -155,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=None)
     d.add_argument("--hil-config", default=None, help="HIL YAML (default hil_sim/default_hil.yaml)")
     d.add_argument("--no-baseline", action="store_true", help="skip the unassisted baseline pass")
+    d.add_argument("--calibration", default=None, metavar="FILE",
+                   help="calibration YAML (from afo-calibrate) loaded into the device for this run")
     d.add_argument("--strict", action="store_true", help="exit 1 if the device faulted without an injected fault")
     d.set_defaults(func=cmd_demo)
     fm = sub.add_parser("faultmatrix", help="every fault kind vs the real controller: time to safe state, "

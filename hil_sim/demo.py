@@ -236,8 +236,9 @@ class RulePolicy:
 
 
 # ----------------------------------------------------------------------------- device construction
-def load_device_config(bus_dict: dict, policy_path: Path | None, log_dir: Path):
-    """The shipped device config with only the bus (and an explicit policy) overridden."""
+def load_device_config(bus_dict: dict, policy_path: Path | None, log_dir: Path,
+                       calibration_path: Path | None = None):
+    """The shipped device config with only the bus (and an explicit policy / calibration file) overridden."""
     from device.config import config_from_dict, load_config
 
     if DEFAULT_DEVICE_CONFIG.is_file():
@@ -252,7 +253,60 @@ def load_device_config(bus_dict: dict, policy_path: Path | None, log_dir: Path):
     cfg = dataclasses.replace(cfg, bus=bus, logging=dataclasses.replace(cfg.logging, dir=log_dir))
     if policy_path is not None and Path(cfg.policy.path) != policy_path:
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, path=policy_path, sha256=None))
+    if calibration_path is not None:
+        cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(cfg.calibration, path=Path(calibration_path)))
     return cfg
+
+
+def check_calibration_file(path: str | Path) -> Path:
+    """The calibration file as the device will load it, or DemoError naming the problem."""
+    from device.calibration import CalibrationFileError, load_calibration
+
+    p = Path(path)
+    if not p.is_file():
+        raise DemoError(f"--calibration {p}: no such file; write one with `afo-calibrate LOG.mcap -o {p.name}`")
+    try:
+        load_calibration(p)
+    except CalibrationFileError as exc:
+        raise DemoError(f"--calibration {p}: {exc}") from exc
+    return p.resolve()
+
+
+#: observation channels compared with the simulator's truth (`observation_error`), with their units
+TRUTH_CHANNELS = {"orthosis_angle": "rad", "grf_r_vertical": "BW"}
+
+
+def observation_error(log_path: Path, trace: dict[str, np.ndarray], t0_ns: int, settle_s: float = 1.0) -> dict:
+    """RMS error of the device's logged observations against the simulator's truth at the same instant.
+
+    Reads the device's ``/observation`` topic of ``log_path`` (times ``t_mono`` in ns, ``t0_ns`` = sim time
+    0) and compares ``orthosis_angle`` (rad; truth: the orthosis joint) and ``grf_r_vertical`` (BW; truth:
+    the right foot's vertical GRF over body weight), after ``settle_s`` of walking. Calibration errors of
+    the encoder and the insole show here; the filtered velocities and the derived channels are left out.
+    Returns {channel: rms, ..., "samples": n}; an empty dict when the log has no observations.
+    """
+    from device.logging.reader import read_log
+
+    ts, rows, names = [], [], None
+    for _topic, _t, m in read_log(log_path, topics={"/observation"}):
+        names = names or list(m["names"])
+        ts.append((m["t_mono"] - t0_ns) * 1e-9)
+        rows.append([np.nan if v is None else v for v in m["values"]])
+    if not rows or trace["t"].size < 2:
+        return {}
+    t = np.asarray(ts)
+    vals = np.asarray(rows, dtype=float)
+    keep = (t > settle_s) & (t <= trace["t"][-1])
+    truth = {"orthosis_angle": trace["orthosis_angle"], "grf_r_vertical": trace["grf_r_v"] / trace["body_weight"]}
+    out: dict = {}
+    for name in TRUTH_CHANNELS:
+        if name not in names:
+            continue
+        obs = vals[keep, names.index(name)]
+        ref = np.interp(t[keep], trace["t"], truth[name])
+        out[name] = float(np.sqrt(np.nanmean((obs - ref) ** 2))) if obs.size else float("nan")
+    out["samples"] = int(keep.sum())
+    return out
 
 
 class JsonMcapLogger:
@@ -301,7 +355,7 @@ class Trace:
     """Per-MCU-sample truth for metrics and plots (SI)."""
 
     COLUMNS = ("t", "phase", "ankle", "ankle_ref", "assist_torque", "cable_force", "cuff_fx", "cuff_fy",
-               "grf_r_v", "body_weight", "command")
+               "grf_r_v", "body_weight", "command", "orthosis_angle")
 
     def __init__(self, table: GaitTable, mcu: McuEmulator):
         self.table = table
@@ -317,7 +371,7 @@ class Trace:
         ref = self._ref[i] + (x - i) * (self._ref[i + 1] - self._ref[i])
         self.rows.append((t, truth.gait_phase, truth.ankle_angle_r, ref, truth.assist_torque, truth.cable_force,
                           truth.cuff_fx, truth.cuff_fy, truth.grf_r[1], truth.body_weight,
-                          self.mcu.command if self.mcu.valve else 0.0))
+                          self.mcu.command if self.mcu.valve else 0.0, truth.orthosis_angle))
 
     def array(self) -> dict[str, np.ndarray]:
         a = np.asarray(self.rows, dtype=float).reshape(-1, len(self.COLUMNS))
@@ -367,6 +421,7 @@ class PassResult:
     wall_s: float
     plant_name: str
     log_path: Path | None
+    t0_ns: int = 0                 # device clock (ns) at sim time 0
 
 
 _channel_seq = [0]
@@ -384,8 +439,13 @@ def _safe_time(transitions, t0_ns: int, after_s: float) -> float | None:
 
 def run_pass(name: str, *, duration_s: float, hil: HilConfig, severity_pct: float, policy_path: Path | None,
              faults: list[FaultSpec], mode: str, plant_kind: str, assist: bool, log_path: Path | None,
-             seed: int, progress=None, table: GaitTable | None = None) -> PassResult:
-    """One simulator + device run. The device's log goes to `log_path` (None: no log)."""
+             seed: int, progress=None, table: GaitTable | None = None, calibration_path: Path | None = None,
+             configure=None) -> PassResult:
+    """One simulator + device run. The device's log goes to `log_path` (None: no log).
+
+    ``calibration_path`` loads that calibration file into the device (its config's ``calibration.path``);
+    ``configure`` (DeviceConfig -> DeviceConfig) may change the device config further before it is built.
+    """
     from device.loop import build_controller
     from device.protocol import load_contract
 
@@ -408,7 +468,10 @@ def run_pass(name: str, *, duration_s: float, hil: HilConfig, severity_pct: floa
                       dataclasses.replace(hil.mcu, assist=assist), injector, contract=load_contract())
     trace = Trace(table, mcu)
     lock_clock = SimClock()
-    cfg = load_device_config(device_bus_dict(transport, url), policy_path, (log_path or Path(".")).parent)
+    cfg = load_device_config(device_bus_dict(transport, url), policy_path, (log_path or Path(".")).parent,
+                             calibration_path)
+    if configure is not None:
+        cfg = configure(cfg)
     logger = open_device_logger(log_path) if log_path is not None else None
     policy = RulePolicy() if policy_path is None else None
     ctl = None
@@ -442,7 +505,7 @@ def run_pass(name: str, *, duration_s: float, hil: HilConfig, severity_pct: floa
         faults=[r.to_dict() for r in injector.records],
         transitions=[{"t": (tr.t_ns - t0_ns) * 1e-9, "from": tr.from_state.name, "to": tr.to_state.name,
                       "reason": tr.reason} for tr in transitions],
-        wall_s=wall, plant_name=plant_name, log_path=log_path)
+        wall_s=wall, plant_name=plant_name, log_path=log_path, t0_ns=t0_ns)
 
 
 def _auto_reset(ctl, injector: FaultInjector, t: float, hil: HilConfig, done: set) -> None:
@@ -456,6 +519,18 @@ def _auto_reset(ctl, injector: FaultInjector, t: float, hil: HilConfig, done: se
                 and not injector.active:
             done.add(i)
             ctl.request_reset()
+
+
+def _log_backpressure(logger, max_pending: int = 8192) -> None:
+    """Lockstep runs faster than real time, so the device's log writer thread can fall behind its
+    never-blocking queue and drop messages; between lockstep chunks, wait for it once the backlog
+    exceeds ``max_pending`` messages (the paced real-time loop needs no such wait)."""
+    stats = getattr(logger, "stats", None)
+    if stats is None:
+        return
+    st = stats()
+    if sum(st.accepted.values()) - sum(st.written.values()) > max_pending:
+        logger.flush(timeout=30.0)
 
 
 def _run_lockstep(ctl, plant, mcu, clock, cfg, hil, duration_s, trace, injector, progress) -> None:
@@ -474,6 +549,7 @@ def _run_lockstep(ctl, plant, mcu, clock, cfg, hil, duration_s, trace, injector,
     while t < duration_s - 1e-9:
         t = min(duration_s, t + chunk)
         loop.advance(t)
+        _log_backpressure(ctl.logger)
         if progress is not None:
             progress(t)
     # Graceful end: fade out and vent, like `run()` does at its end.
@@ -526,6 +602,7 @@ class DemoOptions:
     hil_config: str | None = None
     unassisted: bool | None = None
     plots: bool = True
+    calibration: str | None = None    # calibration YAML loaded into the device (None: the device config's)
 
 
 def run_demo(opts: DemoOptions) -> dict:
@@ -547,9 +624,14 @@ def run_demo(opts: DemoOptions) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     policy_path, policy_desc = resolve_policy(opts.policy, _peek_device_config())
     say(f"policy: {policy_desc}")
+    calibration_path = check_calibration_file(opts.calibration) if opts.calibration else None
+    if calibration_path is not None:
+        say(f"calibration: {calibration_path}")
     table = load_gait_table(hil.playback)
     unassisted = hil.unassisted_baseline if opts.unassisted is None else opts.unassisted
     passes = [("assisted", True)] + ([("unassisted", False)] if unassisted else [])
+    if not unassisted:
+        (out / "unassisted.mcap").unlink(missing_ok=True)    # no stale baseline log beside this run's
     results: dict[str, PassResult] = {}
     for name, assist in passes:
         with tqdm(total=round(opts.duration_s, 3), desc=f"{name} ({opts.mode})", unit="sim s",
@@ -561,8 +643,9 @@ def run_demo(opts: DemoOptions) -> dict:
             results[name] = run_pass(
                 name, duration_s=opts.duration_s, hil=hil, severity_pct=opts.severity_pct,
                 policy_path=policy_path, faults=faults if assist else [], mode=opts.mode,
-                plant_kind=plant_kind, assist=assist, log_path=(out / "run.mcap") if assist else None,
-                seed=seed, progress=progress, table=table)
+                plant_kind=plant_kind, assist=assist,
+                log_path=out / ("run.mcap" if assist else "unassisted.mcap"),
+                seed=seed, progress=progress, table=table, calibration_path=calibration_path)
     a = results["assisted"]
     u = results.get("unassisted")
     summary = {
@@ -574,6 +657,8 @@ def run_demo(opts: DemoOptions) -> dict:
         "ankle_rmse_deg": rmse_deg(a.trace),
         "ankle_rmse_unassisted_deg": rmse_deg(u.trace) if u else None,
         "peak_phri_bw": peak_phri_bw(a.trace),
+        "calibration": str(calibration_path) if calibration_path else None,
+        "observation_rms_error": observation_error(a.log_path, a.trace, a.t0_ns) if a.log_path else {},
         "mode": opts.mode,
         "plant": a.plant_name,
         "policy": policy_desc,
