@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import os
 import warnings
 
 import mujoco
@@ -236,6 +237,7 @@ class MujocoPlant:
         self._pelvis_ty = m.joint("pelvis_ty").qposadr[0]
         self._pelvis_body = m.body("pelvis").id
         self._setup_contact_kernel()
+        self._setup_step_loop()
         self.reset(seed)
 
     def _setup_contact_kernel(self) -> None:
@@ -318,7 +320,81 @@ class MujocoPlant:
         if self.has_orthosis:
             self.data.ctrl[self._act_id] = 0.0
 
+    def _setup_step_loop(self) -> None:
+        """Whole steps in C (`hil_sim.plant_kernel.StepLoop`, bitwise the Python loop's result) when the
+        compiled contact pass is in use, unless `AFO_PLANT_LOOP=python`. `step_backend` says which."""
+        from hil_sim import plant_kernel
+
+        self._loop = None
+        self._loop_bound = (None, None, None, None)
+        if self._kernel is not None and os.environ.get("AFO_PLANT_LOOP", "c").lower() != "python":
+            try:
+                self._loop = plant_kernel.StepLoop(self, self._kernel)
+            except (RuntimeError, OSError, AttributeError) as exc:
+                warnings.warn(f"C step loop not used ({exc}); Python step loop", stacklevel=3)
+        self.step_backend = "c" if self._loop is not None else "python"
+
+    def _bind_step_loop(self) -> int:
+        """(Re)bind the C loop to the current driver / control_every / actuator; returns the driver code."""
+        from hil_sim import plant_kernel as pk
+
+        loop, drv = self._loop, self.driver
+        bound = self._loop_bound
+        if bound[0] is not drv or bound[1] != self.control_every or bound[2] is not self.actuator:
+            kind = type(drv)
+            code = (pk.DRIVER_SPRING if kind is SpringTrackingDriver else
+                    pk.DRIVER_MUSCLES_OFF if kind in (ZeroActivationDriver, PoseHoldDriver) else pk.DRIVER_PYTHON)
+            loop.bind_driver(code, drv, self.control_every)
+            loop.bind_actuator(self.actuator)
+            self._loop_bound = bound = (drv, self.control_every, self.actuator, code)
+        if bound[3] == pk.DRIVER_SPRING:       # a driver whose targets were edited after construction
+            if drv._tab is not loop._spring[0]:
+                loop.bind_driver(bound[3], drv, self.control_every)
+            loop._args.ground_speed, loop._args.period = drv.ground_speed, drv._period
+        return bound[3]
+
     def step(self, n: int = 1) -> None:
+        """Advance n physics steps (C loop when `step_backend == "c"`, else the Python loop; same result)."""
+        loop = self._loop
+        if (loop is None or type(self.actuator) is not PneumaticActuator
+                or self.time != self._steps * self.dt):
+            return self._step_python(n)
+        code = self._bind_step_loop()
+        orth = self.has_orthosis
+        if orth:
+            loop.load_actuator()
+        try:
+            if code:
+                done, err = loop.steps(n, self._steps)
+                self._steps += done
+                self.time = self._steps * self.dt
+                if err:
+                    loop.raise_error(err)
+                return
+            m, d, drv, ce, mus = self.model, self.data, self.driver, self.control_every, self._muscle_ctrl
+            k = 0
+            while k < n:
+                due = self._steps % ce
+                if due == 0:
+                    loop.half1()
+                    d.ctrl[mus] = drv.act(m, d, self.time)
+                    loop.half2()
+                    self._steps += 1
+                    self.time = self._steps * self.dt
+                    k += 1
+                else:
+                    done, err = loop.steps(min(n - k, ce - due), self._steps)
+                    self._steps += done
+                    self.time = self._steps * self.dt
+                    k += done
+                    if err:
+                        loop.raise_error(err)
+        finally:
+            if orth:
+                loop.store_actuator()
+
+    def _step_python(self, n: int = 1) -> None:
+        """The reference step loop in Python (what the C loop reproduces)."""
         m, d = self.model, self.data
         act = self.actuator
         drv = self.driver

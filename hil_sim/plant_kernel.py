@@ -129,9 +129,110 @@ int plant_forces(const plant_args *a)
     a->cuff_local[0] = flx; a->cuff_local[1] = fly; a->cuff_local[2] = mlz;
     return n;
 }
+
+/* ---------------------------------------------------------------- whole physics steps (StepLoop) */
+typedef void (*mj_step_fn)(const void *m, void *d);
+
+typedef struct {
+    const plant_args *forces;
+    const void *m;
+    void *d;
+    mj_step_fn step1, step2;
+    double *ctrl, *qpos_spring, *fifo;
+    const int *spring_qadr;
+    const double *tab;
+    long long steps;                 /* plant step counter, in/out */
+    double dt;
+    int control_every, driver, n_muscles;
+    int act_ctrl, n_fifo, head;      /* act_ctrl < 0: no orthosis actuator */
+    double u, excitation, activation, alpha, tau_act, tau_deact;
+    int n_spring, n_tab, k_tx;
+    double period, ground_speed;
+} loop_args;
+
+/* hil_sim.actuator.PneumaticActuator.step, operation for operation */
+static void actuator_step(loop_args *s)
+{
+    double u;
+    if (s->n_fifo) {
+        u = s->fifo[s->head];
+        s->fifo[s->head] = s->u;
+        s->head = (s->head + 1) % s->n_fifo;
+    } else {
+        u = s->u;
+    }
+    const double e = s->excitation + (u - s->excitation) * s->alpha;
+    s->excitation = e;
+    double a = s->activation, tau;
+    if (e > a) tau = s->tau_act * (0.5 + 1.5 * a);
+    else tau = s->tau_deact / (0.5 + 1.5 * a);
+    a += (e - a) * (1.0 - exp(-s->dt / tau));
+    a = a > 0.0 ? a : 0.0;           /* Python max(0.0, a) */
+    a = a < 1.0 ? a : 1.0;           /* Python min(1.0, a) */
+    s->activation = a;
+    s->ctrl[s->act_ctrl] = a;
+}
+
+/* hil_sim.physics_plant.SpringTrackingDriver.act at t = steps * dt, operation for operation */
+static void spring_act(loop_args *s)
+{
+    const double t = (double)s->steps * s->dt;
+    const double x = fmod(t, s->period) / s->period * (double)s->n_tab;
+    int i = (int)x;
+    if (i > s->n_tab - 1) i = s->n_tab - 1;
+    const double f = x - (double)i;
+    const double *r0 = s->tab + (long)i * s->n_spring, *r1 = r0 + s->n_spring;
+    for (int j = 0; j < s->n_spring; ++j) {
+        double q = r0[j] * (1.0 - f) + r1[j] * f;
+        if (j == s->k_tx) q += s->ground_speed * t;
+        s->qpos_spring[s->spring_qadr[j]] = q;
+    }
+}
+
+/* First half of a step: mj_step1 + both contact passes. Returns plant_forces' code (< 0: EFM error). */
+int plant_half1(loop_args *s)
+{
+    s->step1(s->m, s->d);
+    return plant_forces(s->forces);
+}
+
+/* Second half: the pneumatic actuator, mj_step2 (the caller counts the step). */
+void plant_half2(loop_args *s)
+{
+    if (s->act_ctrl >= 0) actuator_step(s);
+    s->step2(s->m, s->d);
+}
+
+/* n whole steps with the driver in C: driver 0 = none this run (the caller guarantees no control step
+   falls inside), 1 = muscles off (ctrl[0:n_muscles] = 0), 2 = SpringTrackingDriver table + muscles off.
+   Returns 0, or the contact pass's error code (< 0) after mj_step1 of the failing step (not counted). */
+int plant_steps(loop_args *s, int n)
+{
+    for (int k = 0; k < n; ++k) {
+        s->step1(s->m, s->d);
+        const int r = plant_forces(s->forces);
+        if (r < 0) return r;
+        if (s->driver && s->steps % s->control_every == 0) {
+            if (s->driver == 2) spring_act(s);
+            for (int j = 0; j < s->n_muscles; ++j) s->ctrl[j] = 0.0;
+        }
+        if (s->act_ctrl >= 0) actuator_step(s);
+        s->step2(s->m, s->d);
+        s->steps += 1;
+    }
+    return 0;
+}
 """
 
 _P = ctypes.c_void_p
+_LOOP_FIELDS = (
+    [(n, _P) for n in ("forces", "m", "d", "step1", "step2", "ctrl", "qpos_spring", "fifo", "spring_qadr", "tab")]
+    + [("steps", ctypes.c_longlong), ("dt", ctypes.c_double)]
+    + [(n, ctypes.c_int) for n in ("control_every", "driver", "n_muscles", "act_ctrl", "n_fifo", "head")]
+    + [(n, ctypes.c_double) for n in ("u", "excitation", "activation", "alpha", "tau_act", "tau_deact")]
+    + [(n, ctypes.c_int) for n in ("n_spring", "n_tab", "k_tx")]
+    + [(n, ctypes.c_double) for n in ("period", "ground_speed")]
+)
 _FIELDS = (
     [(n, _P) for n in ("geom_xpos", "cvel", "subtree_com", "xipos", "xmat", "site_xpos", "xfrc", "biasprm",
                        "site_pos", "foot_forces", "cuff_local", "slopes", "sphere_geom", "sphere_body",
@@ -146,6 +247,28 @@ _FIELDS = (
 
 class _Args(ctypes.Structure):
     _fields_ = _FIELDS
+
+
+class _LoopArgs(ctypes.Structure):
+    _fields_ = _LOOP_FIELDS
+
+
+_MJ: ctypes.CDLL | None = None
+
+
+def _mujoco_lib() -> ctypes.CDLL:
+    """The libmujoco the `mujoco` package already loaded (RTLD_NOLOAD: never a second copy)."""
+    global _MJ
+    if _MJ is None:
+        import glob
+
+        import mujoco
+
+        libs = sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so*")))
+        if not libs:
+            raise RuntimeError("libmujoco.so not found next to the mujoco package; use AFO_PLANT_LOOP=python")
+        _MJ = ctypes.CDLL(os.path.basename(libs[-1]), mode=os.RTLD_NOLOAD | os.RTLD_LAZY)
+    return _MJ
 
 
 _LIB: ctypes.CDLL | None = None
@@ -172,12 +295,18 @@ def _load() -> ctypes.CDLL | None:
                 src = Path(tmp) / "plant_kernel.c"
                 src.write_text(_SOURCE)
                 tmp_lib = Path(tmp) / lib_path.name
-                subprocess.run([*compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
+                subprocess.run([*compiler, "-O2", "-ffp-contract=off", "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
                                check=True, capture_output=True, timeout=120)
                 os.replace(tmp_lib, lib_path)
         lib = ctypes.CDLL(str(lib_path))
         lib.plant_forces.restype = ctypes.c_int
         lib.plant_forces.argtypes = [ctypes.POINTER(_Args)]
+        lib.plant_half1.restype = ctypes.c_int
+        lib.plant_half1.argtypes = [ctypes.POINTER(_LoopArgs)]
+        lib.plant_half2.restype = None
+        lib.plant_half2.argtypes = [ctypes.POINTER(_LoopArgs)]
+        lib.plant_steps.restype = ctypes.c_int
+        lib.plant_steps.argtypes = [ctypes.POINTER(_LoopArgs), ctypes.c_int]
         _LIB = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         detail = getattr(exc, "stderr", b"") or b""
@@ -251,6 +380,113 @@ class PlantKernel:
         Raises ValueError (from `hil_sim.efm`) on a non-finite cuff state."""
         n = self._fn(self._ref)
         if n < 0:
-            self._batch.outputs[:] = 0.0
-            self._batch._raise_bad(-n - 1)
+            self._raise(n)
         return n
+
+    def _raise(self, n: int) -> None:
+        self._batch.outputs[:] = 0.0
+        self._batch._raise_bad(-n - 1)
+
+
+#: driver codes of `plant_steps`: the Python driver is called between the halves; 1 muscles off; 2 spring table
+DRIVER_PYTHON, DRIVER_MUSCLES_OFF, DRIVER_SPRING = 0, 1, 2
+
+
+class StepLoop:
+    """Whole physics steps of one `MujocoPlant` in C: mj_step1 -> contact passes -> driver -> pneumatic
+    actuator -> mj_step2, the plant's Python step loop operation for operation (bitwise the same state;
+    `tests/test_physics_steploop.py`).
+
+    Drivers known to C (`driver_code`): `ZeroActivationDriver` / `PoseHoldDriver` (muscles off) and
+    `SpringTrackingDriver` (its 1 ms spring-target table) - exact types only, subclasses keep their own
+    `act`. Any other driver runs in Python between `half1()` (mj_step1 + contacts) and `half2()`
+    (actuator + mj_step2); steps on which it is not due run whole in C. The actuator state lives in the
+    plant's `PneumaticActuator`; `load_actuator()` / `store_actuator()` copy it in and out around a run.
+    MuJoCo's own `mj_step1` / `mj_step2` are called through the library the `mujoco` package loaded.
+    """
+
+    def __init__(self, plant, kernel: PlantKernel) -> None:
+        lib = _load()
+        if lib is None:
+            raise RuntimeError(f"plant kernel unavailable: {_ERROR}")
+        mj = _mujoco_lib()
+        m, d = plant.model, plant.data
+        a = _LoopArgs()
+        a.forces = ctypes.cast(kernel._ref, _P)
+        a.m, a.d = m._address, d._address
+        a.step1 = ctypes.cast(mj.mj_step1, _P).value
+        a.step2 = ctypes.cast(mj.mj_step2, _P).value
+        a.ctrl = d.ctrl.ctypes.data
+        a.qpos_spring = m.qpos_spring.ctypes.data
+        a.dt = plant.dt
+        a.n_muscles = len(range(*plant._muscle_ctrl.indices(m.nu)))
+        a.act_ctrl = int(plant._act_id) if plant.has_orthosis else -1
+        self._kernel = kernel
+        self._keep = [m, d]
+        self._args = a
+        self._ref = ctypes.byref(a)
+        self._half1, self._half2, self._steps = lib.plant_half1, lib.plant_half2, lib.plant_steps
+        self._actuator = None
+        self._driver_key = None
+
+    # -- actuator state in / out
+    def bind_actuator(self, act) -> None:
+        """Use `act` (a `PneumaticActuator`) for the actuator's constants and its delay-line length."""
+        a = self._args
+        p = act.params
+        self._fifo = np.zeros(max(1, act._n))
+        a.fifo = self._fifo.ctypes.data
+        a.n_fifo = act._n
+        a.alpha = act._alpha
+        a.tau_act, a.tau_deact = p.activation_time_constant_s, p.deactivation_time_constant_s
+        if act.dt != self._args.dt:
+            raise RuntimeError(f"actuator dt {act.dt} != plant dt {self._args.dt}")
+        self._actuator = act
+
+    def load_actuator(self) -> None:
+        act, a = self._actuator, self._args
+        if act._n:
+            self._fifo[:] = act._fifo
+        a.head, a.u, a.excitation, a.activation = act._head, act._u, act.excitation, act.activation
+
+    def store_actuator(self) -> None:
+        act, a = self._actuator, self._args
+        if act._n:
+            act._fifo = self._fifo.tolist()
+        act._head, act.excitation, act.activation = a.head, a.excitation, a.activation
+
+    # -- driver
+    def bind_driver(self, code: int, driver=None, control_every: int = 1) -> None:
+        """Driver of the whole-C steps (`DRIVER_*`); `driver` is the SpringTrackingDriver for DRIVER_SPRING."""
+        a = self._args
+        a.driver, a.control_every = code, control_every
+        if code == DRIVER_SPRING:
+            tab = np.ascontiguousarray(driver._tab, dtype=np.float64)
+            qadr = np.ascontiguousarray(driver._qadr, dtype=np.int32)
+            if tab is not driver._tab:
+                raise RuntimeError("SpringTrackingDriver._tab is not a contiguous float64 table")
+            self._spring = (tab, qadr)
+            a.tab, a.spring_qadr = tab.ctypes.data, qadr.ctypes.data
+            a.n_spring, a.n_tab, a.k_tx = tab.shape[1], int(driver._n), int(driver._k_tx)
+            a.period, a.ground_speed = float(driver._period), float(driver.ground_speed)
+
+    # -- stepping
+    def steps(self, n: int, step0: int) -> tuple[int, int]:
+        """n whole steps from plant step `step0` -> (steps done, error code). The code is < 0 only on a
+        contact error (then done < n); pass it to `raise_error` once the plant's counters are updated."""
+        a = self._args
+        a.steps = step0
+        r = self._steps(self._ref, n)
+        return a.steps - step0, r
+
+    def raise_error(self, code: int) -> None:
+        """Raise the contact pass's ValueError for a negative code of `steps` / `half1`."""
+        self._kernel._raise(code)
+
+    def half1(self) -> None:
+        r = self._half1(self._ref)
+        if r < 0:
+            self._kernel._raise(r)
+
+    def half2(self) -> None:
+        self._half2(self._ref)
