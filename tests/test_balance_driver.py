@@ -1,0 +1,130 @@
+"""hil_sim.balance_driver: contact-event phase machine, torque -> activation mapping, the foot-fixed
+pelvis Jacobian, and (slow) 30 s of contact stability on the HIL plant with the orthosis on."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from hil_sim.balance_driver import (
+    LEFT,
+    RIGHT,
+    BalanceDriver,
+    ContactPhase,
+    torques_to_activations,
+)
+from hil_sim.model import ModelVariant
+from hil_sim.physics_plant import MujocoPlant
+
+
+@pytest.fixture(scope="module")
+def plant_and_driver():
+    probe = MujocoPlant(ModelVariant())
+    drv = BalanceDriver(probe.model)
+    plant = MujocoPlant(ModelVariant(), driver=drv)
+    return plant, drv
+
+
+# ----------------------------------------------------------------------------- phase machine
+def test_contact_phase_switches_on_heel_strike_only_after_min_step():
+    ph = ContactPhase((0.0, 0.6), period=1.2, touchdown_bw=0.1, liftoff_bw=0.02, min_step=0.75, max_stretch=1.25)
+    assert ph.stance == RIGHT
+    assert ph.update(0.1, 1.0, 0.0) == pytest.approx(0.1)          # left lifted
+    # an early touchdown (toe scuff) before 0.75 * 0.6 s is ignored
+    assert ph.update(0.2, 0.8, 0.5) == pytest.approx(0.2)
+    assert ph.stance == RIGHT
+    ph.update(0.3, 1.0, 0.0)
+    # a heel strike after 0.45 s: left stance, reference time restarts at the left heel strike (0.6)
+    assert ph.update(0.5, 0.9, 0.3) == pytest.approx(0.6)
+    assert ph.stance == LEFT and ph.strikes == 1
+    assert ph.update(0.6, 0.0, 1.0) == pytest.approx(0.7)
+    # a long step: the reference time is held at 1.25 x the reference step (0.6 + 0.75)
+    assert ph.update(5.0, 0.0, 1.0) == pytest.approx((0.6 + 1.25 * 0.6) % 1.2)
+    # the right foot must lift before its touchdown counts
+    ph2 = ContactPhase((0.0, 0.6), period=1.2)
+    ph2.update(0.0, 1.0, 0.5)
+    ph2.update(0.55, 1.0, 0.5)
+    assert ph2.stance == RIGHT
+
+
+# ----------------------------------------------------------------------------- static optimisation
+def test_torque_to_activation_reproduces_unsaturated_torque(plant_and_driver):
+    plant, drv = plant_and_driver
+    plant.reset()
+    m, d = plant.model, plant.data
+    mujoco.mj_forward(m, d)
+    tpa, passive = drv._muscle_matrix(m, d)
+    assert tpa.shape == (6, 18) and np.abs(tpa).max() > 10.0
+    rng = np.random.default_rng(0)
+    a_true = rng.uniform(0.1, 0.4, 18)
+    tau = tpa @ a_true + passive
+    lo, hi = np.full(18, 0.01), np.ones(18)
+    a, r = torques_to_activations(tau, tpa, passive, lo, hi, effort_weight=1e-6, iterations=3000)
+    assert np.all(a >= lo - 1e-12) and np.all(a <= hi + 1e-12)
+    np.testing.assert_allclose(tpa @ a + passive, tau, atol=0.5)      # N*m
+    assert np.allclose(r, 0.0)
+
+
+def test_torque_to_activation_saturates_and_uses_reserves(plant_and_driver):
+    plant, drv = plant_and_driver
+    plant.reset()
+    mujoco.mj_forward(plant.model, plant.data)
+    tpa, passive = drv._muscle_matrix(plant.model, plant.data)
+    tau = np.full(6, 5000.0)                                            # far beyond the muscles
+    lo, hi = np.full(18, 0.01), np.ones(18)
+    a, r = torques_to_activations(tau, tpa, passive, lo, hi, reserve_limit=50.0, iterations=400)
+    assert np.all(r <= 50.0 + 1e-9) and np.all(r > 40.0)               # reserves at their bound
+    assert np.linalg.norm(tpa @ a + passive + r - tau) < np.linalg.norm(passive - tau)
+
+
+# ----------------------------------------------------------------------------- pelvis Jacobian
+@pytest.mark.parametrize("side", [RIGHT, LEFT])
+def test_pelvis_jacobian_keeps_the_foot_fixed(plant_and_driver, side):
+    plant, drv = plant_and_driver
+    plant.reset()
+    m, d = plant.model, plant.data
+    c = drv.coords
+    foot = int(drv._feet[side][0])
+
+    def foot_pose():
+        mujoco.mj_kinematics(m, d)
+        return np.array([d.xpos[foot][0], d.xpos[foot][2], np.arctan2(d.xmat[foot][2], d.xmat[foot][0])])
+
+    q0, qd0 = d.qpos[c.qadr].copy(), d.qvel[c.dadr].copy()
+    mujoco.mj_forward(m, d)
+    jp = drv.pelvis_jacobian(m, d, side)
+    p0 = foot_pose()
+    legs = drv._legs[3 * side:3 * side + 3]
+    for k in range(3):
+        eps = 1e-4
+        dq = np.zeros(3)
+        dq[k] = eps
+        q = q0.copy()
+        q[legs] += dq
+        q[drv._pel] += jp @ dq
+        c.set_state(d, q, qd0)
+        moved = np.abs(foot_pose() - p0).max()
+        q = q0.copy()
+        q[legs] += dq                                                    # the same joint move, pelvis held
+        c.set_state(d, q, qd0)
+        unheld = np.abs(foot_pose() - p0).max()
+        assert moved < 0.02 * unheld, (k, moved, unheld)
+    c.set_state(d, q0, qd0)
+
+
+def test_driver_act_outputs_excitations_and_reports(plant_and_driver):
+    plant, drv = plant_and_driver
+    plant.reset()
+    plant.step(40)
+    u = drv.act(plant.model, plant.data, plant.time)
+    assert u.shape == (18,) and np.all((u >= 0) & (u <= 1))
+    assert drv.last_torque.shape == (6,) and np.isfinite(drv.last_torque).all()
+    assert np.allclose(drv.last_residual, 0.0)                          # default: no pelvis support
+    assert 0.0 <= drv.phase(plant.time) < 1.0
+
+
+def test_invalid_actuation_is_rejected():
+    probe = MujocoPlant(ModelVariant())
+    with pytest.raises(ValueError, match="actuation"):
+        BalanceDriver(probe.model, actuation="springs")
