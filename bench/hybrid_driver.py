@@ -11,13 +11,18 @@ dorsiflexion), fallen / NaN, vertical GRF peaks per foot after the first 0.5 s (
 right after reset apart), real-time factor (single
 process, wall clock; the machine is shared, so it varies with load). Then the same for a hand-made
 push-off assist (`PushOffAssist`: command = clip(gain * (ankle - reference), 0, 1) while the right
-foot is loaded, i.e. plantarflexion help when the ankle is too dorsiflexed in stance).
+foot is loaded, i.e. plantarflexion help when the ankle is too dorsiflexed in stance). The driver's gains
+are those of `hil_sim/hybrid_driver.yaml` (printed first). Also reported: the peak plantarflexion torque the
+right soleus actually delivers (N*m; healthy in the omega 0 row, i.e. what a weakness of omega removes is
+about omega times that), the peak orthosis torque, and the reference (mass-scaled ID) peak plantarflexion
+moment, to check that the actuator can supply what the weakness takes away.
 Last line: one JSON object.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -26,7 +31,7 @@ import time
 
 import numpy as np
 
-from hil_sim.hybrid_driver import AnkleMuscleDriver
+from hil_sim.hybrid_driver import GAINS_YAML, AnkleMuscleDriver, default_ankle_gains
 from hil_sim.model import ModelVariant
 from hil_sim.physics_plant import MujocoPlant
 
@@ -54,7 +59,8 @@ def walk(omega: float, duration: float, assist=None, seed: int = 0, control_dt: 
     plant.control_every = 1
     plant.reset(seed)
     n = max(1, int(round(control_dt / plant.dt)))
-    err, stance_err, grf_r, grf_l, torque = [], [], [], [], []
+    err, stance_err, grf_r, grf_l, torque, soleus = [], [], [], [], [], []
+    k_sol = drv.muscle_names.index("soleus_r")
     fallen, nan = False, False
     grf0 = 0.0
     t0 = time.perf_counter()
@@ -80,6 +86,7 @@ def walk(omega: float, duration: float, assist=None, seed: int = 0, control_dt: 
         else:
             grf0 = max(grf0, tr.grf_r[1] / tr.body_weight, tr.grf_l[1] / tr.body_weight)
         torque.append(tr.assist_torque)
+        soleus.append(drv.muscle_torques(plant.data)[k_sol])
     wall = time.perf_counter() - t0
     e = np.degrees(np.asarray(err))
     return {
@@ -90,6 +97,7 @@ def walk(omega: float, duration: float, assist=None, seed: int = 0, control_dt: 
         "grf_peak_left_bw": round(float(np.max(grf_l)), 3) if grf_l else None,
         "grf_peak_first_0p5s_bw": round(float(grf0), 3),
         "peak_assist_torque_nm": round(float(np.max(np.abs(torque))), 2) if torque else 0.0,
+        "peak_soleus_plantarflexion_nm": round(float(-np.min(soleus)), 2) if soleus else 0.0,
         "realtime_factor": round(plant.time / wall, 2),
     }
 
@@ -101,6 +109,8 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     dur = 3.0 if args.quick else args.duration
     rows = []
+    gains = dataclasses.asdict(default_ankle_gains())
+    print(json.dumps({"driver_gains": gains, "gains_file": str(GAINS_YAML)}), flush=True)
     for w in SEVERITIES:
         r = walk(w, dur)
         print(json.dumps(r), flush=True)
@@ -113,9 +123,12 @@ def main(argv=None) -> dict:
         assisted.append(r)
     out = {
         "bench": "hybrid_driver", "duration_s": dur,
+        "driver_gains": gains,
         "unassisted": rows, "push_off_assist": assisted,
         "ankle_rmse_deg": {str(r["omega_pct"]): r["ankle_rmse_deg"] for r in rows},
         "ankle_rmse_assisted_deg": {str(r["omega_pct"]): r["ankle_rmse_deg"] for r in assisted},
+        "reference_peak_plantarflexion_moment_nm": round(float(-np.min(
+            AnkleMuscleDriver(MujocoPlant(ModelVariant.soleus(0.0)).model)._ank_tab[:, 2])), 1),
         "realtime_factor_mean": round(float(np.mean([r["realtime_factor"] for r in rows + assisted])), 2),
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}",
         "load_average": os.getloadavg()[0],

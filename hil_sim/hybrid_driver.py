@@ -26,11 +26,16 @@ Gains default to kp 150 N*m/rad, kd 8 N*m*s/rad (see `AnkleGains`). Units SI, an
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
+import yaml
 
 from hil_sim.drivers import excitation_for_activation
 from hil_sim.model import MUSCLES
@@ -52,6 +57,52 @@ class AnkleGains:
     load_gate_bw: float = 0.3         # >0: feed-forward scaled by min(1, right-foot load / (this * BW))
     contact_timed: bool = True        # index the ID moment by the time since the right foot's touchdown
     touchdown_bw: float = 0.1         # right-foot load (BW) that counts as touchdown after a swing
+    kp_plantar: float | None = None   # PD gains used when the PD demand asks for plantarflexion (< 0);
+    kd_plantar: float | None = None   # None = kp / kd (symmetric feedback)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping, where: str = "ankle gains") -> AnkleGains:
+        """Validated gains from a YAML mapping (unknown keys and non-numbers are errors naming the field)."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        if not isinstance(values, Mapping):
+            raise ValueError(f"{where}: expected a mapping of {sorted(names)}, got {values!r}")
+        unknown = set(values) - set(names)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(names)}")
+        kw = {}
+        for k, v in values.items():
+            if k == "contact_timed":
+                if not isinstance(v, bool):
+                    raise ValueError(f"{where}.{k}: true or false, got {v!r}")
+            elif v is None and k in ("kp_plantar", "kd_plantar"):
+                pass
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{where}.{k}: a finite number >= 0 expected, got {v!r}")
+            else:
+                v = float(v)
+            kw[k] = v
+        return cls(**kw)
+
+
+#: the driver's gains file (the `ankle` mapping is `AnkleGains`)
+GAINS_YAML = Path(__file__).with_name("hybrid_driver.yaml")
+
+
+def load_ankle_gains(path: str | Path | None = None) -> AnkleGains:
+    """`AnkleGains` from the `ankle` mapping of a YAML file (default `hil_sim/hybrid_driver.yaml`)."""
+    p = Path(path) if path is not None else GAINS_YAML
+    if not p.is_file():
+        raise FileNotFoundError(f"hybrid driver gains: {p} not found; pass an existing YAML with an 'ankle' mapping")
+    doc = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(doc, dict) or "ankle" not in doc:
+        raise ValueError(f"{p}: needs a top-level 'ankle' mapping of AnkleGains fields")
+    return AnkleGains.from_mapping(doc["ankle"], f"{p.name}: ankle")
+
+
+@functools.lru_cache(maxsize=1)
+def default_ankle_gains() -> AnkleGains:
+    """The gains of `hil_sim/hybrid_driver.yaml` (read once)."""
+    return load_ankle_gains()
 
 
 class AnkleMuscleDriver(SpringTrackingDriver):
@@ -63,7 +114,7 @@ class AnkleMuscleDriver(SpringTrackingDriver):
     (default vertical_support 5000 N/m, as `MujocoPlant`'s default driver).
     """
 
-    def __init__(self, model: mujoco.MjModel, reference=None, gains: AnkleGains = AnkleGains(),
+    def __init__(self, model: mujoco.MjModel, reference=None, gains: AnkleGains | None = None,
                  healthy_gainprm: np.ndarray | None = None, weakness: Mapping[str, float] | None = None,
                  vertical_support: float = 40000.0, height_profile: bool = True, foot_sink_m: float = 0.0,
                  velocity_feedforward: bool = False, joint_springs: Mapping[str, tuple[float, float]] | None = None,
@@ -82,6 +133,7 @@ class AnkleMuscleDriver(SpringTrackingDriver):
         spring_kw.setdefault("stiffness", 5000.0)
         spring_kw.setdefault("damping", 200.0)
         super().__init__(model, reference, vertical_support=vertical_support, **spring_kw)
+        gains = gains if gains is not None else default_ankle_gains()
         self.gains = gains
         self.ankle_gains = gains
         self.joint_springs = dict(joint_springs or {})
@@ -168,8 +220,8 @@ class AnkleMuscleDriver(SpringTrackingDriver):
         i = self.reference.index("ankle_angle_r")
         return float(s.q[i]), float(s.qd[i]), self._mass_scale * float(s.moments[2])
 
-    def torque_per_activation(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        """(ankle torque at full activation minus passive, passive torque) per muscle, N*m, healthy."""
+    def moment_arms(self, data: mujoco.MjData) -> np.ndarray:
+        """Moment arm (m, MuJoCo sign: torque = arm * force, force < 0 pulling) of each ankle muscle."""
         arm = np.zeros(len(self._mus))
         for k, i in enumerate(self._mus):
             adr, nnz = data.moment_rowadr[i], data.moment_rownnz[i]
@@ -177,6 +229,15 @@ class AnkleMuscleDriver(SpringTrackingDriver):
             hit = np.flatnonzero(cols == self._ankle_v)
             if hit.size:
                 arm[k] = data.actuator_moment[adr + hit[0]]
+        return arm
+
+    def muscle_torques(self, data: mujoco.MjData) -> np.ndarray:
+        """Torque (N*m, + = dorsiflexion) each ankle muscle applies to ankle_angle_r now (actual forces)."""
+        return self.moment_arms(data) * data.actuator_force[self._mus]
+
+    def torque_per_activation(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """(ankle torque at full activation minus passive, passive torque) per muscle, N*m, healthy."""
+        arm = self.moment_arms(data)
         gain = np.empty(len(self._mus))
         bias = np.empty(len(self._mus))
         for k, i in enumerate(self._mus):
@@ -208,7 +269,12 @@ class AnkleMuscleDriver(SpringTrackingDriver):
         ff = g.feedforward * m_id
         if g.load_gate_bw > 0.0:
             ff *= min(1.0, max(0.0, load / g.load_gate_bw))
-        demand = ff + g.kp * (q_ref - data.qpos[self._ankle_q]) + g.kd * (qd_ref - data.qvel[self._ankle_v])
+        e, ed = q_ref - data.qpos[self._ankle_q], qd_ref - data.qvel[self._ankle_v]
+        pd = g.kp * e + g.kd * ed
+        if pd < 0.0 and (g.kp_plantar is not None or g.kd_plantar is not None):
+            pd = min(0.0, (g.kp if g.kp_plantar is None else g.kp_plantar) * e
+                     + (g.kd if g.kd_plantar is None else g.kd_plantar) * ed)
+        demand = ff + pd
         self.last_demand = float(demand)
         tpa, passive = self.torque_per_activation(data)
         a = distribute_torque(demand - float(passive.sum()), tpa, g.min_activation)
@@ -249,12 +315,12 @@ def distribute_torque(torque: float, per_activation: np.ndarray, floor: float = 
     return a
 
 
-def hybrid_driver_for(plant, gains: AnkleGains = AnkleGains(), **kw) -> AnkleMuscleDriver:
+def hybrid_driver_for(plant, gains: AnkleGains | None = None, **kw) -> AnkleMuscleDriver:
     """An `AnkleMuscleDriver` for a built `MujocoPlant` (healthy forces from `plant.variant.weakness`)."""
     return AnkleMuscleDriver(plant.model, gains=gains, weakness=plant.variant.weakness, **kw)
 
 
-def use_hybrid_driver(plant, gains: AnkleGains = AnkleGains(), seed: int | None = None, **kw) -> AnkleMuscleDriver:
+def use_hybrid_driver(plant, gains: AnkleGains | None = None, seed: int | None = None, **kw) -> AnkleMuscleDriver:
     """Install the hybrid driver on `plant` (replacing its driver) and reset it; returns the driver."""
     drv = hybrid_driver_for(plant, gains, **kw)
     plant.driver = drv

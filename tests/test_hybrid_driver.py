@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from hil_sim.hybrid_driver import ANKLE_MUSCLES_R, AnkleMuscleDriver, distribute_torque, use_hybrid_driver
+from hil_sim.hybrid_driver import (
+    ANKLE_MUSCLES_R,
+    AnkleGains,
+    AnkleMuscleDriver,
+    default_ankle_gains,
+    distribute_torque,
+    load_ankle_gains,
+    use_hybrid_driver,
+)
 from hil_sim.model import MUSCLES, ModelVariant
 from hil_sim.physics_plant import MujocoPlant
 
@@ -72,8 +80,9 @@ def _walk(omega, seconds, assist=None):
     return float(np.degrees(np.sqrt(np.mean(np.square(err))))), max(grf)
 
 
-def test_weakness_raises_the_ankle_error_and_a_push_off_assist_lowers_it():
-    """4 s per run: healthy < severe weakness unassisted; a hand-made push-off assist reduces it."""
+def test_weakness_shows_and_a_push_off_assist_lowers_it():
+    """4 s per run with the shipped gains: the severe weakness at least 1.4x the healthy ankle error (the
+    weak plantarflexion feedback does not make it up); a hand-made push-off assist reduces it."""
     from bench.hybrid_driver import PushOffAssist
 
     healthy, g0 = _walk(0.0, 4.0)
@@ -81,10 +90,61 @@ def test_weakness_raises_the_ankle_error_and_a_push_off_assist_lowers_it():
     helped, _ = _walk(93.75, 4.0, PushOffAssist())
     print(f"ankle RMSE deg: healthy {healthy:.2f}, omega 93.75 {weak:.2f}, with push-off assist {helped:.2f}; "
           f"GRF peaks {g0:.2f} / {g1:.2f} BW")
-    assert healthy < 3.5
-    assert weak > healthy + 0.3
+    assert healthy < 4.5
+    assert weak > 1.4 * healthy
     assert helped < weak
     assert max(g0, g1) < 4.0
+
+
+def test_symmetric_gains_hide_the_weakness():
+    """The old symmetric kp 400 feedback makes the weakness up (why the plantarflexion side is weak now)."""
+    sym = AnkleGains(kp=400.0, kd=20.0)
+    errs = {}
+    for omega in (0.0, 93.75):
+        p = MujocoPlant(ModelVariant.soleus(omega))
+        drv = use_hybrid_driver(p, gains=sym, seed=0)
+        e = []
+        while p.time < 4.0:
+            p.step(2)
+            e.append(p.truth().ankle_angle_r - drv.ankle_reference(p.time)[0])
+        errs[omega] = float(np.degrees(np.sqrt(np.mean(np.square(e)))))
+    weak_default, healthy_default = _walk(93.75, 4.0)[0], _walk(0.0, 4.0)[0]
+    assert errs[93.75] / errs[0.0] < weak_default / healthy_default
+
+
+def test_gains_come_from_the_yaml(tmp_path):
+    g = default_ankle_gains()
+    assert g == load_ankle_gains()
+    assert g.kp_plantar is not None and g.kp_plantar < g.kp        # weak plantarflexion-side feedback
+    p, drv = _plant(87.5)
+    assert drv.gains == g                                          # the default driver reads the file
+    f = tmp_path / "g.yaml"
+    f.write_text("ankle: {kp: 300, kd: 10, kp_plantar: null}\n")
+    g2 = load_ankle_gains(f)
+    assert (g2.kp, g2.kd, g2.kp_plantar, g2.kd_plantar) == (300.0, 10.0, None, None)
+    f.write_text("ankle: {kp: 300, kq: 1}\n")
+    with pytest.raises(ValueError, match="kq"):
+        load_ankle_gains(f)
+    f.write_text("ankle: {kp: -1}\n")
+    with pytest.raises(ValueError, match="kp"):
+        load_ankle_gains(f)
+    with pytest.raises(FileNotFoundError, match="ankle"):
+        load_ankle_gains(tmp_path / "missing.yaml")
+
+
+def test_plantarflexion_side_feedback_uses_its_own_gains():
+    """Same state: an ankle too dorsiflexed gets kp_plantar feedback, one too plantarflexed gets kp."""
+    g = AnkleGains(kp=400.0, kd=0.0, kp_plantar=80.0, kd_plantar=0.0, feedforward=0.0)
+    p = MujocoPlant(ModelVariant.soleus(0.0))
+    drv = use_hybrid_driver(p, gains=g, seed=0)
+    p.step(10)
+    q_ref = drv.ankle_reference(p.time)[0]
+    q_adr, v_adr = drv._ankle_q, drv._ankle_v
+    for dq, kp in ((0.05, 80.0), (-0.05, 400.0)):
+        p.data.qpos[q_adr] = q_ref + dq
+        p.data.qvel[v_adr] = 0.0
+        drv.act(p.model, p.data, p.time)
+        assert drv.last_demand == pytest.approx(-kp * dq, rel=1e-9)
 
 
 def test_demo_config_selects_the_driver():

@@ -1,12 +1,14 @@
 # Stage 2 (orthosis policy) on the HIL physics: hil_sim.physics_plant.MujocoPlant (Hunt-Crossley feet,
 # orthosis + EFM cuff, pneumatic actuator) with the hybrid human driver hil_sim.hybrid_driver
 # (springs on pelvis/hips/knees/left ankle, right ankle by its Hill muscles, healthy forces, blind to the
-# orthosis). Table II Stage 2 SAC. Severity: afo-train stage2 --severity W --config training/configs/stage2_hil.yaml
+# orthosis; gains in hil_sim/hybrid_driver.yaml: stiff dorsiflexion feedback, weak plantarflexion feedback, so
+# the weakened soleus is not made up for). Table II Stage 2 SAC.
+# Severity: afo-train stage2 --severity W --config training/configs/stage2_hil.yaml  (run dir RUN_DIR_wW)
 stage: stage2
 total_steps: 60000
 checkpoint_every: 5000
 seed: 0
-run_dir: runs/stage2_hil
+run_dir: runs/stage2_hil_v2
 sac:
   learning_rate: 7.3e-4      # linear schedule from this value
   gamma: 0.99
