@@ -14,6 +14,8 @@ plant:
   kind: auto                  # auto (mujoco if it works, else playback) | mujoco | playback
   driver: ankle_muscle        # MuJoCo plant human: ankle_muscle (hil_sim.hybrid_driver: springs elsewhere, right
                               # ankle by its Hill muscles, so the soleus weakness shows) | spring (all joints sprung)
+                              # ankle_muscle gains (PD, feed-forward, weak plantarflexion-side feedback):
+                              # hil_sim/hybrid_driver.yaml (also read by the HIL Stage 2 training env)
   playback:                   # ReferencePlaybackPlant parameters (hil_sim.plant.PlaybackParams)
     dt: 0.0005
     soleus_share: 0.55
