@@ -2,21 +2,26 @@
 
     python -m bench.physics [--quick]
 
-Ours (single thread, one process), all on the same model (scaled 9-DOF human + orthosis, soleus -87.5 %):
+Ours (single thread, one process), all on the same model (scaled 9-DOF human + orthosis, soleus -87.5 %);
+`rows` in the JSON names the driver, dt and step loop of each:
   * `realtime_factor`: the full plant - MuJoCo + Hunt-Crossley feet + EFM cuff + pneumatic actuator -
     driven by the CMC-like tracking controller `hil_sim.drivers.TrackingDriver` (driver (b)).
-  * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone);
-    `realtime_factor_physics_dt5ms`: the same at a 5 ms physics step (stable since the Hunt-Crossley
-    dissipation and friction are integrated implicitly).
+  * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone),
+    default configuration (dt 2.5 ms, whole steps in C: `hil_sim.plant_kernel.StepLoop`);
+    `..._physics_python_loop`: the same on the plant's Python step loop (bitwise the same numbers).
+  * `realtime_factor_fast`: the opt-in fast configuration, the spring walk at a 5 ms physics step
+    (`ModelVariant(timestep=0.005)`); `dt5ms_equivalence` compares its walk with dt 2.5 ms over 20 s.
+  * `realtime_factor_hybrid`: the HIL demo's human, `hil_sim.hybrid_driver.AnkleMuscleDriver` (Python).
   * `realtime_factor_standing`: the same plant standing, joints held by springs (`PoseHoldDriver`),
     muscles passive - the scenario OpenSim runs, so `ratio_standing_vs_opensim` is like for like.
   * `realtime_factor_raw_mujoco`: bare `mj_step` on the same compiled model (no Python forces).
+  * `profile_us_per_step`: mj_step1 / contact pass / driver / actuator / mj_step2 / Python glue.
 OpenSim (`opensim_realtime_factor`): `subject01.osim` (lumbar locked: 9 DOF, 18 Millard muscles,
 passive), the same three spheres per foot and Table I `HuntCrossleyForce`, hip/knee/ankle and pelvis
 tx/tilt held by `SpringGeneralizedForce`s like ours, `osim.Manager` (RK-Merson, accuracy 1e-3).
-`interleaved`: the spring walk, the standing plant and OpenSim timed again in alternating chunks
-(1 s of ours each, 0.1 s of OpenSim, 8 rounds), so that a load change on a shared machine hits both
-sides alike: its ratios are the ones to quote on a loaded machine.
+`interleaved`: our plants and OpenSim timed again in alternating chunks (1 s of each of ours, 0.1 s of
+OpenSim, 8 rounds), so that a load change on a shared machine hits both sides alike: its ratios are the
+ones to quote on a loaded machine. `realtime_factor_per_cpu_s`: sim seconds per process CPU second.
 Last line: one JSON object.
 """
 
@@ -33,6 +38,7 @@ import mujoco
 import numpy as np
 
 from hil_sim.contact import HuntCrossleyParams
+from hil_sim.drivers import LEG_DOFS
 from hil_sim.model import FOOT_SPHERES, SUBJECT01_SEGMENTS, ModelVariant
 from hil_sim.physics_plant import MujocoPlant, PoseHoldDriver, SpringTrackingDriver
 
@@ -45,17 +51,124 @@ def _assist_pattern(plant: MujocoPlant) -> None:
 
 
 def time_plant(plant: MujocoPlant, sim_seconds: float, chunk_s: float = 0.05) -> dict:
-    """Wall time of `sim_seconds` of simulation, actuator on in 30-60 % of the cycle."""
+    """Wall (and process CPU) time of `sim_seconds` of simulation, actuator on in 30-60 % of the cycle."""
     n_chunk = max(1, int(round(chunk_s / plant.dt)))
     n = max(1, int(round(sim_seconds / (n_chunk * plant.dt))))
+    c0 = time.process_time()
     t0 = time.perf_counter()
     for _ in range(n):
         _assist_pattern(plant)
         plant.step(n_chunk)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     sim = n * n_chunk * plant.dt
-    return {"sim_s": sim, "wall_s": wall, "us_per_step": wall / (n * n_chunk) * 1e6, "rtf": sim / wall,
-            "fallen": plant.fallen}
+    return {"sim_s": sim, "wall_s": wall, "cpu_s": cpu, "us_per_step": wall / (n * n_chunk) * 1e6,
+            "rtf": sim / wall, "rtf_cpu": sim / cpu if cpu > 0 else None, "fallen": plant.fallen}
+
+
+def spring_plant(variant: ModelVariant, python_loop: bool = False) -> MujocoPlant:
+    """The reference spring walk (`SpringTrackingDriver`, vertical support 5000 N/m) on `variant`;
+    `python_loop`: the plant's Python step loop instead of the C one (same numbers, the old speed)."""
+    probe = MujocoPlant(variant)
+    plant = MujocoPlant(variant, driver=SpringTrackingDriver(probe.model, vertical_support=5000.0))
+    if python_loop:
+        plant._loop = None
+        plant.step_backend = "python"
+    return plant
+
+
+def hybrid_plant(variant: ModelVariant) -> MujocoPlant:
+    """The HIL demo's human: `hil_sim.hybrid_driver.AnkleMuscleDriver` (Python driver, every step)."""
+    from hil_sim.hybrid_driver import use_hybrid_driver
+
+    plant = MujocoPlant(variant)
+    use_hybrid_driver(plant)
+    return plant
+
+
+def profile_parts(plant: MujocoPlant, steps: int) -> dict:
+    """Per-part cost (us per physics step) of the plant's Python step loop, each part timed on its own
+    with perf_counter (adds ~0.1 us per part): mj_step1, contact pass (compiled), driver `act` + ctrl
+    write, pneumatic actuator, mj_step2, the rest (counters, loop). Then the plant's own `step` (the C
+    loop where available, one call per 20 steps) on the same plant. Spring walk, actuator pattern as in
+    `time_plant`."""
+    m, d, drv, act, kernel = plant.model, plant.data, plant.driver, plant.actuator, plant._kernel
+    if kernel is None:
+        return {"error": "no compiled contact pass here"}
+    pc = time.perf_counter
+    acc = [0.0] * 6
+    n_chunk = max(1, int(round(0.05 / plant.dt)))
+    plant.reset()
+    t_all = pc()
+    for s in range(steps):
+        if s % n_chunk == 0:
+            _assist_pattern(plant)
+        t0 = pc()
+        mujoco.mj_step1(m, d)
+        t1 = pc()
+        kernel.run()
+        t2 = pc()
+        if plant._steps % plant.control_every == 0:
+            d.ctrl[plant._muscle_ctrl] = drv.act(m, d, plant.time)
+        t3 = pc()
+        if plant.has_orthosis:
+            d.ctrl[plant._act_id] = act.step()
+        t4 = pc()
+        mujoco.mj_step2(m, d)
+        t5 = pc()
+        plant._steps += 1
+        plant.time = plant._steps * plant.dt
+        acc[0] += t1 - t0
+        acc[1] += t2 - t1
+        acc[2] += t3 - t2
+        acc[3] += t4 - t3
+        acc[4] += t5 - t4
+    total = pc() - t_all
+    acc[5] = total - sum(acc[:5])
+    out = {k: round(v / steps * 1e6, 2) for k, v in zip(
+        ("mj_step1", "contact_kernel", "driver", "actuator", "mj_step2", "python_glue"), acc)}
+    out["python_loop_total"] = round(total / steps * 1e6, 2)
+    plant.reset()
+    r = time_plant(plant, steps * plant.dt, chunk_s=20 * plant.dt)
+    out[f"{plant.step_backend}_loop_step_total"] = round(r["us_per_step"], 2)
+    out["steps"] = steps
+    return out
+
+
+def dt_equivalence(variant_dt: float, seconds: float, ref_dt: float = 0.0025) -> dict:
+    """The spring walk at `variant_dt` against the default `ref_dt` over `seconds` (both from reset, same
+    actuator pattern), sampled every 5 ms: joint-angle RMSE between the two runs (deg), vertical GRF of
+    each foot (BW; peak, 95th percentile, mean after the first 0.5 s), deepest foot-sphere overlap (mm),
+    pelvis height minimum (m), fallen / non-finite."""
+    joints = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
+    runs = {}
+    for dt in (ref_dt, variant_dt):
+        p = spring_plant(ModelVariant.soleus(87.5, timestep=dt))
+        qadr = [p.model.joint(j).qposadr[0] for j in joints]
+        n = max(1, int(round(0.005 / dt)))
+        q, g, depth, pelvis = [], [], 0.0, np.inf
+        for k in range(int(round(seconds / 0.005))):
+            if k % 10 == 0:
+                _assist_pattern(p)
+            p.step(n)
+            q.append(p.data.qpos[qadr].copy())
+            f = p.grf()
+            g.append((f[0, 1], f[1, 1]))
+            depth = max(depth, float(np.max(p._sphere_radii - p.data.geom_xpos[p._sphere_geoms, 2])))
+            pelvis = min(pelvis, float(p.data.xpos[p._pelvis_body, 2]))
+        g = np.array(g)[100:] / p.body_weight
+        runs[dt] = {"q": np.array(q), "grf_peak_bw": np.round(g.max(0), 2).tolist(),
+                    "grf_p95_bw": np.round(np.percentile(g, 95, axis=0), 2).tolist(),
+                    "grf_mean_bw": np.round(g.mean(0), 3).tolist(), "max_sphere_overlap_mm": round(depth * 1e3, 1),
+                    "min_pelvis_height_m": round(pelvis, 3), "fallen": p.fallen,
+                    "finite": bool(np.isfinite(p.data.qpos).all())}
+    rmse = np.degrees(np.sqrt(np.mean((runs[ref_dt]["q"] - runs[variant_dt]["q"]) ** 2, axis=0)))
+    out = {"seconds": seconds, "dt_s": [ref_dt, variant_dt],
+           "joint_rmse_deg": dict(zip(joints, np.round(rmse, 2).tolist()))}
+    for dt, r in runs.items():
+        r.pop("q")
+        out[f"dt_{dt * 1e3:g}ms"] = r
+    return out
 
 
 def time_raw(model: mujoco.MjModel, qpos: np.ndarray, steps: int) -> dict:
@@ -67,6 +180,52 @@ def time_raw(model: mujoco.MjModel, qpos: np.ndarray, steps: int) -> dict:
         mujoco.mj_step(model, d)
     wall = time.perf_counter() - t0
     return {"us_per_step": wall / steps * 1e6, "rtf": steps * model.opt.timestep / wall}
+
+
+def time_walk(plant: MujocoPlant, sim_seconds: float) -> dict:
+    """Like `time_plant` but stops at a fall; with the walking quality of a `BalanceDriver`: joint RMSE
+    (deg, per leg joint, vs the reference at the driver's contact-driven reference time), right
+    vertical GRF correlation with the measured one (same time base), GRF peak (BW), residual and
+    reserve magnitudes (max |.|, N / N*m)."""
+    drv = plant.driver
+    c = drv.coords
+    n_chunk = max(1, int(round(0.05 / plant.dt)))
+    err, grf, meas = [], [], []
+    res = res_max = 0.0
+    wall = 0.0
+    steps = 0
+    while steps * plant.dt < sim_seconds - 1e-9 and not plant.fallen:
+        _assist_pattern(plant)
+        t0 = time.perf_counter()
+        plant.step(n_chunk)
+        wall += time.perf_counter() - t0
+        steps += n_chunk
+        q_ref, _, _ = drv.target(drv.t_ref)
+        err.append((q_ref - plant.data.qpos[c.qadr])[drv._legs])
+        grf.append(plant.grf()[0, 1] / plant.body_weight)
+        meas.append(drv.reference.grf(drv.t_ref)[0][1] / drv.reference.body_weight_n)
+        res = max(res, float(np.abs(drv.last_reserve).max()))
+        res_max = max(res_max, float(np.abs(drv.last_residual).max()))
+    rmse = np.degrees(np.sqrt(np.mean(np.square(err), axis=0))) if err else np.full(6, np.nan)
+    corr = float(np.corrcoef(grf, meas)[0, 1]) if len(grf) > 10 else float("nan")
+    sim = steps * plant.dt
+    return {"seconds_walked": round(plant.time, 3), "fallen": plant.fallen, "sim_s": sim, "wall_s": wall,
+            "rtf": sim / wall if wall > 0 else None, "us_per_step": wall / max(steps, 1) * 1e6,
+            "joint_rmse_deg": round(float(np.mean(rmse)), 2),
+            "joint_rmse_deg_per_joint": {k: round(float(v), 2) for k, v in zip(LEG_DOFS, rmse, strict=True)},
+            "grf_vertical_corr": round(corr, 3), "grf_peak_bw": round(max(grf), 2) if grf else None,
+            "max_reserve": round(res, 1), "max_residual": round(res_max, 1),
+            "residual_scale": drv.residual_scale, "strikes": drv.phase_machine.strikes}
+
+
+def balance_plant(variant: ModelVariant, residual_scale: float) -> MujocoPlant:
+    """The full plant driven by driver (b) `BalanceDriver` (muscles, healthy muscle model)."""
+    from hil_sim.balance_driver import BalanceDriver, BalanceGains
+
+    probe = MujocoPlant(variant)
+    drv = BalanceDriver(probe.model, gains=BalanceGains(residual_scale=residual_scale),
+                        healthy_strength={m: variant.strength(m) for m in variant.weakness})
+    return MujocoPlant(variant, driver=drv)
 
 
 def opensim_forward(sim_seconds: float, pelvis_ty: float, accuracy: float = 1e-3,
@@ -157,21 +316,29 @@ def _opensim_manager(pelvis_ty: float, accuracy: float, hold: tuple[str, ...], s
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short run (under a minute)")
+    ap.add_argument("--balance-residual", type=float, default=1.0,
+                    help="pelvis residual scale of the timed driver-(b) BalanceDriver run (0..1; the "
+                         "unsupported run always uses 0)")
     args = ap.parse_args(argv)
     ours_s, spring_s, osim_s = (1.0, 3.0, 0.5) if args.quick else (5.0, 20.0, 2.0)
+    load_before = os.getloadavg()
     variant = ModelVariant.soleus(87.5)
+    v5 = ModelVariant.soleus(87.5, timestep=0.005)        # the opt-in fast configuration: 5 ms physics step
 
-    spring = MujocoPlant(variant)
-    spring = MujocoPlant(variant, driver=SpringTrackingDriver(spring.model, vertical_support=5000.0))
+    spring = spring_plant(variant)                       # default: C step loop, dt 2.5 ms
     physics = time_plant(spring, spring_s)
-    v5 = ModelVariant.soleus(87.5, timestep=0.005)        # the same spring walk at a 5 ms physics step
-    spring5 = MujocoPlant(v5)
-    spring5 = MujocoPlant(v5, driver=SpringTrackingDriver(spring5.model, vertical_support=5000.0))
+    spring_py = spring_plant(variant, python_loop=True)  # the Python step loop (same numbers, old speed)
+    physics_py = time_plant(spring_py, spring_s)
+    spring5 = spring_plant(v5)
     physics5 = time_plant(spring5, spring_s)
+    hybrid = hybrid_plant(variant)                       # HIL demo / Stage 2 HIL human (Python driver)
+    hyb = time_plant(hybrid, ours_s * 2)
     standing = MujocoPlant(variant)                      # its state after reset: standing on the feet
     raw = time_raw(standing.model, standing.data.qpos.copy(), 4000 if args.quick else 20000)
     held = MujocoPlant(variant, driver=PoseHoldDriver(support=HOLD_PELVIS))
     same = time_plant(held, spring_s)
+    parts = profile_parts(spring_plant(variant), 2000 if args.quick else 8000)
+    equiv = dt_equivalence(0.005, 3.0 if args.quick else 20.0)
 
     import hil_sim.drivers as drivers
 
@@ -185,19 +352,25 @@ def main(argv: list[str] | None = None) -> int:
     full_plant = MujocoPlant(variant, driver=tracking)
     full = time_plant(full_plant, ours_s)
 
+    pelvis_ty = float(probe.data.qpos[probe.model.joint("pelvis_ty").qposadr[0]])
+    unsupported = time_walk(balance_plant(variant, 0.0), ours_s if args.quick else 30.0)
+    supported = time_walk(balance_plant(variant, args.balance_residual), ours_s)
+
     try:
-        osim_res = opensim_forward(osim_s, pelvis_ty=float(probe.data.qpos[probe.model.joint("pelvis_ty").qposadr[0]]),
-                                   hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
+        osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
     except Exception as exc:   # noqa: BLE001 - report why OpenSim could not run, keep our numbers
         osim_res = {"rtf": None, "error": f"{type(exc).__name__}: {exc}"}
     inter = None
     if osim_res["rtf"] is not None:
-        spring.reset()
-        held.reset()
-        inter = interleaved({"physics": spring, "standing": held},
-                            pelvis_ty=float(probe.data.qpos[probe.model.joint("pelvis_ty").qposadr[0]]),
-                            rounds=3 if args.quick else 8, plant_chunk_s=1.0, osim_chunk_s=0.1,
-                            hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
+        plants = {"physics": spring, "physics_python_loop": spring_py, "fast": spring5, "hybrid": hybrid,
+                  "standing": held}
+        for p in plants.values():
+            p.reset()
+        inter = interleaved(plants, pelvis_ty=pelvis_ty, rounds=3 if args.quick else 8, plant_chunk_s=1.0,
+                            osim_chunk_s=0.1, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
+
+    def ratio(r):
+        return None if osim_res["rtf"] is None else round(r["rtf"] / osim_res["rtf"], 1)
 
     result = {
         "bench": "physics",
@@ -205,25 +378,50 @@ def main(argv: list[str] | None = None) -> int:
         "dt_s": full_plant.dt,
         "realtime_factor": round(full["rtf"], 3),
         "us_per_step": round(full["us_per_step"], 1),
+        "rows": {
+            "full_tracking_driver_b": {"driver": "hil_sim.drivers.TrackingDriver (driver (b), every 5 ms)",
+                                       "dt_ms": 2.5, "loop": full_plant.step_backend},
+            "physics": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": spring.step_backend},
+            "physics_python_loop": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": "python"},
+            "fast": {"driver": "SpringTrackingDriver", "dt_ms": 5.0, "loop": spring5.step_backend,
+                     "opt_in": "ModelVariant(timestep=0.005)"},
+            "hybrid": {"driver": "hil_sim.hybrid_driver.AnkleMuscleDriver (every step)", "dt_ms": 2.5,
+                       "loop": hybrid.step_backend},
+        },
         "realtime_factor_physics": round(physics["rtf"], 2),
         "us_per_step_physics": round(physics["us_per_step"], 1),
+        "realtime_factor_physics_python_loop": round(physics_py["rtf"], 2),
+        "us_per_step_physics_python_loop": round(physics_py["us_per_step"], 1),
+        "realtime_factor_fast": round(physics5["rtf"], 2),
+        "us_per_step_fast": round(physics5["us_per_step"], 1),
         "realtime_factor_physics_dt5ms": round(physics5["rtf"], 2),
-        "us_per_step_physics_dt5ms": round(physics5["us_per_step"], 1),
+        "realtime_factor_hybrid": round(hyb["rtf"], 2),
+        "us_per_step_hybrid": round(hyb["us_per_step"], 1),
         "realtime_factor_standing": round(same["rtf"], 2),
         "us_per_step_standing": round(same["us_per_step"], 1),
         "realtime_factor_raw_mujoco": round(raw["rtf"], 1),
         "us_per_step_raw_mujoco": round(raw["us_per_step"], 1),
+        "realtime_factor_per_cpu_s": {k: None if r["rtf_cpu"] is None else round(r["rtf_cpu"], 1) for k, r in (
+            ("full", full), ("physics", physics), ("physics_python_loop", physics_py), ("fast", physics5),
+            ("hybrid", hyb), ("standing", same))},
         "opensim_realtime_factor": None if osim_res["rtf"] is None else round(osim_res["rtf"], 4),
         "opensim": osim_res,
-        "ratio_full_vs_opensim": None if osim_res["rtf"] is None else round(full["rtf"] / osim_res["rtf"], 1),
-        "ratio_physics_vs_opensim": None if osim_res["rtf"] is None else round(physics["rtf"] / osim_res["rtf"], 1),
-        "ratio_standing_vs_opensim": None if osim_res["rtf"] is None else round(same["rtf"] / osim_res["rtf"], 1),
+        "ratio_full_vs_opensim": ratio(full),
+        "ratio_physics_vs_opensim": ratio(physics),
+        "ratio_fast_vs_opensim": ratio(physics5),
+        "ratio_standing_vs_opensim": ratio(same),
         "interleaved": inter,
-        "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "standing": same["sim_s"],
-                        "opensim": osim_s},
+        "balance_driver": {"unsupported": unsupported, "supported": supported,
+                           "realtime_factor": None if supported["rtf"] is None else round(supported["rtf"], 3)},
+        "profile_us_per_step": parts,
+        "dt5ms_equivalence": equiv,
+        "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "hybrid": hyb["sim_s"],
+                        "standing": same["sim_s"], "opensim": osim_s},
         "efm_backend": getattr(full_plant, "_efm", None) and full_plant._efm.backend,
         "contact_backend": getattr(full_plant, "contact_backend", "python"),
-        "fallen": {"full": full["fallen"], "physics": physics["fallen"], "physics_dt5ms": physics5["fallen"]},
+        "fallen": {"full": full["fallen"], "physics": physics["fallen"], "physics_dt5ms": physics5["fallen"],
+                   "hybrid": hyb["fallen"]},
+        "load_average_1min": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, mujoco {mujoco.__version__}",
     }
     print(json.dumps(result))
