@@ -119,7 +119,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         ctl.step = cpu_timed_step
         load_start, switches = _load(), _invol_switches()
         t0 = time.monotonic_ns()
-        ctl.run(duration_s=seconds, before_step=lambda now: mcu.step((now - t0) * 1e-9))
+        ctl.run(duration_s=seconds, before_deadline=lambda deadline: mcu.step((deadline - t0) * 1e-9))
         switches = _invol_switches() - switches
         summary = ctl.finish()
     finally:

@@ -29,16 +29,19 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Optional, Protocol
+from typing import Any, NamedTuple, Optional, Protocol
 
 import can
 
+from device.busio import make_drain
 from device.calibration import Calibration
 from device.config import DeviceConfig
 from device.delay import DelayCompensator, make_compensator
-from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler
+from device.logging.cycle import expand_cycle
+from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler, sample_to_si
 from device.plausibility import ActuatorVentDetector, StuckEncoderDetector
 from device.protocol import Contract, CounterChecker, FrameError
+from device.protocol.counter import OK as COUNTER_OK
 from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
 from device.timing import DeadlinePacer, TimingStats, TimingSummary, apply_realtime
 
@@ -58,9 +61,10 @@ __all__ = [
 HEARTBEAT_PERIOD_NS = 10_000_000  # PC_HEARTBEAT at 100 Hz
 CONTROL_PERIOD_NS = 100_000_000  # PC_CONTROL refresh at 10 Hz (plus on change)
 FOREIGN_LOG_PER_S = 100  # foreign frames logged per second at most (a flood must not crowd ours out of the log)
+_STATE_NAMES = {st: st.name for st in State}  # (Enum.name is a slow descriptor)
+WRITER_GUARD_NS = 50_000  # the log writer's window closes this long before the pre-deadline wake-up
 MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
-_NAMES = list(OBSERVATION_NAMES)  # shared by every /observation message (the logger does not mutate it)
 
 
 class Policy(Protocol):
@@ -75,9 +79,9 @@ class Logger(Protocol):
     def log(self, topic: str, t_ns: int, message: dict) -> Any: ...
 
 
-@dataclass
-class CycleOutput:
-    """What one `step()` sent: command (0..1), valve (1 drive / 0 vent), lifecycle state, sample id."""
+class CycleOutput(NamedTuple):
+    """What one `step()` sent: command (0..1), valve (1 drive / 0 vent), lifecycle state, sample id.
+    (A tuple: built every period, ~4x cheaper than a dataclass.)"""
 
     command: float
     valve: int
@@ -141,7 +145,9 @@ class Controller:
         self.calibration = calibration if calibration is not None else Calibration(
             body_weight_n=config.sensors.body_weight_n
         )
-        self.logger = logger
+        self._log_cycle: Optional[Callable[[int, list], Any]] = None
+        self.logger = logger  # (property: also binds the logger's log_cycle, if it has one)
+        self._ev: list = []  # this period's log events (device.logging.cycle), handed over once per period
         self.clock = clock
         self.period_ns = config.period_ns
         sensors = config.sensors
@@ -185,6 +191,11 @@ class Controller:
         self._id_ctl = fid("PC_CONTROL")
         self._tx_counter = {self._id_act: 0, self._id_hb: 0, self._id_ctl: 0}
         self._msg = can.Message(is_extended_id=False, dlc=8)
+        self._drain_bus = make_drain(bus)
+        self._max_frames = config.realtime.max_frames_per_cycle
+        self._auto_start = config.safety.auto_start
+        self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see prewarm)
+        self._warm_sample: Optional[Sample] = None
         # state
         self.frames_received = 0
         self.frames_sent = 0
@@ -232,6 +243,36 @@ class Controller:
         self._stop_request.set()
 
     # ------------------------------------------------------------------ logging helpers
+    @property
+    def logger(self) -> Optional[Logger]:
+        return self._logger
+
+    @logger.setter
+    def logger(self, lg: Optional[Logger]) -> None:
+        self._logger = lg
+        self._log_cycle = None if lg is None else getattr(lg, "log_cycle", None)
+
+    def _emit(self, t_ns: int) -> None:
+        """Hand this period's events to the logger: one `log_cycle` call (or, for a logger without it,
+        the expanded messages through `log`)."""
+        ev = self._ev
+        if not ev:
+            return
+        self._ev = []
+        lg = self._logger
+        if lg is None:
+            return
+        try:
+            lc = self._log_cycle
+            if lc is not None:
+                lc(t_ns, ev)
+            else:
+                log = lg.log
+                for topic, t, msg in expand_cycle(t_ns, ev):
+                    log(topic, t, msg)
+        except Exception as exc:  # noqa: BLE001 - the logger must never take the loop down
+            self._logger_failed(exc)
+
     def _log(self, topic: str, t_ns: int, msg: dict) -> None:
         lg = self.logger
         if lg is not None:
@@ -287,18 +328,21 @@ class Controller:
     def _send(self, arb_id: int, data: bytes, now_ns: int) -> None:
         msg = self._msg
         msg.arbitration_id = arb_id
-        msg.data = bytearray(data)
+        # immutable bytes (not a fresh bytearray): interfaces only read it, and the virtual bus's
+        # per-receiver deepcopy of a bytes payload is a reference instead of a pickle round trip
+        msg.data = data
         msg.timestamp = now_ns * 1e-9
         try:
             self.bus.send(msg, timeout=0)
         except (can.CanError, OSError, ValueError) as exc:
             self.bus_errors += 1
             self._inp.bus_errors += 1
-            self._log("/can/tx", now_ns, {"t_mono": now_ns, "id": arb_id, "data": data.hex(), "error": str(exc)})
+            if self._logger is not None:
+                self._ev.append(("/can/tx", arb_id, data, str(exc)))
             return
         self.frames_sent += 1
-        if self.logger is not None:
-            self._log("/can/tx", now_ns, {"t_mono": now_ns, "id": arb_id, "data": data.hex()})
+        if self._logger is not None:
+            self._ev.append(("/can/tx", arb_id, data, None))
 
     def _next_counter(self, arb_id: int) -> int:
         c = self._tx_counter[arb_id]
@@ -312,28 +356,28 @@ class Controller:
         else:
             inp.bus_errors += 1
             self.bus_errors += 1
-        if self.logger is not None:
-            self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
-                                          "error": error})
+        if self._logger is not None:
+            self._ev.append(("/can/rx", arb, data, error))
 
     def _drain(self, now_ns: int, inp: CycleInputs) -> Optional[Sample]:
-        """Receive everything queued (bounded per period); returns the newest completed sample."""
+        """Receive everything queued (at most `realtime.max_frames_per_cycle`, one non-blocking
+        drain, see `device.busio`); returns the newest completed sample."""
         latest: Optional[Sample] = None
-        recv = self.bus.recv
+        try:
+            frames = self._drain_bus(self._max_frames)
+        except (can.CanError, OSError) as exc:
+            self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
+            return None
+        if not frames:
+            return None
+        self.frames_received += len(frames)
         decoders = self._decoders
         check = self.counters.check
         sensor_ids = self._sensor_ids
-        logging = self.logger is not None
-        lg_log = self.logger.log if logging else None
-        for _ in range(self.config.realtime.max_frames_per_cycle):
-            try:
-                msg = recv(timeout=0)
-            except (can.CanError, OSError) as exc:
-                self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
-                break
-            if msg is None:
-                break
-            self.frames_received += 1
+        ev = self._ev if self._logger is not None else None
+        add = self.assembler.add
+        warm = self._warm_frames
+        for msg in frames:
             data = msg.data
             arb = msg.arbitration_id
             if msg.is_error_frame:
@@ -344,14 +388,13 @@ class Controller:
                 # another node's frame (not in the contract, or a 29-bit id): counted, logged, never
                 # decoded; foreign traffic on a shared bus is not an E2E error of ours
                 self.foreign_frames += 1
-                if logging:
+                if ev is not None:
                     sec, n = self._foreign_window
                     if now_ns // 1_000_000_000 != sec:
                         sec, n = now_ns // 1_000_000_000, 0
                     if n < FOREIGN_LOG_PER_S:
                         self._foreign_window = (sec, n + 1)
-                        self._log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": False,
-                                                      "error": "foreign id (not in the CAN contract)"})
+                        ev.append(("/can/rx", arb, data, "foreign id (not in the CAN contract)"))
                     else:
                         self._foreign_window = (sec, n)
                         self.foreign_unlogged += 1
@@ -362,20 +405,16 @@ class Controller:
                 self._rx_error(now_ns, arb, data, f"{type(exc).__name__}: {exc}", inp, e2e=True)
                 continue
             verdict = check(arb, dec.counter)
-            if not verdict.ok:
+            if verdict is not COUNTER_OK:
                 err = f"counter {verdict.kind}" + (f" ({verdict.lost} lost)" if verdict.lost else "")
                 self._rx_error(now_ns, arb, data, err, inp, e2e=True)
                 if verdict.kind == "repeated":
                     continue
-            elif logging:
-                try:
-                    lg_log("/can/rx", now_ns, {"t_mono": now_ns, "id": arb, "data": data.hex(), "ok": True,
-                                               "error": None})
-                except Exception as exc:  # noqa: BLE001 - the logger must never take the loop down
-                    self._logger_failed(exc)
-                    logging = False
+            elif ev is not None:
+                ev.append(("/can/rx", arb, data, None))
             if arb in sensor_ids:
-                sample = self.assembler.add(dec.name, dec.sample_id, dec.signals, now_ns)
+                warm[arb] = data
+                sample = add(dec.name, dec.sample_id, dec.signals, now_ns)
                 if sample is not None:
                     self._consume_sample(sample, inp)
                     latest = sample
@@ -393,14 +432,13 @@ class Controller:
         return latest
 
     def _consume_sample(self, sample: Sample, inp: CycleInputs) -> None:
+        self._warm_sample = sample
         obs = self.observation.update(sample)
         self.samples += 1
         self.sample_id = sample.sample_id
         inp.last_sample_ns = sample.t_ns
-        if self.logger is not None:
-            msg = {"t_mono": sample.t_ns, "sample_id": sample.sample_id}
-            msg.update(self.observation.si)
-            self._log("/sensors", sample.t_ns, msg)
+        if self._logger is not None:  # (si is a fresh dict per sample, never changed afterwards)
+            self._ev.append(("/sensors", sample.t_ns, sample.sample_id, self.observation.si))
         self.obs = obs
         self.obs_policy = self.delay.apply(self.observation.t_s, obs)
         si = self.observation.si
@@ -446,7 +484,7 @@ class Controller:
                 self._run_policy(inp)
             inp.estop = self._estop_request  # an event: the fault it causes is what latches
             self._estop_request = False
-            if self.config.safety.auto_start and not self._stop_request.is_set():
+            if self._auto_start and not self._stop_request.is_set():
                 if safety.state is State.CONFIGURED:
                     safety.arm(inp)
                 if safety.state is State.ARMED:
@@ -465,10 +503,35 @@ class Controller:
             self._transmit(now_ns, command, valve)
         except Exception as exc:  # noqa: BLE001
             safety.fault(now_ns, f"internal error while sending: {type(exc).__name__}: {exc}")
+        self._emit(now_ns)
         self._flush_transitions()
         self.cycle += 1
         out = self.last_output = CycleOutput(command, valve, safety.state, self.sample_id)
         return out
+
+    def prewarm(self) -> None:
+        """Run the hot path once without effect (no state changes, nothing sent or logged): decode
+        the last sensor frames, convert the last sample, evaluate the policy on its current input and
+        encode the command frame. The paced loop calls it after its sleep, before busy-waiting to the
+        deadline: on this VM a step right after a sleep otherwise runs ~3x slower (cold caches and
+        branch predictors, a vCPU that was halted). Never raises."""
+        try:
+            decoders = self._decoders
+            for arb, data in self._warm_frames.items():
+                decoders[arb](data)
+            sample = self._warm_sample
+            if sample is not None:
+                sample_to_si(sample, self.observation.model)
+            pol = self.obs_policy
+            buf = getattr(self.policy, "obs_buffer", None)
+            if pol is not None and buf is not None:
+                buf[:] = pol
+                self.policy.run_in_place()
+            last = self.last_output
+            self._enc_act({"Command": last.command, "Valve": last.valve}, 0, last.sample_id)
+            self.safety.health_problem(self._inp)
+        except Exception:  # noqa: BLE001, S110 - warming is optional; the real step reports errors
+            pass
 
     def _policy_due(self, t_ns: int) -> bool:
         """Whether the policy runs this period (time `t_ns` on the loop grid); advances its schedule."""
@@ -503,9 +566,8 @@ class Controller:
                 break
         else:
             inp.out_of_range = first_limit_violation(si, self._si_limits)
-        if self.logger is not None:
-            self._log("/observation", now_ns, {"t_mono": now_ns, "sample_id": self.sample_id, "values": list(obs),
-                                               "names": _NAMES, "policy_input": list(pol_obs)})
+        if self._logger is not None:  # obs is a fresh list per sample; pol_obs may be a reused buffer
+            self._ev.append(("/observation", self.sample_id, obs, tuple(pol_obs)))
 
     def _run_policy(self, inp: CycleInputs) -> None:
         """The policy on the newest (delay-compensated) observation; its action is held until the next
@@ -541,10 +603,9 @@ class Controller:
         code = {"Command": command, "Valve": valve}
         act = self._enc_act(code, self._next_counter(self._id_act), sid)
         self._send(self._id_act, act, now_ns)
-        if self.logger is not None:
-            self._log("/action", now_ns, {"t_mono": now_ns, "sample_id": sid, "raw": self.raw_action,
-                                          "command": command, "valve": valve, "state": safety.state.name,
-                                          "policy_evaluated": self.policy_evaluated})
+        if self._logger is not None:
+            self._ev.append(("/action", sid, self.raw_action, command, valve, _STATE_NAMES[safety.state],
+                             self.policy_evaluated))
         if now_ns >= self._next_hb:
             self._next_hb += HEARTBEAT_PERIOD_NS
             if self._next_hb <= now_ns:
@@ -573,12 +634,18 @@ class Controller:
         install_signal_handlers: bool = False,
         realtime: bool = True,
         before_step: Optional[Callable[[int], None]] = None,
+        before_deadline: Optional[Callable[[int], None]] = None,
     ) -> RunSummary:
         """Pace `step()` on absolute deadlines for `duration_s` seconds or `cycles` periods (or until
         `request_stop()` / SIGINT / SIGTERM), then fade out, vent and return the summary.
 
-        `before_step(wake_ns)`, if given, runs right after each wake-up and before `step()` (a
-        co-simulated MCU in benchmarks); its time counts in neither period error nor compute latency.
+        Each period: the MCAP writer may work (its write window) while this thread sleeps, until
+        `WRITER_GUARD_NS` before the wake-up at ``deadline - realtime.spin_us``; then, with the writer
+        parked, `before_deadline(deadline_ns)` runs if given (a co-simulated MCU in benchmarks), the
+        hot path is warmed (`prewarm`), and the thread busy-waits to the deadline and runs `step()`.
+        `before_step(wake_ns)`, if given, runs after the wake-up and before `step()` instead; the time
+        of either hook counts in neither period error nor compute latency (unless `before_deadline`
+        runs past the deadline, which is then lateness).
         """
         if install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -589,26 +656,35 @@ class Controller:
                 print(f"afo-device: {note}", file=sys.stderr)
         clock = self.clock
         period = self.period_ns
-        pacer = self._pacer = DeadlinePacer(period, spin_ns=int(self.config.realtime.spin_us * 1e3), clock=clock)
+        spin_ns = int(self.config.realtime.spin_us * 1e3)
+        pacer = self._pacer = DeadlinePacer(period, spin_ns=spin_ns, clock=clock)
         end_ns = None if duration_s is None else pacer.start_ns + int(duration_s * 1e9)
         stop_deadline: Optional[int] = None
         stats = self.stats
         n = 0
-        # the MCAP writer works while this thread sleeps or spins, and stops 100 us before each deadline
+        # the MCAP writer works while this thread sleeps; it is parked before the wake-up
         window = getattr(self.logger, "write_window", None) if clock is time.monotonic_ns else None
-        guard_ns = 100_000
+        close_ns = spin_ns + WRITER_GUARD_NS
+        prewarm = self.prewarm if self.config.realtime.prewarm else None
+
+        def before_spin(deadline_ns: int) -> None:
+            if before_deadline is not None:
+                before_deadline(deadline_ns)
+            if prewarm is not None:
+                prewarm()
+
         try:
             while True:
                 if window is not None:
-                    window(pacer.next_deadline() - guard_ns)
+                    window(pacer.next_deadline() - close_ns)
                 if cycles is not None and n >= cycles:
                     self.request_stop()
-                wake = pacer.wait()
+                missed_before = pacer.missed
+                wake = pacer.wait(before_spin)
                 if end_ns is not None and wake >= end_ns:
                     self.request_stop()
                 if self._stop_request.is_set() and stop_deadline is None:
                     stop_deadline = wake + int((self.config.safety.fade_out_s + 0.05) * 1e9)
-                missed_before = pacer.missed
                 start = wake
                 if before_step is not None:
                     before_step(wake)
@@ -616,14 +692,14 @@ class Controller:
                 self.step(wake, pacer.deadline_ns)
                 done = clock()
                 compute = done - start
+                # an overrun: the work ran into the next period, or whole periods were skipped
                 overrun = done > pacer.deadline_ns + period or pacer.missed > missed_before
                 self._pending_overrun = overrun
                 lateness = wake - pacer.deadline_ns
                 stats.record(lateness, compute, overrun)
-                if self.logger is not None:
-                    self._log("/timing", wake, {"t_mono": wake, "cycle": self.cycle,
-                                                "period_error_us": lateness * 1e-3,
-                                                "compute_us": compute * 1e-3, "overrun": overrun})
+                if self._logger is not None:
+                    self._ev.append(("/timing", self.cycle, lateness * 1e-3, compute * 1e-3, overrun))
+                    self._emit(wake)
                 n += 1
                 if stop_deadline is not None and (
                     self.safety.state is not State.RUNNING and self.safety.state is not State.STOPPING
@@ -651,6 +727,7 @@ class Controller:
             self._send(self._id_ctl, ctl, now)
         except Exception as exc:  # noqa: BLE001
             print(f"afo-device: could not send the final safe frames: {exc}", file=sys.stderr)
+        self._emit(now)
         self._flush_transitions()
 
     def finish(self, close_logger: bool = True) -> RunSummary:

@@ -18,8 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
-from typing import Optional
+from typing import NamedTuple, Optional
 
 from device.calibration import Calibration
 from device.config import SensorConfig
@@ -50,11 +49,11 @@ OBSERVATION_NAMES: tuple[str, ...] = (
 SAMPLE_ID_MOD = 4096
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
     """One consistent MCU sample: decoded signals of every required frame, same `sample_id`.
 
-    `t_ns`: receive time of the frame that completed it (host monotonic clock, ns).
+    `t_ns`: receive time of the frame that completed it (host monotonic clock, ns). (A tuple: one is
+    built per sample in the control loop.)
     """
 
     sample_id: int
@@ -287,6 +286,7 @@ class ObservationBuilder:
         self._last_t_ns: Optional[int] = None
         ch = calibration.channel
         self._affine = [(ch(n).scale, ch(n).offset) for n in OBSERVATION_NAMES]
+        self._identity = all(s == 1.0 and o == 0.0 for s, o in self._affine)  # skip the affine map
         self.si: dict[str, float] = {}
         self.values: list[float] = [0.0] * len(OBSERVATION_NAMES)
         self.t_s = 0.0
@@ -339,8 +339,12 @@ class ObservationBuilder:
             grf_l = self._mirror.push_and_get(t, grf_r, 0.5 * self.stride.stride_s)
         else:
             grf_l = 0.0
-        raw = (angle, vel, angle, vel, grf_r, 0.0, grf_l, 0.0)
-        self.values = out = [s * x + o for (s, o), x in zip(self._affine, raw)]
+        if self._identity:
+            out = [angle, vel, angle, vel, grf_r, 0.0, grf_l, 0.0]
+        else:
+            raw = (angle, vel, angle, vel, grf_r, 0.0, grf_l, 0.0)
+            out = [s * x + o for (s, o), x in zip(self._affine, raw)]
+        self.values = out
         self.si = si
         return out
 

@@ -53,8 +53,13 @@ class DeadlinePacer:
     def next_deadline(self) -> int:
         return self.start_ns + (self.index + 1) * self.period_ns
 
-    def wait(self) -> int:
-        """Block until the next deadline; returns the clock value at wake-up (ns)."""
+    def wait(self, before_spin: Callable[[int], None] | None = None) -> int:
+        """Block until the next deadline; returns the clock value at wake-up (ns).
+
+        Sleeps until `spin_ns` before the deadline, then calls `before_spin(deadline_ns)` if given
+        (the loop closes the log writer's window and warms its hot path there), then busy-waits to
+        the deadline. Its time is not lateness unless it runs past the deadline.
+        """
         clock = self._clock
         k = self.index + 1
         deadline = self.start_ns + k * self.period_ns
@@ -67,6 +72,8 @@ class DeadlinePacer:
         remaining = deadline - now - self.spin_ns
         if remaining > 0:
             self._sleep(remaining * 1e-9)
+        if before_spin is not None:
+            before_spin(deadline)
         now = clock()
         while now < deadline:
             now = clock()

@@ -29,6 +29,7 @@ from typing import Any, Optional
 
 from mcap.writer import CompressionType, Writer
 
+from device.logging.cycle import expand_event
 from device.logging.encode import encode_message
 from device.logging.schemas import STANDARD_TOPICS, check_schema, generic_schema
 
@@ -37,6 +38,8 @@ PROFILE = "afo-device"
 _OPEN: weakref.WeakSet[McapLogger] = weakref.WeakSet()
 #: Topics still accepted once the disk is full and the writer lives on its reserve (see `reserve_bytes`).
 ESSENTIAL_TOPICS = frozenset({"/safety/state", "/run/summary"})
+_MESSAGE_RECORD_OVERHEAD = 31  # MCAP Message record: opcode, length, channel, sequence, two times
+_TYPICAL_MESSAGE_BYTES = 400  # upper end of one standard-topic message record (JSON), bytes
 
 
 @atexit.register
@@ -198,7 +201,11 @@ class McapLogger:
     counted as dropped) and `failure` reports it, so the loop goes safe and the log still shows why.
     writer_nice: nice increment
     of the writer thread only (Linux). Default 0: a de-prioritised writer can be preempted while it
-    holds the GIL, which then delays the control thread (priority inversion).
+    holds the GIL, which then delays the control thread (priority inversion). flush_window_us: inside a
+    write window (`write_window`), the write that closes a chunk (0.2-2 ms of Python) starts only with at
+    least this much window left.
+    `log_cycle` takes one control period's compact record (`device.logging.cycle`); `queue_size` counts
+    queue entries (a message or a whole record).
     """
 
     def __init__(
@@ -216,6 +223,7 @@ class McapLogger:
         yield_after_us: float = 100.0,
         writer_nice: int = 0,
         reserve_bytes: int = 0,
+        flush_window_us: float = 500.0,
     ) -> None:
         if compression not in _COMPRESSION:
             raise LogError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
@@ -262,6 +270,9 @@ class McapLogger:
             self._stream.close()
             raise LogError(f"cannot start the MCAP log {self.path}: {e}") from e
         self._channels: dict[str, int] = {}
+        self._chunk_size = chunk_size
+        self._chunk_bytes = 0  # message bytes in the open chunk (predicts the write that closes it)
+        self._flush_budget_ns = int(flush_window_us * 1000)
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
         _OPEN.add(self)
@@ -286,6 +297,25 @@ class McapLogger:
             return False
         self._queue.append((topic, t_mono_ns, message))
         acc[topic] += 1
+        return True
+
+    def log_cycle(self, t_mono_ns: int, events: list) -> bool:
+        """Queue one control period's compact record (never blocks): the event tuples of
+        `device.logging.cycle`, expanded by the writer thread into the standard messages (one queue
+        entry for all of them). False = dropped (queue full, closed, or disk full), counted per topic.
+
+        The list is handed over: do not change it afterwards. Per-topic `counts()` are updated here, so
+        they are exact while the record is still queued.
+        """
+        acc = self._accepted
+        if self._closed or len(self._queue) >= self._cap or self._stream.disk_full is not None:
+            dropped = self._dropped
+            for ev in events:
+                dropped[ev[0]] += 1
+            return False
+        self._queue.append((None, t_mono_ns, events))
+        for ev in events:
+            acc[ev[0]] += 1
         return True
 
     def register_topic(self, topic: str, schema: Optional[dict] = None) -> None:
@@ -376,14 +406,13 @@ class McapLogger:
             if t < 0:
                 raise ValueError(f"t_mono_ns must be >= 0 (monotonic ns), got {t_ns!r}")
         except Exception as e:  # noqa: BLE001 - one bad message must not stop the log
-            st.errors[topic] = st.errors.get(topic, 0) + 1
-            if st.first_error is None:
-                st.first_error = f"{topic}: {type(e).__name__}: {e}"
+            self._record_error(topic, e)
             return
         if sanitized:
             st.sanitized[topic] = st.sanitized.get(topic, 0) + 1
         before = self._stream.pos
         self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
+        self._chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
         st.written[topic] = st.written.get(topic, 0) + 1
         self._pending += 1
         if self._pending == 1:
@@ -391,7 +420,18 @@ class McapLogger:
         if self._stream.pos != before:  # the chunk (including this message) went to the file
             self._chunk_done()
 
+    def _chunk_full_next(self) -> bool:
+        """Whether the next message will probably close the chunk (the costly write)."""
+        return self._chunk_bytes + _TYPICAL_MESSAGE_BYTES > self._chunk_size
+
+    def _record_error(self, topic: str, e: BaseException) -> None:
+        st = self._stats
+        st.errors[topic] = st.errors.get(topic, 0) + 1
+        if st.first_error is None:
+            st.first_error = f"{topic}: {type(e).__name__}: {e}"
+
     def _chunk_done(self) -> None:
+        self._chunk_bytes = 0
         st = self._stats
         st.chunks += 1
         st.durable += self._pending
@@ -418,8 +458,11 @@ class McapLogger:
         self._lower_priority()
         q = self._queue
         pop = q.popleft
+        local: deque = deque()  # messages expanded from a cycle record, written one by one
+        lpop = local.popleft
         clock = time.perf_counter_ns
         slice_ns = self._yield_ns
+        flush_ns = self._flush_budget_ns
         self._pending = 0
         self._chunk_opened = 0.0
         try:
@@ -428,17 +471,30 @@ class McapLogger:
             while True:
                 t_yield = clock()
                 forced_until = 0
-                while q:
+                while q or local:
                     end = self._window_end
-                    if end is not None and mono() >= end and clock() >= forced_until:
-                        window.clear()
-                        if self._window_end is not None and mono() >= self._window_end:
-                            # outside the window: no GIL until it opens; kept out 50 ms: write a slice
-                            if not window.wait(0.05):
-                                forced_until = clock() + slice_ns
-                        t_yield = clock()
+                    if end is not None and clock() >= forced_until:
+                        now = mono()
+                        # a write that closes the chunk takes ~0.2-2 ms: start it only with that much
+                        # window left, so it never runs into the control thread's critical section
+                        if now >= end or (self._chunk_full_next() and end - now < flush_ns):
+                            window.clear()
+                            end = self._window_end
+                            if end is not None and mono() >= end - (flush_ns if self._chunk_full_next() else 0):
+                                # outside the window: no GIL until it opens; kept out 50 ms: write a slice
+                                if not window.wait(0.05):
+                                    forced_until = clock() + slice_ns
+                            t_yield = clock()
+                            continue
+                    item = lpop() if local else pop()
+                    if item[0] is None:  # a cycle record: expand, then write its messages one by one
+                        t_rec = item[1]
+                        try:
+                            local.extend(expand_event(t_rec, ev) for ev in item[2])
+                        except Exception as e:  # noqa: BLE001 - one bad record must not stop the log
+                            self._record_error("cycle record", e)
                         continue
-                    self._write_one(*pop())
+                    self._write_one(*item)
                     if clock() - t_yield >= slice_ns:
                         time.sleep(0)  # give the GIL back to the control thread
                         t_yield = clock()

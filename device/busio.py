@@ -1,0 +1,81 @@
+"""Non-blocking receive of every frame a python-can bus has queued, in one call per control period.
+
+`make_drain(bus)` returns ``drain(max_frames) -> list[can.Message]`` (oldest first, at most
+`max_frames`, never blocks). For python-can's own ``virtual`` interface (the benchmarks, the HIL
+simulator and the tests) it takes the frames straight out of the bus's receive queue under the queue's
+lock: about 0.05 us per frame instead of ~3 us per `recv(timeout=0)` plus ~5 us for the final empty
+`recv` that raises and catches `queue.Empty`. Software filters (`can_filters`) are applied as
+`BusABC.recv` would. Any other interface, or a subclass that overrides receiving, gets the portable
+loop of `recv(timeout=0)` calls (on SocketCAN each is one non-blocking read of the kernel socket).
+Errors (`can.CanError`, `OSError`) propagate to the caller, which treats them as bus errors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import can
+
+__all__ = ["make_drain"]
+
+Drain = Callable[[int], list]
+
+
+def _recv_loop(bus: can.BusABC) -> Drain:
+    recv = bus.recv
+
+    def drain(max_frames: int) -> list:
+        out = []
+        for _ in range(max_frames):
+            msg = recv(timeout=0)
+            if msg is None:
+                break
+            out.append(msg)
+        return out
+
+    return drain
+
+
+def _virtual_fast(bus: can.BusABC) -> Drain | None:
+    """The queue drain for an unmodified `can.interfaces.virtual.VirtualBus`, else None."""
+    try:
+        from can.interfaces.virtual import VirtualBus
+    except ImportError:  # pragma: no cover - part of python-can
+        return None
+    cls = type(bus)
+    if not isinstance(bus, VirtualBus) or cls.recv is not can.BusABC.recv or (
+        cls._recv_internal is not VirtualBus._recv_internal
+    ):
+        return None
+    q = getattr(bus, "queue", None)
+    if q is None or not hasattr(q, "mutex") or not hasattr(q, "queue"):
+        return None
+    mutex, dq, not_full = q.mutex, q.queue, q.not_full
+    bounded = q.maxsize > 0
+    check_open = bus._check_if_open
+    matches = bus._matches_filters
+
+    def drain(max_frames: int) -> list:
+        check_open()
+        if not dq:
+            return []
+        with mutex:
+            n = len(dq)
+            if n <= max_frames:
+                out = list(dq)
+                dq.clear()
+            else:
+                pop = dq.popleft
+                out = [pop() for _ in range(max_frames)]
+            if bounded:
+                not_full.notify_all()
+        if bus._filters is not None:
+            out = [m for m in out if matches(m)]
+        return out
+
+    return drain
+
+
+def make_drain(bus: can.BusABC) -> Drain:
+    """``drain(max_frames) -> list[can.Message]`` for `bus` (see the module docstring)."""
+    return _virtual_fast(bus) or _recv_loop(bus)
