@@ -200,8 +200,7 @@ def time_walk(plant: MujocoPlant, sim_seconds: float) -> dict:
         plant.step(n_chunk)
         wall += time.perf_counter() - t0
         steps += n_chunk
-        q_ref, _, _ = drv.target(drv.t_ref)
-        err.append((q_ref - plant.data.qpos[c.qadr])[drv._legs])
+        err.append((drv.reference_q(drv.t_ref) - plant.data.qpos[c.qadr])[drv._legs])
         grf.append(plant.grf()[0, 1] / plant.body_weight)
         meas.append(drv.reference.grf(drv.t_ref)[0][1] / drv.reference.body_weight_n)
         res = max(res, float(np.abs(drv.last_reserve).max()))

@@ -59,17 +59,21 @@ class ContactPhase:
     weights: a heel strike of the swing leg (its load rises above `touchdown_bw` after it was below
     `liftoff_bw`, and at least `min_step` of the reference half cycle has passed) makes it the stance
     leg. The reference time is t_strike[stance] + (t - t_enter), held at `max_stretch` times the
-    reference step duration when the step takes longer. Pure Python, no MuJoCo.
+    reference step duration when the step takes longer. `strike_offset` (s): the reference time a
+    detected heel strike maps to, after the reference's own strike (on a model whose feet differ from
+    the subject's, contact comes later in the reference motion). Pure Python, no MuJoCo.
     """
 
     def __init__(self, t_strike: tuple[float, float], period: float, touchdown_bw: float = 0.1,
-                 liftoff_bw: float = 0.02, min_step: float = 0.5, max_stretch: float = 1.25):
+                 liftoff_bw: float = 0.02, min_step: float = 0.5, max_stretch: float = 1.25,
+                 strike_offset: float = 0.0):
         self.t_strike = (float(t_strike[0]), float(t_strike[1]))
         self.period = float(period)
         self.step_s = ((self.t_strike[1] - self.t_strike[0]) % self.period,
                        (self.t_strike[0] - self.t_strike[1]) % self.period)
         self.touchdown_bw, self.liftoff_bw = float(touchdown_bw), float(liftoff_bw)
         self.min_step, self.max_stretch = float(min_step), float(max_stretch)
+        self.strike_offset = float(strike_offset)
         self.reset()
 
     def reset(self, t: float = 0.0, stance: int = RIGHT, t_ref: float | None = None) -> None:
@@ -92,7 +96,7 @@ class ContactPhase:
         if (self.swing_lifted and load_sw > self.touchdown_bw
                 and self.elapsed(t) > self.min_step * self.step_s[self.stance]):
             self.stance = swing
-            self.t_enter = float(t)
+            self.t_enter = float(t) - self.strike_offset
             self.swing_lifted = False
             self.strikes += 1
         return self.reference_time(t)
@@ -100,6 +104,23 @@ class ContactPhase:
     def reference_time(self, t: float) -> float:
         el = min(self.elapsed(t), self.max_stretch * self.step_s[self.stance])
         return (self.t_strike[self.stance] + el) % self.period
+
+
+def _swing_bump(ts: np.ndarray, swing: np.ndarray, period: float, skew: float = 1.0) -> np.ndarray:
+    """sin(pi x^skew) over each (periodic) swing interval of the boolean mask `swing` sampled at `ts`,
+    x the fraction of the interval elapsed (skew > 1 moves the peak later); 0 outside."""
+    out = np.zeros(len(ts))
+    n = len(ts) - 1                                  # ts[-1] == period repeats ts[0]
+    m = swing[:n]
+    if not m.any() or m.all():
+        return out
+    start = int(np.flatnonzero(m & ~np.roll(m, 1))[0])
+    idx = (np.arange(n) + start) % n
+    length = int(np.argmin(m[idx])) if not m[idx].all() else n
+    for j in range(length):
+        out[idx[j]] = np.sin(np.pi * ((j + 0.5) / length) ** skew)
+    out[-1] = out[0]
+    return out
 
 
 # ----------------------------------------------------------------------------- torque -> muscles
@@ -159,10 +180,16 @@ class BalanceGains:
     kv_x: float = 300.0                 # forward pelvis speed feedback, N per m/s
     kp_z: float = 20000.0               # pelvis height, N/m
     kd_z: float = 1000.0                # N*s/m
+    swing_knee_extra: float = 0.25      # extra swing-knee flexion at mid-swing (rad, sin bump): toe clearance
+    swing_ankle_extra: float = 0.1      # extra swing-ankle dorsiflexion at mid-swing (rad)
+    swing_bump_skew: float = 2.0        # the bump's peak at x = 0.5^(1/skew) of the swing
+    torso_mode: str = "additive"        # "additive": hips share the tilt torque by load; "stance_hip": SIMBICON
+    swing_hip_world: bool = True        # False: plain joint PD on every joint (no balance, no torso control)
     vmc_ankle: bool = False             # the stance ankle takes part in J^T W
     stance_joint_pd: float = 0.2        # fraction of the joint-space PD kept on stance legs in "vmc"
     min_step: float = 0.75              # heel strikes before this fraction of the reference step are ignored
     touchdown_bw: float = 0.1           # swing-foot load (BW) that counts as a heel strike
+    strike_offset: float = 0.0          # s of reference time a detected heel strike maps to, past the reference's
     max_stretch: float = 1.25           # the reference time is held after this many reference steps
 
 
@@ -216,13 +243,26 @@ class BalanceDriver:
         self._mass_scale = float(model.body_subtreemass[0]) * 9.81 / float(ref.body_weight_n)
         mom = np.array([ref.at(t).moments for t in ts]) * self._mass_scale
         self._mom = mom[:, [MOMENTS.index(j) for j in LEG_DOFS]]
+        # swing intervals of the reference (foot unloaded in the measured GRF): a sin bump of extra knee
+        # flexion and ankle dorsiflexion there keeps the swing toe off this model's floor (on this model
+        # the reference swing toe dips to the floor ~0.2 s before the heel strike)
+        self._q_raw_tab = q.copy()                                   # before the clearance bump
+        for side, (kn, an) in enumerate((("knee_angle_r", "ankle_angle_r"), ("knee_angle_l", "ankle_angle_l"))):
+            load = np.array([ref.grf(t)[side][1] for t in ts])
+            bump = _swing_bump(ts, load < 20.0, self._period, g.swing_bump_skew)
+            q[:, c.index(kn)] -= g.swing_knee_extra * bump
+            q[:, c.index(an)] += g.swing_ankle_extra * bump
+            dbump = np.gradient(bump, ts)
+            qd[:, c.index(kn)] -= g.swing_knee_extra * dbump
+            qd[:, c.index(an)] += g.swing_ankle_extra * dbump
         self._q_tab, self._qd_tab = q, qd
         # heel strikes of the reference (right = 0) from its measured GRF
         gl = np.array([ref.grf(t)[1][1] for t in ts])
         on = np.flatnonzero((gl[1:] > 20.0) & (gl[:-1] <= 20.0))
         t_lhs = float(ts[on[0] + 1]) if on.size else 0.5 * self._period
         self.phase_machine = ContactPhase((0.0, t_lhs), self._period, touchdown_bw=g.touchdown_bw,
-                                          min_step=g.min_step, max_stretch=g.max_stretch)
+                                          min_step=g.min_step, max_stretch=g.max_stretch,
+                                          strike_offset=g.strike_offset)
         # COM relative to each ankle and COM velocity of the reference pose (for the balance feedback)
         self._pelvis_body = model.body("pelvis").id
         self._ankle_jnt = (model.joint("ankle_angle_r").id, model.joint("ankle_angle_l").id)
@@ -285,6 +325,11 @@ class BalanceDriver:
         q[self._tx] += self.ground_speed * t
         return q, qd, None
 
+    def reference_q(self, t_ref: float) -> np.ndarray:
+        """The reference coordinates at reference time t_ref WITHOUT the swing-clearance bump (what
+        joint errors are measured against; pelvis_tx without forward progress)."""
+        return self._lookup(self._q_raw_tab, t_ref)
+
     def phase(self, t: float) -> float:
         """Gait phase 0..1 (0 = right heel strike) of the contact-driven reference time."""
         return float(self.t_ref / self._period)
@@ -341,14 +386,21 @@ class BalanceDriver:
         thd_ref = qd_ref[self._tilt] + qd_ref[self._legs[hw]]
         th = tilt + q[self._legs[hw]]
         thd = tiltd + qd[self._legs[hw]]
-        tau[hw] = g.kp_swing_hip * (th_ref - th) + g.kd_swing_hip * (thd_ref - thd)
-        # stance hip: the pelvis tilt torque (world, tilt sense) the hips must supply
         tau_torso = g.kp_torso * (q_ref[self._tilt] - tilt) + g.kd_torso * (qd_ref[self._tilt] - tiltd)
-        if g.double_stance_share and min(load_r, load_l) > 0.05:
-            # double stance: the loaded trailing leg takes its load share of the torso torque
-            share = (load_r, load_l)[sw] / (load_r + load_l)
-            tau[hw] = (1.0 - share) * tau[hw] + share * share * (-tau_torso)
-        tau[hs] = -tau_torso - tau[hw]
+        if g.swing_hip_world:
+            tau[hw] = g.kp_swing_hip * (th_ref - th) + g.kd_swing_hip * (thd_ref - thd)
+        if g.torso_mode == "stance_hip":
+            # SIMBICON: the stance hip supplies the pelvis tilt torque (pelvis and hip axes are both world -y)
+            if g.double_stance_share and min(load_r, load_l) > 0.05:
+                share = (load_r, load_l)[sw] / (load_r + load_l)
+                tau[hw] = (1.0 - share) * tau[hw] + share * share * (-tau_torso)
+            tau[hs] = -tau_torso - tau[hw]
+        else:
+            # additive: both hips keep their PD and share the tilt torque by foot load
+            total = load_r + load_l
+            share = np.array([load_r, load_l]) / total if total > 0.02 else np.array([0.5, 0.5])
+            tau[self._hip[RIGHT]] -= share[RIGHT] * tau_torso
+            tau[self._hip[LEFT]] -= share[LEFT] * tau_torso
         return np.clip(tau, -g.max_torque, g.max_torque)
 
     def _swing_hip(self, model, data, q_ref, qd_ref, q, qd, st) -> float:
