@@ -164,6 +164,10 @@ class MujocoPlant:
     `seed`: reset perturbation seed; `init_noise_rad`: std of random joint-angle offsets at reset.
     `gait_period_s`: period used for `gait_phase` when the driver has no `phase(t)`.
     `soleus_weakness_pct`: shorthand for `ModelVariant.soleus(pct)` when no variant is given.
+    `path_points`: "joints" (default: the conversion's moving muscle path points as slide joints held by
+    joint equalities, nv 38) or "kinematic" (opt-in: those joints removed and the points moved
+    kinematically each step, `hil_sim.path_points`; nv 14, about half MuJoCo's cost, numbers differ
+    slightly). Drivers must be built on this plant's `model` (joint addresses differ between the two).
     The driver is called every round(driver.control_dt / dt) steps when it has `control_dt` (its
     activations are held in between), else every step.
     """
@@ -171,11 +175,19 @@ class MujocoPlant:
     def __init__(self, variant: ModelVariant | None = None, driver=None, seed: int | None = None,
                  actuator: PneumaticParams | None = None, contact: HuntCrossleyParams | None = None,
                  efm_params: dict | None = None, init_noise_rad: float = 0.0, gait_period_s: float = 1.12,
-                 soleus_weakness_pct: float | None = None):
+                 soleus_weakness_pct: float | None = None, path_points: str = "joints"):
         if variant is None and soleus_weakness_pct is not None:
             variant = ModelVariant.soleus(float(soleus_weakness_pct))
         self.variant = variant or ModelVariant()
-        self.model = build_model(self.variant)
+        if path_points == "joints":
+            self.model, self._pp = build_model(self.variant), None
+        elif path_points == "kinematic":
+            from hil_sim.path_points import reduced_model
+
+            self.model, self._pp = reduced_model(self.variant)
+        else:
+            raise ValueError(f"path_points must be 'joints' (default) or 'kinematic', got {path_points!r}")
+        self.path_points = path_points
         self.data = mujoco.MjData(self.model)
         m, d = self.model, self.data
         self.dt = float(m.opt.timestep)
@@ -292,6 +304,8 @@ class MujocoPlant:
             q_ref, qd_ref, _ = target(0.0)
             coords.set_state(d, q_ref, qd_ref)
         else:
+            if self._pp is not None:
+                self._pp.pre(m, d)
             mujoco.mj_kinematics(m, d)
             bottoms = d.geom_xpos[self._sphere_geoms, 2] - self._sphere_radii
             rest = hertz_depth_for_load(self.body_weight / 6.0, float(self._sphere_radii.mean()), self.contact_params)
@@ -299,7 +313,11 @@ class MujocoPlant:
         if self.has_orthosis:
             d.qpos[self._orth_q] = d.qpos[self._ankle_q]
             d.qvel[self._orth_v] = d.qvel[self._ankle_v]
+        if self._pp is not None:
+            self._pp.pre(m, d)
         mujoco.mj_forward(m, d)
+        if self._pp is not None:
+            self._pp.post(m, d)
         self._bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         self.actuator.reset()
         self.time = 0.0
@@ -399,8 +417,13 @@ class MujocoPlant:
         act = self.actuator
         drv = self.driver
         kernel = self._kernel
+        pp = self._pp
         for _ in range(n):
+            if pp is not None:
+                pp.pre(m, d)
             mujoco.mj_step1(m, d)
+            if pp is not None:
+                pp.post(m, d)
             if kernel is not None:
                 kernel.run()
             else:

@@ -130,11 +130,78 @@ int plant_forces(const plant_args *a)
     return n;
 }
 
+/* ---------------------------------------------------------------- kinematic path points (hil_sim/path_points.py) */
+typedef struct {
+    double *body_pos, *moment, *act_vel;
+    const double *qpos, *qvel, *site_xpos, *xmat;
+    const int *rowadr, *rownnz, *colind;
+    const int *slide_body, *slide_qadr, *slide_dadr;
+    const double *axis_par, *axis_body, *coef, *q0, *q20;
+    const int *body, *body_start, *body_count;
+    const double *pos0;
+    const int *term_act, *term_site, *term_prev, *term_next, *term_body;
+    const double *term_gear;
+    int n_slides, n_bodies, n_terms;
+} pp_args;
+
+#define PP_NO_MOMENT_ENTRY (-1000000)
+
+/* PathPointMap.pre, operation for operation */
+static void pp_pre(const pp_args *p)
+{
+    for (int k = 0; k < p->n_bodies; ++k)
+        for (int j = 0; j < 3; ++j) p->body_pos[3 * p->body[k] + j] = p->pos0[3 * k + j];
+    for (int k = 0; k < p->n_slides; ++k) {
+        const double *c = p->coef + 5 * k;
+        const double x = p->qpos[p->slide_qadr[k]] - p->q20[k];
+        const double disp = (c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4])))) - p->q0[k];
+        double *bp = p->body_pos + 3 * p->slide_body[k];
+        for (int j = 0; j < 3; ++j) bp[j] = bp[j] + p->axis_par[3 * k + j] * disp;
+    }
+}
+
+/* PathPointMap.post, operation for operation; PP_NO_MOMENT_ENTRY if a moment entry is missing */
+static int pp_post(const pp_args *p)
+{
+    for (int t = 0; t < p->n_terms; ++t) {
+        const int a = p->term_act[t], kb = p->term_body[t];
+        const double *x = p->site_xpos + 3 * p->term_site[t];
+        double gx = 0.0, gy = 0.0, gz = 0.0;
+        const int nbs[2] = {p->term_prev[t], p->term_next[t]};
+        for (int q = 0; q < 2; ++q) {
+            if (nbs[q] < 0) continue;
+            const double *y = p->site_xpos + 3 * nbs[q];
+            const double vx = x[0] - y[0], vy = x[1] - y[1], vz = x[2] - y[2];
+            const double n = sqrt(vx * vx + vy * vy + vz * vz);
+            gx = gx + vx / n; gy = gy + vy / n; gz = gz + vz / n;
+        }
+        const double *r = p->xmat + 9 * p->body[kb];
+        const int adr = p->rowadr[a], nnz = p->rownnz[a];
+        for (int k = p->body_start[kb]; k < p->body_start[kb] + p->body_count[kb]; ++k) {
+            const double *b = p->axis_body + 3 * k, *c = p->coef + 5 * k;
+            const double awx = r[0] * b[0] + r[1] * b[1] + r[2] * b[2];
+            const double awy = r[3] * b[0] + r[4] * b[1] + r[5] * b[2];
+            const double awz = r[6] * b[0] + r[7] * b[1] + r[8] * b[2];
+            const double xx = p->qpos[p->slide_qadr[k]] - p->q20[k];
+            const double dp = c[1] + xx * (2.0 * c[2] + xx * (3.0 * c[3] + xx * 4.0 * c[4]));
+            const double dm = p->term_gear[t] * (gx * awx + gy * awy + gz * awz) * dp;
+            const int dadr = p->slide_dadr[k];
+            int j = -1;
+            for (int i = 0; i < nnz; ++i) if (p->colind[adr + i] == dadr) { j = adr + i; break; }
+            if (j < 0) return PP_NO_MOMENT_ENTRY;
+            p->moment[j] = p->moment[j] + dm;
+            p->act_vel[a] = p->act_vel[a] + dm * p->qvel[dadr];
+        }
+    }
+    return 0;
+}
+
 /* ---------------------------------------------------------------- whole physics steps (StepLoop) */
 typedef void (*mj_step_fn)(const void *m, void *d);
 
 typedef struct {
     const plant_args *forces;
+    const pp_args *pp;               /* NULL: the model has its path-point joints */
     const void *m;
     void *d;
     mj_step_fn step1, step2;
@@ -190,9 +257,17 @@ static void spring_act(loop_args *s)
 }
 
 /* First half of a step: mj_step1 + both contact passes. Returns plant_forces' code (< 0: EFM error). */
+static int step1_pp(loop_args *s)
+{
+    if (s->pp) pp_pre(s->pp);
+    s->step1(s->m, s->d);
+    return s->pp ? pp_post(s->pp) : 0;
+}
+
 int plant_half1(loop_args *s)
 {
-    s->step1(s->m, s->d);
+    const int e = step1_pp(s);
+    if (e < 0) return e;
     return plant_forces(s->forces);
 }
 
@@ -209,7 +284,8 @@ void plant_half2(loop_args *s)
 int plant_steps(loop_args *s, int n)
 {
     for (int k = 0; k < n; ++k) {
-        s->step1(s->m, s->d);
+        const int e = step1_pp(s);
+        if (e < 0) return e;
         const int r = plant_forces(s->forces);
         if (r < 0) return r;
         if (s->driver && s->steps % s->control_every == 0) {
@@ -225,8 +301,16 @@ int plant_steps(loop_args *s, int n)
 """
 
 _P = ctypes.c_void_p
+_PP_FIELDS = (
+    [(n, _P) for n in ("body_pos", "moment", "act_vel", "qpos", "qvel", "site_xpos", "xmat", "rowadr", "rownnz",
+                       "colind", "slide_body", "slide_qadr", "slide_dadr", "axis_par", "axis_body", "coef", "q0",
+                       "q20", "body", "body_start", "body_count", "pos0", "term_act", "term_site", "term_prev",
+                       "term_next", "term_body", "term_gear")]
+    + [(n, ctypes.c_int) for n in ("n_slides", "n_bodies", "n_terms")]
+)
+PP_NO_MOMENT_ENTRY = -1000000
 _LOOP_FIELDS = (
-    [(n, _P) for n in ("forces", "m", "d", "step1", "step2", "ctrl", "qpos_spring", "fifo", "spring_qadr", "tab")]
+    [(n, _P) for n in ("forces", "pp", "m", "d", "step1", "step2", "ctrl", "qpos_spring", "fifo", "spring_qadr", "tab")]
     + [("steps", ctypes.c_longlong), ("dt", ctypes.c_double)]
     + [(n, ctypes.c_int) for n in ("control_every", "driver", "n_muscles", "act_ctrl", "n_fifo", "head")]
     + [(n, ctypes.c_double) for n in ("u", "excitation", "activation", "alpha", "tau_act", "tau_deact")]
@@ -251,6 +335,10 @@ class _Args(ctypes.Structure):
 
 class _LoopArgs(ctypes.Structure):
     _fields_ = _LOOP_FIELDS
+
+
+class _PpArgs(ctypes.Structure):
+    _fields_ = _PP_FIELDS
 
 
 _MJ: ctypes.CDLL | None = None
@@ -421,8 +509,27 @@ class StepLoop:
         a.dt = plant.dt
         a.n_muscles = len(range(*plant._muscle_ctrl.indices(m.nu)))
         a.act_ctrl = int(plant._act_id) if plant.has_orthosis else -1
+        pp = getattr(plant, "_pp", None)
+        self._keep = [m, d, pp]
+        if pp is not None:
+            self._pp_args = pa = _PpArgs()
+            arrays = {"body_pos": m.body_pos, "moment": d.actuator_moment, "act_vel": d.actuator_velocity,
+                      "qpos": d.qpos, "qvel": d.qvel, "site_xpos": d.site_xpos, "xmat": d.xmat,
+                      "rowadr": d.moment_rowadr, "rownnz": d.moment_rownnz, "colind": d.moment_colind,
+                      "slide_body": pp.slide_body, "slide_qadr": pp.slide_qadr, "slide_dadr": pp.slide_dadr,
+                      "axis_par": pp.slide_axis_parent, "axis_body": pp.slide_axis_body, "coef": pp.slide_coef,
+                      "q0": pp.slide_q0, "q20": pp.slide_q20, "body": pp.body, "body_start": pp.body_slide_start,
+                      "body_count": pp.body_slide_count, "pos0": pp.body_pos0, "term_act": pp.term_act,
+                      "term_site": pp.term_site, "term_prev": pp.term_prev, "term_next": pp.term_next,
+                      "term_body": pp.term_body, "term_gear": pp.term_gear}
+            for name, arr in arrays.items():
+                want = np.int32 if arr.dtype.kind == "i" else np.float64
+                if not (arr.flags.c_contiguous and arr.dtype == want):
+                    raise RuntimeError(f"step loop: path-point array {name} is not contiguous {want.__name__}")
+                setattr(pa, name, arr.ctypes.data)
+            pa.n_slides, pa.n_bodies, pa.n_terms = pp.n_slides, pp.n_bodies, pp.n_terms
+            a.pp = ctypes.cast(ctypes.byref(pa), _P)
         self._kernel = kernel
-        self._keep = [m, d]
         self._args = a
         self._ref = ctypes.byref(a)
         self._half1, self._half2, self._steps = lib.plant_half1, lib.plant_half2, lib.plant_steps
@@ -480,13 +587,16 @@ class StepLoop:
         return a.steps - step0, r
 
     def raise_error(self, code: int) -> None:
-        """Raise the contact pass's ValueError for a negative code of `steps` / `half1`."""
+        """Raise the contact pass's ValueError (or the path points' RuntimeError) for a negative code of
+        `steps` / `half1`."""
+        if code == PP_NO_MOMENT_ENTRY:
+            raise RuntimeError("kinematic path points: a muscle has no moment entry for its driving joint")
         self._kernel._raise(code)
 
     def half1(self) -> None:
         r = self._half1(self._ref)
         if r < 0:
-            self._kernel._raise(r)
+            self.raise_error(r)
 
     def half2(self) -> None:
         self._half2(self._ref)
