@@ -9,9 +9,12 @@ Ours (single thread, one process), all on the same model (scaled 9-DOF human + o
   * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone),
     default configuration (dt 2.5 ms, whole steps in C: `hil_sim.plant_kernel.StepLoop`);
     `..._physics_python_loop`: the same on the plant's Python step loop (bitwise the same numbers).
-  * `realtime_factor_fast`: the opt-in fast configuration, the spring walk at a 5 ms physics step
-    (`ModelVariant(timestep=0.005)`); `dt5ms_equivalence` compares its walk with dt 2.5 ms over 20 s.
-  * `realtime_factor_hybrid`: the HIL demo's human, `hil_sim.hybrid_driver.AnkleMuscleDriver` (Python).
+  * `realtime_factor_fast`: the opt-in fast configuration, the spring walk with kinematic moving path
+    points (`MujocoPlant(path_points="kinematic")`, dt 2.5 ms); `..._fast_dt5ms`: the same at a 5 ms step;
+    `..._physics_dt5ms`: the default model at a 5 ms step (`ModelVariant(timestep=0.005)`).
+    `equivalence` compares each opt-in walk with the default one over 20 s (joint RMSE, GRF, overlap).
+  * `realtime_factor_hybrid` (`_fast`): the HIL demo's human, `hil_sim.hybrid_driver.AnkleMuscleDriver`
+    (Python), default model (kinematic path points).
   * `realtime_factor_standing`: the same plant standing, joints held by springs (`PoseHoldDriver`),
     muscles passive - the scenario OpenSim runs, so `ratio_standing_vs_opensim` is like for like.
   * `realtime_factor_raw_mujoco`: bare `mj_step` on the same compiled model (no Python forces).
@@ -66,22 +69,24 @@ def time_plant(plant: MujocoPlant, sim_seconds: float, chunk_s: float = 0.05) ->
             "rtf": sim / wall, "rtf_cpu": sim / cpu if cpu > 0 else None, "fallen": plant.fallen}
 
 
-def spring_plant(variant: ModelVariant, python_loop: bool = False) -> MujocoPlant:
+def spring_plant(variant: ModelVariant, python_loop: bool = False, path_points: str = "joints") -> MujocoPlant:
     """The reference spring walk (`SpringTrackingDriver`, vertical support 5000 N/m) on `variant`;
-    `python_loop`: the plant's Python step loop instead of the C one (same numbers, the old speed)."""
-    probe = MujocoPlant(variant)
-    plant = MujocoPlant(variant, driver=SpringTrackingDriver(probe.model, vertical_support=5000.0))
+    `python_loop`: the plant's Python step loop instead of the C one (same numbers, the old speed);
+    `path_points`: `MujocoPlant`'s option ("kinematic": the opt-in reduced model)."""
+    probe = MujocoPlant(variant, path_points=path_points)
+    plant = MujocoPlant(variant, driver=SpringTrackingDriver(probe.model, vertical_support=5000.0),
+                        path_points=path_points)
     if python_loop:
         plant._loop = None
         plant.step_backend = "python"
     return plant
 
 
-def hybrid_plant(variant: ModelVariant) -> MujocoPlant:
+def hybrid_plant(variant: ModelVariant, path_points: str = "joints") -> MujocoPlant:
     """The HIL demo's human: `hil_sim.hybrid_driver.AnkleMuscleDriver` (Python driver, every step)."""
     from hil_sim.hybrid_driver import use_hybrid_driver
 
-    plant = MujocoPlant(variant)
+    plant = MujocoPlant(variant, path_points=path_points)
     use_hybrid_driver(plant)
     return plant
 
@@ -135,40 +140,56 @@ def profile_parts(plant: MujocoPlant, steps: int) -> dict:
     return out
 
 
-def dt_equivalence(variant_dt: float, seconds: float, ref_dt: float = 0.0025) -> dict:
-    """The spring walk at `variant_dt` against the default `ref_dt` over `seconds` (both from reset, same
-    actuator pattern), sampled every 5 ms: joint-angle RMSE between the two runs (deg), vertical GRF of
-    each foot (BW; peak, 95th percentile, mean after the first 0.5 s), deepest foot-sphere overlap (mm),
-    pelvis height minimum (m), fallen / non-finite."""
-    joints = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
-    runs = {}
-    for dt in (ref_dt, variant_dt):
-        p = spring_plant(ModelVariant.soleus(87.5, timestep=dt))
-        qadr = [p.model.joint(j).qposadr[0] for j in joints]
-        n = max(1, int(round(0.005 / dt)))
-        q, g, depth, pelvis = [], [], 0.0, np.inf
-        for k in range(int(round(seconds / 0.005))):
-            if k % 10 == 0:
-                _assist_pattern(p)
-            p.step(n)
-            q.append(p.data.qpos[qadr].copy())
-            f = p.grf()
-            g.append((f[0, 1], f[1, 1]))
-            depth = max(depth, float(np.max(p._sphere_radii - p.data.geom_xpos[p._sphere_geoms, 2])))
-            pelvis = min(pelvis, float(p.data.xpos[p._pelvis_body, 2]))
-        g = np.array(g)[100:] / p.body_weight
-        runs[dt] = {"q": np.array(q), "grf_peak_bw": np.round(g.max(0), 2).tolist(),
-                    "grf_p95_bw": np.round(np.percentile(g, 95, axis=0), 2).tolist(),
-                    "grf_mean_bw": np.round(g.mean(0), 3).tolist(), "max_sphere_overlap_mm": round(depth * 1e3, 1),
-                    "min_pelvis_height_m": round(pelvis, 3), "fallen": p.fallen,
-                    "finite": bool(np.isfinite(p.data.qpos).all())}
-    rmse = np.degrees(np.sqrt(np.mean((runs[ref_dt]["q"] - runs[variant_dt]["q"]) ** 2, axis=0)))
-    out = {"seconds": seconds, "dt_s": [ref_dt, variant_dt],
-           "joint_rmse_deg": dict(zip(joints, np.round(rmse, 2).tolist()))}
-    for dt, r in runs.items():
-        r.pop("q")
-        out[f"dt_{dt * 1e3:g}ms"] = r
+JOINTS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
+
+
+def _walk_record(plant: MujocoPlant, seconds: float) -> dict:
+    """Walk `seconds` from reset, actuator pattern as in `time_plant`, sampled every 5 ms: joint angles,
+    vertical GRF per foot (BW; peak / 95th percentile / mean after the first 0.5 s), deepest foot-sphere
+    overlap (mm), lowest pelvis (m), fallen, finite, and (path-point joints only) the largest violation
+    of a path-point coupling |s - P(q)| (m)."""
+    m, d = plant.model, plant.data
+    qadr = [m.joint(j).qposadr[0] for j in JOINTS]
+    eqs = [i for i in range(m.neq) if m.eq_type[i] == mujoco.mjtEq.mjEQ_JOINT
+           and "-P" in m.body(m.jnt_bodyid[m.eq_obj1id[i]]).name]
+    n = max(1, int(round(0.005 / plant.dt)))
+    q, g, depth, pelvis, viol = [], [], 0.0, np.inf, 0.0
+    for k in range(int(round(seconds / 0.005))):
+        if k % 10 == 0:
+            _assist_pattern(plant)
+        plant.step(n)
+        q.append(d.qpos[qadr].copy())
+        f = plant.grf()
+        g.append((f[0, 1], f[1, 1]))
+        depth = max(depth, float(np.max(plant._sphere_radii - d.geom_xpos[plant._sphere_geoms, 2])))
+        pelvis = min(pelvis, float(d.xpos[plant._pelvis_body, 2]))
+        for i in eqs:
+            j1, j2 = m.eq_obj1id[i], m.eq_obj2id[i]
+            c = m.eq_data[i, :5]
+            x = d.qpos[m.jnt_qposadr[j2]] - m.qpos0[m.jnt_qposadr[j2]]
+            s = d.qpos[m.jnt_qposadr[j1]] - m.qpos0[m.jnt_qposadr[j1]]
+            viol = max(viol, abs(s - (c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4]))))))
+        if plant.fallen:
+            break
+    g = np.array(g)[100:] / plant.body_weight
+    out = {"q": np.array(q), "grf_peak_bw": np.round(g.max(0), 2).tolist(),
+           "grf_p95_bw": np.round(np.percentile(g, 95, axis=0), 2).tolist(),
+           "grf_mean_bw": np.round(g.mean(0), 3).tolist(), "max_sphere_overlap_mm": round(depth * 1e3, 1),
+           "min_pelvis_height_m": round(pelvis, 3), "fallen": plant.fallen, "walked_s": round(plant.time, 3),
+           "finite": bool(np.isfinite(d.qpos).all())}
+    if eqs:
+        out["path_point_coupling_violation_max_m"] = round(float(viol), 4)
     return out
+
+
+def compare_walks(ref: MujocoPlant, alt: MujocoPlant, seconds: float) -> dict:
+    """Two configurations of one walk over `seconds`: joint-angle RMSE between them (deg, sampled every
+    5 ms) and each one's `_walk_record` summary (`ref` = the default configuration)."""
+    a, b = _walk_record(ref, seconds), _walk_record(alt, seconds)
+    k = min(len(a["q"]), len(b["q"]))
+    rmse = np.degrees(np.sqrt(np.mean((a.pop("q")[:k] - b.pop("q")[:k]) ** 2, axis=0)))
+    return {"seconds": seconds, "joint_rmse_deg": dict(zip(JOINTS, np.round(rmse, 2).tolist())),
+            "ref": a, "alt": b}
 
 
 def time_raw(model: mujoco.MjModel, qpos: np.ndarray, steps: int) -> dict:
@@ -322,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     ours_s, spring_s, osim_s = (1.0, 3.0, 0.5) if args.quick else (5.0, 20.0, 2.0)
     load_before = os.getloadavg()
     variant = ModelVariant.soleus(87.5)
-    v5 = ModelVariant.soleus(87.5, timestep=0.005)        # the opt-in fast configuration: 5 ms physics step
+    v5 = ModelVariant.soleus(87.5, timestep=0.005)        # opt-in: 5 ms physics step
+    kin = "kinematic"                                    # opt-in: kinematic moving path points
 
     spring = spring_plant(variant)                       # default: C step loop, dt 2.5 ms
     physics = time_plant(spring, spring_s)
@@ -330,14 +352,27 @@ def main(argv: list[str] | None = None) -> int:
     physics_py = time_plant(spring_py, spring_s)
     spring5 = spring_plant(v5)
     physics5 = time_plant(spring5, spring_s)
+    fast_plant = spring_plant(variant, path_points=kin)  # the fast configuration: kinematic path points
+    fast = time_plant(fast_plant, spring_s)
+    fast5_plant = spring_plant(v5, path_points=kin)
+    fast5 = time_plant(fast5_plant, spring_s)
     hybrid = hybrid_plant(variant)                       # HIL demo / Stage 2 HIL human (Python driver)
     hyb = time_plant(hybrid, ours_s * 2)
+    hybrid_k = hybrid_plant(variant, path_points=kin)
+    hyb_k = time_plant(hybrid_k, ours_s * 2)
     standing = MujocoPlant(variant)                      # its state after reset: standing on the feet
     raw = time_raw(standing.model, standing.data.qpos.copy(), 4000 if args.quick else 20000)
     held = MujocoPlant(variant, driver=PoseHoldDriver(support=HOLD_PELVIS))
     same = time_plant(held, spring_s)
     parts = profile_parts(spring_plant(variant), 2000 if args.quick else 8000)
-    equiv = dt_equivalence(0.005, 3.0 if args.quick else 20.0)
+    eq_s = 3.0 if args.quick else 20.0
+    equiv = {
+        "dt5ms": compare_walks(spring_plant(variant), spring_plant(v5), eq_s),
+        "kinematic_path_points": compare_walks(spring_plant(variant), spring_plant(variant, path_points=kin), eq_s),
+        "kinematic_path_points_dt5ms": compare_walks(spring_plant(variant), spring_plant(v5, path_points=kin), eq_s),
+        "kinematic_path_points_hybrid": compare_walks(hybrid_plant(variant), hybrid_plant(variant, path_points=kin),
+                                                      eq_s),
+    }
 
     import hil_sim.drivers as drivers
 
@@ -361,8 +396,8 @@ def main(argv: list[str] | None = None) -> int:
         osim_res = {"rtf": None, "error": f"{type(exc).__name__}: {exc}"}
     inter = None
     if osim_res["rtf"] is not None:
-        plants = {"physics": spring, "physics_python_loop": spring_py, "fast": spring5, "hybrid": hybrid,
-                  "standing": held}
+        plants = {"physics": spring, "physics_python_loop": spring_py, "dt5ms": spring5, "fast": fast_plant,
+                  "fast_dt5ms": fast5_plant, "hybrid": hybrid, "hybrid_fast": hybrid_k, "standing": held}
         for p in plants.values():
             p.reset()
         inter = interleaved(plants, pelvis_ty=pelvis_ty, rounds=3 if args.quick else 8, plant_chunk_s=1.0,
@@ -382,44 +417,57 @@ def main(argv: list[str] | None = None) -> int:
                                        "dt_ms": 2.5, "loop": full_plant.step_backend},
             "physics": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": spring.step_backend},
             "physics_python_loop": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": "python"},
-            "fast": {"driver": "SpringTrackingDriver", "dt_ms": 5.0, "loop": spring5.step_backend,
-                     "opt_in": "ModelVariant(timestep=0.005)"},
+            "dt5ms": {"driver": "SpringTrackingDriver", "dt_ms": 5.0, "loop": spring5.step_backend,
+                      "opt_in": "ModelVariant(timestep=0.005)"},
+            "fast": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": fast_plant.step_backend,
+                     "opt_in": "MujocoPlant(path_points='kinematic')"},
+            "fast_dt5ms": {"driver": "SpringTrackingDriver", "dt_ms": 5.0, "loop": fast5_plant.step_backend,
+                           "opt_in": "path_points='kinematic' + ModelVariant(timestep=0.005)"},
             "hybrid": {"driver": "hil_sim.hybrid_driver.AnkleMuscleDriver (every step)", "dt_ms": 2.5,
                        "loop": hybrid.step_backend},
+            "hybrid_fast": {"driver": "hil_sim.hybrid_driver.AnkleMuscleDriver (every step)", "dt_ms": 2.5,
+                            "loop": hybrid_k.step_backend, "opt_in": "MujocoPlant(path_points='kinematic')"},
         },
         "realtime_factor_physics": round(physics["rtf"], 2),
         "us_per_step_physics": round(physics["us_per_step"], 1),
         "realtime_factor_physics_python_loop": round(physics_py["rtf"], 2),
         "us_per_step_physics_python_loop": round(physics_py["us_per_step"], 1),
-        "realtime_factor_fast": round(physics5["rtf"], 2),
-        "us_per_step_fast": round(physics5["us_per_step"], 1),
+        "realtime_factor_fast": round(fast["rtf"], 2),
+        "us_per_step_fast": round(fast["us_per_step"], 1),
+        "realtime_factor_fast_dt5ms": round(fast5["rtf"], 2),
+        "us_per_step_fast_dt5ms": round(fast5["us_per_step"], 1),
         "realtime_factor_physics_dt5ms": round(physics5["rtf"], 2),
+        "us_per_step_physics_dt5ms": round(physics5["us_per_step"], 1),
         "realtime_factor_hybrid": round(hyb["rtf"], 2),
         "us_per_step_hybrid": round(hyb["us_per_step"], 1),
+        "realtime_factor_hybrid_fast": round(hyb_k["rtf"], 2),
+        "us_per_step_hybrid_fast": round(hyb_k["us_per_step"], 1),
         "realtime_factor_standing": round(same["rtf"], 2),
         "us_per_step_standing": round(same["us_per_step"], 1),
         "realtime_factor_raw_mujoco": round(raw["rtf"], 1),
         "us_per_step_raw_mujoco": round(raw["us_per_step"], 1),
         "realtime_factor_per_cpu_s": {k: None if r["rtf_cpu"] is None else round(r["rtf_cpu"], 1) for k, r in (
-            ("full", full), ("physics", physics), ("physics_python_loop", physics_py), ("fast", physics5),
-            ("hybrid", hyb), ("standing", same))},
+            ("full", full), ("physics", physics), ("physics_python_loop", physics_py), ("dt5ms", physics5),
+            ("fast", fast), ("fast_dt5ms", fast5), ("hybrid", hyb), ("hybrid_fast", hyb_k), ("standing", same))},
         "opensim_realtime_factor": None if osim_res["rtf"] is None else round(osim_res["rtf"], 4),
         "opensim": osim_res,
         "ratio_full_vs_opensim": ratio(full),
         "ratio_physics_vs_opensim": ratio(physics),
-        "ratio_fast_vs_opensim": ratio(physics5),
+        "ratio_fast_vs_opensim": ratio(fast),
+        "ratio_fast_dt5ms_vs_opensim": ratio(fast5),
         "ratio_standing_vs_opensim": ratio(same),
         "interleaved": inter,
         "balance_driver": {"unsupported": unsupported, "supported": supported,
                            "realtime_factor": None if supported["rtf"] is None else round(supported["rtf"], 3)},
         "profile_us_per_step": parts,
-        "dt5ms_equivalence": equiv,
+        "equivalence": equiv,
         "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "hybrid": hyb["sim_s"],
                         "standing": same["sim_s"], "opensim": osim_s},
         "efm_backend": getattr(full_plant, "_efm", None) and full_plant._efm.backend,
         "contact_backend": getattr(full_plant, "contact_backend", "python"),
         "fallen": {"full": full["fallen"], "physics": physics["fallen"], "physics_dt5ms": physics5["fallen"],
-                   "hybrid": hyb["fallen"]},
+                   "fast": fast["fallen"], "fast_dt5ms": fast5["fallen"], "hybrid": hyb["fallen"],
+                   "hybrid_fast": hyb_k["fallen"]},
         "load_average_1min": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, mujoco {mujoco.__version__}",
     }
