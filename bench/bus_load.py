@@ -27,7 +27,7 @@ import uuid
 from pathlib import Path
 
 
-def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path) -> dict:
+def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0) -> dict:
     from device.logging import open_run_logger
     from device.loop import build_controller
     from device.protocol import load_contract
@@ -54,6 +54,8 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     mcu = McuEmulator(sim_bus, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, FaultInjector([]), contract=codec)
     policy, _ = resolve_policy(None, _peek_device_config())     # the shipped policy, as the config pins it
     cfg = load_device_config(device_bus_dict(transport, None), policy, out)
+    if fifo > 0:  # the controller thread under SCHED_FIFO (its config's realtime measure)
+        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, sched_fifo_priority=fifo))
     log_path = out / f"{name}.mcap"
     logger = open_run_logger(log_path)
     ctl = build_controller(cfg, logger=logger)
@@ -70,6 +72,13 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     if flood is not None:
         flood.start()
     th.start()
+    notes = []
+    if fifo > 0:  # the emulated MCU and the other nodes are separate hardware: keep them off the load too
+        from device.timing import set_thread_fifo
+
+        for thread, prio in ((rt._thread, fifo - 1), (getattr(flood, "_thread", None), fifo - 2)):
+            if thread is not None and thread.native_id is not None:
+                notes.append(set_thread_fifo(thread.native_id, max(prio, 1)))
     time.sleep(duration_s)
     if flood is not None:
         flood.stop()
@@ -110,8 +119,11 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
         "log_dropped": summary.frames_received - ctl.foreign_unlogged - summary.frames_logged,
         "control_cycles": len(ctl.stats.compute_us),
         "control_rate_hz": len(ctl.stats.compute_us) / wall,
+        "control_rate_target_hz": cfg.rate_hz,
         "timing": tm,
         "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
+        "sched_fifo": fifo, "realtime_notes": summary.realtime_notes + notes,
+        "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (config)",
         "transitions": [(round((t.t_ns - ctl.safety.transitions[0].t_ns) * 1e-9, 3), t.to_state.name, t.reason)
                         for t in ctl.safety.transitions][:12],
     }
@@ -126,19 +138,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drain-s", type=float, default=0.3,
                     help="after the MCU stops, the controller runs until no frame arrived for this long")
     ap.add_argument("--out", default=None, help="keep the MCAP logs here")
+    ap.add_argument("--sched-fifo", type=int, default=0,
+                    help="SCHED_FIFO priority of the controller thread (MCU emulator: one less, flood: two less); "
+                         "0: the shipped config (normal scheduling)")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as td:
         out = Path(a.out) if a.out else Path(td)
         out.mkdir(parents=True, exist_ok=True)
         phases = []
         if a.baseline > 0:
-            phases.append(phase("baseline", a.baseline, 0.0, a.drain_s, out))
+            phases.append(phase("baseline", a.baseline, 0.0, a.drain_s, out, a.sched_fifo))
             print(f"bus_load: baseline: {json.dumps(phases[-1])}", file=sys.stderr, flush=True)
-        phases.append(phase("flood", a.duration, a.flood_hz, a.drain_s, out))
+        phases.append(phase("flood", a.duration, a.flood_hz, a.drain_s, out, a.sched_fifo))
     fl = phases[-1]
-    res = {"bench": "bus_load", "flood_hz": a.flood_hz, "duration_s": a.duration, "phases": phases,
+    res = {"bench": "bus_load", "flood_hz": a.flood_hz, "duration_s": a.duration, "sched_fifo": a.sched_fifo,
+           "phases": phases,
            "ok": {"bus_ge_4000_fps_for_60s": fl["flood_hz_achieved"] >= 4000 and a.duration >= 60,
                   "no_own_frames_lost": fl["own_frames_lost"] == 0,
+                  "rate_kept_within_2pct": fl["control_rate_hz"] >= 0.98 * fl["control_rate_target_hz"],
+                  "no_fault": fl["faults"] == 0,
                   "all_foreign_rejected": fl["foreign_unaccounted"] == 0 and fl["e2e_errors"] == 0,
                   "every_own_frame_logged": fl["log_dropped"] == 0
                   and fl["frames_logged_mcap"] == fl["frames_received"] - fl["foreign_unlogged"]}}

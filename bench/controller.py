@@ -83,7 +83,8 @@ def _percentiles(values: np.ndarray) -> dict:
     return {"p50": float(p50), "p99": float(p99), "p99.9": float(p999), "max": float(values.max())}
 
 
-def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None) -> dict:
+def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
+                   prewarm: bool = True, fifo: int = 0, affinity: tuple = ()) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts."""
     channel = f"bench-{uuid.uuid4().hex}"
@@ -96,7 +97,8 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
             # the benchmark must run to the end to measure: faults on timing would stop assistance,
             # not the loop, but keep the gait going for the whole run
             "safety": {"overrun_burst": 10**6},
-            **({"realtime": {"spin_us": spin_us}} if spin_us is not None else {}),
+            "realtime": {"prewarm": prewarm, "sched_fifo_priority": fifo, "cpu_affinity": affinity,
+                         **({"spin_us": spin_us} if spin_us is not None else {})},
         },
         ROOT,
     )
@@ -222,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spin-margin-us", type=float, default=None,
                     help="dedicated-core mode: busy-wait the whole period except this many us "
                          "(realtime.spin_us = period - margin; default: the shipped config's spin_us)")
+    ap.add_argument("--no-prewarm", action="store_true", help="realtime.prewarm: false (A/B of the warm-up)")
     args = ap.parse_args(argv)
     seconds = args.seconds if args.seconds is not None else (5.0 if args.quick else 60.0)
     rates = [float(r) for r in args.rates.split(",")]
@@ -242,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                 r = spin_floor(rate, seconds)
             else:
                 spin = None if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
-                r = controller_run(rate, seconds, Path(td) if kind == "controller" else None, spin)
+                r = controller_run(rate, seconds, Path(td) if kind == "controller" else None, spin,
+                                   prewarm=not args.no_prewarm)
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
@@ -254,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"bench": "controller", "seconds_per_measurement": seconds, "python": platform.python_version(),
            "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
            "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {},
-           "spin_margin_us": args.spin_margin_us}
+           "spin_margin_us": args.spin_margin_us, "prewarm": not args.no_prewarm}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]
         c = r["controller"]

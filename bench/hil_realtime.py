@@ -34,7 +34,7 @@ def _pct(values, scale: float = 1.0) -> dict:
             "p999": round(float(p999), 1), "max": round(float(a.max()), 1)}
 
 
-def run_rate(rate_hz: float, duration_s: float) -> dict:
+def run_rate(rate_hz: float, duration_s: float, fifo: int = 0) -> dict:
     import can
 
     from device.loop import build_controller
@@ -57,6 +57,8 @@ def run_rate(rate_hz: float, duration_s: float) -> dict:
     policy_path, policy_desc = resolve_policy(None, _peek_device_config())
     cfg = load_device_config({"interface": "virtual", "channel": channel}, policy_path, _peek_device_config().logging.dir)
     cfg = dataclasses.replace(cfg, rate_hz=rate_hz, sensors=dataclasses.replace(cfg.sensors, mcu_rate_hz=rate_hz))
+    if fifo > 0:  # the controller thread under SCHED_FIFO (its config's realtime measure)
+        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, sched_fifo_priority=fifo))
     plant = ReferencePlaybackPlant(dataclasses.replace(hil.playback, dt=min(hil.playback.dt, 0.5 / rate_hz)))
     sim_bus = can.Bus(interface="virtual", channel=channel)
     mcu = McuEmulator(sim_bus, plant, SensorSuite(hil.sensors, hil.seed), dataclasses.replace(hil.mcu, rate_hz=rate_hz),
@@ -66,6 +68,11 @@ def run_rate(rate_hz: float, duration_s: float) -> dict:
     out: dict = {}
     th = threading.Thread(target=lambda: out.setdefault("summary", ctl.run(duration_s=duration_s)), name="device")
     rt.start(duration_s + cfg.safety.fade_out_s + 0.3)
+    notes = []
+    if fifo > 0 and rt._thread is not None and rt._thread.native_id is not None:
+        from device.timing import set_thread_fifo  # the emulated MCU is separate hardware: off the load too
+
+        notes.append(set_thread_fifo(rt._thread.native_id, max(fifo - 1, 1)))
     th.start()
     th.join()
     rt.stop()
@@ -85,7 +92,9 @@ def run_rate(rate_hz: float, duration_s: float) -> dict:
                    "achieved_hz": round(timing.get("cycles", 0) / (duration_s + cfg.safety.fade_out_s), 2),
                    "missed_deadlines": timing.get("missed_deadlines"), "overruns": timing.get("overruns"),
                    "period_error_us": timing.get("period_error_us"), "compute_us": timing.get("compute_us"),
-                   "final_state": s.final_state, "faults": [t.reason for t in running][:3]},
+                   "final_state": s.final_state, "faults": [t.reason for t in running][:3],
+                   "sched_fifo": fifo, "realtime_notes": list(s.realtime_notes) + notes,
+                   "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s"},
         "frames": {"mcu_sent": mcu.stats.frames_sent, "device_received": s.frames_received,
                    "device_sent": s.frames_sent, "mcu_received": mcu.stats.frames_received,
                    "e2e_errors": s.e2e_errors},
@@ -145,6 +154,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--rates", default="500,1000", help="comma-separated rates in Hz")
     ap.add_argument("--transport", choices=("thread", "remote"), default="thread",
                     help="simulator in a second thread (virtual bus) or a second process (python-can-remote)")
+    ap.add_argument("--sched-fifo", type=int, default=0,
+                    help="SCHED_FIFO priority of the controller thread (the MCU emulator thread: one less); "
+                         "0: the shipped config (normal scheduling); thread transport only")
     args = ap.parse_args(argv)
     duration = args.duration or (5.0 if args.quick else 60.0)
     from tqdm import tqdm
@@ -152,13 +164,14 @@ def main(argv: list[str] | None = None) -> None:
     results = []
     t0 = time.time()
     for rate in tqdm([float(r) for r in args.rates.split(",")], desc="hil_realtime", unit="rate"):
-        r = run_rate(rate, duration) if args.transport == "thread" else run_rate_remote(rate, duration)
+        r = run_rate(rate, duration, args.sched_fifo) if args.transport == "thread" else run_rate_remote(rate, duration)
         results.append(r)
         print(f"{rate:6.0f} Hz: MCU {r['mcu']['achieved_hz']} Hz ({r['mcu']['missed_deadlines']} missed), "
               f"device {r['device']['achieved_hz']} Hz ({r['device']['missed_deadlines']} missed, "
               f"{r['device']['overruns']} overruns), latency p50 {r['latency_us'].get('p50')} "
               f"p99 {r['latency_us'].get('p99')} max {r['latency_us'].get('max')} us", flush=True)
-    print(json.dumps({"bench": "hil_realtime", "transport": args.transport, "machine": platform.platform(), "python": platform.python_version(),
+    print(json.dumps({"bench": "hil_realtime", "transport": args.transport, "sched_fifo": args.sched_fifo,
+                      "machine": platform.platform(), "python": platform.python_version(),
                       "duration_s_per_rate": duration, "wall_s": round(time.time() - t0, 1), "results": results}))
 
 

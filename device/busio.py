@@ -8,15 +8,21 @@ lock: about 0.05 us per frame instead of ~3 us per `recv(timeout=0)` plus ~5 us 
 `BusABC.recv` would. Any other interface, or a subclass that overrides receiving, gets the portable
 loop of `recv(timeout=0)` calls (on SocketCAN each is one non-blocking read of the kernel socket).
 Errors (`can.CanError`, `OSError`) propagate to the caller, which treats them as bus errors.
+
+`make_send(bus)` returns ``send(msg)`` (non-blocking): `bus.send(msg, timeout=0)`, except for an
+unmodified virtual bus, where it does what `VirtualBus.send` does (one new `can.Message` per other
+receiver on the channel, timestamped the same way, `CanOperationError` when a bounded receive queue
+is full) without the generic `copy.deepcopy` machinery: ~2 us instead of ~6 us per frame.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import can
 
-__all__ = ["make_drain"]
+__all__ = ["make_drain", "make_send"]
 
 Drain = Callable[[int], list]
 
@@ -79,3 +85,51 @@ def _virtual_fast(bus: can.BusABC) -> Drain | None:
 def make_drain(bus: can.BusABC) -> Drain:
     """``drain(max_frames) -> list[can.Message]`` for `bus` (see the module docstring)."""
     return _virtual_fast(bus) or _recv_loop(bus)
+
+
+def _virtual_send(bus: can.BusABC) -> Callable[[can.Message], None] | None:
+    try:
+        from can.interfaces.virtual import VirtualBus
+    except ImportError:  # pragma: no cover - part of python-can
+        return None
+    if not isinstance(bus, VirtualBus) or type(bus).send is not VirtualBus.send or not hasattr(bus, "channel"):
+        return None
+    check_open = bus._check_if_open
+    message = can.Message
+    wall = time.time
+
+    def send(msg: can.Message) -> None:
+        check_open()
+        stamp = msg.timestamp if bus.preserve_timestamps else wall()
+        own = bus.queue
+        skip_own = not bus.receive_own_messages
+        data = msg.data
+        all_sent = True
+        for q in bus.channel:
+            if q is own and skip_own:
+                continue
+            copy = message(timestamp=stamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                           is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                           channel=bus.channel_id, dlc=msg.dlc, data=data, is_fd=msg.is_fd, is_rx=q is not own,
+                           bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator)
+            try:
+                q.put(copy, True, 0)
+            except Exception:  # noqa: BLE001 - queue.Full, as VirtualBus.send reports it
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+    return send
+
+
+def make_send(bus: can.BusABC) -> Callable[[can.Message], None]:
+    """``send(msg)`` for `bus`, never blocking (see the module docstring)."""
+    fast = _virtual_send(bus)
+    if fast is not None:
+        return fast
+    bus_send = bus.send
+
+    def send(msg: can.Message) -> None:
+        bus_send(msg, timeout=0)
+
+    return send

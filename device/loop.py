@@ -33,7 +33,7 @@ from typing import Any, NamedTuple, Optional, Protocol
 
 import can
 
-from device.busio import make_drain
+from device.busio import make_drain, make_send
 from device.calibration import Calibration
 from device.config import DeviceConfig
 from device.delay import DelayCompensator, make_compensator
@@ -43,7 +43,7 @@ from device.plausibility import ActuatorVentDetector, StuckEncoderDetector
 from device.protocol import Contract, CounterChecker, FrameError
 from device.protocol.counter import OK as COUNTER_OK
 from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
-from device.timing import DeadlinePacer, TimingStats, TimingSummary, apply_realtime
+from device.timing import DeadlinePacer, SchedulingState, TimingStats, TimingSummary, apply_realtime
 
 __all__ = [
     "Controller",
@@ -62,6 +62,7 @@ HEARTBEAT_PERIOD_NS = 10_000_000  # PC_HEARTBEAT at 100 Hz
 CONTROL_PERIOD_NS = 100_000_000  # PC_CONTROL refresh at 10 Hz (plus on change)
 FOREIGN_LOG_PER_S = 100  # foreign frames logged per second at most (a flood must not crowd ours out of the log)
 _STATE_NAMES = {st: st.name for st in State}  # (Enum.name is a slow descriptor)
+PREWARM_MARGIN_NS = 30_000  # prewarm only with at least 2x its recent cost + this left before the deadline
 WRITER_GUARD_NS = 50_000  # the log writer's window closes this long before the pre-deadline wake-up
 MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
@@ -192,6 +193,7 @@ class Controller:
         self._tx_counter = {self._id_act: 0, self._id_hb: 0, self._id_ctl: 0}
         self._msg = can.Message(is_extended_id=False, dlc=8)
         self._drain_bus = make_drain(bus)
+        self._send_bus = make_send(bus)
         self._max_frames = config.realtime.max_frames_per_cycle
         self._auto_start = config.safety.auto_start
         self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see prewarm)
@@ -333,7 +335,7 @@ class Controller:
         msg.data = data
         msg.timestamp = now_ns * 1e-9
         try:
-            self.bus.send(msg, timeout=0)
+            self._send_bus(msg)
         except (can.CanError, OSError, ValueError) as exc:
             self.bus_errors += 1
             self._inp.bus_errors += 1
@@ -373,6 +375,8 @@ class Controller:
         self.frames_received += len(frames)
         decoders = self._decoders
         check = self.counters.check
+        last_counter = self.counters.last
+        counter_stats = self.counters.stats
         sensor_ids = self._sensor_ids
         ev = self._ev if self._logger is not None else None
         add = self.assembler.add
@@ -404,7 +408,14 @@ class Controller:
             except FrameError as exc:
                 self._rx_error(now_ns, arb, data, f"{type(exc).__name__}: {exc}", inp, e2e=True)
                 continue
-            verdict = check(arb, dec.counter)
+            c = dec.counter
+            prev = last_counter.get(arb)
+            if prev is not None and c == ((prev + 1) & 15):  # the usual case, inline (CounterChecker.check)
+                last_counter[arb] = c
+                counter_stats[arb].ok += 1
+                verdict = COUNTER_OK
+            else:
+                verdict = check(arb, c)
             if verdict is not COUNTER_OK:
                 err = f"counter {verdict.kind}" + (f" ({verdict.lost} lost)" if verdict.lost else "")
                 self._rx_error(now_ns, arb, data, err, inp, e2e=True)
@@ -650,6 +661,7 @@ class Controller:
         if install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.request_stop())
+        sched = SchedulingState()
         if realtime:
             self.realtime_notes = apply_realtime(self.config.realtime)
             for note in self.realtime_notes:
@@ -667,11 +679,17 @@ class Controller:
         close_ns = spin_ns + WRITER_GUARD_NS
         prewarm = self.prewarm if self.config.realtime.prewarm else None
 
+        warm_ns = [0]  # the longest recent prewarm (decays), so that it never runs into the deadline
+
         def before_spin(deadline_ns: int) -> None:
             if before_deadline is not None:
                 before_deadline(deadline_ns)
             if prewarm is not None:
-                prewarm()
+                t = clock()
+                if deadline_ns - t > 2 * warm_ns[0] + PREWARM_MARGIN_NS:
+                    prewarm()
+                    took = clock() - t
+                    warm_ns[0] = took if took > warm_ns[0] else warm_ns[0] - (warm_ns[0] >> 6)
 
         try:
             while True:
@@ -712,6 +730,7 @@ class Controller:
             if window is not None:
                 window(None)
             self._final_safe_frames()
+            sched.restore()  # SCHED_FIFO / affinity were for the paced loop only
         return self.summary(pacer.missed)
 
     def _final_safe_frames(self) -> None:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from device.config import RealtimeConfig
 
-__all__ = ["DeadlinePacer", "TimingStats", "TimingSummary", "apply_realtime"]
+__all__ = ["DeadlinePacer", "SchedulingState", "TimingStats", "TimingSummary", "apply_realtime", "set_thread_fifo"]
 
 
 class DeadlinePacer:
@@ -148,6 +148,48 @@ class TimingStats:
             period_error_us=_percentiles(self.period_error_us),
             compute_us=_percentiles(self.compute_us),
         )
+
+
+class SchedulingState:
+    """The calling thread's scheduling policy, priority and CPU affinity, saved so that `restore()` can
+    undo `apply_realtime` when a run ends (the thread may go on with other work, e.g. in a benchmark)."""
+
+    def __init__(self) -> None:
+        self.policy = self.priority = None
+        self.affinity = None
+        try:
+            self.policy = os.sched_getscheduler(0)
+            self.priority = os.sched_getparam(0).sched_priority
+        except (OSError, AttributeError):
+            pass
+        try:
+            self.affinity = os.sched_getaffinity(0)
+        except (OSError, AttributeError):
+            pass
+
+    def restore(self) -> None:
+        """Back to the saved policy and affinity (best effort, never raises)."""
+        try:
+            if self.policy is not None and os.sched_getscheduler(0) != self.policy:
+                os.sched_setscheduler(0, self.policy, os.sched_param(self.priority or 0))
+        except (OSError, AttributeError):
+            pass
+        try:
+            if self.affinity is not None and os.sched_getaffinity(0) != self.affinity:
+                os.sched_setaffinity(0, self.affinity)
+        except (OSError, AttributeError, ValueError):
+            pass
+
+
+def set_thread_fifo(native_id: int, priority: int) -> str:
+    """Put another thread (its `threading.Thread.native_id`) under SCHED_FIFO `priority` (Linux).
+    Returns a note saying what was done or why not (never raises). For benchmark stand-ins of other
+    hardware (an emulated MCU thread) that must not lose the CPU to unrelated load."""
+    try:
+        os.sched_setscheduler(native_id, os.SCHED_FIFO, os.sched_param(priority))
+        return f"thread {native_id}: SCHED_FIFO priority {priority}"
+    except (OSError, AttributeError, ValueError) as exc:
+        return f"thread {native_id}: SCHED_FIFO not set ({exc}); needs CAP_SYS_NICE or an rtprio limit"
 
 
 _MCL_CURRENT = 1
