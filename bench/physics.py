@@ -192,6 +192,39 @@ def compare_walks(ref: MujocoPlant, alt: MujocoPlant, seconds: float) -> dict:
             "ref": a, "alt": b}
 
 
+def path_point_length_error(seconds: float) -> dict:
+    """How far the default model's musculotendon lengths are from those with its moving path points on
+    their couplings: the hybrid walk on the default plant, every 5 ms its anatomical state copied into
+    the kinematic-path-point model (`hil_sim.path_points`, exact couplings); max |difference| per muscle
+    (mm) after the first 0.5 s."""
+    from hil_sim.model import MUSCLES
+    from hil_sim.path_points import reduced_model
+
+    variant = ModelVariant.soleus(87.5)
+    plant = hybrid_plant(variant)
+    red, pp = reduced_model(variant)
+    dr = mujoco.MjData(red)
+    m, d = plant.model, plant.data
+    df = mujoco.MjData(m)                     # the default model's lengths at the same (current) qpos
+    jmap = [(red.jnt_qposadr[j], red.jnt_dofadr[j], m.joint(red.joint(j).name).qposadr[0],
+             m.joint(red.joint(j).name).dofadr[0]) for j in range(red.njnt)]
+    worst = np.zeros(len(MUSCLES))
+    n = max(1, int(round(0.005 / plant.dt)))
+    for k in range(int(round(seconds / 0.005))):
+        plant.step(n)
+        if k < 100:
+            continue
+        for qr, vr, qf, vf in jmap:
+            dr.qpos[qr], dr.qvel[vr] = d.qpos[qf], d.qvel[vf]
+        pp.pre(red, dr)
+        mujoco.mj_fwdPosition(red, dr)
+        df.qpos[:] = d.qpos
+        mujoco.mj_fwdPosition(m, df)
+        worst = np.maximum(worst, np.abs(df.actuator_length[:len(MUSCLES)] - dr.actuator_length[:len(MUSCLES)]))
+    return {"seconds": seconds, "driver": "AnkleMuscleDriver", "fallen": plant.fallen,
+            "max_length_error_mm": {name: round(float(w) * 1e3, 1) for name, w in zip(MUSCLES, worst)}}
+
+
 def time_raw(model: mujoco.MjModel, qpos: np.ndarray, steps: int) -> dict:
     d = mujoco.MjData(model)
     d.qpos[:] = qpos
@@ -372,6 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         "kinematic_path_points_dt5ms": compare_walks(spring_plant(variant), spring_plant(v5, path_points=kin), eq_s),
         "kinematic_path_points_hybrid": compare_walks(hybrid_plant(variant), hybrid_plant(variant, path_points=kin),
                                                       eq_s),
+        "default_path_point_length_error": path_point_length_error(2.0 if args.quick else 8.0),
     }
 
     import hil_sim.drivers as drivers
