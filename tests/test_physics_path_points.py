@@ -139,3 +139,28 @@ def test_kinematic_walk_is_stable_12_s_and_close_to_the_default():
 def test_unknown_path_points_option_is_refused():
     with pytest.raises(ValueError, match="path_points"):
         MujocoPlant(ModelVariant(orthosis=False), path_points="rigid")
+
+
+@pytest.mark.skipif(not plant_kernel.available(), reason="no C compiler for the plant kernel")
+@pytest.mark.parametrize("driver", ["pose", "zero_no_orthosis"])
+def test_kinematic_path_points_with_muscles_off_drivers_and_reset_noise(driver):
+    from hil_sim.physics_plant import PoseHoldDriver, ZeroActivationDriver
+
+    def make():
+        if driver == "pose":
+            return MujocoPlant(ModelVariant.soleus(87.5), driver=PoseHoldDriver(support=("pelvis_tx", "pelvis_tilt")),
+                               path_points="kinematic", init_noise_rad=0.02)
+        return MujocoPlant(ModelVariant(orthosis=False), driver=ZeroActivationDriver(), path_points="kinematic",
+                           init_noise_rad=0.02)
+
+    a, b = make(), make()
+    b._loop = None
+    for p in (a, b):
+        p.reset(7)
+        p.set_actuator_command(1.0)
+        for _ in range(100):                                  # 1 s standing (or collapsing, passive human)
+            p.step(4)
+    assert np.array_equal(a.data.qpos, b.data.qpos) and np.array_equal(a.data.qvel, b.data.qvel)
+    assert np.isfinite(a.data.qpos).all()
+    if driver == "pose":
+        assert not a.fallen
