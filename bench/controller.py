@@ -44,24 +44,36 @@ from device.config import config_from_dict
 from device.logging import open_run_logger
 from device.loop import build_controller
 from device.scripted_mcu import ScriptedMcu
-from device.timing import DeadlinePacer, TimingStats
+from device.timing import DeadlinePacer, SchedulingState, TimingStats
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "device" / "policies" / "example_orthosis_untrained.onnx"
 
 
-def spin_floor(rate_hz: float, seconds: float) -> dict:
-    """Period error of a pure busy-wait loop on the same absolute deadline grid."""
+def spin_floor(rate_hz: float, seconds: float, spin_us: float | None = None, fifo: int = 0) -> dict:
+    """Period error of a loop without work on the same absolute deadline grid: a pure busy-wait
+    (`spin_us` None, normal scheduling: this machine's floor), or the controller's own pacing (sleep,
+    then spin the last `spin_us`) under SCHED_FIFO `fifo` when > 0: the floor of a sleeping thread."""
     period = int(round(1e9 / rate_hz))
-    pacer = DeadlinePacer(period, spin_ns=period)
+    pacer = DeadlinePacer(period, spin_ns=period if spin_us is None else int(spin_us * 1e3))
     stats = TimingStats()
     load_start = _load()
-    for _ in range(int(seconds * rate_hz)):
-        wake = pacer.wait()
-        stats.record(wake - pacer.deadline_ns, 0, False)
+    sched = SchedulingState()
+    note = None
+    if fifo > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+        except OSError as exc:
+            note = f"SCHED_FIFO not permitted: {exc}"
+    try:
+        for _ in range(int(seconds * rate_hz)):
+            wake = pacer.wait()
+            stats.record(wake - pacer.deadline_ns, 0, False)
+    finally:
+        sched.restore()
     s = stats.summary(pacer.missed)
     return {"cycles": s.cycles, "missed_deadlines": s.missed_deadlines, "period_error_us": s.period_error_us,
-            "load_start_end": [load_start, _load()]}
+            "load_start_end": [load_start, _load()], "spin_us": spin_us, "sched_fifo": fifo, "note": note}
 
 
 def _load() -> list[float]:
@@ -94,9 +106,6 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
             "bus": {"interface": "virtual", "channel": channel},
             "policy": {"path": str(POLICY)},
             "sensors": {"mcu_rate_hz": rate_hz},
-            # the benchmark must run to the end to measure: faults on timing would stop assistance,
-            # not the loop, but keep the gait going for the whole run
-            "safety": {"overrun_burst": 10**6},
             "realtime": {"prewarm": prewarm, "sched_fifo_priority": fifo, "cpu_affinity": affinity,
                          **({"spin_us": spin_us} if spin_us is not None else {})},
         },
@@ -121,7 +130,11 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         ctl.step = cpu_timed_step
         load_start, switches = _load(), _invol_switches()
         t0 = time.monotonic_ns()
-        ctl.run(duration_s=seconds, before_deadline=lambda deadline: mcu.step((deadline - t0) * 1e-9))
+        period_ns = int(round(1e9 / rate_hz))
+        mcu.step(0.0)  # the first sample
+        # the MCU sends the next sample right after the controller's step (as a real MCU would, at
+        # some phase of the period), so its Python work never sits between the wake-up and the deadline
+        ctl.run(duration_s=seconds, after_step=lambda deadline: mcu.step((deadline + period_ns - t0) * 1e-9))
         switches = _invol_switches() - switches
         summary = ctl.finish()
     finally:
@@ -142,6 +155,8 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         "frames_logged": summary.frames_logged,
         "final_state": summary.final_state,
         "final_reason": summary.final_reason,
+        "faults": summary.faults,
+        "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (shipped default)",
         "realtime_notes": summary.realtime_notes,
     }
 
@@ -224,7 +239,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spin-margin-us", type=float, default=None,
                     help="dedicated-core mode: busy-wait the whole period except this many us "
                          "(realtime.spin_us = period - margin; default: the shipped config's spin_us)")
-    ap.add_argument("--no-prewarm", action="store_true", help="realtime.prewarm: false (A/B of the warm-up)")
+    ap.add_argument("--prewarm", action="store_true", help="realtime.prewarm: true (A/B of the warm-up)")
+    ap.add_argument("--sched-fifo", type=int, default=0,
+                    help="realtime.sched_fifo_priority of the controller runs (0: normal scheduling, the shipped "
+                         "config); > 0 also measures the same pacing without work under it (`pace` floor)")
     args = ap.parse_args(argv)
     seconds = args.seconds if args.seconds is not None else (5.0 if args.quick else 60.0)
     rates = [float(r) for r in args.rates.split(",")]
@@ -232,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is in the dev extras
         tqdm = None
-    kinds = ("spin", "controller", "controller_nolog")
+    kinds = ("spin", "controller", "controller_nolog") + (("pace",) if args.sched_fifo > 0 else ())
+    load_at_start = _load()
     jobs = [(r, kind) for r in rates for kind in kinds]
     bar = tqdm(total=len(jobs), desc="bench.controller", file=sys.stderr) if tqdm else None
     results: dict[str, dict] = {}
@@ -243,10 +262,13 @@ def main(argv: list[str] | None = None) -> int:
                 bar.set_postfix_str(f"{key} {kind} {seconds:g}s")
             if kind == "spin":
                 r = spin_floor(rate, seconds)
+            elif kind == "pace":
+                cfg_spin = 300.0 if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
+                r = spin_floor(rate, seconds, spin_us=cfg_spin, fifo=args.sched_fifo)
             else:
                 spin = None if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
                 r = controller_run(rate, seconds, Path(td) if kind == "controller" else None, spin,
-                                   prewarm=not args.no_prewarm)
+                                   prewarm=args.prewarm, fifo=args.sched_fifo)
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
@@ -258,14 +280,21 @@ def main(argv: list[str] | None = None) -> int:
     out = {"bench": "controller", "seconds_per_measurement": seconds, "python": platform.python_version(),
            "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
            "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {},
-           "spin_margin_us": args.spin_margin_us, "prewarm": not args.no_prewarm}
+           "spin_margin_us": args.spin_margin_us, "prewarm": args.prewarm, "sched_fifo": args.sched_fifo,
+           "load_average_at_start": load_at_start}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]
         c = r["controller"]
         ratio = c["period_error_us"]["p99"] / spin_p99 if spin_p99 > 0 else float("inf")
+        pace = r.get("pace")
+        pace_ratio = None
+        if pace is not None:
+            pp99 = pace["period_error_us"]["p99"]
+            pace_ratio = c["period_error_us"]["p99"] / pp99 if pp99 > 0 else float("inf")
         out["rates"][key] = {
             **r,
             "period_error_p99_vs_spin": ratio,
+            "period_error_p99_vs_pace": pace_ratio,
             "goal_compute_p50_le_50us": c["compute_us"]["p50"] <= 50.0,
             "goal_period_p99_le_1.5x_spin": ratio <= 1.5,
         }
@@ -274,7 +303,10 @@ def main(argv: list[str] | None = None) -> int:
               f"p99.9 {c['compute_us']['p99.9']:.1f} max {c['compute_us']['max']:.1f}; period error p99 "
               f"{c['period_error_us']['p99']:.1f} us vs spin {spin_p99:.1f} us (x{ratio:.2f}); "
               f"overruns {c['overruns']}/{c['cycles']}; frames received {c['frames_received']} "
-              f"logged {c['frames_logged']}")
+              f"logged {c['frames_logged']}; end state {c['final_state']} ({c['final_reason']})")
+        if pace is not None:
+            print(f"{key} pacing alone (sleep + {pace['spin_us']:g} us spin, SCHED_FIFO {pace['sched_fifo']}): "
+                  f"period error p99 {pace['period_error_us']['p99']:.2f} us; controller / pacing x{pace_ratio:.2f}")
         n = r["controller_nolog"]
         print(f"{key} without MCAP logging: compute p50 {n['compute_us']['p50']:.1f} us (thread CPU p50 "
               f"{n['compute_cpu_us']['p50']:.1f}) p99 "

@@ -646,6 +646,7 @@ class Controller:
         realtime: bool = True,
         before_step: Optional[Callable[[int], None]] = None,
         before_deadline: Optional[Callable[[int], None]] = None,
+        after_step: Optional[Callable[[int], None]] = None,
     ) -> RunSummary:
         """Pace `step()` on absolute deadlines for `duration_s` seconds or `cycles` periods (or until
         `request_stop()` / SIGINT / SIGTERM), then fade out, vent and return the summary.
@@ -654,9 +655,10 @@ class Controller:
         `WRITER_GUARD_NS` before the wake-up at ``deadline - realtime.spin_us``; then, with the writer
         parked, `before_deadline(deadline_ns)` runs if given (a co-simulated MCU in benchmarks), the
         hot path is warmed (`prewarm`), and the thread busy-waits to the deadline and runs `step()`.
-        `before_step(wake_ns)`, if given, runs after the wake-up and before `step()` instead; the time
-        of either hook counts in neither period error nor compute latency (unless `before_deadline`
-        runs past the deadline, which is then lateness).
+        `before_step(wake_ns)`, if given, runs after the wake-up and before `step()` instead, and
+        `after_step(deadline_ns)` after the period's timing is recorded, before the sleep. The time of
+        the hooks counts in neither period error nor compute latency (unless one runs past the next
+        wake-up, which is then lateness).
         """
         if install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -718,6 +720,8 @@ class Controller:
                 if self._logger is not None:
                     self._ev.append(("/timing", self.cycle, lateness * 1e-3, compute * 1e-3, overrun))
                     self._emit(wake)
+                if after_step is not None:
+                    after_step(pacer.deadline_ns)
                 n += 1
                 if stop_deadline is not None and (
                     self.safety.state is not State.RUNNING and self.safety.state is not State.STOPPING

@@ -427,3 +427,25 @@ def test_overrun_burst_in_the_paced_loop_is_a_fault(policy_path, tmp_path, rigs)
     rig.mcu.poll(0.0)
     acts = [s for n, s in rig.mcu.received if n == "ACT_COMMAND"]
     assert acts[-1]["Command"] == 0.0 and acts[-1]["Valve"] == 0
+
+
+def test_skipped_deadlines_count_as_overruns_and_a_burst_faults(policy_path, tmp_path, rigs):
+    """A thread that does not get the CPU for whole periods (here: a 5 ms stall after each step in a
+    2 ms period, so deadlines are skipped although each step itself is quick) overruns: the command
+    went stale. The burst rule of the config (5 within 0.1 s) latches FAULT."""
+    import time
+
+    rig = make_rig(rigs, policy_path, tmp_path, safety={"overrun_burst": 5, "overrun_window_s": 0.1})
+    t0 = time.monotonic_ns()
+
+    def mcu(deadline_ns: int) -> None:
+        rig.mcu.step((deadline_ns - t0) * 1e-9)
+
+    def stall(deadline_ns: int) -> None:
+        if rig.ctl.safety.state is State.RUNNING:
+            time.sleep(0.005)
+
+    summary = rig.ctl.run(duration_s=2.0, realtime=False, before_deadline=mcu, after_step=stall)
+    assert summary.timing is not None and summary.timing.missed_deadlines >= 5
+    assert summary.timing.overruns >= 5
+    assert summary.final_state == "FAULT" and "overrun burst" in summary.final_reason

@@ -106,3 +106,48 @@ def test_apply_realtime_reports_instead_of_raising():
         assert len(notes) == 1 and "switch interval" in notes[0]
     finally:
         sys.setswitchinterval(before)
+
+
+def test_before_spin_runs_after_the_sleep_and_before_the_deadline():
+    clock = FakeClock(tick_ns=500)
+    pacer = DeadlinePacer(2_000_000, spin_ns=300_000, clock=clock, sleep=clock.sleep)
+    seen = []
+
+    def hook(deadline_ns: int) -> None:
+        seen.append((deadline_ns, clock.t))
+        clock.work(100_000)  # the hook's own work, shorter than the spin: no lateness
+
+    for k in range(1, 6):
+        wake = pacer.wait(hook)
+        deadline, t_hook = seen[-1]
+        assert deadline == pacer.deadline_ns == pacer.start_ns + k * 2_000_000
+        assert deadline - 300_000 <= t_hook < deadline  # slept until the spin began, not past it
+        assert 0 <= wake - deadline <= 2 * clock.tick_ns
+    late = DeadlinePacer(1_000_000, spin_ns=100_000, clock=clock, sleep=clock.sleep)
+    wake = late.wait(lambda d: clock.work(400_000))  # a hook running past the deadline is lateness
+    assert wake - late.deadline_ns >= 300_000
+
+
+def test_scheduling_state_restores_affinity_after_apply_realtime():
+    import os
+
+    if not hasattr(os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this OS")
+    from device.timing import SchedulingState
+
+    before = os.sched_getaffinity(0)
+    saved = SchedulingState()
+    notes = apply_realtime(RealtimeConfig(cpu_affinity=(min(before),), gc_freeze=False))
+    try:
+        assert any("cpu affinity set" in n for n in notes)
+        assert os.sched_getaffinity(0) == {min(before)}
+    finally:
+        saved.restore()
+    assert os.sched_getaffinity(0) == before
+
+
+def test_set_thread_fifo_reports_instead_of_raising():
+    from device.timing import set_thread_fifo
+
+    note = set_thread_fifo(2**31 - 7, 5)  # no such thread
+    assert "SCHED_FIFO not set" in note

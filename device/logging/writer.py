@@ -39,7 +39,8 @@ _OPEN: weakref.WeakSet[McapLogger] = weakref.WeakSet()
 #: Topics still accepted once the disk is full and the writer lives on its reserve (see `reserve_bytes`).
 ESSENTIAL_TOPICS = frozenset({"/safety/state", "/run/summary"})
 _MESSAGE_RECORD_OVERHEAD = 31  # MCAP Message record: opcode, length, channel, sequence, two times
-_TYPICAL_MESSAGE_BYTES = 400  # upper end of one standard-topic message record (JSON), bytes
+_TYPICAL_MESSAGE_BYTES = 400
+FLUSH_OVERDUE_NS = 20_000_000  # a chunk-closing write deferred this long starts in any open window  # upper end of one standard-topic message record (JSON), bytes
 
 
 @atexit.register
@@ -465,6 +466,7 @@ class McapLogger:
         flush_ns = self._flush_budget_ns
         self._pending = 0
         self._chunk_opened = 0.0
+        deferred_since: Optional[int] = None  # since when a chunk-closing write waits for a long window
         try:
             mono = time.monotonic_ns
             window = self._window_open
@@ -476,11 +478,18 @@ class McapLogger:
                     if end is not None and clock() >= forced_until:
                         now = mono()
                         # a write that closes the chunk takes ~0.2-2 ms: start it only with that much
-                        # window left, so it never runs into the control thread's critical section
-                        if now >= end or (self._chunk_full_next() and end - now < flush_ns):
+                        # window left, so it never runs into the control thread's critical section;
+                        # deferred for FLUSH_OVERDUE_NS, it takes whatever window there is
+                        need = 0
+                        if self._chunk_full_next():
+                            if deferred_since is None:
+                                deferred_since = now
+                            if now - deferred_since < FLUSH_OVERDUE_NS:
+                                need = flush_ns
+                        if now >= end - need:
                             window.clear()
                             end = self._window_end
-                            if end is not None and mono() >= end - (flush_ns if self._chunk_full_next() else 0):
+                            if end is not None and mono() >= end - need:
                                 # outside the window: no GIL until it opens; kept out 50 ms: write a slice
                                 if not window.wait(0.05):
                                     forced_until = clock() + slice_ns
@@ -495,6 +504,8 @@ class McapLogger:
                             self._record_error("cycle record", e)
                         continue
                     self._write_one(*item)
+                    if deferred_since is not None and not self._chunk_full_next():
+                        deferred_since = None
                     if clock() - t_yield >= slice_ns:
                         time.sleep(0)  # give the GIL back to the control thread
                         t_yield = clock()
