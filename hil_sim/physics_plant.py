@@ -1,9 +1,14 @@
 """`MujocoPlant`: the human + orthosis MuJoCo model as a `hil_sim.plant.Plant` (INTERFACES.md §2).
 
-One physics step (dt = model timestep, default 5 ms):
+One physics step (dt = model timestep, default 2.5 ms; `ModelVariant(timestep=...)`):
   mj_step1 (kinematics, velocities) -> foot Hunt-Crossley forces and cuff EFM forces into
   `data.xfrc_applied` -> muscle activations from the driver into `data.ctrl[:18]` -> pneumatic actuator
   -> `data.ctrl[18]` -> mj_step2 (actuation, constraint solve, implicit-fast integration).
+`step(n)` runs these in C (`hil_sim.plant_kernel.StepLoop`, `step_backend == "c"`; the spring /
+zero / pose-hold drivers inside C, other drivers called from Python on their steps), bitwise the same
+as the Python loop `_step_python` (`AFO_PLANT_LOOP=python`, or no C compiler).
+Opt-in `path_points="kinematic"`: the moving muscle path points moved kinematically instead of as
+slide joints (`hil_sim.path_points`; about 1.65x faster, see BENCHMARKS.md `## physics`).
 
 Default driver (driver=None): `SpringTrackingDriver` with soft vertical pelvis support - a stable,
 reference-driven walk for the HIL demo and tests; pass `hil_sim.drivers.TrackingDriver` (muscles) or
