@@ -164,3 +164,20 @@ def test_kinematic_path_points_with_muscles_off_drivers_and_reset_noise(driver):
     assert np.isfinite(a.data.qpos).all()
     if driver == "pose":
         assert not a.fallen
+
+
+def test_hybrid_driver_walks_30_s_on_kinematic_path_points():
+    from hil_sim.hybrid_driver import use_hybrid_driver
+
+    p = MujocoPlant(ModelVariant.soleus(87.5), path_points="kinematic")
+    use_hybrid_driver(p)
+    overlap, loaded_r, loaded_l = 0.0, 0, 0
+    while p.time < 30.0 - 1e-9:
+        p.set_actuator_command(1.0 if 0.3 < p.truth().gait_phase < 0.6 else 0.0)
+        p.step(4)
+        assert np.isfinite(p.data.qpos).all() and not p.fallen, f"fell / NaN at {p.time:.2f} s"
+        overlap = max(overlap, float(np.max(p._sphere_radii - p.data.geom_xpos[p._sphere_geoms, 2])))
+        g = p.grf()
+        loaded_r += g[0, 1] > 0.5 * p.body_weight
+        loaded_l += g[1, 1] > 0.5 * p.body_weight
+    assert overlap < 0.05 and loaded_r > 100 and loaded_l > 100
