@@ -175,6 +175,8 @@ class BalanceGains:
     kp_residual: tuple[float, float, float] = (2000.0, 20000.0, 2000.0)   # N/m, N/m, N*m/rad
     kd_residual: tuple[float, float, float] = (200.0, 2000.0, 200.0)
     min_activation: float = 0.01
+    lead_s: float = 0.0                 # PD on the error predicted this far ahead (s): activation-lag compensation
+    torque_lag_s: float = 0.0           # "torque_capped" only: first-order lag of the torques (s)
     iterations: int = 150
     stance_mode: str = "vmc"            # "vmc": stance legs realise a pelvis wrench (J^T W); "joint": SIMBICON
     kv_x: float = 300.0                 # forward pelvis speed feedback, N per m/s
@@ -193,11 +195,23 @@ class BalanceGains:
     max_stretch: float = 1.25           # the reference time is held after this many reference steps
 
 
+#: Gains of the ideal-torque walker (`actuation="torque"`): CMA-ES (15 gains, 10 s episodes, score = seconds
+#: walked capped by forward progress) on the healthy plant with the orthosis, no pelvis support. It walks
+#: 30 s at ~0.5 m/s (half the reference speed); it needs up to 400 N*m at the hips, more than the hip
+#: flexors give, and falls within 1-3 s once a 20-30 ms lag (the activation dynamics) is put on it.
+TORQUE_WALKER_GAINS = BalanceGains(
+    kp_hip=402.0, kd_hip=55.4, kp_knee=146.7, kd_knee=20.2, kp_ankle=743.9, kd_ankle=6.6,
+    kp_swing_hip=167.6, kd_swing_hip=23.1, kp_torso=7963.0, kd_torso=1097.7, c_d=0.888, c_v=0.437,
+    feedforward=0.314, swing_knee_extra=0.427, swing_ankle_extra=0.11, swing_bump_skew=1.602,
+    min_step=0.749, max_stretch=2.0, stance_mode="joint", torso_mode="stance_hip", swing_hip_world=True)
+
+
 class BalanceDriver:
     """Driver (b): SIMBICON-style balance on the reference gait, muscles by static optimisation.
 
     `model`: the plant's model; `reference`: ReferenceGait (default the shipped one); `actuation`:
-    "muscle" (default) or "torque" (ideal joint torques through `qfrc_applied`, a diagnostic).
+    "muscle" (default), "torque" (ideal joint torques through `qfrc_applied`, a diagnostic) or
+    "torque_capped" (the same, each joint clipped to its muscles' full-activation range: a diagnostic).
     `healthy_strength`: muscle -> fraction of force kept, to think with the healthy muscles on a
     weakened model (default: the model's own). `control_dt`: s between calls (the plant holds the
     excitations in between). Diagnostics of the last call: `last_torque` (6 leg N*m wanted),
@@ -208,8 +222,8 @@ class BalanceDriver:
     def __init__(self, model: mujoco.MjModel, reference: ReferenceGait | None = None,
                  gains: BalanceGains = BalanceGains(), actuation: str = "muscle", control_dt: float = 0.0025,
                  healthy_strength: dict[str, float] | None = None, foot_sink_m: float = 0.005):
-        if actuation not in ("muscle", "torque"):
-            raise ValueError(f"actuation must be 'muscle' or 'torque', got {actuation!r}")
+        if actuation not in ("muscle", "torque", "torque_capped"):
+            raise ValueError(f"actuation must be 'muscle', 'torque' or 'torque_capped', got {actuation!r}")
         self.reference = ref = reference if reference is not None else ReferenceGait()
         self.gains = g = gains
         self.actuation = actuation
@@ -345,6 +359,7 @@ class BalanceDriver:
         self.last_residual = np.zeros(3)
         self.last_activation = np.full(len(MUSCLES), self.gains.min_activation)
         self.last_unmet = np.zeros(len(LEG_DOFS))
+        self._lagged = np.zeros(len(LEG_DOFS))
 
     # -------------------------------------------------------------- control
     def foot_loads(self, data: mujoco.MjData) -> tuple[float, float]:
@@ -369,6 +384,7 @@ class BalanceDriver:
         ed = (qd_ref - qd)[self._legs]
         kp = np.array([g.kp_hip, g.kp_knee, g.kp_ankle] * 2)
         kd = np.array([g.kd_hip, g.kd_knee, g.kd_ankle] * 2)
+        e = e + g.lead_s * ed                         # PD on the error predicted lead_s ahead
         tau = ff + kp * e + kd * ed
         if g.stance_mode == "vmc":
             return self._vmc(model, data, tau, ff, kp * e + kd * ed, q_ref, qd_ref, q, qd, load_r, load_l, st)
@@ -386,7 +402,9 @@ class BalanceDriver:
         thd_ref = qd_ref[self._tilt] + qd_ref[self._legs[hw]]
         th = tilt + q[self._legs[hw]]
         thd = tiltd + qd[self._legs[hw]]
-        tau_torso = g.kp_torso * (q_ref[self._tilt] - tilt) + g.kd_torso * (qd_ref[self._tilt] - tiltd)
+        th = th - g.lead_s * (thd_ref - thd)
+        e_tilt = q_ref[self._tilt] - tilt + g.lead_s * (qd_ref[self._tilt] - tiltd)
+        tau_torso = g.kp_torso * e_tilt + g.kd_torso * (qd_ref[self._tilt] - tiltd)
         if g.swing_hip_world:
             tau[hw] = g.kp_swing_hip * (th_ref - th) + g.kd_swing_hip * (thd_ref - thd)
         if g.torso_mode == "stance_hip":
@@ -497,6 +515,19 @@ class BalanceDriver:
             self.last_residual = self.residual_scale * r
             applied[self._pel_dofs] = self.last_residual
         if self.actuation == "torque":
+            applied[self._leg_dofs] += tau
+            out = self._zeros
+        elif self.actuation == "torque_capped":
+            # ideal torques clipped per joint to what the muscles could give alone at full activation,
+            # through a first-order lag of `torque_lag_s` (a stand-in for the activation dynamics)
+            tpa, passive = self._muscle_matrix(model, data)
+            hi = passive + np.clip(tpa, 0.0, None).sum(axis=1)
+            lo = passive + np.clip(tpa, None, 0.0).sum(axis=1)
+            if g.torque_lag_s > 0.0:
+                self._lagged += min(1.0, self.control_dt / g.torque_lag_s) * (tau - self._lagged)
+                tau = self._lagged
+            tau = np.clip(tau, lo, hi)
+            self.last_torque = tau
             applied[self._leg_dofs] += tau
             out = self._zeros
         else:

@@ -10,6 +10,7 @@ import pytest
 from hil_sim.balance_driver import (
     LEFT,
     RIGHT,
+    TORQUE_WALKER_GAINS,
     BalanceDriver,
     ContactPhase,
     torques_to_activations,
@@ -128,3 +129,32 @@ def test_invalid_actuation_is_rejected():
     probe = MujocoPlant(ModelVariant())
     with pytest.raises(ValueError, match="actuation"):
         BalanceDriver(probe.model, actuation="springs")
+
+
+# ----------------------------------------------------------------------------- 30 s on the HIL plant
+@pytest.mark.slow
+def test_torque_walker_30s_contact_stability_without_pelvis_support():
+    """The balance controller with ideal joint torques (TORQUE_WALKER_GAINS) on the plant with the
+    orthosis, no pelvis residual: 30 s, no NaN, no fall, no floor penetration, steps and progress."""
+    probe = MujocoPlant(ModelVariant())
+    drv = BalanceDriver(probe.model, gains=TORQUE_WALKER_GAINS, actuation="torque")
+    plant = MujocoPlant(ModelVariant(), driver=drv)
+    m, d = plant.model, plant.data
+    spheres = plant._sphere_geoms
+    radii = m.geom_size[spheres, 0]
+    deepest = peak = 0.0
+    lowest_body = np.inf
+    for _ in range(int(round(30.0 / plant.dt / 20))):
+        plant.step(20)
+        assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+        assert not plant.fallen, f"fell at {plant.time:.2f} s"
+        assert np.allclose(drv.last_residual, 0.0)
+        deepest = max(deepest, float(np.max(radii - d.geom_xpos[spheres, 2])))
+        lowest_body = min(lowest_body, float(d.xpos[1:, 2].min()))
+        peak = max(peak, float(plant.grf()[:, 1].max()) / plant.body_weight)
+    assert plant.time == pytest.approx(30.0)
+    assert deepest < 0.04                      # m: compliant spheres only (the bound of test_physics_plant's 30 s test)
+    assert lowest_body > 0.0                   # no body origin below the floor
+    assert drv.phase_machine.strikes >= 40     # it steps (about 2 heel strikes a second)
+    assert d.qpos[drv.coords.qadr[drv._tx]] > 10.0      # and walks forward (m)
+    assert peak < 3.0                          # vertical GRF peak per foot, body weights
