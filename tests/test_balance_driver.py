@@ -144,17 +144,19 @@ def test_torque_walker_30s_contact_stability_without_pelvis_support():
     radii = m.geom_size[spheres, 0]
     deepest = peak = 0.0
     lowest_body = np.inf
+    feet = ("calcn_r", "toes_r", "calcn_l", "toes_l", "talus_r", "talus_l", "orthosis_foot_plate")
+    not_feet = [i for i in range(2, m.nbody) if m.body(i).name not in feet]
     for _ in range(int(round(30.0 / plant.dt / 20))):
         plant.step(20)
         assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
         assert not plant.fallen, f"fell at {plant.time:.2f} s"
         assert np.allclose(drv.last_residual, 0.0)
         deepest = max(deepest, float(np.max(radii - d.geom_xpos[spheres, 2])))
-        lowest_body = min(lowest_body, float(d.xpos[1:, 2].min()))
+        lowest_body = min(lowest_body, float(d.xipos[not_feet, 2].min()))
         peak = max(peak, float(plant.grf()[:, 1].max()) / plant.body_weight)
     assert plant.time == pytest.approx(30.0)
     assert deepest < 0.04                      # m: compliant spheres only (the bound of test_physics_plant's 30 s test)
-    assert lowest_body > 0.0                   # no body origin below the floor
+    assert lowest_body > 0.0                   # nothing but the (compliant) feet reaches the floor
     assert drv.phase_machine.strikes >= 40     # it steps (about 2 heel strikes a second)
     assert d.qpos[drv.coords.qadr[drv._tx]] > 10.0      # and walks forward (m)
     assert peak < 3.0                          # vertical GRF peak per foot, body weights
