@@ -62,7 +62,7 @@ HEARTBEAT_PERIOD_NS = 10_000_000  # PC_HEARTBEAT at 100 Hz
 CONTROL_PERIOD_NS = 100_000_000  # PC_CONTROL refresh at 10 Hz (plus on change)
 FOREIGN_LOG_PER_S = 100  # foreign frames logged per second at most (a flood must not crowd ours out of the log)
 _STATE_NAMES = {st: st.name for st in State}  # (Enum.name is a slow descriptor)
-PREWARM_MARGIN_NS = 30_000  # prewarm only with at least 2x its recent cost + this left before the deadline
+PREWARM_MARGIN_NS = 20_000  # realtime.prewarm: ends at least this long before the deadline (see run())
 WRITER_GUARD_NS = 50_000  # the log writer's window closes this long before the pre-deadline wake-up
 MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
@@ -681,17 +681,25 @@ class Controller:
         close_ns = spin_ns + WRITER_GUARD_NS
         prewarm = self.prewarm if self.config.realtime.prewarm else None
 
-        warm_ns = [0]  # the longest recent prewarm (decays), so that it never runs into the deadline
+        warm_ns = [PREWARM_MARGIN_NS]  # the longest recent prewarm (decays slowly)
 
         def before_spin(deadline_ns: int) -> None:
             if before_deadline is not None:
                 before_deadline(deadline_ns)
             if prewarm is not None:
+                # warm as late as possible (the neighbour's load evicts caches within ~100 us), but
+                # start it 1.5x its longest recent duration + a margin ahead, so it ends before the deadline
+                start = deadline_ns - (3 * warm_ns[0]) // 2 - PREWARM_MARGIN_NS
                 t = clock()
-                if deadline_ns - t > 2 * warm_ns[0] + PREWARM_MARGIN_NS:
-                    prewarm()
-                    took = clock() - t
-                    warm_ns[0] = took if took > warm_ns[0] else warm_ns[0] - (warm_ns[0] >> 6)
+                if t < start - 1_000_000:
+                    return  # (the sleep overshot by less than that: still far too early, skip)
+                while t < start:
+                    t = clock()
+                if deadline_ns - t < warm_ns[0]:
+                    return  # no time left (the wake-up was late)
+                prewarm()
+                took = clock() - t
+                warm_ns[0] = took if took > warm_ns[0] else warm_ns[0] - (warm_ns[0] >> 7)
 
         try:
             while True:
