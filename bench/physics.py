@@ -236,11 +236,12 @@ def time_raw(model: mujoco.MjModel, qpos: np.ndarray, steps: int) -> dict:
     return {"us_per_step": wall / steps * 1e6, "rtf": steps * model.opt.timestep / wall}
 
 
-def time_walk(plant: MujocoPlant, sim_seconds: float) -> dict:
+def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> dict:
     """Like `time_plant` but stops at a fall; with the walking quality of a `BalanceDriver`: joint RMSE
     (deg, per leg joint, vs the reference at the driver's contact-driven reference time), right
     vertical GRF correlation with the measured one (same time base), GRF peak (BW), residual and
-    reserve magnitudes (max |.|, N / N*m)."""
+    reserve magnitudes (max |.|, N / N*m). `assist`: fire the orthosis actuator in 30-60 % of the cycle
+    like the other rows (False: actuator off)."""
     drv = plant.driver
     c = drv.coords
     n_chunk = max(1, int(round(0.05 / plant.dt)))
@@ -249,7 +250,8 @@ def time_walk(plant: MujocoPlant, sim_seconds: float) -> dict:
     wall = 0.0
     steps = 0
     while steps * plant.dt < sim_seconds - 1e-9 and not plant.fallen:
-        _assist_pattern(plant)
+        if assist:
+            _assist_pattern(plant)
         t0 = time.perf_counter()
         plant.step(n_chunk)
         wall += time.perf_counter() - t0
@@ -271,12 +273,15 @@ def time_walk(plant: MujocoPlant, sim_seconds: float) -> dict:
             "residual_scale": drv.residual_scale, "strikes": drv.phase_machine.strikes}
 
 
-def balance_plant(variant: ModelVariant, residual_scale: float) -> MujocoPlant:
-    """The full plant driven by driver (b) `BalanceDriver` (muscles, healthy muscle model)."""
+def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actuation: str = "muscle") -> MujocoPlant:
+    """The full plant driven by driver (b) `BalanceDriver` (default: muscles, healthy muscle model)."""
+    import dataclasses
+
     from hil_sim.balance_driver import BalanceDriver, BalanceGains
 
     probe = MujocoPlant(variant)
-    drv = BalanceDriver(probe.model, gains=BalanceGains(residual_scale=residual_scale),
+    gains = dataclasses.replace(gains or BalanceGains(), residual_scale=residual_scale)
+    drv = BalanceDriver(probe.model, gains=gains, actuation=actuation,
                         healthy_strength={m: variant.strength(m) for m in variant.weakness})
     return MujocoPlant(variant, driver=drv)
 
@@ -421,7 +426,11 @@ def main(argv: list[str] | None = None) -> int:
     full = time_plant(full_plant, ours_s)
 
     pelvis_ty = float(probe.data.qpos[probe.model.joint("pelvis_ty").qposadr[0]])
-    unsupported = time_walk(balance_plant(variant, 0.0), ours_s if args.quick else 30.0)
+    from hil_sim.balance_driver import TORQUE_WALKER_GAINS
+
+    walk_s = ours_s if args.quick else 30.0
+    unsupported = time_walk(balance_plant(variant, 0.0), walk_s, assist=False)
+    torque_walker = time_walk(balance_plant(variant, 0.0, TORQUE_WALKER_GAINS, "torque"), walk_s, assist=False)
     supported = time_walk(balance_plant(variant, args.balance_residual), ours_s)
 
     try:
@@ -491,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
         "ratio_fast_dt5ms_vs_opensim": ratio(fast5),
         "ratio_standing_vs_opensim": ratio(same),
         "interleaved": inter,
-        "balance_driver": {"unsupported": unsupported, "supported": supported,
+        "balance_driver": {"unsupported": unsupported, "supported": supported, "torque_walker": torque_walker,
                            "realtime_factor": None if supported["rtf"] is None else round(supported["rtf"], 3)},
         "profile_us_per_step": parts,
         "equivalence": equiv,
