@@ -27,6 +27,7 @@ Last line: one JSON object.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -128,6 +129,16 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
             return out
 
         ctl.step = cpu_timed_step
+        gc_pauses: dict[int, list[float]] = {0: [], 1: [], 2: []}
+        gc_t = [0]
+
+        def on_gc(phase: str, info: dict) -> None:  # collector pauses (any thread), us
+            if phase == "start":
+                gc_t[0] = time.perf_counter_ns()
+            else:
+                gc_pauses[info["generation"]].append((time.perf_counter_ns() - gc_t[0]) * 1e-3)
+
+        gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
         t0 = time.monotonic_ns()
         period_ns = int(round(1e9 / rate_hz))
@@ -136,6 +147,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         # some phase of the period), so its Python work never sits between the wake-up and the deadline
         ctl.run(duration_s=seconds, after_step=lambda deadline: mcu.step((deadline + period_ns - t0) * 1e-9))
         switches = _invol_switches() - switches
+        gc.callbacks.remove(on_gc)
         summary = ctl.finish()
     finally:
         bus.shutdown()
@@ -144,6 +156,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     return {
         "load_start_end": [load_start, _load()],
         "involuntary_context_switches": switches,
+        "gc_pauses_us": {f"gen{g}": {"n": len(v), "max": round(max(v), 1) if v else 0.0} for g, v in gc_pauses.items()},
         "compute_cpu_us": _percentiles(np.asarray(cpu_ns, dtype=np.float64) * 1e-3),
         "policy_evaluations": ctl.policy_evaluations,
         "cycles": t.cycles,

@@ -23,6 +23,7 @@ Times: host monotonic clock, integer ns. Commands: activation 0..1.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
@@ -43,7 +44,14 @@ from device.plausibility import ActuatorVentDetector, StuckEncoderDetector
 from device.protocol import Contract, CounterChecker, FrameError
 from device.protocol.counter import OK as COUNTER_OK
 from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
-from device.timing import DeadlinePacer, SchedulingState, TimingStats, TimingSummary, apply_realtime
+from device.timing import (
+    DeadlinePacer,
+    SchedulingState,
+    TimingStats,
+    TimingSummary,
+    apply_realtime,
+    set_thread_fifo,
+)
 
 __all__ = [
     "Controller",
@@ -664,8 +672,19 @@ class Controller:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.request_stop())
         sched = SchedulingState()
+        writer_fifo: Optional[int] = None
         if realtime:
             self.realtime_notes = apply_realtime(self.config.realtime)
+            prio = self.config.realtime.sched_fifo_priority
+            tid = getattr(self.logger, "writer_tid", None)
+            if prio > 0 and isinstance(tid, int) and hasattr(os, "SCHED_FIFO") and (
+                os.sched_getscheduler(0) == os.SCHED_FIFO
+            ):
+                # the log writer takes the GIL too: under normal scheduling, unrelated load can preempt
+                # it while it holds the GIL and stall this SCHED_FIFO thread (priority inversion)
+                note = set_thread_fifo(tid, max(prio - 1, 1))
+                self.realtime_notes.append(f"log writer {note}")
+                writer_fifo = tid if "not set" not in note else None
             for note in self.realtime_notes:
                 print(f"afo-device: {note}", file=sys.stderr)
         clock = self.clock
@@ -743,6 +762,11 @@ class Controller:
                 window(None)
             self._final_safe_frames()
             sched.restore()  # SCHED_FIFO / affinity were for the paced loop only
+            if writer_fifo is not None:
+                try:
+                    os.sched_setscheduler(writer_fifo, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:
+                    pass
         return self.summary(pacer.missed)
 
     def _final_safe_frames(self) -> None:
