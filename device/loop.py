@@ -238,6 +238,8 @@ class Controller:
         self._stuck_reason: Optional[str] = None
         self._vent_check = ActuatorVentDetector()
         self._pacer: Optional[DeadlinePacer] = None
+        self._artifact_checked = False  # precheck_artifact() ran for the next step
+        self._artifact_reason: Optional[str] = None
 
     # ------------------------------------------------------------------ external requests
     def request_estop(self) -> None:
@@ -309,11 +311,14 @@ class Controller:
             why = self._vent_check.update(now_ns, last.command, last.valve, force)
             if why is not None:
                 self.safety.fault(now_ns, why)
-        changed = getattr(self.policy, "artifact_changed", None)
-        if changed is not None:
-            why = changed()
-            if why is not None:
-                self.safety.fault(now_ns, f"policy artifact changed: {why}")
+        if self._artifact_checked:  # the paced loop checked the file before this period's deadline
+            self._artifact_checked = False
+            why = self._artifact_reason
+        else:
+            changed = getattr(self.policy, "artifact_changed", None)
+            why = None if changed is None else changed()
+        if why is not None:
+            self.safety.fault(now_ns, f"policy artifact changed: {why}")
         why = self._log_failure
         if why is None and self.logger is not None:
             why = getattr(self.logger, "failure", None)
@@ -322,6 +327,17 @@ class Controller:
                 print(f"afo-device: log write failed ({why}): safe state, latched", file=sys.stderr)
         if why is not None:
             self.safety.fault(now_ns, f"log write failed: {why}")
+
+    def precheck_artifact(self) -> None:
+        """Check the policy file now (one `os.stat`) for the next `step()`: the paced loop calls it just
+        before the deadline, so the system call, which gives the GIL to other threads, is not inside
+        the period's compute. Never raises."""
+        changed = getattr(self.policy, "artifact_changed", None)
+        try:
+            self._artifact_reason = None if changed is None else changed()
+        except Exception as exc:  # noqa: BLE001 - reported as the fault of the next step
+            self._artifact_reason = f"check failed: {type(exc).__name__}: {exc}"
+        self._artifact_checked = True
 
     def _flush_transitions(self) -> None:
         tr = self.safety.transitions
@@ -705,6 +721,7 @@ class Controller:
         def before_spin(deadline_ns: int) -> None:
             if before_deadline is not None:
                 before_deadline(deadline_ns)
+            self.precheck_artifact()
             if prewarm is not None:
                 # warm as late as possible (the neighbour's load evicts caches within ~100 us), but
                 # start it 1.5x its longest recent duration + a margin ahead, so it ends before the deadline

@@ -229,3 +229,33 @@ def test_actuator_vent_rule():
     first = next(i for i, r in enumerate(out) if r is not None)
     assert 299 <= first <= 301 and "not venting" in out[first]
     assert d.update(1700 * ms, 0.5, 1, 440.0) is None                                  # commanded again: cleared
+
+
+def test_policy_replaced_during_a_paced_run_faults_in_the_next_period(policy_copy, tmp_path):
+    """The paced `run()` checks the file just before each deadline (`precheck_artifact`, outside the
+    period's compute): a replacement is the safe state in the period right after it."""
+    import time
+
+    rig = Rig(policy_copy, tmp_path)
+    t0 = time.monotonic_ns()
+    seen = {"replaced_at": None, "fault_at": None}
+    evil = make_policy_onnx(tmp_path / "evil.onnx", angle_threshold=0.0).read_bytes()
+
+    def after_step(deadline_ns: int) -> None:
+        if rig.ctl.safety.state is State.FAULT and seen["fault_at"] is None:
+            seen["fault_at"] = rig.ctl.cycle  # steps run so far
+        if rig.ctl.safety.state is State.RUNNING and seen["replaced_at"] is None and rig.ctl.cycle > 200:
+            policy_copy.write_bytes(evil)
+            seen["replaced_at"] = rig.ctl.cycle
+        rig.mcu.step((deadline_ns + rig.ctl.period_ns - t0) * 1e-9)
+
+    try:
+        rig.mcu.step(0.0)
+        summary = rig.ctl.run(duration_s=1.5, realtime=False, after_step=after_step)
+    finally:
+        rig.close()
+    assert seen["replaced_at"] is not None
+    fault = next(t for t in rig.ctl.safety.transitions if t.to_state is State.FAULT)
+    assert fault.reason.startswith("policy artifact changed")
+    assert summary.final_state == "FAULT"
+    assert seen["fault_at"] == seen["replaced_at"] + 1  # the very next step is safe
