@@ -11,7 +11,7 @@ bus:                              # passed to can.Bus(interface=, channel=, bitr
 
 policy:
   path: policies/orthosis_hil_w87.5.onnx   # Stage 2 orthosis policy, moderate (87.5 % soleus weakness), trained on the HIL plant
-  sha256: ea3f79b5c115cf9fabec631b5771bf1e1a1b7a6c372035f1e2fd3b6f52042636   # pins the artifact
+  sha256: 57243f8e1840138b9cb6b614352e1b7f7a2b45be2de34a1a3e794d720377f7c4   # pins the artifact
   control_period_s: 0.005         # trained period (artifact checked, 5 %); the policy runs at it, action held
 
 calibration:

@@ -1,6 +1,6 @@
 """Warm start for Stage 2 SAC on the HIL plant: the actor cloned from a hand-made plantarflexion assist.
 
-    python -m training.stage2_hil_init --severity 87.5 --config training/configs/stage2_hil.yaml \
+    python -m training.stage2_hil_init --severity 87.5 --config training/configs/stage2_hil_init.yaml \
         --out runs/stage2_hil_init_w87.5.zip
 
 Why: from SB3's default actor (mean action 0.5, std 1 before tanh) the weakened HIL ankle collapses
@@ -116,7 +116,7 @@ def warm_start(config: str, severity: float, out: str | Path, steps: int = 12000
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="training/configs/stage2_hil.yaml")
+    ap.add_argument("--config", default="training/configs/stage2_hil_init.yaml")
     ap.add_argument("--severity", type=float, required=True)
     ap.add_argument("--out", required=True, help="SB3 zip to write (use as init_from)")
     ap.add_argument("--steps", type=int, default=12000)

@@ -4,12 +4,14 @@
 # orthosis; gains in hil_sim/hybrid_driver.yaml: stiff dorsiflexion feedback, weak plantarflexion feedback, so
 # the weakened soleus is not made up for). Table II Stage 2 SAC.
 # Severity: afo-train stage2 --severity W --config training/configs/stage2_hil.yaml  (run dir RUN_DIR_wW)
+# From scratch with this driver SAC does NOT learn: the ankle collapses under the initial mean action 0.5 and
+# the policy settles at u ~ 1 (ankle RMSE 45-67 deg for every checkpoint 5k-60k, also with ent_coef 0.005;
+# omega 87.5). The shipped policies are warm-started: training/configs/stage2_hil_warm.yaml.
 stage: stage2
-total_steps: 40000
+total_steps: 60000
 checkpoint_every: 5000
 seed: 0
-run_dir: runs/stage2_hil_v6
-init_from: runs/stage2_hil_init_w87.5.zip   # actor cloned from a plantarflexion assist rule: python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_w87.5.zip
+run_dir: runs/stage2_hil
 sac:
   learning_rate: 7.3e-4      # linear schedule from this value
   gamma: 0.99
@@ -20,7 +22,7 @@ sac:
   batch_size: 256
   buffer_size: 50000
   learning_starts: 1000
-  ent_coef: "0.005"          # fixed: with "auto" the exploration noise itself inflates Eq. 10 and SAC saturated u at 1
+  ent_coef: auto
 env:
   physics: hil               # training.envs_hil_stage2.HilStage2Env
   control_dt: 0.005

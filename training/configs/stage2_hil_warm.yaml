@@ -1,13 +1,15 @@
-# Stage 2 HIL, warm-started: SAC from an actor cloned from a plantarflexion assist rule with pre-trained
-# critics (python -m training.stage2_hil_init --severity W --out runs/stage2_hil_init_wW.zip), then
-# Table II SAC except the learning rate (1e-4 instead of 7.3e-4: at 7.3e-4 the first actor updates undo the
-# warm start, 2.9 -> 3.4 deg within 10k steps). Same plant, driver and reward as stage2_hil.yaml.
-# afo-train stage2 --severity W --config training/configs/stage2_hil_warm.yaml  (edit init_from per severity)
+# Stage 2 HIL, warm-started (the shipped orthosis_hil_w*.onnx): SAC from an actor cloned from a
+# plantarflexion assist rule, critics pre-trained with that actor frozen
+# (python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_w87.5.zip), then Table II
+# SAC except the learning rate (1e-4 instead of 7.3e-4: at 7.3e-4 the first actor updates undo the warm
+# start, 2.9 -> 3.4 deg within 10k steps) and 10k steps; checkpoints every 2.5k, the shipped one chosen by
+# the multi-start RMSE (training.envs_hil_stage2.multi_start_rmse). Same plant, driver, reward as stage2_hil.yaml.
+# afo-train stage2 --severity W --config training/configs/stage2_hil_warm.yaml  (all severities start from the 87.5 % warm start)
 stage: stage2
-total_steps: 30000
-checkpoint_every: 5000
+total_steps: 10000
+checkpoint_every: 2500
 seed: 0
-run_dir: runs/stage2_hil_lr1e-4
+run_dir: runs/stage2_hil_warm
 init_from: runs/stage2_hil_init_w87.5.zip   # actor cloned from a plantarflexion assist rule: python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_w87.5.zip
 sac:
   learning_rate: 1.0e-4      # linear schedule from this value (Table II: 7.3e-4; lowered for the warm start)
@@ -19,7 +21,7 @@ sac:
   batch_size: 256
   buffer_size: 50000
   learning_starts: 1000
-  ent_coef: "0.005"          # fixed: with "auto" the exploration noise itself inflates Eq. 10 and SAC saturated u at 1
+  ent_coef: "0.005"          # fixed and small: keeps the warm start's low action noise (Eq. 10 penalises noise)
 env:
   physics: hil               # training.envs_hil_stage2.HilStage2Env
   control_dt: 0.005
