@@ -1,0 +1,74 @@
+"""training.stage2_hil_init (warm start of the HIL Stage 2 SAC) and the shipped HIL orthosis policies."""
+
+import json
+
+import numpy as np
+import pytest
+
+from training.config import load_config
+from training.stage2_hil_init import PlantarAssistRule, collect, warm_start
+
+INIT = "training/configs/stage2_hil_init.yaml"
+WARM = "training/configs/stage2_hil_warm.yaml"
+
+
+def test_rule_pulls_only_when_dorsiflexed():
+    r = PlantarAssistRule(k=3.0, kd=0.1, bias=-0.1)
+    obs = np.zeros(8)
+    assert r(obs)[0] == 0.0                                   # neutral ankle: bias keeps it off
+    obs[0] = 0.2                                              # 0.2 rad dorsiflexed
+    assert r(obs)[0] == pytest.approx(3.0 * 0.2 - 0.1)
+    obs[0], obs[1] = 1.0, 0.0
+    assert r(obs)[0] == 1.0                                   # clipped
+    obs[0] = -0.3
+    assert r(obs)[0] == 0.0
+
+
+def test_warm_configs_are_table_ii_except_the_documented_changes():
+    init, warm, w75 = load_config(INIT), load_config(WARM), load_config("training/configs/stage2_hil_warm_w75.yaml")
+    for c in (init, warm, w75):
+        s = c.sac
+        assert (s.gamma, s.net_arch, s.tau, s.train_freq, s.gradient_steps, s.batch_size, s.buffer_size) == \
+            (0.99, (16, 16), 0.01, 32, 32, 256, 50_000)
+        assert c.env == load_config("training/configs/stage2_hil.yaml").env      # same plant, driver, reward
+        assert not s.ent_coef.startswith("auto")             # init_from needs the same (fixed) entropy weight
+    assert init.sac.learning_rate == 7.3e-4 and warm.sac.learning_rate == w75.sac.learning_rate == 1e-4
+    assert warm.init_from.endswith("stage2_hil_init_w87.5.zip") and w75.init_from.endswith("stage2_hil_init_w75.zip")
+
+
+def test_warm_start_clones_the_rule_and_loads_as_init_from(tmp_path):
+    """A tiny warm start: the cloned actor follows the rule, and the zip loads into the fine-tuning model
+    (exact_match: same ent_coef kind, same nets) - what `afo-train stage2 --config stage2_hil_warm.yaml` does."""
+    import dataclasses
+
+    from training.envs_hil_stage2 import HilStage2Env
+    from training.evaluate import load_policy
+    from training.train import build_sac
+
+    out = tmp_path / "init.zip"
+    rep = warm_start(INIT, 87.5, out, steps=400, dagger_rounds=0, epochs=400, critic_steps=0)
+    assert out.is_file() and rep["samples"] == 400 and rep["fit_mse"] < 0.05
+    pol = load_policy(str(out))
+    cfg = load_config(WARM)
+    env = HilStage2Env(dataclasses.replace(cfg.env, max_episode_s=1.0, soleus_weakness_pct=87.5))
+    obs, want = collect(env, PlantarAssistRule(), 200, seed=5)      # states the rule visits (unseen seed)
+    got = np.array([float(np.ravel(pol(o))[0]) for o in obs])
+    assert np.mean(np.abs(got - want[:, 0])) < 0.1          # untrained SB3 actor: ~0.4 (mean action 0.5)
+    model = build_sac(dataclasses.replace(cfg, run_dir=str(tmp_path / "run")), env)
+    model.set_parameters(str(out), exact_match=True, device="cpu")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("severity", [75.0, 87.5, 93.75])
+def test_shipped_hil_policy_meets_the_issue_7_goal(tmp_path, severity):
+    """afo-train eval on the shipped artifact: ankle RMSE <= 3 deg and <= half of unassisted, 10 s, no fall."""
+    from training.cli import main
+
+    out = tmp_path / "ev"
+    rc = main(["eval", "stage2", f"device/policies/orthosis_hil_w{severity:g}.onnx", "--severity", str(severity),
+               "--out", str(out), "--config", WARM])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["seconds_walked"] >= 10.0 and rep["seconds_walked_unassisted"] >= 10.0
+    assert rep["ankle_rmse_deg"] <= 3.0
+    assert rep["ankle_rmse_deg"] <= 0.5 * rep["ankle_rmse_unassisted_deg"]
