@@ -149,6 +149,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         switches = _invol_switches() - switches
         gc.callbacks.remove(on_gc)
         summary = ctl.finish()
+        garbage = gc.collect()  # cyclic garbage left by the run (realtime.gc_manual never runs a full GC)
     finally:
         bus.shutdown()
         mcu_bus.shutdown()
@@ -156,6 +157,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     return {
         "load_start_end": [load_start, _load()],
         "involuntary_context_switches": switches,
+        "cyclic_garbage_after_run": garbage,
         "gc_pauses_us": {f"gen{g}": {"n": len(v), "max": round(max(v), 1) if v else 0.0} for g, v in gc_pauses.items()},
         "compute_cpu_us": _percentiles(np.asarray(cpu_ns, dtype=np.float64) * 1e-3),
         "policy_evaluations": ctl.policy_evaluations,

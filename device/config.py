@@ -184,6 +184,7 @@ class RealtimeConfig:
     spin_us: float = field(default=300.0, metadata=_check(ge=0, le=10000))
     switch_interval_us: float = field(default=200.0, metadata=_check(gt=0, le=100000))
     max_frames_per_cycle: int = field(default=256, metadata=_check(ge=1))
+    gc_manual: bool = True  # run(): no automatic GC; young generations collected in the slack after a step
     prewarm: bool = False  # after the sleep, run the hot path once without effect before the deadline (A/B: no gain on the shared VM)
 
 

@@ -22,6 +22,7 @@ Times: host monotonic clock, integer ns. Commands: activation 0..1.
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -70,6 +71,8 @@ HEARTBEAT_PERIOD_NS = 10_000_000  # PC_HEARTBEAT at 100 Hz
 CONTROL_PERIOD_NS = 100_000_000  # PC_CONTROL refresh at 10 Hz (plus on change)
 FOREIGN_LOG_PER_S = 100  # foreign frames logged per second at most (a flood must not crowd ours out of the log)
 _STATE_NAMES = {st: st.name for st in State}  # (Enum.name is a slow descriptor)
+GC_YOUNG_PERIOD_NS = 20_000_000  # realtime.gc_manual: generation 0 collected every 20 ms, in the slack
+GC_OLD_EVERY = 10  # ... and generation 1 every 10th time (200 ms)
 PREWARM_MARGIN_NS = 20_000  # realtime.prewarm: ends at least this long before the deadline (see run())
 WRITER_GUARD_NS = 50_000  # the log writer's window closes this long before the pre-deadline wake-up
 MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
@@ -737,8 +740,16 @@ class Controller:
                 took = clock() - t
                 warm_ns[0] = took if took > warm_ns[0] else warm_ns[0] - (warm_ns[0] >> 7)
 
+        # automatic GC stalls a period for 1-20 ms (measured by bench.controller); instead collect the
+        # young generations in the slack after a step, never inside one (a full collection after run())
+        gc_manual = self.config.realtime.gc_manual and gc.isenabled()
+        if gc_manual:
+            gc.disable()
+        gc_every = max(1, int(GC_YOUNG_PERIOD_NS // period))
         try:
             while True:
+                if gc_manual and n % gc_every == 0 and n:
+                    gc.collect(1 if n % (GC_OLD_EVERY * gc_every) == 0 else 0)
                 if window is not None:
                     window(pacer.next_deadline() - close_ns)
                 if cycles is not None and n >= cycles:
@@ -779,6 +790,8 @@ class Controller:
                 window(None)
             self._final_safe_frames()
             sched.restore()  # SCHED_FIFO / affinity were for the paced loop only
+            if gc_manual:
+                gc.enable()
             if writer_fifo is not None:
                 try:
                     os.sched_setscheduler(writer_fifo, os.SCHED_OTHER, os.sched_param(0))

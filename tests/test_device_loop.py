@@ -435,7 +435,8 @@ def test_skipped_deadlines_count_as_overruns_and_a_burst_faults(policy_path, tmp
     went stale. The burst rule of the config (5 within 0.1 s) latches FAULT."""
     import time
 
-    rig = make_rig(rigs, policy_path, tmp_path, safety={"overrun_burst": 5, "overrun_window_s": 0.1})
+    rig = make_rig(rigs, policy_path, tmp_path, safety={"overrun_burst": 5, "overrun_window_s": 0.1,
+                                                          "stale_timeout_s": 1.0, "heartbeat_timeout_s": 1.0})
     t0 = time.monotonic_ns()
 
     def mcu(deadline_ns: int) -> None:

@@ -237,6 +237,11 @@ def test_policy_replaced_during_a_paced_run_faults_in_the_next_period(policy_cop
     import time
 
     rig = Rig(policy_copy, tmp_path)
+    # wall-clock run on a shared machine: only the artifact may fault it (no timing or staleness faults)
+    cfg = config_from_dict({"policy": {"path": str(policy_copy)}, "bus": {"channel": rig.cfg.bus.channel},
+                            "safety": {"overrun_burst": 10**6, "stale_timeout_s": 1.0,
+                                       "heartbeat_timeout_s": 1.0}}, tmp_path)
+    rig.ctl = build_controller(cfg, bus=rig.buses[0])
     t0 = time.monotonic_ns()
     seen = {"replaced_at": None, "fault_at": None}
     evil = make_policy_onnx(tmp_path / "evil.onnx", angle_threshold=0.0).read_bytes()
