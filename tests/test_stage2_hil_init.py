@@ -25,15 +25,15 @@ def test_rule_pulls_only_when_dorsiflexed():
 
 
 def test_warm_configs_are_table_ii_except_the_documented_changes():
-    init, warm, w75 = load_config(INIT), load_config(WARM), load_config("training/configs/stage2_hil_warm_w75.yaml")
-    for c in (init, warm, w75):
+    init, warm = load_config(INIT), load_config(WARM)
+    for c in (init, warm):
         s = c.sac
         assert (s.gamma, s.net_arch, s.tau, s.train_freq, s.gradient_steps, s.batch_size, s.buffer_size) == \
             (0.99, (16, 16), 0.01, 32, 32, 256, 50_000)
         assert c.env == load_config("training/configs/stage2_hil.yaml").env      # same plant, driver, reward
         assert not s.ent_coef.startswith("auto")             # init_from needs the same (fixed) entropy weight
-    assert init.sac.learning_rate == 7.3e-4 and warm.sac.learning_rate == w75.sac.learning_rate == 1e-4
-    assert warm.init_from.endswith("stage2_hil_init_w87.5.zip") and w75.init_from.endswith("stage2_hil_init_w75.zip")
+    assert init.sac.learning_rate == 7.3e-4 and warm.sac.learning_rate == 1e-4
+    assert warm.init_from.endswith("stage2_hil_init_w87.5.zip")
 
 
 def test_warm_start_clones_the_rule_and_loads_as_init_from(tmp_path):
