@@ -27,7 +27,8 @@ import uuid
 from pathlib import Path
 
 
-def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0) -> dict:
+def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
+          switch_interval_us: float | None = None) -> dict:
     from device.logging import open_run_logger
     from device.loop import build_controller
     from device.protocol import load_contract
@@ -56,6 +57,8 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     cfg = load_device_config(device_bus_dict(transport, None), policy, out)
     if fifo > 0:  # the controller thread under SCHED_FIFO (its config's realtime measure)
         cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, sched_fifo_priority=fifo))
+    if switch_interval_us is not None:
+        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, switch_interval_us=switch_interval_us))
     log_path = out / f"{name}.mcap"
     logger = open_run_logger(log_path)
     ctl = build_controller(cfg, logger=logger)
@@ -84,6 +87,7 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
         flood.stop()
     rt.join(5)
     rt.stop()
+    mcu_stopped_ns = time.monotonic_ns()  # faults after this are the end of the phase (no MCU), not load
     # the MCU and the flood are quiet: let the controller take in what is still queued, then stop it
     last, quiet_since, t_stop = -1, time.perf_counter(), time.perf_counter()
     while time.perf_counter() - quiet_since < drain_s and time.perf_counter() - t_stop < 30:
@@ -122,6 +126,8 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
         "control_rate_target_hz": cfg.rate_hz,
         "timing": tm,
         "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
+        "faults_while_mcu_ran": sum(1 for t in ctl.safety.transitions
+                                    if t.to_state.name == "FAULT" and t.t_ns < mcu_stopped_ns),
         "sched_fifo": fifo, "realtime_notes": summary.realtime_notes + notes,
         "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (config)",
         "transitions": [(round((t.t_ns - ctl.safety.transitions[0].t_ns) * 1e-9, 3), t.to_state.name, t.reason)
@@ -141,22 +147,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sched-fifo", type=int, default=0,
                     help="SCHED_FIFO priority of the controller thread (MCU emulator: one less, flood: two less); "
                          "0: the shipped config (normal scheduling)")
+    ap.add_argument("--switch-interval-us", type=float, default=None,
+                    help="realtime.switch_interval_us (GIL hand-over) instead of the shipped config's")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as td:
         out = Path(a.out) if a.out else Path(td)
         out.mkdir(parents=True, exist_ok=True)
         phases = []
         if a.baseline > 0:
-            phases.append(phase("baseline", a.baseline, 0.0, a.drain_s, out, a.sched_fifo))
+            phases.append(phase("baseline", a.baseline, 0.0, a.drain_s, out, a.sched_fifo, a.switch_interval_us))
             print(f"bus_load: baseline: {json.dumps(phases[-1])}", file=sys.stderr, flush=True)
-        phases.append(phase("flood", a.duration, a.flood_hz, a.drain_s, out, a.sched_fifo))
+        phases.append(phase("flood", a.duration, a.flood_hz, a.drain_s, out, a.sched_fifo, a.switch_interval_us))
     fl = phases[-1]
     res = {"bench": "bus_load", "flood_hz": a.flood_hz, "duration_s": a.duration, "sched_fifo": a.sched_fifo,
            "phases": phases,
            "ok": {"bus_ge_4000_fps_for_60s": fl["flood_hz_achieved"] >= 4000 and a.duration >= 60,
                   "no_own_frames_lost": fl["own_frames_lost"] == 0,
                   "rate_kept_within_2pct": fl["control_rate_hz"] >= 0.98 * fl["control_rate_target_hz"],
-                  "no_fault": fl["faults"] == 0,
+                  "no_fault": fl["faults_while_mcu_ran"] == 0,
                   "all_foreign_rejected": fl["foreign_unaccounted"] == 0 and fl["e2e_errors"] == 0,
                   "every_own_frame_logged": fl["log_dropped"] == 0
                   and fl["frames_logged_mcap"] == fl["frames_received"] - fl["foreign_unlogged"]}}
