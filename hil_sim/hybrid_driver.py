@@ -7,21 +7,26 @@ model's muscles with a moment arm on ankle_angle_r), so a weakened right soleus 
 
 Each call (every physics step, after `mj_step1`, so moment arms, lengths and velocities are current):
 
-    tau_demand = s * M_ID(t) + kp (q_ref - q) + kd (qd_ref - qd)         (N*m, + = dorsiflexion)
+    tau_demand = s * M_ID(t) * gate + PD,   PD = kp (q_ref - q) + kd (qd_ref - qd)      (N*m, + = dorsiflexion)
 
-with M_ID the reference inverse-dynamics ankle moment (`ReferenceGait.at(t).moments`), s = plant body
-weight / reference body weight, q the right ankle angle. The demand minus the muscles' passive torque is
-split over the muscles that can produce its sign with the least sum of squared activations (closed form,
-saturating muscles at 1 and redistributing), using each muscle's moment arm (`data.actuator_moment`)
-and its force at full activation computed from the HEALTHY maximal isometric force (frozen at
-construction). Activations become excitations through the activation dynamics inverse
-(`hil_sim.drivers.excitation_for_activation`).
+with M_ID the reference inverse-dynamics ankle moment (`ReferenceGait.at(t).moments`, indexed by the time
+since the plant's right touchdown), s = plant body weight / reference body weight, gate = min(1, right-foot
+load / load_gate_bw), q the right ankle angle. The PD is asymmetric: when it asks for plantarflexion (< 0) it
+uses kp_plantar / kd_plantar instead. The demand minus the muscles' passive torque is split over the muscles
+that can produce its sign with the least sum of squared activations (closed form, saturating muscles at 1 and
+redistributing), using each muscle's moment arm (`data.actuator_moment`) and its force at full activation
+computed from the HEALTHY maximal isometric force (frozen at construction). Activations become excitations
+through the activation dynamics inverse (`hil_sim.drivers.excitation_for_activation`).
 
 Like the paper's fixed pi_human the driver acts as for the healthy body and does not compensate the
-weakness by itself (only its PD feedback reacts to the resulting error, as a human's would), and it is
-blind to the orthosis: it never reads the cable force, the orthosis joint or the cuff contact.
+weakness by itself, and it is blind to the orthosis: it never reads the cable force, the orthosis joint or
+the cuff contact. Its feedback reacts to the resulting error as a human's would, but only weakly on the
+plantarflexion side (kp_plantar 80 vs kp 400 N*m/rad): with a stiff symmetric PD the feedback made up for
+the weak soleus (2.2 deg healthy vs 3.0 deg at omega 93.75), now the ankle drifts into dorsiflexion in
+stance (3.8 -> 6.4 deg; BENCHMARKS.md ## hybrid_driver).
 
-Gains default to kp 150 N*m/rad, kd 8 N*m*s/rad (see `AnkleGains`). Units SI, angles rad.
+Gains: `hil_sim/hybrid_driver.yaml` (`load_ankle_gains`, `default_ankle_gains`), used whenever no
+`AnkleGains` is passed; the dataclass defaults are the old symmetric ones. Units SI, angles rad.
 """
 
 from __future__ import annotations
@@ -47,7 +52,9 @@ ANKLE_MUSCLES_R: tuple[str, ...] = ("gastroc_r", "soleus_r", "tib_ant_r")
 
 @dataclass(frozen=True)
 class AnkleGains:
-    """Right-ankle torque demand: PD gains (N*m/rad, N*m*s/rad), feed-forward scale, activation floor."""
+    """Right-ankle torque demand: PD gains (N*m/rad, N*m*s/rad), feed-forward scale, activation floor.
+
+    The shipped values live in `hil_sim/hybrid_driver.yaml`; these defaults are the symmetric kp 400 / kd 20."""
 
     kp: float = 400.0
     kd: float = 20.0

@@ -11,7 +11,7 @@ The plant: scaled gait10dof18musc with the orthosis (weld + bushing, cable actua
 spheres, EFM cuff pHRI; the weakened muscle (`env.muscle`, default right soleus) at `soleus_weakness_pct`.
 The human: `hil_sim.hybrid_driver.AnkleMuscleDriver` - springs on pelvis, hips, knees and left ankle,
 the right ankle by its own Hill muscles with the HEALTHY forces (it does not compensate the weakness and
-never reads the orthosis). pHRI: the plant's EFM cuff force on the human (orthosis local x/y), in BW,
+never reads the orthosis); its gains are those of `hil_sim/hybrid_driver.yaml`, the same as the demo's. pHRI: the plant's EFM cuff force on the human (orthosis local x/y), in BW,
 in `info["phri_bw"]`. Chosen by `env.physics: hil` for stage2 (`training.envs.make_env`).
 
 Random initial phase: the driver runs on a shifted clock (`_PhaseShift`), so the plant starts on the
