@@ -151,48 +151,50 @@ def torques_to_activations(tau: np.ndarray, torque_per_act: np.ndarray, passive:
 # ----------------------------------------------------------------------------- the driver
 @dataclass(frozen=True)
 class BalanceGains:
-    """Gains of `BalanceDriver` (N*m/rad, N*m*s/rad unless stated)."""
+    """Gains of `BalanceDriver` (N*m/rad, N*m*s/rad unless stated). The defaults are the muscle walker
+    found by CMA-ES (10-15 s episodes on the healthy plant with the orthosis, no pelvis support, score =
+    seconds walked capped by forward progress, minus joint-error and mean-reserve penalties)."""
 
-    kp_hip: float = 400.0
-    kd_hip: float = 40.0
-    kp_knee: float = 400.0
-    kd_knee: float = 40.0
-    kp_ankle: float = 400.0
-    kd_ankle: float = 30.0
-    kp_swing_hip: float = 400.0
-    kd_swing_hip: float = 40.0
-    kp_torso: float = 1000.0            # pelvis tilt (world), N*m/rad
-    kd_torso: float = 100.0
-    c_d: float = 0.5                    # swing-hip correction per m of COM offset (rad/m)
-    c_v: float = 0.3                    # per m/s of COM velocity error (rad/(m/s))
-    feedforward: float = 1.0            # multiplier on the mass-scaled reference ID moments
-    double_stance_share: bool = False   # split the torso torque over both hips by load in double stance
-    max_torque: float = 400.0           # |joint torque| clip, N*m
-    effort_weight: float = 1e-2         # (N*m)^2 per activation^2 in the static optimisation
-    reserve_limit: float = 0.0          # |reserve| per leg coordinate, N*m (0: muscles only)
-    reserve_weight: float = 1.0         # per (N*m)^2 of reserve
-    residual_scale: float = 0.0         # 0..1 pelvis residual support (0: none)
-    kp_residual: tuple[float, float, float] = (2000.0, 20000.0, 2000.0)   # N/m, N/m, N*m/rad
+    kp_hip: float = 249.51087314603012
+    kd_hip: float = 23.972065292297927
+    kp_knee: float = 138.54713291781746
+    kd_knee: float = 13.31108690571084
+    kp_ankle: float = 632.2301017736293
+    kd_ankle: float = 6.055330225284524   # explicit damping of the light foot: > ~8 chatters at dt 2.5 ms
+    kp_swing_hip: float = 171.42741629084844
+    kd_swing_hip: float = 16.470100739092942
+    kp_torso: float = 5575.534258759841   # pelvis tilt (world), N*m/rad
+    kd_torso: float = 535.6763398932517
+    c_d: float = 1.4097669026340185       # swing-hip correction per m of COM offset (rad/m)
+    c_v: float = 0.5244873091937967       # per m/s of COM velocity error (rad/(m/s))
+    feedforward: float = 0.5148844817743856  # multiplier on the mass-scaled reference ID moments
+    double_stance_share: bool = False     # split the torso torque over both hips by load in double stance
+    max_torque: float = 400.0             # |joint torque| clip, N*m
+    effort_weight: float = 0.001956013511694758  # (N*m)^2 per activation^2 in the static optimisation
+    reserve_limit: float = 140.4569131048771  # |reserve| per leg coordinate, N*m (0: muscles only)
+    reserve_weight: float = 0.01          # per (N*m)^2 of reserve (<< 1: reserves fill only what muscles cannot)
+    residual_scale: float = 0.0           # 0..1 pelvis residual support (0: none)
+    kp_residual: tuple[float, float, float] = (2000.0, 20000.0, 2000.0)  # N/m, N/m, N*m/rad
     kd_residual: tuple[float, float, float] = (200.0, 2000.0, 200.0)
     min_activation: float = 0.01
-    lead_s: float = 0.0                 # PD on the error predicted this far ahead (s): activation-lag compensation
-    torque_lag_s: float = 0.0           # "torque_capped" only: first-order lag of the torques (s)
-    iterations: int = 150
-    stance_mode: str = "vmc"            # "vmc": stance legs realise a pelvis wrench (J^T W); "joint": SIMBICON
-    kv_x: float = 300.0                 # forward pelvis speed feedback, N per m/s
-    kp_z: float = 20000.0               # pelvis height, N/m
-    kd_z: float = 1000.0                # N*s/m
-    swing_knee_extra: float = 0.25      # extra swing-knee flexion at mid-swing (rad, sin bump): toe clearance
-    swing_ankle_extra: float = 0.1      # extra swing-ankle dorsiflexion at mid-swing (rad)
-    swing_bump_skew: float = 2.0        # the bump's peak at x = 0.5^(1/skew) of the swing
-    torso_mode: str = "additive"        # "additive": hips share the tilt torque by load; "stance_hip": SIMBICON
-    swing_hip_world: bool = True        # False: plain joint PD on every joint (no balance, no torso control)
-    vmc_ankle: bool = False             # the stance ankle takes part in J^T W
-    stance_joint_pd: float = 0.2        # fraction of the joint-space PD kept on stance legs in "vmc"
-    min_step: float = 0.75              # heel strikes before this fraction of the reference step are ignored
-    touchdown_bw: float = 0.1           # swing-foot load (BW) that counts as a heel strike
-    strike_offset: float = 0.0          # s of reference time a detected heel strike maps to, past the reference's
-    max_stretch: float = 1.25           # the reference time is held after this many reference steps
+    lead_s: float = 0.030082580070953786  # PD on the error predicted this far ahead (s): activation-lag compensation
+    torque_lag_s: float = 0.0             # "torque_capped" only: first-order lag of the torques (s)
+    iterations: int = 60
+    stance_mode: str = "joint"            # "vmc": stance legs realise a pelvis wrench (J^T W); "joint": SIMBICON
+    kv_x: float = 300.0                   # forward pelvis speed feedback, N per m/s
+    kp_z: float = 20000.0                 # pelvis height, N/m
+    kd_z: float = 1000.0                  # N*s/m
+    swing_knee_extra: float = 0.5970990448475824  # extra swing-knee flexion at mid-swing (rad, sin bump): toe clearance
+    swing_ankle_extra: float = 0.06720972800969428  # extra swing-ankle dorsiflexion at mid-swing (rad)
+    swing_bump_skew: float = 1.0026791630679228  # the bump's peak at x = 0.5^(1/skew) of the swing
+    torso_mode: str = "stance_hip"        # "additive": hips share the tilt torque by load; "stance_hip": SIMBICON
+    swing_hip_world: bool = True          # False: plain joint PD on every joint (no balance, no torso control)
+    vmc_ankle: bool = False               # the stance ankle takes part in J^T W
+    stance_joint_pd: float = 0.2          # fraction of the joint-space PD kept on stance legs in "vmc"
+    min_step: float = 0.561150358024826   # heel strikes before this fraction of the reference step are ignored
+    touchdown_bw: float = 0.1             # swing-foot load (BW) that counts as a heel strike
+    strike_offset: float = 0.0            # s of reference time a detected heel strike maps to, past the reference's
+    max_stretch: float = 1.616083004124604  # the reference time is held after this many reference steps
 
 
 #: Gains of the ideal-torque walker (`actuation="torque"`): CMA-ES (15 gains, 10 s episodes, score = seconds
@@ -203,7 +205,8 @@ TORQUE_WALKER_GAINS = BalanceGains(
     kp_hip=402.0, kd_hip=55.4, kp_knee=146.7, kd_knee=20.2, kp_ankle=743.9, kd_ankle=6.6,
     kp_swing_hip=167.6, kd_swing_hip=23.1, kp_torso=7963.0, kd_torso=1097.7, c_d=0.888, c_v=0.437,
     feedforward=0.314, swing_knee_extra=0.427, swing_ankle_extra=0.11, swing_bump_skew=1.602,
-    min_step=0.749, max_stretch=2.0, stance_mode="joint", torso_mode="stance_hip", swing_hip_world=True)
+    min_step=0.749, max_stretch=2.0, stance_mode="joint", torso_mode="stance_hip", swing_hip_world=True,
+    lead_s=0.0)
 
 
 class BalanceDriver:
