@@ -1,7 +1,7 @@
 """The hybrid human driver (`hil_sim.hybrid_driver.AnkleMuscleDriver`) on the HIL plant: does the right
 soleus weakness show, is the walk sound, how fast is it, and does a push-off assist help?
 
-    python -m bench.hybrid_driver [--duration 10] [--quick]
+    python -m bench.hybrid_driver [--duration 10] [--quick] [--path-points kinematic|joints]
 
 For omega = 0 / 75 / 87.5 / 93.75 % (right soleus keeps 100 / 25 / 12.5 / 6.25 % of its force), the
 plant `MujocoPlant` (scaled gait10dof18musc + orthosis, Hunt-Crossley feet, EFM cuff) walks `duration`
@@ -16,6 +16,9 @@ are those of `hil_sim/hybrid_driver.yaml` (printed first). Also reported: the pe
 right soleus actually delivers (N*m; healthy in the omega 0 row, i.e. what a weakness of omega removes is
 about omega times that), the peak orthosis torque, and the reference (mass-scaled ID) peak plantarflexion
 moment, to check that the actuator can supply what the weakness takes away.
+`--path-points` (default kinematic, as `afo-hil demo` with hil_sim/default_hil.yaml): the plant's moving
+muscle path points moved kinematically (OpenSim's way, `hil_sim.path_points`) or as the conversion's slide
+joints; the JSON says which.
 Last line: one JSON object.
 """
 
@@ -51,9 +54,10 @@ class PushOffAssist:
         return float(min(1.0, max(0.0, self.gain * (truth.ankle_angle_r - ankle_ref))))
 
 
-def walk(omega: float, duration: float, assist=None, seed: int = 0, control_dt: float = 0.005) -> dict:
-    """Walk the plant with the hybrid driver; the orthosis command is updated every control_dt."""
-    plant = MujocoPlant(ModelVariant.soleus(omega))
+def walk(omega: float, duration: float, assist=None, seed: int = 0, control_dt: float = 0.005,
+         path_points: str = "kinematic") -> dict:
+    """Walk the plant with the hybrid driver; the orthosis command is updated every control_dt (s)."""
+    plant = MujocoPlant(ModelVariant.soleus(omega), path_points=path_points)
     drv = AnkleMuscleDriver(plant.model, weakness=plant.variant.weakness)
     plant.driver = drv
     plant.control_every = 1
@@ -90,7 +94,7 @@ def walk(omega: float, duration: float, assist=None, seed: int = 0, control_dt: 
     wall = time.perf_counter() - t0
     e = np.degrees(np.asarray(err))
     return {
-        "omega_pct": omega, "seconds_walked": round(plant.time, 3), "fallen": fallen, "nan": nan,
+        "omega_pct": omega, "path_points": path_points, "seconds_walked": round(plant.time, 3), "fallen": fallen, "nan": nan,
         "ankle_rmse_deg": round(float(np.sqrt(np.mean(e**2))), 3) if e.size else None,
         "stance_mean_error_deg": round(float(np.degrees(np.mean(stance_err))), 3) if stance_err else None,
         "grf_peak_right_bw": round(float(np.max(grf_r)), 3) if grf_r else None,
@@ -106,23 +110,25 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--quick", action="store_true", help="3 s per run")
+    ap.add_argument("--path-points", choices=("kinematic", "joints"), default="kinematic",
+                    help="plant's moving muscle path points (default kinematic, as the demo's default_hil.yaml)")
     args = ap.parse_args(argv)
     dur = 3.0 if args.quick else args.duration
     rows = []
     gains = dataclasses.asdict(default_ankle_gains())
     print(json.dumps({"driver_gains": gains, "gains_file": str(GAINS_YAML)}), flush=True)
     for w in SEVERITIES:
-        r = walk(w, dur)
+        r = walk(w, dur, path_points=args.path_points)
         print(json.dumps(r), flush=True)
         rows.append(r)
     assisted = []
     for w in SEVERITIES[1:]:
-        r = walk(w, dur, assist=PushOffAssist())
+        r = walk(w, dur, assist=PushOffAssist(), path_points=args.path_points)
         r["assist"] = "PushOffAssist(gain 4/rad, load 0.2 BW)"
         print(json.dumps(r), flush=True)
         assisted.append(r)
     out = {
-        "bench": "hybrid_driver", "duration_s": dur,
+        "bench": "hybrid_driver", "duration_s": dur, "path_points": args.path_points,
         "driver_gains": gains,
         "unassisted": rows, "push_off_assist": assisted,
         "ankle_rmse_deg": {str(r["omega_pct"]): r["ankle_rmse_deg"] for r in rows},

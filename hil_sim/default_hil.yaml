@@ -16,6 +16,9 @@ plant:
                               # ankle by its Hill muscles, so the soleus weakness shows) | spring (all joints sprung)
                               # ankle_muscle gains (PD, feed-forward, weak plantarflexion-side feedback):
                               # hil_sim/hybrid_driver.yaml (also read by the HIL Stage 2 training env)
+  path_points: kinematic      # MuJoCo plant muscle path points: kinematic (OpenSim's moving path points moved with
+                              # the joint angles, hil_sim.path_points) | joints (the conversion's slide joints; they
+                              # drift up to 6.5 cm off their polynomials while walking, BENCHMARKS.md ## physics)
   playback:                   # ReferencePlaybackPlant parameters (hil_sim.plant.PlaybackParams)
     dt: 0.0005
     soleus_share: 0.55

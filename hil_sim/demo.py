@@ -56,6 +56,7 @@ class HilConfig:
     mcu: McuConfig = field(default_factory=McuConfig)
     plant_kind: str = "auto"
     plant_driver: str = "ankle_muscle"   # MuJoCo plant human driver: spring | ankle_muscle (hil_sim.hybrid_driver)
+    plant_path_points: str = "kinematic"  # MuJoCo plant moving muscle path points: kinematic | joints (PATH_POINT_MODES)
     playback: PlaybackParams = field(default_factory=PlaybackParams)
     sensors: SensorModels = field(default_factory=SensorModels)
     bus: TransportConfig = field(default_factory=TransportConfig)
@@ -96,13 +97,18 @@ def hil_config_from_dict(doc: Any) -> HilConfig:
     seed = doc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise DemoError(f"HIL config: seed must be an integer, got {seed!r}")
-    plant = _section(doc, "plant", {"kind", "driver", "playback", "actuator"})
+    plant = _section(doc, "plant", {"kind", "driver", "path_points", "playback", "actuator"})
     kind = plant.get("kind", "auto")
     if kind not in ("auto", "mujoco", "playback"):
         raise DemoError(f"HIL config: plant.kind must be auto|mujoco|playback, got {kind!r}")
     plant_driver = plant.get("driver", HilConfig.plant_driver)
     if plant_driver not in PLANT_DRIVERS:
         raise DemoError(f"HIL config: plant.driver must be {'|'.join(PLANT_DRIVERS)}, got {plant_driver!r}")
+    path_points = plant.get("path_points", HilConfig.plant_path_points)
+    if path_points not in PATH_POINT_MODES:
+        raise DemoError(f"HIL config: plant.path_points must be {'|'.join(PATH_POINT_MODES)} (kinematic: OpenSim's "
+                        f"moving path points, hil_sim.path_points; joints: the conversion's slide joints), "
+                        f"got {path_points!r}")
     actuator = _dataclass_from(ActuatorParams, _section(plant, "actuator"), "plant.actuator")
     playback = _dataclass_from(PlaybackParams, _section(plant, "playback"), "plant.playback", actuator=actuator)
     demo = _section(doc, "demo", {"auto_reset_s", "unassisted_baseline"})
@@ -112,7 +118,7 @@ def hil_config_from_dict(doc: Any) -> HilConfig:
     except ValueError as exc:
         raise DemoError(f"HIL config: {exc}") from None
     return HilConfig(seed=seed, mcu=_dataclass_from(McuConfig, _section(doc, "mcu"), "mcu"), plant_kind=kind,
-                     plant_driver=plant_driver, playback=playback, sensors=sensors, bus=bus,
+                     plant_driver=plant_driver, plant_path_points=path_points, playback=playback, sensors=sensors, bus=bus,
                      auto_reset_s=float(demo.get("auto_reset_s", 0.3)),
                      unassisted_baseline=bool(demo.get("unassisted_baseline", True)))
 
@@ -186,17 +192,13 @@ def probe_plant(plant, seed: int, probe_s: float = 1.0) -> str | None:
 
 #: human drivers of the MuJoCo plant (`plant.driver` in the HIL config)
 PLANT_DRIVERS = ("spring", "ankle_muscle")
+#: moving muscle path points of the MuJoCo plant (`plant.path_points`; MujocoPlant's `path_points` argument)
+PATH_POINT_MODES = ("kinematic", "joints")
 
 
 def _construct_mujoco(cls, severity_pct: float, hil: HilConfig):
-    plant = None
-    for kwargs in ({"severity_pct": severity_pct}, {"soleus_weakness_pct": severity_pct}, {}):
-        try:
-            plant = cls(**kwargs)
-            break
-        except TypeError:
-            continue
-    plant = plant if plant is not None else cls()
+    """The MuJoCo plant at `severity_pct` (% right soleus weakness) with the config's path points and driver."""
+    plant = cls(soleus_weakness_pct=severity_pct, path_points=hil.plant_path_points)
     if hil.plant_driver == "ankle_muscle":
         # springs on pelvis/hips/knees/left ankle, the right ankle by its own (weakened) Hill muscles
         from hil_sim.hybrid_driver import use_hybrid_driver

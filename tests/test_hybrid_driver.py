@@ -164,3 +164,16 @@ def test_demo_plant_has_the_chosen_driver():
     assert isinstance(p.driver, AnkleMuscleDriver) and p.variant.soleus_weakness_pct == 87.5
     p = _construct_mujoco(MujocoPlant, 87.5, hil_config_from_dict({"plant": {"driver": "spring"}}))
     assert type(p.driver) is SpringTrackingDriver
+
+
+def test_demo_config_path_points_is_honoured_and_validated():
+    from hil_sim.demo import DemoError, _construct_mujoco, hil_config_from_dict, load_hil_config
+
+    assert load_hil_config().plant_path_points == "kinematic"          # the shipped default_hil.yaml
+    kin = _construct_mujoco(MujocoPlant, 87.5, load_hil_config())
+    joints = _construct_mujoco(MujocoPlant, 87.5, hil_config_from_dict({"plant": {"path_points": "joints"}}))
+    assert kin.path_points == "kinematic" and joints.path_points == "joints"
+    assert kin.model.nv < joints.model.nv                               # slide joints of the path points gone
+    assert isinstance(kin.driver, AnkleMuscleDriver) and kin.variant.soleus_weakness_pct == 87.5
+    with pytest.raises(DemoError, match="plant.path_points"):
+        hil_config_from_dict({"plant": {"path_points": "slides"}})

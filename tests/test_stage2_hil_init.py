@@ -74,3 +74,16 @@ def test_shipped_hil_policy_meets_the_issue_7_goal(tmp_path, severity):
     assert rep["seconds_walked"] >= 10.0 and rep["seconds_walked_unassisted"] >= 10.0
     assert rep["ankle_rmse_deg"] <= 3.0
     assert rep["ankle_rmse_deg"] <= 0.5 * rep["ankle_rmse_unassisted_deg"]
+
+
+def test_env_path_points_is_honoured_and_validated():
+    from training.config import ConfigError
+    from training.envs_hil_stage2 import HilStage2Env
+
+    for path in (INIT, WARM, "training/configs/stage2_hil.yaml"):
+        assert load_config(path).env.path_points == "kinematic"
+    for mode in ("kinematic", "joints"):
+        env = HilStage2Env(load_config(WARM, {"path_points": mode}).env)
+        assert env.plant.path_points == mode
+    with pytest.raises(ConfigError, match="env.path_points"):
+        load_config(WARM, {"path_points": "slides"})

@@ -47,6 +47,8 @@ class EnvConfig:
     soleus_weakness_pct: float = 87.5    # Stage 2 severity (overridden by --severity)
     muscle: str = "soleus_r"
     physics: str = "standin"             # "standin" (training.sim_adapter) or "hil" (MujocoPlant; Stage 2: hybrid driver)
+    path_points: str = "joints"          # physics "hil" only: MujocoPlant's moving muscle path points, "joints" (slide
+    #                                      joints, MujocoPlant's default) or "kinematic" (hil_sim.path_points, OpenSim's way)
     # Stage 2: Eq. 7 as printed is always <= -9 per step (w_sd = -10 times exp(variance) >= 1), so early
     # termination would pay. A constant offset (default -w_sd = 10) is added to the per-step reward: the
     # optimal policy of a fixed-length episode is unchanged, and surviving is worth more than falling.
@@ -125,6 +127,8 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError("delays must be >= 0 s")
     if e.physics not in ("standin", "hil"):
         raise ConfigError(f"env.physics must be 'standin' or 'hil', got {e.physics!r}")
+    if e.path_points not in ("joints", "kinematic"):
+        raise ConfigError(f"env.path_points must be 'joints' or 'kinematic' (hil_sim.path_points), got {e.path_points!r}")
     if not 0.0 <= e.residual_scale <= 1.0:
         raise ConfigError(f"env.residual_scale must be in [0, 1], got {e.residual_scale}")
     for k in ("train_freq", "gradient_steps", "batch_size", "buffer_size"):

@@ -8,7 +8,8 @@ pneumatic actuator (its pure delay = `env.actuator_delay_s`, contraction time co
 `training.rewards.orthosis_reward` (+ the config's reward offset / fall penalty), observation delay.
 
 The plant: scaled gait10dof18musc with the orthosis (weld + bushing, cable actuator), Hunt-Crossley foot
-spheres, EFM cuff pHRI; the weakened muscle (`env.muscle`, default right soleus) at `soleus_weakness_pct`.
+spheres, EFM cuff pHRI, moving muscle path points per `env.path_points` (kinematic in the shipped configs:
+OpenSim's moving path points, `hil_sim.path_points`; joints: the conversion's slide joints); the weakened muscle (`env.muscle`, default right soleus) at `soleus_weakness_pct`.
 The human: `hil_sim.hybrid_driver.AnkleMuscleDriver` - springs on pelvis, hips, knees and left ankle,
 the right ankle by its own Hill muscles with the HEALTHY forces (it does not compensate the weakness and
 never reads the orthosis); its gains are those of `hil_sim/hybrid_driver.yaml`, the same as the demo's. pHRI: the plant's EFM cuff force on the human (orthosis local x/y), in BW,
@@ -114,7 +115,7 @@ class HilStage2Env(gym.Env):
                                orthosis=True, actuator_max_force=cfg.actuator_max_force_n, timestep=cfg.physics_dt)
         act = PneumaticParams(max_force=cfg.actuator_max_force_n, delay_s=cfg.actuator_delay_s,
                               contraction_time_constant_s=cfg.actuator_time_constant_s)
-        self.plant = MujocoPlant(variant, actuator=act)
+        self.plant = MujocoPlant(variant, actuator=act, path_points=cfg.path_points)
         m = self.plant.model
         self.human = AnkleMuscleDriver(m, self.ref, weakness=variant.weakness)
         self.driver = _PhaseShift(self.human)

@@ -1,7 +1,7 @@
 """Warm start for Stage 2 SAC on the HIL plant: the actor cloned from a hand-made plantarflexion assist.
 
     python -m training.stage2_hil_init --severity 87.5 --config training/configs/stage2_hil_init.yaml \
-        --out runs/stage2_hil_init_w87.5.zip
+        --out runs/stage2_hil_init_kin_w87.5.zip
 
 Why: from SB3's default actor (mean action 0.5, std 1 before tanh) the weakened HIL ankle collapses
 into plantarflexion, and Eq. 10 as printed (-10 * exp(var of the last 10 actions)) then rewards sitting

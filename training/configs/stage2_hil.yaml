@@ -25,6 +25,7 @@ sac:
   ent_coef: auto
 env:
   physics: hil               # training.envs_hil_stage2.HilStage2Env
+  path_points: kinematic     # moving muscle path points as OpenSim moves them (hil_sim.path_points; 'joints': slide joints)
   control_dt: 0.005
   physics_dt: 0.0025
   max_episode_s: 3.7

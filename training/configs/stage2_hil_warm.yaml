@@ -1,6 +1,6 @@
 # Stage 2 HIL, warm-started (the shipped orthosis_hil_w*.onnx): SAC from an actor cloned from a
 # plantarflexion assist rule, critics pre-trained with that actor frozen
-# (python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_w87.5.zip), then Table II
+# (python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_kin_w87.5.zip), then Table II
 # SAC except the learning rate (1e-4 instead of 7.3e-4: at 7.3e-4 the first actor updates undo the warm
 # start, 2.9 -> 3.4 deg within 10k steps) and 10k steps; checkpoints every 2.5k, the shipped one chosen by
 # the multi-start RMSE (training.envs_hil_stage2.multi_start_rmse). Same plant, driver, reward as stage2_hil.yaml.
@@ -9,8 +9,8 @@ stage: stage2
 total_steps: 10000
 checkpoint_every: 2500
 seed: 0
-run_dir: runs/stage2_hil_warm
-init_from: runs/stage2_hil_init_w87.5.zip   # actor cloned from a plantarflexion assist rule: python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_w87.5.zip
+run_dir: runs/stage2_hil_warm_kin
+init_from: runs/stage2_hil_init_kin_w87.5.zip   # actor cloned from a plantarflexion assist rule: python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_kin_w87.5.zip
 sac:
   learning_rate: 1.0e-4      # linear schedule from this value (Table II: 7.3e-4; lowered for the warm start)
   gamma: 0.99
@@ -24,6 +24,7 @@ sac:
   ent_coef: "0.005"          # fixed and small: keeps the warm start's low action noise (Eq. 10 penalises noise)
 env:
   physics: hil               # training.envs_hil_stage2.HilStage2Env
+  path_points: kinematic     # moving muscle path points as OpenSim moves them (hil_sim.path_points; 'joints': slide joints)
   control_dt: 0.005
   physics_dt: 0.0025
   max_episode_s: 3.7
