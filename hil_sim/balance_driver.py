@@ -1,29 +1,39 @@
-"""Driver (b) for the HIL plant: a balance-aware muscle walker (SIMBICON-style), no pelvis support.
+"""Driver (b) for the HIL plant: a balance-aware walker (SIMBICON-style) without pelvis support.
 
-Method (Yin et al. 2007, SIMBICON, on the reference gait), every control period:
+Method (Yin et al. 2007, SIMBICON, on the reference gait), every control period (2.5 ms):
 
 1. Gait phase from foot contact events (`ContactPhase`): the plant's Hertz foot forces
    (`data.xfrc_applied` of calcn/toes) switch the stance leg at each heel strike; the reference time
-   runs from the reference's own heel-strike time of that leg, so a slow or fast step never
-   desynchronises the reference.
-2. Joint torques on the 6 leg coordinates: PD to the reference (q, qd at the reference time) plus the
-   mass-scaled reference inverse-dynamics moment (feed-forward). The swing-hip target is a world-frame
-   thigh angle corrected by balance feedback on the centre of mass relative to the stance ankle,
-   c_d (d - d_ref) + c_v (v - v_ref) (d, v horizontal, m and m/s, `d_ref`/`v_ref` of the reference
-   pose). The stance hip does not track its angle: it holds the pelvis (HAT, lumbar removed) at the
-   reference tilt, tau_stance_hip = -tau_torso - tau_swing_hip (pelvis tilt and hip axes are both
-   world -y in this model).
-3. Torque -> muscles (`actuation="muscle"`, the default): bounded least squares over the 18 muscles
-   with the actuator moment arms on the independent coordinates and the force-length-velocity gain
-   of each muscle (activations limited to what the activation dynamics reaches in one period), plus
-   optional bounded reserve torques (OpenSim CMC's reserve actuators) applied through
-   `data.qfrc_applied` and reported in `last_reserve`; activations -> excitations through the
-   inverse activation dynamics. `actuation="torque"` applies the joint torques directly (ideal
-   actuators: a diagnostic of the balance controller alone).
-4. An optional pelvis residual (PD of the pelvis tx/ty/tilt to the reference, scaled by
-   `residual_scale`, default 0, can be annealed) is reported in `last_residual`.
+   runs from the reference's own heel-strike time of that leg (held after `max_stretch` steps), so a
+   slow or fast step does not desynchronise the reference.
+2. Joint torques on the 6 leg coordinates: PD to the reference (q, qd at the reference time, the
+   error predicted `lead_s` ahead against the activation lag) plus the mass-scaled reference
+   inverse-dynamics moment (`feedforward`). The swing hip tracks a world-frame thigh angle corrected
+   by c_d (d - d_ref) + c_v (v - v_ref) (d, v: horizontal COM position relative to the stance ankle
+   and COM velocity, m and m/s, against the reference pose's). The stance hip holds the pelvis (HAT,
+   lumbar removed) at the reference tilt: tau_stance_hip = -tau_torso - tau_swing_hip (pelvis tilt and
+   hip axes are both world -y). On this model the reference swing toe dips to the floor ~0.2 s before
+   the heel strike: a sin bump of extra swing knee flexion / ankle dorsiflexion keeps it clear.
+3. Torque -> muscles (`actuation="muscle"`, default): bounded least squares over the 18 muscles with
+   the actuator moment arms on the independent coordinates (knee/path-point couplings included) and
+   each muscle's force-length-velocity gain (healthy strength), activations limited to what the
+   activation dynamics reaches in one period, plus bounded reserve joint torques (OpenSim CMC's
+   reserve actuators, `data.qfrc_applied`, reported in `last_reserve`); activations -> excitations by
+   inverting the activation dynamics. Diagnostics: `actuation="torque"` (ideal joint torques) and
+   `"torque_capped"` (the same clipped to the muscles' full-activation range, optional lag).
+4. Optional pelvis residual (PD of pelvis tx/ty/tilt, `residual_scale`, default 0) in `last_residual`.
 
-Status and numbers: see BENCHMARKS.md, section physics (driver-(b) row) and the class docstring.
+STATUS (17 Dec, healthy plant with the orthosis, actuator off, no pelvis residual; numbers from
+`python -m bench.physics` and the runs in BENCHMARKS.md, section physics):
+* ideal joint torques (`TORQUE_WALKER_GAINS`): walks 30 s (64 heel strikes, ~0.48 m/s, half the
+  reference speed), joint RMSE hips 5-8 deg, ankles 5-6 deg, knees 30 deg (swing bump + crouch),
+  vertical GRF peak < 2.4 BW. Clipped to the muscles' ranges it still walks 30 s; with a 20 ms torque
+  lag it falls at ~3 s (10 ms: 30 s).
+* muscles (defaults, CMA-ES): walks 19.1 s, then falls; it needs the reserves: about 30 % of the leg
+  torque overall and about half of the knee torque (mean |reserve| ~30 / 20 N*m at the right / left
+  knee against mean |torque| 44 / 52 N*m), up to the 140 N*m bound. Without reserves, or with the
+  torque-walker gains, it falls within 1-3 s. Mean joint RMSE 18 deg (knees 36-40). Not yet the
+  30 s / <= 5-10 deg target; the walk is sensitive to the gains (rounded to 3-4 significant digits: 5.4 s).
 Units: rad, rad/s, m, N, N*m; t in s of plant time.
 """
 
@@ -171,7 +181,7 @@ class BalanceGains:
     double_stance_share: bool = False     # split the torso torque over both hips by load in double stance
     max_torque: float = 400.0             # |joint torque| clip, N*m
     effort_weight: float = 0.001956013511694758  # (N*m)^2 per activation^2 in the static optimisation
-    reserve_limit: float = 140.4569131048771  # |reserve| per leg coordinate, N*m (0: muscles only)
+    reserve_limit: float = 0.0             # |reserve| per leg coordinate, N*m (0: muscles only)
     reserve_weight: float = 0.01          # per (N*m)^2 of reserve (<< 1: reserves fill only what muscles cannot)
     residual_scale: float = 0.0           # 0..1 pelvis residual support (0: none)
     kp_residual: tuple[float, float, float] = (2000.0, 20000.0, 2000.0)  # N/m, N/m, N*m/rad

@@ -132,20 +132,16 @@ def test_invalid_actuation_is_rejected():
 
 
 # ----------------------------------------------------------------------------- 30 s on the HIL plant
-@pytest.mark.slow
-def test_torque_walker_30s_contact_stability_without_pelvis_support():
-    """The balance controller with ideal joint torques (TORQUE_WALKER_GAINS) on the plant with the
-    orthosis, no pelvis residual: 30 s, no NaN, no fall, no floor penetration, steps and progress."""
-    probe = MujocoPlant(ModelVariant())
-    drv = BalanceDriver(probe.model, gains=TORQUE_WALKER_GAINS, actuation="torque")
-    plant = MujocoPlant(ModelVariant(), driver=drv)
+def _walk_30s_checks(plant: MujocoPlant, drv: BalanceDriver) -> None:
+    """30 s on the plant: no NaN, no fall, no residual, no floor penetration, steps, progress, GRF peaks."""
     m, d = plant.model, plant.data
     spheres = plant._sphere_geoms
     radii = m.geom_size[spheres, 0]
-    deepest = peak = 0.0
-    lowest_body = np.inf
     feet = ("calcn_r", "toes_r", "calcn_l", "toes_l", "talus_r", "talus_l", "orthosis_foot_plate")
     not_feet = [i for i in range(2, m.nbody) if m.body(i).name not in feet]
+    x0 = float(d.qpos[drv.coords.qadr[drv._tx]])
+    deepest = peak = 0.0
+    lowest_body = np.inf
     for _ in range(int(round(30.0 / plant.dt / 20))):
         plant.step(20)
         assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
@@ -158,5 +154,27 @@ def test_torque_walker_30s_contact_stability_without_pelvis_support():
     assert deepest < 0.04                      # m: compliant spheres only (the bound of test_physics_plant's 30 s test)
     assert lowest_body > 0.0                   # nothing but the (compliant) feet reaches the floor
     assert drv.phase_machine.strikes >= 40     # it steps (about 2 heel strikes a second)
-    assert d.qpos[drv.coords.qadr[drv._tx]] > 10.0      # and walks forward (m)
+    assert d.qpos[drv.coords.qadr[drv._tx]] - x0 > 10.0      # and walks forward (m)
     assert peak < 3.0                          # vertical GRF peak per foot, body weights
+
+
+@pytest.mark.slow
+def test_muscle_walker_30s_without_pelvis_support_or_reserves():
+    """Driver (b) by its 18 muscles alone (default gains, reserves 0, residual 0) on the plant with the
+    orthosis and kinematic moving path points: 30 s of walking, contact stable."""
+    probe = MujocoPlant(ModelVariant(), path_points="kinematic")
+    drv = BalanceDriver(probe.model)
+    assert drv.gains.reserve_limit == 0.0 and drv.residual_scale == 0.0
+    plant = MujocoPlant(ModelVariant(), driver=drv, path_points="kinematic")
+    _walk_30s_checks(plant, drv)
+    assert np.allclose(drv.last_reserve, 0.0)
+
+
+@pytest.mark.slow
+def test_torque_walker_30s_contact_stability_without_pelvis_support():
+    """The balance controller with ideal joint torques (TORQUE_WALKER_GAINS) on the plant with the
+    orthosis, no pelvis residual: 30 s, no NaN, no fall, no floor penetration, steps and progress."""
+    probe = MujocoPlant(ModelVariant())
+    drv = BalanceDriver(probe.model, gains=TORQUE_WALKER_GAINS, actuation="torque")
+    plant = MujocoPlant(ModelVariant(), driver=drv)
+    _walk_30s_checks(plant, drv)
