@@ -273,17 +273,18 @@ def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> di
             "residual_scale": drv.residual_scale, "strikes": drv.phase_machine.strikes}
 
 
-def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actuation: str = "muscle") -> MujocoPlant:
+def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actuation: str = "muscle",
+                  path_points: str = "joints") -> MujocoPlant:
     """The full plant driven by driver (b) `BalanceDriver` (default: muscles, healthy muscle model)."""
     import dataclasses
 
     from hil_sim.balance_driver import BalanceDriver, BalanceGains
 
-    probe = MujocoPlant(variant)
+    probe = MujocoPlant(variant, path_points=path_points)
     gains = dataclasses.replace(gains or BalanceGains(), residual_scale=residual_scale)
     drv = BalanceDriver(probe.model, gains=gains, actuation=actuation,
                         healthy_strength={m: variant.strength(m) for m in variant.weakness})
-    return MujocoPlant(variant, driver=drv)
+    return MujocoPlant(variant, driver=drv, path_points=path_points)
 
 
 def opensim_forward(sim_seconds: float, pelvis_ty: float, accuracy: float = 1e-3,
@@ -374,9 +375,9 @@ def _opensim_manager(pelvis_ty: float, accuracy: float, hold: tuple[str, ...], s
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short run (under a minute)")
-    ap.add_argument("--balance-residual", type=float, default=1.0,
-                    help="pelvis residual scale of the timed driver-(b) BalanceDriver run (0..1; the "
-                         "unsupported run always uses 0)")
+    ap.add_argument("--balance-residual", type=float, default=0.0,
+                    help="pelvis residual scale of the timed driver-(b) BalanceDriver run (0..1, default 0; "
+                         "the unsupported walks always use 0)")
     args = ap.parse_args(argv)
     ours_s, spring_s, osim_s = (1.0, 3.0, 0.5) if args.quick else (5.0, 20.0, 2.0)
     load_before = os.getloadavg()
@@ -428,10 +429,14 @@ def main(argv: list[str] | None = None) -> int:
     pelvis_ty = float(probe.data.qpos[probe.model.joint("pelvis_ty").qposadr[0]])
     from hil_sim.balance_driver import TORQUE_WALKER_GAINS
 
+    # driver (b) BalanceDriver on the healthy plant with the orthosis (actuator off), no pelvis support:
+    # by muscles alone on the kinematic-path-point plant, the same on the default plant, ideal torques
+    healthy = ModelVariant()
     walk_s = ours_s if args.quick else 30.0
-    unsupported = time_walk(balance_plant(variant, 0.0), walk_s, assist=False)
-    torque_walker = time_walk(balance_plant(variant, 0.0, TORQUE_WALKER_GAINS, "torque"), walk_s, assist=False)
-    supported = time_walk(balance_plant(variant, args.balance_residual), ours_s)
+    unsupported = time_walk(balance_plant(healthy, 0.0, path_points="kinematic"), walk_s, assist=False)
+    unsupported_default = time_walk(balance_plant(healthy, 0.0), walk_s, assist=False)
+    torque_walker = time_walk(balance_plant(healthy, 0.0, TORQUE_WALKER_GAINS, "torque"), walk_s, assist=False)
+    timed = time_walk(balance_plant(healthy, args.balance_residual, path_points="kinematic"), ours_s)
 
     try:
         osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
@@ -500,8 +505,9 @@ def main(argv: list[str] | None = None) -> int:
         "ratio_fast_dt5ms_vs_opensim": ratio(fast5),
         "ratio_standing_vs_opensim": ratio(same),
         "interleaved": inter,
-        "balance_driver": {"unsupported": unsupported, "supported": supported, "torque_walker": torque_walker,
-                           "realtime_factor": None if supported["rtf"] is None else round(supported["rtf"], 3)},
+        "balance_driver": {"unsupported_kinematic_path_points": unsupported,
+                           "unsupported_default_plant": unsupported_default, "torque_walker": torque_walker,
+                           "timed": timed, "realtime_factor": None if timed["rtf"] is None else round(timed["rtf"], 3)},
         "profile_us_per_step": parts,
         "equivalence": equiv,
         "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "hybrid": hyb["sim_s"],
