@@ -23,17 +23,17 @@ Method (Yin et al. 2007, SIMBICON, on the reference gait), every control period 
    `"torque_capped"` (the same clipped to the muscles' full-activation range, optional lag).
 4. Optional pelvis residual (PD of pelvis tx/ty/tilt, `residual_scale`, default 0) in `last_residual`.
 
-STATUS (17 Dec, healthy plant with the orthosis, actuator off, no pelvis residual; numbers from
-`python -m bench.physics` and the runs in BENCHMARKS.md, section physics):
-* ideal joint torques (`TORQUE_WALKER_GAINS`): walks 30 s (64 heel strikes, ~0.48 m/s, half the
-  reference speed), joint RMSE hips 5-8 deg, ankles 5-6 deg, knees 30 deg (swing bump + crouch),
-  vertical GRF peak < 2.4 BW. Clipped to the muscles' ranges it still walks 30 s; with a 20 ms torque
-  lag it falls at ~3 s (10 ms: 30 s).
-* muscles (defaults, CMA-ES): walks 19.1 s, then falls; it needs the reserves: about 30 % of the leg
-  torque overall and about half of the knee torque (mean |reserve| ~30 / 20 N*m at the right / left
-  knee against mean |torque| 44 / 52 N*m), up to the 140 N*m bound. Without reserves, or with the
-  torque-walker gains, it falls within 1-3 s. Mean joint RMSE 18 deg (knees 36-40). Not yet the
-  30 s / <= 5-10 deg target; the walk is sensitive to the gains (rounded to 3-4 significant digits: 5.4 s).
+STATUS (17 Dec, healthy plant with the orthosis, actuator off, pelvis residual 0, 30 s limit; numbers from
+`python -m bench.physics` and BENCHMARKS.md `## physics`, "driver (b) without pelvis support"):
+* muscles only (default gains, found by CMA-ES; reserves 0) on `MujocoPlant(path_points="kinematic")`:
+  walks 30 s (64 heel strikes, 0.47 m/s against the reference's 1.07), mean joint RMSE 15 deg (hips
+  6-9, knees 30-35 incl. the swing bump and a crouched stance, ankles 5-6), right vertical GRF
+  correlation 0.75, vertical GRF peak 1.4 BW. Target RMSE <= 5-10 deg: not met.
+* on the default plant (path points as slide joints, which the muscle forces push off their
+  couplings) it falls at 2.5 s; with reserves <= 140 N*m (about half the knee torque) at 19 s.
+* soleus_r -87.5 % (healthy muscle model, no compensation): falls at 1.8 s.
+* ideal joint torques (`TORQUE_WALKER_GAINS`): 30 s on the default plant; with a 20 ms torque lag it
+  falls at 3 s (10 ms: 30 s). The walks are sensitive to the gains (fragile optimum).
 Units: rad, rad/s, m, N, N*m; t in s of plant time.
 """
 
