@@ -450,3 +450,29 @@ def test_skipped_deadlines_count_as_overruns_and_a_burst_faults(policy_path, tmp
     assert summary.timing is not None and summary.timing.missed_deadlines >= 5
     assert summary.timing.overruns >= 5
     assert summary.final_state == "FAULT" and "overrun burst" in summary.final_reason
+
+
+def test_gc_manual_keeps_automatic_gc_off_inside_run_only(policy_path, tmp_path, rigs):
+    """`realtime.gc_manual`: no automatic collection can stall a step inside `run()` (the young
+    generations are collected in the slack); GC is back on when `run()` returns."""
+    import gc
+    import time
+
+    rig = make_rig(rigs, policy_path, tmp_path)
+    t0 = time.monotonic_ns()
+    seen = []
+
+    def after_step(deadline_ns: int) -> None:
+        seen.append(gc.isenabled())
+        rig.mcu.step((deadline_ns + rig.ctl.period_ns - t0) * 1e-9)
+
+    counts = []
+    cb = lambda phase, info: counts.append(info["generation"]) if phase == "start" else None  # noqa: E731
+    gc.callbacks.append(cb)
+    try:
+        rig.ctl.run(duration_s=0.3, realtime=False, after_step=after_step)
+    finally:
+        gc.callbacks.remove(cb)
+    assert gc.isenabled()
+    assert seen and not any(seen)
+    assert counts and max(counts) <= 1  # young generations only, collected by the loop
