@@ -18,6 +18,10 @@ frozen (`training.bc.FreezeActor`, the config's SAC settings), so the critics kn
 values before a policy gradient may move it: with random critics the first actor updates drove u to 1
 within 5k steps. The saved SB3 zip is an `init_from` for `afo-train stage2` (same net_arch, fresh buffer). Prints one JSON line: fit MSE and the 6 s ankle RMSE
 (deg, phase 0) of no assist, the rule and the cloned actor.
+
+On the kinematic-path-point plant (`env.path_points: kinematic`) the 87.5 % warm start's actor is itself
+the shipped HIL policy at all three severities: SAC fine-tuning from it (stage2_hil_warm.yaml) only made it
+worse (BENCHMARKS.md `## training`).
 """
 
 from __future__ import annotations
