@@ -12,7 +12,8 @@ Errors (`can.CanError`, `OSError`) propagate to the caller, which treats them as
 `make_send(bus)` returns ``send(msg)`` (non-blocking): `bus.send(msg, timeout=0)`, except for an
 unmodified virtual bus, where it does what `VirtualBus.send` does (one new `can.Message` per other
 receiver on the channel, timestamped the same way, `CanOperationError` when a bounded receive queue
-is full) without the generic `copy.deepcopy` machinery: ~2 us instead of ~6 us per frame.
+is full) without the generic `copy.deepcopy` machinery: 2.3-2.9 us instead of 5.3-5.5 us per frame
+(bytes payload; 21 us with a bytearray payload, which `deepcopy` pickles).
 """
 
 from __future__ import annotations
