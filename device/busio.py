@@ -7,7 +7,8 @@ lock: about 0.05 us per frame instead of ~3 us per `recv(timeout=0)` plus ~5 us 
 `recv` that raises and catches `queue.Empty`. Software filters (`can_filters`) are applied as
 `BusABC.recv` would. Any other interface, or a subclass that overrides receiving, gets the portable
 loop of `recv(timeout=0)` calls (on SocketCAN each is one non-blocking read of the kernel socket).
-Errors (`can.CanError`, `OSError`) propagate to the caller, which treats them as bus errors.
+Errors (`can.CanError`, `OSError`) propagate to the caller, which treats them as bus errors; an
+error after some frames were already taken carries them (`exc.frames`), so none is lost.
 
 `make_send(bus)` returns ``send(msg)`` (non-blocking): `bus.send(msg, timeout=0)`, except for an
 unmodified virtual bus, where it does what `VirtualBus.send` does (one new `can.Message` per other
@@ -32,9 +33,13 @@ def _recv_loop(bus: can.BusABC) -> Drain:
     recv = bus.recv
 
     def drain(max_frames: int) -> list:
-        out = []
+        out: list = []
         for _ in range(max_frames):
-            msg = recv(timeout=0)
+            try:
+                msg = recv(timeout=0)
+            except (can.CanError, OSError) as exc:
+                exc.frames = out  # what was received before the error (the caller still uses it)
+                raise
             if msg is None:
                 break
             out.append(msg)

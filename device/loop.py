@@ -396,7 +396,7 @@ class Controller:
             frames = self._drain_bus(self._max_frames)
         except (can.CanError, OSError) as exc:
             self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
-            return None
+            frames = getattr(exc, "frames", None)  # taken before the error: still used and logged
         if not frames:
             return None
         self.frames_received += len(frames)

@@ -115,3 +115,33 @@ def test_fast_send_echoes_with_receive_own_messages_and_reports_a_full_queue():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+class _FailsAfterTwo(VirtualBus):
+    """A bus whose third receive fails: the two frames taken before must not be lost."""
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.n = 0
+
+    def _recv_internal(self, timeout):
+        self.n += 1
+        if self.n == 3:
+            raise can.CanOperationError("bus off")
+        return super()._recv_internal(timeout)
+
+
+def test_an_error_after_some_frames_carries_them():
+    ch = f"busio-{uuid.uuid4().hex}"
+    a = can.Bus(interface="virtual", channel=ch)
+    b = _FailsAfterTwo(channel=ch)
+    try:
+        for i in range(4):
+            a.send(_msg(i))
+        with pytest.raises(can.CanOperationError) as info:
+            make_drain(b)(256)
+        assert [m.arbitration_id for m in info.value.frames] == [0x100, 0x101]
+        assert [m.arbitration_id for m in make_drain(b)(256)] == [0x102, 0x103]  # the failed receive took none
+    finally:
+        a.shutdown()
+        b.shutdown()
