@@ -550,9 +550,9 @@ class Controller:
     def prewarm(self) -> None:
         """Run the hot path once without effect (no state changes, nothing sent or logged): decode
         the last sensor frames, convert the last sample, evaluate the policy on its current input and
-        encode the command frame. The paced loop calls it after its sleep, before busy-waiting to the
-        deadline: on this VM a step right after a sleep otherwise runs ~3x slower (cold caches and
-        branch predictors, a vCPU that was halted). Never raises."""
+        encode the command frame. With `realtime.prewarm` the paced loop calls it just before the deadline,
+        meant against the post-sleep slowdown of a step (cold caches); off by default, as it did not
+        lower the compute time in A/B runs on the shared VM (BENCHMARKS.md `controller`). Never raises."""
         try:
             decoders = self._decoders
             for arb, data in self._warm_frames.items():
@@ -681,7 +681,9 @@ class Controller:
         Each period: the MCAP writer may work (its write window) while this thread sleeps, until
         `WRITER_GUARD_NS` before the wake-up at ``deadline - realtime.spin_us``; then, with the writer
         parked, `before_deadline(deadline_ns)` runs if given (a co-simulated MCU in benchmarks), the
-        hot path is warmed (`prewarm`), and the thread busy-waits to the deadline and runs `step()`.
+        policy file is checked (`precheck_artifact`), the hot path is warmed if `realtime.prewarm`,
+        and the thread busy-waits to the deadline and runs `step()`. With `realtime.gc_manual` the
+        automatic GC is off inside `run()` and the young generations are collected after a step.
         `before_step(wake_ns)`, if given, runs after the wake-up and before `step()` instead, and
         `after_step(deadline_ns)` after the period's timing is recorded, before the sleep. The time of
         the hooks counts in neither period error nor compute latency (unless one runs past the next
@@ -731,7 +733,7 @@ class Controller:
                 start = deadline_ns - (3 * warm_ns[0]) // 2 - PREWARM_MARGIN_NS
                 t = clock()
                 if t < start - 1_000_000:
-                    return  # (the sleep overshot by less than that: still far too early, skip)
+                    return  # more than 1 ms before the warm-up slot (a long spin_us): skip, do not spin for it
                 while t < start:
                     t = clock()
                 if deadline_ns - t < warm_ns[0]:
