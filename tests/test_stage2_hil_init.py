@@ -33,7 +33,7 @@ def test_warm_configs_are_table_ii_except_the_documented_changes():
         assert c.env == load_config("training/configs/stage2_hil.yaml").env      # same plant, driver, reward
         assert not s.ent_coef.startswith("auto")             # init_from needs the same (fixed) entropy weight
     assert init.sac.learning_rate == 7.3e-4 and warm.sac.learning_rate == 1e-4
-    assert warm.init_from.endswith("stage2_hil_init_w87.5.zip")
+    assert warm.init_from.endswith("stage2_hil_init_kin_w87.5.zip")       # the kinematic-path-point warm start
 
 
 def test_warm_start_clones_the_rule_and_loads_as_init_from(tmp_path):
