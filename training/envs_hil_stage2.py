@@ -116,6 +116,7 @@ class HilStage2Env(gym.Env):
         act = PneumaticParams(max_force=cfg.actuator_max_force_n, delay_s=cfg.actuator_delay_s,
                               contraction_time_constant_s=cfg.actuator_time_constant_s)
         self.plant = MujocoPlant(variant, actuator=act, path_points=cfg.path_points)
+        self.model_description = f"{PLANT_DESCRIPTION}; muscle path points: {cfg.path_points}"
         m = self.plant.model
         self.human = AnkleMuscleDriver(m, self.ref, weakness=variant.weakness)
         self.driver = _PhaseShift(self.human)
