@@ -17,6 +17,13 @@ Pipeline (`behaviour_clone`, called by `training.train.train` when the config ha
 `FreezeActor`: callback that keeps the actor's weights fixed for the first `bc.freeze_actor_steps`
 SAC steps (critic warm-up on the cloned policy's data before the policy gradient may move it).
 
+`bc.teacher: balance` (HIL plant env only): the teacher is `hil_sim.balance_driver.BalanceDriver`
+(default gains; it walks the kinematic-path-point plant with the orthosis, actuator off, 30 s without
+support), run inside the plant's step loop by `PlantStage1Env.balance_teacher()`. Its act() is called
+every control period on the state the plant is in, also while the student drives, so its contact-phase
+machine follows the student's steps and every label is the excitation it would give in that state
+(`collect_balance`). `bc.teacher: tracking` (default) is the TrackingDriver path above.
+
 Driver (b) alone does not walk without support on this model (falls after ~0.35 s at residual 0;
 see BENCHMARKS.md `training_stage1`), which bounds what cloning alone can reach.
 """
@@ -70,6 +77,32 @@ def collect(env, expert: TrackingDriver, steps: int, policy=None, beta: float = 
             lengths.append(env.steps * env.cfg.control_dt)
             o, _ = env.reset()
             expert.reset()
+            use_expert = policy is None or rng.random() < beta
+    lengths.append(env.steps * env.cfg.control_dt)
+    return {"obs": np.asarray(obs_l, dtype=np.float32), "act": np.asarray(act_l, dtype=np.float32),
+            "episode_s": lengths}
+
+
+def collect_balance(env, steps: int, policy=None, beta: float = 1.0,
+                    rng: np.random.Generator | None = None, seed: int | None = None) -> dict[str, Any]:
+    """`collect` with the env's plant-loop BalanceDriver as teacher (env.balance_teacher() attached).
+
+    Per episode the teacher drives with probability `beta` (`env.step(None)`), else `policy(obs)`;
+    each observation is labelled with `info["teacher_action"]`, the teacher's excitation computed in
+    that step's first physics substep from the state the observation was taken in."""
+    rng = rng or np.random.default_rng(0)
+    obs_l, act_l, lengths = [], [], []
+    o, _ = env.reset(seed=seed)
+    use_expert = policy is None or rng.random() < beta
+    for _ in range(steps):
+        a = None if use_expert else policy(o)
+        o2, _r, term, trunc, info = env.step(a)
+        obs_l.append(o)
+        act_l.append(info["teacher_action"])
+        o = o2
+        if term or trunc:
+            lengths.append(env.steps * env.cfg.control_dt)
+            o, _ = env.reset()
             use_expert = policy is None or rng.random() < beta
     lengths.append(env.steps * env.cfg.control_dt)
     return {"obs": np.asarray(obs_l, dtype=np.float32), "act": np.asarray(act_l, dtype=np.float32),
@@ -156,22 +189,44 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
     beta = float(bc.get("dagger_beta", 0.0))
     rng = np.random.default_rng(cfg.seed)
     env.residual_scale = cfg.env.residual_scale
-    expert = make_expert(env, bc.get("expert_gains"))
-    data = collect(env, expert, steps, rng=rng, seed=cfg.seed)
+    teacher = bc.get("teacher", "tracking")
+    if teacher == "balance":
+        if not hasattr(env, "balance_teacher"):
+            raise ValueError("bc.teacher: balance needs the HIL plant env (env.physics: hil)")
+        env.balance_teacher()
+
+        def gather(n, policy=None, beta=1.0, seed=None):
+            return collect_balance(env, n, policy=policy, beta=beta, rng=rng, seed=seed)
+    else:
+        expert = make_expert(env, bc.get("expert_gains"))
+
+        def gather(n, policy=None, beta=1.0, seed=None):
+            return collect(env, expert, n, policy=policy, beta=beta, rng=rng, seed=seed)
+    data = gather(steps, seed=cfg.seed)
     expert_ep = [float(x) for x in data["episode_s"]]
     actor = model.policy.actor
     mse = fit_actor(actor, data["obs"], data["act"], epochs, bs, lr, log_std, cfg.seed)
-    history = [{"round": 0, "pairs": int(len(data["obs"])), "mse": mse, "episode_s_mean": float(np.mean(expert_ep))}]
+    history = [{"round": 0, "pairs": int(len(data["obs"])), "mse": mse, "episode_s_mean": float(np.mean(expert_ep)),
+                "wall_s": time.perf_counter() - t0}]
+    print(f"bc: teacher {teacher}: {len(data['obs'])} pairs, mse {mse:.4f}, teacher episodes "
+          f"{np.mean(expert_ep):.2f} s mean", flush=True)
     obs, act = data["obs"], data["act"]
     for r in range(1, rounds + 1):
-        more = collect(env, expert, dagger_steps, policy=actor_policy(actor), beta=beta, rng=rng)
+        more = gather(dagger_steps, policy=actor_policy(actor), beta=beta)
         obs = np.concatenate([obs, more["obs"]])
         act = np.concatenate([act, more["act"]])
         mse = fit_actor(actor, obs, act, max(1, epochs // 2), bs, lr, log_std, cfg.seed + r)
         history.append({"round": r, "pairs": int(len(obs)), "mse": mse,
-                        "episode_s_mean": float(np.mean(more["episode_s"]))})
+                        "episode_s_mean": float(np.mean(more["episode_s"])),
+                        "episode_s_max": float(np.max(more["episode_s"])),
+                        "wall_s": time.perf_counter() - t0})
+        print(f"bc: DAgger round {r}: {len(obs)} pairs, mse {mse:.4f}, student episodes "
+              f"{np.mean(more['episode_s']):.2f} s mean / {np.max(more['episode_s']):.2f} s max", flush=True)
     # the SB3 actor and its copy used for target computation share weights (no actor target in SAC)
+    if teacher == "balance":
+        env._held.teacher = None         # SAC / eval after BC run the student alone
     return {"bc_pairs": int(len(obs)), "bc_final_mse": mse, "bc_wall_s": time.perf_counter() - t0,
+            "teacher": teacher,
             "expert_episode_s_mean": float(np.mean(expert_ep)), "rounds": history,
             "support_scale": float(cfg.env.residual_scale)}
 

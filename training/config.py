@@ -49,6 +49,7 @@ class EnvConfig:
     physics: str = "standin"             # "standin" (training.sim_adapter) or "hil" (MujocoPlant; Stage 2: hybrid driver)
     path_points: str = "joints"          # physics "hil" only: MujocoPlant's moving muscle path points, "joints" (slide
     #                                      joints, MujocoPlant's default) or "kinematic" (hil_sim.path_points, OpenSim's way)
+    stage1_orthosis: bool = False        # Stage 1 on physics "hil" only: orthosis attached, actuator never commanded
     # Stage 2: Eq. 7 as printed is always <= -9 per step (w_sd = -10 times exp(variance) >= 1), so early
     # termination would pay. A constant offset (default -w_sd = 10) is added to the per-step reward: the
     # optimal policy of a fixed-length episode is unchanged, and surviving is worth more than falling.
@@ -129,6 +130,16 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"env.physics must be 'standin' or 'hil', got {e.physics!r}")
     if e.path_points not in ("joints", "kinematic"):
         raise ConfigError(f"env.path_points must be 'joints' or 'kinematic' (hil_sim.path_points), got {e.path_points!r}")
+    if not isinstance(e.stage1_orthosis, bool):
+        raise ConfigError(f"env.stage1_orthosis must be true or false, got {e.stage1_orthosis!r}")
+    if e.stage1_orthosis and e.physics != "hil":
+        raise ConfigError("env.stage1_orthosis needs env.physics: hil (the stand-in Stage 1 env has no orthosis option)")
+    teacher = cfg.bc.get("teacher", "tracking") if isinstance(cfg.bc, dict) else None
+    if teacher not in ("tracking", "balance"):
+        raise ConfigError(f"bc.teacher must be 'tracking' (driver (b) TrackingDriver) or 'balance' "
+                          f"(hil_sim.balance_driver.BalanceDriver), got {teacher!r}")
+    if teacher == "balance" and e.physics != "hil":
+        raise ConfigError("bc.teacher: balance needs env.physics: hil (BalanceDriver drives the MujocoPlant)")
     if not 0.0 <= e.residual_scale <= 1.0:
         raise ConfigError(f"env.residual_scale must be in [0, 1], got {e.residual_scale}")
     for k in ("train_freq", "gradient_steps", "batch_size", "buffer_size"):

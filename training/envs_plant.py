@@ -1,11 +1,16 @@
 """Stage 1 on the HIL physics: the same task as `training.envs.Stage1Env` (37 obs, 18 excitations,
 reward Eq. 2-6, reference state initialisation, early termination on falls, annealable pelvis support),
 but stepping `hil_sim.physics_plant.MujocoPlant` (scaled gait10dof18musc, Hunt-Crossley foot spheres,
-healthy, no orthosis) - the plant driver (a) runs in. Chosen by `env.physics: hil` in the YAML.
+healthy) - the plant driver (a) runs in. Chosen by `env.physics: hil` in the YAML. `env.path_points`
+("joints" default, or "kinematic": `hil_sim.path_points`) and `env.stage1_orthosis` (default false;
+true: the orthosis attached with its actuator never commanded, as the balance-driver bench runs)
+choose the plant.
 
 The observation is `hil_sim.drivers.HumanObserver` on the plant's own GRFs: bit-for-bit what
 `OnnxPolicyDriver` feeds the exported policy in the HIL simulator. The expert for behaviour cloning
-(`expert()`) is driver (b) with the plant's contact-aware healthy internal model.
+(`expert()`) is driver (b) with the plant's contact-aware healthy internal model; `balance_teacher()`
+instead puts `hil_sim.balance_driver.BalanceDriver` inside the plant's step loop (called every control
+period on whatever state the plant is in, so its contact-phase machine follows the student too).
 """
 
 from __future__ import annotations
@@ -35,14 +40,26 @@ _FEET_L = ("hc_l_heel", "hc_l_fore", "hc_l_toe")
 
 
 class _HeldAction:
-    """The plant's driver: returns the excitations the env set for this control period."""
+    """The plant's driver: returns the excitations the env set for this control period.
+
+    With a `teacher` (BalanceDriver, same control_dt) its act() runs every control period at the
+    plant's driver call (after mj_step1 and the contact pass); its excitations are kept in `label`
+    and applied instead of `action` while `action is None` (the teacher drives)."""
 
     def __init__(self, control_dt: float):
         self.control_dt = control_dt
-        self.action = np.zeros(len(MUSCLES))
+        self.action: np.ndarray | None = np.zeros(len(MUSCLES))
+        self.teacher = None
+        self.label = np.zeros(len(MUSCLES))
+
+    def reset(self):
+        if self.teacher is not None:
+            self.teacher.reset()
 
     def act(self, model, data, t):
-        return self.action
+        if self.teacher is not None:
+            self.label = np.asarray(self.teacher.act(model, data, t), dtype=float).copy()
+        return self.label if self.action is None else self.action
 
 
 class _SimView:
@@ -55,7 +72,8 @@ class _SimView:
         self.qadr = env.coords.qadr
         self.muscle_ids = env.muscle_ids
         self.body_weight_n = env.body_weight_n
-        self.pHRI_model = "none (Stage 1: no orthosis)"
+        self.pHRI_model = ("orthosis attached, actuator off (EFM cuff)" if env.cfg.stage1_orthosis
+                           else "none (Stage 1: no orthosis)")
 
     def q(self) -> np.ndarray:
         return self._env.q()
@@ -88,7 +106,12 @@ class PlantStage1Env(gym.Env):
         self.weights = weights or HumanRewardWeights()
         self.residual_scale = cfg.residual_scale
         self._held = _HeldAction(cfg.control_dt)
-        self.plant = MujocoPlant(ModelVariant(weakness={}, orthosis=False, timestep=cfg.physics_dt), driver=self._held)
+        self.plant = MujocoPlant(ModelVariant(weakness={}, orthosis=bool(cfg.stage1_orthosis), timestep=cfg.physics_dt),
+                                 driver=self._held, path_points=cfg.path_points)
+        self.model_description = (
+            f"hil_sim.physics_plant.MujocoPlant (Hunt-Crossley feet, healthy, "
+            f"{'orthosis attached, actuator off' if cfg.stage1_orthosis else 'no orthosis'}, "
+            f"path points: {cfg.path_points})")
         m = self.plant.model
         self.model, self.data = m, self.plant.data
         self.coords = CoordinateMap(m)
@@ -141,6 +164,33 @@ class PlantStage1Env(gym.Env):
                               ground_offset=self.ground_offset, ground_speed=self.ground_speed,
                               internal_model=healthy_internal_model(self.model), control_dt=self.cfg.control_dt)
 
+    def balance_teacher(self, gains=None):
+        """Attach `hil_sim.balance_driver.BalanceDriver` (healthy model, `gains`: BalanceGains or None
+        for its defaults, control_dt = env.control_dt) as the plant-loop teacher; returns it.
+        `step(None)` then lets it drive; `info["teacher_action"]` is its excitation (18, 0..1) for the
+        state the observation of that step was taken in."""
+        from hil_sim.balance_driver import BalanceDriver, BalanceGains
+
+        if self._held.teacher is None:
+            self._held.teacher = BalanceDriver(self.model, self.ref, gains=gains or BalanceGains(),
+                                               control_dt=self.cfg.control_dt, foot_sink_m=self.cfg.foot_sink_m)
+        return self._held.teacher
+
+    def _sync_teacher(self) -> None:
+        """Start the teacher's contact-phase machine at the env's reference time (stance leg from the
+        reference's heel strikes) and zero its applied-force memory (the env zeroed qfrc_applied)."""
+        tch = self._held.teacher
+        if tch is None:
+            return
+        from hil_sim.balance_driver import LEFT, RIGHT
+
+        tch.reset()
+        pm = tch.phase_machine
+        t_ref = self.t % self.ref.period
+        stance = RIGHT if (t_ref - pm.t_strike[RIGHT]) % pm.period < pm.step_s[RIGHT] else LEFT
+        pm.reset(self.plant.time, stance, t_ref)
+        tch.t_ref, tch.stance = t_ref, stance
+
     def observation(self) -> np.ndarray:
         return self.observer(self.model, self.data, self.t)
 
@@ -156,10 +206,18 @@ class PlantStage1Env(gym.Env):
         self.coords.set_state(d, q, qd)
         d.act[self.muscle_ids] = self.ref.excitations(self.t)
         d.qfrc_applied[:] = 0.0
+        if p.has_orthosis:                   # the orthosis joint on the ankle, as MujocoPlant.reset does
+            d.qpos[p._orth_q] = d.qpos[p._ankle_q]
+            d.qvel[p._orth_v] = d.qvel[p._ankle_v]
+        if p._pp is not None:                # kinematic path points follow the new pose
+            p._pp.pre(self.model, d)
         mujoco.mj_forward(self.model, d)
+        if p._pp is not None:
+            p._pp.post(self.model, d)
         p._bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         p.foot_forces[:] = 0.0
         self._held.action = self.ref.excitations(self.t).copy()
+        self._sync_teacher()
         return self.observation(), {"phase": float(self.ref.phase(self.t))}
 
     def _support(self) -> None:
@@ -178,7 +236,10 @@ class PlantStage1Env(gym.Env):
         d.qfrc_applied[dof] = self.residual_scale * f
 
     def step(self, action):
-        self._held.action = np.clip(np.asarray(action, dtype=float).reshape(-1), 0.0, 1.0)
+        """`action`: 18 excitations (0..1); None: the attached teacher drives (see balance_teacher)."""
+        if action is None and self._held.teacher is None:
+            raise ValueError("step(None) needs a teacher: call env.balance_teacher() first, or pass 18 excitations")
+        self._held.action = None if action is None else np.clip(np.asarray(action, dtype=float).reshape(-1), 0.0, 1.0)
         self._support()
         self.plant.step(self.substeps)
         self.t += self.cfg.control_dt
@@ -191,4 +252,6 @@ class PlantStage1Env(gym.Env):
         fallen = bool(self.plant.fallen)
         obs = np.nan_to_num(self.observation(), nan=0.0, posinf=0.0, neginf=0.0)
         info = {"terms": terms, "time_walked": self.steps * self.cfg.control_dt}
+        if self._held.teacher is not None:
+            info["teacher_action"] = self._held.label.copy()
         return obs, (0.0 if fallen else reward), fallen, self.steps >= self.max_steps, info

@@ -283,23 +283,25 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
               "joint_rmse_deg_per_joint": per_joint, "grf_vertical_corr": corr,
               "residual_support": float(residual_scale),
               "mean_reward_eq2": float(np.mean(R["reward"])) if len(R["reward"]) else 0.0,
-              "model": ("hil_sim.physics_plant.MujocoPlant (Hunt-Crossley feet, healthy, no orthosis)"
-                        if cfg.physics == "hil" else "training.sim_adapter stand-in (MuJoCo soft foot contact)"),
+              "model": getattr(env, "model_description", "training.sim_adapter stand-in (MuJoCo soft foot contact)"),
               "done_when": {"walks_10s": bool(walked >= 10.0 - 1e-9 and not fell),
                             "rmse_le_5deg": bool(np.nanmean(list(per_joint.values())) <= 5.0),
                             "grf_corr_ge_0_9": bool(corr >= 0.9), "no_residual": float(residual_scale) == 0.0},
               "gait_cycle": gait}
     if Path(policy_path).suffix == ".onnx" and plant_check_s > 0:
-        report["hil_plant_check"] = plant_check(policy_path, plant_check_s)
+        report["hil_plant_check"] = plant_check(policy_path, plant_check_s, path_points=cfg.path_points,
+                                                orthosis=bool(cfg.stage1_orthosis and cfg.physics == "hil"))
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True).replace("NaN", "null"))
     if len(ph):
         _plot_stage1(out, env, R, bw)
     return report
 
 
-def plant_check(policy_path: str | Path, duration_s: float = 2.0) -> dict:
-    """Driver (a) in the HIL physics (hil_sim MujocoPlant: Hunt-Crossley feet, healthy, no orthosis),
-    started on the reference state, no support: seconds before `plant.fallen`, wall time."""
+def plant_check(policy_path: str | Path, duration_s: float = 2.0, path_points: str = "joints",
+                orthosis: bool = False) -> dict:
+    """Driver (a) in the HIL physics (hil_sim MujocoPlant: Hunt-Crossley feet, healthy; `path_points`
+    "joints" or "kinematic"; `orthosis`: attached, actuator off), started on the reference state, no
+    support: seconds before `plant.fallen`, wall time."""
     import time
 
     from hil_sim.drivers import OnnxPolicyDriver
@@ -307,9 +309,10 @@ def plant_check(policy_path: str | Path, duration_s: float = 2.0) -> dict:
     from hil_sim.physics_plant import MujocoPlant
     from training.envs import shared_reference
 
-    variant = ModelVariant(weakness={}, orthosis=False)
-    drv = OnnxPolicyDriver(str(policy_path), reference=shared_reference(), model=build_model(variant))
-    plant = MujocoPlant(variant, driver=drv)
+    variant = ModelVariant(weakness={}, orthosis=bool(orthosis))
+    model = build_model(variant) if path_points == "joints" else MujocoPlant(variant, path_points=path_points).model
+    drv = OnnxPolicyDriver(str(policy_path), reference=shared_reference(), model=model)
+    plant = MujocoPlant(variant, driver=drv, path_points=path_points)
     drv.attach(plant)
     plant.reset()
     n = int(round(duration_s / plant.dt))
@@ -319,7 +322,9 @@ def plant_check(policy_path: str | Path, duration_s: float = 2.0) -> dict:
         plant.step(1)
         steps += 1
     k = steps
-    return {"plant": "hil_sim.physics_plant.MujocoPlant (healthy, no orthosis)", "duration_s": duration_s,
+    desc = f"hil_sim.physics_plant.MujocoPlant (healthy, {'orthosis, actuator off' if orthosis else 'no orthosis'}, " \
+           f"path points: {path_points})"
+    return {"plant": desc, "duration_s": duration_s,
             "seconds_before_fall": round(k * plant.dt, 4), "fell": bool(plant.fallen),
             "wall_s": round(time.perf_counter() - t0, 2)}
 

@@ -1,0 +1,105 @@
+"""Stage 1 BC from the BalanceDriver (issue 6 fast path): config keys honoured / rejected, the plant
+the env builds, the plant-loop teacher and its labels."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import yaml
+
+from training.config import ConfigError, EnvConfig, load_config
+
+CFG = "training/configs/stage1_bc_balance.yaml"
+
+
+def _write(tmp_path, **changes):
+    raw = yaml.safe_load(open(CFG))
+    for where, key, value in changes.values():
+        (raw[where] if where else raw)[key] = value
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    return p
+
+
+def test_config_keys_loaded():
+    cfg = load_config(CFG)
+    assert cfg.env.path_points == "kinematic"
+    assert cfg.env.stage1_orthosis is True
+    assert cfg.env.residual_scale == 0.0
+    assert cfg.bc["teacher"] == "balance"
+    base = load_config("training/configs/stage1_fast_hil.yaml")
+    assert base.env.path_points == "joints" and base.env.stage1_orthosis is False
+    assert base.bc.get("teacher", "tracking") == "tracking"
+
+
+@pytest.mark.parametrize("change, match", [
+    (("bc", "teacher", "cmc"), "bc.teacher"),
+    (("env", "stage1_orthosis", "yes"), "stage1_orthosis"),
+    (("env", "path_points", "slide"), "path_points"),
+    (("env", "physics", "standin"), "physics: hil"),
+])
+def test_bad_values_rejected(tmp_path, change, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(_write(tmp_path, a=change))
+
+
+def _env(**kw):
+    from training.envs_plant import PlantStage1Env
+
+    cfg = dataclasses.replace(load_config(CFG).env, random_init_phase=False, **kw)
+    return PlantStage1Env(cfg)
+
+
+def test_env_builds_the_configured_plant():
+    env = _env()
+    assert env.plant.path_points == "kinematic" and env.plant.has_orthosis
+    assert "orthosis attached, actuator off" in env.model_description
+    assert "kinematic" in env.model_description
+    plain = _env(path_points="joints", stage1_orthosis=False)
+    assert plain.plant.path_points == "joints" and not plain.plant.has_orthosis
+    assert plain.model.nv > env.model.nv          # slide-joint path points add dofs
+    assert env.observation_space.shape == (37,) and env.reset(seed=0)[0].shape == (37,)
+
+
+def test_step_none_needs_teacher():
+    env = _env()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="balance_teacher"):
+        env.step(None)
+
+
+def test_teacher_walks_and_follows_the_student():
+    env = _env()
+    tch = env.balance_teacher()
+    env.reset(seed=0)
+    for _ in range(200):                                   # 1 s driven by the teacher
+        _o, _r, term, _tr, info = env.step(None)
+        assert not term
+    a = info["teacher_action"]
+    assert a.shape == (18,) and np.all(a >= 0.0) and np.all(a <= 1.0)
+    assert tch.phase_machine.strikes >= 1
+    # the student drives (held excitations of the last label): the teacher is still called each period
+    t_before = tch.t_ref
+    labels = []
+    for _ in range(10):
+        _o, _r, term, _tr, info = env.step(a)
+        labels.append(info["teacher_action"])
+        if term:
+            break
+    assert tch.t_ref != t_before
+    assert not np.allclose(labels[0], labels[-1])          # fresh labels of the student's states
+
+
+def test_collect_balance_pairs():
+    from training.bc import collect_balance
+
+    env = _env(max_episode_s=0.2)
+    env.balance_teacher()
+    d = collect_balance(env, 60, seed=0)
+    assert d["obs"].shape == (60, 37) and d["act"].shape == (60, 18)
+    assert len(d["episode_s"]) >= 2                      # truncated at 0.2 s and reset
+    # teacher-driven from phase 0 each episode: the first label repeats after the reset
+    np.testing.assert_allclose(d["act"][0], d["act"][40], atol=1e-6)
+    assert EnvConfig().stage1_orthosis is False
