@@ -103,3 +103,27 @@ def test_collect_balance_pairs():
     # teacher-driven from phase 0 each episode: the first label repeats after the reset
     np.testing.assert_allclose(d["act"][0], d["act"][40], atol=1e-6)
     assert EnvConfig().stage1_orthosis is False
+
+
+def test_behaviour_clone_from_balance_teacher(tmp_path):
+    """bc.teacher: balance is honoured end to end: pairs from the plant-loop teacher, DAgger, best-round
+    selection on the student's phase-0 walk, teacher detached afterwards (SAC / eval run the student)."""
+    from training.bc import _behaviour_clone
+    from training.train import build_sac
+
+    cfg = load_config(CFG)
+    bc = dict(cfg.bc, steps=40, epochs=1, dagger_rounds=1, dagger_steps=20, select_best=True)
+    cfg = dataclasses.replace(cfg, bc=bc, run_dir=str(tmp_path), sac=dataclasses.replace(cfg.sac, net_arch=(8,),
+                              buffer_size=100), env=dataclasses.replace(cfg.env, max_episode_s=0.1))
+    from training.envs_plant import PlantStage1Env
+
+    env = PlantStage1Env(cfg.env)
+    model = build_sac(cfg, env)
+    info = _behaviour_clone(model, cfg, env)
+    assert info["teacher"] == "balance" and info["bc_pairs"] == 60
+    assert [r["round"] for r in info["rounds"]] == [0, 1]
+    walks = [r["student_walk_s"] for r in info["rounds"]]
+    assert all(0.0 < w <= 10.0 for w in walks)
+    assert info["selected_student_walk_s"] == max(walks)
+    assert env._held.teacher is None
+    assert env.cfg.max_episode_s == 0.1                   # student_walk_s restored the env config

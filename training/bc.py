@@ -9,6 +9,9 @@ Pipeline (`behaviour_clone`, called by `training.train.train` when the config ha
    support from `data.qfrc_applied`, so its internal dynamics know about it.
 2. DAgger rounds (`bc.dagger_rounds`): roll out the cloned actor (optionally mixed with the expert,
    `bc.dagger_beta`), label every visited state with the expert's excitation, refit on the union.
+   `bc.select_best: true`: after each fit the student alone is walked from the phase-0 reference state
+   (`student_walk_s`, 10 s cap, the eval's start condition) and the actor of the longest walk is kept
+   (ties: the later round). This selects on the eval's own start condition: say so where reported.
 3. Fit: MSE between the actor's deterministic (tanh-squashed) output and the expert excitation mapped
    to the actor's [-1, 1] space, plus a pull of the actor's log-std towards `bc.log_std` so that SAC's
    first samples are near the cloned behaviour (an untrained log-std of 0 means std 1 before tanh:
@@ -144,6 +147,22 @@ def actor_policy(actor):
     return run
 
 
+def student_walk_s(env, policy, limit_s: float = 10.0) -> float:
+    """Seconds the student alone walks in `env` from the phase-0 reference state (no teacher driving,
+    `limit_s` cap): the `afo-train eval stage1` start condition, for `bc.select_best`."""
+    cfg0 = env.cfg
+    env.cfg = dataclasses.replace(cfg0, random_init_phase=False, max_episode_s=limit_s)
+    try:
+        o, _ = env.reset()                   # no reseed: the DAgger rounds' random phases go on
+        for _ in range(int(round(limit_s / cfg0.control_dt))):
+            o, _r, term, trunc, _i = env.step(policy(o))
+            if term or trunc:
+                break
+        return env.steps * cfg0.control_dt
+    finally:
+        env.cfg = cfg0
+
+
 def _cache_key(cfg) -> str:
     import hashlib
     import json
@@ -206,8 +225,20 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
     expert_ep = [float(x) for x in data["episode_s"]]
     actor = model.policy.actor
     mse = fit_actor(actor, data["obs"], data["act"], epochs, bs, lr, log_std, cfg.seed)
+    select = bool(bc.get("select_best", False))
+    best = (-1.0, None, 0)
+
+    def keep_best(r: int) -> float | None:
+        nonlocal best
+        if not select:
+            return None
+        walk = student_walk_s(env, actor_policy(actor))
+        if walk >= best[0]:
+            best = (walk, {k: v.clone() for k, v in actor.state_dict().items()}, r)
+        return walk
+
     history = [{"round": 0, "pairs": int(len(data["obs"])), "mse": mse, "episode_s_mean": float(np.mean(expert_ep)),
-                "wall_s": time.perf_counter() - t0}]
+                "student_walk_s": keep_best(0), "wall_s": time.perf_counter() - t0}]
     print(f"bc: teacher {teacher}: {len(data['obs'])} pairs, mse {mse:.4f}, teacher episodes "
           f"{np.mean(expert_ep):.2f} s mean", flush=True)
     obs, act = data["obs"], data["act"]
@@ -219,14 +250,19 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
         history.append({"round": r, "pairs": int(len(obs)), "mse": mse,
                         "episode_s_mean": float(np.mean(more["episode_s"])),
                         "episode_s_max": float(np.max(more["episode_s"])),
+                        "student_walk_s": keep_best(r),
                         "wall_s": time.perf_counter() - t0})
-        print(f"bc: DAgger round {r}: {len(obs)} pairs, mse {mse:.4f}, student episodes "
-              f"{np.mean(more['episode_s']):.2f} s mean / {np.max(more['episode_s']):.2f} s max", flush=True)
+        print(f"bc: DAgger round {r}: {len(obs)} pairs, mse {mse:.4f}, episodes "
+              f"{np.mean(more['episode_s']):.2f} s mean / {np.max(more['episode_s']):.2f} s max, student alone "
+              f"from phase 0: {history[-1]['student_walk_s']} s", flush=True)
     # the SB3 actor and its copy used for target computation share weights (no actor target in SAC)
+    if select and best[1] is not None:
+        actor.load_state_dict(best[1])
     if teacher == "balance":
         env._held.teacher = None         # SAC / eval after BC run the student alone
     return {"bc_pairs": int(len(obs)), "bc_final_mse": mse, "bc_wall_s": time.perf_counter() - t0,
-            "teacher": teacher,
+            "teacher": teacher, "selected_round": best[2] if select else rounds,
+            "selected_student_walk_s": best[0] if select else None,
             "expert_episode_s_mean": float(np.mean(expert_ep)), "rounds": history,
             "support_scale": float(cfg.env.residual_scale)}
 

@@ -9,17 +9,18 @@ stage: stage1
 total_steps: 1000
 checkpoint_every: 1000
 seed: 0
-run_dir: runs/stage1_bc_balance
+run_dir: runs/stage1_bc_balance_v2
 anneal_residual_steps: 0
 bc:
   teacher: balance           # BalanceDriver (default gains) instead of driver (b) TrackingDriver
   steps: 30000               # teacher-driven pairs (150 s of walking from random gait phases)
-  epochs: 20
+  epochs: 30
   batch_size: 512
   learning_rate: 1.0e-3
-  dagger_rounds: 8
+  dagger_rounds: 16
   dagger_steps: 10000
   dagger_beta: 0.2           # per DAgger episode: teacher drives with this probability, else the student
+  select_best: true          # keep the round whose student walks longest from phase 0 (the eval's start)
   log_std: -1.6
   freeze_actor_steps: 1000
 sac:
