@@ -113,11 +113,14 @@ def collect_balance(env, steps: int, policy=None, beta: float = 1.0,
 
 
 def fit_actor(actor, obs: np.ndarray, act: np.ndarray, epochs: int, batch_size: int, lr: float,
-              log_std: float | None, seed: int = 0) -> float:
-    """Supervised fit of an SB3 SAC actor; returns the final epoch's mean action MSE ([-1, 1] space)."""
+              log_std: float | None, seed: int = 0, weight_decay: float = 0.0) -> float:
+    """Supervised fit of an SB3 SAC actor; returns the final epoch's mean action MSE ([-1, 1] space).
+    `weight_decay` > 0: AdamW's decoupled decay (bc.weight_decay; keeps weights small, which keeps the
+    float32 ONNX export within afo-export verify's 1e-5 ORT-vs-onnx.reference tolerance), else Adam."""
     x = torch.as_tensor(obs, dtype=torch.float32)
     y = torch.as_tensor(np.clip(2.0 * act - 1.0, -TARGET_CLIP, TARGET_CLIP), dtype=torch.float32)
-    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    opt = (torch.optim.AdamW(actor.parameters(), lr=lr, weight_decay=weight_decay) if weight_decay > 0
+           else torch.optim.Adam(actor.parameters(), lr=lr))
     g = torch.Generator().manual_seed(seed)
     last = float("nan")
     for _ in range(epochs):
@@ -224,7 +227,8 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
     data = gather(steps, seed=cfg.seed)
     expert_ep = [float(x) for x in data["episode_s"]]
     actor = model.policy.actor
-    mse = fit_actor(actor, data["obs"], data["act"], epochs, bs, lr, log_std, cfg.seed)
+    wd = float(bc.get("weight_decay", 0.0))
+    mse = fit_actor(actor, data["obs"], data["act"], epochs, bs, lr, log_std, cfg.seed, wd)
     select = bool(bc.get("select_best", False))
     best = (-1.0, None, 0)
 
@@ -246,7 +250,7 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
         more = gather(dagger_steps, policy=actor_policy(actor), beta=beta)
         obs = np.concatenate([obs, more["obs"]])
         act = np.concatenate([act, more["act"]])
-        mse = fit_actor(actor, obs, act, max(1, epochs // 2), bs, lr, log_std, cfg.seed + r)
+        mse = fit_actor(actor, obs, act, max(1, epochs // 2), bs, lr, log_std, cfg.seed + r, wd)
         history.append({"round": r, "pairs": int(len(obs)), "mse": mse,
                         "episode_s_mean": float(np.mean(more["episode_s"])),
                         "episode_s_max": float(np.max(more["episode_s"])),

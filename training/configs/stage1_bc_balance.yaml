@@ -5,6 +5,7 @@
 # student), and labels each state with its excitations (training/bc.py collect_balance).
 # SAC fine-tuning is not used here: total_steps == learning_starts, so SAC takes no gradient step and the
 # saved checkpoint's actor is the cloned one (frozen anyway by freeze_actor_steps).
+# (bc.weight_decay: 0.01 was tried, runs/stage1_bc_balance_v3: walks 10 s too, export parity no better.)
 stage: stage1
 total_steps: 1000
 checkpoint_every: 1000
