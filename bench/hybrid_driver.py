@@ -37,6 +37,7 @@ import numpy as np
 from hil_sim.hybrid_driver import GAINS_YAML, AnkleMuscleDriver, default_ankle_gains
 from hil_sim.model import ModelVariant
 from hil_sim.physics_plant import MujocoPlant
+from hil_sim.plant import PATH_POINT_MODES
 
 SEVERITIES = (0.0, 75.0, 87.5, 93.75)
 SETTLE_S = 0.5
@@ -110,7 +111,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--quick", action="store_true", help="3 s per run")
-    ap.add_argument("--path-points", choices=("kinematic", "joints"), default="kinematic",
+    ap.add_argument("--path-points", choices=PATH_POINT_MODES, default="kinematic",
                     help="plant's moving muscle path points (default kinematic, as the demo's default_hil.yaml)")
     args = ap.parse_args(argv)
     dur = 3.0 if args.quick else args.duration

@@ -27,7 +27,14 @@ import yaml
 from hil_sim.faults import FaultInjector, FaultSpec, load_fault_script
 from hil_sim.mcu import McuConfig, McuEmulator
 from hil_sim.pacing import Lockstep, RealtimeMcu, SimClock
-from hil_sim.plant import ActuatorParams, GaitTable, PlaybackParams, ReferencePlaybackPlant, load_gait_table
+from hil_sim.plant import (
+    PATH_POINT_MODES,
+    ActuatorParams,
+    GaitTable,
+    PlaybackParams,
+    ReferencePlaybackPlant,
+    load_gait_table,
+)
 from hil_sim.sensor_models import SensorModels, SensorSuite
 from hil_sim.transport import RemoteCanServer, TransportConfig, device_bus_dict, open_bus
 
@@ -192,8 +199,6 @@ def probe_plant(plant, seed: int, probe_s: float = 1.0) -> str | None:
 
 #: human drivers of the MuJoCo plant (`plant.driver` in the HIL config)
 PLANT_DRIVERS = ("spring", "ankle_muscle")
-#: moving muscle path points of the MuJoCo plant (`plant.path_points`; MujocoPlant's `path_points` argument)
-PATH_POINT_MODES = ("kinematic", "joints")
 
 
 def _construct_mujoco(cls, severity_pct: float, hil: HilConfig):

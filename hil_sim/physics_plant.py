@@ -36,7 +36,7 @@ from hil_sim.actuator import PneumaticActuator, PneumaticParams
 from hil_sim.contact import HuntCrossleyParams, hertz_depth_for_load
 from hil_sim.model import FOOT_SPHERES, MUSCLES, ModelVariant, build_model, neutral_qpos
 from hil_sim.orthosis import EFM_PARAMS, OrthosisGeometry, cuff_efm
-from hil_sim.plant import SensorTruth
+from hil_sim.plant import PATH_POINT_MODES, SensorTruth
 
 GRAVITY = 9.81
 
@@ -191,7 +191,8 @@ class MujocoPlant:
 
             self.model, self._pp = reduced_model(self.variant)
         else:
-            raise ValueError(f"path_points must be 'joints' (default) or 'kinematic', got {path_points!r}")
+            raise ValueError(f"path_points must be one of {PATH_POINT_MODES} ('joints' is the default), "
+                             f"got {path_points!r}")
         self.path_points = path_points
         self.data = mujoco.MjData(self.model)
         m, d = self.model, self.data

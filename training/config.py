@@ -10,6 +10,8 @@ from typing import Any
 
 import yaml
 
+from hil_sim.plant import PATH_POINT_MODES
+
 
 class ConfigError(ValueError):
     """A training YAML is missing, has an unknown key or a value out of range."""
@@ -128,8 +130,8 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError("delays must be >= 0 s")
     if e.physics not in ("standin", "hil"):
         raise ConfigError(f"env.physics must be 'standin' or 'hil', got {e.physics!r}")
-    if e.path_points not in ("joints", "kinematic"):
-        raise ConfigError(f"env.path_points must be 'joints' or 'kinematic' (hil_sim.path_points), got {e.path_points!r}")
+    if e.path_points not in PATH_POINT_MODES:
+        raise ConfigError(f"env.path_points must be one of {PATH_POINT_MODES} (hil_sim.path_points), got {e.path_points!r}")
     if not isinstance(e.stage1_orthosis, bool):
         raise ConfigError(f"env.stage1_orthosis must be true or false, got {e.stage1_orthosis!r}")
     if e.stage1_orthosis and e.physics != "hil":
