@@ -283,6 +283,22 @@ def check_calibration_file(path: str | Path) -> Path:
 TRUTH_CHANNELS = {"orthosis_angle": "rad", "grf_r_vertical": "BW"}
 
 
+def read_observations(log_path: Path, t0_ns: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The device's ``/observation`` topic of an MCAP log: times (s since ``t0_ns`` on the device clock)
+    and the values per observation name (null -> NaN). Empty arrays and {} when there is none."""
+    from device.logging.reader import read_log
+
+    ts, rows, names = [], [], None
+    for _topic, _t, m in read_log(log_path, topics={"/observation"}):
+        names = names or list(m["names"])
+        ts.append((m["t_mono"] - t0_ns) * 1e-9)
+        rows.append([np.nan if v is None else v for v in m["values"]])
+    if not rows:
+        return np.zeros(0), {}
+    vals = np.asarray(rows, dtype=float)
+    return np.asarray(ts), {n: vals[:, i] for i, n in enumerate(names)}
+
+
 def observation_error(log_path: Path, trace: dict[str, np.ndarray], t0_ns: int, settle_s: float = 1.0) -> dict:
     """RMS error of the device's logged observations against the simulator's truth at the same instant.
 
@@ -292,24 +308,16 @@ def observation_error(log_path: Path, trace: dict[str, np.ndarray], t0_ns: int, 
     the encoder and the insole show here; the filtered velocities and the derived channels are left out.
     Returns {channel: rms, ..., "samples": n}; an empty dict when the log has no observations.
     """
-    from device.logging.reader import read_log
-
-    ts, rows, names = [], [], None
-    for _topic, _t, m in read_log(log_path, topics={"/observation"}):
-        names = names or list(m["names"])
-        ts.append((m["t_mono"] - t0_ns) * 1e-9)
-        rows.append([np.nan if v is None else v for v in m["values"]])
-    if not rows or trace["t"].size < 2:
+    t, obs_by_name = read_observations(log_path, t0_ns)
+    if not obs_by_name or trace["t"].size < 2:
         return {}
-    t = np.asarray(ts)
-    vals = np.asarray(rows, dtype=float)
     keep = (t > settle_s) & (t <= trace["t"][-1])
     truth = {"orthosis_angle": trace["orthosis_angle"], "grf_r_vertical": trace["grf_r_v"] / trace["body_weight"]}
     out: dict = {}
     for name in TRUTH_CHANNELS:
-        if name not in names:
+        if name not in obs_by_name:
             continue
-        obs = vals[keep, names.index(name)]
+        obs = obs_by_name[name][keep]
         ref = np.interp(t[keep], trace["t"], truth[name])
         out[name] = float(np.sqrt(np.nanmean((obs - ref) ** 2))) if obs.size else float("nan")
     out["samples"] = int(keep.sum())

@@ -40,15 +40,9 @@ SIM_CLOCK_START_NS = SimClock().start_ns   # lockstep: device time (ns) = this +
 
 def _observations(log: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The device's /observation topic: sim time (s) and values per observation name."""
-    from device.logging import read_log
+    from hil_sim.demo import read_observations
 
-    ts, rows, names = [], [], None
-    for _topic, _t, m in read_log(log, topics={"/observation"}):
-        names = names or m["names"]
-        ts.append((m["t_mono"] - SIM_CLOCK_START_NS) * 1e-9)
-        rows.append([np.nan if v is None else v for v in m["values"]])
-    vals = np.asarray(rows, dtype=float)
-    return np.asarray(ts), {n: vals[:, i] for i, n in enumerate(names)}
+    return read_observations(log, SIM_CLOCK_START_NS)
 
 
 def _truth(trace: dict[str, np.ndarray], table, strap_compliance: float) -> dict[str, np.ndarray]:
