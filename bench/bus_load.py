@@ -2,16 +2,22 @@
 
 The real controller (shipped config, its own paced `run()` at 500 Hz, MCAP logging on) against the
 HIL MCU emulator in real time (1 kHz, 5 sensor frames per sample + MCU_STATUS: about 5.1 k own
-frames/s) on a python-can virtual bus, while `hil_sim.faults.ForeignTraffic` floods the bus with
-frames of other nodes (ids outside the CAN contract, 20 % of them 29-bit) at `--flood-hz`. A
-baseline phase without the flood runs first in the same process, as this machine's reference.
+frames/s), while `hil_sim.faults.ForeignTraffic` floods the bus with frames of other nodes (ids
+outside the CAN contract, 20 % of them 29-bit) at `--flood-hz`. A baseline phase without the flood
+runs first, as this machine's reference.
+
+Default: every node in its own process, as on a real bus: the controller in this process (its loop
+thread and its log writer, nothing else), the MCU emulator (`--role mcu`) and the flooder
+(`--role flood`) in child processes of `python -m bench.bus_load`, on the `afo-local` bus
+(`device.localbus`: unix-domain sockets, nothing on the network). `--in-process`: the earlier set-up,
+MCU thread, flood thread and controller in one interpreter on a python-can virtual bus.
 
 Per phase: achieved control rate, period error and compute latency percentiles, overruns and missed
 deadlines, safety state; frames: own frames the MCU sent vs own frames the controller took in (after
 the MCU and the flood stop, the controller runs on `--drain-s` to take in what is still queued),
 foreign frames sent vs rejected by the controller (never decoded; the first 100 per second are logged,
 the rest counted), and /can/rx messages in the MCAP log (read back with the mcap library) vs frames
-received. Last line: one JSON object.
+received; the load average (1 min) before and after. Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -19,12 +25,216 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import subprocess
 import sys
 import tempfile
 import threading
 import time
 import uuid
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:  # pragma: no cover
+        return []
+
+
+def _set_fifo(prio: int) -> str:
+    """This thread (and the threads it starts later) under SCHED_FIFO `prio`; a note of the outcome."""
+    if prio <= 0:
+        return "normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        return f"SCHED_FIFO {prio}"
+    except (OSError, AttributeError) as exc:
+        return f"SCHED_FIFO {prio} not permitted ({exc})"
+
+
+class _BatchingBus:
+    """The MCU's bus with the frames of one tick sent in one write (`flush`, after each tick), as a
+    real MCU puts a whole sample on the bus back to back."""
+
+    def __init__(self, bus) -> None:
+        self.bus, self._out = bus, []
+
+    def send(self, msg, timeout=None) -> None:
+        self._out.append(msg)
+
+    def recv(self, timeout=None):
+        return self.bus.recv(timeout)
+
+    def flush(self, *_args) -> None:
+        if self._out:
+            out, self._out = self._out, []
+            self.bus.send_many(out)
+
+
+def role_main(a: argparse.Namespace) -> int:
+    """A child node: `mcu` (HIL MCU emulator in real time, playback plant) or `flood`
+    (`ForeignTraffic`). Prints READY once on the bus, starts on a line on stdin, runs `--duration` s,
+    prints one JSON line with its counts."""
+    from device.localbus import LocalCanBus
+    from device.protocol import load_contract
+    from hil_sim.faults import FaultInjector, ForeignTraffic
+
+    note = _set_fifo(a.fifo)
+    codec = load_contract()
+    if a.role == "mcu":
+        from hil_sim.demo import load_hil_config, make_plant
+        from hil_sim.mcu import McuEmulator
+        from hil_sim.pacing import RealtimeMcu
+        from hil_sim.sensor_models import SensorSuite
+
+        hil = load_hil_config()
+        bus = LocalCanBus(a.channel)
+        batching = _BatchingBus(bus)
+        plant, _ = make_plant("playback", hil, 87.5, hil.seed)
+        mcu = McuEmulator(batching, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, FaultInjector([]),
+                          contract=codec)
+        rt = RealtimeMcu(plant, mcu, hil.mcu.rate_hz, on_tick=batching.flush)
+        print("READY", flush=True)
+        sys.stdin.readline()
+        rt.start(a.duration)
+        rt.join(a.duration + 30)
+        rt.stop()
+        stopped = time.monotonic_ns()  # CLOCK_MONOTONIC: the same clock in every process
+        batching.flush()
+        res = {"role": "mcu", "frames_sent": mcu.stats.frames_sent, "frames_received": mcu.stats.frames_received,
+               "commands_applied": mcu.stats.commands_applied, "watchdog_trips": mcu.stats.watchdog_trips,
+               "achieved_hz": rt.stats.achieved_rate_hz, "missed": rt.stats.missed, "ticks": rt.stats.ticks,
+               "tx_dropped": bus.tx_dropped, "error": None if rt.error is None else repr(rt.error),
+               "stopped_monotonic_ns": stopped,
+               "sched": note, "pid": os.getpid()}
+    else:
+        bus = LocalCanBus(a.channel, receive=False)
+        flood = ForeignTraffic(bus, a.flood_hz, [f.frame_id for f in codec.frames])
+        print("READY", flush=True)
+        sys.stdin.readline()
+        flood.start()
+        time.sleep(a.duration)
+        flood.stop()
+        res = {"role": "flood", "sent": flood.sent, "errors": flood.errors, "wall_s": flood.wall_s,
+               "tx_dropped": bus.tx_dropped, "sched": note, "pid": os.getpid()}
+    bus.shutdown()
+    print(json.dumps(res), flush=True)
+    return 0
+
+
+def _spawn(role: str, channel: str, duration_s: float, fifo: int, flood_hz: float = 0.0) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "bench.bus_load", "--role", role, "--channel", channel,
+           "--duration", str(duration_s), "--child-fifo", str(fifo), "--flood-hz", str(flood_hz)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    if line.strip() != "READY":
+        proc.kill()
+        raise RuntimeError(f"bench.bus_load --role {role} did not start (got {line!r}); see its stderr")
+    return proc
+
+
+def _child_result(proc: subprocess.Popen, timeout_s: float) -> dict:
+    try:
+        out, _ = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    lines = [ln for ln in (out or "").splitlines() if ln.startswith("{")]
+    if not lines:
+        raise RuntimeError(f"a bus_load child exited with {proc.returncode} without a result")
+    return json.loads(lines[-1])
+
+
+def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
+                    switch_interval_us: float | None = None) -> dict:
+    """One phase with the MCU emulator and the flooder in their own processes on the `afo-local` bus."""
+    from device.logging import open_run_logger
+    from device.loop import build_controller
+    from hil_sim.demo import _peek_device_config, count_mcap, load_device_config, resolve_policy
+    from hil_sim.transport import TransportConfig, device_bus_dict
+
+    channel = f"busload-{uuid.uuid4().hex[:8]}"
+    transport = TransportConfig(kind="local", channel=channel)
+    policy, _ = resolve_policy(None, _peek_device_config())     # the shipped policy, as the config pins it
+    cfg = load_device_config(device_bus_dict(transport, None), policy, out)
+    if fifo > 0:  # the controller thread under SCHED_FIFO (its config's realtime measure)
+        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, sched_fifo_priority=fifo))
+    if switch_interval_us is not None:
+        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, switch_interval_us=switch_interval_us))
+    log_path = out / f"{name}.mcap"
+    logger = open_run_logger(log_path)
+    ctl = build_controller(cfg, logger=logger)   # listens on the local bus before the others join
+    box: dict = {}
+    load_before = _load()
+    # the emulated MCU and the other nodes are separate hardware: under FIFO keep them off the load too
+    mcu_proc = _spawn("mcu", channel, duration_s, fifo - 1 if fifo > 0 else 0)
+    flood_proc = _spawn("flood", channel, duration_s, fifo - 2 if fifo > 2 else (1 if fifo > 0 else 0), flood_hz) \
+        if flood_hz > 0 else None
+
+    def controller() -> None:
+        box["summary"] = ctl.run()
+
+    th = threading.Thread(target=controller, name="device-loop", daemon=True)
+    t0 = time.perf_counter()
+    th.start()
+    time.sleep(0.2)  # the loop's first periods read the newcomers' HELLO records
+    for p in (mcu_proc, flood_proc):
+        if p is not None:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+    mcu = _child_result(mcu_proc, duration_s + 60)
+    flood = _child_result(flood_proc, 60) if flood_proc is not None else None
+    mcu_stopped_ns = mcu["stopped_monotonic_ns"]  # faults after this are the end of the phase (no MCU), not load
+    last, quiet_since, t_stop = -1, time.perf_counter(), time.perf_counter()
+    while time.perf_counter() - quiet_since < drain_s and time.perf_counter() - t_stop < 30:
+        n = ctl.frames_received
+        if n != last:
+            last, quiet_since = n, time.perf_counter()
+        time.sleep(0.02)
+    ctl.request_stop()
+    th.join(30)
+    wall = time.perf_counter() - t0
+    load_after = _load()
+    summary = ctl.finish()
+    ctl.bus.shutdown()
+    tm = summary.timing.as_dict() if summary.timing else {}
+    logged = count_mcap(log_path).get("/can/rx", 0)
+    own_received = summary.frames_received - ctl.foreign_frames
+    flood_sent = flood["sent"] if flood else 0
+    return {
+        "phase": name, "mode": "processes (afo-local bus)", "duration_s": duration_s, "wall_s": wall,
+        "load_avg_1min_before_after": [load_before[:1], load_after[:1]],
+        "flood_hz_target": flood_hz,
+        "flood_sent": flood_sent,
+        "flood_hz_achieved": (flood_sent / flood["wall_s"]) if flood and flood["wall_s"] else 0.0,
+        "flood_tx_dropped": flood["tx_dropped"] if flood else 0,
+        "bus_frames_per_s": (flood_sent + mcu["frames_sent"]) / duration_s,
+        "mcu": mcu, "flood": flood,
+        "mcu_frames_sent": mcu["frames_sent"],
+        "mcu_achieved_hz": mcu["achieved_hz"], "mcu_missed": mcu["missed"],
+        "own_frames_received": own_received,
+        "own_frames_lost": mcu["frames_sent"] - own_received,
+        "foreign_rejected": ctl.foreign_frames,
+        "foreign_unaccounted": flood_sent - ctl.foreign_frames,
+        "e2e_errors": summary.e2e_errors,
+        "frames_received": summary.frames_received, "frames_logged_mcap": logged,
+        "foreign_logged": ctl.foreign_frames - ctl.foreign_unlogged, "foreign_unlogged": ctl.foreign_unlogged,
+        "log_dropped": summary.frames_received - ctl.foreign_unlogged - summary.frames_logged,
+        "control_cycles": len(ctl.stats.compute_us),
+        "control_rate_hz": len(ctl.stats.compute_us) / wall,
+        "control_rate_target_hz": cfg.rate_hz,
+        "timing": tm,
+        "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
+        "faults_while_mcu_ran": sum(1 for t in ctl.safety.transitions
+                                    if t.to_state.name == "FAULT" and t.t_ns < mcu_stopped_ns),
+        "sched_fifo": fifo, "realtime_notes": summary.realtime_notes,
+        "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (config)",
+        "transitions": [(round((t.t_ns - ctl.safety.transitions[0].t_ns) * 1e-9, 3), t.to_state.name, t.reason)
+                        for t in ctl.safety.transitions][:12],
+    }
 
 
 def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
@@ -106,7 +316,7 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     logged = count_mcap(log_path).get("/can/rx", 0)
     own_received = summary.frames_received - ctl.foreign_frames
     res = {
-        "phase": name, "duration_s": duration_s, "wall_s": wall,
+        "phase": name, "mode": "in-process (virtual bus)", "duration_s": duration_s, "wall_s": wall,
         "flood_hz_target": flood_hz,
         "flood_sent": flood.sent if flood else 0,
         "flood_hz_achieved": (flood.sent / flood.wall_s) if flood and flood.wall_s else 0.0,
@@ -130,7 +340,8 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
                                     if t.to_state.name == "FAULT" and t.t_ns < mcu_stopped_ns),
         "sched_fifo": fifo, "realtime_notes": summary.realtime_notes + notes,
         "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (config)",
-        "transitions": [(round((t.t_ns - ctl.safety.transitions[0].t_ns) * 1e-9, 3), t.to_state.name, t.reason)
+        "transitions_t0": "the controller's first period",
+        "transitions": [(round((t.t_ns - ctl._pacer.start_ns) * 1e-9, 3), t.to_state.name, t.reason)
                         for t in ctl.safety.transitions][:12],
     }
     return res
@@ -149,17 +360,27 @@ def main(argv: list[str] | None = None) -> int:
                          "0: the shipped config (normal scheduling)")
     ap.add_argument("--switch-interval-us", type=float, default=None,
                     help="realtime.switch_interval_us (GIL hand-over) instead of the shipped config's")
+    ap.add_argument("--in-process", action="store_true",
+                    help="the earlier set-up: MCU and flood as threads of this process on a virtual bus")
+    ap.add_argument("--role", choices=("mcu", "flood"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--channel", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-fifo", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.role is not None:
+        a.fifo = a.child_fifo
+        return role_main(a)
+    run_phase = phase if a.in_process else phase_processes
     with tempfile.TemporaryDirectory() as td:
         out = Path(a.out) if a.out else Path(td)
         out.mkdir(parents=True, exist_ok=True)
         phases = []
         if a.baseline > 0:
-            phases.append(phase("baseline", a.baseline, 0.0, a.drain_s, out, a.sched_fifo, a.switch_interval_us))
+            phases.append(run_phase("baseline", a.baseline, 0.0, a.drain_s, out, a.sched_fifo, a.switch_interval_us))
             print(f"bus_load: baseline: {json.dumps(phases[-1])}", file=sys.stderr, flush=True)
-        phases.append(phase("flood", a.duration, a.flood_hz, a.drain_s, out, a.sched_fifo, a.switch_interval_us))
+        phases.append(run_phase("flood", a.duration, a.flood_hz, a.drain_s, out, a.sched_fifo, a.switch_interval_us))
     fl = phases[-1]
     res = {"bench": "bus_load", "flood_hz": a.flood_hz, "duration_s": a.duration, "sched_fifo": a.sched_fifo,
+           "mode": "in-process (virtual bus)" if a.in_process else "processes (afo-local bus)",
            "phases": phases,
            "ok": {"bus_ge_4000_fps_for_60s": fl["flood_hz_achieved"] >= 4000 and a.duration >= 60,
                   "no_own_frames_lost": fl["own_frames_lost"] == 0,

@@ -7,7 +7,8 @@ lock: about 0.05 us per frame instead of ~3 us per `recv(timeout=0)` plus ~5 us 
 `recv` that raises and catches `queue.Empty`. Software filters (`can_filters`) are applied as
 `BusABC.recv` would. Any other interface, or a subclass that overrides receiving, gets the portable
 loop of `recv(timeout=0)` calls (on SocketCAN each is one non-blocking read of the kernel socket).
-Errors (`can.CanError`, `OSError`) propagate to the caller, which treats them as bus errors; an
+The `afo-local` bus between processes (`device.localbus`) has a drain of its own: one `recv` per
+connection per call. Errors (`can.CanError`, `OSError`) propagate to the caller, which treats them as bus errors; an
 error after some frames were already taken carries them (`exc.frames`), so none is lost.
 
 `make_send(bus)` returns ``send(msg)`` (non-blocking): `bus.send(msg, timeout=0)`, except for an
@@ -89,7 +90,12 @@ def _virtual_fast(bus: can.BusABC) -> Drain | None:
 
 
 def make_drain(bus: can.BusABC) -> Drain:
-    """``drain(max_frames) -> list[can.Message]`` for `bus` (see the module docstring)."""
+    """``drain(max_frames) -> list[can.Message]`` for `bus` (see the module docstring); for the
+    `device.localbus` bus its own `drain` (`RxFrame` tuples with the same attributes)."""
+    from device.localbus import LocalCanBus
+
+    if isinstance(bus, LocalCanBus):
+        return bus.drain
     return _virtual_fast(bus) or _recv_loop(bus)
 
 

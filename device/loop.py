@@ -901,9 +901,15 @@ def load_policy_for(config: DeviceConfig) -> Any:
 
 
 def open_bus(config: DeviceConfig) -> can.BusABC:
-    """`can.Bus(**config.bus.bus_kwargs())`; any python-can interface is configuration only."""
+    """`can.Bus(**config.bus.bus_kwargs())`; any python-can interface is configuration only, and
+    ``interface: afo-local`` is the loopback bus between processes of this machine (`device.localbus`)."""
     kwargs = config.bus.bus_kwargs()
     try:
+        if kwargs.get("interface") == "afo-local":
+            from device.localbus import LocalCanBus
+
+            local = {k: v for k, v in kwargs.items() if k not in ("interface", "bitrate")}
+            return LocalCanBus(**local)
         return can.Bus(**kwargs)
     except Exception as exc:  # noqa: BLE001 - interfaces raise many types
         raise SetupError(
