@@ -476,8 +476,16 @@ class ForeignTraffic:
                                     is_extended_id=ext, data=bytes(rng.randrange(256) for _ in range(8))))
         t0 = time.perf_counter()
         k = 0
+        send_many = getattr(self.bus, "send_many", None)  # device.localbus: what is due in one write
         while not self._stop.is_set():
             due = int((time.perf_counter() - t0) * self.rate_hz)
+            if send_many is not None and k < due:
+                try:
+                    send_many([msgs[i & 255] for i in range(k, due)])
+                    self.sent += due - k
+                except Exception:  # noqa: BLE001 - counted; a flood must not stop on one error
+                    self.errors += due - k
+                k = due
             while k < due:
                 try:
                     self.bus.send(msgs[k & 255])

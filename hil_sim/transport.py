@@ -5,6 +5,9 @@
 - `remote`: a `can_remote` server (python-can-remote) serving a virtual channel, bound to 127.0.0.1
   only, started and stopped by `RemoteCanServer`. Both sides connect with `interface: remote`,
   `channel: ws://127.0.0.1:PORT/`.
+- `local`: `device.localbus` (``interface: afo-local``), unix-domain sockets between processes of this
+  machine, no server process and nothing on the network; `channel` names the bus. For load and
+  real-time tests with the MCU emulator and other nodes in their own processes.
 - `real`: any python-can interface (socketcan `can0`, `pcan`, `slcan`, ...), so the simulator can sit
   on a second PC as real HIL.
 """
@@ -24,7 +27,7 @@ from typing import Any
 
 import can
 
-TRANSPORTS = ("virtual", "remote", "real")
+TRANSPORTS = ("virtual", "remote", "local", "real")
 
 
 class TransportError(RuntimeError):
@@ -92,6 +95,10 @@ def open_bus(cfg: TransportConfig, url: str | None = None) -> can.BusABC:
             if cfg.port == 0 and url is None:
                 raise TransportError("remote bus needs a port (or a running RemoteCanServer's url)")
             return can.Bus(interface="remote", channel=url or remote_url(cfg.host, cfg.port))
+        if cfg.kind == "local":
+            from device.localbus import LocalCanBus
+
+            return LocalCanBus(cfg.channel, **cfg.kwargs)
         kwargs = dict(cfg.kwargs)
         if cfg.bitrate is not None:
             kwargs["bitrate"] = cfg.bitrate
@@ -109,6 +116,8 @@ def device_bus_dict(cfg: TransportConfig, url: str | None = None) -> dict[str, A
         return {"interface": "virtual", "channel": cfg.channel}
     if cfg.kind == "remote":
         return {"interface": "remote", "channel": url or remote_url(cfg.host, cfg.port)}
+    if cfg.kind == "local":
+        return {"interface": "afo-local", "channel": cfg.channel}
     out: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel}
     if cfg.bitrate is not None:
         out["bitrate"] = cfg.bitrate
