@@ -24,6 +24,7 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
+from hil_sim.path_points import forward_with_path_points
 from hil_sim.reference import COORDINATES, MUSCLES, ReferenceGait
 
 PELVIS_DOFS = ("pelvis_tx", "pelvis_ty", "pelvis_tilt")
@@ -156,22 +157,34 @@ def healthy_internal_model(plant_model: mujoco.MjModel, timestep: float | None =
     """The driver's internal model for a `hil_sim.model` plant: the same scaled human, healthy, no
     orthosis, with MuJoCo constraint contacts at the plant's foot spheres (so that the linearised
     dynamics the tracking controller uses knows that a loaded foot pushes the body up).
-    Muscle length ranges are copied from the plant."""
+    Muscle length ranges are copied from the plant. The moving muscle path points follow the plant's:
+    for a kinematic-path-point plant (`MujocoPlant(path_points="kinematic")`, the default) the internal
+    model is the reduced one too (`hil_sim.path_points.reduced_model`; its `PathPointMap` is found by
+    `hil_sim.path_points.path_point_map`), else the full model with the slide joints."""
+    from hil_sim import path_points as pp_mod
     from hil_sim.model import ModelVariant, build_spec
 
     dt = float(timestep or plant_model.opt.timestep)
-    spec = build_spec(ModelVariant(weakness={}, orthosis=False, timestep=dt))
-    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-    floor = spec.geom("ground-plane")
-    floor.contype, floor.conaffinity = 1, 1
-    for g in spec.geoms:
-        if g.name.startswith(sphere_prefix):
-            g.contype, g.conaffinity = 1, 0
-            g.friction = [0.8, 0.005, 0.0001]
-            g.solref = [max(0.01, 2 * dt), 1.0]
-    for e in spec.equalities:
-        e.solref = [2 * dt, 1.0]
-    im = spec.compile()
+    variant = ModelVariant(weakness={}, orthosis=False, timestep=dt)
+
+    def edit(spec) -> None:
+        spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        floor = spec.geom("ground-plane")
+        floor.contype, floor.conaffinity = 1, 1
+        for g in spec.geoms:
+            if g.name.startswith(sphere_prefix):
+                g.contype, g.conaffinity = 1, 0
+                g.friction = [0.8, 0.005, 0.0001]
+                g.solref = [max(0.01, 2 * dt), 1.0]
+        for e in spec.equalities:
+            e.solref = [2 * dt, 1.0]
+
+    if pp_mod.is_reduced(plant_model):
+        im, _pp = pp_mod.reduced_model(variant, spec_edit=edit)
+    else:
+        spec = build_spec(variant)
+        edit(spec)
+        im = spec.compile()
     for n in MUSCLES:
         im.actuator_lengthrange[im.actuator(n).id] = plant_model.actuator_lengthrange[plant_model.actuator(n).id]
     return im
@@ -249,6 +262,14 @@ class TrackingDriver:
         self._icoords = CoordinateMap(im) if internal_model is not None else self.coords
         if self._icoords.names != self.coords.names:
             raise ValueError(f"internal model coordinates {self._icoords.names} differ from the plant's {self.coords.names}")
+        # moving muscle path points of the model it thinks with (None: slide joints; else moved and their
+        # moment-arm terms added in every forward pass, as the plant's step does)
+        from hil_sim.path_points import is_reduced, path_point_map
+
+        if is_reduced(model) != is_reduced(im):
+            raise ValueError("internal model and plant differ in their moving path points (kinematic vs joints); "
+                             "build the internal model with healthy_internal_model(plant.model)")
+        self._pp = path_point_map(im)
         self._imuscles = np.array([im.actuator(n).id for n in MUSCLES])
         # healthy muscle parameters, frozen now (rows indexed like the internal model's actuators)
         prm = im.actuator_gainprm if healthy_gainprm is None else healthy_gainprm
@@ -332,7 +353,7 @@ class TrackingDriver:
         im = self._im
         ic = self._icoords
         s = self._load_scratch(model, data)
-        mujoco.mj_forward(im, s)
+        forward_with_path_points(im, s, self._pp)
         acc0 = s.qacc[ic.dadr].copy()
         n_ind = len(c.names)
         bmat = np.empty((n_ind, n_ind))
@@ -516,8 +537,13 @@ class OnnxPolicyDriver:
             self.ground_offset = lambda t: profile(t) - foot_sink_m
 
     def attach(self, plant) -> OnnxPolicyDriver:
-        """Read the GRFs of `plant` (a MujocoPlant: `plant.grf()`); returns self."""
+        """Read the GRFs of `plant` (a MujocoPlant: `plant.grf()`) and, with a reference, take its
+        coordinates from the plant's model (a driver built on the slide-joint model then starts the
+        kinematic-path-point plant on the reference too: the joint addresses differ, the floor
+        alignment does not); returns self."""
         self.observe = HumanObserver(plant.model, grf=plant.grf)
+        if self.reference is not None:
+            self.coords = CoordinateMap(plant.model)
         return self
 
     def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

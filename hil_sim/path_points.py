@@ -1,4 +1,4 @@
-"""Kinematic moving path points: the opt-in reduced human model of `MujocoPlant(path_points="kinematic")`.
+"""Kinematic moving path points: the reduced human model of `MujocoPlant(path_points="kinematic")` (the default).
 
 The MyoConverter conversion models OpenSim's moving muscle path points (quadriceps over the knee, the
 gastrocnemius' femoral point, psoas over the hip) as 24 massless (5e-7 kg) bodies, each on up to three
@@ -28,6 +28,7 @@ Frames: MuJoCo world; body-local axes as compiled. Units SI.
 from __future__ import annotations
 
 import math
+import weakref
 
 import mujoco
 import numpy as np
@@ -39,8 +40,56 @@ def _is_path_point_body(name: str) -> bool:
     return "-P" in name
 
 
-def reduced_model(variant: ModelVariant) -> tuple[mujoco.MjModel, PathPointMap]:
-    """The variant's model without the path-point slide joints, and the map that moves them."""
+#: reduced model -> its PathPointMap (every model `reduced_model` built; see `path_point_map`)
+_MAPS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def has_path_point_joints(model: mujoco.MjModel) -> bool:
+    """True for the conversion's full model (path points on slide joints), False for a reduced one."""
+    return any(_is_path_point_body(model.body(int(model.jnt_bodyid[j])).name) for j in range(model.njnt))
+
+
+def is_reduced(model: mujoco.MjModel) -> bool:
+    """True when `model` has moving path-point bodies but not their slide joints (`reduced_model`)."""
+    bodies = [b for b in range(model.nbody) if _is_path_point_body(model.body(b).name)]
+    return bool(bodies) and not has_path_point_joints(model)
+
+
+def path_point_map(model: mujoco.MjModel) -> PathPointMap | None:
+    """The `PathPointMap` of a model built by `reduced_model` (None for a model with its path-point
+    joints: nothing to move). Drivers that run their own forward dynamics on the plant's model (or
+    on an internal copy built with `reduced_model`) call its `pre` / `post` like the plant does.
+    Raises ValueError for a reduced model `reduced_model` did not build (its map is unknown)."""
+    pp = _MAPS.get(model)
+    if pp is not None:
+        return pp
+    if is_reduced(model):
+        raise ValueError("this model has moving path-point bodies without their slide joints but was not built "
+                         "by hil_sim.path_points.reduced_model; build it there (or pass its PathPointMap)")
+    return None
+
+
+def forward_with_path_points(model: mujoco.MjModel, data: mujoco.MjData, pp: PathPointMap | None) -> None:
+    """`mj_forward` with the moving path points moved and their moment-arm terms added (what the plant's
+    `mj_step1` + `PathPointMap.post` give): position, velocity, the terms, then actuation, acceleration
+    and constraints (`mj_forwardSkip` from the velocity stage). Plain `mj_forward` when `pp` is None.
+    After it, `mj_forwardSkip(model, data, mjSTAGE_VEL, ...)` keeps the terms (they live in the
+    position/velocity-stage outputs it does not recompute)."""
+    if pp is None:
+        mujoco.mj_forward(model, data)
+        return
+    pp.pre(model, data)
+    mujoco.mj_fwdPosition(model, data)
+    mujoco.mj_fwdVelocity(model, data)
+    pp.post(model, data)
+    mujoco.mj_forwardSkip(model, data, mujoco.mjtStage.mjSTAGE_VEL, 1)
+
+
+def reduced_model(variant: ModelVariant, spec_edit=None) -> tuple[mujoco.MjModel, PathPointMap]:
+    """The variant's model without the path-point slide joints, and the map that moves them.
+
+    `spec_edit(spec)`: optional edit of the `mujoco.MjSpec` before it is compiled (e.g. a driver's
+    internal model with MuJoCo contacts); it must keep the bodies, joints and muscles."""
     full = build_model(variant)
     spec = build_spec(variant)
     for name in MUSCLES:              # build_model's scaled lengthranges (the slides are gone below)
@@ -55,9 +104,13 @@ def reduced_model(variant: ModelVariant) -> tuple[mujoco.MjModel, PathPointMap]:
             spec.delete(eq)
     for name, _ in removed:
         spec.delete(spec.joint(name))
+    if spec_edit is not None:
+        spec_edit(spec)
     model = spec.compile()
     model.actuator_lengthrange[:] = full.actuator_lengthrange[: model.nu]
-    return model, PathPointMap(model, full, removed)
+    pp = PathPointMap(model, full, removed)
+    _MAPS[model] = pp
+    return model, pp
 
 
 class PathPointMap:

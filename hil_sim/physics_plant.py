@@ -7,8 +7,9 @@ One physics step (dt = model timestep, default 2.5 ms; `ModelVariant(timestep=..
 `step(n)` runs these in C (`hil_sim.plant_kernel.StepLoop`, `step_backend == "c"`; the spring /
 zero / pose-hold drivers inside C, other drivers called from Python on their steps), bitwise the same
 as the Python loop `_step_python` (`AFO_PLANT_LOOP=python`, or no C compiler).
-Opt-in `path_points="kinematic"`: the moving muscle path points moved kinematically instead of as
-slide joints (`hil_sim.path_points`; about 1.65x faster, see BENCHMARKS.md `## physics`).
+Default `path_points="kinematic"`: the moving muscle path points moved kinematically by their OpenSim
+couplings (`hil_sim.path_points`; OpenSim's semantics, about 1.65x faster); `path_points="joints"`
+keeps the conversion's slide joints, whose couplings the muscle forces violate (BENCHMARKS.md `## physics`).
 
 Default driver (driver=None): `SpringTrackingDriver` with soft vertical pelvis support - a stable,
 reference-driven walk for the HIL demo and tests; pass `hil_sim.drivers.TrackingDriver` (muscles) or
@@ -169,10 +170,11 @@ class MujocoPlant:
     `seed`: reset perturbation seed; `init_noise_rad`: std of random joint-angle offsets at reset.
     `gait_period_s`: period used for `gait_phase` when the driver has no `phase(t)`.
     `soleus_weakness_pct`: shorthand for `ModelVariant.soleus(pct)` when no variant is given.
-    `path_points`: "joints" (default: the conversion's moving muscle path points as slide joints held by
-    joint equalities, nv 38) or "kinematic" (opt-in: those joints removed and the points moved
-    kinematically each step, `hil_sim.path_points`; nv 14, about half MuJoCo's cost, numbers differ
-    slightly). Drivers must be built on this plant's `model` (joint addresses differ between the two).
+    `path_points`: "kinematic" (default: the conversion's path-point slide joints removed and the points
+    moved by their OpenSim couplings each step, `hil_sim.path_points`; nv 14, about half MuJoCo's cost)
+    or "joints" (the conversion's moving muscle path points as slide joints held by joint equalities,
+    nv 38; the muscle forces push them off their couplings by centimetres). Drivers must be built on
+    this plant's `model` (joint addresses differ between the two).
     The driver is called every round(driver.control_dt / dt) steps when it has `control_dt` (its
     activations are held in between), else every step.
     """
@@ -180,7 +182,7 @@ class MujocoPlant:
     def __init__(self, variant: ModelVariant | None = None, driver=None, seed: int | None = None,
                  actuator: PneumaticParams | None = None, contact: HuntCrossleyParams | None = None,
                  efm_params: dict | None = None, init_noise_rad: float = 0.0, gait_period_s: float = 1.12,
-                 soleus_weakness_pct: float | None = None, path_points: str = "joints"):
+                 soleus_weakness_pct: float | None = None, path_points: str = "kinematic"):
         if variant is None and soleus_weakness_pct is not None:
             variant = ModelVariant.soleus(float(soleus_weakness_pct))
         self.variant = variant or ModelVariant()
@@ -191,7 +193,7 @@ class MujocoPlant:
 
             self.model, self._pp = reduced_model(self.variant)
         else:
-            raise ValueError(f"path_points must be one of {PATH_POINT_MODES} ('joints' is the default), "
+            raise ValueError(f"path_points must be one of {PATH_POINT_MODES} ('kinematic' is the default), "
                              f"got {path_points!r}")
         self.path_points = path_points
         self.data = mujoco.MjData(self.model)
@@ -307,6 +309,11 @@ class MujocoPlant:
         coords = getattr(self.driver, "coords", None)
         if callable(target) and coords is not None:
             # a tracking driver: start on its reference state at t = 0 (already aligned to the floor)
+            if getattr(coords, "nv", m.nv) != m.nv:
+                # its map was built on the other path-point model: same coordinates, other addresses
+                from hil_sim.drivers import CoordinateMap
+
+                coords = CoordinateMap(m, coords.names)
             q_ref, qd_ref, _ = target(0.0)
             coords.set_state(d, q_ref, qd_ref)
         else:

@@ -20,8 +20,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 #: moving muscle path points of the MuJoCo plant (`MujocoPlant(path_points=)`, `plant.path_points` in the
-#: HIL config, `env.path_points` in training): "joints" = the conversion's slide joints (MujocoPlant's
-#: default), "kinematic" = moved by their OpenSim couplings (hil_sim.path_points)
+#: HIL config, `env.path_points` in training): "kinematic" = moved by their OpenSim couplings
+#: (hil_sim.path_points; MujocoPlant's default), "joints" = the conversion's slide joints
 PATH_POINT_MODES: tuple[str, ...] = ("joints", "kinematic")
 
 

@@ -27,12 +27,14 @@ def test_vectorised_muscle_laws_equal_mujocos():
         assert np.allclose(bias, ref_b, rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.parametrize("path_points", ["kinematic", "joints"])
 @pytest.mark.parametrize("orthosis", [False, True])
-def test_inverse_dynamics_with_ideal_torques_gives_the_desired_accelerations(orthosis):
+def test_inverse_dynamics_with_ideal_torques_gives_the_desired_accelerations(orthosis, path_points):
     """Apply the driver's leg torque demand as ideal joint torques (muscles passive): one physics step
-    then produces the desired accelerations - the contact, cuff, damper and coupling terms are right."""
+    then produces the desired accelerations - the contact, cuff, damper and coupling terms are right
+    (on both path-point models; the kinematic one with the plant's path-point pass around mj_step1)."""
     v = ModelVariant(orthosis=orthosis)
-    p = MujocoPlant(v, driver=ZeroActivationDriver())
+    p = MujocoPlant(v, driver=ZeroActivationDriver(), path_points=path_points)
     m, d = p.model, p.data
     ref = SpringTrackingDriver(m)
     drv = cd.InverseDynamicsDriver(m, ref.reference, ground_offset=ref.ground_offset - 0.01,
@@ -44,8 +46,13 @@ def test_inverse_dynamics_with_ideal_torques_gives_the_desired_accelerations(ort
         for k in ("qpos", "qvel"):
             adr = "qposadr" if k == "qpos" else "dofadr"
             getattr(d, k)[getattr(m.joint("orthosis_joint"), adr)[0]] = getattr(d, k)[getattr(m.joint("ankle_angle_r"), adr)[0]]
+    pp = p._pp                                              # kinematic path points (the default plant)
+    if pp is not None:
+        pp.pre(m, d)
     mujoco.mj_forward(m, d)
     mujoco.mj_step1(m, d)
+    if pp is not None:
+        pp.post(m, d)
     p._apply_foot_contact()
     if orthosis:
         p._apply_cuff_contact()

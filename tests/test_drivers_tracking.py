@@ -200,3 +200,59 @@ def test_tracking_driver_runs_inside_the_physics_plant(ref):
     plant.step(100)
     assert np.isfinite(d.qpos).all() and not plant.fallen
     assert plant.truth().gait_phase == pytest.approx(ref.phase(plant.time))
+
+
+@pytest.mark.parametrize("path_points", ["kinematic", "joints"])
+def test_tracking_driver_forward_pass_moves_path_points_like_the_plant(ref, path_points):
+    """The driver's own forward pass (on the plant's model and on its healthy internal model) sees the
+    muscle lengths, moment arms and velocities the plant's step sees, in both path-point modes."""
+    from hil_sim.drivers import healthy_internal_model
+    from hil_sim.model import MUSCLES, ModelVariant
+    from hil_sim.path_points import forward_with_path_points, is_reduced, path_point_map
+    from hil_sim.physics_plant import MujocoPlant
+
+    plant = MujocoPlant(ModelVariant.soleus(87.5), path_points=path_points)
+    assert MujocoPlant.__init__.__defaults__[-1] == "kinematic"          # the constructor's default
+    m, d = plant.model, plant.data
+    plant.step(300)                                            # a walking pose (spring walk)
+    c = CoordinateMap(m)
+    c.set_state(d, d.qpos[c.qadr].copy(), d.qvel[c.dadr].copy())   # couplings exact (the plant's are soft)
+    assert is_reduced(m) == (path_points == "kinematic")
+    pp = path_point_map(m)
+    assert (pp is plant._pp) and ((pp is None) == (path_points == "joints"))
+    # what the plant's step computes: path-point pass, mj_step1, moment-arm terms
+    if pp is not None:
+        pp.pre(m, d)
+    mujoco.mj_step1(m, d)
+    if pp is not None:
+        pp.post(m, d)
+    mom_plant = np.zeros((m.nu, m.nv))
+    mujoco.mju_sparse2dense(mom_plant, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+    ids = np.array([m.actuator(n).id for n in MUSCLES])
+    drv = TrackingDriver(m, ref)
+    s = drv._load_scratch(m, d)
+    forward_with_path_points(m, s, drv._pp)
+    mom = np.zeros((m.nu, m.nv))
+    mujoco.mju_sparse2dense(mom, s.actuator_moment, s.moment_rownnz, s.moment_rowadr, s.moment_colind)
+    np.testing.assert_allclose(mom[ids], mom_plant[ids], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s.actuator_length[ids], d.actuator_length[ids], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s.actuator_velocity[ids], d.actuator_velocity[ids], rtol=0, atol=1e-12)
+    # the healthy internal model follows the plant's mode; its arms on the independent coordinates agree
+    im = healthy_internal_model(m)
+    assert is_reduced(im) == is_reduced(m)
+    idrv = TrackingDriver(m, ref, internal_model=im)
+    si = idrv._load_scratch(m, d)
+    forward_with_path_points(im, si, idrv._pp)
+    imom = np.zeros((im.nu, im.nv))
+    mujoco.mju_sparse2dense(imom, si.actuator_moment, si.moment_rownnz, si.moment_rowadr, si.moment_colind)
+    iids = np.array([im.actuator(n).id for n in MUSCLES])
+    arm_plant = mom_plant[ids] @ drv.coords.jacobian(d)
+    arm_int = imom[iids] @ idrv._icoords.jacobian(si)
+    np.testing.assert_allclose(arm_int, arm_plant, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(si.actuator_length[iids], d.actuator_length[ids], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(si.actuator_velocity[iids], d.actuator_velocity[ids], rtol=0, atol=1e-10)
+    # a mode mismatch between plant and internal model is refused
+    other = healthy_internal_model(MujocoPlant(ModelVariant(orthosis=False),
+                                               path_points="joints" if path_points == "kinematic" else "kinematic").model)
+    with pytest.raises(ValueError, match="path points"):
+        TrackingDriver(m, ref, internal_model=other)
