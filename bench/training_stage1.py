@@ -2,6 +2,7 @@
 without support, and (if present) the wall time / steps of the runs in runs/.
 
     python -m bench.training_stage1 [--quick] [--runs runs/stage1_fast runs/stage1_scratch]
+    python -m bench.training_stage1 --walks POLICY.onnx [--config CFG.yaml] [--starts 12] [--teacher]
 
 Measured in one process, single torch thread: Stage1Env steps/s (random excitations); driver (b)
 labelled-rollout rate (training.bc.collect: what behaviour cloning costs per pair); BC fit time per
@@ -9,6 +10,13 @@ labelled-rollout rate (training.bc.collect: what behaviour cloning costs per pai
 walked by driver (b) from the phase-0 reference state with the env support off / on (the bound on what
 cloning driver (b) can reach). For each run directory given: steps, wall time (TensorBoard event
 timestamps), best and last mean episode length (s) and when it was reached. Last line: one JSON object.
+
+`--walks POLICY` (instead of the rates): the policy alone in the config's Stage 1 env (default
+`training/configs/stage1_bc_balance.yaml`: the HIL plant, kinematic path points, orthosis attached,
+no support) from `--starts` random reference phases (seeds 100, 101, ...; 10 s cap): seconds walked,
+and joint RMSE (deg, vs the reference at clock time, as `afo-train eval stage1`) per start; with
+`--teacher` the same for the config's BalanceDriver teacher (bc.teacher_gains) driving alone, from
+phase 0 and the same starts, with its speed and heel strikes.
 """
 
 from __future__ import annotations
@@ -34,6 +42,74 @@ def _walk_seconds(env, expert, support: float, limit_s: float) -> float:
         if term:
             break
     return round(env.steps * env.cfg.control_dt, 3)
+
+
+def _rollout(env, act, limit_s: float) -> dict:
+    """Step `env` (already reset) with act(obs) (None: its teacher drives) up to `limit_s`; seconds
+    walked, joint RMSE per HUMAN_ANGLE_JOINT (deg, vs the reference at the env's clock time, the eval's
+    metric), mean forward speed (m/s)."""
+    o = env.observation()
+    x0 = float(env.q()[env._tx])
+    err = []
+    for _ in range(int(round(limit_s / env.cfg.control_dt))):
+        o, _r, term, _t, _ = env.step(act(o))
+        if term:
+            break
+        q_ref, _ = env.reference_state(env.t)
+        err.append(env.q()[env._ang] - q_ref[env._ang])
+    walked = env.steps * env.cfg.control_dt
+    rmse = np.degrees(np.sqrt(np.mean(np.square(err), axis=0))) if err else np.full(len(env._ang), np.nan)
+    return {"walked_s": round(walked, 3), "joint_rmse_deg": round(float(np.mean(rmse)), 2),
+            "joint_rmse_deg_per_joint": [round(float(x), 1) for x in rmse],
+            "speed_m_s": round((float(env.q()[env._tx]) - x0) / max(walked, 1e-9), 3)}
+
+
+def walks(policy: str | None, config: str, starts: int, teacher: bool, limit_s: float = 10.0) -> dict:
+    """Multi-start walks of `policy` (and the config's teacher) in the config's Stage 1 env (see doc)."""
+    from training.config import load_config
+    from training.envs import make_env
+
+    cfg = load_config(config)
+    env = make_env("stage1", dataclasses.replace(cfg.env, residual_scale=0.0, max_episode_s=limit_s + 1.0))
+    out: dict = {"config": config, "limit_s": limit_s, "seeds": list(range(100, 100 + starts))}
+
+    def summary(rows):
+        w = [r["walked_s"] for r in rows]
+        return {"walked_s": w, "mean_s": round(float(np.mean(w)), 3),
+                "n_full": int(sum(x >= limit_s - 1e-9 for x in w)),
+                "joint_rmse_deg": [r["joint_rmse_deg"] for r in rows]}
+
+    if policy is not None:
+        from training.evaluate import load_policy
+
+        pol = load_policy(policy)
+        rows = []
+        for s in out["seeds"]:
+            env.cfg = dataclasses.replace(env.cfg, random_init_phase=True)
+            env.reset(seed=s)
+            rows.append(_rollout(env, pol, limit_s))
+        out["policy"] = {"path": policy, **summary(rows)}
+    if teacher:
+        import time as _t
+
+        from hil_sim.balance_driver import BalanceGains
+
+        gains = dataclasses.replace(BalanceGains(), **dict(cfg.bc.get("teacher_gains") or {}))
+        tch = env.balance_teacher(gains)
+        env.cfg = dataclasses.replace(env.cfg, random_init_phase=False)
+        env.reset(seed=0)
+        t0 = _t.perf_counter()
+        first = _rollout(env, lambda o: None, limit_s) | {"heel_strikes": tch.phase_machine.strikes,
+                                                          "wall_s": round(_t.perf_counter() - t0, 1)}
+        rows = []
+        for s in out["seeds"]:
+            env.cfg = dataclasses.replace(env.cfg, random_init_phase=True)
+            env.reset(seed=s)
+            rows.append(_rollout(env, lambda o: None, limit_s))
+        out["teacher"] = {"gains_overrides": dict(cfg.bc.get("teacher_gains") or {}), "phase0": first,
+                          **summary(rows)}
+        env._held.teacher = None
+    return out
 
 
 def run_summary(run_dir: str | Path) -> dict | None:
@@ -75,8 +151,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps (about a minute)")
     ap.add_argument("--runs", nargs="*", default=["runs/stage1_fast", "runs/stage1_scratch"])
+    ap.add_argument("--walks", metavar="POLICY", default=None,
+                    help="multi-start walks of this policy (.onnx / .zip) instead of the rates; 'none': teacher only")
+    ap.add_argument("--config", default="training/configs/stage1_bc_balance.yaml", help="Stage 1 config of --walks")
+    ap.add_argument("--starts", type=int, default=12, help="random start phases of --walks")
+    ap.add_argument("--teacher", action="store_true", help="--walks: also the config's BalanceDriver teacher")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.walks is not None:
+        t0 = time.perf_counter()
+        res = walks(None if args.walks == "none" else args.walks, args.config, args.starts, args.teacher)
+        res = {"bench": "training_stage1", "mode": "walks", "machine": f"{platform.machine()} {platform.node()}".strip(),
+               "python": platform.python_version(), **res, "wall_s": round(time.perf_counter() - t0, 1)}
+        print(json.dumps(res))
+        return 0
     from training.bc import collect, fit_actor, make_expert
     from training.config import load_config
     from training.envs import Stage1Env

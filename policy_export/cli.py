@@ -2,7 +2,7 @@
 
     afo-export SB3_ZIP -o OUT.onnx [--stage orthosis|human] [--severity 87.5] [--muscle soleus_r]
                [--control-period 0.005] [--vecnormalize VECNORM.pkl] [--training-config CFG.yaml]
-               [--batched] [--seed 0] [--parity-samples 10000] [--tol 1e-5]
+               [--batched] [--seed 0] [--parity-samples 10000] [--tol 1e-5] [--precision float32|float64]
     afo-export verify OUT.onnx [--stage S] [--control-period T] [--period-tol 0.05] [--sha256 HEX]
                [--severity W]
     afo-export example -o OUT.onnx [--stage orthosis|human] [--seed 0] [--severity 87.5] [--batched]
@@ -36,6 +36,9 @@ def _export_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the parity observations")
     p.add_argument("--parity-samples", type=int, default=10_000)
     p.add_argument("--tol", type=float, default=1e-5, help="max abs action error allowed in parity")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float32",
+                   help="arithmetic of the graph (I/O stay float32); float64: human stage only, parity "
+                        "against the torch actor in float64")
     return p
 
 
@@ -95,6 +98,7 @@ def _export(a: argparse.Namespace) -> int:
             a.checkpoint, a.out, stage=a.stage, severity=a.severity, muscle=a.muscle,
             control_period_s=a.control_period, vecnormalize=a.vecnormalize, training_config=a.training_config,
             batched=a.batched, parity_samples=a.parity_samples, tol=a.tol, seed=a.seed, progress=True,
+            precision=a.precision,
         )
     except (ExportError, ContractError) as e:
         return _fail(str(e))

@@ -4,6 +4,12 @@ The graph computes, for a raw observation ``obs`` (float32, shape [1, n_obs]):
 ``clip((obs - mean) / std, -clip, clip)`` (only when a VecNormalize is given), the actor's
 ``latent_pi`` MLP, ``mu``, ``tanh``, then the rescale to the action space
 ``low + 0.5 * (a + 1) * (high - low)`` (written as ``a * half_span + centre``). Output: float32 [1, action_size].
+``precision="float64"`` (human stage only): the same graph computed in float64 between a Cast of the
+float32 input and a Cast of the output back to float32 (I/O and contract unchanged); parity is then
+measured against the torch actor run in float64, so ORT, onnx.reference and torch agree to the float32
+rounding of the output on every input, also far outside the training range, where float32 sums of
+large pre-activations differ by up to ~1e-4 between back ends. The float32 torch actor's distance to
+the graph is recorded (``extra.float32_torch_max_abs_err``), not gated.
 
 Export refuses (``ExportError``) unless: the checkpoint is an SB3 SAC model whose spaces match the
 stage's canonical layout; ``onnx.checker`` passes; ONNX Runtime agrees with the torch actor on
@@ -16,6 +22,7 @@ machine without them; it just cannot export there).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -48,6 +55,7 @@ OPSET = 17
 PARITY_SAMPLES = 10_000
 PARITY_TOL = 1e-5
 DEFAULT_SEVERITY_PCT = 87.5
+PRECISIONS = ("float32", "float64")
 
 
 class ExportError(RuntimeError):
@@ -140,7 +148,9 @@ class _ActorGraph:
     """Builds the torch module that is exported (created lazily so torch is imported only here)."""
 
     @staticmethod
-    def build(policy, low: np.ndarray, high: np.ndarray, norm: _Normalizer | None):
+    def build(policy, low: np.ndarray, high: np.ndarray, norm: _Normalizer | None, precision: str = "float32"):
+        import copy
+
         import torch
         from stable_baselines3.common.torch_layers import FlattenExtractor
 
@@ -148,27 +158,34 @@ class _ActorGraph:
         flat_box = isinstance(policy.actor.features_extractor, FlattenExtractor) and len(
             policy.observation_space.shape) == 1
 
+        wide = precision == "float64"
+        dt = torch.float64 if wide else torch.float32
+
         class DeterministicActor(torch.nn.Module):
             def __init__(self) -> None:
                 super().__init__()
-                self.actor = policy.actor
+                # float64: a double copy (the SB3 model itself stays float32 for its own predict)
+                self.actor = copy.deepcopy(policy.actor).double() if wide else policy.actor
                 # low + 0.5 * (a + 1) * (high - low) == a * half_span + centre: one Mul, one Add
-                self.register_buffer("centre", torch.as_tensor(0.5 * (low + high), dtype=torch.float32).reshape(1, -1))
-                self.register_buffer("half_span", torch.as_tensor(0.5 * (high - low), dtype=torch.float32).reshape(1, -1))
+                self.register_buffer("centre", torch.as_tensor(0.5 * (low + high), dtype=dt).reshape(1, -1))
+                self.register_buffer("half_span", torch.as_tensor(0.5 * (high - low), dtype=dt).reshape(1, -1))
                 self.normalize = norm is not None
                 if norm is not None:
-                    self.register_buffer("mean", torch.as_tensor(norm.mean).reshape(1, -1))
-                    self.register_buffer("std", torch.as_tensor(norm.std).reshape(1, -1))
+                    self.register_buffer("mean", torch.as_tensor(norm.mean).reshape(1, -1).to(dt))
+                    self.register_buffer("std", torch.as_tensor(norm.std).reshape(1, -1).to(dt))
                     self.clip = float(norm.clip)
 
             def forward(self, obs: torch.Tensor) -> torch.Tensor:
-                x = obs
+                x = obs.to(dt) if wide else obs
                 if self.normalize:
                     x = torch.clamp((x - self.mean) / self.std, -self.clip, self.clip)
                 if not flat_box:
-                    x = self.actor.extract_features(x, self.actor.features_extractor)
+                    # SB3's extract_features casts to float32 (preprocess_obs): call the extractor itself
+                    x = (self.actor.features_extractor(x) if wide
+                         else self.actor.extract_features(x, self.actor.features_extractor))
                 squashed = torch.tanh(self.actor.mu(self.actor.latent_pi(x)))
-                return squashed * self.half_span + self.centre
+                out = squashed * self.half_span + self.centre
+                return out.to(torch.float32) if wide else out
 
         return DeterministicActor().eval()
 
@@ -252,6 +269,7 @@ def export_sac(
     untrained: bool = False,
     extra: dict[str, Any] | None = None,
     progress: bool = False,
+    precision: str = "float32",
 ) -> ExportReport:
     """Export the SAC checkpoint ``checkpoint`` (SB3 .zip) to ``out`` (.onnx) plus ``<out stem>.json``.
 
@@ -262,11 +280,20 @@ def export_sac(
     graph). ``training_config``: the training YAML; its sha256 goes into the contract (if None, the
     sha256 of the checkpoint's ``data`` member, which holds SB3's hyperparameters, is used and marked
     so in ``extra.training_config_source``). ``batched``: also write ``<stem>.batch.onnx`` with a dynamic
-    batch dimension. Raises ExportError and writes nothing if any check fails.
+    batch dimension. ``precision``: "float32" (default) or "float64" (human stage only: the graph
+    computes in double between float32 I/O, parity against the torch actor in double; see the module
+    doc). Raises ExportError and writes nothing if any check fails.
     """
     import torch
 
     checkpoint, out = Path(checkpoint), Path(out)
+    if precision not in PRECISIONS:
+        raise ExportError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "float64" and stage != "human":
+        raise ExportError(
+            "precision float64 is for the human stage only (hil_sim runs pi_human); the device's orthosis "
+            "policies stay float32, the precision bench.inference times; export them with --precision float32"
+        )
     if parity_samples < 10_000:
         raise ExportError(f"parity_samples must be >= 10000 (got {parity_samples}); the contract requires it")
     obs_specs = tuple(observations) if observations is not None else canonical_observations(stage)
@@ -310,6 +337,8 @@ def export_sac(
     extra = dict(extra or {})
     extra["untrained"] = bool(untrained)
     extra["net_arch_pi"] = [m.out_features for m in model.policy.actor.latent_pi if hasattr(m, "out_features")]
+    if precision != "float32":
+        extra["precision"] = precision
     if training_config is not None:
         tc = Path(training_config)
         if not tc.is_file():
@@ -339,7 +368,40 @@ def export_sac(
     )
 
     torch.set_num_threads(1)
-    module = _ActorGraph.build(model.policy, a_low, a_high, norm)
+    module = _ActorGraph.build(model.policy, a_low, a_high, norm, precision)
+
+    def reference32(obs: np.ndarray) -> np.ndarray:
+        """SB3's own deterministic prediction on (normalised) observations: the torch actor."""
+        x = obs
+        if norm is not None:
+            x = np.clip((obs.astype(np.float64) - norm.mean) / norm.std, -norm.clip, norm.clip).astype(np.float32)
+        act, _ = model.predict(x, deterministic=True)
+        return np.asarray(act, dtype=np.float32).reshape(len(obs), -1)
+
+    def reference64(obs: np.ndarray) -> np.ndarray:
+        """The torch actor's weights run in float64 (its own modules, SB3's squash and rescale)."""
+        actor = module.actor
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float64))
+        if norm is not None:
+            x = torch.clamp((x - torch.as_tensor(norm.mean, dtype=torch.float64))
+                            / torch.as_tensor(norm.std, dtype=torch.float64), -norm.clip, norm.clip)
+        with torch.no_grad():
+            a = torch.tanh(actor.mu(actor.latent_pi(actor.features_extractor(x))))   # (no float32 preprocess)
+        return (a_low + 0.5 * (a.numpy() + 1.0) * (a_high - a_low)).reshape(len(obs), -1)
+
+    reference = reference64 if precision == "float64" else reference32
+    if precision == "float64":
+        # the float32 torch actor (what trained) vs the float64 graph on the parity sample: a record, not a gate
+        from policy_export.parity import sample_observations, training_range
+
+        lo, hi = training_range(obs_space, obs_specs, None if norm is None else norm.mean,
+                                None if norm is None else norm.std)
+        o, n_in, _ = sample_observations(lo, hi, parity_samples, seed)
+        d = np.abs(reference32(o).astype(np.float64) - reference64(o)).max(axis=1)
+        contract = dataclasses.replace(contract, extra={
+            **contract.extra, "float32_torch_max_abs_err": float(d.max()),
+            "float32_torch_max_abs_err_inside": float(d[:n_in].max())})
+
     with torch.no_grad():
         fixed = _finish_model(_torch_onnx_bytes(module, n_obs, contract.input_name, contract.output_name, False),
                               contract, untrained)
@@ -348,14 +410,6 @@ def export_sac(
             batch = _finish_model(
                 _torch_onnx_bytes(module, n_obs, contract.input_name, contract.output_name, True), contract, untrained
             )
-
-    def reference(obs: np.ndarray) -> np.ndarray:
-        """SB3's own deterministic prediction on (normalised) observations: the torch actor."""
-        x = obs
-        if norm is not None:
-            x = np.clip((obs.astype(np.float64) - norm.mean) / norm.std, -norm.clip, norm.clip).astype(np.float32)
-        act, _ = model.predict(x, deterministic=True)
-        return np.asarray(act, dtype=np.float32).reshape(len(obs), -1)
 
     parity = check_parity(
         fixed, batch, reference, obs_space, specs=obs_specs, norm_mean=None if norm is None else norm.mean,

@@ -141,16 +141,22 @@ def test_shipped_pi_human_artifact_and_report():
     train = json.loads((REPORT.parent / "training.json").read_text())
     assert train["shipped"] == "hil_sim/policies/pi_human.onnx" and "sac_steps" in train
     assert (REPORT.parent / "stage1_gait.png").stat().st_size > 10_000
-    env = Stage1Env(EnvConfig(soleus_weakness_pct=0.0, random_init_phase=False, residual_scale=0.0))
-    obs, _ = env.reset(seed=0)
-    drv = OnnxPolicyDriver()                                  # default path = the shipped artifact
+    # driver (a) with the default artifact in the env of the config the report was made with, no support,
+    # from the phase-0 reference state (the eval's start): it walks as long as the report says (1 s here)
+    from training.envs import make_env
+
+    cfg = load_config(ROOT / train["eval_config"])
+    env = make_env("stage1", dataclasses.replace(cfg.env, random_init_phase=False, residual_scale=0.0))
+    assert env.model_description == rep["model"]
+    env.reset(seed=0)
+    drv = OnnxPolicyDriver(observe=env.observer)          # default path = the shipped artifact; plant GRFs
     walked = 0
-    for _ in range(40):
-        obs, _r, term, _t, _ = env.step(drv.act(env.sim.model, env.sim.data, env.t))
+    for _ in range(200):
+        _o, _r, term, _t, _ = env.step(drv.act(env.sim.model, env.sim.data, env.t))
         if term:
             break
         walked += 1
-    assert walked == min(40, round(rep["seconds_walked"] / 0.005))
+    assert walked == min(200, round(rep["seconds_walked"] / 0.005))
 
 
 @pytest.fixture(scope="module")
@@ -274,3 +280,40 @@ def test_support_is_annealed_to_zero_during_sac(tmp_path):
     assert env.unwrapped.residual_scale == pytest.approx(1.0 - model.num_timesteps / 40)
     model.learn(40, callback=cb, reset_num_timesteps=False)
     assert env.unwrapped.residual_scale == 0.0
+
+
+def test_float64_human_export_passes_strict_parity_where_float32_cannot(tmp_path):
+    """`afo-export --precision float64` (human stage): the graph computes in double between float32 I/O, so
+    ORT, onnx.reference and the double torch actor agree to 1e-7 also far outside the training range, a
+    limit the float32 graph of the same (large-weight) actor misses; `afo-export verify` passes unchanged.
+    Orthosis policies cannot be exported in float64 (the device runs them; they stay float32)."""
+    import onnx
+
+    from policy_export.example import make_untrained_sac
+    from policy_export.export import ExportError, export_sac
+    from policy_export.verify import verify_artifact
+
+    model = make_untrained_sac("human", seed=2, net_arch=(64, 64))
+    with torch.no_grad():
+        for p in model.policy.actor.parameters():
+            p.mul_(4.0)                       # large weights: float32 sums of big pre-activations round apart
+    ckpt = tmp_path / "h.zip"
+    model.save(ckpt)
+    with pytest.raises(ExportError, match="parity check failed"):
+        export_sac(ckpt, tmp_path / "h32.onnx", stage="human", tol=1e-7)
+    rep = export_sac(ckpt, tmp_path / "h64.onnx", stage="human", precision="float64", tol=1e-7)
+    assert rep.parity.passed and rep.parity.max_abs_err <= 1e-7 and rep.parity.max_abs_err_reference <= 1e-7
+    m = onnx.load(str(tmp_path / "h64.onnx"))
+    assert m.graph.input[0].type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    assert m.graph.output[0].type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    assert {i.data_type for i in m.graph.initializer} == {onnx.TensorProto.DOUBLE}
+    extra = rep.contract["extra"]
+    assert extra["precision"] == "float64" and extra["float32_torch_max_abs_err"] > 0.0
+    assert verify_artifact(tmp_path / "h64.onnx")["reference_vs_ort_max_abs_err"] <= 1e-7
+    o = np.random.default_rng(0).uniform(-30, 30, (20, 37)).astype(np.float32)
+    from device.policy import PolicyRunner
+
+    r = PolicyRunner.load(tmp_path / "h64.onnx")
+    np.testing.assert_allclose(np.stack([r.run(x) for x in o]), model.predict(o, deterministic=True)[0], atol=1e-3)
+    with pytest.raises(ExportError, match="human stage only"):
+        export_sac(ckpt, tmp_path / "o.onnx", stage="orthosis", precision="float64")
