@@ -194,19 +194,20 @@ class LocalCanBus(can.BusABC):
     def _rebuild(self) -> None:
         self._senders = [p for p in self._peers if p.wants]
 
-    def _accept(self) -> None:
+    def _accept(self) -> list[_Peer]:
+        """Accept every pending connection; the new peers."""
+        new: list[_Peer] = []
         lst = self._listener
-        if lst is None:
-            return
-        while True:
+        while lst is not None:
             try:
                 s, _ = lst.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                return
+            except OSError:  # BlockingIOError: none left
+                break
             _tune(s)
-            self._add(_Peer(s, None))
+            p = _Peer(s, None)
+            self._add(p)
+            new.append(p)
+        return new
 
     def _drop(self, peer: _Peer) -> None:
         with contextlib.suppress(ValueError):
@@ -282,12 +283,14 @@ class LocalCanBus(can.BusABC):
             return []
         out: list = []
         by_fd = self._by_fd
+        peers = []
         for fd, _ev in ready:
             p = by_fd.get(fd)
-            if p is None:
-                if fd == self._listener_fd:
-                    self._accept()
-                continue
+            if p is not None:
+                peers.append(p)
+            elif fd == self._listener_fd:
+                peers += self._accept()  # read at once: a joiner sends its HELLO right after connecting
+        for p in peers:
             try:
                 chunk = p.sock.recv(1 << 16)
             except (BlockingIOError, InterruptedError):

@@ -19,6 +19,17 @@ def test_foreign_flood_loses_no_own_frames_and_logs_everything(tmp_path):
     assert r["frames_logged_mcap"] == r["frames_received"] - r["foreign_unlogged"]
 
 
+def test_flood_from_other_processes_on_the_local_bus_loses_no_own_frames(tmp_path):
+    # the MCU emulator and the flooder in their own processes (afo-local bus), the controller here
+    r = bus_load.phase_processes("flood", 2.0, 4000.0, 0.3, tmp_path)
+    assert r["mcu"]["error"] is None and r["mcu"]["tx_dropped"] == 0 and r["flood_tx_dropped"] == 0
+    assert r["flood_sent"] > 6000 and r["mcu_frames_sent"] > 5000
+    assert r["own_frames_lost"] == 0 and r["own_frames_received"] == r["mcu_frames_sent"]
+    assert r["foreign_rejected"] == r["flood_sent"] and r["e2e_errors"] == 0
+    assert r["log_dropped"] == 0 and r["frames_logged_mcap"] == r["frames_received"] - r["foreign_unlogged"]
+    assert r["mcu"]["commands_applied"] > 0  # the controller's commands reached the other process
+
+
 def test_sigkilled_controller_leaves_a_readable_gap_free_log(tmp_path):
     import random
 
