@@ -31,6 +31,7 @@ class SacConfig:
     buffer_size: int = 50_000
     learning_starts: int = 1000
     ent_coef: str = "auto"
+    fast: bool = True                    # training.fast_sac.FastSAC: the same update with less overhead (Stage 2)
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,10 @@ class EnvConfig:
     # optimal policy of a fixed-length episode is unchanged, and surviving is worth more than falling.
     reward_offset: float = 10.0
     fall_penalty: float = 0.0            # extra reward on the falling step (<= 0)
+    # Stage 2 on physics "hil" only: the critics (not the actor) also see the actuator's in-flight commands and
+    # states, the gait phase and the reference ankle angle/velocity (an asymmetric actor-critic: the state is
+    # Markov for the critics, the actor keeps the 8 device observations; training.fast_sac.AsymmetricSACPolicy).
+    privileged_critic: bool = False
 
 
 @dataclass(frozen=True)
@@ -132,6 +137,12 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"env.physics must be 'standin' or 'hil', got {e.physics!r}")
     if e.path_points not in PATH_POINT_MODES:
         raise ConfigError(f"env.path_points must be one of {PATH_POINT_MODES} (hil_sim.path_points), got {e.path_points!r}")
+    if not isinstance(s.fast, bool):
+        raise ConfigError(f"sac.fast must be true or false, got {s.fast!r}")
+    if not isinstance(e.privileged_critic, bool):
+        raise ConfigError(f"env.privileged_critic must be true or false, got {e.privileged_critic!r}")
+    if e.privileged_critic and (cfg.stage != "stage2" or e.physics != "hil"):
+        raise ConfigError("env.privileged_critic needs stage: stage2 and env.physics: hil (HilStage2Env)")
     if not isinstance(e.stage1_orthosis, bool):
         raise ConfigError(f"env.stage1_orthosis must be true or false, got {e.stage1_orthosis!r}")
     if e.stage1_orthosis and e.physics != "hil":

@@ -129,7 +129,11 @@ class HilStage2Env(gym.Env):
         self.max_steps = int(round(cfg.max_episode_s / cfg.control_dt))
         self.sim = _SimView(self)
         self.body_weight_n = self.plant.body_weight
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float32)
+        act_fifo = len(self.plant.actuator._fifo)
+        self._fifo_pick = np.arange(act_fifo)[self.substeps - 1::self.substeps] if act_fifo else np.zeros(0, int)
+        self.n_device_obs = 8
+        self.n_privileged = (len(self._fifo_pick) + 6) if cfg.privileged_critic else 0
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(8 + self.n_privileged,), dtype=np.float32)
         self.action_space = gym.spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32)
         self._obs_delay = int(round(cfg.obs_delay_s / cfg.control_dt))
         self._obs_buf: collections.deque[np.ndarray] = collections.deque(maxlen=self._obs_delay + 1)
@@ -154,7 +158,20 @@ class HilStage2Env(gym.Env):
                                     g[0], g[1], self.body_weight_n)
 
     def _observe(self) -> np.ndarray:
-        return delayed_observation(self._obs_buf, self.true_observation(), self.mask)
+        o = delayed_observation(self._obs_buf, self.true_observation(), self.mask)
+        return np.concatenate([o, self.privileged_observation()]).astype(np.float32) if self.n_privileged else o
+
+    def privileged_observation(self) -> np.ndarray:
+        """What only the critics see (`env.privileged_critic`): the commands in the actuator's delay line
+        (one per control period, oldest first: they act on the ankle within the next `actuator_delay_s` and
+        hold the last actions Eq. 10 scores), its excitation and activation (0..1), sin/cos of the gait
+        phase and the reference right-ankle angle (rad) and velocity (rad/s, / 10) the reward tracks."""
+        act = self.plant.actuator
+        fifo = np.asarray(act._fifo, dtype=float)
+        line = np.roll(fifo, -act._head)[self._fifo_pick] if fifo.size else fifo
+        ph = 2.0 * np.pi * float(self.ref.phase(self.t))
+        q_ref, qd_ref, _ = self.human.ankle_reference(self.t)
+        return np.concatenate([line, [act.excitation, act.activation, np.sin(ph), np.cos(ph), q_ref, 0.1 * qd_ref]])
 
     def phri_bw(self) -> tuple[float, float]:
         return self.plant.phri_bw()
@@ -207,7 +224,9 @@ def multi_start_rmse(policy_paths, severity: float, seeds=(11, 12, 13, 14), seco
     """Right-ankle RMSE (deg) to the reference from several random initial phases (reset seeds), each
     `seconds` long, without assistance ("none") and with each ONNX/zip policy: a less start-dependent
     figure than the single phase-0 run of `afo-train eval` (the walk is chaotic: float32 vs float64
-    policies give RMSEs 0.1-0.2 deg apart over 10 s)."""
+    policies give RMSEs 0.1-0.2 deg apart over 10 s). Per policy: the mean and the worst start, the RMSE
+    of every start, the seconds walked of every start (a fall ends a start early) and the worst start's
+    ratio to the unassisted RMSE of the same start (`worst_ratio_to_unassisted`)."""
     import dataclasses
 
     from training.config import load_config
@@ -218,7 +237,7 @@ def multi_start_rmse(policy_paths, severity: float, seeds=(11, 12, 13, 14), seco
     out: dict = {"omega_pct": float(severity), "seeds": list(seeds), "seconds": seconds}
     for name in ["none", *map(str, policy_paths)]:
         pol = None if name == "none" else load_policy(name)
-        per = []
+        per, walked = [], []
         for seed in seeds:
             o, _ = env.reset(seed=seed)
             err = []
@@ -228,7 +247,13 @@ def multi_start_rmse(policy_paths, severity: float, seeds=(11, 12, 13, 14), seco
                 if term or trunc:
                     break
             per.append(round(float(np.degrees(np.sqrt(np.mean(np.square(err))))), 3))
-        out[name] = {"mean_rmse_deg": round(float(np.mean(per)), 3), "per_start_rmse_deg": per}
+            walked.append(round(env.steps * cfg.control_dt, 3))
+        res = {"mean_rmse_deg": round(float(np.mean(per)), 3), "worst_rmse_deg": float(max(per)),
+               "per_start_rmse_deg": per, "seconds_walked": walked, "fell": bool(min(walked) < seconds - 1e-9)}
+        if name != "none":
+            base = out["none"]["per_start_rmse_deg"]
+            res["worst_ratio_to_unassisted"] = round(max(a / b for a, b in zip(per, base)), 3)
+        out[name] = res
     return out
 
 
@@ -238,6 +263,9 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(description="multi-start ankle RMSE on the HIL Stage 2 env")
     ap.add_argument("--severity", type=float, required=True)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13, 14])
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--config", default="training/configs/stage2_hil.yaml")
     ap.add_argument("policies", nargs="*")
     a = ap.parse_args()
-    print(json.dumps(multi_start_rmse(a.policies, a.severity)))
+    print(json.dumps(multi_start_rmse(a.policies, a.severity, tuple(a.seeds), a.seconds, a.config)))

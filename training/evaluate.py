@@ -43,7 +43,15 @@ def load_policy(path: str | Path) -> Policy:
         from stable_baselines3 import SAC
 
         model = SAC.load(p, device="cpu")
-        return lambda obs: np.asarray(model.predict(obs, deterministic=True)[0]).reshape(-1)
+        n_model = int(model.observation_space.shape[0])
+        actor_obs = getattr(model.policy, "actor_obs", None)      # training.fast_sac.AsymmetricSACPolicy
+
+        def run_zip(obs: np.ndarray) -> np.ndarray:
+            o = np.asarray(obs, dtype=np.float32).reshape(-1)
+            if actor_obs is not None and o.size == actor_obs < n_model:   # device obs only: the actor reads no more
+                o = np.concatenate([o, np.zeros(n_model - o.size, np.float32)])
+            return np.asarray(model.predict(o, deterministic=True)[0]).reshape(-1)
+        return run_zip
     raise ValueError(f"unknown policy format {p.suffix!r}: use .onnx or .zip")
 
 

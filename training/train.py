@@ -96,14 +96,29 @@ class CheckpointAndProgress(BaseCallback):
             self.bar.close()
 
 
+def sac_class(cfg: RunConfig) -> type[SAC]:
+    """`training.fast_sac.FastSAC` (same update, less overhead) when `sac.fast`, else SB3's SAC."""
+    if cfg.sac.fast:
+        from training.fast_sac import FastSAC
+
+        return FastSAC
+    return SAC
+
+
 def build_sac(cfg: RunConfig, env) -> SAC:
     s = cfg.sac
-    return SAC(
-        "MlpPolicy", env, learning_rate=LinearSchedule(s.learning_rate, 0.0, 1.0), gamma=s.gamma, tau=s.tau,
+    policy: object = "MlpPolicy"
+    policy_kwargs = {"net_arch": list(s.net_arch), "activation_fn": torch.nn.ReLU, "optimizer_class": torch.optim.Adam}
+    if cfg.env.privileged_critic:                 # asymmetric actor-critic: the actor sees the 8 device obs only
+        from training.fast_sac import AsymmetricSACPolicy
+
+        policy = AsymmetricSACPolicy
+        policy_kwargs["actor_obs"] = int(getattr(env.unwrapped, "n_device_obs", 8))
+    return sac_class(cfg)(
+        policy, env, learning_rate=LinearSchedule(s.learning_rate, 0.0, 1.0), gamma=s.gamma, tau=s.tau,
         train_freq=s.train_freq, gradient_steps=s.gradient_steps, batch_size=s.batch_size,
         buffer_size=s.buffer_size, learning_starts=s.learning_starts, ent_coef=s.ent_coef,
-        policy_kwargs={"net_arch": list(s.net_arch), "activation_fn": torch.nn.ReLU,
-                       "optimizer_class": torch.optim.Adam},
+        policy_kwargs=policy_kwargs,
         tensorboard_log=str(Path(cfg.run_dir) / "tb"), seed=cfg.seed, verbose=0, device="cpu",
     )
 
@@ -129,7 +144,7 @@ def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: in
     total = int(total_steps or cfg.total_steps)
     latest = latest_checkpoint(run)
     if latest is not None:
-        model = SAC.load(latest[0], env=env, device="cpu")
+        model = sac_class(cfg).load(latest[0], env=env, device="cpu")
         buf = run / "checkpoints" / f"replay_buffer_{latest[1]}.pkl"
         if buf.is_file():
             model.load_replay_buffer(buf)

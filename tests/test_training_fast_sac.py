@@ -1,0 +1,175 @@
+"""training.fast_sac: FastSAC's update equals SB3's SAC update; the asymmetric actor-critic pieces."""
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+
+from training.fast_sac import AsymmetricSACPolicy, FastSAC, actor_only
+
+
+class _Box8(gym.Env):
+    """Spaces of the Stage 2 contract (8 observations, 1 action in [0, 1]); only the replay buffer is used."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (8,), np.float32)
+    action_space = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        return np.zeros(8, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(8, np.float32), 0.0, False, False, {}
+
+
+def _model(cls, ent_coef, net_arch=(16, 16), n=3000):
+    m = cls("MlpPolicy", _Box8(), batch_size=256, buffer_size=50_000, learning_rate=7.3e-4, tau=0.01,
+            policy_kwargs={"net_arch": list(net_arch)}, device="cpu", seed=0, ent_coef=ent_coef)
+    m.set_logger(configure(None, []))
+    rng = np.random.default_rng(1)
+    rb = m.replay_buffer
+    rb.observations[:n] = rng.normal(size=(n, 1, 8))
+    rb.next_observations[:n] = rng.normal(size=(n, 1, 8))
+    rb.actions[:n] = rng.uniform(-1, 1, (n, 1, 1))
+    rb.rewards[:n] = rng.normal(size=(n, 1))
+    rb.dones[:n] = rng.uniform(size=(n, 1)) < 0.05
+    rb.pos = n
+    m._current_progress_remaining = 1.0
+    return m
+
+
+def _pair(ent_coef, net_arch=(16, 16)):
+    ref, fast = _model(SAC, ent_coef, net_arch), _model(FastSAC, ent_coef, net_arch)
+    torch.manual_seed(123)                        # move the nets off their (identical) init so the test is not trivial
+    with torch.no_grad():
+        for p in ref.policy.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    fast.policy.load_state_dict(ref.policy.state_dict())
+    if ref.log_ent_coef is not None:
+        fast.log_ent_coef.data.copy_(ref.log_ent_coef.data)
+    return ref, fast
+
+
+@pytest.mark.parametrize("ent_coef", ["auto", 0.005])
+@pytest.mark.parametrize("path", ["numpy", "torch"])
+@pytest.mark.parametrize("gradient_steps", [1, 4])
+def test_fast_update_equals_sb3(ent_coef, path, gradient_steps):
+    ref, fast = _pair(ent_coef)
+    before = {k: v.clone() for k, v in ref.policy.state_dict().items()}
+    parts = fast._lean_parts()
+    assert parts["ok"] and parts["numpy"]
+    parts["numpy"] = path == "numpy"
+    for m in (ref, fast):
+        np.random.seed(7)
+        torch.manual_seed(7)
+        m.train(gradient_steps, 256)
+    lr, lf = ref.logger.name_to_value, fast.logger.name_to_value
+    assert set(lr) == set(lf)
+    for k in ("train/actor_loss", "train/critic_loss", "train/ent_coef"):
+        assert abs(lr[k] - lf[k]) <= 1e-6 * max(1.0, abs(lr[k])), (k, lr[k], lf[k])
+    sr, sf = ref.policy.state_dict(), fast.policy.state_dict()
+    moved = max(float((sr[k] - before[k]).abs().max()) for k in sr)
+    assert moved > 1e-4                                            # the step did something
+    for k in sr:                                                   # actor, critics and target critics
+        assert float((sr[k] - sf[k]).abs().max()) <= 1e-6, k
+    assert any("critic_target" in k and float((sr[k] - before[k]).abs().max()) > 0 for k in sr)   # polyak ran
+    if ent_coef == "auto":
+        assert abs(ref.log_ent_coef.item() - fast.log_ent_coef.item()) <= 1e-6
+        assert abs(lr["train/ent_coef_loss"] - lf["train/ent_coef_loss"]) <= 1e-6
+
+
+def test_fast_update_equals_sb3_other_net_arch():
+    ref, fast = _pair("auto", net_arch=(32, 8, 8))
+    for m in (ref, fast):
+        np.random.seed(3)
+        torch.manual_seed(3)
+        m.train(3, 256)
+    sr, sf = ref.policy.state_dict(), fast.policy.state_dict()
+    assert max(float((sr[k] - sf[k]).abs().max()) for k in sr) <= 1e-6
+
+
+def test_batched_replay_sample_draws_what_sb3_draws():
+    ref, fast = _pair(0.005)
+    np.random.seed(11)
+    seq = [ref.replay_buffer.sample(64) for _ in range(3)]
+    np.random.seed(11)
+    obs, act, nxt, done, rew = fast._sample_all(3, 64)
+    for i, s in enumerate(seq):
+        assert torch.equal(obs[i], s.observations) and torch.equal(act[i], s.actions)
+        assert torch.equal(nxt[i], s.next_observations) and torch.equal(done[i], s.dones)
+        assert torch.equal(rew[i], s.rewards)
+
+
+def test_sample_action_matches_sb3_predict():
+    ref, fast = _pair(0.005)
+    obs = np.random.default_rng(2).normal(size=(1, 8)).astype(np.float32)
+    for m in (ref, fast):
+        m._last_obs = obs
+        m.num_timesteps = 10_000
+    torch.manual_seed(5)
+    a_ref, buf_ref = ref._sample_action(100, None, 1)
+    torch.manual_seed(5)
+    a_fast, buf_fast = fast._sample_action(100, None, 1)
+    assert a_fast.shape == a_ref.shape and buf_fast.shape == buf_ref.shape
+    assert np.max(np.abs(a_fast - a_ref)) <= 1e-6 and np.max(np.abs(buf_fast - buf_ref)) <= 1e-6
+
+
+def test_fast_sac_learns_end_to_end_and_reloads(tmp_path):
+    env = gym.make("Pendulum-v1")
+    m = FastSAC("MlpPolicy", env, learning_starts=64, batch_size=64, train_freq=8, gradient_steps=8,
+                policy_kwargs={"net_arch": [16, 16]}, device="cpu", seed=0)
+    m.learn(256)
+    assert m._n_updates > 0
+    m.save(tmp_path / "m.zip")
+    back = FastSAC.load(tmp_path / "m.zip", device="cpu")
+    o = np.zeros(3, np.float32)
+    assert np.allclose(back.predict(o, deterministic=True)[0], m.predict(o, deterministic=True)[0])
+
+
+class _Box12(_Box8):
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (12,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        return np.zeros(12, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(12, np.float32), 0.0, False, False, {}
+
+
+def test_asymmetric_policy_actor_sees_leading_obs_and_exports_as_8_obs(tmp_path):
+    m = FastSAC(AsymmetricSACPolicy, _Box12(), policy_kwargs={"net_arch": [16, 16], "actor_obs": 8},
+                device="cpu", seed=0, learning_starts=10, batch_size=16, train_freq=4, gradient_steps=4)
+    assert m.actor.latent_pi[0].in_features == 8
+    assert m.critic.qf0[0].in_features == 12 + 1
+    m.learn(40)
+    x = np.random.default_rng(0).normal(size=(6, 12)).astype(np.float32)
+    y = x.copy()
+    y[:, 8:] = 99.0                                    # the privileged part never reaches the actor
+    a = m.predict(x, deterministic=True)[0]
+    assert np.array_equal(a, m.predict(y, deterministic=True)[0])
+    m.save(tmp_path / "asym.zip")
+    actor_only(tmp_path / "asym.zip", tmp_path / "plain.zip")
+    plain = SAC.load(tmp_path / "plain.zip", device="cpu")
+    assert plain.observation_space.shape == (8,)
+    assert np.array_equal(plain.predict(x[:, :8], deterministic=True)[0], a)
+    with pytest.raises(ValueError, match="AsymmetricSACPolicy"):
+        actor_only(tmp_path / "plain.zip", tmp_path / "again.zip")
+
+
+def test_config_sac_fast_selects_fastsac_and_validates(tmp_path):
+    from training.config import ConfigError, load_config
+    from training.train import sac_class
+
+    cfg = load_config("training/configs/stage2_hil_warm.yaml")
+    assert sac_class(cfg) is FastSAC                                  # default on: the update is equal
+    assert sac_class(dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, fast=False))) is SAC
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("stage: stage2\nsac:\n  fast: 1\n")
+    with pytest.raises(ConfigError, match="sac.fast"):
+        load_config(bad)
+    bad.write_text("stage: stage2\nenv:\n  privileged_critic: true\n")
+    with pytest.raises(ConfigError, match="privileged_critic"):
+        load_config(bad)
