@@ -196,16 +196,26 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
         time.sleep(0.02)
     ctl.request_stop()
     th.join(30)
+    stuck = th.is_alive()
     wall = time.perf_counter() - t0
     load_after = _load()
-    summary = ctl.finish()
+    # frames that reached the controller's socket after its loop stopped (not lost: never read)
+    queued_at_stop = 0 if stuck else len(ctl.bus.drain(10**9))
+    summary = ctl.finish(close_logger=False)
+    log_stats = logger.close(timeout=300)  # a loaded machine can leave the writer far behind: let it finish
     ctl.bus.shutdown()
     tm = summary.timing.as_dict() if summary.timing else {}
-    logged = count_mcap(log_path).get("/can/rx", 0)
+    try:
+        logged, log_error = count_mcap(log_path).get("/can/rx", 0), None
+    except Exception as exc:  # noqa: BLE001 - reported in the result, not a crash of the bench
+        logged, log_error = -1, f"{type(exc).__name__}: {exc}"
     own_received = summary.frames_received - ctl.foreign_frames
     flood_sent = flood["sent"] if flood else 0
     return {
         "phase": name, "mode": "processes (afo-local bus)", "duration_s": duration_s, "wall_s": wall,
+        "controller_thread_stuck": stuck, "queued_at_stop": queued_at_stop, "log_read_error": log_error,
+        "log_writer": {"dropped": getattr(log_stats, "dropped", None),
+                       "writer_failed": getattr(log_stats, "writer_failed", None)},
         "load_avg_1min_before_after": [load_before[:1], load_after[:1]],
         "flood_hz_target": flood_hz,
         "flood_sent": flood_sent,
@@ -216,7 +226,7 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
         "mcu_frames_sent": mcu["frames_sent"],
         "mcu_achieved_hz": mcu["achieved_hz"], "mcu_missed": mcu["missed"],
         "own_frames_received": own_received,
-        "own_frames_lost": mcu["frames_sent"] - own_received,
+        "own_frames_lost": mcu["frames_sent"] - own_received - queued_at_stop,
         "foreign_rejected": ctl.foreign_frames,
         "foreign_unaccounted": flood_sent - ctl.foreign_frames,
         "e2e_errors": summary.e2e_errors,

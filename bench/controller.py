@@ -97,7 +97,7 @@ def _percentiles(values: np.ndarray) -> dict:
 
 
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
-                   prewarm: bool = True, fifo: int = 0, affinity: tuple = ()) -> dict:
+                   prewarm: bool = True, fifo: int = 0, affinity: tuple = (), touch: bool = False) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts."""
     channel = f"bench-{uuid.uuid4().hex}"
@@ -145,7 +145,16 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         mcu.step(0.0)  # the first sample
         # the MCU sends the next sample right after the controller's step (as a real MCU would, at
         # some phase of the period), so its Python work never sits between the wake-up and the deadline
-        ctl.run(duration_s=seconds, after_step=lambda deadline: mcu.step((deadline + period_ns - t0) * 1e-9))
+        before = None
+        if touch:  # A/B: keep the hot path warm through the spin (repeated dry runs until 30 us before the deadline)
+            warm, clock = ctl.prewarm, time.monotonic_ns
+
+            def before(deadline_ns: int) -> None:
+                while clock() < deadline_ns - 30_000:
+                    warm()
+
+        ctl.run(duration_s=seconds, before_deadline=before,
+                after_step=lambda deadline: mcu.step((deadline + period_ns - t0) * 1e-9))
         switches = _invol_switches() - switches
         gc.callbacks.remove(on_gc)
         summary = ctl.finish()
@@ -246,6 +255,41 @@ def policy_call_us(n: int = 20000) -> dict:
     return {"p50": float(p50), "p99": float(p99)}
 
 
+AB_VARIANTS = {  # name: (spin_us or None = the shipped config's, prewarm, touch)
+    "base": (None, False, False),
+    "spin1000": (1000.0, False, False),
+    "spinfull": ("full", False, False),
+    "prewarm": (None, True, False),
+    "touch1000": (1000.0, False, True),
+}
+
+
+def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fifo: int, log_dir: Path) -> dict:
+    """Interleaved A/B: each round runs every variant once for `seconds` (order rotated per round),
+    so that the machine's load drifts over all of them alike; per variant the median over rounds of
+    each segment's compute p50, and every segment's figures."""
+    seg: dict[str, list[dict]] = {v: [] for v in variants}
+    for r in range(rounds):
+        order = variants[r % len(variants):] + variants[:r % len(variants)]
+        for v in order:
+            spin, prewarm, touch = AB_VARIANTS[v]
+            if spin == "full":
+                spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
+            res = controller_run(rate_hz, seconds, log_dir, spin, prewarm=prewarm, fifo=fifo, touch=touch)
+            seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
+                           "cpu_p50": res["compute_cpu_us"]["p50"], "period_p99": res["period_error_us"]["p99"],
+                           "overruns": res["overruns"], "final_state": res["final_state"],
+                           "load": res["load_start_end"][0][:1]})
+            print(f"ab round {r} {v}: compute p50 {res['compute_us']['p50']:.1f} us (cpu {res['compute_cpu_us']['p50']:.1f}) "
+                  f"period p99 {res['period_error_us']['p99']:.1f} us load {res['load_start_end'][0][:1]}",
+                  file=sys.stderr, flush=True)
+    out = {}
+    for v, rows in seg.items():
+        p50s = sorted(x["compute_p50"] for x in rows)
+        out[v] = {"median_compute_p50_us": p50s[len(p50s) // 2], "segments": rows}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="5 s per measurement instead of 60 s")
@@ -258,7 +302,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sched-fifo", type=int, default=0,
                     help="realtime.sched_fifo_priority of the controller runs (0: normal scheduling, the shipped "
                          "config); > 0 also measures the same pacing without work under it (`pace` floor)")
+    ap.add_argument("--ab", default=None,
+                    help=f"interleaved A/B of loop variants instead ({','.join(AB_VARIANTS)}), e.g. base,touch1000")
+    ap.add_argument("--ab-rounds", type=int, default=3, help="A/B rounds (each runs every variant once)")
     args = ap.parse_args(argv)
+    if args.ab:
+        variants = [v.strip() for v in args.ab.split(",") if v.strip()]
+        bad = [v for v in variants if v not in AB_VARIANTS]
+        if bad:
+            ap.error(f"--ab: unknown variants {bad}; choose from {sorted(AB_VARIANTS)}")
+        secs = args.seconds if args.seconds is not None else 10.0
+        rate = float(args.rates.split(",")[0])
+        with tempfile.TemporaryDirectory() as td:
+            ab = ab_runs(variants, rate, secs, args.ab_rounds, args.sched_fifo, Path(td))
+        for v, r in ab.items():
+            print(f"{v}: median of segment compute p50 {r['median_compute_p50_us']:.1f} us")
+        print(json.dumps({"bench": "controller", "mode": "ab", "rate_hz": rate, "seconds_per_segment": secs,
+                          "rounds": args.ab_rounds, "sched_fifo": args.sched_fifo, "variants": ab,
+                          "load_average_end": _load()}))
+        return 0
     seconds = args.seconds if args.seconds is not None else (5.0 if args.quick else 60.0)
     rates = [float(r) for r in args.rates.split(",")]
     try:
