@@ -105,7 +105,8 @@ def role_main(a: argparse.Namespace) -> int:
         stopped = time.monotonic_ns()  # CLOCK_MONOTONIC: the same clock in every process
         batching.flush()
         res = {"role": "mcu", "frames_sent": mcu.stats.frames_sent, "frames_received": mcu.stats.frames_received,
-               "commands_applied": mcu.stats.commands_applied, "watchdog_trips": mcu.stats.watchdog_trips,
+               "commands_applied": mcu.stats.commands_applied,
+               "commands_ignored": mcu.stats.commands_ignored, "watchdog_trips": mcu.stats.watchdog_trips,
                "achieved_hz": rt.stats.achieved_rate_hz, "missed": rt.stats.missed, "ticks": rt.stats.ticks,
                "tx_dropped": bus.tx_dropped, "error": None if rt.error is None else repr(rt.error),
                "stopped_monotonic_ns": stopped,

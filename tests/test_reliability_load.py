@@ -27,7 +27,8 @@ def test_flood_from_other_processes_on_the_local_bus_loses_no_own_frames(tmp_pat
     assert r["own_frames_lost"] == 0 and r["own_frames_received"] == r["mcu_frames_sent"]
     assert r["foreign_rejected"] == r["flood_sent"] and r["e2e_errors"] == 0
     assert r["log_dropped"] == 0 and r["frames_logged_mcap"] == r["frames_received"] - r["foreign_unlogged"]
-    assert r["mcu"]["commands_applied"] > 0  # the controller's commands reached the other process
+    # the controller's ACT_COMMAND frames reached the other process (applied, or ignored while not active)
+    assert r["mcu"]["commands_applied"] + r["mcu"]["commands_ignored"] > 500
 
 
 def test_sigkilled_controller_leaves_a_readable_gap_free_log(tmp_path):
