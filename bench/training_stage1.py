@@ -44,28 +44,9 @@ def _walk_seconds(env, expert, support: float, limit_s: float) -> float:
     return round(env.steps * env.cfg.control_dt, 3)
 
 
-def _rollout(env, act, limit_s: float) -> dict:
-    """Step `env` (already reset) with act(obs) (None: its teacher drives) up to `limit_s`; seconds
-    walked, joint RMSE per HUMAN_ANGLE_JOINT (deg, vs the reference at the env's clock time, the eval's
-    metric), mean forward speed (m/s)."""
-    o = env.observation()
-    x0 = float(env.q()[env._tx])
-    err = []
-    for _ in range(int(round(limit_s / env.cfg.control_dt))):
-        o, _r, term, _t, _ = env.step(act(o))
-        if term:
-            break
-        q_ref, _ = env.reference_state(env.t)
-        err.append(env.q()[env._ang] - q_ref[env._ang])
-    walked = env.steps * env.cfg.control_dt
-    rmse = np.degrees(np.sqrt(np.mean(np.square(err), axis=0))) if err else np.full(len(env._ang), np.nan)
-    return {"walked_s": round(walked, 3), "joint_rmse_deg": round(float(np.mean(rmse)), 2),
-            "joint_rmse_deg_per_joint": [round(float(x), 1) for x in rmse],
-            "speed_m_s": round((float(env.q()[env._tx]) - x0) / max(walked, 1e-9), 3)}
-
-
 def walks(policy: str | None, config: str, starts: int, teacher: bool, limit_s: float = 10.0) -> dict:
     """Multi-start walks of `policy` (and the config's teacher) in the config's Stage 1 env (see doc)."""
+    from training.bc import teacher_walk as _rollout
     from training.config import load_config
     from training.envs import make_env
 

@@ -71,12 +71,19 @@ class ContactPhase:
     leg. The reference time is t_strike[stance] + (t - t_enter), held at `max_stretch` times the
     reference step duration when the step takes longer. `strike_offset` (s): the reference time a
     detected heel strike maps to, after the reference's own strike (on a model whose feet differ from
-    the subject's, contact comes later in the reference motion). Pure Python, no MuJoCo.
+    the subject's, contact comes later in the reference motion). `sync` (0..1): how far a heel strike
+    moves the reference time to that strike (1, default: all the way, a pure contact phase; 0: not at
+    all, the reference time runs on with the clock and only the stance leg switches; in between: the
+    jump is scaled by `sync`, so the phase follows the contacts partly and the clock partly).
+    Pure Python, no MuJoCo.
     """
 
     def __init__(self, t_strike: tuple[float, float], period: float, touchdown_bw: float = 0.1,
                  liftoff_bw: float = 0.02, min_step: float = 0.5, max_stretch: float = 1.25,
-                 strike_offset: float = 0.0):
+                 strike_offset: float = 0.0, sync: float = 1.0):
+        if not 0.0 <= float(sync) <= 1.0:
+            raise ValueError(f"sync must be in [0, 1], got {sync}")
+        self.sync = float(sync)
         self.t_strike = (float(t_strike[0]), float(t_strike[1]))
         self.period = float(period)
         self.step_s = ((self.t_strike[1] - self.t_strike[0]) % self.period,
@@ -105,8 +112,17 @@ class ContactPhase:
             self.swing_lifted = True
         if (self.swing_lifted and load_sw > self.touchdown_bw
                 and self.elapsed(t) > self.min_step * self.step_s[self.stance]):
+            if self.sync < 1.0:
+                # reference time a pure contact phase would jump to, and the one running on; move by sync
+                r_new = self.t_strike[swing] + self.strike_offset
+                r_cur = self.t_strike[self.stance] + (float(t) - self.t_enter)
+                jump = (r_new - r_cur + 0.5 * self.period) % self.period - 0.5 * self.period
+                r = r_cur + self.sync * jump
+                el = (r - self.t_strike[swing] + 0.5 * self.period) % self.period - 0.5 * self.period
+                self.t_enter = float(t) - el
+            else:
+                self.t_enter = float(t) - self.strike_offset
             self.stance = swing
-            self.t_enter = float(t) - self.strike_offset
             self.swing_lifted = False
             self.strikes += 1
         return self.reference_time(t)
@@ -205,6 +221,9 @@ class BalanceGains:
     touchdown_bw: float = 0.1             # swing-foot load (BW) that counts as a heel strike
     strike_offset: float = 0.0            # s of reference time a detected heel strike maps to, past the reference's
     max_stretch: float = 1.616083004124604  # the reference time is held after this many reference steps
+    torso_lean: float = 0.0               # rad added to the reference pelvis tilt the torso (stance hip) holds
+    phase_sync: float = 1.0               # ContactPhase.sync: 1 = the reference time jumps to each heel strike
+    stance_knee_scale: float = 1.0        # kp_knee / kd_knee multiplier on the stance leg's knee (against crouch)
 
 
 #: Gains of the ideal-torque walker (`actuation="torque"`): CMA-ES (15 gains, 10 s episodes, score = seconds
@@ -289,7 +308,7 @@ class BalanceDriver:
         t_lhs = float(ts[on[0] + 1]) if on.size else 0.5 * self._period
         self.phase_machine = ContactPhase((0.0, t_lhs), self._period, touchdown_bw=g.touchdown_bw,
                                           min_step=g.min_step, max_stretch=g.max_stretch,
-                                          strike_offset=g.strike_offset)
+                                          strike_offset=g.strike_offset, sync=g.phase_sync)
         # COM relative to each ankle and COM velocity of the reference pose (for the balance feedback)
         self._pelvis_body = model.body("pelvis").id
         self._ankle_jnt = (model.joint("ankle_angle_r").id, model.joint("ankle_angle_l").id)
@@ -397,6 +416,9 @@ class BalanceDriver:
         ed = (qd_ref - qd)[self._legs]
         kp = np.array([g.kp_hip, g.kp_knee, g.kp_ankle] * 2)
         kd = np.array([g.kd_hip, g.kd_knee, g.kd_ankle] * 2)
+        if g.stance_knee_scale != 1.0:
+            kp[3 * st + 1] *= g.stance_knee_scale
+            kd[3 * st + 1] *= g.stance_knee_scale
         e = e + g.lead_s * ed                         # PD on the error predicted lead_s ahead
         tau = ff + kp * e + kd * ed
         if g.stance_mode == "vmc":
@@ -416,7 +438,7 @@ class BalanceDriver:
         th = tilt + q[self._legs[hw]]
         thd = tiltd + qd[self._legs[hw]]
         th = th - g.lead_s * (thd_ref - thd)
-        e_tilt = q_ref[self._tilt] - tilt + g.lead_s * (qd_ref[self._tilt] - tiltd)
+        e_tilt = q_ref[self._tilt] + g.torso_lean - tilt + g.lead_s * (qd_ref[self._tilt] - tiltd)
         tau_torso = g.kp_torso * e_tilt + g.kd_torso * (qd_ref[self._tilt] - tiltd)
         if g.swing_hip_world:
             tau[hw] = g.kp_swing_hip * (th_ref - th) + g.kd_swing_hip * (thd_ref - thd)

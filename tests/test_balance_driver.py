@@ -49,6 +49,29 @@ def test_contact_phase_switches_on_heel_strike_only_after_min_step():
     assert ph2.stance == RIGHT
 
 
+def test_contact_phase_sync_scales_the_jump_at_heel_strike():
+    """sync 1: the reference time jumps to the strike (0.6); 0: it runs on with the clock; 0.5: half way.
+    The stance leg switches in every case, and the next strike needs min_step of the reference step
+    measured from where the reference time now is."""
+    got = {}
+    for sync in (1.0, 0.5, 0.0):
+        ph = ContactPhase((0.0, 0.6), period=1.2, min_step=0.75, sync=sync)
+        ph.update(0.1, 1.0, 0.0)                               # left lifted
+        got[sync] = ph.update(0.5, 0.9, 0.3)                   # left heel strike at t 0.5 (reference 0.5)
+        assert ph.stance == LEFT and ph.strikes == 1
+    assert got[1.0] == pytest.approx(0.6)
+    assert got[0.0] == pytest.approx(0.5)
+    assert got[0.5] == pytest.approx(0.55)
+    ph = ContactPhase((0.0, 0.6), period=1.2, min_step=0.75, sync=0.0)
+    ph.update(0.1, 1.0, 0.0)
+    ph.update(0.5, 0.9, 0.3)                                   # left stance, reference 0.5 (0.1 before 0.6)
+    ph.update(0.7, 0.0, 1.0)                                   # right lifted
+    ph.update(0.95, 0.5, 1.0)                                  # 0.45 s on, elapsed from 0.6 only 0.35 < 0.45
+    assert ph.stance == LEFT
+    with pytest.raises(ValueError, match="sync"):
+        ContactPhase((0.0, 0.6), period=1.2, sync=1.5)
+
+
 # ----------------------------------------------------------------------------- static optimisation
 def test_torque_to_activation_reproduces_unsaturated_torque(plant_and_driver):
     plant, drv = plant_and_driver

@@ -127,3 +127,77 @@ def test_behaviour_clone_from_balance_teacher(tmp_path):
     assert info["selected_student_walk_s"] == max(walks)
     assert env._held.teacher is None
     assert env.cfg.max_episode_s == 0.1                   # student_walk_s restored the env config
+
+
+def test_teacher_gains_overrides_and_errors():
+    from training.bc import teacher_gains
+
+    g = teacher_gains({"kp_knee": 200, "torso_lean": -0.05})
+    assert g.kp_knee == 200.0 and isinstance(g.kp_knee, float) and g.torso_lean == -0.05
+    assert teacher_gains(None).kp_knee == teacher_gains({}).kp_knee
+    with pytest.raises(ValueError, match="bc.teacher_gains.kp_kne: not a BalanceGains field"):
+        teacher_gains({"kp_kne": 1.0})
+    with pytest.raises(ValueError, match="bc.teacher_gains.kp_knee: must be a finite number"):
+        teacher_gains({"kp_knee": "stiff"})
+
+
+def test_torso_lean_changes_the_stance_hip_torque_only():
+    """BalanceGains.torso_lean shifts the pelvis-tilt target of the torso PD: the stance hip torque moves
+    by kp_torso * lean (SIMBICON: the stance hip holds the torso), nothing else."""
+    from hil_sim.balance_driver import BalanceDriver, BalanceGains
+
+    env = _env()
+    env.reset(seed=0)
+    taus = []
+    for lean in (0.0, 0.02):
+        drv = BalanceDriver(env.model, env.ref, gains=dataclasses.replace(BalanceGains(), torso_lean=lean))
+        taus.append(drv.joint_torques(env.model, env.data, 0.0))
+    d = taus[1] - taus[0]
+    st = 0 if drv.stance == 0 else 3                       # hip_flexion of the stance leg in LEG_DOFS
+    assert d[st] == pytest.approx(-BalanceGains().kp_torso * 0.02, rel=1e-9)
+    assert np.allclose(np.delete(d, st), 0.0)
+
+
+def test_tune_teacher_writes_state_and_resumes(tmp_path):
+    """The sep-CMA-ES teacher tuner: defaults scored first, one generation of candidates, state on disk;
+    a second call with more generations resumes (no generation re-run), one with the same count is a no-op."""
+    import json
+
+    from training.bc import TUNED_GAINS, teacher_cost, tune_balance_teacher
+
+    cfg = dataclasses.replace(load_config(CFG).env, max_episode_s=0.2)
+    state = tmp_path / "s.json"
+    st = tune_balance_teacher(str(state), cfg, generations=1, popsize=4, starts=(None,), limit_s=0.1, log=lambda s: None)
+    assert st["gen"] == 1 and st["evals"] == 4 and len(st["m"]) == len(TUNED_GAINS)
+    assert st["default"]["rows"][0]["walked_s"] == pytest.approx(0.1)
+    assert st["best"]["cost"] <= st["default"]["cost"]
+    saved = json.loads(state.read_text())
+    assert saved["gen"] == 1 and saved["m"] == st["m"]
+    st2 = tune_balance_teacher(str(state), cfg, generations=2, popsize=4, starts=(None,), limit_s=0.1, log=lambda s: None)
+    assert st2["gen"] == 2 and st2["evals"] == 8 and len(st2["history"]) == 2
+    st3 = tune_balance_teacher(str(state), cfg, generations=2, popsize=4, starts=(None,), limit_s=0.1, log=lambda s: None)
+    assert st3["evals"] == 8
+    # the cost: 5 s per second not walked + the clock-time joint RMSE; the tuner's best is reproducible
+    from training.envs import make_env
+
+    env = make_env("stage1", dataclasses.replace(cfg, residual_scale=0.0, max_episode_s=1.0))
+    c, rows = teacher_cost(env, st2["best"]["gains"], (None,), 0.1)
+    assert c == pytest.approx(st2["best"]["cost"]) and c == pytest.approx(
+        5.0 * (0.1 - rows[0]["walked_s"]) + rows[0]["joint_rmse_deg"])
+
+
+def test_stance_knee_scale_scales_the_stance_knee_pd_only():
+    from hil_sim.balance_driver import BalanceDriver, BalanceGains
+
+    env = _env()
+    env.reset(seed=0)
+    env.data.qpos[env.coords.qadr[env.coords.index("knee_angle_r")]] -= 0.2      # a crouched right knee
+    env.data.qpos[env.coords.qadr[env.coords.index("knee_angle_l")]] -= 0.2
+    taus = []
+    for scale in (1.0, 2.0):
+        drv = BalanceDriver(env.model, env.ref, gains=dataclasses.replace(BalanceGains(), stance_knee_scale=scale))
+        taus.append(drv.joint_torques(env.model, env.data, 0.0))
+    d = taus[1] - taus[0]
+    knee = 3 * drv.stance + 1
+    assert abs(d[knee]) > 10.0                             # kp_knee * ~0.2 rad more
+    assert np.allclose(np.delete(d, knee), 0.0)

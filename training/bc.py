@@ -21,7 +21,8 @@ Pipeline (`behaviour_clone`, called by `training.train.train` when the config ha
 SAC steps (critic warm-up on the cloned policy's data before the policy gradient may move it).
 
 `bc.teacher: balance` (HIL plant env only): the teacher is `hil_sim.balance_driver.BalanceDriver`
-(default gains; it walks the kinematic-path-point plant with the orthosis, actuator off, 30 s without
+(default gains, or `bc.teacher_gains` overrides, e.g. from `python -m training.bc tune-teacher`;
+with the defaults it walks the kinematic-path-point plant with the orthosis, actuator off, 30 s without
 support), run inside the plant's step loop by `PlantStage1Env.balance_teacher()`. Its act() is called
 every control period on the state the plant is in, also while the student drives, so its contact-phase
 machine follows the student's steps and every label is the excitation it would give in that state
@@ -84,6 +85,27 @@ def collect(env, expert: TrackingDriver, steps: int, policy=None, beta: float = 
     lengths.append(env.steps * env.cfg.control_dt)
     return {"obs": np.asarray(obs_l, dtype=np.float32), "act": np.asarray(act_l, dtype=np.float32),
             "episode_s": lengths}
+
+
+def teacher_gains(overrides: dict | None):
+    """`bc.teacher_gains` (BalanceGains fields to override, e.g. from `python -m training.bc tune-teacher`)
+    as BalanceGains; an unknown field or a non-number is a ValueError naming it."""
+    from hil_sim.balance_driver import BalanceGains
+
+    g = BalanceGains()
+    fields = {f.name: f for f in dataclasses.fields(g)}
+    out = {}
+    for k, v in dict(overrides or {}).items():
+        if k not in fields:
+            raise ValueError(f"bc.teacher_gains.{k}: not a BalanceGains field (hil_sim.balance_driver); "
+                             f"known: {sorted(fields)}")
+        cur = getattr(g, k)
+        if isinstance(cur, (int, float)) and not isinstance(cur, bool):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ValueError(f"bc.teacher_gains.{k}: must be a finite number, got {v!r}")
+            v = type(cur)(v)
+        out[k] = v
+    return dataclasses.replace(g, **out)
 
 
 def collect_balance(env, steps: int, policy=None, beta: float = 1.0,
@@ -215,7 +237,7 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
     if teacher == "balance":
         if not hasattr(env, "balance_teacher"):
             raise ValueError("bc.teacher: balance needs the HIL plant env (env.physics: hil)")
-        env.balance_teacher()
+        env.balance_teacher(teacher_gains(bc.get("teacher_gains")))
 
         def gather(n, policy=None, beta=1.0, seed=None):
             return collect_balance(env, n, policy=policy, beta=beta, rng=rng, seed=seed)
@@ -298,3 +320,178 @@ class FreezeActor(BaseCallback):
 
     def _on_training_end(self) -> None:
         self._release()
+
+
+# ----------------------------------------------------------------------------- teacher quality and tuning
+def teacher_walk(env, act, limit_s: float = 10.0) -> dict[str, Any]:
+    """Step `env` (already reset) with `act(obs)` (an act returning None: the attached teacher drives)
+    up to `limit_s`: seconds walked, joint RMSE per HUMAN_ANGLE_JOINT (deg, vs the reference at the env's
+    clock time: `afo-train eval stage1`'s metric, over the walked part), mean forward speed (m/s)."""
+    o = env.observation()
+    x0 = float(env.q()[env._tx])
+    err = []
+    for _ in range(int(round(limit_s / env.cfg.control_dt))):
+        o, _r, term, _t, _ = env.step(act(o))
+        if term:
+            break
+        q_ref, _ = env.reference_state(env.t)
+        err.append(env.q()[env._ang] - q_ref[env._ang])
+    walked = env.steps * env.cfg.control_dt
+    rmse = np.degrees(np.sqrt(np.mean(np.square(err), axis=0))) if err else np.full(len(env._ang), np.nan)
+    return {"walked_s": round(walked, 3), "joint_rmse_deg": round(float(np.mean(rmse)), 2),
+            "joint_rmse_deg_per_joint": [round(float(x), 1) for x in rmse],
+            "speed_m_s": round((float(env.q()[env._tx]) - x0) / max(walked, 1e-9), 3)}
+
+
+#: BalanceGains fields the teacher tuner moves: (name, kind) with kind "log" (positive, searched in log
+#: space, sigma 1 = a factor e) or an additive scale (searched as value / scale).
+TUNED_GAINS = (("kp_hip", "log"), ("kd_hip", "log"), ("kp_knee", "log"), ("kd_knee", "log"),
+               ("kp_ankle", "log"), ("kd_ankle", "log"), ("kp_swing_hip", "log"), ("kd_swing_hip", "log"),
+               ("kp_torso", "log"), ("kd_torso", "log"), ("c_d", "log"), ("c_v", "log"), ("feedforward", "log"),
+               ("swing_knee_extra", "log"), ("swing_ankle_extra", "log"), ("lead_s", "log"),
+               ("effort_weight", "log"), ("min_step", "log"), ("stance_knee_scale", "log"), ("torso_lean", 0.1),
+               ("strike_offset", 0.05), ("phase_sync", 0.2))
+
+
+def _gains_from(x: np.ndarray, base) -> dict[str, float]:
+    out = {}
+    for v, (name, kind) in zip(x, TUNED_GAINS, strict=True):
+        b = float(getattr(base, name))
+        out[name] = float(b * np.exp(v)) if kind == "log" else float(b + v * kind)
+    out["min_step"] = min(out["min_step"], 0.95)
+    out["phase_sync"] = min(max(out["phase_sync"], 0.0), 1.0)
+    return out
+
+
+def teacher_cost(env, gains: dict[str, float], starts: tuple[int | None, ...], limit_s: float) -> tuple[float, list]:
+    """Cost of BalanceDriver gains (overrides of BalanceGains) as the teacher alone in `env`: per start
+    (None: phase 0, else a reset seed with a random phase) 5 * (limit_s - walked) + clock-time joint RMSE
+    (deg); the mean over starts, and the per-start metrics."""
+    from hil_sim.balance_driver import BalanceGains
+
+    env._held.teacher = None
+    env.balance_teacher(dataclasses.replace(BalanceGains(), **gains))
+    rows = []
+    for s in starts:
+        env.cfg = dataclasses.replace(env.cfg, random_init_phase=s is not None)
+        env.reset(seed=0 if s is None else s)
+        rows.append(teacher_walk(env, lambda o: None, limit_s))
+    env._held.teacher = None
+    cost = float(np.mean([5.0 * (limit_s - r["walked_s"]) + r["joint_rmse_deg"] for r in rows]))
+    return cost, rows
+
+
+def tune_balance_teacher(state_path: str, env_cfg, generations: int, popsize: int = 10, sigma0: float = 0.15,
+                         seed: int = 0, starts: tuple[int | None, ...] = (None,), limit_s: float = 10.0,
+                         log=print) -> dict[str, Any]:
+    """Separable CMA-ES (Ros & Hansen 2008) over `TUNED_GAINS` of the BalanceDriver teacher on the Stage 1
+    plant env `env_cfg`, minimising `teacher_cost` (walk `limit_s` unsupported, clock-time joint RMSE),
+    started at the BalanceGains defaults. The state is written to `state_path` (JSON) after every
+    generation and resumed from it; candidates are sampled from seed + generation, so a resumed run draws
+    what an uninterrupted one would. Returns the state (best gains in `best.gains`)."""
+    import json
+    from pathlib import Path
+
+    from hil_sim.balance_driver import BalanceGains
+    from training.envs import make_env
+
+    base = BalanceGains()
+    n = len(TUNED_GAINS)
+    lam, mu = int(popsize), int(popsize) // 2
+    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+    w /= w.sum()
+    mueff = 1.0 / float(np.sum(w ** 2))
+    cs = (mueff + 2) / (n + mueff + 5)
+    ds = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + cs
+    cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
+    c1 = 2 / ((n + 1.3) ** 2 + mueff) * (n + 2) / 3
+    cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff) * (n + 2) / 3)
+    chi = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
+    p = Path(state_path)
+    if p.is_file():
+        st = json.loads(p.read_text())
+    else:
+        st = {"gen": 0, "m": [0.0] * n, "sigma": sigma0, "C": [1.0] * n, "ps": [0.0] * n, "pc": [0.0] * n,
+              "best": None, "history": [], "evals": 0, "wall_s": 0.0, "starts": list(starts), "limit_s": limit_s}
+    env = make_env("stage1", dataclasses.replace(env_cfg, residual_scale=0.0, max_episode_s=limit_s + 1.0))
+    if st["best"] is None:
+        t0 = time.perf_counter()
+        cost, rows = teacher_cost(env, {}, starts, limit_s)
+        st["best"] = {"cost": cost, "gains": {}, "rows": rows, "gen": 0}
+        st["default"] = {"cost": cost, "rows": rows}
+        st["wall_s"] += time.perf_counter() - t0
+        log(f"tune: defaults cost {cost:.2f} {rows}")
+    m, sigma = np.array(st["m"]), float(st["sigma"])
+    C, ps, pc = np.array(st["C"]), np.array(st["ps"]), np.array(st["pc"])
+    while st["gen"] < generations:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(seed + 1000 * st["gen"])
+        z = rng.standard_normal((lam, n))
+        y = z * np.sqrt(C)
+        x = m + sigma * y
+        costs, rows_all = [], []
+        for k in range(lam):
+            g = _gains_from(x[k], base)
+            c, rows = teacher_cost(env, g, starts, limit_s)
+            costs.append(c)
+            rows_all.append(rows)
+            if c < st["best"]["cost"]:
+                st["best"] = {"cost": c, "gains": g, "rows": rows, "gen": st["gen"] + 1}
+        order = np.argsort(costs)[:mu]
+        yw = w @ y[order]
+        zw = w @ z[order]
+        m = m + sigma * yw
+        ps = (1 - cs) * ps + np.sqrt(cs * (2 - cs) * mueff) * zw
+        hs = float(np.linalg.norm(ps) / np.sqrt(1 - (1 - cs) ** (2 * (st["gen"] + 1))) < (1.4 + 2 / (n + 1)) * chi)
+        pc = (1 - cc) * pc + hs * np.sqrt(cc * (2 - cc) * mueff) * yw
+        C = (1 - c1 - cmu) * C + c1 * pc ** 2 + cmu * (w @ (y[order] ** 2))
+        sigma *= float(np.exp((cs / ds) * (np.linalg.norm(ps) / chi - 1)))
+        st["gen"] += 1
+        st["evals"] += lam
+        st["wall_s"] += time.perf_counter() - t0
+        st["history"].append({"gen": st["gen"], "best_cost": float(min(costs)), "median_cost": float(np.median(costs)),
+                              "sigma": sigma, "best_rows": rows_all[int(np.argmin(costs))]})
+        st.update(m=m.tolist(), sigma=sigma, C=C.tolist(), ps=ps.tolist(), pc=pc.tolist(),
+                  mean_gains=_gains_from(m, base))
+        tmp = p.with_suffix(".tmp")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(st, indent=1))
+        tmp.replace(p)
+        log(f"tune: gen {st['gen']}: best {min(costs):.2f} median {np.median(costs):.2f} sigma {sigma:.3f} "
+            f"overall best {st['best']['cost']:.2f} {st['best']['rows']} ({st['wall_s']:.0f} s)")
+    return st
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from training.config import load_config
+
+    ap = argparse.ArgumentParser(prog="python -m training.bc",
+                                 description="tune the BalanceDriver teacher (sep-CMA-ES on the eval's metric)")
+    ap.add_argument("command", choices=["tune-teacher"])
+    ap.add_argument("--config", default="training/configs/stage1_bc_balance.yaml")
+    ap.add_argument("--state", required=True, help="JSON state file (resumed if present)")
+    ap.add_argument("--generations", type=int, default=30)
+    ap.add_argument("--popsize", type=int, default=10)
+    ap.add_argument("--sigma", type=float, default=0.15)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--starts", default="phase0", help="comma list: phase0 and/or reset seeds (random phases)")
+    ap.add_argument("--limit", type=float, default=10.0, help="seconds per walk")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    try:        # the compiled static optimisation (same results to round-off), where present
+        from hil_sim import balance_driver, muscle_solver
+
+        if muscle_solver.available():
+            balance_driver.torques_to_activations = muscle_solver.torques_to_activations
+    except ImportError:
+        pass
+    starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
+    tune_balance_teacher(a.state, load_config(a.config).env, a.generations, a.popsize, a.sigma, a.seed, starts,
+                         a.limit, log=lambda s: print(s, flush=True))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())
