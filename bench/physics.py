@@ -31,6 +31,7 @@ Last line: one JSON object.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -69,10 +70,13 @@ def time_plant(plant: MujocoPlant, sim_seconds: float, chunk_s: float = 0.05) ->
             "rtf": sim / wall, "rtf_cpu": sim / cpu if cpu > 0 else None, "fallen": plant.fallen}
 
 
-def spring_plant(variant: ModelVariant, python_loop: bool = False, path_points: str = "joints") -> MujocoPlant:
+DEFAULT_PP = MujocoPlant.__init__.__defaults__[-1]      # MujocoPlant's default path points ("kinematic")
+
+
+def spring_plant(variant: ModelVariant, python_loop: bool = False, path_points: str = DEFAULT_PP) -> MujocoPlant:
     """The reference spring walk (`SpringTrackingDriver`, vertical support 5000 N/m) on `variant`;
     `python_loop`: the plant's Python step loop instead of the C one (same numbers, the old speed);
-    `path_points`: `MujocoPlant`'s option ("kinematic": the opt-in reduced model)."""
+    `path_points`: `MujocoPlant`'s option (default "kinematic"; "joints": the slide-joint model)."""
     probe = MujocoPlant(variant, path_points=path_points)
     plant = MujocoPlant(variant, driver=SpringTrackingDriver(probe.model, vertical_support=5000.0),
                         path_points=path_points)
@@ -82,7 +86,7 @@ def spring_plant(variant: ModelVariant, python_loop: bool = False, path_points: 
     return plant
 
 
-def hybrid_plant(variant: ModelVariant, path_points: str = "joints") -> MujocoPlant:
+def hybrid_plant(variant: ModelVariant, path_points: str = DEFAULT_PP) -> MujocoPlant:
     """The HIL demo's human: `hil_sim.hybrid_driver.AnkleMuscleDriver` (Python driver, every step)."""
     from hil_sim.hybrid_driver import use_hybrid_driver
 
@@ -94,10 +98,11 @@ def hybrid_plant(variant: ModelVariant, path_points: str = "joints") -> MujocoPl
 def profile_parts(plant: MujocoPlant, steps: int) -> dict:
     """Per-part cost (us per physics step) of the plant's Python step loop, each part timed on its own
     with perf_counter (adds ~0.1 us per part): mj_step1, contact pass (compiled), driver `act` + ctrl
-    write, pneumatic actuator, mj_step2, the rest (counters, loop). Then the plant's own `step` (the C
+    write, pneumatic actuator, mj_step2, the rest (counters, loop); mj_step1 includes the kinematic
+    path-point pass (`PathPointMap.pre`/`post`, Python) on such a plant. Then the plant's own `step` (the C
     loop where available, one call per 20 steps) on the same plant. Spring walk, actuator pattern as in
     `time_plant`."""
-    m, d, drv, act, kernel = plant.model, plant.data, plant.driver, plant.actuator, plant._kernel
+    m, d, drv, act, kernel, pp = plant.model, plant.data, plant.driver, plant.actuator, plant._kernel, plant._pp
     if kernel is None:
         return {"error": "no compiled contact pass here"}
     pc = time.perf_counter
@@ -109,7 +114,11 @@ def profile_parts(plant: MujocoPlant, steps: int) -> dict:
         if s % n_chunk == 0:
             _assist_pattern(plant)
         t0 = pc()
+        if pp is not None:
+            pp.pre(m, d)
         mujoco.mj_step1(m, d)
+        if pp is not None:
+            pp.post(m, d)
         t1 = pc()
         kernel.run()
         t2 = pc()
@@ -193,7 +202,7 @@ def compare_walks(ref: MujocoPlant, alt: MujocoPlant, seconds: float) -> dict:
 
 
 def path_point_length_error(seconds: float) -> dict:
-    """How far the default model's musculotendon lengths are from those with its moving path points on
+    """How far the slide-joint model's musculotendon lengths are from those with its moving path points on
     their couplings: the hybrid walk on the default plant, every 5 ms its anatomical state copied into
     the kinematic-path-point model (`hil_sim.path_points`, exact couplings); max |difference| per muscle
     (mm) after the first 0.5 s."""
@@ -201,7 +210,7 @@ def path_point_length_error(seconds: float) -> dict:
     from hil_sim.path_points import reduced_model
 
     variant = ModelVariant.soleus(87.5)
-    plant = hybrid_plant(variant)
+    plant = hybrid_plant(variant, path_points="joints")
     red, pp = reduced_model(variant)
     dr = mujoco.MjData(red)
     m, d = plant.model, plant.data
@@ -274,7 +283,7 @@ def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> di
 
 
 def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actuation: str = "muscle",
-                  path_points: str = "joints") -> MujocoPlant:
+                  path_points: str = DEFAULT_PP) -> MujocoPlant:
     """The full plant driven by driver (b) `BalanceDriver` (default: muscles, healthy muscle model)."""
     import dataclasses
 
@@ -372,71 +381,114 @@ def _opensim_manager(pelvis_ty: float, accuracy: float, hold: tuple[str, ...], s
     return osim, m, manager
 
 
+@contextlib.contextmanager
+def balance_solver(mode: str):
+    """Which muscle code `BalanceDriver` runs inside the block: "numpy" (its static optimisation and the
+    muscle laws in numpy: the code before this work), "laws_c" (as shipped: the muscle laws of
+    `hil_sim.cmc_driver` compiled, bitwise the numpy results), "c" (also the static optimisation in C,
+    `hil_sim.muscle_solver.torques_to_activations`: what the one-line change in balance_driver.py gives)."""
+    import hil_sim.balance_driver as bd
+    import hil_sim.cmc_driver as cd
+    from hil_sim import muscle_solver
+
+    orig_tta, orig_laws = bd.torques_to_activations, list(cd._C_LAWS)
+    cd._muscle_c()                                        # resolve the compiled laws once
+    try:
+        if mode == "numpy":
+            cd._C_LAWS[:] = [None]
+        if mode == "c":
+            bd.torques_to_activations = muscle_solver.torques_to_activations
+        yield
+    finally:
+        bd.torques_to_activations = orig_tta
+        cd._C_LAWS[:] = orig_laws or []
+
+
+def tracking_plant(variant: ModelVariant, solver: str = "c", path_points: str = DEFAULT_PP) -> MujocoPlant:
+    """The full plant driven by the CMC-like `TrackingDriver` (driver (b) of issue 4: MuJoCo inverse
+    dynamics of its healthy internal model with contacts, muscles by static optimisation, pelvis
+    residuals), every 5 ms; `solver`: its activation solve + muscle laws in "c" (default) or "numpy"."""
+    import dataclasses
+
+    import hil_sim.drivers as drivers
+
+    probe = MujocoPlant(variant, path_points=path_points)
+    ref = SpringTrackingDriver(probe.model)
+    gains = dataclasses.replace(drivers.TrackingGains(), solver=solver)
+    tracking = drivers.TrackingDriver(probe.model, ref.reference, gains, ground_offset=ref.ground_offset,
+                                      ground_speed=ref.ground_speed,
+                                      internal_model=drivers.healthy_internal_model(probe.model))
+    return MujocoPlant(variant, driver=tracking, path_points=path_points)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short run (under a minute)")
     ap.add_argument("--balance-residual", type=float, default=0.0,
-                    help="pelvis residual scale of the timed driver-(b) BalanceDriver run (0..1, default 0; "
+                    help="pelvis residual scale of the timed driver-(b) BalanceDriver runs (0..1, default 0; "
                          "the unsupported walks always use 0)")
     args = ap.parse_args(argv)
     ours_s, spring_s, osim_s = (1.0, 3.0, 0.5) if args.quick else (5.0, 20.0, 2.0)
     load_before = os.getloadavg()
     variant = ModelVariant.soleus(87.5)
     v5 = ModelVariant.soleus(87.5, timestep=0.005)        # opt-in: 5 ms physics step
-    kin = "kinematic"                                    # opt-in: kinematic moving path points
+    jn = "joints"                                         # the slide-joint path points (the old default)
 
-    spring = spring_plant(variant)                       # default: C step loop, dt 2.5 ms
+    # driver (b) first (headline): TrackingDriver with its C solver on the default plant, and before
+    full_plant = tracking_plant(variant)
+    full = time_plant(full_plant, ours_s)
+    full_np_plant = tracking_plant(variant, solver="numpy")
+    full_np = time_plant(full_np_plant, ours_s)
+    full_j_plant = tracking_plant(variant, path_points=jn)
+    full_j = time_plant(full_j_plant, ours_s)
+
+    spring = spring_plant(variant)                       # default: kinematic path points, C loop, dt 2.5 ms
     physics = time_plant(spring, spring_s)
     spring_py = spring_plant(variant, python_loop=True)  # the Python step loop (same numbers, old speed)
     physics_py = time_plant(spring_py, spring_s)
+    spring_j = spring_plant(variant, path_points=jn)     # slide-joint path points (the old default)
+    physics_j = time_plant(spring_j, spring_s)
     spring5 = spring_plant(v5)
     physics5 = time_plant(spring5, spring_s)
-    fast_plant = spring_plant(variant, path_points=kin)  # the fast configuration: kinematic path points
-    fast = time_plant(fast_plant, spring_s)
-    fast5_plant = spring_plant(v5, path_points=kin)
-    fast5 = time_plant(fast5_plant, spring_s)
     hybrid = hybrid_plant(variant)                       # HIL demo / Stage 2 HIL human (Python driver)
     hyb = time_plant(hybrid, ours_s * 2)
-    hybrid_k = hybrid_plant(variant, path_points=kin)
-    hyb_k = time_plant(hybrid_k, ours_s * 2)
+    hybrid_j = hybrid_plant(variant, path_points=jn)
+    hyb_j = time_plant(hybrid_j, ours_s * 2)
     standing = MujocoPlant(variant)                      # its state after reset: standing on the feet
     raw = time_raw(standing.model, standing.data.qpos.copy(), 4000 if args.quick else 20000)
+    standing_j = MujocoPlant(variant, path_points=jn)
+    raw_j = time_raw(standing_j.model, standing_j.data.qpos.copy(), 4000 if args.quick else 20000)
     held = MujocoPlant(variant, driver=PoseHoldDriver(support=HOLD_PELVIS))
     same = time_plant(held, spring_s)
     parts = profile_parts(spring_plant(variant), 2000 if args.quick else 8000)
     eq_s = 3.0 if args.quick else 20.0
-    equiv = {
-        "dt5ms": compare_walks(spring_plant(variant), spring_plant(v5), eq_s),
-        "kinematic_path_points": compare_walks(spring_plant(variant), spring_plant(variant, path_points=kin), eq_s),
-        "kinematic_path_points_dt5ms": compare_walks(spring_plant(variant), spring_plant(v5, path_points=kin), eq_s),
-        "kinematic_path_points_hybrid": compare_walks(hybrid_plant(variant), hybrid_plant(variant, path_points=kin),
+    equiv = {   # each: ref = the slide-joint (old default) configuration, alt = the other one
+        "dt5ms_joints": compare_walks(spring_plant(variant, path_points=jn), spring_plant(v5, path_points=jn), eq_s),
+        "kinematic_path_points": compare_walks(spring_plant(variant, path_points=jn), spring_plant(variant), eq_s),
+        "kinematic_path_points_dt5ms": compare_walks(spring_plant(variant, path_points=jn), spring_plant(v5), eq_s),
+        "kinematic_path_points_hybrid": compare_walks(hybrid_plant(variant, path_points=jn), hybrid_plant(variant),
                                                       eq_s),
-        "default_path_point_length_error": path_point_length_error(2.0 if args.quick else 8.0),
+        "joints_path_point_length_error": path_point_length_error(2.0 if args.quick else 8.0),
     }
 
-    import hil_sim.drivers as drivers
-
-    probe = MujocoPlant(variant)
-    ref = SpringTrackingDriver(probe.model)
-    extra = {}
-    if hasattr(drivers, "healthy_internal_model"):      # the driver's contact-aware internal model
-        extra["internal_model"] = drivers.healthy_internal_model(probe.model)
-    tracking = drivers.TrackingDriver(probe.model, ref.reference, ground_offset=ref.ground_offset,
-                                      ground_speed=ref.ground_speed, **extra)
-    full_plant = MujocoPlant(variant, driver=tracking)
-    full = time_plant(full_plant, ours_s)
-
-    pelvis_ty = float(probe.data.qpos[probe.model.joint("pelvis_ty").qposadr[0]])
+    pelvis_ty = float(standing.data.qpos[standing.model.joint("pelvis_ty").qposadr[0]])
     from hil_sim.balance_driver import TORQUE_WALKER_GAINS
 
     # driver (b) BalanceDriver on the healthy plant with the orthosis (actuator off), no pelvis support:
-    # by muscles alone on the kinematic-path-point plant, the same on the default plant, ideal torques
+    # by muscles alone on the default (kinematic) plant - as shipped and with the C static optimisation -,
+    # the same on the slide-joint plant, ideal torques; then timed runs of the three muscle-code variants
     healthy = ModelVariant()
     walk_s = ours_s if args.quick else 30.0
-    unsupported = time_walk(balance_plant(healthy, 0.0, path_points="kinematic"), walk_s, assist=False)
-    unsupported_default = time_walk(balance_plant(healthy, 0.0), walk_s, assist=False)
-    torque_walker = time_walk(balance_plant(healthy, 0.0, TORQUE_WALKER_GAINS, "torque"), walk_s, assist=False)
-    timed = time_walk(balance_plant(healthy, args.balance_residual, path_points="kinematic"), ours_s)
+    with balance_solver("laws_c"):
+        unsupported = time_walk(balance_plant(healthy, 0.0), walk_s, assist=False)
+        unsupported_joints = time_walk(balance_plant(healthy, 0.0, path_points=jn), walk_s, assist=False)
+        torque_walker = time_walk(balance_plant(healthy, 0.0, TORQUE_WALKER_GAINS, "torque"), walk_s, assist=False)
+    with balance_solver("c"):
+        unsupported_c = time_walk(balance_plant(healthy, 0.0), walk_s, assist=False)
+    timed = {}
+    for mode in ("numpy", "laws_c", "c"):
+        with balance_solver(mode):
+            timed[mode] = time_walk(balance_plant(healthy, args.balance_residual), ours_s)
 
     try:
         osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
@@ -444,8 +496,9 @@ def main(argv: list[str] | None = None) -> int:
         osim_res = {"rtf": None, "error": f"{type(exc).__name__}: {exc}"}
     inter = None
     if osim_res["rtf"] is not None:
-        plants = {"physics": spring, "physics_python_loop": spring_py, "dt5ms": spring5, "fast": fast_plant,
-                  "fast_dt5ms": fast5_plant, "hybrid": hybrid, "hybrid_fast": hybrid_k, "standing": held}
+        plants = {"full": full_plant, "full_numpy": full_np_plant, "physics": spring,
+                  "physics_python_loop": spring_py, "physics_joints": spring_j, "dt5ms": spring5,
+                  "hybrid": hybrid, "hybrid_joints": hybrid_j, "standing": held}
         for p in plants.values():
             p.reset()
         inter = interleaved(plants, pelvis_ty=pelvis_ty, rounds=3 if args.quick else 8, plant_chunk_s=1.0,
@@ -454,69 +507,91 @@ def main(argv: list[str] | None = None) -> int:
     def ratio(r):
         return None if osim_res["rtf"] is None else round(r["rtf"] / osim_res["rtf"], 1)
 
+    def cpu(r):
+        return None if r["rtf_cpu"] is None else round(r["rtf_cpu"], 2)
+
+    def brief(r):
+        keep = ("seconds_walked", "fallen", "us_per_step", "rtf", "joint_rmse_deg", "grf_vertical_corr",
+                "grf_peak_bw", "max_reserve", "max_residual", "strikes")
+        return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items() if k in keep}
+
     result = {
         "bench": "physics",
         "quick": args.quick,
         "dt_s": full_plant.dt,
+        "path_points_default": DEFAULT_PP,
         "realtime_factor": round(full["rtf"], 3),
+        "realtime_factor_cpu": cpu(full),
         "us_per_step": round(full["us_per_step"], 1),
         "rows": {
-            "full_tracking_driver_b": {"driver": "hil_sim.drivers.TrackingDriver (driver (b), every 5 ms)",
-                                       "dt_ms": 2.5, "loop": full_plant.step_backend},
-            "physics": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": spring.step_backend},
-            "physics_python_loop": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": "python"},
-            "dt5ms": {"driver": "SpringTrackingDriver", "dt_ms": 5.0, "loop": spring5.step_backend,
-                      "opt_in": "ModelVariant(timestep=0.005)"},
-            "fast": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "loop": fast_plant.step_backend,
-                     "opt_in": "MujocoPlant(path_points='kinematic')"},
-            "fast_dt5ms": {"driver": "SpringTrackingDriver", "dt_ms": 5.0, "loop": fast5_plant.step_backend,
-                           "opt_in": "path_points='kinematic' + ModelVariant(timestep=0.005)"},
+            "full": {"driver": "hil_sim.drivers.TrackingDriver (driver (b), every 5 ms, C solver)", "dt_ms": 2.5,
+                     "path_points": DEFAULT_PP, "loop": full_plant.step_backend},
+            "full_numpy": {"driver": "TrackingDriver, solver='numpy' (before)", "dt_ms": 2.5,
+                           "path_points": DEFAULT_PP, "loop": full_np_plant.step_backend},
+            "full_joints": {"driver": "TrackingDriver, C solver", "dt_ms": 2.5, "path_points": jn,
+                            "loop": full_j_plant.step_backend},
+            "physics": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "path_points": DEFAULT_PP,
+                        "loop": spring.step_backend},
+            "physics_python_loop": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "path_points": DEFAULT_PP,
+                                    "loop": "python"},
+            "physics_joints": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "path_points": jn,
+                               "loop": spring_j.step_backend},
+            "dt5ms": {"driver": "SpringTrackingDriver", "dt_ms": 5.0, "path_points": DEFAULT_PP,
+                      "loop": spring5.step_backend, "opt_in": "ModelVariant(timestep=0.005)"},
             "hybrid": {"driver": "hil_sim.hybrid_driver.AnkleMuscleDriver (every step)", "dt_ms": 2.5,
-                       "loop": hybrid.step_backend},
-            "hybrid_fast": {"driver": "hil_sim.hybrid_driver.AnkleMuscleDriver (every step)", "dt_ms": 2.5,
-                            "loop": hybrid_k.step_backend, "opt_in": "MujocoPlant(path_points='kinematic')"},
+                       "path_points": DEFAULT_PP, "loop": hybrid.step_backend},
+            "hybrid_joints": {"driver": "AnkleMuscleDriver (every step)", "dt_ms": 2.5, "path_points": jn,
+                              "loop": hybrid_j.step_backend},
         },
+        "realtime_factor_full_numpy": round(full_np["rtf"], 3),
+        "realtime_factor_full_joints": round(full_j["rtf"], 3),
         "realtime_factor_physics": round(physics["rtf"], 2),
         "us_per_step_physics": round(physics["us_per_step"], 1),
         "realtime_factor_physics_python_loop": round(physics_py["rtf"], 2),
         "us_per_step_physics_python_loop": round(physics_py["us_per_step"], 1),
-        "realtime_factor_fast": round(fast["rtf"], 2),
-        "us_per_step_fast": round(fast["us_per_step"], 1),
-        "realtime_factor_fast_dt5ms": round(fast5["rtf"], 2),
-        "us_per_step_fast_dt5ms": round(fast5["us_per_step"], 1),
+        "realtime_factor_physics_joints": round(physics_j["rtf"], 2),
+        "us_per_step_physics_joints": round(physics_j["us_per_step"], 1),
         "realtime_factor_physics_dt5ms": round(physics5["rtf"], 2),
         "us_per_step_physics_dt5ms": round(physics5["us_per_step"], 1),
         "realtime_factor_hybrid": round(hyb["rtf"], 2),
         "us_per_step_hybrid": round(hyb["us_per_step"], 1),
-        "realtime_factor_hybrid_fast": round(hyb_k["rtf"], 2),
-        "us_per_step_hybrid_fast": round(hyb_k["us_per_step"], 1),
+        "realtime_factor_hybrid_joints": round(hyb_j["rtf"], 2),
+        "us_per_step_hybrid_joints": round(hyb_j["us_per_step"], 1),
         "realtime_factor_standing": round(same["rtf"], 2),
         "us_per_step_standing": round(same["us_per_step"], 1),
         "realtime_factor_raw_mujoco": round(raw["rtf"], 1),
         "us_per_step_raw_mujoco": round(raw["us_per_step"], 1),
-        "realtime_factor_per_cpu_s": {k: None if r["rtf_cpu"] is None else round(r["rtf_cpu"], 1) for k, r in (
-            ("full", full), ("physics", physics), ("physics_python_loop", physics_py), ("dt5ms", physics5),
-            ("fast", fast), ("fast_dt5ms", fast5), ("hybrid", hyb), ("hybrid_fast", hyb_k), ("standing", same))},
+        "realtime_factor_raw_mujoco_joints": round(raw_j["rtf"], 1),
+        "us_per_step_raw_mujoco_joints": round(raw_j["us_per_step"], 1),
+        "realtime_factor_per_cpu_s": {k: cpu(r) for k, r in (
+            ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
+            ("physics_python_loop", physics_py), ("physics_joints", physics_j), ("dt5ms", physics5),
+            ("hybrid", hyb), ("hybrid_joints", hyb_j), ("standing", same))},
         "opensim_realtime_factor": None if osim_res["rtf"] is None else round(osim_res["rtf"], 4),
         "opensim": osim_res,
         "ratio_full_vs_opensim": ratio(full),
         "ratio_physics_vs_opensim": ratio(physics),
-        "ratio_fast_vs_opensim": ratio(fast),
-        "ratio_fast_dt5ms_vs_opensim": ratio(fast5),
+        "ratio_physics_joints_vs_opensim": ratio(physics_j),
         "ratio_standing_vs_opensim": ratio(same),
         "interleaved": inter,
-        "balance_driver": {"unsupported_kinematic_path_points": unsupported,
-                           "unsupported_default_plant": unsupported_default, "torque_walker": torque_walker,
-                           "timed": timed, "realtime_factor": None if timed["rtf"] is None else round(timed["rtf"], 3)},
+        "balance_driver": {
+            "unsupported": brief(unsupported), "unsupported_c_solver": brief(unsupported_c),
+            "unsupported_joints_plant": brief(unsupported_joints), "torque_walker": brief(torque_walker),
+            "timed": {k: {"sim_s": r["sim_s"], "us_per_step": round(r["us_per_step"], 1),
+                          "rtf": None if r["rtf"] is None else round(r["rtf"], 3), "fallen": r["fallen"]}
+                      for k, r in timed.items()},
+            "realtime_factor": None if timed["laws_c"]["rtf"] is None else round(timed["laws_c"]["rtf"], 3),
+            "realtime_factor_c_solver": None if timed["c"]["rtf"] is None else round(timed["c"]["rtf"], 3),
+            "realtime_factor_numpy": None if timed["numpy"]["rtf"] is None else round(timed["numpy"]["rtf"], 3)},
         "profile_us_per_step": parts,
         "equivalence": equiv,
         "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "hybrid": hyb["sim_s"],
                         "standing": same["sim_s"], "opensim": osim_s},
         "efm_backend": getattr(full_plant, "_efm", None) and full_plant._efm.backend,
         "contact_backend": getattr(full_plant, "contact_backend", "python"),
-        "fallen": {"full": full["fallen"], "physics": physics["fallen"], "physics_dt5ms": physics5["fallen"],
-                   "fast": fast["fallen"], "fast_dt5ms": fast5["fallen"], "hybrid": hyb["fallen"],
-                   "hybrid_fast": hyb_k["fallen"]},
+        "fallen": {"full": full["fallen"], "full_numpy": full_np["fallen"], "physics": physics["fallen"],
+                   "physics_joints": physics_j["fallen"], "physics_dt5ms": physics5["fallen"],
+                   "hybrid": hyb["fallen"], "hybrid_joints": hyb_j["fallen"]},
         "load_average_1min": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}, mujoco {mujoco.__version__}",
     }

@@ -69,7 +69,7 @@ class CmcGains:
     reserve_weight: float = 100.0       # penalty per (N*m)^2 of reserve, against activation^2
 
 
-def muscle_gain(length: np.ndarray, velocity: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray,
+def muscle_gain_numpy(length: np.ndarray, velocity: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray,
                 prm: np.ndarray) -> np.ndarray:
     """Vectorised `mujoco.mju_muscleGain` (force per unit activation, N, negative = pulling)."""
     range0, range1, force, scale = prm[:, 0], prm[:, 1], prm[:, 2].copy(), prm[:, 3]
@@ -94,7 +94,7 @@ def muscle_gain(length: np.ndarray, velocity: np.ndarray, lengthrange: np.ndarra
     return -force * fl * fv
 
 
-def muscle_bias(length: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray, prm: np.ndarray) -> np.ndarray:
+def muscle_bias_numpy(length: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray, prm: np.ndarray) -> np.ndarray:
     """Vectorised `mujoco.mju_muscleBias` (passive force, N, negative = pulling)."""
     range0, range1, force, scale = prm[:, 0], prm[:, 1], prm[:, 2].copy(), prm[:, 3]
     lmax, fpmax = prm[:, 5], prm[:, 7]
@@ -106,6 +106,58 @@ def muscle_bias(length: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray, p
     x = (ln - 1.0) / np.maximum(_MINVAL, b - 1.0)
     xb = (ln - b) / np.maximum(_MINVAL, b - 1.0)
     return np.where(ln <= 1.0, 0.0, np.where(ln <= b, -force * fpmax * 0.5 * x * x, -force * fpmax * (0.5 + xb)))
+
+
+_C_LAWS: list = []        # [fn or None], resolved on first use
+
+
+def _muscle_c():
+    """The compiled muscle laws (`muscle_gain_bias` in `hil_sim.plant_kernel`'s library), or None
+    (no C compiler, or AFO_MUSCLE_SOLVER=python at first use)."""
+    if not _C_LAWS:
+        import os
+
+        from hil_sim import plant_kernel
+
+        lib = None if os.environ.get("AFO_MUSCLE_SOLVER", "c").lower() == "python" else plant_kernel.library()
+        _C_LAWS.append(None if lib is None else lib.muscle_gain_bias)
+    return _C_LAWS[0]
+
+
+def _muscle_laws(length, velocity, lengthrange, acc0, prm, want_gain: bool) -> np.ndarray | None:
+    fn = _muscle_c()
+    if fn is None:
+        return None
+    f = np.float64
+    ln = np.ascontiguousarray(length, dtype=f)
+    n = ln.shape[0]
+    vel = np.ascontiguousarray(velocity, dtype=f) if want_gain else ln
+    lr = np.ascontiguousarray(lengthrange, dtype=f)
+    a0 = np.ascontiguousarray(acc0, dtype=f)
+    pr = np.ascontiguousarray(prm, dtype=f)
+    if ln.ndim != 1 or vel.shape != (n,) or lr.shape != (n, 2) or a0.shape != (n,) or pr.ndim != 2 \
+            or pr.shape[0] != n or pr.shape[1] < 9:
+        return None                      # unusual shapes (broadcasting): the numpy version handles them
+    out = np.empty(n)
+    ptr = out.ctypes.data
+    fn(n, ln.ctypes.data, vel.ctypes.data, lr.ctypes.data, a0.ctypes.data, pr.ctypes.data, pr.shape[1],
+       ptr if want_gain else None, None if want_gain else ptr)
+    return out
+
+
+def muscle_gain(length: np.ndarray, velocity: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray,
+                prm: np.ndarray) -> np.ndarray:
+    """Vectorised `mujoco.mju_muscleGain` (force per unit activation, N, negative = pulling), in C where
+    the plant kernel builds (bitwise `muscle_gain_numpy`'s result, ~10x faster), else numpy."""
+    out = _muscle_laws(length, velocity, lengthrange, acc0, prm, True)
+    return muscle_gain_numpy(length, velocity, lengthrange, acc0, prm) if out is None else out
+
+
+def muscle_bias(length: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray, prm: np.ndarray) -> np.ndarray:
+    """Vectorised `mujoco.mju_muscleBias` (passive force, N, negative = pulling), in C where the plant
+    kernel builds (bitwise `muscle_bias_numpy`'s result), else numpy."""
+    out = _muscle_laws(length, None, lengthrange, acc0, prm, False)
+    return muscle_bias_numpy(length, lengthrange, acc0, prm) if out is None else out
 
 
 class InverseDynamicsDriver:

@@ -233,6 +233,8 @@ class TrackingGains:
     iterations: int = 80                 # projected-gradient iterations of the activation solve
     pelvis_weight: float = 10.0          # weight of the pelvis acceleration rows against the joints'
     min_activation: float = 0.01
+    solver: str = "c"                    # activation solve + muscle laws: "c" (hil_sim.muscle_solver, equal to
+    #                                      round-off; numpy where no C compiler exists) or "numpy"
 
 
 class TrackingDriver:
@@ -256,6 +258,8 @@ class TrackingDriver:
         self.muscle_ids = np.array([model.actuator(n).id for n in MUSCLES])
         # The model the driver *thinks with*: the plant itself, or a separate healthy internal model
         # (e.g. with constraint contacts at the plant's foot spheres, see healthy_internal_model).
+        if gains.solver not in ("c", "numpy"):
+            raise ValueError(f"TrackingGains.solver must be 'c' or 'numpy', got {gains.solver!r}")
         self.internal = internal_model
         im = internal_model if internal_model is not None else model
         self._im = im
@@ -270,6 +274,7 @@ class TrackingDriver:
             raise ValueError("internal model and plant differ in their moving path points (kinematic vs joints); "
                              "build the internal model with healthy_internal_model(plant.model)")
         self._pp = path_point_map(im)
+        self._pp_c = None                    # the same pass in C on the scratch data (set below)
         self._imuscles = np.array([im.actuator(n).id for n in MUSCLES])
         # healthy muscle parameters, frozen now (rows indexed like the internal model's actuators)
         prm = im.actuator_gainprm if healthy_gainprm is None else healthy_gainprm
@@ -282,6 +287,11 @@ class TrackingDriver:
         self._moment = np.zeros((im.nu, im.nv))
         self._residual_applied = np.zeros(model.nv)
         self._scratch = mujoco.MjData(im)
+        if self._pp is not None and gains.solver == "c":
+            from hil_sim import plant_kernel
+
+            if plant_kernel.available():
+                self._pp_c = plant_kernel.PathPointPass(self._pp, im, self._scratch)
         self._last_a = np.full(len(MUSCLES), gains.min_activation)
         self.last_residual = np.zeros(3)          # pelvis residual force/torque applied (N, N, N*m)
         self.last_unmatched = np.zeros(len(self.coords.names))   # acceleration error left (rad/s^2)
@@ -330,6 +340,13 @@ class TrackingDriver:
         return q, qd, qdd
 
     def _muscle_gain_bias(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        if self.gains.solver == "c":
+            from hil_sim.cmc_driver import muscle_bias, muscle_gain
+
+            ids = self._imuscles
+            ln, vel = data.actuator_length[ids], data.actuator_velocity[ids]
+            return (muscle_gain(ln, vel, self._lr, self._acc0, self._prm),
+                    muscle_bias(ln, self._lr, self._acc0, self._prm))
         gain = np.empty(len(self.muscle_ids))
         bias = np.empty(len(self.muscle_ids))
         for k, i in enumerate(self._imuscles):
@@ -353,7 +370,7 @@ class TrackingDriver:
         im = self._im
         ic = self._icoords
         s = self._load_scratch(model, data)
-        forward_with_path_points(im, s, self._pp)
+        forward_with_path_points(im, s, self._pp, self._pp_c)
         acc0 = s.qacc[ic.dadr].copy()
         n_ind = len(c.names)
         bmat = np.empty((n_ind, n_ind))
@@ -385,8 +402,11 @@ class TrackingDriver:
         lower = np.concatenate([np.full(n, g.min_activation), -r_max])
         upper = np.concatenate([np.ones(n), r_max])
         x0 = np.concatenate([self._last_a, np.clip(self.last_residual, -r_max, r_max)])
-        sol = bounded_least_squares(np.vstack(rows), np.concatenate(rhs), lower, upper, x0=x0,
-                                    iterations=g.iterations)
+        if g.solver == "c":
+            from hil_sim.muscle_solver import bounded_least_squares as solve
+        else:
+            solve = bounded_least_squares
+        sol = solve(np.vstack(rows), np.concatenate(rhs), lower, upper, x0=x0, iterations=g.iterations)
         a_des, r = sol[:n], sol[n:]
         self._last_a = a_des
         self.last_unmatched = (acc_des - acc0 - cols @ sol)

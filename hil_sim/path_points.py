@@ -69,19 +69,27 @@ def path_point_map(model: mujoco.MjModel) -> PathPointMap | None:
     return None
 
 
-def forward_with_path_points(model: mujoco.MjModel, data: mujoco.MjData, pp: PathPointMap | None) -> None:
+def forward_with_path_points(model: mujoco.MjModel, data: mujoco.MjData, pp: PathPointMap | None,
+                             compiled=None) -> None:
     """`mj_forward` with the moving path points moved and their moment-arm terms added (what the plant's
     `mj_step1` + `PathPointMap.post` give): position, velocity, the terms, then actuation, acceleration
     and constraints (`mj_forwardSkip` from the velocity stage). Plain `mj_forward` when `pp` is None.
     After it, `mj_forwardSkip(model, data, mjSTAGE_VEL, ...)` keeps the terms (they live in the
-    position/velocity-stage outputs it does not recompute)."""
+    position/velocity-stage outputs it does not recompute). `compiled`: a
+    `hil_sim.plant_kernel.PathPointPass` of `pp` bound to this model and data (the same arithmetic in C)."""
     if pp is None:
         mujoco.mj_forward(model, data)
         return
-    pp.pre(model, data)
+    if compiled is not None:
+        compiled.pre()
+    else:
+        pp.pre(model, data)
     mujoco.mj_fwdPosition(model, data)
     mujoco.mj_fwdVelocity(model, data)
-    pp.post(model, data)
+    if compiled is not None:
+        compiled.post()
+    else:
+        pp.post(model, data)
     mujoco.mj_forwardSkip(model, data, mujoco.mjtStage.mjSTAGE_VEL, 1)
 
 

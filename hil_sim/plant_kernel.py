@@ -196,6 +196,190 @@ static int pp_post(const pp_args *p)
     return 0;
 }
 
+/* ---------------------------------------------------------------- bounded least squares (hil_sim/muscle_solver.py) */
+/* hil_sim.drivers.bounded_least_squares in C: min ||A x - b||^2 subject to lo <= x <= hi, accelerated
+   projected gradient (FISTA) on column-normalised variables, the same iteration as the numpy version.
+   a: m x n row-major; work: >= m*n + n*n + 7*n doubles; v: >= n*n doubles of scratch. The step size is
+   1 / lambda_max(h) as numpy's eigvalsh gives it: Householder tridiagonalisation of h, then bisection
+   on the Sturm count to 2e-16 relative. x0 may be NULL (start at 0). max_power is unused (kept for
+   the ABI). Returns the bisection steps used. */
+int bls_fista(int m, int n, const double *a, const double *b, const double *lo, const double *hi,
+              const double *x0, int iterations, int max_power, double *x, double *work, double *v)
+{
+    double *an = work, *h = an + (long)m * n, *g0 = h + (long)n * n, *scale = g0 + n, *y = scale + n;
+    double *xn = y + n, *los = xn + n, *his = los + n, *w = his + n;
+    for (int j = 0; j < n; ++j) {
+        double s = 0.0;
+        for (int i = 0; i < m; ++i) s += a[(long)i * n + j] * a[(long)i * n + j];
+        s = sqrt(s);
+        scale[j] = s == 0.0 ? 1.0 : s;
+    }
+    for (int i = 0; i < m; ++i)
+        for (int j = 0; j < n; ++j) an[(long)i * n + j] = a[(long)i * n + j] / scale[j];
+    /* h = an^T an and g0 = an^T b, accumulated row by row (contiguous inner loops) */
+    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
+    for (int j = 0; j < n; ++j) g0[j] = 0.0;
+    for (int i = 0; i < m; ++i) {
+        const double *ai = an + (long)i * n;
+        const double bi = b[i];
+        for (int j = 0; j < n; ++j) {
+            const double aij = ai[j];
+            if (aij == 0.0) continue;
+            double *hj = h + (long)j * n;
+            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
+            g0[j] += aij * bi;
+        }
+    }
+    /* lambda_max(h): Householder tridiagonalisation of a copy (in an's space: m*n >= n*n is not
+       guaranteed, so t = w.. is used below), then bisection on the Sturm count to full precision */
+    double *t = v;                                  /* n*n scratch (see the caller's sizes) */
+    for (int j = 0; j < n * n; ++j) t[j] = h[j];
+    double *d = w, *e = xn, *pv = y, *hv = los;     /* n each, reused below */
+    for (int k = 0; k + 2 < n; ++k) {
+        const int r = n - k - 1;
+        double nx = 0.0;
+        for (int i = 0; i < r; ++i) nx += t[(long)(k + 1 + i) * n + k] * t[(long)(k + 1 + i) * n + k];
+        nx = sqrt(nx);
+        if (nx == 0.0) continue;
+        const double x0v = t[(long)(k + 1) * n + k];
+        const double alpha = x0v > 0.0 ? -nx : nx;
+        double vn = 0.0;
+        for (int i = 0; i < r; ++i) {
+            hv[i] = t[(long)(k + 1 + i) * n + k] - (i == 0 ? alpha : 0.0);
+            vn += hv[i] * hv[i];
+        }
+        vn = sqrt(vn);
+        if (vn == 0.0) continue;
+        for (int i = 0; i < r; ++i) hv[i] /= vn;
+        double kk = 0.0;
+        for (int i = 0; i < r; ++i) {
+            double sacc = 0.0;
+            for (int j = 0; j < r; ++j) sacc += t[(long)(k + 1 + i) * n + k + 1 + j] * hv[j];
+            pv[i] = sacc;
+            kk += hv[i] * sacc;
+        }
+        for (int i = 0; i < r; ++i) pv[i] -= kk * hv[i];
+        for (int i = 0; i < r; ++i)
+            for (int j = 0; j < r; ++j)
+                t[(long)(k + 1 + i) * n + k + 1 + j] -= 2.0 * (hv[i] * pv[j] + pv[i] * hv[j]);
+        t[(long)(k + 1) * n + k] = alpha;
+        for (int i = 1; i < r; ++i) t[(long)(k + 1 + i) * n + k] = 0.0;
+    }
+    double glo = -INFINITY, ghi = -INFINITY;
+    for (int i = 0; i < n; ++i) {
+        d[i] = t[(long)i * n + i];
+        e[i] = i + 1 < n ? t[(long)(i + 1) * n + i] : 0.0;
+    }
+    for (int i = 0; i < n; ++i) {
+        const double rad = fabs(e[i]) + (i > 0 ? fabs(e[i - 1]) : 0.0);
+        if (d[i] + rad > ghi) ghi = d[i] + rad;
+        if (d[i] > glo) glo = d[i];                 /* lambda_max >= every diagonal entry */
+    }
+    int it = 0;
+    double blo = glo, bhi = ghi;
+    for (it = 0; it < 200 && bhi - blo > 2e-16 * fabs(bhi); ++it) {
+        const double x = 0.5 * (blo + bhi);
+        int below = 0;                              /* eigenvalues < x (Sturm sequence) */
+        double q = d[0] - x;
+        if (q < 0.0) ++below;
+        for (int i = 1; i < n; ++i) {
+            const double qq = q != 0.0 ? q : 1e-300;
+            q = d[i] - x - e[i - 1] * e[i - 1] / qq;
+            if (q < 0.0) ++below;
+        }
+        if (below == n) bhi = x; else blo = x;
+    }
+    const double lam = 0.5 * (blo + bhi);
+    const int converged = 1;
+    (void)max_power;
+    for (int j = 0; j < n; ++j) v[j] = 0.0;
+    const double lip = lam != 0.0 ? lam : 1.0;
+    for (int j = 0; j < n; ++j) {
+        los[j] = lo[j] * scale[j];
+        his[j] = hi[j] * scale[j];
+        double z = x0 ? x0[j] * scale[j] : 0.0;
+        z = z > los[j] ? z : los[j];          /* np.clip: maximum then minimum */
+        z = z < his[j] ? z : his[j];
+        x[j] = z;
+        y[j] = z;
+    }
+    double tk = 1.0;
+    double *hy = w;                                 /* h @ y, column by column (h is symmetric) */
+    for (int k = 0; k < iterations; ++k) {
+        for (int j = 0; j < n; ++j) hy[j] = 0.0;
+        for (int q = 0; q < n; ++q) {
+            const double yq = y[q];
+            if (yq == 0.0) continue;
+            const double *hq = h + (long)q * n;
+            for (int j = 0; j < n; ++j) hy[j] += hq[j] * yq;
+        }
+        for (int j = 0; j < n; ++j) {
+            double z = y[j] - (hy[j] - g0[j]) / lip;
+            z = z > los[j] ? z : los[j];
+            z = z < his[j] ? z : his[j];
+            xn[j] = z;
+        }
+        const double tn = 0.5 * (1.0 + sqrt(1.0 + 4.0 * tk * tk));
+        const double beta = (tk - 1.0) / tn;
+        for (int j = 0; j < n; ++j) {
+            y[j] = xn[j] + beta * (xn[j] - x[j]);
+            x[j] = xn[j];
+        }
+        tk = tn;
+    }
+    for (int j = 0; j < n; ++j) x[j] = x[j] / scale[j];
+    return converged ? it : -it;
+}
+
+/* ---------------------------------------------------------------- muscle laws (hil_sim/cmc_driver.py) */
+/* cmc_driver.muscle_gain / muscle_bias (MuJoCo's mju_muscleGain / mju_muscleBias, vectorised) operation
+   for operation as the numpy versions evaluate them (elementwise IEEE operations, no contraction): the
+   results are bitwise the numpy ones. prm: n rows of `stride` doubles (>= 9); lr: n x 2. gain / bias
+   may be NULL. */
+static double mx_minval(double x) { return x != x ? x : (x > 1e-15 ? x : 1e-15); }   /* np.maximum(1e-15, x) */
+
+void muscle_gain_bias(int n, const double *len, const double *vel, const double *lr, const double *acc0,
+                      const double *prm, int stride, double *gain, double *bias)
+{
+    for (int i = 0; i < n; ++i) {
+        const double *p = prm + (long)i * stride;
+        const double range0 = p[0], range1 = p[1], scale = p[3];
+        double force = p[2];
+        const double lmin = p[4], lmax = p[5], vmax = p[6], fpmax = p[7], fvmax = p[8];
+        if (force < 0.0) force = scale / mx_minval(acc0[i]);
+        const double l0 = (lr[2 * i + 1] - lr[2 * i]) / mx_minval(range1 - range0);
+        const double ln = range0 + (len[i] - lr[2 * i]) / mx_minval(l0);
+        const double b = 0.5 * (1.0 + lmax);
+        if (gain) {
+            const double v = vel[i] / mx_minval(l0 * vmax);
+            const double a = 0.5 * (lmin + 1.0);
+            double fl;
+            if (ln <= a) { const double x1 = (ln - lmin) / mx_minval(a - lmin); fl = 0.5 * x1 * x1; }
+            else if (ln <= 1.0) { const double x2 = (1.0 - ln) / mx_minval(1.0 - a); fl = 1.0 - 0.5 * x2 * x2; }
+            else if (ln <= b) { const double x3 = (ln - 1.0) / mx_minval(b - 1.0); fl = 1.0 - 0.5 * x3 * x3; }
+            else { const double x4 = (lmax - ln) / mx_minval(lmax - b); fl = 0.5 * x4 * x4; }
+            if (ln < lmin || ln > lmax) fl = 0.0;
+            const double y = fvmax - 1.0;
+            double fv;
+            if (v <= -1.0) fv = 0.0;
+            else if (v <= 0.0) fv = (v + 1.0) * (v + 1.0);
+            else if (v <= y) fv = fvmax - ((y - v) * (y - v)) / mx_minval(y);
+            else fv = fvmax;
+            gain[i] = -force * fl * fv;
+        }
+        if (bias) {
+            const double den = mx_minval(b - 1.0);
+            if (ln <= 1.0) bias[i] = 0.0;
+            else if (ln <= b) { const double x = (ln - 1.0) / den; bias[i] = -force * fpmax * 0.5 * x * x; }
+            else { const double xb = (ln - b) / den; bias[i] = -force * fpmax * (0.5 + xb); }
+        }
+    }
+}
+
+/* the path-point pass on any (model, data) pair bound in a pp_args (a driver's scratch data) */
+void pp_pre_ext(const pp_args *p) { pp_pre(p); }
+int pp_post_ext(const pp_args *p) { return pp_post(p); }
+
 /* ---------------------------------------------------------------- whole physics steps (StepLoop) */
 typedef void (*mj_step_fn)(const void *m, void *d);
 
@@ -395,6 +579,14 @@ def _load() -> ctypes.CDLL | None:
         lib.plant_half2.argtypes = [ctypes.POINTER(_LoopArgs)]
         lib.plant_steps.restype = ctypes.c_int
         lib.plant_steps.argtypes = [ctypes.POINTER(_LoopArgs), ctypes.c_int]
+        lib.bls_fista.restype = ctypes.c_int
+        lib.muscle_gain_bias.restype = None
+        lib.pp_pre_ext.restype = None
+        lib.pp_pre_ext.argtypes = [ctypes.c_void_p]
+        lib.pp_post_ext.restype = ctypes.c_int
+        lib.pp_post_ext.argtypes = [ctypes.c_void_p]
+        lib.muscle_gain_bias.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 5 + [ctypes.c_int] + [ctypes.c_void_p] * 2
+        lib.bls_fista.argtypes = [ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 5 + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 3
         _LIB = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         detail = getattr(exc, "stderr", b"") or b""
@@ -405,6 +597,11 @@ def _load() -> ctypes.CDLL | None:
 def available() -> bool:
     """True when the compiled plant kernel is built and loaded here."""
     return _load() is not None
+
+
+def library() -> ctypes.CDLL | None:
+    """The compiled kernel library (None where it cannot be built: see `unavailable_reason`)."""
+    return _load()
 
 
 def unavailable_reason() -> str | None:
@@ -476,6 +673,49 @@ class PlantKernel:
         self._batch._raise_bad(-n - 1)
 
 
+def _pp_args(pp, m, d) -> _PpArgs:
+    """The C view of a `hil_sim.path_points.PathPointMap` bound to model `m` and data `d`."""
+    pa = _PpArgs()
+    arrays = {"body_pos": m.body_pos, "moment": d.actuator_moment, "act_vel": d.actuator_velocity,
+              "qpos": d.qpos, "qvel": d.qvel, "site_xpos": d.site_xpos, "xmat": d.xmat,
+              "rowadr": d.moment_rowadr, "rownnz": d.moment_rownnz, "colind": d.moment_colind,
+              "slide_body": pp.slide_body, "slide_qadr": pp.slide_qadr, "slide_dadr": pp.slide_dadr,
+              "axis_par": pp.slide_axis_parent, "axis_body": pp.slide_axis_body, "coef": pp.slide_coef,
+              "q0": pp.slide_q0, "q20": pp.slide_q20, "body": pp.body, "body_start": pp.body_slide_start,
+              "body_count": pp.body_slide_count, "pos0": pp.body_pos0, "term_act": pp.term_act,
+              "term_site": pp.term_site, "term_prev": pp.term_prev, "term_next": pp.term_next,
+              "term_body": pp.term_body, "term_gear": pp.term_gear}
+    for name, arr in arrays.items():
+        want = np.int32 if arr.dtype.kind == "i" else np.float64
+        if not (arr.flags.c_contiguous and arr.dtype == want):
+            raise RuntimeError(f"step loop: path-point array {name} is not contiguous {want.__name__}")
+        setattr(pa, name, arr.ctypes.data)
+    pa.n_slides, pa.n_bodies, pa.n_terms = pp.n_slides, pp.n_bodies, pp.n_terms
+    return pa
+
+
+class PathPointPass:
+    """`PathPointMap.pre` / `post` in C for one (model, data) pair (e.g. a driver's scratch data):
+    operation for operation the Python methods (the StepLoop runs the same C). Keeps `model` and
+    `data` alive (their array addresses are bound)."""
+
+    def __init__(self, pp, model, data) -> None:
+        lib = _load()
+        if lib is None:
+            raise RuntimeError(f"plant kernel unavailable: {_ERROR}")
+        self._keep = (pp, model, data)
+        self._args = _pp_args(pp, model, data)
+        self._ref = ctypes.byref(self._args)
+        self._pre, self._post = lib.pp_pre_ext, lib.pp_post_ext
+
+    def pre(self) -> None:
+        self._pre(self._ref)
+
+    def post(self) -> None:
+        if self._post(self._ref) == PP_NO_MOMENT_ENTRY:
+            raise RuntimeError("kinematic path points: a muscle has no moment entry for its driving joint")
+
+
 #: driver codes of `plant_steps`: the Python driver is called between the halves; 1 muscles off; 2 spring table
 DRIVER_PYTHON, DRIVER_MUSCLES_OFF, DRIVER_SPRING = 0, 1, 2
 
@@ -512,23 +752,8 @@ class StepLoop:
         pp = getattr(plant, "_pp", None)
         self._keep = [m, d, pp]
         if pp is not None:
-            self._pp_args = pa = _PpArgs()
-            arrays = {"body_pos": m.body_pos, "moment": d.actuator_moment, "act_vel": d.actuator_velocity,
-                      "qpos": d.qpos, "qvel": d.qvel, "site_xpos": d.site_xpos, "xmat": d.xmat,
-                      "rowadr": d.moment_rowadr, "rownnz": d.moment_rownnz, "colind": d.moment_colind,
-                      "slide_body": pp.slide_body, "slide_qadr": pp.slide_qadr, "slide_dadr": pp.slide_dadr,
-                      "axis_par": pp.slide_axis_parent, "axis_body": pp.slide_axis_body, "coef": pp.slide_coef,
-                      "q0": pp.slide_q0, "q20": pp.slide_q20, "body": pp.body, "body_start": pp.body_slide_start,
-                      "body_count": pp.body_slide_count, "pos0": pp.body_pos0, "term_act": pp.term_act,
-                      "term_site": pp.term_site, "term_prev": pp.term_prev, "term_next": pp.term_next,
-                      "term_body": pp.term_body, "term_gear": pp.term_gear}
-            for name, arr in arrays.items():
-                want = np.int32 if arr.dtype.kind == "i" else np.float64
-                if not (arr.flags.c_contiguous and arr.dtype == want):
-                    raise RuntimeError(f"step loop: path-point array {name} is not contiguous {want.__name__}")
-                setattr(pa, name, arr.ctypes.data)
-            pa.n_slides, pa.n_bodies, pa.n_terms = pp.n_slides, pp.n_bodies, pp.n_terms
-            a.pp = ctypes.cast(ctypes.byref(pa), _P)
+            self._pp_args = _pp_args(pp, m, d)
+            a.pp = ctypes.cast(ctypes.byref(self._pp_args), _P)
         self._kernel = kernel
         self._args = a
         self._ref = ctypes.byref(a)
