@@ -183,7 +183,8 @@ def test_tune_teacher_writes_state_and_resumes(tmp_path):
     env = make_env("stage1", dataclasses.replace(cfg, residual_scale=0.0, max_episode_s=1.0))
     c, rows = teacher_cost(env, st2["best"]["gains"], (None,), 0.1)
     assert c == pytest.approx(st2["best"]["cost"]) and c == pytest.approx(
-        5.0 * (0.1 - rows[0]["walked_s"]) + rows[0]["joint_rmse_deg"])
+        5.0 * (0.1 - rows[0]["walked_s"]) + rows[0]["joint_rmse_deg"]
+        + 10.0 * max(0.0, env.ground_speed - rows[0]["speed_m_s"]))
 
 
 def test_stance_knee_scale_scales_the_stance_knee_pd_only():

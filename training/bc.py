@@ -366,7 +366,8 @@ def _gains_from(x: np.ndarray, base) -> dict[str, float]:
 def teacher_cost(env, gains: dict[str, float], starts: tuple[int | None, ...], limit_s: float) -> tuple[float, list]:
     """Cost of BalanceDriver gains (overrides of BalanceGains) as the teacher alone in `env`: per start
     (None: phase 0, else a reset seed with a random phase) 5 * (limit_s - walked) + clock-time joint RMSE
-    (deg); the mean over starts, and the per-start metrics."""
+    (deg) + 10 per m/s of mean forward speed below the reference's (walking in place is not walking);
+    the mean over starts, and the per-start metrics."""
     from hil_sim.balance_driver import BalanceGains
 
     env._held.teacher = None
@@ -377,7 +378,9 @@ def teacher_cost(env, gains: dict[str, float], starts: tuple[int | None, ...], l
         env.reset(seed=0 if s is None else s)
         rows.append(teacher_walk(env, lambda o: None, limit_s))
     env._held.teacher = None
-    cost = float(np.mean([5.0 * (limit_s - r["walked_s"]) + r["joint_rmse_deg"] for r in rows]))
+    v_ref = float(env.ground_speed)
+    cost = float(np.mean([5.0 * (limit_s - r["walked_s"]) + r["joint_rmse_deg"]
+                          + 10.0 * max(0.0, v_ref - r["speed_m_s"]) for r in rows]))
     return cost, rows
 
 
