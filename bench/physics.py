@@ -2,22 +2,26 @@
 
     python -m bench.physics [--quick]
 
-Ours (single thread, one process), all on the same model (scaled 9-DOF human + orthosis, soleus -87.5 %);
-`rows` in the JSON names the driver, dt and step loop of each:
-  * `realtime_factor`: the full plant - MuJoCo + Hunt-Crossley feet + EFM cuff + pneumatic actuator -
-    driven by the CMC-like tracking controller `hil_sim.drivers.TrackingDriver` (driver (b)).
+Ours (single thread, one process), all on the same model (scaled 9-DOF human + orthosis, soleus -87.5 %),
+MujocoPlant's default kinematic moving path points unless a row says `joints` (the slide-joint model);
+`rows` in the JSON names the driver, dt, path points and step loop of each:
+  * `realtime_factor` (`_cpu`: per process CPU second): the full plant - MuJoCo + Hunt-Crossley feet +
+    EFM cuff + pneumatic actuator - driven by driver (b) of issue 4, the CMC-like tracking controller
+    `hil_sim.drivers.TrackingDriver` (MuJoCo inverse dynamics of its healthy internal model, muscles by
+    static optimisation, pelvis residuals; every 5 ms) with its C solver (`TrackingGains.solver="c"`);
+    `..._full_numpy`: the same with the numpy solver (before), `..._full_joints`: on the slide-joint model.
   * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone),
-    default configuration (dt 2.5 ms, whole steps in C: `hil_sim.plant_kernel.StepLoop`);
-    `..._physics_python_loop`: the same on the plant's Python step loop (bitwise the same numbers).
-  * `realtime_factor_fast`: the opt-in fast configuration, the spring walk with kinematic moving path
-    points (`MujocoPlant(path_points="kinematic")`, dt 2.5 ms); `..._fast_dt5ms`: the same at a 5 ms step;
-    `..._physics_dt5ms`: the default model at a 5 ms step (`ModelVariant(timestep=0.005)`).
-    `equivalence` compares each opt-in walk with the default one over 20 s (joint RMSE, GRF, overlap).
-  * `realtime_factor_hybrid` (`_fast`): the HIL demo's human, `hil_sim.hybrid_driver.AnkleMuscleDriver`
-    (Python), default model (kinematic path points).
+    dt 2.5 ms, whole steps in C (`hil_sim.plant_kernel.StepLoop`); `..._physics_python_loop`: the
+    plant's Python step loop (bitwise the same numbers); `..._physics_joints`: the slide-joint model (the
+    default before); `..._physics_dt5ms`: a 5 ms step (`ModelVariant(timestep=0.005)`).
+    `equivalence` compares each configuration with the slide-joint one over 20 s (joint RMSE, GRF, overlap).
+  * `realtime_factor_hybrid` (`_joints`): the HIL demo's human, `hil_sim.hybrid_driver.AnkleMuscleDriver`.
   * `realtime_factor_standing`: the same plant standing, joints held by springs (`PoseHoldDriver`),
     muscles passive - the scenario OpenSim runs, so `ratio_standing_vs_opensim` is like for like.
-  * `realtime_factor_raw_mujoco`: bare `mj_step` on the same compiled model (no Python forces).
+  * `realtime_factor_raw_mujoco` (`_joints`): bare `mj_step` on the same compiled model (no Python forces).
+  * `balance_driver`: driver (b) `hil_sim.balance_driver.BalanceDriver` (walks without pelvis support):
+    30 s walks and timed runs with its muscle code as before (numpy), as shipped (compiled muscle laws)
+    and with `hil_sim.muscle_solver.torques_to_activations` (`balance_solver`).
   * `profile_us_per_step`: mj_step1 / contact pass / driver / actuator / mj_step2 / Python glue.
 OpenSim (`opensim_realtime_factor`): `subject01.osim` (lumbar locked: 9 DOF, 18 Millard muscles,
 passive), the same three spheres per foot and Table I `HuntCrossleyForce`, hip/knee/ankle and pelvis
@@ -256,14 +260,16 @@ def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> di
     n_chunk = max(1, int(round(0.05 / plant.dt)))
     err, grf, meas = [], [], []
     res = res_max = 0.0
-    wall = 0.0
+    wall = cpu = 0.0
     steps = 0
     while steps * plant.dt < sim_seconds - 1e-9 and not plant.fallen:
         if assist:
             _assist_pattern(plant)
+        c0 = time.process_time()
         t0 = time.perf_counter()
         plant.step(n_chunk)
         wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         steps += n_chunk
         err.append((drv.reference_q(drv.t_ref) - plant.data.qpos[c.qadr])[drv._legs])
         grf.append(plant.grf()[0, 1] / plant.body_weight)
@@ -275,6 +281,7 @@ def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> di
     sim = steps * plant.dt
     return {"seconds_walked": round(plant.time, 3), "fallen": plant.fallen, "sim_s": sim, "wall_s": wall,
             "rtf": sim / wall if wall > 0 else None, "us_per_step": wall / max(steps, 1) * 1e6,
+            "rtf_cpu": sim / cpu if cpu > 0 else None,
             "joint_rmse_deg": round(float(np.mean(rmse)), 2),
             "joint_rmse_deg_per_joint": {k: round(float(v), 2) for k, v in zip(LEG_DOFS, rmse, strict=True)},
             "grf_vertical_corr": round(corr, 3), "grf_peak_bw": round(max(grf), 2) if grf else None,
@@ -578,7 +585,8 @@ def main(argv: list[str] | None = None) -> int:
             "unsupported": brief(unsupported), "unsupported_c_solver": brief(unsupported_c),
             "unsupported_joints_plant": brief(unsupported_joints), "torque_walker": brief(torque_walker),
             "timed": {k: {"sim_s": r["sim_s"], "us_per_step": round(r["us_per_step"], 1),
-                          "rtf": None if r["rtf"] is None else round(r["rtf"], 3), "fallen": r["fallen"]}
+                          "rtf": None if r["rtf"] is None else round(r["rtf"], 3),
+                          "rtf_cpu": None if r["rtf_cpu"] is None else round(r["rtf_cpu"], 3), "fallen": r["fallen"]}
                       for k, r in timed.items()},
             "realtime_factor": None if timed["laws_c"]["rtf"] is None else round(timed["laws_c"]["rtf"], 3),
             "realtime_factor_c_solver": None if timed["c"]["rtf"] is None else round(timed["c"]["rtf"], 3),

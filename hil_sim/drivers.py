@@ -295,6 +295,23 @@ class TrackingDriver:
         self._last_a = np.full(len(MUSCLES), gains.min_activation)
         self.last_residual = np.zeros(3)          # pelvis residual force/torque applied (N, N, N*m)
         self.last_unmatched = np.zeros(len(self.coords.names))   # acceleration error left (rad/s^2)
+        # solver "c": the same problem assembled in preallocated buffers (static rows filled once)
+        n_ind, n = len(self.coords.names), len(MUSCLES)
+        self._kpv = np.full(n_ind, gains.kp)
+        self._kdv = np.full(n_ind, gains.kd)
+        self._kpv[self._pelvis], self._kdv[self._pelvis] = gains.kp_pelvis, gains.kd_pelvis
+        self._row_w = np.ones(n_ind)
+        self._row_w[self._pelvis] = gains.pelvis_weight
+        extra = n if gains.excitation_weight > 0 else 0
+        self._a_rows = np.zeros((n_ind + n + 3 + extra, n + 3))
+        self._a_rows[n_ind + np.arange(n), np.arange(n)] = np.sqrt(gains.effort_weight)
+        self._a_rows[n_ind + n + np.arange(3), n + np.arange(3)] = gains.residual_weight
+        if extra:
+            self._a_rows[n_ind + n + 3 + np.arange(n), np.arange(n)] = np.sqrt(gains.excitation_weight)
+        self._b_rows = np.zeros(n_ind + n + 3 + extra)
+        self._bounds = (np.full(n + 3, gains.min_activation), np.ones(n + 3))
+        self._spline = getattr(reference, "_q", None)       # ReferenceGait's coordinate spline (fast target)
+        self._bmat = np.empty((n_ind, n_ind))
 
     def _load_scratch(self, model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjData:
         """Copy the plant state into the driver's scratch data (muscle activations zeroed)."""
@@ -323,6 +340,34 @@ class TrackingDriver:
         self._residual_applied[:] = 0.0
         self._last_a[:] = self.gains.min_activation
         self.last_residual[:] = 0.0
+
+    def _target_fast(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`target(t)` for a `ReferenceGait`: its spline's three derivatives from one knot lookup, by the
+        expressions of `PeriodicCubicSpline.__call__` (bitwise `target`'s result; a test checks it)."""
+        sp = self._spline
+        ref = self.reference
+        tt = sp.t0 + np.mod(np.asarray(t, dtype=float) - sp.t0, sp.period)
+        i = np.clip(np.searchsorted(sp.knots, tt, side="right") - 1, 0, sp._h.size - 1)
+        h = sp._h[i][..., None]
+        a = (sp.knots[i + 1][..., None] - tt[..., None])
+        b = (tt[..., None] - sp.knots[i][..., None])
+        m0, m1 = sp._m[i], sp._m[i + 1]
+        y0, y1 = sp._y[i], sp._y[i + 1]
+        c0 = (y0 / h - m0 * h / 6)
+        c1 = (y1 / h - m1 * h / 6)
+        q = ((m0 * a**3 + m1 * b**3) / (6 * h) + c0 * a + c1 * b) + ref._rate * t
+        qd = ((-m0 * a**2 + m1 * b**2) / (2 * h) - c0 + c1) + ref._rate
+        qdd = (m0 * a + m1 * b) / h
+        idx = self.coords.ref_index
+        q, qd, qdd = q[idx], qd[idx], qdd[idx]
+        names = self.coords.names
+        if "pelvis_tx" in names:
+            q[names.index("pelvis_tx")] += self.ground_speed * t
+            qd[names.index("pelvis_tx")] += self.ground_speed
+        if "pelvis_ty" in names:
+            off = self.ground_offset
+            q[names.index("pelvis_ty")] += off(t) if callable(off) else off
+        return q, qd, qdd
 
     def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Reference (q, qd, qdd) in model coordinates at time t, including ground offset/speed."""
@@ -357,6 +402,8 @@ class TrackingDriver:
 
     def act(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
         """Excitations (18) for this control period; also writes the pelvis residual to qfrc_applied."""
+        if self.gains.solver == "c":
+            return self._act_c(model, data, t)
         g = self.gains
         c = self.coords
         q_ref, qd_ref, qdd_ref = self.target(t)
@@ -410,6 +457,67 @@ class TrackingDriver:
         a_des, r = sol[:n], sol[n:]
         self._last_a = a_des
         self.last_unmatched = (acc_des - acc0 - cols @ sol)
+        res = np.zeros(model.nv)
+        res[c.dadr[pel]] = r
+        data.qfrc_applied[:] += res - self._residual_applied
+        self._residual_applied = res
+        self.last_residual = r.copy()
+        return excitation_for_activation(data.act[self.muscle_ids], a_des, self._dyn, self.control_dt)
+
+
+    def _act_c(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        """`act` with the same arithmetic in fewer operations (preallocated rows, one reference lookup,
+        compiled muscle laws, path-point pass and solver); equal to the numpy path to round-off."""
+        g = self.gains
+        c = self.coords
+        spline_ok = self._spline is not None and isinstance(self.reference, ReferenceGait)
+        q_ref, qd_ref, qdd_ref = self._target_fast(t) if spline_ok else self.target(t)
+        acc_des = qdd_ref + self._kpv * (q_ref - data.qpos[c.qadr]) + self._kdv * (qd_ref - data.qvel[c.dadr])
+        im = self._im
+        ic = self._icoords
+        s = self._load_scratch(model, data)
+        forward_with_path_points(im, s, self._pp, self._pp_c)
+        dadr = ic.dadr
+        acc0 = s.qacc[dadr]
+        bmat = self._bmat
+        delta = 10.0
+        vel = mujoco.mjtStage.mjSTAGE_VEL
+        for k, dof in enumerate(dadr.tolist()):
+            s.qfrc_applied[dof] += delta
+            mujoco.mj_forwardSkip(im, s, vel, 1)
+            bmat[:, k] = (s.qacc[dadr] - acc0) / delta
+            s.qfrc_applied[dof] -= delta
+        jac = ic.jacobian(s)
+        mujoco.mju_sparse2dense(self._moment, s.actuator_moment, s.moment_rownnz, s.moment_rowadr,
+                                s.moment_colind)
+        arm = self._moment[self._imuscles] @ jac
+        ids = self._imuscles
+        from hil_sim.cmc_driver import muscle_gain
+
+        gain = muscle_gain(s.actuator_length[ids], s.actuator_velocity[ids], self._lr, self._acc0, self._prm)
+        n = len(self.muscle_ids)
+        n_ind = len(c.names)
+        pel = self._pelvis
+        rw = self._row_w[:, None]
+        a_rows, b_rows = self._a_rows, self._b_rows
+        cols_a = bmat @ (arm.T * gain[None, :])
+        cols_r = bmat[:, pel]
+        a_rows[:n_ind, :n] = cols_a * rw
+        a_rows[:n_ind, n:] = cols_r * rw
+        b_rows[:n_ind] = (acc_des - acc0) * self._row_w
+        if g.excitation_weight > 0:
+            b_rows[n_ind + n + 3:] = np.sqrt(g.excitation_weight) * self.reference.excitations(t)
+        r_max = self.residual_scale * np.asarray(g.residual_limit)
+        lower, upper = self._bounds
+        lower[n:] = -r_max
+        upper[n:] = r_max
+        x0 = np.concatenate([self._last_a, np.clip(self.last_residual, -r_max, r_max)])
+        from hil_sim.muscle_solver import bounded_least_squares as solve
+
+        sol = solve(a_rows, b_rows, lower, upper, x0=x0, iterations=g.iterations)
+        a_des, r = sol[:n], sol[n:]
+        self._last_a = a_des
+        self.last_unmatched = (acc_des - acc0 - (cols_a @ a_des + cols_r @ r))
         res = np.zeros(model.nv)
         res[c.dadr[pel]] = r
         data.qfrc_applied[:] += res - self._residual_applied

@@ -170,3 +170,13 @@ def test_compiled_path_point_pass_on_scratch_data_is_bitwise_the_python_one():
         out.append([s.actuator_moment.copy(), s.actuator_length.copy(), s.actuator_velocity.copy(), s.qacc.copy()])
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)
+
+
+def test_tracking_driver_fast_target_is_bitwise_target():
+    from hil_sim.reference import ReferenceGait
+
+    m = MujocoPlant(ModelVariant(orthosis=False)).model
+    drv = TrackingDriver(m, ReferenceGait(), ground_offset=lambda t: 0.01 * np.sin(t), ground_speed=1.1)
+    for t in np.concatenate([np.linspace(0.0, 3.5, 157), [drv.reference.period, 7.0 * drv.reference.period]]):
+        for x, y in zip(drv._target_fast(float(t)), drv.target(float(t)), strict=True):
+            np.testing.assert_array_equal(x, y)
