@@ -246,16 +246,27 @@ class BalanceDriver:
     "torque_capped" (the same, each joint clipped to its muscles' full-activation range: a diagnostic).
     `healthy_strength`: muscle -> fraction of force kept, to think with the healthy muscles on a
     weakened model (default: the model's own). `control_dt`: s between calls (the plant holds the
-    excitations in between). Diagnostics of the last call: `last_torque` (6 leg N*m wanted),
+    excitations in between). `solver`: "module" (default: this module's `torques_to_activations`, numpy)
+    or "c" (`hil_sim.muscle_solver.torques_to_activations`, compiled, equal to round-off; numpy where no
+    C compiler exists). Diagnostics of the last call: `last_torque` (6 leg N*m wanted),
     `last_reserve` (6, N*m applied), `last_residual` (3, pelvis N, N, N*m), `last_activation`,
     `t_ref`, `stance`.
     """
 
     def __init__(self, model: mujoco.MjModel, reference: ReferenceGait | None = None,
                  gains: BalanceGains = BalanceGains(), actuation: str = "muscle", control_dt: float = 0.0025,
-                 healthy_strength: dict[str, float] | None = None, foot_sink_m: float = 0.005):
+                 healthy_strength: dict[str, float] | None = None, foot_sink_m: float = 0.005,
+                 solver: str = "module"):
         if actuation not in ("muscle", "torque", "torque_capped"):
             raise ValueError(f"actuation must be 'muscle', 'torque' or 'torque_capped', got {actuation!r}")
+        if solver not in ("module", "c"):
+            raise ValueError(f"solver must be 'module' (this module's torques_to_activations) or 'c' "
+                             f"(hil_sim.muscle_solver's compiled one), got {solver!r}")
+        self._tta = None
+        if solver == "c":
+            from hil_sim import muscle_solver
+
+            self._tta = muscle_solver.torques_to_activations
         self.reference = ref = reference if reference is not None else ReferenceGait()
         self.gains = g = gains
         self.actuation = actuation
@@ -570,7 +581,7 @@ class BalanceDriver:
             act = data.act[self.muscle_ids]
             lo, hi = self._reachable(act)
             x0 = np.concatenate([np.clip(self.last_activation, lo, hi), self.last_reserve])
-            a, r = torques_to_activations(tau, tpa, passive, lo, hi, g.effort_weight, g.reserve_limit,
+            a, r = (self._tta or torques_to_activations)(tau, tpa, passive, lo, hi, g.effort_weight, g.reserve_limit,
                                           g.reserve_weight, x0=x0, iterations=g.iterations)
             self.last_activation = a
             self.last_reserve = r

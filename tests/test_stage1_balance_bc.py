@@ -202,3 +202,30 @@ def test_stance_knee_scale_scales_the_stance_knee_pd_only():
     knee = 3 * drv.stance + 1
     assert abs(d[knee]) > 10.0                             # kp_knee * ~0.2 rad more
     assert np.allclose(np.delete(d, knee), 0.0)
+
+
+def test_teacher_compiled_solver_equals_numpy():
+    """The env's teacher runs hil_sim.muscle_solver (solver="c"); its excitations equal the numpy
+    static optimisation's on the same state (round-off)."""
+    import mujoco
+
+    from hil_sim.balance_driver import BalanceDriver
+
+    env = _env()
+    tch = env.balance_teacher()
+    assert tch._tta is not None
+    env.reset(seed=0)
+    for _ in range(40):
+        env.step(None)
+    ref = BalanceDriver(env.model, env.ref, control_dt=env.cfg.control_dt, foot_sink_m=env.cfg.foot_sink_m)
+    d1, d2 = mujoco.MjData(env.model), mujoco.MjData(env.model)
+    for d in (d1, d2):
+        mujoco.mj_copyData(d, env.model, env.data)
+    for drv in (tch, ref):
+        drv.reset()
+        drv.last_activation = env.data.act[drv.muscle_ids].copy()
+    a_c = tch.act(env.model, d1, env.plant.time)
+    a_np = ref.act(env.model, d2, env.plant.time)
+    np.testing.assert_allclose(a_c, a_np, atol=1e-6)
+    with pytest.raises(ValueError, match="solver"):
+        BalanceDriver(env.model, env.ref, solver="fortran")

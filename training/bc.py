@@ -483,13 +483,6 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=float, default=10.0, help="seconds per walk")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    try:        # the compiled static optimisation (same results to round-off), where present
-        from hil_sim import balance_driver, muscle_solver
-
-        if muscle_solver.available():
-            balance_driver.torques_to_activations = muscle_solver.torques_to_activations
-    except ImportError:
-        pass
     starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
     tune_balance_teacher(a.state, load_config(a.config).env, a.generations, a.popsize, a.sigma, a.seed, starts,
                          a.limit, log=lambda s: print(s, flush=True))

@@ -166,14 +166,16 @@ class PlantStage1Env(gym.Env):
 
     def balance_teacher(self, gains=None):
         """Attach `hil_sim.balance_driver.BalanceDriver` (healthy model, `gains`: BalanceGains or None
-        for its defaults, control_dt = env.control_dt) as the plant-loop teacher; returns it.
+        for its defaults, control_dt = env.control_dt, the compiled muscle solver) as the plant-loop
+        teacher; returns it.
         `step(None)` then lets it drive; `info["teacher_action"]` is its excitation (18, 0..1) for the
         state the observation of that step was taken in."""
         from hil_sim.balance_driver import BalanceDriver, BalanceGains
 
         if self._held.teacher is None:
             self._held.teacher = BalanceDriver(self.model, self.ref, gains=gains or BalanceGains(),
-                                               control_dt=self.cfg.control_dt, foot_sink_m=self.cfg.foot_sink_m)
+                                               control_dt=self.cfg.control_dt, foot_sink_m=self.cfg.foot_sink_m,
+                                               solver="c")
         return self._held.teacher
 
     def _sync_teacher(self) -> None:
