@@ -1,6 +1,7 @@
-"""Opt-in kinematic path points (`MujocoPlant(path_points="kinematic")`, `hil_sim.path_points`): the muscle
-geometry equals the full model's with its couplings satisfied, the C loop equals the Python loop bit for
-bit, the walk is stable and close to the default's; the default model is untouched."""
+"""Kinematic path points (`MujocoPlant(path_points="kinematic")`, the default; `hil_sim.path_points`): the
+muscle geometry equals the full model's with its couplings satisfied, the C loop equals the Python loop
+bit for bit, the walk is stable and close to the slide-joint model's; `build_model` is untouched and
+`path_points="joints"` still builds the slide-joint plant; every model variant builds on both."""
 
 import mujoco
 import numpy as np
@@ -134,6 +135,25 @@ def test_kinematic_walk_is_stable_12_s_and_close_to_the_default():
     assert rmse.max() < 1.0, dict(zip(LEGS, rmse.round(2)))  # measured 0.01-0.37 deg over 20 s
     np.testing.assert_allclose(gk.max(0), gj.max(0), rtol=0.1)
     np.testing.assert_allclose(gk.mean(0), gj.mean(0), rtol=0.03)
+
+
+@pytest.mark.parametrize("variant", [
+    ModelVariant.soleus(0.0), ModelVariant.soleus(75.0), ModelVariant.soleus(87.5), ModelVariant.soleus(93.75),
+    ModelVariant.soleus(20.0), ModelVariant(weakness={"tib_ant_r": 60.0, "vasti_l": 100.0}),
+    ModelVariant(orthosis=False), ModelVariant(scaled=False), ModelVariant.soleus(87.5, timestep=0.005)],
+    ids=["w0", "w75", "w87.5", "w93.75", "w20", "tib_ant", "no_orthosis", "generic", "dt5ms"])
+def test_every_variant_builds_on_the_default_plant_and_on_slide_joints(variant):
+    p = MujocoPlant(variant)
+    assert p.path_points == "kinematic" and p._pp is not None and p.model.nv == 14 - (not variant.orthosis)
+    full = MujocoPlant(variant, path_points="joints")
+    assert full._pp is None and full.model.nv == 38 - (not variant.orthosis)
+    for name, pct in variant.weakness.items():                # the weakness is in the reduced model too
+        np.testing.assert_allclose(p.model.actuator(name).gainprm[2], full.model.actuator(name).gainprm[2])
+        assert p.model.actuator(name).gainprm[2] == pytest.approx(
+            (1.0 - pct / 100.0) * build_model(ModelVariant(orthosis=variant.orthosis, scaled=variant.scaled))
+            .actuator(name).gainprm[2])
+    p.step(int(round(0.25 / p.dt)))
+    assert np.isfinite(p.data.qpos).all() and not p.fallen
 
 
 def test_unknown_path_points_option_is_refused():
