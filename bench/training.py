@@ -4,7 +4,9 @@
 
 Measures on this machine, in one run: Stage 2 env (tracking human driver + orthosis) stepping with
 random actions; Stage 2 SAC learning (Table II Stage 2 settings) steps/s; Stage 1 env steps/s; the
-TrackingDriver behaviour-cloning rollout rate. The last line is one JSON object; `stage2_sac_vs_goal`
+TrackingDriver behaviour-cloning rollout rate; the HIL Stage 2 env (`HilStage2Env`, kinematic path
+points, the shipped policies' env) and SAC on it; each SAC rate for SB3's SAC and for
+`training.fast_sac.FastSAC` (`sac.fast`), interleaved in the same run. The last line is one JSON object; `stage2_sac_vs_goal`
 is the SAC rate over the issue's goal of 250 env steps/s. On a shared machine wall rates depend on the
 load: per-CPU-second rates (process time) and the 1-min load average are printed beside them.
 """
@@ -36,6 +38,20 @@ def _env_rate(env, steps: int, seed: int = 0, action: float | None = None) -> tu
     return steps / (time.perf_counter() - t0), steps / max(1e-9, time.process_time() - c0)
 
 
+def _sac_rate(base_cfg, make_env, fast: bool, steps: int) -> tuple[float, float]:
+    """SAC learning steps/s (wall, CPU) with the config's Table II settings, SB3's SAC or training.fast_sac."""
+    from training.train import build_sac
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = dataclasses.replace(base_cfg, run_dir=tmp, init_from="",
+                                  sac=dataclasses.replace(base_cfg.sac, learning_starts=200, fast=fast))
+        model = build_sac(cfg, make_env(cfg.env))
+        model.learn(200)                                   # warm-up (no gradient steps yet)
+        t0, c0 = time.perf_counter(), time.process_time()
+        model.learn(steps, reset_num_timesteps=False)
+        return steps / (time.perf_counter() - t0), steps / max(1e-9, time.process_time() - c0)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps (under a minute)")
@@ -44,8 +60,6 @@ def main(argv: list[str] | None = None) -> int:
     from hil_sim.drivers import TrackingDriver
     from training.config import load_config
     from training.envs import Stage1Env, Stage2Env
-    from training.train import build_sac
-
     n_env = 600 if args.quick else 3000
     n_sac = 1500 if args.quick else 6000
     cfg2 = load_config("training/configs/stage2.yaml")
@@ -61,14 +75,22 @@ def main(argv: list[str] | None = None) -> int:
         s1.sim.step(drv.act(s1.sim.model, s1.sim.data, s1.t), s1.substeps)
         s1.t += s1.cfg.control_dt
     bc_rate = n_env / (time.perf_counter() - t0)
-    with tempfile.TemporaryDirectory() as tmp:
-        cfg = dataclasses.replace(cfg2, run_dir=tmp, sac=dataclasses.replace(cfg2.sac, learning_starts=200))
-        model = build_sac(cfg, Stage2Env(cfg.env))
-        model.learn(200)                                   # warm-up (no gradient steps yet)
-        t0, c0 = time.perf_counter(), time.process_time()
-        model.learn(n_sac, reset_num_timesteps=False)
-        sac_rate = n_sac / (time.perf_counter() - t0)
-        sac_rate_cpu = n_sac / max(1e-9, time.process_time() - c0)
+    from training.envs_hil_stage2 import HilStage2Env
+
+    cfg_hil = load_config("training/configs/stage2_hil_warm.yaml")
+    hil = HilStage2Env(cfg_hil.env)
+    hil_env, hil_env_cpu = _env_rate(hil, n_env)
+    sac = {}
+    # side by side, interleaved (SB3, fast, SB3, fast) so a change of machine load hits both alike
+    for _rep in range(2):
+        for env_name, base, mk in (("standin", cfg2, Stage2Env), ("hil", cfg_hil, HilStage2Env)):
+            for fast in (False, True):
+                rate, rate_cpu = _sac_rate(base, mk, fast, n_sac // 2)
+                key = f"{env_name}_{'fast' if fast else 'sb3'}"
+                prev = sac.get(key, (0.0, 0.0, 0))
+                sac[key] = (prev[0] + rate, prev[1] + rate_cpu, prev[2] + 1)
+    sac = {k: (v[0] / v[2], v[1] / v[2]) for k, v in sac.items()}
+    sac_rate, sac_rate_cpu = sac["standin_sb3"]
     res = {
         "bench": "training", "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "quick": args.quick, "stage2_env_steps_per_s": round(stage2_env, 1),
@@ -79,6 +101,16 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
         "stage1_env_steps_per_s": round(stage1_env, 1), "tracking_driver_bc_steps_per_s": round(bc_rate, 1),
         "stage2_env_over_sac": round(stage2_env / sac_rate, 3), "human_driver": s2.driver_name,
+        "stage2_fast_sac_steps_per_s": round(sac["standin_fast"][0], 1),
+        "stage2_fast_sac_steps_per_cpu_s": round(sac["standin_fast"][1], 1),
+        "stage2_fast_over_sb3": round(sac["standin_fast"][0] / sac["standin_sb3"][0], 3),
+        "stage2_fast_sac_vs_goal": round(sac["standin_fast"][0] / 250.0, 3),
+        "hil_env_steps_per_s": round(hil_env, 1), "hil_env_steps_per_cpu_s": round(hil_env_cpu, 1),
+        "hil_sac_sb3_steps_per_s": round(sac["hil_sb3"][0], 1), "hil_sac_sb3_steps_per_cpu_s": round(sac["hil_sb3"][1], 1),
+        "hil_sac_fast_steps_per_s": round(sac["hil_fast"][0], 1), "hil_sac_fast_steps_per_cpu_s": round(sac["hil_fast"][1], 1),
+        "hil_fast_over_sb3": round(sac["hil_fast"][0] / sac["hil_sb3"][0], 3),
+        "hil_fast_sac_vs_goal": round(sac["hil_fast"][0] / 250.0, 3),
+        "cpu_hours_per_100k_fast_sac_steps_hil": round(100_000 / sac["hil_fast"][1] / 3600.0, 3),
     }
     print(json.dumps(res))
     return 0

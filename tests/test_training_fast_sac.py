@@ -96,7 +96,8 @@ def test_batched_replay_sample_draws_what_sb3_draws():
     np.random.seed(11)
     seq = [ref.replay_buffer.sample(64) for _ in range(3)]
     np.random.seed(11)
-    obs, act, nxt, done, rew = fast._sample_all(3, 64)
+    obs, act, nxt, done, rew, disc = fast._sample_all(3, 64)
+    assert disc is None                                         # one-step TD: gamma itself
     for i, s in enumerate(seq):
         assert torch.equal(obs[i], s.observations) and torch.equal(act[i], s.actions)
         assert torch.equal(nxt[i], s.next_observations) and torch.equal(done[i], s.dones)
@@ -173,3 +174,47 @@ def test_config_sac_fast_selects_fastsac_and_validates(tmp_path):
     bad.write_text("stage: stage2\nenv:\n  privileged_critic: true\n")
     with pytest.raises(ConfigError, match="privileged_critic"):
         load_config(bad)
+
+
+def test_fast_update_equals_sb3_with_n_step_returns():
+    def model(cls):
+        m = cls("MlpPolicy", _Box8(), batch_size=128, buffer_size=5000, n_steps=4, policy_kwargs={"net_arch": [16, 16]},
+                device="cpu", seed=0, ent_coef=0.005)
+        m.set_logger(configure(None, []))
+        rng = np.random.default_rng(4)
+        rb, n = m.replay_buffer, 2000
+        rb.observations[:n] = rng.normal(size=(n, 1, 8))
+        rb.next_observations[:n] = rng.normal(size=(n, 1, 8))
+        rb.actions[:n] = rng.uniform(-1, 1, (n, 1, 1))
+        rb.rewards[:n] = rng.normal(size=(n, 1))
+        rb.dones[:n] = rng.uniform(size=(n, 1)) < 0.05
+        rb.pos = n
+        m._current_progress_remaining = 1.0
+        return m
+
+    ref, fast = model(SAC), model(FastSAC)
+    fast.policy.load_state_dict(ref.policy.state_dict())
+    assert type(fast.replay_buffer).__name__ == "NStepReplayBuffer" and fast._lean_parts()["ok"]
+    for m in (ref, fast):
+        np.random.seed(9)
+        torch.manual_seed(9)
+        m.train(3, 128)
+    sr, sf = ref.policy.state_dict(), fast.policy.state_dict()
+    assert max(float((sr[k] - sf[k]).abs().max()) for k in sr) <= 1e-6
+    assert abs(ref.logger.name_to_value["train/critic_loss"] - fast.logger.name_to_value["train/critic_loss"]) <= 1e-5
+
+
+def test_fix_log_std_pins_the_noise_and_keeps_it_through_training():
+    from training.fast_sac import fix_log_std
+
+    ref, fast = _pair(0.005)
+    fix_log_std(fast, -3.0)
+    before = {k: v.clone() for k, v in fast.policy.state_dict().items()}
+    np.random.seed(1)
+    torch.manual_seed(1)
+    fast.train(4, 256)
+    after = fast.policy.state_dict()
+    assert torch.all(after["actor.log_std.weight"] == 0) and torch.all(after["actor.log_std.bias"] == -3.0)
+    assert float((after["actor.mu.weight"] - before["actor.mu.weight"]).abs().max()) > 0     # the mean still learns
+    _mean, log_std, _ = fast.actor.get_action_dist_params(torch.randn(5, 8))
+    assert torch.allclose(log_std, torch.full_like(log_std, -3.0))

@@ -131,3 +131,29 @@ def test_sac_smoke_run_on_the_hil_env(tmp_path):
     assert final.is_file() and 200 <= first < 200 + 32          # SB3 rounds up to whole train_freq rollouts
     train(cfg, CONFIG, total_steps=300)
     assert 300 <= latest_checkpoint(cfg.run_dir)[1] < 300 + 32
+
+
+def test_privileged_critic_observation_layout():
+    """env.privileged_critic: the 8 device observations first (unchanged), then the actuator's delay line
+    (one command per control period, oldest first), excitation, activation, phase sin/cos, reference."""
+    from training.envs_hil_stage2 import HilStage2Env
+
+    base = dataclasses.replace(load_config(CONFIG).env, max_episode_s=0.5, random_init_phase=False)
+    plain, priv = HilStage2Env(base), HilStage2Env(dataclasses.replace(base, privileged_critic=True))
+    k = int(round(base.actuator_delay_s / base.control_dt))
+    assert priv.observation_space.shape == (8 + k + 6,) and priv.n_device_obs == 8
+    o_plain, _ = plain.reset(seed=0)
+    o_priv, _ = priv.reset(seed=0)
+    assert np.array_equal(o_priv[:8], o_plain) and np.all(o_priv[8:8 + k] == 0)
+    cmds = np.linspace(0.05, 0.95, 25)
+    for u in cmds:
+        o_plain, *_ = plain.step(np.array([u]))
+        o_priv, *_ = priv.step(np.array([u]))
+    assert np.allclose(o_priv[:8], o_plain, atol=1e-6)
+    assert np.allclose(o_priv[8:8 + k], cmds[-k:], atol=1e-6)          # the last k commands, oldest first
+    act = priv.plant.actuator
+    assert o_priv[8 + k] == pytest.approx(act.excitation, abs=1e-6) and o_priv[9 + k] == pytest.approx(act.activation, abs=1e-6)
+    ph = 2 * np.pi * priv.ref.phase(priv.t)
+    assert o_priv[10 + k] == pytest.approx(np.sin(ph), abs=1e-5) and o_priv[11 + k] == pytest.approx(np.cos(ph), abs=1e-5)
+    q_ref, qd_ref, _ = priv.human.ankle_reference(priv.t)
+    assert o_priv[12 + k] == pytest.approx(q_ref, abs=1e-6) and o_priv[13 + k] == pytest.approx(0.1 * qd_ref, abs=1e-6)

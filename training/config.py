@@ -32,6 +32,9 @@ class SacConfig:
     learning_starts: int = 1000
     ent_coef: str = "auto"
     fast: bool = True                    # training.fast_sac.FastSAC: the same update with less overhead (Stage 2)
+    n_steps: int = 1                     # n-step returns (SB3 NStepReplayBuffer); 1 = Table II's one-step TD
+    critic_net_arch: Any = None          # critic hidden widths if not net_arch (the actor, exported, keeps net_arch)
+    fixed_log_std: Any = None            # a number: the actor's exploration log-std pinned to it (fast_sac.fix_log_std)
 
 
 @dataclass(frozen=True)
@@ -137,6 +140,14 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"env.physics must be 'standin' or 'hil', got {e.physics!r}")
     if e.path_points not in PATH_POINT_MODES:
         raise ConfigError(f"env.path_points must be one of {PATH_POINT_MODES} (hil_sim.path_points), got {e.path_points!r}")
+    if s.fixed_log_std is not None and not (isinstance(s.fixed_log_std, (int, float)) and not isinstance(
+            s.fixed_log_std, bool) and -20.0 <= s.fixed_log_std <= 2.0):
+        raise ConfigError(f"sac.fixed_log_std must be null or a number in [-20, 2] (SB3's clamp), got {s.fixed_log_std!r}")
+    if s.n_steps < 1:
+        raise ConfigError(f"sac.n_steps must be >= 1, got {s.n_steps}")
+    if s.critic_net_arch is not None and not (isinstance(s.critic_net_arch, (list, tuple)) and s.critic_net_arch
+                                              and all(isinstance(x, int) and x > 0 for x in s.critic_net_arch)):
+        raise ConfigError(f"sac.critic_net_arch: null or a list of positive layer widths, got {s.critic_net_arch!r}")
     if not isinstance(s.fast, bool):
         raise ConfigError(f"sac.fast must be true or false, got {s.fast!r}")
     if not isinstance(e.privileged_critic, bool):

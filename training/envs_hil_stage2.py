@@ -220,13 +220,14 @@ class HilStage2Env(gym.Env):
 
 
 def multi_start_rmse(policy_paths, severity: float, seeds=(11, 12, 13, 14), seconds: float = 6.0,
-                     config: str = "training/configs/stage2_hil.yaml") -> dict:
+                     config: str = "training/configs/stage2_hil.yaml", baseline: bool = True) -> dict:
     """Right-ankle RMSE (deg) to the reference from several random initial phases (reset seeds), each
     `seconds` long, without assistance ("none") and with each ONNX/zip policy: a less start-dependent
     figure than the single phase-0 run of `afo-train eval` (the walk is chaotic: float32 vs float64
     policies give RMSEs 0.1-0.2 deg apart over 10 s). Per policy: the mean and the worst start, the RMSE
     of every start, the seconds walked of every start (a fall ends a start early) and the worst start's
-    ratio to the unassisted RMSE of the same start (`worst_ratio_to_unassisted`)."""
+    ratio to the unassisted RMSE of the same start (`worst_ratio_to_unassisted`; `baseline=False` skips the
+    unassisted runs)."""
     import dataclasses
 
     from training.config import load_config
@@ -235,22 +236,25 @@ def multi_start_rmse(policy_paths, severity: float, seeds=(11, 12, 13, 14), seco
     cfg = dataclasses.replace(load_config(config).env, soleus_weakness_pct=float(severity), max_episode_s=seconds)
     env = HilStage2Env(cfg)
     out: dict = {"omega_pct": float(severity), "seeds": list(seeds), "seconds": seconds}
-    for name in ["none", *map(str, policy_paths)]:
+    for name in (["none"] if baseline else []) + list(map(str, policy_paths)):
         pol = None if name == "none" else load_policy(name)
-        per, walked = [], []
+        per, walked, eq7, smooth = [], [], [], []
         for seed in seeds:
             o, _ = env.reset(seed=seed)
             err = []
             for _ in range(int(round(seconds / cfg.control_dt))):
-                o, _r, term, trunc, _i = env.step(pol(o) if pol is not None else np.zeros(1))
+                o, _r, term, trunc, info = env.step(pol(o) if pol is not None else np.zeros(1))
                 err.append(env.plant.data.qpos[env._aq] - env.human.ankle_reference(env.t)[0])
+                eq7.append(info["reward_eq7"])
+                smooth.append(info["terms"]["smooth"])
                 if term or trunc:
                     break
             per.append(round(float(np.degrees(np.sqrt(np.mean(np.square(err))))), 3))
             walked.append(round(env.steps * cfg.control_dt, 3))
         res = {"mean_rmse_deg": round(float(np.mean(per)), 3), "worst_rmse_deg": float(max(per)),
-               "per_start_rmse_deg": per, "seconds_walked": walked, "fell": bool(min(walked) < seconds - 1e-9)}
-        if name != "none":
+               "per_start_rmse_deg": per, "seconds_walked": walked, "fell": bool(min(walked) < seconds - 1e-9),
+               "mean_reward_eq7": round(float(np.mean(eq7)), 4), "mean_smooth_term": round(float(np.mean(smooth)), 5)}
+        if name != "none" and baseline:
             base = out["none"]["per_start_rmse_deg"]
             res["worst_ratio_to_unassisted"] = round(max(a / b for a, b in zip(per, base)), 3)
         out[name] = res

@@ -24,7 +24,8 @@ interval and the learning-rate schedule are SB3's. `tests/test_training_hil_stag
 seed (within 1e-6). Selected in the training YAML by `sac.fast: true` (`training.train.build_sac`);
 checkpoints are ordinary SB3 SAC zips (`SAC.load` and `afo-export` read them).
 
-Falls back to SB3's `train()` for what it does not cover: gSDE, n-step returns, dict observations, a
+n-step returns (`NStepReplayBuffer`, `n_steps` > 1) use SB3's sampler per batch and its discounts.
+Falls back to SB3's `train()` for what it does not cover: gSDE, dict observations, a
 features extractor other than `FlattenExtractor` or batch-norm layers.
 """
 
@@ -36,7 +37,7 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 from stable_baselines3 import SAC
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.sac.policies import Actor, SACPolicy
 
@@ -130,6 +131,48 @@ def actor_only(checkpoint, out, n_obs: int = 8):
     return out
 
 
+def _adam(opt: th.optim.Optimizer, params: list, grads: list) -> None:
+    """One step of `opt` (an Adam in fused mode) with these gradients: the fused kernel called directly, as
+    `Adam.step` calls it (step counts + 1, then `torch._fused_adam_`), without the optimizer wrapper's
+    per-call Python (hooks, grouping, profiler records). Falls back to `opt.step()` where that differs: the
+    first step (state not yet made), several groups, amsgrad / decoupled decay / maximize, or a shadowed
+    `step` (training.bc.FreezeActor)."""
+    for prm, gr in zip(params, grads):
+        prm.grad = gr
+    g = opt.param_groups[0]
+    st = opt.state
+    if ("step" in opt.__dict__ or len(opt.param_groups) != 1 or g.get("amsgrad") or g.get("maximize")
+            or g.get("decoupled_weight_decay") or not g.get("fused") or g.get("differentiable")
+            or any(not st.get(prm) for prm in params)):
+        opt.step()
+        return
+    steps = [st[prm]["step"] for prm in params]
+    th._foreach_add_(steps, 1)
+    b1, b2 = g["betas"]
+    th._fused_adam_(params, list(grads), [st[prm]["exp_avg"] for prm in params],
+                    [st[prm]["exp_avg_sq"] for prm in params], [], steps, amsgrad=False, lr=g["lr"], beta1=b1,
+                    beta2=b2, weight_decay=g["weight_decay"], eps=g["eps"], maximize=False, grad_scale=None,
+                    found_inf=None)
+
+
+def fix_log_std(model: SAC, value: float) -> None:
+    """Pin the actor's exploration noise: the log-std head outputs `value` for every state (weights 0,
+    bias `value`) and is taken out of training (requires_grad False; Adam skips parameters without a
+    gradient). Why (issue 7): Eq. 10 scores the variance of the last N applied actions, so SAC's own
+    exploration noise is penalised, and the cheapest way for the stochastic policy to remove it is to
+    push its mean into the tanh saturation at u = 0 (or 1), which switches the assistance off; a small
+    fixed noise leaves that incentive ~(sigma^2) small and keeps exploring. The deterministic policy
+    (what is exported) does not use the log-std head at all."""
+    head = model.actor.log_std
+    with th.no_grad():
+        head.weight.zero_()
+        head.bias.fill_(float(value))
+    head.weight.requires_grad_(False)
+    head.bias.requires_grad_(False)
+    if isinstance(model, FastSAC):
+        model._lean = None
+
+
 class FastSAC(SAC):
     """SB3 SAC with a lean `train()` (module doc). Construct and use exactly like `SAC`."""
 
@@ -144,8 +187,8 @@ class FastSAC(SAC):
             return self._lean
         a, c, ct = self.actor, self.critic, self.critic_target
         ok = (not self.use_sde and isinstance(self.replay_buffer, ReplayBuffer)
-              and type(self.replay_buffer) is ReplayBuffer and not self.replay_buffer.optimize_memory_usage
-              and getattr(self.replay_buffer, "n_steps", 1) == 1
+              and type(self.replay_buffer) in (ReplayBuffer, NStepReplayBuffer)
+              and not self.replay_buffer.optimize_memory_usage
               and isinstance(a.features_extractor, (FlattenExtractor, LeadingObservations))
               and isinstance(c.features_extractor, FlattenExtractor)
               and isinstance(ct.features_extractor, FlattenExtractor)
@@ -206,6 +249,10 @@ class FastSAC(SAC):
         """The replay batches of `gradient_steps` calls of `ReplayBuffer.sample`, as stacked tensors
         (G, B, ...): the same np.random draws in the same order (indices, then the env index per call)."""
         rb = self.replay_buffer
+        if isinstance(rb, NStepReplayBuffer):        # n-step returns: SB3's own sampler, once per batch
+            batches = [rb.sample(batch_size) for _ in range(gradient_steps)]
+            return tuple(th.stack([getattr(b, k) for b in batches]) for k in
+                         ("observations", "actions", "next_observations", "dones", "rewards", "discounts"))
         upper = rb.buffer_size if rb.full else rb.pos
         inds, envs = [], []
         for _ in range(gradient_steps):
@@ -221,7 +268,7 @@ class FastSAC(SAC):
         def t(x):
             x = th.as_tensor(np.ascontiguousarray(x), device=self.device)
             return x.reshape(gradient_steps, batch_size, *x.shape[1:])
-        return t(obs).float(), t(act), t(nxt).float(), t(done), t(rew)
+        return t(obs).float(), t(act), t(nxt).float(), t(done), t(rew), None
 
     def _pi(self, p, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """(tanh-squashed sampled action, its log-probability (B, 1)) as SB3's actor.action_log_prob."""
@@ -253,7 +300,7 @@ class FastSAC(SAC):
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
-        obs_all, act_all, nxt_all, done_all, rew_all = self._sample_all(gradient_steps, batch_size)
+        obs_all, act_all, nxt_all, done_all, rew_all, disc_all = self._sample_all(gradient_steps, batch_size)
         auto_alpha = self.ent_coef_optimizer is not None and self.log_ent_coef is not None
         ent_losses, ents, actor_losses, critic_losses = [], [], [], []
         a_params, c_params, t_params = p["actor_params"], p["critic_params"], p["target_params"]
@@ -276,7 +323,7 @@ class FastSAC(SAC):
                 next_q = th.cat([_forward(qin, q) for q in p["qt"]], dim=1)
                 next_q, _ = th.min(next_q, dim=1, keepdim=True)
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
-                target_q = rewards + (1 - dones) * gamma * next_q
+                target_q = rewards + (1 - dones) * (gamma if disc_all is None else disc_all[step]) * next_q
             qin = th.cat([obs, actions], dim=1)
             critic_loss = 0.5 * sum(F.mse_loss(_forward(qin, q), target_q) for q in p["q"])
             self.critic.optimizer.zero_grad()
@@ -287,8 +334,9 @@ class FastSAC(SAC):
             q_pi = th.cat([_forward(qin, q) for q in p["q"]], dim=1)
             min_q, _ = th.min(q_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_q).mean()
-            grads = th.autograd.grad(actor_loss, a_params)
-            for prm, gr in zip(a_params, grads):
+            trainable = [q for q in a_params if q.requires_grad]
+            grads = th.autograd.grad(actor_loss, trainable)
+            for prm, gr in zip(trainable, grads):
                 prm.grad = gr
             self.actor.optimizer.step()
             actor_losses.append(actor_loss.detach())
@@ -314,7 +362,8 @@ class FastSAC(SAC):
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
-        obs_all, act_all, nxt_all, done_all, rew_all = (x.numpy() for x in self._sample_all(gradient_steps, batch_size))
+        obs_all, act_all, nxt_all, done_all, rew_all, disc_all = (
+            None if x is None else x.numpy() for x in self._sample_all(gradient_steps, batch_size))
         n_act = act_all.shape[-1]
         noise = th.empty((gradient_steps, 2, batch_size, n_act)).normal_().numpy()
         auto_alpha = self.ent_coef_optimizer is not None and self.log_ent_coef is not None
@@ -333,8 +382,7 @@ class FastSAC(SAC):
                 ent_coef = float(np.exp(la.numpy()[0]))
                 g = np.float32(np.mean(log_prob + np.float32(self.target_entropy), dtype=np.float32))
                 ent_losses.append(-float(la.numpy()[0]) * float(g))
-                self.log_ent_coef.grad = th.tensor([-g], dtype=self.log_ent_coef.dtype)
-                self.ent_coef_optimizer.step()
+                _adam(self.ent_coef_optimizer, [self.log_ent_coef], [th.tensor([-g], dtype=self.log_ent_coef.dtype)])
             else:
                 ent_coef = float(self.ent_coef_tensor)
             ent_coef = np.float32(ent_coef)
@@ -343,7 +391,7 @@ class FastSAC(SAC):
             qin = np.concatenate([nxt, nx["a"]], axis=1)
             next_q = np.minimum.reduce([_np_mlp(q, qin)[0] for q in tpar])
             next_q = next_q - ent_coef * nx["logp"]
-            target_q = rewards + (np.float32(1) - dones) * gamma * next_q
+            target_q = rewards + (np.float32(1) - dones) * (gamma if disc_all is None else disc_all[step]) * next_q
             qin = np.concatenate([obs, actions], axis=1)
             loss, grads = np.float32(0), []
             for q in cpar:
@@ -351,9 +399,7 @@ class FastSAC(SAC):
                 err = out - target_q
                 loss = loss + np.float32(0.5) * np.mean(err * err, dtype=np.float32)
                 grads += _np_mlp_backward(q, cache, err * np.float32(1.0 / B))[0]
-            for prm, gr in zip(c_t, grads):
-                prm.grad = th.from_numpy(gr)
-            self.critic.optimizer.step()
+            _adam(self.critic.optimizer, c_t, [th.from_numpy(gr) for gr in grads])
             critic_losses.append(float(loss))
             qin = np.concatenate([obs, pi["a"]], axis=1)
             outs = [_np_mlp(q, qin) for q in cpar]
@@ -366,9 +412,9 @@ class FastSAC(SAC):
                 sel = (pick == i).astype(np.float32).reshape(-1, 1)
                 if sel.any():
                     g_a += _np_mlp_backward(q, cache, -sel * np.float32(1.0 / B), need_params=False)[1][:, -n_act:]
-            for prm, gr in zip(a_t, _np_actor_backward(apar, pi, g_a, ent_coef, B)):
-                prm.grad = th.from_numpy(gr)
-            self.actor.optimizer.step()
+            ga = [(prm, th.from_numpy(gr)) for prm, gr in zip(a_t, _np_actor_backward(apar, pi, g_a, ent_coef, B))
+                  if prm.requires_grad]
+            _adam(self.actor.optimizer, [x for x, _ in ga], [y for _, y in ga])
             if step % self.target_update_interval == 0:
                 with th.no_grad():
                     th._foreach_mul_(p["target_params"], 1 - tau)

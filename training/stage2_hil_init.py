@@ -98,12 +98,18 @@ def warm_start(config: str, severity: float, out: str | Path, steps: int = 12000
     env = HilStage2Env(cfg.env)
     model = build_sac(cfg, env)
     actor = model.policy.actor
+    if cfg.sac.fixed_log_std is not None:       # the fine-tune's exploration noise also during the critic warm-up
+        log_std = None
     obs, y = collect(env, rule, steps, seed=seed)
     mse = fit_actor(actor, obs, y, epochs, 256, 1e-3, log_std, seed)
     for r in range(dagger_rounds):
         o2, y2 = collect(env, rule, steps // 2, policy=actor_policy(actor), seed=seed + 1000 * (r + 1))
         obs, y = np.concatenate([obs, o2]), np.concatenate([y, y2])
         mse = fit_actor(actor, obs, y, max(1, epochs // 2), 256, 1e-3, log_std, seed + r + 1)
+    if cfg.sac.fixed_log_std is not None:
+        from training.fast_sac import fix_log_std
+
+        fix_log_std(model, cfg.sac.fixed_log_std)
     if critic_steps > 0:        # SAC with the actor frozen: the critics learn the cloned policy's values
         actor_state = {k: v.clone() for k, v in actor.state_dict().items()}
         model.learn(critic_steps, callback=FreezeActor(critic_steps + 1), progress_bar=False)

@@ -108,7 +108,9 @@ def sac_class(cfg: RunConfig) -> type[SAC]:
 def build_sac(cfg: RunConfig, env) -> SAC:
     s = cfg.sac
     policy: object = "MlpPolicy"
-    policy_kwargs = {"net_arch": list(s.net_arch), "activation_fn": torch.nn.ReLU, "optimizer_class": torch.optim.Adam}
+    net_arch = (list(s.net_arch) if s.critic_net_arch is None
+                else {"pi": list(s.net_arch), "qf": list(s.critic_net_arch)})
+    policy_kwargs = {"net_arch": net_arch, "activation_fn": torch.nn.ReLU, "optimizer_class": torch.optim.Adam}
     if cfg.env.privileged_critic:                 # asymmetric actor-critic: the actor sees the 8 device obs only
         from training.fast_sac import AsymmetricSACPolicy
 
@@ -117,7 +119,7 @@ def build_sac(cfg: RunConfig, env) -> SAC:
     return sac_class(cfg)(
         policy, env, learning_rate=LinearSchedule(s.learning_rate, 0.0, 1.0), gamma=s.gamma, tau=s.tau,
         train_freq=s.train_freq, gradient_steps=s.gradient_steps, batch_size=s.batch_size,
-        buffer_size=s.buffer_size, learning_starts=s.learning_starts, ent_coef=s.ent_coef,
+        buffer_size=s.buffer_size, learning_starts=s.learning_starts, ent_coef=s.ent_coef, n_steps=s.n_steps,
         policy_kwargs=policy_kwargs,
         tensorboard_log=str(Path(cfg.run_dir) / "tb"), seed=cfg.seed, verbose=0, device="cpu",
     )
@@ -149,12 +151,20 @@ def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: in
         if buf.is_file():
             model.load_replay_buffer(buf)
         reset = False
+        if cfg.sac.fixed_log_std is not None:
+            from training.fast_sac import fix_log_std
+
+            fix_log_std(model, cfg.sac.fixed_log_std)
     else:
         model = build_sac(cfg, env)
         if cfg.init_from:                     # e.g. fine-tune the moderate policy on another severity
             if not Path(cfg.init_from).is_file():
                 raise FileNotFoundError(f"init_from {cfg.init_from} not found")
             model.set_parameters(cfg.init_from, exact_match=True, device="cpu")
+        if cfg.sac.fixed_log_std is not None:
+            from training.fast_sac import fix_log_std
+
+            fix_log_std(model, cfg.sac.fixed_log_std)
         if cfg.stage == "stage1" and cfg.bc:
             info = behaviour_clone(model, cfg, env.unwrapped)
             (run / "bc.json").write_text(__import__("json").dumps(info))
