@@ -97,7 +97,7 @@ def _percentiles(values: np.ndarray) -> dict:
 
 
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
-                   prewarm: bool = True, fifo: int = 0, affinity: tuple = (), touch: bool = False) -> dict:
+                   warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = ()) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts."""
     channel = f"bench-{uuid.uuid4().hex}"
@@ -107,8 +107,9 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
             "bus": {"interface": "virtual", "channel": channel},
             "policy": {"path": str(POLICY)},
             "sensors": {"mcu_rate_hz": rate_hz},
-            "realtime": {"prewarm": prewarm, "sched_fifo_priority": fifo, "cpu_affinity": affinity,
-                         **({"spin_us": spin_us} if spin_us is not None else {})},
+            "realtime": {"sched_fifo_priority": fifo, "cpu_affinity": affinity,
+                         **({"spin_us": spin_us} if spin_us is not None else {}),
+                         **({"warm_spin": warm_spin} if warm_spin is not None else {})},
         },
         ROOT,
     )
@@ -145,16 +146,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         mcu.step(0.0)  # the first sample
         # the MCU sends the next sample right after the controller's step (as a real MCU would, at
         # some phase of the period), so its Python work never sits between the wake-up and the deadline
-        before = None
-        if touch:  # A/B: keep the hot path warm through the spin (repeated dry runs until 30 us before the deadline)
-            warm, clock = ctl.prewarm, time.monotonic_ns
-
-            def before(deadline_ns: int) -> None:
-                while clock() < deadline_ns - 30_000:
-                    warm()
-
-        ctl.run(duration_s=seconds, before_deadline=before,
-                after_step=lambda deadline: mcu.step((deadline + period_ns - t0) * 1e-9))
+        ctl.run(duration_s=seconds, after_step=lambda deadline: mcu.step((deadline + period_ns - t0) * 1e-9))
         switches = _invol_switches() - switches
         gc.callbacks.remove(on_gc)
         summary = ctl.finish()
@@ -255,12 +247,13 @@ def policy_call_us(n: int = 20000) -> dict:
     return {"p50": float(p50), "p99": float(p99)}
 
 
-AB_VARIANTS = {  # name: (spin_us or None = the shipped config's, prewarm, touch)
-    "base": (None, False, False),
-    "spin1000": (1000.0, False, False),
-    "spinfull": ("full", False, False),
-    "prewarm": (None, True, False),
-    "touch1000": (1000.0, False, True),
+AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin); "full": all but 100 us of the period
+    "idle300": (300.0, False),      # the loop before warm_spin: sleep, then an idle 300 us spin
+    "warm300": (300.0, True),       # the shipped config: the 300 us spin filled with dry runs
+    "idle1000": (1000.0, False),
+    "warm1000": (1000.0, True),
+    "idlefull": ("full", False),    # dedicated-core mode: never sleeps
+    "warmfull": ("full", True),
 }
 
 
@@ -272,10 +265,10 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
     for r in range(rounds):
         order = variants[r % len(variants):] + variants[:r % len(variants)]
         for v in order:
-            spin, prewarm, touch = AB_VARIANTS[v]
+            spin, warm = AB_VARIANTS[v]
             if spin == "full":
                 spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
-            res = controller_run(rate_hz, seconds, log_dir, spin, prewarm=prewarm, fifo=fifo, touch=touch)
+            res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo)
             seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
                            "cpu_p50": res["compute_cpu_us"]["p50"], "period_p99": res["period_error_us"]["p99"],
                            "overruns": res["overruns"], "final_state": res["final_state"],
@@ -298,12 +291,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spin-margin-us", type=float, default=None,
                     help="dedicated-core mode: busy-wait the whole period except this many us "
                          "(realtime.spin_us = period - margin; default: the shipped config's spin_us)")
-    ap.add_argument("--prewarm", action="store_true", help="realtime.prewarm: true (A/B of the warm-up)")
+    ap.add_argument("--idle-spin", action="store_true",
+                    help="realtime.warm_spin: false (an idle busy-wait before each deadline, as before)")
     ap.add_argument("--sched-fifo", type=int, default=0,
                     help="realtime.sched_fifo_priority of the controller runs (0: normal scheduling, the shipped "
                          "config); > 0 also measures the same pacing without work under it (`pace` floor)")
     ap.add_argument("--ab", default=None,
-                    help=f"interleaved A/B of loop variants instead ({','.join(AB_VARIANTS)}), e.g. base,touch1000")
+                    help=f"interleaved A/B of loop variants instead ({','.join(AB_VARIANTS)}), e.g. idle300,warm300")
     ap.add_argument("--ab-rounds", type=int, default=3, help="A/B rounds (each runs every variant once)")
     args = ap.parse_args(argv)
     if args.ab:
@@ -345,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 spin = None if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
                 r = controller_run(rate, seconds, Path(td) if kind == "controller" else None, spin,
-                                   prewarm=args.prewarm, fifo=args.sched_fifo)
+                                   warm_spin=False if args.idle_spin else None, fifo=args.sched_fifo)
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
@@ -357,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"bench": "controller", "seconds_per_measurement": seconds, "python": platform.python_version(),
            "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
            "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {},
-           "spin_margin_us": args.spin_margin_us, "prewarm": args.prewarm, "sched_fifo": args.sched_fifo,
+           "spin_margin_us": args.spin_margin_us, "warm_spin": not args.idle_spin, "sched_fifo": args.sched_fifo,
            "load_average_at_start": load_at_start}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]

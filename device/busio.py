@@ -14,8 +14,10 @@ error after some frames were already taken carries them (`exc.frames`), so none 
 `make_send(bus)` returns ``send(msg)`` (non-blocking): `bus.send(msg, timeout=0)`, except for an
 unmodified virtual bus, where it does what `VirtualBus.send` does (one new `can.Message` per other
 receiver on the channel, timestamped the same way, `CanOperationError` when a bounded receive queue
-is full) without the generic `copy.deepcopy` machinery: 2.3-2.9 us instead of 5.3-5.5 us per frame
-(bytes payload; 21 us with a bytearray payload, which `deepcopy` pickles).
+is full) without the generic `copy.deepcopy` machinery, `can.Message.__init__`'s argument handling
+or `queue.Queue.put`'s Condition round trip (one lock; `notify` only when a receiver waits): about
+1 us instead of 5.3-5.5 us per frame (bytes payload; 21 us with a bytearray payload, which `deepcopy`
+pickles).
 """
 
 from __future__ import annotations
@@ -107,8 +109,37 @@ def _virtual_send(bus: can.BusABC) -> Callable[[can.Message], None] | None:
     if not isinstance(bus, VirtualBus) or type(bus).send is not VirtualBus.send or not hasattr(bus, "channel"):
         return None
     check_open = bus._check_if_open
-    message = can.Message
     wall = time.time
+    new_message = can.Message.__new__
+    message_cls = can.Message
+
+    def put_for(q):
+        """``put(item) -> bool`` doing what ``q.put(item, True, 0)`` does (False for queue.Full), without
+        its per-call Condition machinery: one lock, and `notify` only when a receiver waits in `recv`."""
+        mutex, dq, not_empty = q.mutex, q.queue, q.not_empty
+        waiters = getattr(not_empty, "_waiters", None)
+        if waiters is None or not hasattr(q, "unfinished_tasks"):  # not CPython's queue.Queue layout
+            def put(item) -> bool:
+                try:
+                    q.put(item, True, 0)
+                except Exception:  # noqa: BLE001 - queue.Full, as VirtualBus.send reports it
+                    return False
+                return True
+            return put
+        maxsize = q.maxsize
+
+        def put(item) -> bool:
+            with mutex:
+                if 0 < maxsize <= len(dq):
+                    return False
+                dq.append(item)
+                q.unfinished_tasks += 1
+                if waiters:
+                    not_empty.notify()
+            return True
+        return put
+
+    puts: dict = {}  # receive queue -> its put (queues join and leave the channel over time)
 
     def send(msg: can.Message) -> None:
         check_open()
@@ -116,17 +147,34 @@ def _virtual_send(bus: can.BusABC) -> Callable[[can.Message], None] | None:
         own = bus.queue
         skip_own = not bus.receive_own_messages
         data = msg.data
+        arb, ext, rtr, err = msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame
+        dlc, fd, brs, esi = msg.dlc, msg.is_fd, msg.bitrate_switch, msg.error_state_indicator
+        channel_id = bus.channel_id
         all_sent = True
         for q in bus.channel:
             if q is own and skip_own:
                 continue
-            copy = message(timestamp=stamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                           is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                           channel=bus.channel_id, dlc=msg.dlc, data=data, is_fd=msg.is_fd, is_rx=q is not own,
-                           bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator)
-            try:
-                q.put(copy, True, 0)
-            except Exception:  # noqa: BLE001 - queue.Full, as VirtualBus.send reports it
+            # what can.Message(...) builds (data as a new bytearray), without its argument handling
+            copy = new_message(message_cls)
+            copy.timestamp = stamp
+            copy.arbitration_id = arb
+            copy.is_extended_id = ext
+            copy.is_remote_frame = rtr
+            copy.is_error_frame = err
+            copy.channel = channel_id
+            copy.is_fd = fd
+            copy.is_rx = q is not own
+            copy.bitrate_switch = brs
+            copy.error_state_indicator = esi
+            copy.data = bytearray() if data is None or rtr else bytearray(data)
+            copy.dlc = dlc
+            put = puts.get(q)
+            if put is None:
+                put = puts[q] = put_for(q)
+                if len(puts) > 64:  # receivers come and go: forget the departed
+                    for old in [k for k in puts if k not in bus.channel]:
+                        del puts[old]
+            if not put(copy):
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")

@@ -185,7 +185,10 @@ class RealtimeConfig:
     switch_interval_us: float = field(default=200.0, metadata=_check(gt=0, le=100000))
     max_frames_per_cycle: int = field(default=256, metadata=_check(ge=1))
     gc_manual: bool = True  # run(): no automatic GC; young generations collected in the slack after a step
-    prewarm: bool = False  # after the sleep, run the hot path once without effect before the deadline (A/B: no gain on the shared VM)
+    # spin with dry runs of the hot path (Controller.dry_run) instead of idly: with spin_us 1000 the step
+    # ran 15-25 % faster on the shared VM, with 300 no faster (A/B in BENCHMARKS.md `controller`); off by
+    # default: a long spin costs half a core at 500 Hz and shortens the log writer's window
+    warm_spin: bool = False
 
 
 @dataclass(frozen=True)

@@ -71,6 +71,8 @@ realtime:
   mlockall: false
   gc_freeze: true
   spin_us: 300.0                  # busy-wait this long before each deadline
+  warm_spin: false                # true: fill the spin with dry runs of the hot path (warm caches);
+                                  # with spin_us 1000 the step ran 15-25 % faster (BENCHMARKS.md controller)
   switch_interval_us: 200.0       # Python GIL switch interval (logger thread yields sooner)
   max_frames_per_cycle: 256
 

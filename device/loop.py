@@ -40,7 +40,7 @@ from device.calibration import Calibration
 from device.config import DeviceConfig
 from device.delay import DelayCompensator, make_compensator
 from device.logging.cycle import expand_cycle
-from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler, sample_to_si
+from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler
 from device.plausibility import ActuatorVentDetector, StuckEncoderDetector
 from device.protocol import Contract, CounterChecker, FrameError
 from device.protocol.counter import OK as COUNTER_OK
@@ -73,7 +73,7 @@ FOREIGN_LOG_PER_S = 100  # foreign frames logged per second at most (a flood mus
 _STATE_NAMES = {st: st.name for st in State}  # (Enum.name is a slow descriptor)
 GC_YOUNG_PERIOD_NS = 20_000_000  # realtime.gc_manual: generation 0 collected every 20 ms, in the slack
 GC_OLD_EVERY = 10  # ... and generation 1 every 10th time (200 ms)
-PREWARM_MARGIN_NS = 20_000  # realtime.prewarm: ends at least this long before the deadline (see run())
+WARM_MARGIN_NS = 20_000  # realtime.warm_spin: the last dry run ends at least this long before the deadline
 WRITER_GUARD_NS = 50_000  # the log writer's window closes this long before the pre-deadline wake-up
 MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
@@ -195,9 +195,9 @@ class Controller:
         self._id_pc_control = fid("PC_CONTROL")
         self._sensor_ids = {fid(n) for n in SENSOR_FRAMES}
         self._decoders = {f.frame_id: codec.decoder(f.frame_id) for f in codec.frames}
-        self._enc_act = codec.encoder("ACT_COMMAND")
-        self._enc_hb = codec.encoder("PC_HEARTBEAT")
-        self._enc_ctl = codec.encoder("PC_CONTROL")
+        self._enc_act = _positional(codec, "ACT_COMMAND", ("Command", "Valve"))
+        self._enc_hb = _positional(codec, "PC_HEARTBEAT", ("PcState", "UptimeMs"))
+        self._enc_ctl = _positional(codec, "PC_CONTROL", ("Enable", "EStop", "ResetFault"))
         self._id_act = fid("ACT_COMMAND")
         self._id_hb = fid("PC_HEARTBEAT")
         self._id_ctl = fid("PC_CONTROL")
@@ -207,7 +207,7 @@ class Controller:
         self._send_bus = make_send(bus)
         self._max_frames = config.realtime.max_frames_per_cycle
         self._auto_start = config.safety.auto_start
-        self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see prewarm)
+        self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see dry_run)
         self._warm_sample: Optional[Sample] = None
         # state
         self.frames_received = 0
@@ -231,6 +231,7 @@ class Controller:
         self._ignore_mcu_fault_until = 0
         self._estop_request = False
         self._stop_request = threading.Event()
+        self._stopping = False  # = _stop_request.is_set(), as a plain attribute for step()
         self._pending_overrun = False
         self._logged_transitions = 0
         self.cycle = 0
@@ -255,6 +256,7 @@ class Controller:
 
     def request_stop(self) -> None:
         """Graceful stop: fade the command out, vent, and let `run()` return."""
+        self._stopping = True
         self._stop_request.set()
 
     # ------------------------------------------------------------------ logging helpers
@@ -522,13 +524,13 @@ class Controller:
                 self._run_policy(inp)
             inp.estop = self._estop_request  # an event: the fault it causes is what latches
             self._estop_request = False
-            if self._auto_start and not self._stop_request.is_set():
+            if self._stopping:
+                safety.stop(now_ns)
+            elif self._auto_start and safety.state is not State.RUNNING:
                 if safety.state is State.CONFIGURED:
                     safety.arm(inp)
                 if safety.state is State.ARMED:
                     safety.start(inp)
-            if self._stop_request.is_set():
-                safety.stop(now_ns)
             self._watch(now_ns)
             command, valve = safety.update(inp)
         except Exception as exc:  # noqa: BLE001 - the loop must never raise
@@ -547,26 +549,26 @@ class Controller:
         out = self.last_output = CycleOutput(command, valve, safety.state, self.sample_id)
         return out
 
-    def prewarm(self) -> None:
-        """Run the hot path once without effect (no state changes, nothing sent or logged): decode
-        the last sensor frames, convert the last sample, evaluate the policy on its current input and
-        encode the command frame. With `realtime.prewarm` the paced loop calls it just before the deadline,
-        meant against the post-sleep slowdown of a step (cold caches); off by default, as it did not
-        lower the compute time in A/B runs on the shared VM (BENCHMARKS.md `controller`). Never raises."""
+    def dry_run(self) -> None:
+        """Run the hot path once without effect (no state changes, nothing sent or logged): decode the
+        last sensor frames, convert the last sample, evaluate the policy on its current input, encode
+        the command frame and check the health conditions. With `realtime.warm_spin` the paced loop
+        repeats it through the spin before each deadline, so that the step finds its code and data
+        in the caches. Never raises."""
         try:
             decoders = self._decoders
             for arb, data in self._warm_frames.items():
                 decoders[arb](data)
             sample = self._warm_sample
             if sample is not None:
-                sample_to_si(sample, self.observation.model)
+                self.observation._to_si(sample.frames)
             pol = self.obs_policy
             buf = getattr(self.policy, "obs_buffer", None)
             if pol is not None and buf is not None:
                 buf[:] = pol
                 self.policy.run_in_place()
             last = self.last_output
-            self._enc_act({"Command": last.command, "Valve": last.valve}, 0, last.sample_id)
+            self._enc_act(last.command, last.valve, 0, last.sample_id)
             self.safety.health_problem(self._inp)
         except Exception:  # noqa: BLE001, S110 - warming is optional; the real step reports errors
             pass
@@ -638,8 +640,7 @@ class Controller:
     def _transmit(self, now_ns: int, command: float, valve: int) -> None:
         safety = self.safety
         sid = self.sample_id
-        code = {"Command": command, "Valve": valve}
-        act = self._enc_act(code, self._next_counter(self._id_act), sid)
+        act = self._enc_act(command, valve, self._next_counter(self._id_act), sid)
         self._send(self._id_act, act, now_ns)
         if self._logger is not None:
             self._ev.append(("/action", sid, self.raw_action, command, valve, _STATE_NAMES[safety.state],
@@ -649,8 +650,7 @@ class Controller:
             if self._next_hb <= now_ns:
                 self._next_hb = now_ns + HEARTBEAT_PERIOD_NS
             uptime = ((now_ns - self._t0) // 1_000_000) & 0xFFFF
-            hb = self._enc_hb({"PcState": int(safety.state), "UptimeMs": uptime},
-                              self._next_counter(self._id_hb), sid)
+            hb = self._enc_hb(int(safety.state), uptime, self._next_counter(self._id_hb), sid)
             self._send(self._id_hb, hb, now_ns)
         st = safety.state
         enable = 1 if st is State.RUNNING or st is State.STOPPING else 0
@@ -659,8 +659,7 @@ class Controller:
         if ctl != self._last_ctl or now_ns >= self._next_ctl:
             self._next_ctl = now_ns + CONTROL_PERIOD_NS
             self._last_ctl = ctl
-            data = self._enc_ctl({"Enable": ctl[0], "EStop": ctl[1], "ResetFault": ctl[2]},
-                                 self._next_counter(self._id_ctl), sid)
+            data = self._enc_ctl(ctl[0], ctl[1], ctl[2], self._next_counter(self._id_ctl), sid)
             self._send(self._id_ctl, data, now_ns)
             self._reset_pulse = False
 
@@ -681,8 +680,8 @@ class Controller:
         Each period: the MCAP writer may work (its write window) while this thread sleeps, until
         `WRITER_GUARD_NS` before the wake-up at ``deadline - realtime.spin_us``; then, with the writer
         parked, `before_deadline(deadline_ns)` runs if given (a co-simulated MCU in benchmarks), the
-        policy file is checked (`precheck_artifact`), the hot path is warmed if `realtime.prewarm`,
-        and the thread busy-waits to the deadline and runs `step()`. With `realtime.gc_manual` the
+        policy file is checked (`precheck_artifact`), and the thread busy-waits to the deadline (with
+        `realtime.warm_spin`: repeating `dry_run()` while time is left) and runs `step()`. With `realtime.gc_manual` the
         automatic GC is off inside `run()` and the young generations are collected after a step.
         `before_step(wake_ns)`, if given, runs after the wake-up and before `step()` instead, and
         `after_step(deadline_ns)` after the period's timing is recorded, before the sleep. The time of
@@ -719,28 +718,24 @@ class Controller:
         # the MCAP writer works while this thread sleeps; it is parked before the wake-up
         window = getattr(self.logger, "write_window", None) if clock is time.monotonic_ns else None
         close_ns = spin_ns + WRITER_GUARD_NS
-        prewarm = self.prewarm if self.config.realtime.prewarm else None
-
-        warm_ns = [PREWARM_MARGIN_NS]  # the longest recent prewarm (decays slowly)
+        warm = self.dry_run if self.config.realtime.warm_spin else None
+        warm_ns = [WARM_MARGIN_NS]  # the longest recent dry run (decays slowly)
 
         def before_spin(deadline_ns: int) -> None:
             if before_deadline is not None:
                 before_deadline(deadline_ns)
             self.precheck_artifact()
-            if prewarm is not None:
-                # warm as late as possible (the neighbour's load evicts caches within ~100 us), but
-                # start it 1.5x its longest recent duration + a margin ahead, so it ends before the deadline
-                start = deadline_ns - (3 * warm_ns[0]) // 2 - PREWARM_MARGIN_NS
+            if warm is not None:
+                # realtime.warm_spin: fill the spin with dry runs of the hot path instead of an idle
+                # busy-wait (after the sleep a step ran ~2x slower than back to back: the code and data
+                # it needs were no longer in the caches); the last one ends at least 1.5x the longest
+                # recent dry run + a margin before the deadline, so it never delays the step
                 t = clock()
-                if t < start - 1_000_000:
-                    return  # more than 1 ms before the warm-up slot (a long spin_us): skip, do not spin for it
-                while t < start:
-                    t = clock()
-                if deadline_ns - t < warm_ns[0]:
-                    return  # no time left (the wake-up was late)
-                prewarm()
-                took = clock() - t
-                warm_ns[0] = took if took > warm_ns[0] else warm_ns[0] - (warm_ns[0] >> 7)
+                while deadline_ns - t > (3 * warm_ns[0]) // 2 + WARM_MARGIN_NS:
+                    warm()
+                    t2 = clock()
+                    took, t = t2 - t, t2
+                    warm_ns[0] = took if took > warm_ns[0] else warm_ns[0] - (warm_ns[0] >> 7)
 
         # automatic GC stalls a period for 1-20 ms (measured by bench.controller); instead collect the
         # young generations in the slack after a step, never inside one (a full collection after run())
@@ -807,10 +802,9 @@ class Controller:
         try:
             if self.safety.state is State.RUNNING or self.safety.state is State.STOPPING:
                 self.safety.fault(now, "shutdown before fade-out completed")
-            act = self._enc_act({"Command": 0.0, "Valve": 0}, self._next_counter(self._id_act), self.sample_id)
+            act = self._enc_act(0.0, 0, self._next_counter(self._id_act), self.sample_id)
             self._send(self._id_act, act, now)
-            ctl = self._enc_ctl({"Enable": 0, "EStop": 0, "ResetFault": 0}, self._next_counter(self._id_ctl),
-                                self.sample_id)
+            ctl = self._enc_ctl(0, 0, 0, self._next_counter(self._id_ctl), self.sample_id)
             self._send(self._id_ctl, ctl, now)
         except Exception as exc:  # noqa: BLE001
             print(f"afo-device: could not send the final safe frames: {exc}", file=sys.stderr)
@@ -853,6 +847,21 @@ class Controller:
             foreign_frames=self.foreign_frames,
             foreign_unlogged=self.foreign_unlogged,
         )
+
+
+def _positional(codec: Contract, name: str, order: tuple[str, ...]) -> Callable[..., bytes]:
+    """``enc(*values_in_order, counter, sample_id)`` for frame `name`: the codec's positional encoder
+    when the DBC's payload order is `order`, else the dict encoder behind the same call."""
+    payload = tuple(s.name for s in codec.frame(name).signals if s.start >= 24)
+    if payload == order and hasattr(codec, "encoder_args"):
+        return codec.encoder_args(name)
+    enc = codec.encoder(name)
+    n = len(order)
+
+    def by_name(*args: Any) -> bytes:
+        return enc(dict(zip(order, args[:n])), *args[n:])
+
+    return by_name
 
 
 def _logged_count(logger: Any, topic: str) -> int:

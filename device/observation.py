@@ -18,11 +18,21 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from typing import NamedTuple, Optional
 
 from device.calibration import Calibration
 from device.config import SensorConfig
-from device.sensors import SensorModelConfig, cable_force, cuff_wrench, encoder_angle, fsr_force
+from device.sensors import (
+    DBC_ENCODER_COUNTS_PER_REV,
+    DBC_LOADCELL_N_PER_CODE,
+    FSR_FULL_SCALE,
+    SensorModelConfig,
+    cable_force,
+    cuff_wrench,
+    encoder_angle,
+    fsr_force,
+)
 
 __all__ = [
     "OBSERVATION_NAMES",
@@ -31,6 +41,7 @@ __all__ = [
     "Sample",
     "SampleAssembler",
     "StrideTracker",
+    "make_si_converter",
     "sample_to_si",
     "sensor_model_for",
 ]
@@ -72,7 +83,10 @@ class SampleAssembler:
         self.required = frozenset(required)
         self.accepted = self.required | frozenset(optional)
         self.max_pending = max_pending
-        self._pending: dict[int, dict[str, dict[str, float]]] = {}
+        self._n_required = len(self.required)
+        # sample id -> [frames by name, number of distinct required frames in it] (a count, not a
+        # subset test per frame: `frozenset.issubset(dict)` builds a set each call, ~3 us)
+        self._pending: dict[int, list] = {}
         self.last_id: Optional[int] = None
         self.completed = 0
         self.dropped_partial = 0
@@ -95,23 +109,28 @@ class SampleAssembler:
         if name not in self.accepted:
             return None
         last = self.last_id
-        if last is not None and (sample_id == last or self._older(sample_id, last)):
+        # stale: the newest completed id itself or older (mod 4096, half-range window; `_older` inline)
+        if last is not None and (last - sample_id) % SAMPLE_ID_MOD < SAMPLE_ID_MOD // 2:
             self.stale_frames += 1
             return None
-        frames = self._pending.get(sample_id)
-        if frames is None:
-            if len(self._pending) >= self.max_pending:
-                oldest = next(iter(self._pending))
-                del self._pending[oldest]
+        pending = self._pending
+        entry = pending.get(sample_id)
+        if entry is None:
+            if len(pending) >= self.max_pending:
+                del pending[next(iter(pending))]
                 self.dropped_partial += 1
-            frames = self._pending[sample_id] = {}
+            entry = pending[sample_id] = [{}, 0]
+        frames = entry[0]
+        if name not in frames and name in self.required:
+            entry[1] += 1
         frames[name] = signals
-        if not self.required.issubset(frames):
+        if entry[1] < self._n_required:
             return None
-        del self._pending[sample_id]
-        for sid in [s for s in self._pending if self._older(s, sample_id)]:
-            del self._pending[sid]
-            self.dropped_partial += 1
+        del pending[sample_id]
+        if pending:
+            for sid in [s for s in pending if 0 < (sample_id - s) % SAMPLE_ID_MOD < SAMPLE_ID_MOD // 2]:
+                del pending[sid]
+                self.dropped_partial += 1
         self.last_id = sample_id
         self.completed += 1
         return Sample(sample_id, t_ns, frames)
@@ -151,6 +170,49 @@ def sample_to_si(sample: Sample, model: SensorModelConfig) -> dict[str, float]:
         si["grf_l_fore"] = fore = fsr_force(left["ForeCode"], fh, model.fsr_zero_fore_code)
         si["grf_l_total"] = heel + fore
     return si
+
+
+def make_si_converter(model: SensorModelConfig) -> Callable[[dict], dict[str, float]]:
+    """``convert(sample.frames) -> si``: `sample_to_si` with the model's constants bound once and the
+    scalar sensor laws inlined (the control loop converts every sample). Same formulas, operation for
+    operation, so the values are identical (tests compare them)."""
+    enc_scale = DBC_ENCODER_COUNTS_PER_REV / model.encoder_counts_per_rev
+    enc_sign, enc_zero = model.encoder_sign, model.encoder_zero_rad
+    lc_zero, lc_npc, lc_dbc = model.loadcell_zero_code, model.loadcell_n_per_code, DBC_LOADCELL_N_PER_CODE
+    bx, by, bm = model.ft_bias_fx_n, model.ft_bias_fy_n, model.ft_bias_mz_nm
+    fh, zh, zf = model.fsr_f_half_n, model.fsr_zero_heel_code, model.fsr_zero_fore_code
+    top = FSR_FULL_SCALE - 1
+
+    def fsr(code: float, zero: int) -> float:
+        c = code - zero
+        if c < 0:
+            c = 0
+        elif c > top:
+            c = top
+        return fh * c / (FSR_FULL_SCALE - c)
+
+    def convert(f: dict) -> dict[str, float]:
+        si = {"orthosis_angle": enc_sign * (f["ENCODER"]["EncCount"] * enc_scale - enc_zero)}
+        lc = f.get("LOADCELL")
+        if lc is not None:
+            si["cable_force"] = (round(lc["LcCode"] / lc_dbc) - lc_zero) * lc_npc
+        ft = f.get("FT_CUFF")
+        if ft is not None:
+            si["cuff_fx"] = ft["FxCode"] - bx
+            si["cuff_fy"] = ft["FyCode"] - by
+            si["cuff_mz"] = ft["MzCode"] - bm
+        r = f["FSR_RIGHT"]
+        si["grf_r_heel"] = heel = fsr(r["HeelCode"], zh)
+        si["grf_r_fore"] = fore = fsr(r["ForeCode"], zf)
+        si["grf_r_total"] = heel + fore
+        left = f.get("FSR_LEFT")
+        if left is not None:
+            si["grf_l_heel"] = heel = fsr(left["HeelCode"], zh)
+            si["grf_l_fore"] = fore = fsr(left["ForeCode"], zf)
+            si["grf_l_total"] = heel + fore
+        return si
+
+    return convert
 
 
 class LowPassDifferentiator:
@@ -274,6 +336,7 @@ class ObservationBuilder:
         self.calibration = calibration
         self.body_weight_n = calibration.body_weight_n
         self.model = sensor_model_for(sensors, calibration)
+        self._to_si = make_si_converter(self.model)
         self._vel = LowPassDifferentiator(sensors.velocity_cutoff_hz)
         self.stride = StrideTracker(sensors.heel_strike_bw, sensors.default_stride_s)
         self._mirror = _Mirror()
@@ -323,7 +386,7 @@ class ObservationBuilder:
 
     def update(self, sample: Sample) -> list[float]:
         """Consume one consistent sample; returns the observation in INTERFACES.md §3 order."""
-        si = sample_to_si(sample, self.model)
+        si = self._to_si(sample.frames)
         dt = self._advance_time(sample)
         t = self.t_s = self._t_s
         angle = si["orthosis_angle"]

@@ -80,6 +80,11 @@ class Contract:
         """The compiled ``encode(signals, counter=0, sample_id=0) -> bytes`` closure of one frame."""
         return self._compiled(name).encode
 
+    def encoder_args(self, name: str):
+        """``encode_args(v0, v1, ..., counter=0, sample_id=0) -> bytes``: `encoder` with the SI values as
+        positional arguments in the frame's payload order (`frame(name).signals` without the E2E header)."""
+        return self._compiled(name).encode_args
+
     # -- codec ------------------------------------------------------------------------------------
     def decode(self, arbitration_id: int, data: Any) -> Decoded:
         """Decode one frame: length and E2E CRC checked; SI signal values. Raises only FrameError."""

@@ -40,13 +40,16 @@ class Decoded(NamedTuple):
 
 @dataclass(frozen=True)
 class CompiledFrame:
-    """Closures for one frame. ``decode(data) -> Decoded``; ``encode(signals, counter, sample_id) -> bytes``."""
+    """Closures for one frame. ``decode(data) -> Decoded``; ``encode(signals, counter, sample_id) -> bytes``;
+    ``encode_args(v0, v1, ..., counter, sample_id)``: `encode` with the SI values as positional arguments
+    in DBC payload order (no dict: the control loop encodes its command frames with it)."""
 
     spec: FrameSpec
     decode: Callable[[Any], Decoded]
     encode: Callable[..., bytes]
     encode_raw: Callable[..., bytes]
     source: str
+    encode_args: Callable[..., bytes] = None  # type: ignore[assignment]
 
 
 def check_header(spec: FrameSpec) -> None:
@@ -129,26 +132,34 @@ def _gen_source(spec: FrameSpec) -> tuple[str, dict[str, Any]]:
         + "}))",
         "",
     ]
-    for raw_mode in (False, True):
-        fname = "encode_raw" if raw_mode else "encode"
-        lines += [f"def {fname}(signals, counter=0, sample_id=0):", "    try:"]
+    for raw_mode, positional in ((False, False), (True, False), (False, True)):
+        fname = "encode_args" if positional else ("encode_raw" if raw_mode else "encode")
+        args = "".join(f"v{i}, " for i in range(n))
+        lines += [f"def {fname}({args if positional else 'signals, '}counter=0, sample_id=0):", "    try:"]
         for i, s in enumerate(payload):
-            lines.append(f"        v{i} = signals[{s.name!r}]")
+            if not positional:
+                lines.append(f"        v{i} = signals[{s.name!r}]")
             if raw_mode:
                 lines.append(f"        r{i} = v{i}.__index__()")
             else:
                 num = f"v{i} - O{i}" if s.offset != 0 else f"v{i}"
                 lines.append(f"        r{i} = round(({num}) / F{i})" if s.factor != 1 else f"        r{i} = round({num})")
+        sig = f"dict(zip(NAMES, ({args})))" if positional else "signals"
+        if n == 0:
+            lines.append("        pass")
         lines += [
             "    except Exception as e:",
-            f"        raise signal_error(FRAME, NAMES, signals, e, {raw_mode}) from None",
+            f"        raise signal_error(FRAME, NAMES, {sig}, e, {raw_mode}) from None",
         ]
         for i in range(n):
             lines.append(f"    if not LO{i} <= r{i} <= HI{i}:")
             lines.append(f"        raise range_error(FRAME, SPECS[{i}], v{i}, r{i}, LO{i}, HI{i}, {raw_mode})")
+        if not positional:
+            lines += [
+                f"    if len(signals) != {n}:",
+                "        raise signal_error(FRAME, NAMES, signals, None, False)",
+            ]
         lines += [
-            f"    if len(signals) != {n}:",
-            "        raise signal_error(FRAME, NAMES, signals, None, False)",
             "    if not (counter.__class__ is int and sample_id.__class__ is int",
             f"            and 0 <= counter <= {COUNTER_MAX} and 0 <= sample_id <= {SAMPLE_ID_MAX}):",
             "        raise header_error(FRAME, counter, sample_id)",
@@ -240,4 +251,4 @@ def compile_frame(spec: FrameSpec, tables: E2eTables) -> CompiledFrame:
     code = compile(source, f"<afo-codec {spec.name}>", "exec")
     exec(code, env)  # noqa: S102 - our own generated source, from the parsed DBC only
     return CompiledFrame(spec=spec, decode=env["decode"], encode=env["encode"], encode_raw=env["encode_raw"],
-                         source=source)
+                         source=source, encode_args=env["encode_args"])
