@@ -317,3 +317,22 @@ def test_float64_human_export_passes_strict_parity_where_float32_cannot(tmp_path
     np.testing.assert_allclose(np.stack([r.run(x) for x in o]), model.predict(o, deterministic=True)[0], atol=1e-3)
     with pytest.raises(ExportError, match="human stage only"):
         export_sac(ckpt, tmp_path / "o.onnx", stage="orthosis", precision="float64")
+
+
+def test_gait_cycle_errors_separate_shape_from_cadence(env):
+    """A walker that moves exactly like the reference but with a 0.9 s cycle (reference 1.23 s): by its own
+    heel strikes its joint RMSE is ~0 and its GRF correlates ~1; against the clock it does not."""
+    from training.evaluate import gait_cycle_errors
+
+    period, dt, cyc = env.ref.period, 0.005, 0.9
+    t = np.arange(int(4.3 / dt)) * dt
+    ph = ((t + 0.3) % cyc) / cyc                               # starts 1/3 into a cycle
+    q = np.array([env.reference_state(p * period)[0][env._ang] for p in ph])
+    grf = np.array([env.ref.at_phase(p).grf_r[1] for p in ph]) / env.ref.body_weight_n
+    out = gait_cycle_errors(env, q, grf, dt)
+    assert out["cycles"] == out["right_heel_strikes"] - 1 >= 3
+    assert out["cycle_s_mean"] == pytest.approx(cyc, abs=2 * dt)
+    assert out["joint_rmse_deg"] < 1.5 and out["grf_vertical_corr"] > 0.99
+    clock = np.array([env.reference_state(x)[0][env._ang] for x in t])
+    assert np.degrees(np.sqrt(np.mean((q - clock) ** 2))) > 10.0
+    assert gait_cycle_errors(env, q[:50], grf[:50], dt)["joint_rmse_deg"] is None   # < 2 heel strikes

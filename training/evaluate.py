@@ -278,6 +278,7 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
         if ok.sum() > 5 and np.std(sim_grf_bins[ok, 1]) > 0:
             corr = float(np.corrcoef(sim_grf_bins[ok, 1], meas_r[ok, 1])[0, 1])
     bw = env.sim.body_weight_n
+    cycle = gait_cycle_errors(env, q, R["grf_r"][:, 1] / bw if len(ph) else np.zeros(0), cfg.control_dt)
     gait = {}
     if len(ph):
         gait = {
@@ -290,6 +291,7 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
               "fell": fell, "joint_rmse_deg": float(np.nanmean(list(per_joint.values()))),
               "joint_rmse_deg_per_joint": per_joint, "grf_vertical_corr": corr,
               "residual_support": float(residual_scale),
+              "gait_cycle_normalised": cycle,
               "mean_reward_eq2": float(np.mean(R["reward"])) if len(R["reward"]) else 0.0,
               "model": getattr(env, "model_description", "training.sim_adapter stand-in (MuJoCo soft foot contact)"),
               "done_when": {"walks_10s": bool(walked >= 10.0 - 1e-9 and not fell),
@@ -303,6 +305,51 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
     if len(ph):
         _plot_stage1(out, env, R, bw)
     return report
+
+
+def gait_cycle_errors(env, q: np.ndarray, grf_r_bw: np.ndarray, dt: float, on_bw: float = 0.1,
+                      off_bw: float = 0.02) -> dict:
+    """Joint RMSE and right vertical GRF correlation with each sample placed by the walker's OWN gait
+    cycle (0..1 between successive right heel strikes: right vertical GRF rising above `on_bw` after
+    it was below `off_bw`, placed where the reference's measured GRF crosses `on_bw`), against the
+    reference at that cycle phase: the time normalisation of gait
+    analysis (Fig. 5), which separates the shape of the gait from its cadence. The clock-time keys of
+    the report (`joint_rmse_deg`, `grf_vertical_corr`) stay the issue's measure; this is a diagnostic.
+    `q` (n, 7) HUMAN_ANGLE_JOINTS (rad), `grf_r_bw` (n,) per control period `dt` (s)."""
+    n = len(grf_r_bw)
+    strikes, lifted = [], False
+    for k in range(n):
+        if grf_r_bw[k] < off_bw:
+            lifted = True
+        elif lifted and grf_r_bw[k] > on_bw:
+            strikes.append(k)
+            lifted = False
+    out = {"right_heel_strikes": len(strikes), "cycles": max(0, len(strikes) - 1)}
+    if len(strikes) < 2:
+        return out | {"joint_rmse_deg": None, "joint_rmse_deg_per_joint": None, "grf_vertical_corr": None}
+    # a detected strike is the reference phase where the measured GRF crosses on_bw (as the detector sees it)
+    fine = np.linspace(0, 1, 1000, endpoint=False)
+    g_ref = np.array([env.ref.at_phase(p).grf_r[1] for p in fine]) / float(env.ref.body_weight_n)
+    up = np.flatnonzero((g_ref > on_bw) & (np.roll(g_ref, 1) <= on_bw))
+    p0 = float(fine[up[0]]) if up.size else 0.0
+    idx, phase = [], []
+    for a, b in zip(strikes[:-1], strikes[1:], strict=True):
+        idx.extend(range(a, b))
+        phase.extend((p0 + (np.arange(a, b) - a) / (b - a)) % 1.0)
+    idx, phase = np.array(idx), np.array(phase)
+    period = float(env.ref.period)
+    q_ref = np.array([env.reference_state(p * period)[0][env._ang] for p in phase])
+    rm = np.degrees(np.sqrt(np.mean((q[idx] - q_ref) ** 2, axis=0)))
+    grid = np.linspace(0, 1, 50, endpoint=False)
+    meas = np.array([env.ref.at_phase(p).grf_r[1] for p in grid])
+    sim = _phase_bins(phase, grf_r_bw[idx])
+    ok = np.isfinite(sim)
+    corr = float(np.corrcoef(sim[ok], meas[ok])[0, 1]) if ok.sum() > 5 and np.std(sim[ok]) > 0 else None
+    cycle_s = np.diff(strikes) * dt
+    return out | {"cycle_s_mean": float(np.mean(cycle_s)), "reference_cycle_s": period,
+                  "joint_rmse_deg": float(np.mean(rm)),
+                  "joint_rmse_deg_per_joint": {j: float(v) for j, v in zip(HUMAN_ANGLE_JOINTS, rm, strict=True)},
+                  "grf_vertical_corr": corr}
 
 
 def plant_check(policy_path: str | Path, duration_s: float = 2.0, path_points: str = "joints",
