@@ -218,3 +218,21 @@ def test_fix_log_std_pins_the_noise_and_keeps_it_through_training():
     assert float((after["actor.mu.weight"] - before["actor.mu.weight"]).abs().max()) > 0     # the mean still learns
     _mean, log_std, _ = fast.actor.get_action_dist_params(torch.randn(5, 8))
     assert torch.allclose(log_std, torch.full_like(log_std, -3.0))
+
+
+def test_sample_action_with_ou_noise_matches_sb3():
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    ref, fast = _pair(0.005)
+    obs = np.random.default_rng(3).normal(size=(1, 8)).astype(np.float32)
+    out = []
+    for m in (ref, fast):
+        m._last_obs = obs
+        m.num_timesteps = 10_000
+        noise = OrnsteinUhlenbeckActionNoise(np.zeros(1), 0.45 * np.ones(1), theta=2.5, dt=0.01)
+        np.random.seed(4)
+        torch.manual_seed(4)
+        out.append([m._sample_action(100, noise, 1) for _ in range(5)])
+    for (a_r, b_r), (a_f, b_f) in zip(*out):
+        assert np.max(np.abs(a_r - a_f)) <= 1e-6 and np.max(np.abs(b_r - b_f)) <= 1e-6
+    assert len({float(a[0][0, 0]) for a in out[1]}) >= 3                  # the noise moves the action (some clip)

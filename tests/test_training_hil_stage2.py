@@ -92,13 +92,16 @@ def test_eval_stage2_hil_writes_report(tmp_path):
     policy = tmp_path / "p.onnx"
     _zero_policy(policy)
     rc = main(["eval", "stage2", str(policy), "--severity", "87.5", "--out", str(tmp_path / "ev"),
-               "--duration", "0.4", "--config", CONFIG])
+               "--duration", "0.8", "--config", CONFIG])
     assert rc == 0
     rep = json.loads((tmp_path / "ev" / "report.json").read_text())
     assert {"ankle_rmse_deg", "ankle_rmse_unassisted_deg", "seconds_walked", "peak_phri_bw"} <= set(rep)
     assert "MujocoPlant" in rep["model"] and rep["human_driver"] == "AnkleMuscleDriver"
-    assert rep["seconds_walked"] > 0.3
+    assert rep["seconds_walked"] > 0.7
     assert rep["ankle_rmse_deg"] == pytest.approx(rep["ankle_rmse_unassisted_deg"], rel=1e-6)   # zero action
+    g = rep["peak_grf_bw"]                                       # after the 0.5 s landing transient
+    assert set(g) == {"right", "left"} and g == rep["peak_grf_unassisted_bw"]
+    assert 0.0 < max(g.values()) < 10.0
 
 
 def _zero_policy(path):

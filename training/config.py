@@ -34,6 +34,7 @@ class SacConfig:
     fast: bool = True                    # training.fast_sac.FastSAC: the same update with less overhead (Stage 2)
     n_steps: int = 1                     # n-step returns (SB3 NStepReplayBuffer); 1 = Table II's one-step TD
     critic_net_arch: Any = None          # critic hidden widths if not net_arch (the actor, exported, keeps net_arch)
+    action_noise: Any = None             # {sigma, theta}: Ornstein-Uhlenbeck exploration noise added to the sample
     fixed_log_std: Any = None            # a number: the actor's exploration log-std pinned to it (fast_sac.fix_log_std)
 
 
@@ -143,6 +144,11 @@ def validate(cfg: RunConfig) -> None:
     if s.fixed_log_std is not None and not (isinstance(s.fixed_log_std, (int, float)) and not isinstance(
             s.fixed_log_std, bool) and -20.0 <= s.fixed_log_std <= 2.0):
         raise ConfigError(f"sac.fixed_log_std must be null or a number in [-20, 2] (SB3's clamp), got {s.fixed_log_std!r}")
+    if s.action_noise is not None:
+        an = s.action_noise
+        if not (isinstance(an, dict) and set(an) == {"sigma", "theta"}
+                and all(isinstance(an[k], (int, float)) and not isinstance(an[k], bool) and an[k] > 0 for k in an)):
+            raise ConfigError(f"sac.action_noise: null or {{sigma: >0, theta: >0}} (Ornstein-Uhlenbeck, dt 0.01), got {an!r}")
     if s.n_steps < 1:
         raise ConfigError(f"sac.n_steps must be >= 1, got {s.n_steps}")
     if s.critic_net_arch is not None and not (isinstance(s.critic_net_arch, (list, tuple)) and s.critic_net_arch

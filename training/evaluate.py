@@ -68,7 +68,7 @@ def _phase_bins(phase: np.ndarray, values: np.ndarray, bins: int = 50) -> np.nda
 def _rollout_stage2(env: Stage2Env, policy: Policy | None, duration_s: float) -> dict:
     obs, _ = env.reset(seed=0)
     rec = {k: [] for k in ("t", "phase", "ankle", "ankle_ref", "action", "torque", "phri_x", "phri_y", "obs",
-                           "grf_r", "residual")}
+                           "grf_r", "grf_l", "residual")}
     n = int(round(duration_s / env.cfg.control_dt))
     walked = 0.0
     for _ in range(n):
@@ -85,12 +85,22 @@ def _rollout_stage2(env: Stage2Env, policy: Policy | None, duration_s: float) ->
         cf = env.sim.cuff_force() / env.sim.body_weight_n
         rec["phri_x"].append(float(cf[0]))
         rec["phri_y"].append(float(cf[1]))
-        rec["grf_r"].append(env.sim.grf()[0][1] / env.sim.body_weight_n)
+        g_r, g_l = env.sim.grf()
+        rec["grf_r"].append(g_r[1] / env.sim.body_weight_n)
+        rec["grf_l"].append(g_l[1] / env.sim.body_weight_n)
         rec["residual"].append(np.abs(info["residual"]))
         if term:
             break
         walked = env.steps * env.cfg.control_dt
     return {k: np.array(v) for k, v in rec.items()} | {"walked": walked}
+
+
+def _grf_peaks(r: dict, dt: float, skip_s: float = 0.5) -> dict[str, float] | None:
+    """{"right", "left"}: peak vertical GRF (BW) of a rollout after `skip_s` (the reset's landing transient)."""
+    k = int(round(skip_s / dt))
+    if len(r["grf_r"]) <= k:
+        return None
+    return {"right": float(np.max(r["grf_r"][k:])), "left": float(np.max(r["grf_l"][k:]))}
 
 
 def masking_relevance(policy: Policy, observations: np.ndarray, names) -> dict[str, float]:
@@ -164,6 +174,9 @@ def evaluate_stage2(policy_path: str | Path, severity: float, out: str | Path, d
         "peak_assist_torque_nm": float(np.min(assisted["torque"])) if assisted["t"].size else 0.0,
         "peak_assist_phase": float(np.nanargmin(torque_bins) / len(torque_bins)) if np.isfinite(torque_bins).any() else None,
         "mean_action": float(np.mean(assisted["action"])) if assisted["t"].size else 0.0,
+        # vertical GRF peaks after the first 0.5 s (the landing right after the reset is excluded), BW
+        "peak_grf_bw": _grf_peaks(assisted, env.cfg.control_dt),
+        "peak_grf_unassisted_bw": _grf_peaks(unassisted, env.cfg.control_dt),
         "torque_timing": timing,
         "peak_phri_stance_bw": timing.pop("_peak_phri_stance_bw", None),
         "peak_phri_swing_bw": timing.pop("_peak_phri_swing_bw", None),

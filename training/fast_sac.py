@@ -231,9 +231,10 @@ class FastSAC(SAC):
 
     def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
         """SB3's `_sample_action` with the stochastic actor run in numpy (the same torch noise draw) instead
-        of `policy.predict`; random actions before `learning_starts` and anything unusual go to SB3's."""
+        of `policy.predict` (action noise added as SB3 adds it); random actions before `learning_starts` and
+        anything unusual go to SB3's."""
         p = self._lean_parts()
-        if (not p["ok"] or not p["numpy"] or action_noise is not None or self.num_timesteps < learning_starts
+        if (not p["ok"] or not p["numpy"] or self.num_timesteps < learning_starts
                 or not isinstance(self._last_obs, np.ndarray) or self._last_obs.ndim != 2):
             return super()._sample_action(learning_starts, action_noise, n_envs)
         obs = self._last_obs.astype(np.float32, copy=False)
@@ -243,6 +244,8 @@ class FastSAC(SAC):
         a = _np_actor(p["np_actor"], obs if na is None else obs[:, :na], eps)["a"]
         unscaled = self.policy.unscale_action(a.reshape((-1, *self.action_space.shape)))
         scaled = self.policy.scale_action(unscaled)
+        if action_noise is not None:                      # as SB3: added in [-1, 1] space, clipped
+            scaled = np.clip(scaled + action_noise(), -1, 1)
         return self.policy.unscale_action(scaled), scaled
 
     def _sample_all(self, gradient_steps: int, batch_size: int):

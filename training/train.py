@@ -105,6 +105,19 @@ def sac_class(cfg: RunConfig) -> type[SAC]:
     return SAC
 
 
+def action_noise(cfg: RunConfig, env):
+    """`sac.action_noise` as SB3's Ornstein-Uhlenbeck noise (dt 0.01; None when unset): exploration that is
+    smooth over Eq. 10's window of N actions, so the smoothness term does not punish the exploring itself."""
+    an = cfg.sac.action_noise
+    if not an:
+        return None
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    n = int(np.prod(env.action_space.shape))
+    return OrnsteinUhlenbeckActionNoise(mean=np.zeros(n), sigma=float(an["sigma"]) * np.ones(n),
+                                        theta=float(an["theta"]), dt=0.01)
+
+
 def build_sac(cfg: RunConfig, env) -> SAC:
     s = cfg.sac
     policy: object = "MlpPolicy"
@@ -120,6 +133,7 @@ def build_sac(cfg: RunConfig, env) -> SAC:
         policy, env, learning_rate=LinearSchedule(s.learning_rate, 0.0, 1.0), gamma=s.gamma, tau=s.tau,
         train_freq=s.train_freq, gradient_steps=s.gradient_steps, batch_size=s.batch_size,
         buffer_size=s.buffer_size, learning_starts=s.learning_starts, ent_coef=s.ent_coef, n_steps=s.n_steps,
+        action_noise=action_noise(cfg, env),
         policy_kwargs=policy_kwargs,
         tensorboard_log=str(Path(cfg.run_dir) / "tb"), seed=cfg.seed, verbose=0, device="cpu",
     )
@@ -151,6 +165,7 @@ def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: in
         if buf.is_file():
             model.load_replay_buffer(buf)
         reset = False
+        model.action_noise = action_noise(cfg, env)
         if cfg.sac.fixed_log_std is not None:
             from training.fast_sac import fix_log_std
 
