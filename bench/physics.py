@@ -20,8 +20,9 @@ MujocoPlant's default kinematic moving path points unless a row says `joints` (t
     muscles passive - the scenario OpenSim runs, so `ratio_standing_vs_opensim` is like for like.
   * `realtime_factor_raw_mujoco` (`_joints`): bare `mj_step` on the same compiled model (no Python forces).
   * `balance_driver`: driver (b) `hil_sim.balance_driver.BalanceDriver` (walks without pelvis support):
-    30 s walks and timed runs with its muscle code as before (numpy), as shipped (compiled muscle laws)
-    and with `hil_sim.muscle_solver.torques_to_activations` (`balance_solver`).
+    30 s walks and timed runs with its muscle code as before (numpy), as shipped (compiled muscle laws
+    and excitations), with `hil_sim.muscle_solver.torques_to_activations` (`balance_solver`), and with
+    its whole muscle mapping in C (`hil_sim.muscle_solver.accelerate_balance_driver`).
   * `profile_us_per_step`: mj_step1 / contact pass / driver / actuator / mj_step2 / Python glue.
 OpenSim (`opensim_realtime_factor`): `subject01.osim` (lumbar locked: 9 DOF, 18 Millard muscles,
 passive), the same three spheres per foot and Table I `HuntCrossleyForce`, hip/knee/ankle and pelvis
@@ -290,8 +291,9 @@ def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> di
 
 
 def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actuation: str = "muscle",
-                  path_points: str = DEFAULT_PP) -> MujocoPlant:
-    """The full plant driven by driver (b) `BalanceDriver` (default: muscles, healthy muscle model)."""
+                  path_points: str = DEFAULT_PP, accelerate: bool = False) -> MujocoPlant:
+    """The full plant driven by driver (b) `BalanceDriver` (default: muscles, healthy muscle model);
+    `accelerate`: its muscle mapping in C (`hil_sim.muscle_solver.accelerate_balance_driver`)."""
     import dataclasses
 
     from hil_sim.balance_driver import BalanceDriver, BalanceGains
@@ -300,6 +302,10 @@ def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actu
     gains = dataclasses.replace(gains or BalanceGains(), residual_scale=residual_scale)
     drv = BalanceDriver(probe.model, gains=gains, actuation=actuation,
                         healthy_strength={m: variant.strength(m) for m in variant.weakness})
+    if accelerate:
+        from hil_sim.muscle_solver import accelerate_balance_driver
+
+        accelerate_balance_driver(drv, probe.model)
     return MujocoPlant(variant, driver=drv, path_points=path_points)
 
 
@@ -492,10 +498,13 @@ def main(argv: list[str] | None = None) -> int:
         torque_walker = time_walk(balance_plant(healthy, 0.0, TORQUE_WALKER_GAINS, "torque"), walk_s, assist=False)
     with balance_solver("c"):
         unsupported_c = time_walk(balance_plant(healthy, 0.0), walk_s, assist=False)
+    with balance_solver("laws_c"):
+        unsupported_acc = time_walk(balance_plant(healthy, 0.0, accelerate=True), walk_s, assist=False)
     timed = {}
-    for mode in ("numpy", "laws_c", "c"):
-        with balance_solver(mode):
-            timed[mode] = time_walk(balance_plant(healthy, args.balance_residual), ours_s)
+    for mode in ("numpy", "laws_c", "c", "accelerated"):
+        with balance_solver("laws_c" if mode == "accelerated" else mode):
+            timed[mode] = time_walk(balance_plant(healthy, args.balance_residual, accelerate=mode == "accelerated"),
+                                    ours_s)
 
     try:
         osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
@@ -583,6 +592,7 @@ def main(argv: list[str] | None = None) -> int:
         "interleaved": inter,
         "balance_driver": {
             "unsupported": brief(unsupported), "unsupported_c_solver": brief(unsupported_c),
+            "unsupported_accelerated": brief(unsupported_acc),
             "unsupported_joints_plant": brief(unsupported_joints), "torque_walker": brief(torque_walker),
             "timed": {k: {"sim_s": r["sim_s"], "us_per_step": round(r["us_per_step"], 1),
                           "rtf": None if r["rtf"] is None else round(r["rtf"], 3),
@@ -590,7 +600,9 @@ def main(argv: list[str] | None = None) -> int:
                       for k, r in timed.items()},
             "realtime_factor": None if timed["laws_c"]["rtf"] is None else round(timed["laws_c"]["rtf"], 3),
             "realtime_factor_c_solver": None if timed["c"]["rtf"] is None else round(timed["c"]["rtf"], 3),
-            "realtime_factor_numpy": None if timed["numpy"]["rtf"] is None else round(timed["numpy"]["rtf"], 3)},
+            "realtime_factor_numpy": None if timed["numpy"]["rtf"] is None else round(timed["numpy"]["rtf"], 3),
+            "realtime_factor_accelerated": None if timed["accelerated"]["rtf"] is None
+            else round(timed["accelerated"]["rtf"], 3)},
         "profile_us_per_step": parts,
         "equivalence": equiv,
         "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "hybrid": hyb["sim_s"],

@@ -124,25 +124,34 @@ def _muscle_c():
     return _C_LAWS[0]
 
 
+_LAW_BUFFERS: dict = {}
+
+
 def _muscle_laws(length, velocity, lengthrange, acc0, prm, want_gain: bool) -> np.ndarray | None:
     fn = _muscle_c()
     if fn is None:
         return None
-    f = np.float64
-    ln = np.ascontiguousarray(length, dtype=f)
-    n = ln.shape[0]
-    vel = np.ascontiguousarray(velocity, dtype=f) if want_gain else ln
-    lr = np.ascontiguousarray(lengthrange, dtype=f)
-    a0 = np.ascontiguousarray(acc0, dtype=f)
-    pr = np.ascontiguousarray(prm, dtype=f)
-    if ln.ndim != 1 or vel.shape != (n,) or lr.shape != (n, 2) or a0.shape != (n,) or pr.ndim != 2 \
-            or pr.shape[0] != n or pr.shape[1] < 9:
+    ln = np.asarray(length)
+    n = ln.shape[0] if ln.ndim == 1 else -1
+    pr = np.asarray(prm)
+    if n < 0 or pr.ndim != 2 or pr.shape[0] != n or pr.shape[1] < 9 or np.shape(lengthrange) != (n, 2) \
+            or np.shape(acc0) != (n,) or (want_gain and np.shape(velocity) != (n,)):
         return None                      # unusual shapes (broadcasting): the numpy version handles them
-    out = np.empty(n)
-    ptr = out.ctypes.data
-    fn(n, ln.ctypes.data, vel.ctypes.data, lr.ctypes.data, a0.ctypes.data, pr.ctypes.data, pr.shape[1],
-       ptr if want_gain else None, None if want_gain else ptr)
-    return out
+    key = (n, pr.shape[1])
+    buf = _LAW_BUFFERS.get(key)
+    if buf is None:                      # float64 buffers with their addresses taken once (arr.ctypes is slow)
+        arrs = (np.zeros(n), np.zeros(n), np.zeros((n, 2)), np.zeros(n), np.zeros(key), np.zeros(n))
+        buf = _LAW_BUFFERS[key] = (arrs, [a.ctypes.data for a in arrs])
+    (bl, bv, blr, ba, bp, bo), ptr = buf
+    bl[:] = ln
+    if want_gain:
+        bv[:] = velocity
+    blr[:] = lengthrange
+    ba[:] = acc0
+    bp[:] = pr
+    fn(n, ptr[0], ptr[1], ptr[2], ptr[3], ptr[4], key[1], ptr[5] if want_gain else None,
+       None if want_gain else ptr[5])
+    return bo.copy()
 
 
 def muscle_gain(length: np.ndarray, velocity: np.ndarray, lengthrange: np.ndarray, acc0: np.ndarray,

@@ -526,11 +526,43 @@ class TrackingDriver:
         return excitation_for_activation(data.act[self.muscle_ids], a_des, self._dyn, self.control_dt)
 
 
+_C_EXCITATION: list = []     # [compiled excitation_for_activation or None], resolved on first use
+_EXC_BUFFERS: dict = {}
+
+
 def excitation_for_activation(act: np.ndarray, target: np.ndarray, dynprm: np.ndarray, dt: float) -> np.ndarray:
     """Excitation u that brings MuJoCo muscle activation `act` to `target` in one step dt (clipped 0..1).
 
     MuJoCo: act_dot = (u - act) / tau, tau = tau_act (0.5 + 1.5 act) if u > act else tau_deact / (0.5 + 1.5 act).
+    Compiled where the plant kernel builds (bitwise `excitation_for_activation_numpy`), else numpy.
     """
+    if not _C_EXCITATION:
+        import os
+
+        from hil_sim import plant_kernel
+
+        lib = None if os.environ.get("AFO_MUSCLE_SOLVER", "c").lower() == "python" else plant_kernel.library()
+        _C_EXCITATION.append(None if lib is None else lib.excitation_c)
+    fn = _C_EXCITATION[0]
+    if fn is not None:
+        a, tg, dyn = np.asarray(act), np.asarray(target), np.asarray(dynprm)
+        n = a.shape[0] if a.ndim == 1 else -1
+        if n >= 0 and tg.shape == (n,) and dyn.shape == (n, 2):
+            buf = _EXC_BUFFERS.get(n)
+            if buf is None:      # float64 buffers with their addresses taken once (arr.ctypes is slow)
+                arrs = (np.zeros(n), np.zeros(n), np.zeros((n, 2)), np.zeros(n))
+                buf = _EXC_BUFFERS[n] = (arrs, [arr.ctypes.data for arr in arrs])
+            (ba, bt, bd, bu), ptr = buf
+            ba[:] = a
+            bt[:] = tg
+            bd[:] = dyn
+            fn(n, ptr[0], ptr[1], ptr[2], float(dt), ptr[3])
+            return bu.copy()
+    return excitation_for_activation_numpy(act, target, dynprm, dt)
+
+
+def excitation_for_activation_numpy(act: np.ndarray, target: np.ndarray, dynprm: np.ndarray, dt: float) -> np.ndarray:
+    """`excitation_for_activation` in numpy (the reference the compiled version reproduces bit for bit)."""
     up = target > act
     tau = np.where(up, dynprm[:, 0] * (0.5 + 1.5 * act), dynprm[:, 1] / (0.5 + 1.5 * act))
     u = act + (target - act) * np.maximum(tau / dt, 1.0)

@@ -15,6 +15,10 @@ real driver problems).
 * `torques_to_activations(...)`: drop-in for `hil_sim.balance_driver.torques_to_activations` (same
   arguments, same (activations, reserves) result), the stacked matrix built in preallocated buffers.
 * `BoundedLeastSquares(m, n)`: the solver object behind both (buffers for one problem shape).
+* `BalanceMuscleMap(driver)` / `accelerate_balance_driver(driver)`: `BalanceDriver`'s muscle matrix
+  (moment arms on the leg coordinates x healthy force-length-velocity gains, passive torques) and its
+  reachable-activation bounds in C, and its static optimisation through `torques_to_activations`:
+  the driver's own methods replaced on that instance (bounds bitwise, the rest to round-off).
 * `available()`: whether the C path is in use (`AFO_MUSCLE_SOLVER=python` at first use forces numpy;
   it also turns off the compiled muscle laws of `hil_sim.cmc_driver`).
 
@@ -23,6 +27,7 @@ Units: whatever the caller's rows carry (N*m, activations); pure functions, no M
 
 from __future__ import annotations
 
+import ctypes
 import os
 
 import numpy as np
@@ -64,26 +69,39 @@ class BoundedLeastSquares:
         self._fn = lib.bls_fista
         self._work = np.zeros(m * n + n * n + 7 * n)
         self._scratch = np.zeros(n * n)
+        # input / output buffers with their addresses taken once (`arr.ctypes` costs microseconds a call)
+        self.a, self.b = np.zeros((m, n)), np.zeros(m)
+        self.lo, self.hi, self.x0, self.x = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+        addr = {k: ctypes.c_void_p(getattr(self, k).ctypes.data) for k in ("a", "b", "lo", "hi", "x0", "x")}
+        self._p = addr
+        self._pw, self._ps = ctypes.c_void_p(self._work.ctypes.data), ctypes.c_void_p(self._scratch.ctypes.data)
         self.last_bisection_steps = 0
 
     def solve(self, a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray,
               x0: np.ndarray | None = None, iterations: int = 60) -> np.ndarray:
+        """The solution (a new array). Arguments that are this object's own buffers (`a`, `b`, `lo`,
+        `hi`, `x0`) are used in place; others are copied in (shapes checked)."""
         m, n = self.m, self.n
-        a, b, lo, hi = _f64(a), _f64(b), _f64(lower), _f64(upper)
-        if a.shape != (m, n) or b.shape != (m,) or lo.shape != (n,) or hi.shape != (n,):
-            raise ValueError(f"shapes a {a.shape}, b {b.shape}, lower {lo.shape}, upper {hi.shape} do not fit "
-                             f"this solver's ({m}, {n})")
-        x = np.empty(n)
+        for name, val, shape in (("a", a, (m, n)), ("b", b, (m,)), ("lo", lower, (n,)), ("hi", upper, (n,))):
+            buf = getattr(self, name)
+            if val is not buf:
+                val = np.asarray(val, dtype=np.float64)
+                if val.shape != shape:
+                    raise ValueError(f"shapes a {np.shape(a)}, b {np.shape(b)}, lower {np.shape(lower)}, upper "
+                                     f"{np.shape(upper)} do not fit this solver's ({m}, {n})")
+                buf[...] = val
+        p = self._p
         x0p = None
         if x0 is not None:
-            x0c = _f64(x0)
-            if x0c.shape != (n,):
-                raise ValueError(f"x0 has shape {x0c.shape}, expected ({n},)")
-            x0p = x0c.ctypes.data
-        self.last_bisection_steps = self._fn(m, n, a.ctypes.data, b.ctypes.data, lo.ctypes.data, hi.ctypes.data,
-                                             x0p, int(iterations), 0, x.ctypes.data, self._work.ctypes.data,
-                                             self._scratch.ctypes.data)
-        return x
+            if x0 is not self.x0:
+                x0c = np.asarray(x0, dtype=np.float64)
+                if x0c.shape != (n,):
+                    raise ValueError(f"x0 has shape {x0c.shape}, expected ({n},)")
+                self.x0[:] = x0c
+            x0p = p["x0"]
+        self.last_bisection_steps = self._fn(m, n, p["a"], p["b"], p["lo"], p["hi"], x0p, int(iterations), 0,
+                                             p["x"], self._pw, self._ps)
+        return self.x.copy()
 
 
 _SOLVERS: dict[tuple[int, int], BoundedLeastSquares] = {}
@@ -110,7 +128,15 @@ def bounded_least_squares(a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper
     return _solver(*a.shape).solve(a, b, lower, upper, x0=x0, iterations=iterations)
 
 
-_STACKS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+_STACKS: dict[tuple[int, int], BoundedLeastSquares] = {}     # torques_to_activations' solvers
+_ARANGE: dict[int, np.ndarray] = {}
+
+
+def _arange(k: int) -> np.ndarray:
+    r = _ARANGE.get(k)
+    if r is None:
+        r = _ARANGE[k] = np.arange(k)
+    return r
 
 
 def torques_to_activations(tau: np.ndarray, torque_per_act: np.ndarray, passive: np.ndarray,
@@ -128,27 +154,126 @@ def torques_to_activations(tau: np.ndarray, torque_per_act: np.ndarray, passive:
     if tpa.ndim != 2:
         raise ValueError(f"torque_per_act must be (joints, muscles), got shape {tpa.shape}")
     m, n = tpa.shape
-    st = _STACKS.get((m, n))
-    if st is None:
-        a_rows = np.zeros((2 * m + n, n + m))
+    if available():
+        sv = _STACKS.get((m, n))
+        if sv is None:                  # a solver of its own per shape: the constant rows are set once
+            sv = _STACKS[(m, n)] = BoundedLeastSquares(2 * m + n, n + m)
+            sv.a[:m, n:] = np.eye(m)
+        a_rows, b, lo, hi = sv.a, sv.b, sv.lo, sv.hi
+    else:
+        a_rows, b = np.zeros((2 * m + n, n + m)), np.zeros(2 * m + n)
+        lo, hi = np.empty(n + m), np.empty(n + m)
         a_rows[:m, n:] = np.eye(m)
-        st = _STACKS[(m, n)] = (a_rows, np.zeros(2 * m + n), np.empty(n + m), np.empty(n + m))
-    a_rows, b, lo, hi = st
     a_rows[:m, :n] = tpa
     ew, rw = np.sqrt(effort_weight), np.sqrt(reserve_weight)
-    idx_n, idx_m = np.arange(n), np.arange(m)
+    idx_n, idx_m = _arange(n), _arange(m)
     a_rows[m + idx_n, idx_n] = ew
     a_rows[m + n + idx_m, n + idx_m] = rw
     np.subtract(tau, passive, out=b[:m])
+    b[m:] = 0.0
     rl = float(reserve_limit)
     lo[:n] = lower
     lo[n:] = -rl
     hi[:n] = upper
     hi[n:] = rl
     if available():
-        sol = _solver(2 * m + n, n + m).solve(a_rows, b, lo, hi, x0=x0, iterations=iterations)
+        if x0 is not None:
+            sv.x0[:] = x0
+        sol = sv.solve(a_rows, b, lo, hi, x0=None if x0 is None else sv.x0, iterations=iterations)
     else:                                    # no C compiler: the numpy FISTA on the same stacked problem
         from hil_sim.drivers import bounded_least_squares as numpy_bls
 
         sol = numpy_bls(a_rows, b, lo, hi, x0=x0, iterations=iterations)
     return sol[:n], sol[n:]
+
+
+class BalanceMuscleMap:
+    """`hil_sim.balance_driver.BalanceDriver._muscle_matrix` and `._reachable` in C for one driver
+    (reads the driver's muscle ids, coupling tables, healthy muscle parameters and activation dynamics).
+
+    `muscle_matrix(model, data)` -> (tpa (6, 18) N*m per unit activation, passive (6,) N*m): the numpy
+    version's arithmetic up to the summation order of its two small matrix products (~1e-13 relative);
+    `reachable(act)` -> (lo, hi): bitwise the numpy version."""
+
+    def __init__(self, driver, model) -> None:
+        lib = _lib()
+        if lib is None:
+            raise RuntimeError("compiled muscle code unavailable (no C compiler or AFO_MUSCLE_SOLVER=python)")
+        self._mm, self._reach = lib.balance_muscle_matrix, lib.reachable_c
+        i32 = lambda x: np.ascontiguousarray(x, dtype=np.int32)  # noqa: E731
+        c = driver.coords
+        self.nm = len(driver.muscle_ids)
+        self.nv = int(model.nv)
+        self._mus = i32(driver.muscle_ids)
+        self._dadr = i32(c.dadr)
+        self._cda = i32(driver._cda)
+        self._cqb = i32(driver._cqb)
+        self._ccol = i32([int(np.flatnonzero(driver._scatter[:, k])[0]) for k in range(driver._scatter.shape[1])])
+        self._cx0 = _f64(driver._cx0)
+        self._coef = _f64(driver._cc.reshape(-1, 5))
+        self._legs = i32(driver._legs)
+        self._lr, self._acc0, self._prm = _f64(driver._lr), _f64(driver._acc0), _f64(driver._prm)
+        self._dyn = _f64(driver._dyn)
+        self._h = float(driver.control_dt)
+        self._amin = float(driver.gains.min_activation)
+        nl = len(self._legs)
+        self._row = np.zeros(self.nv)
+        self._gain, self._bias = np.zeros(self.nm), np.zeros(self.nm)
+        self._d1 = np.zeros(max(1, len(self._cda)))
+        self._nl = nl
+        ptr = ctypes.c_void_p
+        self._data = None
+        self._ln, self._vel, self._act = np.zeros(self.nm), np.zeros(self.nm), np.zeros(self.nm)
+        self._lo, self._hi = np.zeros(self.nm), np.zeros(self.nm)
+        self._tpa, self._pas = np.zeros((nl, self.nm)), np.zeros(nl)
+        for name in ("ln", "vel", "act", "lo", "hi", "tpa", "pas", "row", "gain", "bias", "d1", "mus", "legs", "dyn"):
+            setattr(self, f"_p{name}", ptr(getattr(self, f"_{name}").ctypes.data))
+        self._static = [ptr(x.ctypes.data) for x in (self._lr, self._acc0, self._prm)]
+        self._tables = [ptr(x.ctypes.data) for x in (self._dadr,)], [ptr(x.ctypes.data) for x in (
+            self._cda, self._ccol, self._cqb, self._cx0, self._coef)]
+
+    def _bind(self, data) -> list:
+        """Addresses of `data`'s arrays (taken once per MjData; `arr.ctypes` costs microseconds)."""
+        if self._data is not data:
+            v = ctypes.c_void_p
+            self._data = data
+            self._dptr = [v(data.actuator_moment.ctypes.data), v(data.moment_rowadr.ctypes.data),
+                          v(data.moment_rownnz.ctypes.data), v(data.moment_colind.ctypes.data)]
+            self._qptr = v(data.qpos.ctypes.data)
+        return self._dptr
+
+    def muscle_matrix(self, model, data) -> tuple[np.ndarray, np.ndarray]:
+        if model.nv != self.nv:
+            raise ValueError(f"model nv {model.nv} differs from the driver's ({self.nv})")
+        dptr = self._bind(data)
+        ids = self._mus
+        np.take(data.actuator_length, ids, out=self._ln)
+        np.take(data.actuator_velocity, ids, out=self._vel)
+        self._mm(self.nm, self._pmus, *dptr, self.nv, self._qptr, self._pln, self._pvel, *self._static,
+                 self._prm.shape[1], len(self._dadr), *self._tables[0], len(self._cda), *self._tables[1], self._nl,
+                 self._plegs, self._ptpa, self._ppas, self._prow, self._pgain, self._pbias, self._pd1)
+        return self._tpa.copy(), self._pas.copy()
+
+    def reachable(self, act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.asarray(act, dtype=np.float64)
+        if a.shape != (self.nm,):
+            raise ValueError(f"act has shape {a.shape}, expected ({self.nm},)")
+        self._act[:] = a
+        self._reach(self.nm, self._pact, self._pdyn, self._h, self._amin, self._plo, self._phi)
+        return self._lo.copy(), self._hi.copy()
+
+
+def accelerate_balance_driver(driver, model):
+    """Run a `BalanceDriver`'s muscle mapping in C: its `_muscle_matrix`, `_reachable` and static
+    optimisation (`_tta`) replaced on this instance by `BalanceMuscleMap` and `torques_to_activations`
+    (the excitations already come from the compiled `hil_sim.drivers.excitation_for_activation`).
+    `model`: the plant model the driver was built on. Returns the driver (unchanged where no C compiler
+    exists). Results equal the numpy methods to round-off (`tests/test_drivers_muscle_solver.py`)."""
+    if not available():
+        return driver
+    mm = BalanceMuscleMap(driver, model)
+    driver._muscle_matrix = mm.muscle_matrix
+    driver._reachable = mm.reachable
+    driver._tta = torques_to_activations
+    driver._muscle_map = mm
+    return driver

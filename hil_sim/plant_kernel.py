@@ -376,6 +376,68 @@ void muscle_gain_bias(int n, const double *len, const double *vel, const double 
     }
 }
 
+/* ---------------------------------------------------------------- driver muscle helpers (hil_sim/muscle_solver.py) */
+static double np_clip01(double x) { x = x > 0.0 ? x : (x != x ? x : 0.0); return x < 1.0 ? x : (x != x ? x : 1.0); }
+
+/* hil_sim.drivers.excitation_for_activation, operation for operation (bitwise). dyn: n x 2. */
+void excitation_c(int n, const double *act, const double *target, const double *dyn, double dt, double *u)
+{
+    for (int i = 0; i < n; ++i) {
+        const double a = act[i];
+        const double tau = target[i] > a ? dyn[2 * i] * (0.5 + 1.5 * a) : dyn[2 * i + 1] / (0.5 + 1.5 * a);
+        double r = tau / dt;
+        r = r != r ? r : (r > 1.0 ? r : 1.0);                   /* np.maximum(tau / dt, 1.0) */
+        u[i] = np_clip01(a + (target[i] - a) * r);
+    }
+}
+
+/* BalanceDriver._reachable, operation for operation (bitwise). dyn: n x 2. */
+void reachable_c(int n, const double *act, const double *dyn, double h, double amin, double *lo, double *hi)
+{
+    for (int i = 0; i < n; ++i) {
+        const double a = act[i];
+        double l = np_clip01(a - h * a * (0.5 + 1.5 * a) / dyn[2 * i + 1]);
+        double u = np_clip01(a + h * (1.0 - a) / (dyn[2 * i] * (0.5 + 1.5 * a)));
+        lo[i] = l != l ? l : (l > 0.0 ? l : 0.0);
+        hi[i] = u != u ? u : (u > amin ? u : amin);
+    }
+}
+
+/* BalanceDriver._muscle_matrix: leg torque per unit activation tpa (nl x nm, row-major) and passive leg
+   torques (nl) of the muscles `mus` from MuJoCo's sparse actuator_moment, the coupling chain rule
+   (coupled dof cda[c] driven by independent column ccol[c] through the polynomial coef[c] of
+   qpos[cqb[c]] - cx0[c]) and the compiled muscle laws. Same arithmetic as the numpy version up to the
+   summation order of its two small matrix products. rowbuf: nv doubles. */
+void balance_muscle_matrix(int nm, const int *mus, const double *moment, const int *rowadr, const int *rownnz,
+                           const int *colind, int nv, const double *qpos, const double *len, const double *vel,
+                           const double *lr, const double *acc0, const double *prm, int stride,
+                           int n_ind, const int *dadr, int nc, const int *cda, const int *ccol, const int *cqb,
+                           const double *cx0, const double *coef, int nl, const int *legs,
+                           double *tpa, double *passive, double *rowbuf, double *gain, double *bias, double *d1)
+{
+    muscle_gain_bias(nm, len, vel, lr, acc0, prm, stride, gain, bias);
+    for (int c = 0; c < nc; ++c) {
+        const double *cc = coef + 5 * c;
+        const double x = qpos[cqb[c]] - cx0[c];
+        d1[c] = cc[1] + x * (2.0 * cc[2] + x * (3.0 * cc[3] + x * 4.0 * cc[4]));
+    }
+    for (int l = 0; l < nl; ++l) passive[l] = 0.0;
+    for (int k = 0; k < nm; ++k) {
+        for (int j = 0; j < nv; ++j) rowbuf[j] = 0.0;
+        const int a = mus[k], adr = rowadr[a];
+        for (int i = 0; i < rownnz[a]; ++i) rowbuf[colind[adr + i]] = moment[adr + i];
+        for (int l = 0; l < nl; ++l) {
+            const int j = legs[l];
+            double extra = 0.0;
+            for (int c = 0; c < nc; ++c)
+                if (ccol[c] == j) extra += rowbuf[cda[c]] * d1[c];
+            const double arm = rowbuf[dadr[j]] + extra;
+            tpa[(long)l * nm + k] = arm * gain[k];
+            passive[l] += arm * bias[k];
+        }
+    }
+}
+
 /* the path-point pass on any (model, data) pair bound in a pp_args (a driver's scratch data) */
 void pp_pre_ext(const pp_args *p) { pp_pre(p); }
 int pp_post_ext(const pp_args *p) { return pp_post(p); }
@@ -582,6 +644,11 @@ def _load() -> ctypes.CDLL | None:
         lib.bls_fista.restype = ctypes.c_int
         lib.muscle_gain_bias.restype = None
         lib.pp_pre_ext.restype = None
+        lib.excitation_c.restype = None
+        lib.excitation_c.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 3 + [ctypes.c_double, ctypes.c_void_p]
+        lib.reachable_c.restype = None
+        lib.reachable_c.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 2 + [ctypes.c_double] * 2 + [ctypes.c_void_p] * 2
+        lib.balance_muscle_matrix.restype = None
         lib.pp_pre_ext.argtypes = [ctypes.c_void_p]
         lib.pp_post_ext.restype = ctypes.c_int
         lib.pp_post_ext.argtypes = [ctypes.c_void_p]

@@ -180,3 +180,46 @@ def test_tracking_driver_fast_target_is_bitwise_target():
     for t in np.concatenate([np.linspace(0.0, 3.5, 157), [drv.reference.period, 7.0 * drv.reference.period]]):
         for x, y in zip(drv._target_fast(float(t)), drv.target(float(t)), strict=True):
             np.testing.assert_array_equal(x, y)
+
+
+def test_compiled_excitation_is_bitwise_the_numpy_one():
+    from hil_sim.drivers import excitation_for_activation, excitation_for_activation_numpy
+
+    rng = np.random.default_rng(3)
+    dyn = np.column_stack([rng.uniform(0.005, 0.02, 18), rng.uniform(0.03, 0.06, 18)])
+    for dt in (0.0025, 0.005, 1e-4):
+        for _ in range(200):
+            act = rng.uniform(0.0, 1.0, 18)
+            target = np.clip(act + rng.normal(0.0, 0.3, 18), -0.1, 1.1)
+            np.testing.assert_array_equal(excitation_for_activation(act, target, dyn, dt),
+                                          excitation_for_activation_numpy(act, target, dyn, dt))
+
+
+def test_accelerated_balance_driver_equals_its_numpy_methods():
+    """`accelerate_balance_driver`: the C muscle matrix (round-off), reachable bounds (bitwise) and static
+    optimisation give the driver's own results on the states of a real walk, and it walks the same."""
+    probe = MujocoPlant(ModelVariant())
+    ref_drv = bd.BalanceDriver(probe.model)
+    fast_drv = ms.accelerate_balance_driver(bd.BalanceDriver(probe.model), probe.model)
+    assert fast_drv._muscle_map is not None
+    plant = MujocoPlant(ModelVariant(), driver=ref_drv)
+    m, d = plant.model, plant.data
+    for _ in range(8):
+        plant.step(25)
+        t0, p0 = ref_drv._muscle_matrix(m, d)
+        t1, p1 = fast_drv._muscle_matrix(m, d)
+        np.testing.assert_allclose(t1, t0, rtol=1e-12, atol=1e-10)
+        np.testing.assert_allclose(p1, p0, rtol=1e-12, atol=1e-10)
+        act = d.act[ref_drv.muscle_ids]
+        for x, y in zip(fast_drv._reachable(act), ref_drv._reachable(act), strict=True):
+            np.testing.assert_array_equal(x, y)
+    # whole walks, 1 s each from reset: the excitations agree to round-off
+    fast_plant = MujocoPlant(ModelVariant(), driver=fast_drv)
+    plant.reset()
+    for _ in range(40):
+        plant.step(10)
+        fast_plant.step(10)
+        np.testing.assert_allclose(fast_plant.data.ctrl[:18], plant.data.ctrl[:18], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(fast_plant.data.qpos, plant.data.qpos, rtol=0, atol=1e-8)
+    with pytest.raises(ValueError, match="shape"):
+        fast_drv._reachable(np.zeros(3))
