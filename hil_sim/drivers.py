@@ -292,6 +292,15 @@ class TrackingDriver:
 
             if plant_kernel.available():
                 self._pp_c = plant_kernel.PathPointPass(self._pp, im, self._scratch)
+        self._fd = None                      # the finite-difference loop in C (solver "c")
+        if gains.solver == "c":
+            from hil_sim import plant_kernel
+
+            if plant_kernel.available():
+                try:
+                    self._fd = plant_kernel.FdAccelMatrix(im, self._scratch, self._icoords.dadr)
+                except (RuntimeError, OSError, AttributeError):
+                    self._fd = None
         self._last_a = np.full(len(MUSCLES), gains.min_activation)
         self.last_residual = np.zeros(3)          # pelvis residual force/torque applied (N, N, N*m)
         self.last_unmatched = np.zeros(len(self.coords.names))   # acceleration error left (rad/s^2)
@@ -479,14 +488,17 @@ class TrackingDriver:
         forward_with_path_points(im, s, self._pp, self._pp_c)
         dadr = ic.dadr
         acc0 = s.qacc[dadr]
-        bmat = self._bmat
-        delta = 10.0
-        vel = mujoco.mjtStage.mjSTAGE_VEL
-        for k, dof in enumerate(dadr.tolist()):
-            s.qfrc_applied[dof] += delta
-            mujoco.mj_forwardSkip(im, s, vel, 1)
-            bmat[:, k] = (s.qacc[dadr] - acc0) / delta
-            s.qfrc_applied[dof] -= delta
+        if self._fd is not None:
+            bmat = self._fd.run(acc0)
+        else:
+            bmat = self._bmat
+            delta = 10.0
+            vel = mujoco.mjtStage.mjSTAGE_VEL
+            for k, dof in enumerate(dadr.tolist()):
+                s.qfrc_applied[dof] += delta
+                mujoco.mj_forwardSkip(im, s, vel, 1)
+                bmat[:, k] = (s.qacc[dadr] - acc0) / delta
+                s.qfrc_applied[dof] -= delta
         jac = ic.jacobian(s)
         mujoco.mju_sparse2dense(self._moment, s.actuator_moment, s.moment_rownnz, s.moment_rowadr,
                                 s.moment_colind)

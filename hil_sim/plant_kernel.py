@@ -438,6 +438,22 @@ void balance_muscle_matrix(int nm, const int *mus, const double *moment, const i
     }
 }
 
+/* TrackingDriver's finite-difference linearisation, operation for operation as its Python loop: for each
+   independent dof k, qfrc[dadr[k]] += delta, mj_forwardSkip(m, d, stage, 1), column k of bmat (n x n,
+   row-major) = (qacc[dadr] - acc0) / delta, qfrc[dadr[k]] -= delta. */
+typedef void (*mj_fwdskip_fn)(const void *m, void *d, int skipstage, int skipsensor);
+
+void fd_accel_matrix(mj_fwdskip_fn fwd, const void *m, void *d, double *qfrc, const double *qacc, int n,
+                     const int *dadr, const double *acc0, double delta, int stage, double *bmat)
+{
+    for (int k = 0; k < n; ++k) {
+        qfrc[dadr[k]] += delta;
+        fwd(m, d, stage, 1);
+        for (int i = 0; i < n; ++i) bmat[(long)i * n + k] = (qacc[dadr[i]] - acc0[i]) / delta;
+        qfrc[dadr[k]] -= delta;
+    }
+}
+
 /* the path-point pass on any (model, data) pair bound in a pp_args (a driver's scratch data) */
 void pp_pre_ext(const pp_args *p) { pp_pre(p); }
 int pp_post_ext(const pp_args *p) { return pp_post(p); }
@@ -649,6 +665,9 @@ def _load() -> ctypes.CDLL | None:
         lib.reachable_c.restype = None
         lib.reachable_c.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 2 + [ctypes.c_double] * 2 + [ctypes.c_void_p] * 2
         lib.balance_muscle_matrix.restype = None
+        lib.fd_accel_matrix.restype = None
+        lib.fd_accel_matrix.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int] + [ctypes.c_void_p] * 2 + [
+            ctypes.c_double, ctypes.c_int, ctypes.c_void_p]
         lib.pp_pre_ext.argtypes = [ctypes.c_void_p]
         lib.pp_post_ext.restype = ctypes.c_int
         lib.pp_post_ext.argtypes = [ctypes.c_void_p]
@@ -781,6 +800,35 @@ class PathPointPass:
     def post(self) -> None:
         if self._post(self._ref) == PP_NO_MOMENT_ENTRY:
             raise RuntimeError("kinematic path points: a muscle has no moment entry for its driving joint")
+
+
+class FdAccelMatrix:
+    """`TrackingDriver`'s finite-difference matrix d qacc / d qfrc_applied on the independent dofs `dadr`
+    of (model, data), in C calling MuJoCo's `mj_forwardSkip` from the velocity stage: the Python loop's
+    operations in the same order (bitwise). `run(acc0)` fills and returns `bmat` (n x n)."""
+
+    def __init__(self, model, data, dadr, delta: float = 10.0) -> None:
+        import mujoco
+
+        lib = _load()
+        if lib is None:
+            raise RuntimeError(f"plant kernel unavailable: {_ERROR}")
+        v = ctypes.c_void_p
+        self._keep = (model, data)
+        self._dadr = np.ascontiguousarray(dadr, dtype=np.int32)
+        self.n = len(self._dadr)
+        self.bmat = np.zeros((self.n, self.n))
+        self._acc0 = np.zeros(self.n)
+        self._fn = lib.fd_accel_matrix
+        self._args = (v(ctypes.cast(_mujoco_lib().mj_forwardSkip, v).value), v(model._address), v(data._address),
+                      v(data.qfrc_applied.ctypes.data), v(data.qacc.ctypes.data), self.n, v(self._dadr.ctypes.data),
+                      v(self._acc0.ctypes.data), float(delta), int(mujoco.mjtStage.mjSTAGE_VEL),
+                      v(self.bmat.ctypes.data))
+
+    def run(self, acc0: np.ndarray) -> np.ndarray:
+        self._acc0[:] = acc0
+        self._fn(*self._args)
+        return self.bmat
 
 
 #: driver codes of `plant_steps`: the Python driver is called between the halves; 1 muscles off; 2 spring table

@@ -223,3 +223,36 @@ def test_accelerated_balance_driver_equals_its_numpy_methods():
     np.testing.assert_allclose(fast_plant.data.qpos, plant.data.qpos, rtol=0, atol=1e-8)
     with pytest.raises(ValueError, match="shape"):
         fast_drv._reachable(np.zeros(3))
+
+
+def test_compiled_finite_difference_matrix_is_bitwise_the_python_loop():
+    """TrackingDriver's d qacc / d qfrc matrix (10 forward passes of its internal model) in C equals the
+    Python loop bit for bit, and leaves qfrc_applied as the loop does."""
+    from hil_sim.drivers import healthy_internal_model
+    from hil_sim.path_points import forward_with_path_points
+    from hil_sim.reference import ReferenceGait
+
+    plant = MujocoPlant(ModelVariant.soleus(87.5))
+    m, d = plant.model, plant.data
+    plant.step(240)
+    drv = TrackingDriver(m, ReferenceGait(), internal_model=healthy_internal_model(m))
+    assert drv._fd is not None
+    im, dadr = drv._im, drv._icoords.dadr
+    out = []
+    for use_c in (False, True):
+        s = drv._load_scratch(m, d)
+        forward_with_path_points(im, s, drv._pp, drv._pp_c)
+        acc0 = s.qacc[dadr]
+        if use_c:
+            bmat = drv._fd.run(acc0).copy()
+        else:
+            bmat = np.empty((len(dadr), len(dadr)))
+            for k, dof in enumerate(dadr.tolist()):
+                s.qfrc_applied[dof] += 10.0
+                mujoco.mj_forwardSkip(im, s, mujoco.mjtStage.mjSTAGE_VEL, 1)
+                bmat[:, k] = (s.qacc[dadr] - acc0) / 10.0
+                s.qfrc_applied[dof] -= 10.0
+        out.append((bmat, s.qfrc_applied.copy(), s.qacc.copy()))
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(out[0][0]).max() > 0.0
