@@ -34,7 +34,9 @@ def test_flood_from_other_processes_on_the_local_bus_loses_no_own_frames(tmp_pat
 def test_sigkilled_controller_leaves_a_readable_gap_free_log(tmp_path):
     import random
 
-    row = sigkill.one_run(0, random.Random(1), tmp_path, 0.6, 1.2)
+    # killed 1.5-2.5 s after the log appears: past the 1 s chunk age, so at least one chunk is complete
+    # even when a loaded machine fills chunks slowly (0.6-1.2 s sometimes killed it before the first one)
+    row = sigkill.one_run(0, random.Random(1), tmp_path, 1.5, 2.5)
     assert "error" not in row, row
     assert row["returncode"] == -signal.SIGKILL
     assert row["chunks"] >= 1 and row["can_rx_logged"] > 100
