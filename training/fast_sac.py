@@ -173,12 +173,28 @@ def fix_log_std(model: SAC, value: float) -> None:
         model._lean = None
 
 
+_BLAS_LIMITED = False
+
+
+def _one_blas_thread() -> None:
+    """Limit numpy's BLAS (OpenBLAS) to one thread, once per process (`threadpoolctl`). Its threads make
+    the small matmuls of the update ~10x slower on a shared 2-core machine (a [64, 64] critic: 40 ms
+    instead of 3.4 ms a gradient step); the counterpart of `torch.set_num_threads(1)`."""
+    global _BLAS_LIMITED
+    if not _BLAS_LIMITED:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1, user_api="blas")
+        _BLAS_LIMITED = True
+
+
 class FastSAC(SAC):
     """SB3 SAC with a lean `train()` (module doc). Construct and use exactly like `SAC`."""
 
     def _setup_model(self) -> None:
         super()._setup_model()
         self._lean = None
+        _one_blas_thread()
 
     def _lean_parts(self):
         """Layer lists and parameter lists, built once (and rebuilt after a load replaced the modules)."""
