@@ -320,6 +320,7 @@ class TrackingDriver:
         self._b_rows = np.zeros(n_ind + n + 3 + extra)
         self._bounds = (np.full(n + 3, gains.min_activation), np.ones(n + 3))
         self._spline = getattr(reference, "_q", None)       # ReferenceGait's coordinate spline (fast target)
+        self._spline_c = None                                # its compiled evaluator (built on first use)
         self._bmat = np.empty((n_ind, n_ind))
 
     def _load_scratch(self, model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjData:
@@ -355,6 +356,26 @@ class TrackingDriver:
         expressions of `PeriodicCubicSpline.__call__` (bitwise `target`'s result; a test checks it)."""
         sp = self._spline
         ref = self.reference
+        if self._spline_c is None and self._spline_c is not False:
+            self._spline_c = _SplineC(sp, ref._rate) if _SplineC.available() else False
+        if self._spline_c:
+            q, qd, qdd = self._spline_c(float(t))
+        else:
+            q, qd, qdd = self._spline_numpy(float(t))
+        idx = self.coords.ref_index
+        q, qd, qdd = q[idx], qd[idx], qdd[idx]
+        names = self.coords.names
+        if "pelvis_tx" in names:
+            q[names.index("pelvis_tx")] += self.ground_speed * t
+            qd[names.index("pelvis_tx")] += self.ground_speed
+        if "pelvis_ty" in names:
+            off = self.ground_offset
+            q[names.index("pelvis_ty")] += off(t) if callable(off) else off
+        return q, qd, qdd
+
+    def _spline_numpy(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sp = self._spline
+        ref = self.reference
         tt = sp.t0 + np.mod(np.asarray(t, dtype=float) - sp.t0, sp.period)
         i = np.clip(np.searchsorted(sp.knots, tt, side="right") - 1, 0, sp._h.size - 1)
         h = sp._h[i][..., None]
@@ -367,15 +388,6 @@ class TrackingDriver:
         q = ((m0 * a**3 + m1 * b**3) / (6 * h) + c0 * a + c1 * b) + ref._rate * t
         qd = ((-m0 * a**2 + m1 * b**2) / (2 * h) - c0 + c1) + ref._rate
         qdd = (m0 * a + m1 * b) / h
-        idx = self.coords.ref_index
-        q, qd, qdd = q[idx], qd[idx], qdd[idx]
-        names = self.coords.names
-        if "pelvis_tx" in names:
-            q[names.index("pelvis_tx")] += self.ground_speed * t
-            qd[names.index("pelvis_tx")] += self.ground_speed
-        if "pelvis_ty" in names:
-            off = self.ground_offset
-            q[names.index("pelvis_ty")] += off(t) if callable(off) else off
         return q, qd, qdd
 
     def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -536,6 +548,36 @@ class TrackingDriver:
         self._residual_applied = res
         self.last_residual = r.copy()
         return excitation_for_activation(data.act[self.muscle_ids], a_des, self._dyn, self.control_dt)
+
+
+class _SplineC:
+    """A `PeriodicCubicSpline` (+ ReferenceGait's pelvis rate) evaluated for q, qd, qdd at once in C
+    (`spline_eval3` in `hil_sim.plant_kernel`'s library; bitwise the numpy expressions)."""
+
+    @staticmethod
+    def available() -> bool:
+        from hil_sim import plant_kernel
+
+        return plant_kernel.available()
+
+    def __init__(self, spline, rate) -> None:
+        import ctypes
+
+        from hil_sim import plant_kernel
+
+        self._fn = plant_kernel.library().spline_eval3
+        f = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+        self._arrs = (f(spline.knots), f(spline._h), f(spline._y), f(spline._m), f(np.broadcast_to(rate, (spline.channels,))))
+        k = spline.channels
+        self._out = (np.zeros(k), np.zeros(k), np.zeros(k))
+        v = ctypes.c_void_p
+        self._head = (float(spline.t0), float(spline.period), int(spline._h.size))
+        self._mid = [v(a.ctypes.data) for a in self._arrs[:4]]
+        self._tail = [k, v(self._arrs[4].ctypes.data)] + [v(o.ctypes.data) for o in self._out]
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self._fn(t, *self._head, *self._mid, *self._tail)
+        return self._out[0].copy(), self._out[1].copy(), self._out[2].copy()
 
 
 _C_EXCITATION: list = []     # [compiled excitation_for_activation or None], resolved on first use

@@ -454,6 +454,35 @@ void fd_accel_matrix(mj_fwdskip_fn fwd, const void *m, void *d, double *qfrc, co
     }
 }
 
+/* hil_sim.reference.PeriodicCubicSpline.__call__ at one time t for derivatives 0, 1 and 2 at once, the
+   numpy expressions operation for operation (np.mod as numpy's divmod, a**3 = pow(a, 3), a**2 = a*a):
+   bitwise the numpy values. knots: nh + 1; h: nh; y, mm: (nh + 1) x k. rate (k) is added as
+   ReferenceGait.q / qd do (q + rate * t, qd + rate); out: q, qd, qdd (k each). */
+void spline_eval3(double t, double t0, double period, int nh, const double *knots, const double *h,
+                  const double *y, const double *mm, int k, const double *rate, double *q, double *qd, double *qdd)
+{
+    const double x = t - t0;
+    double md = fmod(x, period);
+    if (md != 0.0) { if ((period < 0.0) != (md < 0.0)) md += period; }
+    else md = copysign(0.0, period);
+    const double tt = t0 + md;
+    int lo = 0, hi = nh + 1;                        /* searchsorted(knots, tt, side="right") */
+    while (lo < hi) { const int mid = (lo + hi) / 2; if (knots[mid] <= tt) lo = mid + 1; else hi = mid; }
+    int i = lo - 1;
+    if (i < 0) i = 0;
+    if (i > nh - 1) i = nh - 1;
+    const double hh = h[i], a = knots[i + 1] - tt, b = tt - knots[i];
+    const double a3 = pow(a, 3.0), b3 = pow(b, 3.0), a2 = a * a, b2 = b * b;
+    const double *m0 = mm + (long)i * k, *m1 = m0 + k, *y0 = y + (long)i * k, *y1 = y0 + k;
+    for (int j = 0; j < k; ++j) {
+        const double c0 = y0[j] / hh - m0[j] * hh / 6.0;
+        const double c1 = y1[j] / hh - m1[j] * hh / 6.0;
+        q[j] = ((m0[j] * a3 + m1[j] * b3) / (6.0 * hh) + c0 * a + c1 * b) + rate[j] * t;
+        qd[j] = ((-m0[j] * a2 + m1[j] * b2) / (2.0 * hh) - c0 + c1) + rate[j];
+        qdd[j] = (m0[j] * a + m1[j] * b) / hh;
+    }
+}
+
 /* the path-point pass on any (model, data) pair bound in a pp_args (a driver's scratch data) */
 void pp_pre_ext(const pp_args *p) { pp_pre(p); }
 int pp_post_ext(const pp_args *p) { return pp_post(p); }
@@ -666,6 +695,9 @@ def _load() -> ctypes.CDLL | None:
         lib.reachable_c.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 2 + [ctypes.c_double] * 2 + [ctypes.c_void_p] * 2
         lib.balance_muscle_matrix.restype = None
         lib.fd_accel_matrix.restype = None
+        lib.spline_eval3.restype = None
+        lib.spline_eval3.argtypes = [ctypes.c_double] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] + [
+            ctypes.c_void_p] * 4
         lib.fd_accel_matrix.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int] + [ctypes.c_void_p] * 2 + [
             ctypes.c_double, ctypes.c_int, ctypes.c_void_p]
         lib.pp_pre_ext.argtypes = [ctypes.c_void_p]

@@ -180,6 +180,9 @@ def test_tracking_driver_fast_target_is_bitwise_target():
     for t in np.concatenate([np.linspace(0.0, 3.5, 157), [drv.reference.period, 7.0 * drv.reference.period]]):
         for x, y in zip(drv._target_fast(float(t)), drv.target(float(t)), strict=True):
             np.testing.assert_array_equal(x, y)
+        for x, y in zip(drv._spline_c(float(t)), drv._spline_numpy(float(t)), strict=True):
+            np.testing.assert_array_equal(x, y)                      # the compiled spline, bitwise
+    assert drv._spline_c                                             # the compiled spline was used
 
 
 def test_compiled_excitation_is_bitwise_the_numpy_one():
