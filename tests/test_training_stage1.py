@@ -336,3 +336,23 @@ def test_gait_cycle_errors_separate_shape_from_cadence(env):
     clock = np.array([env.reference_state(x)[0][env._ang] for x in t])
     assert np.degrees(np.sqrt(np.mean((q - clock) ** 2))) > 10.0
     assert gait_cycle_errors(env, q[:50], grf[:50], dt)["joint_rmse_deg"] is None   # < 2 heel strikes
+
+
+def test_bc_clone_false_leaves_the_actor_alone(tmp_path):
+    """bc.clone: false (SAC fine-tuning of an init_from actor): no cloning, the actor's weights unchanged,
+    freeze_actor_steps reported; the fine-tuning config loads with it."""
+    from training.bc import behaviour_clone
+    from training.train import build_sac
+
+    cfg = load_config(ROOT / "training/configs/stage1_sac_ft.yaml")
+    assert cfg.bc == {"clone": False, "freeze_actor_steps": 7500} and cfg.init_from
+    small = dataclasses.replace(cfg, run_dir=str(tmp_path), sac=dataclasses.replace(cfg.sac, net_arch=(8,),
+                                buffer_size=100), env=dataclasses.replace(cfg.env, physics="standin"))
+    env = Stage1Env(small.env)
+    model = build_sac(small, env)
+    before = {k: v.clone() for k, v in model.policy.actor.state_dict().items()}
+    info = behaviour_clone(model, small, env)
+    assert info["cloned"] is False and info["freeze_actor_steps"] == 7500
+    after = model.policy.actor.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert not list(tmp_path.glob("bc_actor_*.pt"))

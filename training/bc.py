@@ -202,10 +202,16 @@ def behaviour_clone(model, cfg, env) -> dict[str, Any]:
     """Warm-start `model.policy.actor` from driver (b) (see module doc). Returns a summary dict.
 
     The cloned actor is cached as RUN/bc_actor_<key>.pt (weights only, loaded with weights_only=True)
-    with its summary RUN/bc_<key>.json; a restarted run with the same BC/env settings reuses it."""
+    with its summary RUN/bc_<key>.json; a restarted run with the same BC/env settings reuses it.
+    `bc.clone: false`: no cloning (the run fine-tunes an `init_from` checkpoint; `bc.freeze_actor_steps`
+    still freezes its actor while the critics warm up)."""
     import json
     from pathlib import Path
 
+    if not bool(cfg.bc.get("clone", True)):
+        # SAC fine-tuning of an actor that was cloned before (`init_from`): bc only carries freeze_actor_steps
+        return {"cloned": False, "init_from": getattr(cfg, "init_from", ""),
+                "freeze_actor_steps": int(cfg.bc.get("freeze_actor_steps", 0))}
     run = Path(cfg.run_dir)
     key = _cache_key(cfg)
     cached_w, cached_i = run / f"bc_actor_{key}.pt", run / f"bc_{key}.json"
