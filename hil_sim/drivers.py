@@ -293,6 +293,7 @@ class TrackingDriver:
             if plant_kernel.available():
                 self._pp_c = plant_kernel.PathPointPass(self._pp, im, self._scratch)
         self._fd = None                      # the finite-difference loop in C (solver "c")
+        self._tc = None                      # assembly + solve in C (solver "c"; set after the buffers)
         if gains.solver == "c":
             from hil_sim import plant_kernel
 
@@ -322,6 +323,8 @@ class TrackingDriver:
         self._spline = getattr(reference, "_q", None)       # ReferenceGait's coordinate spline (fast target)
         self._spline_c = None                                # its compiled evaluator (built on first use)
         self._bmat = np.empty((n_ind, n_ind))
+        if self._fd is not None:
+            self._tc = _TrackingC(self, self._fd.bmat)
 
     def _load_scratch(self, model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjData:
         """Copy the plant state into the driver's scratch data (muscle activations zeroed)."""
@@ -500,6 +503,19 @@ class TrackingDriver:
         forward_with_path_points(im, s, self._pp, self._pp_c)
         dadr = ic.dadr
         acc0 = s.qacc[dadr]
+        if self._fd is not None and self._tc is not None:
+            # the whole problem in one compiled call (arms, gains, rows, FISTA)
+            self._fd.run(acc0)
+            r_max = self.residual_scale * np.asarray(g.residual_limit)
+            n = len(self.muscle_ids)
+            lower, upper = self._bounds
+            lower[n:] = -r_max
+            upper[n:] = r_max
+            if g.excitation_weight > 0:
+                self._b_rows[len(c.names) + n + 3:] = np.sqrt(g.excitation_weight) * self.reference.excitations(t)
+            x0 = np.concatenate([self._last_a, np.clip(self.last_residual, -r_max, r_max)])
+            sol, self.last_unmatched = self._tc.solve(s, acc_des, acc0, x0, g.iterations)
+            return self._finish(model, data, sol)
         if self._fd is not None:
             bmat = self._fd.run(acc0)
         else:
@@ -539,15 +555,80 @@ class TrackingDriver:
         from hil_sim.muscle_solver import bounded_least_squares as solve
 
         sol = solve(a_rows, b_rows, lower, upper, x0=x0, iterations=g.iterations)
+        self.last_unmatched = (acc_des - acc0 - (cols_a @ sol[:n] + cols_r @ sol[n:]))
+        return self._finish(model, data, sol)
+
+    def _finish(self, model: mujoco.MjModel, data: mujoco.MjData, sol: np.ndarray) -> np.ndarray:
+        """Apply a solution [a (18), r (3)] of the "c" path: residual into qfrc_applied, excitations."""
+        c = self.coords
+        n = len(self.muscle_ids)
+        pel = self._pelvis
         a_des, r = sol[:n], sol[n:]
         self._last_a = a_des
-        self.last_unmatched = (acc_des - acc0 - (cols_a @ a_des + cols_r @ r))
         res = np.zeros(model.nv)
         res[c.dadr[pel]] = r
         data.qfrc_applied[:] += res - self._residual_applied
         self._residual_applied = res
         self.last_residual = r.copy()
         return excitation_for_activation(data.act[self.muscle_ids], a_des, self._dyn, self.control_dt)
+
+
+class _TrackingC:
+    """TrackingDriver's activation problem assembled and solved in one compiled call (`tracking_solve` in
+    `hil_sim.plant_kernel`'s library): arms from the scratch data's sparse moments and the internal
+    couplings, healthy gains, the weighted rows and the FISTA solve (see `TrackingDriver._act_c`)."""
+
+    def __init__(self, drv, bmat: np.ndarray) -> None:
+        import ctypes
+
+        from hil_sim import plant_kernel
+
+        self._fn = plant_kernel.library().tracking_solve
+        v = ctypes.c_void_p
+        i32 = lambda x: np.ascontiguousarray(x, dtype=np.int32)  # noqa: E731
+        f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+        ic, s, im = drv._icoords, drv._scratch, drv._im
+        cp = ic.couplings
+        self.nm, self.n_ind = len(drv._imuscles), len(ic.names)
+        self.n = self.nm + len(drv._pelvis)
+        self.m_rows = drv._a_rows.shape[0]
+        k = dict(mus=i32(drv._imuscles), dadr=i32(ic.dadr), cda=i32([c[1] for c in cp]),
+                 ccol=i32([ic._col[int(c[3])] for c in cp]), cqb=i32([c[2] for c in cp]),
+                 cx0=f64([c[6] for c in cp]), coef=f64(np.array([c[4] for c in cp]).reshape(-1, 5)),
+                 pel=i32(drv._pelvis), lr=f64(drv._lr), acc0m=f64(drv._acc0), prm=f64(drv._prm))
+        n, nm, n_ind = self.n, self.nm, self.n_ind
+        b = dict(len=np.zeros(nm), vel=np.zeros(nm), acc_des=np.zeros(n_ind), acc0=np.zeros(n_ind),
+                 x0=np.zeros(n), x=np.zeros(n), unmatched=np.zeros(n_ind),
+                 work=np.zeros(self.m_rows * n + n * n + 7 * n), scratch=np.zeros(n * n), rowbuf=np.zeros(im.nv),
+                 gain=np.zeros(nm), d1=np.zeros(max(1, len(cp))), tpa=np.zeros(n_ind * nm), cols=np.zeros(n_ind * n))
+        self._k, self._b = k, b
+        self._keep = (drv, bmat, s, im)
+        P = {name: v(a.ctypes.data) for name, a in {**k, **b}.items()}
+        lo, hi = drv._bounds
+        self._args = (
+            nm, P["mus"], v(s.actuator_moment.ctypes.data), v(s.moment_rowadr.ctypes.data),
+            v(s.moment_rownnz.ctypes.data), v(s.moment_colind.ctypes.data), int(im.nv), v(s.qpos.ctypes.data),
+            P["len"], P["vel"], P["lr"], P["acc0m"], P["prm"], int(k["prm"].shape[1]),
+            n_ind, P["dadr"], len(cp), P["cda"], P["ccol"], P["cqb"], P["cx0"], P["coef"], len(k["pel"]), P["pel"],
+            v(bmat.ctypes.data), P["acc_des"], P["acc0"], v(drv._row_w.ctypes.data),
+            self.m_rows, v(drv._a_rows.ctypes.data), v(drv._b_rows.ctypes.data), v(lo.ctypes.data),
+            v(hi.ctypes.data), P["x0"])
+        self._tail = (P["x"], P["unmatched"], P["work"], P["scratch"], P["rowbuf"], P["gain"], P["d1"], P["tpa"],
+                      P["cols"])
+        self._ids = drv._imuscles
+        for a in (bmat, drv._row_w, drv._a_rows, drv._b_rows, lo, hi):
+            if not (a.flags.c_contiguous and a.dtype == np.float64):
+                raise RuntimeError("TrackingDriver buffers are not contiguous float64")
+
+    def solve(self, s, acc_des, acc0, x0, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+        b = self._b
+        np.take(s.actuator_length, self._ids, out=b["len"])
+        np.take(s.actuator_velocity, self._ids, out=b["vel"])
+        b["acc_des"][:] = acc_des
+        b["acc0"][:] = acc0
+        b["x0"][:] = x0
+        self._fn(*self._args, int(iterations), *self._tail)
+        return b["x"].copy(), b["unmatched"].copy()
 
 
 class _SplineC:

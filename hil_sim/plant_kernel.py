@@ -483,6 +483,64 @@ void spline_eval3(double t, double t0, double period, int nh, const double *knot
     }
 }
 
+/* TrackingDriver's activation problem (solver "c"), assembled and solved in one call: moment arms of
+   the muscles `mus` on the n_ind independent coordinates (sparse actuator_moment + coupling chain rule),
+   healthy gains (muscle laws), columns bmat @ (arm^T gain) and bmat[:, pel] weighted by row_w into the
+   first n_ind rows of a_rows (the constant rows are the caller's), b_rows[:n_ind] = (acc_des - acc0)
+   row_w, then bls_fista. Outputs: x (nm + npel), unmatched (n_ind). The numpy path's arithmetic up to
+   the summation order of its matrix products. */
+int tracking_solve(int nm, const int *mus, const double *moment, const int *rowadr, const int *rownnz,
+                   const int *colind, int nv, const double *qpos, const double *len, const double *vel,
+                   const double *lr, const double *acc0m, const double *prm, int stride,
+                   int n_ind, const int *dadr, int nc, const int *cda, const int *ccol, const int *cqb,
+                   const double *cx0, const double *coef, int npel, const int *pel,
+                   const double *bmat, const double *acc_des, const double *acc0, const double *row_w,
+                   int m_rows, double *a_rows, double *b_rows, const double *lo, const double *hi,
+                   const double *x0, int iterations, double *x, double *unmatched,
+                   double *work, double *scratch, double *rowbuf, double *gain, double *d1, double *tpa,
+                   double *cols)
+{
+    const int n = nm + npel;
+    muscle_gain_bias(nm, len, vel, lr, acc0m, prm, stride, gain, (double *)0);
+    for (int c = 0; c < nc; ++c) {
+        const double *cc = coef + 5 * c;
+        const double xx = qpos[cqb[c]] - cx0[c];
+        d1[c] = cc[1] + xx * (2.0 * cc[2] + xx * (3.0 * cc[3] + xx * 4.0 * cc[4]));
+    }
+    for (int k = 0; k < nm; ++k) {                        /* tpa (n_ind x nm) = arm^T * gain */
+        for (int j = 0; j < nv; ++j) rowbuf[j] = 0.0;
+        const int a = mus[k], adr = rowadr[a];
+        for (int i = 0; i < rownnz[a]; ++i) rowbuf[colind[adr + i]] = moment[adr + i];
+        for (int j = 0; j < n_ind; ++j) {
+            double arm = rowbuf[dadr[j]];
+            for (int c = 0; c < nc; ++c)
+                if (ccol[c] == j) arm += rowbuf[cda[c]] * d1[c];
+            tpa[(long)j * nm + k] = arm * gain[k];
+        }
+    }
+    for (int i = 0; i < n_ind; ++i) {                     /* cols (n_ind x n) = [bmat @ tpa, bmat[:, pel]] */
+        double *ci = cols + (long)i * n;
+        for (int k = 0; k < nm; ++k) ci[k] = 0.0;
+        for (int j = 0; j < n_ind; ++j) {
+            const double bij = bmat[(long)i * n_ind + j];
+            const double *tj = tpa + (long)j * nm;
+            for (int k = 0; k < nm; ++k) ci[k] += bij * tj[k];
+        }
+        for (int p = 0; p < npel; ++p) ci[nm + p] = bmat[(long)i * n_ind + pel[p]];
+        double *ai = a_rows + (long)i * n;
+        for (int k = 0; k < n; ++k) ai[k] = ci[k] * row_w[i];
+        b_rows[i] = (acc_des[i] - acc0[i]) * row_w[i];
+    }
+    const int r = bls_fista(m_rows, n, a_rows, b_rows, lo, hi, x0, iterations, 0, x, work, scratch);
+    for (int i = 0; i < n_ind; ++i) {
+        const double *ci = cols + (long)i * n;
+        double s = 0.0;
+        for (int k = 0; k < n; ++k) s += ci[k] * x[k];
+        unmatched[i] = acc_des[i] - acc0[i] - s;
+    }
+    return r;
+}
+
 /* the path-point pass on any (model, data) pair bound in a pp_args (a driver's scratch data) */
 void pp_pre_ext(const pp_args *p) { pp_pre(p); }
 int pp_post_ext(const pp_args *p) { return pp_post(p); }
@@ -696,6 +754,7 @@ def _load() -> ctypes.CDLL | None:
         lib.balance_muscle_matrix.restype = None
         lib.fd_accel_matrix.restype = None
         lib.spline_eval3.restype = None
+        lib.tracking_solve.restype = ctypes.c_int
         lib.spline_eval3.argtypes = [ctypes.c_double] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] + [
             ctypes.c_void_p] * 4
         lib.fd_accel_matrix.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int] + [ctypes.c_void_p] * 2 + [
