@@ -8,6 +8,10 @@
   the activation dynamics to excitations. Optional pelvis residual support (tx, ty, tilt) is added to
   data.qfrc_applied, scaled by `residual_scale` (anneal it to 0). The muscle model used for the
   optimisation is the *healthy* one, frozen at construction: a weakened muscle is not compensated.
+  It thinks in the plant's path-point mode (kinematic path points moved, and their moment-arm terms
+  added, in its own forward passes). `TrackingGains.solver="c"` (default) runs the linearisation loop,
+  the reference spline, the problem assembly and the solve in C (`hil_sim.plant_kernel`,
+  `hil_sim.muscle_solver`): the numpy path's results to round-off, ~6x less CPU.
 - `PlaybackDriver`: kinematic playback; writes qpos/qvel from the reference, returns its excitations.
 - `OnnxPolicyDriver` (driver (a)): a pi_human ONNX artifact (default the shipped
   `hil_sim/policies/pi_human.onnx`) run with onnxruntime on the 37-dim observation (`HumanObserver`).
