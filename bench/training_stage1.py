@@ -117,8 +117,9 @@ def run_summary(run_dir: str | Path) -> dict | None:
     bc = Path(run_dir) / "bc.json"
     if bc.is_file():
         info = json.loads(bc.read_text())
-        out["bc_wall_s"] = round(float(info.get("bc_wall_s", float("nan"))), 1)
-        out["bc_pairs"] = info.get("bc_pairs")
+        if "bc_wall_s" in info:                  # (a fine-tuning run with bc.clone false has none)
+            out["bc_wall_s"] = round(float(info["bc_wall_s"]), 1)
+            out["bc_pairs"] = info.get("bc_pairs")
     if ep:
         ep.sort()
         best = max(ep, key=lambda x: x[2])
