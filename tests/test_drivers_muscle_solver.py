@@ -114,15 +114,15 @@ def test_compiled_muscle_laws_are_bitwise_the_numpy_ones():
     np.testing.assert_allclose(g, ref, rtol=1e-12, atol=1e-9)
 
 
-@pytest.mark.parametrize("internal", [False, True])
-def test_tracking_driver_c_solver_equals_numpy(internal):
+@pytest.mark.parametrize("internal,path_points", [(False, "kinematic"), (True, "kinematic"), (True, "joints")])
+def test_tracking_driver_c_solver_equals_numpy(internal, path_points):
     """TrackingDriver with solver='c' (default) gives the numpy solver's activations and residuals on the
-    same plant states (a kinematic-path-point plant; with and without the healthy internal model)."""
+    same plant states (with and without the healthy internal model; both path-point modes)."""
     from hil_sim.drivers import ground_alignment, ground_height_profile, healthy_internal_model
     from hil_sim.reference import ReferenceGait
 
     ref = ReferenceGait()
-    plant = MujocoPlant(ModelVariant.soleus(87.5))
+    plant = MujocoPlant(ModelVariant.soleus(87.5), path_points=path_points)
     m, d = plant.model, plant.data
     feet = [m.geom(f"hc_{n}").id for n in ("r_heel", "r_fore", "r_toe", "l_heel", "l_fore", "l_toe")]
     _off, spd = ground_alignment(m, ref, feet[:3], feet[3:])
@@ -134,6 +134,7 @@ def test_tracking_driver_c_solver_equals_numpy(internal):
         return TrackingDriver(m, ref, TrackingGains(solver=solver), internal_model=im, **kw)
 
     c_drv, np_drv = make("c"), make("numpy")
+    assert c_drv._tc is not None and c_drv._fd is not None and np_drv._tc is None   # the compiled path is tested
     plant.driver = c_drv
     plant.reset()
     for _ in range(6):
