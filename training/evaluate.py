@@ -320,6 +320,30 @@ def evaluate_stage1(policy_path: str | Path, out: str | Path, duration_s: float 
     return report
 
 
+def own_cycle_phase(env, grf_r_bw: np.ndarray, on_bw: float = 0.1, off_bw: float = 0.02):
+    """Right heel strikes (sample indices: right vertical GRF, BW, rising above `on_bw` after it was below
+    `off_bw`) and, for the samples of complete cycles, their indices and gait phase 0..1 by the walker's
+    own cycle, a strike placed where the reference's measured GRF crosses `on_bw`."""
+    strikes, lifted = [], False
+    for k in range(len(grf_r_bw)):
+        if grf_r_bw[k] < off_bw:
+            lifted = True
+        elif lifted and grf_r_bw[k] > on_bw:
+            strikes.append(k)
+            lifted = False
+    if len(strikes) < 2:
+        return strikes, np.zeros(0, dtype=int), np.zeros(0)
+    fine = np.linspace(0, 1, 1000, endpoint=False)
+    g_ref = np.array([env.ref.at_phase(p).grf_r[1] for p in fine]) / float(env.ref.body_weight_n)
+    up = np.flatnonzero((g_ref > on_bw) & (np.roll(g_ref, 1) <= on_bw))
+    p0 = float(fine[up[0]]) if up.size else 0.0
+    idx, phase = [], []
+    for a, b in zip(strikes[:-1], strikes[1:], strict=True):
+        idx.extend(range(a, b))
+        phase.extend((p0 + (np.arange(a, b) - a) / (b - a)) % 1.0)
+    return strikes, np.array(idx, dtype=int), np.array(phase)
+
+
 def gait_cycle_errors(env, q: np.ndarray, grf_r_bw: np.ndarray, dt: float, on_bw: float = 0.1,
                       off_bw: float = 0.02) -> dict:
     """Joint RMSE and right vertical GRF correlation with each sample placed by the walker's OWN gait
@@ -329,27 +353,10 @@ def gait_cycle_errors(env, q: np.ndarray, grf_r_bw: np.ndarray, dt: float, on_bw
     analysis (Fig. 5), which separates the shape of the gait from its cadence. The clock-time keys of
     the report (`joint_rmse_deg`, `grf_vertical_corr`) stay the issue's measure; this is a diagnostic.
     `q` (n, 7) HUMAN_ANGLE_JOINTS (rad), `grf_r_bw` (n,) per control period `dt` (s)."""
-    n = len(grf_r_bw)
-    strikes, lifted = [], False
-    for k in range(n):
-        if grf_r_bw[k] < off_bw:
-            lifted = True
-        elif lifted and grf_r_bw[k] > on_bw:
-            strikes.append(k)
-            lifted = False
+    strikes, idx, phase = own_cycle_phase(env, grf_r_bw, on_bw, off_bw)
     out = {"right_heel_strikes": len(strikes), "cycles": max(0, len(strikes) - 1)}
     if len(strikes) < 2:
         return out | {"joint_rmse_deg": None, "joint_rmse_deg_per_joint": None, "grf_vertical_corr": None}
-    # a detected strike is the reference phase where the measured GRF crosses on_bw (as the detector sees it)
-    fine = np.linspace(0, 1, 1000, endpoint=False)
-    g_ref = np.array([env.ref.at_phase(p).grf_r[1] for p in fine]) / float(env.ref.body_weight_n)
-    up = np.flatnonzero((g_ref > on_bw) & (np.roll(g_ref, 1) <= on_bw))
-    p0 = float(fine[up[0]]) if up.size else 0.0
-    idx, phase = [], []
-    for a, b in zip(strikes[:-1], strikes[1:], strict=True):
-        idx.extend(range(a, b))
-        phase.extend((p0 + (np.arange(a, b) - a) / (b - a)) % 1.0)
-    idx, phase = np.array(idx), np.array(phase)
     period = float(env.ref.period)
     q_ref = np.array([env.reference_state(p * period)[0][env._ang] for p in phase])
     rm = np.degrees(np.sqrt(np.mean((q[idx] - q_ref) ** 2, axis=0)))
@@ -410,17 +417,25 @@ def _plot_stage1(out: Path, env: Stage1Env, R: dict, bw: float) -> None:
     ref = [env.ref.at_phase(p) for p in grid]
     x = grid * 100
     ph = R["phase"]
+    # the same samples placed by the walker's own heel strikes (gait analysis' time normalisation)
+    _s, oi, oph = own_cycle_phase(env, R["grf_r"][:, 1] / bw)
+
+    def own(values):
+        return _phase_bins(oph, values[oi]) if len(oi) else np.full((50,) + values.shape[1:], np.nan)
+
     fig, ax = plt.subplots(3, 7, figsize=(24, 9))
     for i, j in enumerate(HUMAN_ANGLE_JOINTS):
         a = ax[0, i]
         a.plot(x, np.rad2deg([r.joint(j) for r in ref]), "k--", label="reference (CMC)")
-        a.plot(x, np.rad2deg(_phase_bins(ph, R["q"][:, i])), label="pi_human")
+        a.plot(x, np.rad2deg(_phase_bins(ph, R["q"][:, i])), label="pi_human (clock phase)")
+        a.plot(x, np.rad2deg(own(R["q"][:, i])), ":", label="pi_human (own gait cycle)")
         a.set(title=f"{j} angle", xlabel="gait cycle %", ylabel="deg")
     ax[0, 0].legend(fontsize=7)
     for i, j in enumerate(MOMENTS):
         a = ax[1, i]
         a.plot(x, [r.moments[i] for r in ref], "k--", label="inverse dynamics")
-        a.plot(x, _phase_bins(ph, R["moment"][:, i]), label="pi_human (muscles)")
+        a.plot(x, _phase_bins(ph, R["moment"][:, i]), label="pi_human (muscles, clock phase)")
+        a.plot(x, own(R["moment"][:, i]), ":", label="pi_human (own gait cycle)")
         a.set(title=f"{j} moment", xlabel="gait cycle %", ylabel="N*m")
     ax[1, 0].legend(fontsize=7)
     ax[1, 6].axis("off")
@@ -428,7 +443,8 @@ def _plot_stage1(out: Path, env: Stage1Env, R: dict, bw: float) -> None:
         for c, comp in enumerate(("horizontal", "vertical")):
             a = ax[2, 2 * k + c]
             a.plot(x, [getattr(r, key)[c] / bw for r in ref], "k--", label="measured (force plate)")
-            a.plot(x, _phase_bins(ph, R[key][:, c]) / bw, label="pi_human")
+            a.plot(x, _phase_bins(ph, R[key][:, c]) / bw, label="pi_human (clock phase)")
+            a.plot(x, own(R[key][:, c]) / bw, ":", label="pi_human (own gait cycle)")
             a.set(title=f"{side} GRF {comp}", xlabel="gait cycle %", ylabel="BW")
     ax[2, 0].legend(fontsize=7)
     a = ax[2, 4]
