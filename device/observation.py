@@ -260,7 +260,8 @@ class StrideTracker:
     the last three strides (or `default_stride_s` before any).
     """
 
-    __slots__ = ("_armed", "_strides", "default_stride_s", "last_strike_s", "min_stride_s", "threshold_bw")
+    __slots__ = ("_armed", "_median", "_strides", "default_stride_s", "last_strike_s", "min_stride_s",
+                 "threshold_bw")
 
     def __init__(self, threshold_bw: float, default_stride_s: float, min_stride_s: float = 0.4) -> None:
         self.threshold_bw = threshold_bw
@@ -269,13 +270,12 @@ class StrideTracker:
         self.last_strike_s: Optional[float] = None
         self._armed = False
         self._strides: deque[float] = deque(maxlen=3)
+        self._median: Optional[float] = None  # of _strides, recomputed when a stride is added
 
     @property
     def stride_s(self) -> float:
-        s = self._strides
-        if not s:
-            return self.default_stride_s
-        return sorted(s)[len(s) // 2]
+        m = self._median
+        return self.default_stride_s if m is None else m
 
     @property
     def strides_seen(self) -> int:
@@ -296,7 +296,9 @@ class StrideTracker:
             if stride < self.min_stride_s:
                 return False
             if stride < 3.0 * self.stride_s + 1.0:  # a long pause (standing) is not a stride
-                self._strides.append(stride)
+                st = self._strides
+                st.append(stride)
+                self._median = sorted(st)[len(st) // 2]
         self.last_strike_s = t_s
         return True
 
