@@ -710,6 +710,10 @@ def _mujoco_lib() -> ctypes.CDLL:
 
 _LIB: ctypes.CDLL | None = None
 _ERROR: str | None = None
+#: compiler flags (part of the cache tag): -ffp-contract=off keeps every operation IEEE-rounded as written
+#: (no fused multiply-add), so the C stays bitwise the Python/numpy code it mirrors. (-O3 passed the bitwise
+#: tests too but gave no measurable end-to-end gain on the loaded VM, 22 Dec.)
+_CFLAGS: tuple[str, ...] = ("-O2", "-ffp-contract=off")
 
 
 def _load() -> ctypes.CDLL | None:
@@ -719,7 +723,7 @@ def _load() -> ctypes.CDLL | None:
     if os.environ.get("AFO_PLANT_KERNEL", "auto").lower() == "python":
         _ERROR = "disabled by AFO_PLANT_KERNEL=python"
         return None
-    tag = hashlib.sha256(_SOURCE.encode()).hexdigest()[:16]
+    tag = hashlib.sha256((_SOURCE + " ".join(_CFLAGS)).encode()).hexdigest()[:16]
     try:
         cache = efm._kernel_cache_dir()
         cache.mkdir(parents=True, exist_ok=True)
@@ -732,7 +736,7 @@ def _load() -> ctypes.CDLL | None:
                 src = Path(tmp) / "plant_kernel.c"
                 src.write_text(_SOURCE)
                 tmp_lib = Path(tmp) / lib_path.name
-                subprocess.run([*compiler, "-O2", "-ffp-contract=off", "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
+                subprocess.run([*compiler, *_CFLAGS, "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
                                check=True, capture_output=True, timeout=120)
                 os.replace(tmp_lib, lib_path)
         lib = ctypes.CDLL(str(lib_path))
