@@ -363,7 +363,7 @@ class TrackingDriver:
         expressions of `PeriodicCubicSpline.__call__` (bitwise `target`'s result; a test checks it)."""
         sp = self._spline
         ref = self.reference
-        if self._spline_c is None and self._spline_c is not False:
+        if self._spline_c is None:                      # first call: the compiled evaluator, or False
             self._spline_c = _SplineC(sp, ref._rate) if _SplineC.available() else False
         if self._spline_c:
             q, qd, qdd = self._spline_c(float(t))
