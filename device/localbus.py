@@ -23,8 +23,9 @@ socket file left by a killed process is removed when a joining node finds it ref
 Receiving: `drain(max_frames)` reads every connection once (one `recv` each, then `struct.iter_unpack`)
 and returns `RxFrame` tuples with the attributes the control loop reads (`arbitration_id`, `data`,
 `is_extended_id`, `is_error_frame`, `is_remote_frame`, `timestamp`, `dlc`); `recv(timeout)` (the
-python-can API) returns `can.Message` objects. Costs per frame on the shared VM: send ~2 us per peer,
-drained receive ~0.3 us (see `BENCHMARKS.md` `bus_load`).
+python-can API) returns `can.Message` objects. Measured on the shared 2-core VM at load ~3-4: a drain of
+~21 frames (10 000 frames/s from another process, read every 2 ms) ~42 us, i.e. ~2 us per frame;
+`send` ~7 us per frame to two peers; `send_many` packs a batch into one write per peer.
 """
 
 from __future__ import annotations
