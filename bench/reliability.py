@@ -4,7 +4,8 @@ Runs, one after the other (about 12 min on the shared 2-core VM):
   1. `afo-hil faultmatrix --out DIR/faultmatrix --repeats 5`   (every fault kind, 5 gait phases)
   2. `python -m bench.fuzz --n 1000000 --out DIR/fuzz`          (10^6 inputs)
   3. `python -m bench.sigkill --runs 24`                        (SIGKILL durability)
-  4. `python -m bench.bus_load --duration 60 --baseline 20`     (foreign-id flood)
+  4. `python -m bench.bus_load --duration 60 --baseline 20`     (foreign-id flood; MCU and flooder in their
+                                                                own processes; `--sched-fifo N` passes on)
   5. `python -m bench.reliability_figures`                      (DIR/figures/*.png)
 Each step's last JSON line is saved as DIR/<step>.json; the last line printed here is one JSON object
 with the headline of each step (the numbers RELIABILITY.md quotes). `--quick` runs a reduced form
@@ -38,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.reliability", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/reliability")
     ap.add_argument("--quick", action="store_true", help="reduced form (about 2 min)")
+    ap.add_argument("--sched-fifo", type=int, default=0,
+                    help="bus load under SCHED_FIFO (loop N, MCU N-1, flood N-2; the robust figures on a shared "
+                         "machine); 0: normal scheduling, the shipped config")
     a = ap.parse_args(argv)
     out = Path(a.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -50,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     steps["fuzz"] = _run("fuzz", py + ["bench.fuzz", "--n", "10000" if q else "1000000", "--out", str(out / "fuzz")], out)
     steps["sigkill"] = _run("sigkill", py + ["bench.sigkill", "--runs", "3" if q else "24"], out)
     steps["bus_load"] = _run("bus_load", py + ["bench.bus_load", "--duration", "10" if q else "60",
-                                               "--baseline", "5" if q else "20"], out)
+                                               "--baseline", "5" if q else "20", "--sched-fifo", str(a.sched_fifo)],
+                             out)
     steps["figures"] = _run("figures", py + ["bench.reliability_figures", "--matrix",
                                              str(out / "faultmatrix" / "fault_matrix.json"), "--sigkill",
                                              str(out / "sigkill.json"), "--out", str(out / "figures")], out)
@@ -70,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         "fuzz": {k: fz.get(k) for k in ("inputs", "unhandled", "crashes")},
         "sigkill": {k: sk.get(k) for k in ("runs", "all_open_with_mcap", "all_gap_free", "lost_frames_median",
                                            "lost_frames_max", "lost_chunks_max", "runs_losing_at_most_last_chunk")},
-        "bus_load": {"ok": bl.get("ok"), "flood_hz": flood.get("flood_hz_achieved"),
+        "bus_load": {"ok": bl.get("ok"), "sched_fifo": a.sched_fifo, "flood_hz": flood.get("flood_hz_achieved"),
                      "own_frames_lost": flood.get("own_frames_lost"), "control_rate_hz": flood.get("control_rate_hz")},
         "wall_s": {k: v["wall_s"] for k, v in steps.items()},
         "returncodes": {k: v["returncode"] for k, v in steps.items()},
