@@ -196,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
     ok = [r for r in rows if "error" not in r]
     lost = [r["lost_frames"] for r in ok if r["lost_frames"] is not None]
+    chunks_lost = [r["lost_chunks"] for r in ok if r["lost_chunks"] is not None]
     res = {
         "bench": "sigkill", "runs": a.runs, "completed": len(ok), "errors": len(rows) - len(ok),
         "killed_by_sigkill": sum(r["returncode"] == -signal.SIGKILL for r in ok),
@@ -205,8 +206,9 @@ def main(argv: list[str] | None = None) -> int:
         "lost_frames_total": sum(lost), "lost_frames_median": statistics.median(lost) if lost else None,
         "lost_frames_max": max(lost) if lost else None,
         "lost_ms_max": max((r["lost_s"] or 0) * 1e3 for r in ok) if ok else None,
-        "lost_chunks_median": statistics.median(r["lost_chunks"] for r in ok) if ok else None,
-        "lost_chunks_max": max(r["lost_chunks"] for r in ok) if ok else None,
+        # (a run killed before its first chunk has no lost-chunk figure: it is not counted as open above)
+        "lost_chunks_median": statistics.median(chunks_lost) if chunks_lost else None,
+        "lost_chunks_max": max(chunks_lost) if chunks_lost else None,
         "runs_losing_at_most_last_chunk": sum(r["at_most_last_chunk_lost"] for r in ok),
         "all_torn_tails_lt_one_chunk": all(r["torn_tail_lt_one_chunk"] for r in ok),
         "mcu": a.mcu,
