@@ -59,7 +59,7 @@ def test_warm_start_clones_the_rule_and_loads_as_init_from(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("severity", [75.0, 87.5, 93.75])   # kinematic path points: 2.69 / 2.81 / 2.81 deg
+@pytest.mark.parametrize("severity", [75.0, 87.5, 93.75])   # kinematic path points: 2.69 / 2.81 / 2.91 deg
 def test_shipped_hil_policy_meets_the_issue_7_goal(tmp_path, severity):
     """afo-train eval on the shipped artifact: ankle RMSE <= 3 deg and <= half of unassisted, 10 s, no fall."""
     from training.cli import main
