@@ -40,10 +40,12 @@ CHUNK_SIZE = 64 * 1024
 ENCODER_ID = 0x101
 
 
-def _config(run_dir: Path, bus: dict | None = None) -> Path:
+def _config(run_dir: Path, bus: dict | None = None, fifo: int = 0) -> Path:
     doc = yaml.safe_load((ROOT / "device" / "default_config.yaml").read_text())
     if bus is not None:
         doc["bus"] = bus
+    if fifo > 0:  # the killed controller's loop under SCHED_FIFO (its log writer one below)
+        doc["realtime"]["sched_fifo_priority"] = fifo
     pol = Path(doc["policy"]["path"])                   # the shipped policy (and its pinned sha256)
     doc["policy"]["path"] = str(pol if pol.is_absolute() else (ROOT / "device" / pol).resolve())
     doc["logging"]["dir"] = str(run_dir)
@@ -108,7 +110,8 @@ def analyse(path: Path, t_kill_ns: int, mcu_sent: int | None = None) -> dict:
     }
 
 
-def one_run(i: int, rng: random.Random, base: Path, min_s: float, max_s: float, mcu_mode: str = "remote") -> dict:
+def one_run(i: int, rng: random.Random, base: Path, min_s: float, max_s: float, mcu_mode: str = "remote",
+            fifo: int = 0) -> dict:
     run_dir = base / f"run{i:02d}"
     run_dir.mkdir(parents=True)
     server = mcu = mcu_bus = None
@@ -121,10 +124,10 @@ def one_run(i: int, rng: random.Random, base: Path, min_s: float, max_s: float, 
         server = RemoteCanServer(channel=f"sigkill{i}").start()
         mcu_bus = can.Bus(interface="remote", channel=server.url)
         mcu = ScriptedMcu(mcu_bus, rate_hz=500.0)
-        cfg = _config(run_dir, {"interface": "remote", "channel": server.url, "bitrate": None, "kwargs": {}})
+        cfg = _config(run_dir, {"interface": "remote", "channel": server.url, "bitrate": None, "kwargs": {}}, fifo)
         extra = []
     else:
-        cfg = _config(run_dir)
+        cfg = _config(run_dir, fifo=fifo)
         extra = ["--scripted-mcu"]
     try:
         return _run_and_kill(i, rng, run_dir, cfg, extra, mcu, min_s, max_s)
@@ -171,6 +174,8 @@ def _run_and_kill(i, rng, run_dir, cfg, extra, mcu, min_s, max_s) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.sigkill", description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=24)
+    ap.add_argument("--sched-fifo", type=int, default=0,
+                    help="realtime.sched_fifo_priority of the killed controller (0: the shipped config)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--min-s", type=float, default=0.5, help="earliest kill after the log appears (s)")
     ap.add_argument("--max-s", type=float, default=4.0, help="latest kill after the log appears (s)")
@@ -184,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         base = Path(a.keep) if a.keep else Path(td)
         rows = []
         for i in range(a.runs):
-            row = one_run(i, rng, base, a.min_s, a.max_s, a.mcu)
+            row = one_run(i, rng, base, a.min_s, a.max_s, a.mcu, a.sched_fifo)
             rows.append(row)
             if "error" in row:
                 print(f"sigkill: run {i}: {row['error']}", file=sys.stderr, flush=True)
