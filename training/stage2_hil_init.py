@@ -20,8 +20,11 @@ within 5k steps. The saved SB3 zip is an `init_from` for `afo-train stage2` (sam
 (deg, phase 0) of no assist, the rule and the cloned actor.
 
 On the kinematic-path-point plant (`env.path_points: kinematic`) the 87.5 % warm start's actor is itself
-the shipped HIL policy at all three severities: SAC fine-tuning from it (stage2_hil_warm.yaml) only made it
-worse (BENCHMARKS.md `## training`).
+the shipped HIL policy at 75 and 87.5 %: one-step-TD SAC fine-tuning from it (stage2_hil_warm.yaml) switched
+the assist off. The 93.75 % policy is SAC-trained from the warm start of `stage2_hil_init_n16.yaml` with
+`stage2_hil_n16.yaml` (16-step returns, privileged critics, pinned exploration noise; BENCHMARKS.md
+`## training`). With `sac.fixed_log_std` in the config the clone leaves the log-std alone and the critic
+warm-up explores with the pinned noise.
 """
 
 from __future__ import annotations
