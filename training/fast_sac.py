@@ -10,16 +10,27 @@ replay sample converted per step). `FastSAC.train` does the same computation wit
   arrays gathered and converted to torch once;
 - the squashed-Gaussian sample and log-probability written out (the formulas of
   `torch.distributions.Normal` and SB3's `SquashedDiagGaussianDistribution`, the same torch RNG draws);
-- the networks called layer by layer (`F.linear`, `torch.relu`) instead of through nn.Module wrappers;
+- for Linear/ReLU nets (Table II's) the forward and backward passes written out in numpy float32
+  (`_train_numpy`: torch's per-op overhead, ~7 us an op on the 2-core VM, was most of the cost; torch's
+  own tanh is kept, since near |a| = 1 an ulp moves log(1 - a^2)); other nets layer by layer in torch
+  autograd (`_train_torch`, `F.linear` / `torch.relu` instead of nn.Module calls);
 - the entropy coefficient's gradient set analytically (d/d log alpha of SB3's loss = -mean(log pi +
-  target entropy)) instead of a third backward pass, and the actor's gradient by `torch.autograd.grad`
-  w.r.t. the actor's parameters only (SB3 also fills the critics' .grad, which its next zero_grad drops);
-- the Adam steps fused (`fused=True`, one kernel per optimiser; `foreach` where fused is unavailable);
+  target entropy)) instead of a third backward pass; the actor's gradient w.r.t. the actor's parameters
+  only (SB3 also fills the critics' .grad, which its next zero_grad drops);
+- the Adam steps as one fused kernel per optimiser (`torch._fused_adam_` called directly, as `Adam.step`
+  calls it, without the wrapper's per-call Python);
 - the polyak update as two `torch._foreach_*` calls (bitwise the same as SB3's `polyak_update`);
-- no per-step `.item()` or logger calls: the logged means are computed once at the end.
+- no per-step `.item()` or logger calls: the logged means are computed once at the end;
+- the stochastic action of each env step (`_sample_action`) computed the same way instead of through
+  `policy.predict` (the same torch noise draw; action noise added as SB3 adds it);
+- numpy's BLAS held to one thread (`threadpoolctl`; OpenBLAS threads cost ~10x on small matmuls).
+
+Also here: `AsymmetricSACPolicy` (the actor reads the first 8 observations, the critics all of them:
+`env.privileged_critic`), `actor_only` (its actor as an ordinary 8-observation SB3 zip for `afo-export`)
+and `fix_log_std` (`sac.fixed_log_std`).
 
 Twin critics, the min over them, the target-entropy rule of alpha, gamma, tau, the target update
-interval and the learning-rate schedule are SB3's. `tests/test_training_hil_stage2.py` checks that one
+interval and the learning-rate schedule are SB3's. `tests/test_training_fast_sac.py` checks that one
 `FastSAC.train` call gives the same losses and parameters as SB3's `SAC.train` from the same state and
 seed (within 1e-6). Selected in the training YAML by `sac.fast: true` (`training.train.build_sac`);
 checkpoints are ordinary SB3 SAC zips (`SAC.load` and `afo-export` read them).
