@@ -149,6 +149,31 @@ def _child_result(proc: subprocess.Popen, timeout_s: float) -> dict:
     return json.loads(lines[-1])
 
 
+def _controller_result(ctl, cfg, summary, wall: float, logged: int, flood_sent: int, mcu_stopped_ns: int,
+                       fifo: int, notes: list) -> dict:
+    """The controller's side of a phase's result (the same keys whichever way the MCU and flood ran)."""
+    return {
+        "foreign_rejected": ctl.foreign_frames,
+        "foreign_unaccounted": flood_sent - ctl.foreign_frames,
+        "e2e_errors": summary.e2e_errors,
+        "frames_received": summary.frames_received, "frames_logged_mcap": logged,
+        "foreign_logged": ctl.foreign_frames - ctl.foreign_unlogged, "foreign_unlogged": ctl.foreign_unlogged,
+        "log_dropped": summary.frames_received - ctl.foreign_unlogged - summary.frames_logged,
+        "control_cycles": len(ctl.stats.compute_us),
+        "control_rate_hz": len(ctl.stats.compute_us) / wall,
+        "control_rate_target_hz": cfg.rate_hz,
+        "timing": summary.timing.as_dict() if summary.timing else {},
+        "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
+        "faults_while_mcu_ran": sum(1 for t in ctl.safety.transitions
+                                    if t.to_state.name == "FAULT" and t.t_ns < mcu_stopped_ns),
+        "sched_fifo": fifo, "realtime_notes": summary.realtime_notes + notes,
+        "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (config)",
+        "transitions_t0": "the controller's first period",
+        "transitions": [(round((t.t_ns - ctl._pacer.start_ns) * 1e-9, 3), t.to_state.name, t.reason)
+                        for t in ctl.safety.transitions][:12],
+    }
+
+
 def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
                     switch_interval_us: float | None = None) -> dict:
     """One phase with the MCU emulator and the flooder in their own processes on the `afo-local` bus."""
@@ -205,7 +230,6 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     summary = ctl.finish(close_logger=False)
     log_stats = logger.close(timeout=300)  # a loaded machine can leave the writer far behind: let it finish
     ctl.bus.shutdown()
-    tm = summary.timing.as_dict() if summary.timing else {}
     try:
         logged, log_error = count_mcap(log_path).get("/can/rx", 0), None
     except Exception as exc:  # noqa: BLE001 - reported in the result, not a crash of the bench
@@ -228,23 +252,7 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
         "mcu_achieved_hz": mcu["achieved_hz"], "mcu_missed": mcu["missed"],
         "own_frames_received": own_received,
         "own_frames_lost": mcu["frames_sent"] - own_received - queued_at_stop,
-        "foreign_rejected": ctl.foreign_frames,
-        "foreign_unaccounted": flood_sent - ctl.foreign_frames,
-        "e2e_errors": summary.e2e_errors,
-        "frames_received": summary.frames_received, "frames_logged_mcap": logged,
-        "foreign_logged": ctl.foreign_frames - ctl.foreign_unlogged, "foreign_unlogged": ctl.foreign_unlogged,
-        "log_dropped": summary.frames_received - ctl.foreign_unlogged - summary.frames_logged,
-        "control_cycles": len(ctl.stats.compute_us),
-        "control_rate_hz": len(ctl.stats.compute_us) / wall,
-        "control_rate_target_hz": cfg.rate_hz,
-        "timing": tm,
-        "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
-        "faults_while_mcu_ran": sum(1 for t in ctl.safety.transitions
-                                    if t.to_state.name == "FAULT" and t.t_ns < mcu_stopped_ns),
-        "sched_fifo": fifo, "realtime_notes": summary.realtime_notes,
-        "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (config)",
-        "transitions": [(round((t.t_ns - ctl.safety.transitions[0].t_ns) * 1e-9, 3), t.to_state.name, t.reason)
-                        for t in ctl.safety.transitions][:12],
+        **_controller_result(ctl, cfg, summary, wall, logged, flood_sent, mcu_stopped_ns, fifo, []),
     }
 
 
@@ -323,10 +331,9 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     ctl.bus.shutdown()
     sim_bus.shutdown()
     flood_bus.shutdown()
-    tm = summary.timing.as_dict() if summary.timing else {}
     logged = count_mcap(log_path).get("/can/rx", 0)
     own_received = summary.frames_received - ctl.foreign_frames
-    res = {
+    return {
         "phase": name, "mode": "in-process (virtual bus)", "duration_s": duration_s, "wall_s": wall,
         "flood_hz_target": flood_hz,
         "flood_sent": flood.sent if flood else 0,
@@ -336,26 +343,9 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
         "mcu_achieved_hz": rt.stats.achieved_rate_hz, "mcu_missed": rt.stats.missed,
         "own_frames_received": own_received,
         "own_frames_lost": mcu.stats.frames_sent - own_received,
-        "foreign_rejected": ctl.foreign_frames,
-        "foreign_unaccounted": (flood.sent if flood else 0) - ctl.foreign_frames,
-        "e2e_errors": summary.e2e_errors,
-        "frames_received": summary.frames_received, "frames_logged_mcap": logged,
-        "foreign_logged": ctl.foreign_frames - ctl.foreign_unlogged, "foreign_unlogged": ctl.foreign_unlogged,
-        "log_dropped": summary.frames_received - ctl.foreign_unlogged - summary.frames_logged,
-        "control_cycles": len(ctl.stats.compute_us),
-        "control_rate_hz": len(ctl.stats.compute_us) / wall,
-        "control_rate_target_hz": cfg.rate_hz,
-        "timing": tm,
-        "final_state": summary.final_state, "final_reason": summary.final_reason, "faults": summary.faults,
-        "faults_while_mcu_ran": sum(1 for t in ctl.safety.transitions
-                                    if t.to_state.name == "FAULT" and t.t_ns < mcu_stopped_ns),
-        "sched_fifo": fifo, "realtime_notes": summary.realtime_notes + notes,
-        "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (config)",
-        "transitions_t0": "the controller's first period",
-        "transitions": [(round((t.t_ns - ctl._pacer.start_ns) * 1e-9, 3), t.to_state.name, t.reason)
-                        for t in ctl.safety.transitions][:12],
+        **_controller_result(ctl, cfg, summary, wall, logged, flood.sent if flood else 0, mcu_stopped_ns,
+                             fifo, notes),
     }
-    return res
 
 
 def main(argv: list[str] | None = None) -> int:

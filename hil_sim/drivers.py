@@ -35,6 +35,20 @@ PELVIS_DOFS = ("pelvis_tx", "pelvis_ty", "pelvis_tilt")
 LEG_DOFS = ("hip_flexion_r", "knee_angle_r", "ankle_angle_r", "hip_flexion_l", "knee_angle_l", "ankle_angle_l")
 
 
+def add_ground_motion(driver, t: float, q: np.ndarray, qd: np.ndarray,
+                      qdd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shift a reference pose in model coordinates (in place): pelvis forward by the driver's
+    `ground_speed` (m/s) * t, pelvis up by its `ground_offset` (m, or a function of t)."""
+    names = driver.coords.names
+    if "pelvis_tx" in names:
+        q[names.index("pelvis_tx")] += driver.ground_speed * t
+        qd[names.index("pelvis_tx")] += driver.ground_speed
+    if "pelvis_ty" in names:
+        off = driver.ground_offset
+        q[names.index("pelvis_ty")] += off(t) if callable(off) else off
+    return q, qd, qdd
+
+
 class HumanDriver(Protocol):
     """What `hil_sim.physics_plant.MujocoPlant` and the training envs call."""
 
@@ -371,14 +385,7 @@ class TrackingDriver:
             q, qd, qdd = self._spline_numpy(float(t))
         idx = self.coords.ref_index
         q, qd, qdd = q[idx], qd[idx], qdd[idx]
-        names = self.coords.names
-        if "pelvis_tx" in names:
-            q[names.index("pelvis_tx")] += self.ground_speed * t
-            qd[names.index("pelvis_tx")] += self.ground_speed
-        if "pelvis_ty" in names:
-            off = self.ground_offset
-            q[names.index("pelvis_ty")] += off(t) if callable(off) else off
-        return q, qd, qdd
+        return add_ground_motion(self, t, q, qd, qdd)
 
     def _spline_numpy(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sp = self._spline
@@ -403,14 +410,7 @@ class TrackingDriver:
         q = ref.q(t)[self.coords.ref_index]
         qd = ref.qd(t)[self.coords.ref_index]
         qdd = ref.qdd(t)[self.coords.ref_index]
-        names = self.coords.names
-        if "pelvis_tx" in names:
-            q[names.index("pelvis_tx")] += self.ground_speed * t
-            qd[names.index("pelvis_tx")] += self.ground_speed
-        if "pelvis_ty" in names:
-            off = self.ground_offset
-            q[names.index("pelvis_ty")] += off(t) if callable(off) else off
-        return q, qd, qdd
+        return add_ground_motion(self, t, q, qd, qdd)
 
     def _muscle_gain_bias(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         if self.gains.solver == "c":
