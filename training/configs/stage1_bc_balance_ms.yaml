@@ -2,13 +2,13 @@
 # tuner: python -m training.bc tune-teacher --state runs/teacher_tune_ms/state.json --popsize 10
 # --starts phase0,100,105 (sep-CMA-ES, cost = mean over 3 starts of 5 per s not walked + clock-time joint RMSE
 # + 10 per m/s below the reference speed); best of generation 10 of 19 (cost
-# 25.82, defaults 43.80). Shorter BC schedule (time budget): 30 000 pairs +
-# 6 DAgger rounds of 10 000.
+# 25.82, defaults 43.80). BC schedule: 30 000 pairs +
+# 16 DAgger rounds of 10 000 (the stage1_bc_balance.yaml schedule; 6 rounds gave a student that walks 2.4-4.2 s).
 stage: stage1
 total_steps: 1000
 checkpoint_every: 1000
 seed: 0
-run_dir: runs/stage1_bc_balance_ms
+run_dir: runs/stage1_bc_balance_ms16
 anneal_residual_steps: 0
 bc:
   teacher: balance           # BalanceDriver instead of driver (b) TrackingDriver
@@ -39,7 +39,7 @@ bc:
   epochs: 30
   batch_size: 512
   learning_rate: 1.0e-3
-  dagger_rounds: 6
+  dagger_rounds: 16
   dagger_steps: 10000
   dagger_beta: 0.2           # per DAgger episode: teacher drives with this probability, else the student
   select_best: true          # keep the round whose student walks longest from phase 0 (the eval's start)
