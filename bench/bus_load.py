@@ -149,6 +149,21 @@ def _child_result(proc: subprocess.Popen, timeout_s: float) -> dict:
     return json.loads(lines[-1])
 
 
+def _device_config(transport, out: Path, fifo: int, switch_interval_us: float | None):
+    """The shipped device config on `transport`, with the shipped policy (as the config pins it); `fifo` > 0:
+    the controller thread under SCHED_FIFO at that priority; optionally another GIL switch interval (us)."""
+    from hil_sim.demo import _peek_device_config, load_device_config, resolve_policy
+    from hil_sim.transport import device_bus_dict
+
+    policy, _ = resolve_policy(None, _peek_device_config())
+    cfg = load_device_config(device_bus_dict(transport, None), policy, out)
+    if fifo > 0:
+        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, sched_fifo_priority=fifo))
+    if switch_interval_us is not None:
+        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, switch_interval_us=switch_interval_us))
+    return cfg
+
+
 def _controller_result(ctl, cfg, summary, wall: float, logged: int, flood_sent: int, mcu_stopped_ns: int,
                        fifo: int, notes: list) -> dict:
     """The controller's side of a phase's result (the same keys whichever way the MCU and flood ran)."""
@@ -179,17 +194,12 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     """One phase with the MCU emulator and the flooder in their own processes on the `afo-local` bus."""
     from device.logging import open_run_logger
     from device.loop import build_controller
-    from hil_sim.demo import _peek_device_config, count_mcap, load_device_config, resolve_policy
-    from hil_sim.transport import TransportConfig, device_bus_dict
+    from hil_sim.demo import count_mcap
+    from hil_sim.transport import TransportConfig
 
     channel = f"busload-{uuid.uuid4().hex[:8]}"
     transport = TransportConfig(kind="local", channel=channel)
-    policy, _ = resolve_policy(None, _peek_device_config())     # the shipped policy, as the config pins it
-    cfg = load_device_config(device_bus_dict(transport, None), policy, out)
-    if fifo > 0:  # the controller thread under SCHED_FIFO (its config's realtime measure)
-        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, sched_fifo_priority=fifo))
-    if switch_interval_us is not None:
-        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, switch_interval_us=switch_interval_us))
+    cfg = _device_config(transport, out, fifo, switch_interval_us)
     log_path = out / f"{name}.mcap"
     logger = open_run_logger(log_path)
     ctl = build_controller(cfg, logger=logger)   # listens on the local bus before the others join
@@ -262,18 +272,15 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     from device.loop import build_controller
     from device.protocol import load_contract
     from hil_sim.demo import (
-        _peek_device_config,
         count_mcap,
-        load_device_config,
         load_hil_config,
         make_plant,
-        resolve_policy,
     )
     from hil_sim.faults import FaultInjector, ForeignTraffic
     from hil_sim.mcu import McuEmulator
     from hil_sim.pacing import RealtimeMcu
     from hil_sim.sensor_models import SensorSuite
-    from hil_sim.transport import device_bus_dict, open_bus
+    from hil_sim.transport import open_bus
 
     hil = load_hil_config()
     codec = load_contract()
@@ -282,12 +289,7 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     flood_bus = open_bus(transport, None)
     plant, _ = make_plant("playback", hil, 87.5, hil.seed)
     mcu = McuEmulator(sim_bus, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, FaultInjector([]), contract=codec)
-    policy, _ = resolve_policy(None, _peek_device_config())     # the shipped policy, as the config pins it
-    cfg = load_device_config(device_bus_dict(transport, None), policy, out)
-    if fifo > 0:  # the controller thread under SCHED_FIFO (its config's realtime measure)
-        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, sched_fifo_priority=fifo))
-    if switch_interval_us is not None:
-        cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, switch_interval_us=switch_interval_us))
+    cfg = _device_config(transport, out, fifo, switch_interval_us)
     log_path = out / f"{name}.mcap"
     logger = open_run_logger(log_path)
     ctl = build_controller(cfg, logger=logger)

@@ -482,15 +482,8 @@ class TrackingDriver:
         else:
             solve = bounded_least_squares
         sol = solve(np.vstack(rows), np.concatenate(rhs), lower, upper, x0=x0, iterations=g.iterations)
-        a_des, r = sol[:n], sol[n:]
-        self._last_a = a_des
         self.last_unmatched = (acc_des - acc0 - cols @ sol)
-        res = np.zeros(model.nv)
-        res[c.dadr[pel]] = r
-        data.qfrc_applied[:] += res - self._residual_applied
-        self._residual_applied = res
-        self.last_residual = r.copy()
-        return excitation_for_activation(data.act[self.muscle_ids], a_des, self._dyn, self.control_dt)
+        return self._finish(model, data, sol)
 
 
     def _act_c(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
@@ -563,7 +556,7 @@ class TrackingDriver:
         return self._finish(model, data, sol)
 
     def _finish(self, model: mujoco.MjModel, data: mujoco.MjData, sol: np.ndarray) -> np.ndarray:
-        """Apply a solution [a (18), r (3)] of the "c" path: residual into qfrc_applied, excitations."""
+        """Apply a solution [a (18), r (3)]: pelvis residual (N, N*m) into qfrc_applied, muscle excitations out."""
         c = self.coords
         n = len(self.muscle_ids)
         pel = self._pelvis

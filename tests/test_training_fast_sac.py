@@ -28,8 +28,13 @@ class _Box8(gym.Env):
 def _model(cls, ent_coef, net_arch=(16, 16), n=3000):
     m = cls("MlpPolicy", _Box8(), batch_size=256, buffer_size=50_000, learning_rate=7.3e-4, tau=0.01,
             policy_kwargs={"net_arch": list(net_arch)}, device="cpu", seed=0, ent_coef=ent_coef)
+    return _filled(m, n, seed=1)
+
+
+def _filled(m, n, seed):
+    """`m` with a silent logger and `n` random transitions (8 obs, 1 action, 5 % dones) in its buffer."""
     m.set_logger(configure(None, []))
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
     rb = m.replay_buffer
     rb.observations[:n] = rng.normal(size=(n, 1, 8))
     rb.next_observations[:n] = rng.normal(size=(n, 1, 8))
@@ -180,17 +185,7 @@ def test_fast_update_equals_sb3_with_n_step_returns():
     def model(cls):
         m = cls("MlpPolicy", _Box8(), batch_size=128, buffer_size=5000, n_steps=4, policy_kwargs={"net_arch": [16, 16]},
                 device="cpu", seed=0, ent_coef=0.005)
-        m.set_logger(configure(None, []))
-        rng = np.random.default_rng(4)
-        rb, n = m.replay_buffer, 2000
-        rb.observations[:n] = rng.normal(size=(n, 1, 8))
-        rb.next_observations[:n] = rng.normal(size=(n, 1, 8))
-        rb.actions[:n] = rng.uniform(-1, 1, (n, 1, 1))
-        rb.rewards[:n] = rng.normal(size=(n, 1))
-        rb.dones[:n] = rng.uniform(size=(n, 1)) < 0.05
-        rb.pos = n
-        m._current_progress_remaining = 1.0
-        return m
+        return _filled(m, 2000, seed=4)
 
     ref, fast = model(SAC), model(FastSAC)
     fast.policy.load_state_dict(ref.policy.state_dict())
