@@ -149,6 +149,19 @@ def _child_result(proc: subprocess.Popen, timeout_s: float) -> dict:
     return json.loads(lines[-1])
 
 
+def _drain_and_stop(ctl, thread: threading.Thread, drain_s: float) -> None:
+    """Let the controller take in what is still queued (until no new frame for `drain_s`, at most 30 s),
+    then stop its loop and join its thread (30 s)."""
+    last, quiet_since, t_stop = -1, time.perf_counter(), time.perf_counter()
+    while time.perf_counter() - quiet_since < drain_s and time.perf_counter() - t_stop < 30:
+        n = ctl.frames_received
+        if n != last:
+            last, quiet_since = n, time.perf_counter()
+        time.sleep(0.02)
+    ctl.request_stop()
+    thread.join(30)
+
+
 def _device_config(transport, out: Path, fifo: int, switch_interval_us: float | None):
     """The shipped device config on `transport`, with the shipped policy (as the config pins it); `fifo` > 0:
     the controller thread under SCHED_FIFO at that priority; optionally another GIL switch interval (us)."""
@@ -224,14 +237,7 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     mcu = _child_result(mcu_proc, duration_s + 60)
     flood = _child_result(flood_proc, 60) if flood_proc is not None else None
     mcu_stopped_ns = mcu["stopped_monotonic_ns"]  # faults after this are the end of the phase (no MCU), not load
-    last, quiet_since, t_stop = -1, time.perf_counter(), time.perf_counter()
-    while time.perf_counter() - quiet_since < drain_s and time.perf_counter() - t_stop < 30:
-        n = ctl.frames_received
-        if n != last:
-            last, quiet_since = n, time.perf_counter()
-        time.sleep(0.02)
-    ctl.request_stop()
-    th.join(30)
+    _drain_and_stop(ctl, th, drain_s)
     stuck = th.is_alive()
     wall = time.perf_counter() - t0
     load_after = _load()
@@ -320,14 +326,7 @@ def phase(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Pa
     rt.stop()
     mcu_stopped_ns = time.monotonic_ns()  # faults after this are the end of the phase (no MCU), not load
     # the MCU and the flood are quiet: let the controller take in what is still queued, then stop it
-    last, quiet_since, t_stop = -1, time.perf_counter(), time.perf_counter()
-    while time.perf_counter() - quiet_since < drain_s and time.perf_counter() - t_stop < 30:
-        n = ctl.frames_received
-        if n != last:
-            last, quiet_since = n, time.perf_counter()
-        time.sleep(0.02)
-    ctl.request_stop()
-    th.join(30)
+    _drain_and_stop(ctl, th, drain_s)
     wall = time.perf_counter() - t0
     summary = ctl.finish()
     ctl.bus.shutdown()
