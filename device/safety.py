@@ -235,16 +235,12 @@ class SafetySupervisor:
             return "e-stop requested"
         if inp.mcu_state == McuState.FAULT:
             return "e-stop: MCU reports fault state"
-        # (each window is touched only when it has events or gets one: `add(now, 0)` on an empty
-        # window is 0, so skipping the call changes nothing)
-        w = self._e2e
-        if (inp.e2e_errors or w._total) and w.add(now, inp.e2e_errors) > w.budget:
-            return f"E2E errors: more than {w.budget} CRC/counter errors in {self.cfg.e2e_error_window_s:g} s"
-        w = self._bus
-        if (inp.bus_errors or w._total) and w.add(now, inp.bus_errors) > w.budget:
-            return f"bus errors: more than {w.budget} in {self.cfg.bus_error_window_s:g} s"
-        w = self._overruns
-        if (inp.overrun or w._total) and w.add(now, 1 if inp.overrun else 0) > w.budget:
+        # (`WindowCounter.add` returns at once for no new event on an empty window)
+        if self._e2e.add(now, inp.e2e_errors) > self._e2e.budget:
+            return f"E2E errors: more than {self._e2e.budget} CRC/counter errors in {self.cfg.e2e_error_window_s:g} s"
+        if self._bus.add(now, inp.bus_errors) > self._bus.budget:
+            return f"bus errors: more than {self._bus.budget} in {self.cfg.bus_error_window_s:g} s"
+        if self._overruns.add(now, 1 if inp.overrun else 0) > self._overruns.budget:
             return f"overrun burst: {self.cfg.overrun_burst} overruns within {self.cfg.overrun_window_s:g} s"
         if inp.non_finite is not None:
             return f"non-finite value: {inp.non_finite}"
