@@ -277,3 +277,152 @@ def accelerate_balance_driver(driver, model):
     driver._tta = torques_to_activations
     driver._muscle_map = mm
     return driver
+
+
+def loop_eligible(driver) -> str | None:
+    """None when `driver` can run as the compiled BalanceDriver of the step loop (`BalanceLoop`), else why not."""
+    from hil_sim.balance_driver import BalanceDriver
+
+    if type(driver) is not BalanceDriver:
+        return f"{type(driver).__name__} is not a BalanceDriver (subclasses keep their own act)"
+    if driver.actuation != "muscle":
+        return f"actuation {driver.actuation!r} (only 'muscle' is compiled)"
+    if driver.gains.stance_mode != "joint":
+        return f"stance_mode {driver.gains.stance_mode!r} (only 'joint' is compiled)"
+    if driver.gains.torso_mode not in ("stance_hip", "additive"):
+        return f"torso_mode {driver.gains.torso_mode!r}"
+    if tuple(int(h) for h in driver._hip) != (0, 3) or len(driver._legs) != 6 or len(driver._pel) != 3:
+        return "unexpected leg / pelvis coordinate layout"
+    if not available():
+        return f"compiled muscle code unavailable ({plant_kernel.unavailable_reason() or 'AFO_MUSCLE_SOLVER=python'})"
+    return None
+
+
+def compile_balance_driver(driver, model):
+    """Opt-in: run a `BalanceDriver`'s whole control law in C inside `MujocoPlant`'s step loop (one C call
+    per `plant.step(n)`, no Python per control period; `hil_sim.plant_kernel.StepLoop` driver 3). The
+    driver is first accelerated (`accelerate_balance_driver`): where the step loop cannot run it (Python
+    step loop, `AFO_PLANT_LOOP=python`) it keeps that accelerated Python path, and the compiled loop is
+    bitwise that path (`tests/test_drivers_balance_compiled.py`). Sets `driver.step_loop = "c"`; the
+    driver's diagnostics (`t_ref`, `stance`, `last_*`, the phase machine) are written back after every
+    `plant.step`. Raises ValueError for a driver the C code does not cover (`loop_eligible`)."""
+    why = loop_eligible(driver)
+    if why is not None:
+        raise ValueError(f"compile_balance_driver: {why}")
+    accelerate_balance_driver(driver, model)
+    driver.step_loop = "c"
+    return driver
+
+
+class BalanceLoop:
+    """The C `balance_args` of one compiled `BalanceDriver` bound to a plant's (model, data): tables,
+    gains, buffers (all kept alive here) and the driver state copied in (`load`) and out (`store`)
+    around each run of the step loop. `act(t)`: one control call from Python (what the loop does)."""
+
+    def __init__(self, driver, model, data, ctrl0: int = 0) -> None:
+        why = loop_eligible(driver)
+        if why is not None:
+            raise ValueError(f"BalanceLoop: {why}")
+        self.driver, self.model, self.data, self.ctrl0 = driver, model, data, int(ctrl0)
+        self._build()
+
+    def _build(self) -> None:
+
+        drv, m, d = self.driver, self.model, self.data
+        g = self._gains = drv.gains
+        mm = getattr(drv, "_muscle_map", None) or BalanceMuscleMap(drv, m)
+        c = drv.coords
+        i32 = lambda x: np.ascontiguousarray(x, dtype=np.int32)  # noqa: E731
+        nm, nv, n_ind = len(drv.muscle_ids), int(m.nv), len(c.names)
+        rows, cols = 2 * 6 + nm, nm + 6
+        k = self._keep = {
+            "qadr": i32(c.qadr), "dadr": i32(c.dadr), "mus": i32(drv.muscle_ids), "legs": i32(drv._legs),
+            "pel": i32(drv._pel), "leg_dofs": i32(drv._leg_dofs), "pel_dofs": i32(drv._pel_dofs),
+            "foot_body": i32(np.concatenate(drv._feet)), "cda": mm._cda, "ccol": mm._ccol, "cqb": mm._cqb,
+            "q_tab": _f64(drv._q_tab), "qd_tab": _f64(drv._qd_tab), "mom": _f64(drv._mom), "dref": _f64(drv._dref),
+            "vref": _f64(drv._vref), "phase": _f64(list(drv.phase_machine.t_strike) + list(drv.phase_machine.step_s)),
+            "kp": _f64([g.kp_hip, g.kp_knee, g.kp_ankle] * 2), "kd": _f64([g.kd_hip, g.kd_knee, g.kd_ankle] * 2),
+            "kp_res": _f64(g.kp_residual), "kd_res": _f64(g.kd_residual), "lr": mm._lr, "acc0m": mm._acc0,
+            "prm": mm._prm, "cx0": mm._cx0, "coef": mm._coef, "dyn": mm._dyn,
+        }
+        b = self._buf = {name: np.zeros(size) for name, size in (
+            ("last_torque", 6), ("last_reserve", 6), ("last_residual", 3), ("last_activation", nm),
+            ("last_unmet", 6), ("applied", nv), ("applied_new", nv), ("qref", n_ind), ("qdref", n_ind), ("tau", 6),
+            ("ln", nm), ("vel", nm), ("actv", nm), ("lo", nm), ("hi", nm), ("tpa", 6 * nm), ("passive", 6),
+            ("rowbuf", nv), ("gain", nm), ("bias", nm), ("d1", max(1, len(mm._cda))), ("a_rows", rows * cols),
+            ("b_rows", rows), ("blo", cols), ("bhi", cols), ("x0", cols), ("x", cols),
+            ("work", rows * cols + cols * cols + 7 * cols), ("scratch", cols * cols), ("u", nm))}
+        # the constant rows of muscle_solver.torques_to_activations' stacked problem, as it writes them
+        a_rows = b["a_rows"].reshape(rows, cols)
+        a_rows[:6, nm:] = np.eye(6)
+        a_rows[6 + np.arange(nm), np.arange(nm)] = np.sqrt(g.effort_weight)
+        a_rows[6 + nm + np.arange(6), nm + np.arange(6)] = np.sqrt(g.reserve_weight)
+        data_arrays = {"qpos": d.qpos, "qvel": d.qvel, "xfrc": d.xfrc_applied, "subtree_com": d.subtree_com,
+                       "xanchor": d.xanchor, "subtree_linvel": d.subtree_linvel, "act": d.act,
+                       "act_len": d.actuator_length, "act_vel": d.actuator_velocity, "moment": d.actuator_moment,
+                       "qfrc_applied": d.qfrc_applied, "ctrl": d.ctrl, "rowadr": d.moment_rowadr,
+                       "rownnz": d.moment_rownnz, "colind": d.moment_colind}
+        a = plant_kernel.BalArgs()
+        for name, arr in {**data_arrays, **k, **b}.items():
+            want = np.int32 if arr.dtype.kind == "i" else np.float64
+            if not (arr.flags.c_contiguous and arr.dtype == want):
+                raise RuntimeError(f"BalanceLoop: {name} is not a contiguous {want.__name__} array")
+            setattr(a, name, arr.ctypes.data)
+        a.subtree_vel = ctypes.cast(plant_kernel._mujoco_lib().mj_subtreeVel, ctypes.c_void_p).value
+        a.m, a.d = m._address, d._address
+        pm = drv.phase_machine
+        a.n_ind, a.nv, a.nm, a.ctrl0 = n_ind, nv, nm, self.ctrl0
+        a.tilt, a.tx, a.hip_r, a.hip_l = int(drv._tilt), int(drv._tx), int(drv._hip[0]), int(drv._hip[1])
+        a.pelvis_body, a.ankle_r, a.ankle_l = int(drv._pelvis_body), int(drv._ankle_jnt[0]), int(drv._ankle_jnt[1])
+        a.n_tab, a.stride, a.nc, a.iterations = int(drv._n), int(mm._prm.shape[1]), len(mm._cda), int(g.iterations)
+        a.double_stance_share, a.torso_additive = int(bool(g.double_stance_share)), int(g.torso_mode != "stance_hip")
+        a.swing_hip_world, a.knee_scaled = int(bool(g.swing_hip_world)), int(g.stance_knee_scale != 1.0)
+        a.bw, a.period = float(drv._bw), float(drv._period)
+        for name in ("kp_swing_hip", "kd_swing_hip", "kp_torso", "kd_torso", "c_d", "c_v", "feedforward",
+                     "max_torque", "lead_s", "torso_lean", "stance_knee_scale"):
+            setattr(a, name, float(getattr(g, name)))
+        a.reserve_limit = float(g.reserve_limit)
+        a.ground_speed = float(drv.ground_speed)
+        a.touchdown_bw, a.liftoff_bw, a.min_step = pm.touchdown_bw, pm.liftoff_bw, pm.min_step
+        a.max_stretch, a.strike_offset, a.sync = pm.max_stretch, pm.strike_offset, pm.sync
+        a.control_dt, a.amin = float(drv.control_dt), float(g.min_activation)
+        self.args = a
+        self.ref = ctypes.byref(a)
+        self._act = plant_kernel.library().balance_act_ext
+
+    def load(self) -> None:
+        """Copy the driver's state (phase machine, warm start, applied forces, residual scale) in."""
+        drv, a, b = self.driver, self.args, self._buf
+        if drv.gains is not self._gains:
+            self._build()
+            a, b = self.args, self._buf
+        pm = drv.phase_machine
+        a.stance, a.swing_lifted, a.strikes, a.t_enter = int(pm.stance), int(bool(pm.swing_lifted)), int(pm.strikes), \
+            float(pm.t_enter)
+        a.t_ref = float(drv.t_ref)
+        a.residual_scale = float(drv.residual_scale)
+        b["last_activation"][:] = drv.last_activation
+        b["last_reserve"][:] = drv.last_reserve
+        b["last_residual"][:] = drv.last_residual
+        b["applied"][:] = drv._applied
+
+    def store(self) -> None:
+        """Copy the state and diagnostics of the last control call out to the driver."""
+        drv, a, b = self.driver, self.args, self._buf
+        pm = drv.phase_machine
+        pm.stance, pm.swing_lifted, pm.strikes, pm.t_enter = a.stance, bool(a.swing_lifted), a.strikes, a.t_enter
+        drv.stance = a.stance
+        drv.t_ref = a.t_ref
+        drv.last_balance = (a.bal_d, a.bal_v)
+        for name in ("last_activation", "last_reserve", "last_residual", "last_torque", "last_unmet"):
+            setattr(drv, name, b[name].copy())
+        drv._applied = b["applied"].copy()
+
+    def act(self, t: float) -> np.ndarray:
+        """One control call at plant time t (after mj_step1 and the contact pass): writes the excitations
+        into data.ctrl[ctrl0:ctrl0 + 18] and the reserves / residual into qfrc_applied; returns the
+        excitations. State in and out of the driver around it."""
+        self.load()
+        self._act(self.ref, float(t))
+        self.store()
+        return self._buf["u"].copy()

@@ -371,10 +371,12 @@ class MujocoPlant:
 
         loop, drv = self._loop, self.driver
         bound = self._loop_bound
-        if bound[0] is not drv or bound[1] != self.control_every or bound[2] is not self.actuator:
+        if (bound[0] is not drv or bound[1] != self.control_every or bound[2] is not self.actuator
+                or (bound[3] == pk.DRIVER_BALANCE) != (getattr(drv, "step_loop", None) == "c")):
             kind = type(drv)
             code = (pk.DRIVER_SPRING if kind is SpringTrackingDriver else
-                    pk.DRIVER_MUSCLES_OFF if kind in (ZeroActivationDriver, PoseHoldDriver) else pk.DRIVER_PYTHON)
+                    pk.DRIVER_MUSCLES_OFF if kind in (ZeroActivationDriver, PoseHoldDriver) else
+                    pk.DRIVER_BALANCE if getattr(drv, "step_loop", None) == "c" else pk.DRIVER_PYTHON)
             loop.bind_driver(code, drv, self.control_every)
             loop.bind_actuator(self.actuator)
             self._loop_bound = bound = (drv, self.control_every, self.actuator, code)

@@ -26,6 +26,38 @@ import numpy as np
 
 from hil_sim import efm
 
+#: Fields of the C `balance_args` (the compiled BalanceDriver, `hil_sim.muscle_solver.BalanceLoop`), by C
+#: type: "f" function pointer / "v" void*, "d" double*, "i" int*, "I" int, "D" double. The C struct and the
+#: ctypes structure are both generated from this list, so they cannot drift apart.
+_BAL_FIELDS: tuple[tuple[str, str], ...] = tuple(
+    [(n, "v") for n in ("subtree_vel", "m", "d")]
+    + [(n, "d") for n in (
+        "qpos", "qvel", "xfrc", "subtree_com", "xanchor", "subtree_linvel", "act", "act_len", "act_vel", "moment",
+        "qfrc_applied", "ctrl", "q_tab", "qd_tab", "mom", "dref", "vref", "phase", "kp", "kd", "kp_res", "kd_res",
+        "lr", "acc0m", "prm", "cx0", "coef", "dyn", "last_torque", "last_reserve", "last_residual",
+        "last_activation", "last_unmet", "applied", "applied_new", "qref", "qdref", "tau", "ln", "vel", "actv", "lo",
+        "hi", "tpa", "passive", "rowbuf", "gain", "bias", "d1", "a_rows", "b_rows", "blo", "bhi", "x0", "x", "work",
+        "scratch", "u")]
+    + [(n, "i") for n in ("rowadr", "rownnz", "colind", "qadr", "dadr", "mus", "legs", "pel", "leg_dofs",
+                          "pel_dofs", "foot_body", "cda", "ccol", "cqb")]
+    + [(n, "I") for n in ("n_ind", "nv", "nm", "ctrl0", "tilt", "tx", "hip_r", "hip_l", "pelvis_body", "ankle_r",
+                          "ankle_l", "n_tab", "stride", "nc", "iterations", "double_stance_share", "torso_additive",
+                          "swing_hip_world", "knee_scaled", "stance", "swing_lifted", "strikes")]
+    + [(n, "D") for n in ("bw", "period", "kp_swing_hip", "kd_swing_hip", "kp_torso", "kd_torso", "c_d", "c_v",
+                          "feedforward", "max_torque", "reserve_limit", "residual_scale", "lead_s", "torso_lean",
+                          "stance_knee_scale", "ground_speed", "touchdown_bw", "liftoff_bw", "min_step",
+                          "max_stretch", "strike_offset", "sync", "t_enter", "control_dt", "amin", "t_ref", "bal_d",
+                          "bal_v")]
+)
+_C_TYPES = {"f": "void *", "v": "void *", "d": "double *", "i": "int *", "I": "int ", "D": "double "}
+
+
+def _balance_struct() -> str:
+    """The C declaration of `balance_args` from `_BAL_FIELDS`."""
+    body = "".join(f"    {_C_TYPES[k]}{n};\n" for n, k in _BAL_FIELDS)
+    return "typedef struct {\n" + body + "} balance_args;\n"
+
+
 _SOURCE = efm._KERNEL_SOURCE + r"""
 /* ---------------------------------------------------------------- plant forces (hil_sim/plant_kernel.py) */
 typedef struct {
@@ -545,6 +577,215 @@ int tracking_solve(int nm, const int *mus, const double *moment, const int *rowa
 void pp_pre_ext(const pp_args *p) { pp_pre(p); }
 int pp_post_ext(const pp_args *p) { return pp_post(p); }
 
+""" + _balance_struct() + r"""
+/* ---------------------------------------------------------------- driver (b) BalanceDriver in C */
+/* hil_sim.balance_driver.BalanceDriver.act with actuation "muscle", stance_mode "joint", run with the
+   compiled muscle code of hil_sim.muscle_solver.accelerate_balance_driver: the contact phase machine,
+   joint_torques, the pelvis residual, the muscle matrix, reachable bounds, the stacked static
+   optimisation (bls_fista) and the excitations, operation for operation as the Python code evaluates
+   them (IEEE operations in the same order, no contraction), so the whole-C steps are bitwise the
+   accelerated Python driver's. last_unmet (a diagnostic) sums in its own order. The struct
+   balance_args is generated from hil_sim.plant_kernel._BAL_FIELDS. */
+typedef void (*mj_subtreevel_fn)(const void *m, void *d);
+
+static double py_mod(double a, double b)          /* Python float a % b (CPython float_rem) */
+{
+    double r = fmod(a, b);
+    if (r != 0.0) { if ((b < 0.0) != (r < 0.0)) r += b; }
+    else r = copysign(0.0, b);
+    return r;
+}
+
+static int bal_index(const balance_args *b, double t, double *f)    /* BalanceDriver._lookup's row */
+{
+    const double x = py_mod(t, b->period) / b->period * (double)b->n_tab;
+    int i = (int)x;
+    if (i > b->n_tab - 1) i = b->n_tab - 1;
+    *f = x - (double)i;
+    return i;
+}
+
+static double bal_lerp(const double *tab, int stride, int col, int i, double f)
+{
+    return tab[(long)i * stride + col] * (1.0 - f) + tab[(long)(i + 1) * stride + col] * f;
+}
+
+static double bal_reference_time(const balance_args *b, double t)     /* ContactPhase.reference_time */
+{
+    double el = t - b->t_enter;
+    const double cap = b->max_stretch * b->phase[2 + b->stance];
+    if (cap < el) el = cap;
+    return py_mod(b->phase[b->stance] + el, b->period);
+}
+
+static double bal_phase_update(balance_args *b, double t, double load_r, double load_l)  /* ContactPhase.update */
+{
+    const double *ts = b->phase, P = b->period;
+    const int swing = 1 - b->stance;
+    const double load_sw = swing == 1 ? load_l : load_r;
+    if (load_sw < b->liftoff_bw) b->swing_lifted = 1;
+    if (b->swing_lifted && load_sw > b->touchdown_bw && (t - b->t_enter) > b->min_step * ts[2 + b->stance]) {
+        if (b->sync < 1.0) {
+            const double r_new = ts[swing] + b->strike_offset;
+            const double r_cur = ts[b->stance] + (t - b->t_enter);
+            const double jump = py_mod(r_new - r_cur + 0.5 * P, P) - 0.5 * P;
+            const double r = r_cur + b->sync * jump;
+            const double el = py_mod(r - ts[swing] + 0.5 * P, P) - 0.5 * P;
+            b->t_enter = t - el;
+        } else {
+            b->t_enter = t - b->strike_offset;
+        }
+        b->stance = swing;
+        b->swing_lifted = 0;
+        b->strikes += 1;
+    }
+    return bal_reference_time(b, t);
+}
+
+static double np_clipv(double x, double lo, double hi)   /* np.clip: maximum then minimum, NaN kept */
+{
+    if (x != x) return x;
+    x = x > lo ? x : lo;
+    return x < hi ? x : hi;
+}
+
+/* BalanceDriver.joint_torques (stance_mode "joint"): tau (6, LEG_DOFS order); sets t_ref, stance, balance */
+static void bal_joint_torques(balance_args *b, double t, double *tau)
+{
+    const double *xf = b->xfrc;
+    const int *fb = b->foot_body;
+    const double load_r = (xf[6 * fb[0] + 2] + xf[6 * fb[1] + 2]) / b->bw;
+    const double load_l = (xf[6 * fb[2] + 2] + xf[6 * fb[3] + 2]) / b->bw;
+    const double t_ref = bal_phase_update(b, t, load_r, load_l);
+    b->t_ref = t_ref;
+    const int st = b->stance, sw = 1 - st, ni = b->n_ind, ti = b->tilt;
+    double f;
+    const int i = bal_index(b, t_ref, &f);
+    double *qr = b->qref, *qdr = b->qdref;
+    for (int j = 0; j < ni; ++j) {
+        qr[j] = bal_lerp(b->q_tab, ni, j, i, f);
+        qdr[j] = bal_lerp(b->qd_tab, ni, j, i, f);
+    }
+    double kp[6], kd[6];
+    for (int j = 0; j < 6; ++j) { kp[j] = b->kp[j]; kd[j] = b->kd[j]; }
+    if (b->knee_scaled) {
+        kp[3 * st + 1] *= b->stance_knee_scale;
+        kd[3 * st + 1] *= b->stance_knee_scale;
+    }
+    for (int j = 0; j < 6; ++j) {
+        const int c = b->legs[j];
+        const double ff = b->feedforward * bal_lerp(b->mom, 6, j, i, f);
+        double e = qr[c] - b->qpos[b->qadr[c]];
+        const double ed = qdr[c] - b->qvel[b->dadr[c]];
+        e = e + b->lead_s * ed;
+        tau[j] = ff + kp[j] * e + kd[j] * ed;
+    }
+    ((mj_subtreevel_fn)b->subtree_vel)(b->m, b->d);
+    const double *com = b->subtree_com + 3 * b->pelvis_body;
+    const double d = com[0] - b->xanchor[3 * (st == 0 ? b->ankle_r : b->ankle_l)];
+    const double v = b->subtree_linvel[3 * b->pelvis_body];
+    const double d_ref = bal_lerp(b->dref, 2, st, i, f);
+    const double v_ref = bal_lerp(b->vref, 1, 0, i, f);
+    b->bal_d = d - d_ref;
+    b->bal_v = v - v_ref;
+    const int hs = st == 0 ? b->hip_r : b->hip_l, hw = sw == 0 ? b->hip_r : b->hip_l;
+    const int cw = b->legs[hw];
+    const double tilt = b->qpos[b->qadr[ti]], tiltd = b->qvel[b->dadr[ti]];
+    const double th_ref = qr[ti] + qr[cw] + b->c_d * (d - d_ref) + b->c_v * (v - v_ref);
+    const double thd_ref = qdr[ti] + qdr[cw];
+    double th = tilt + b->qpos[b->qadr[cw]];
+    const double thd = tiltd + b->qvel[b->dadr[cw]];
+    th = th - b->lead_s * (thd_ref - thd);
+    const double e_tilt = qr[ti] + b->torso_lean - tilt + b->lead_s * (qdr[ti] - tiltd);
+    const double tau_torso = b->kp_torso * e_tilt + b->kd_torso * (qdr[ti] - tiltd);
+    if (b->swing_hip_world) tau[hw] = b->kp_swing_hip * (th_ref - th) + b->kd_swing_hip * (thd_ref - thd);
+    if (!b->torso_additive) {
+        if (b->double_stance_share && (load_l < load_r ? load_l : load_r) > 0.05) {
+            const double share = (sw == 0 ? load_r : load_l) / (load_r + load_l);
+            tau[hw] = (1.0 - share) * tau[hw] + share * share * (-tau_torso);
+        }
+        tau[hs] = -tau_torso - tau[hw];
+    } else {
+        const double total = load_r + load_l;
+        double sr = 0.5, sl = 0.5;
+        if (total > 0.02) { sr = load_r / total; sl = load_l / total; }
+        tau[b->hip_r] -= sr * tau_torso;
+        tau[b->hip_l] -= sl * tau_torso;
+    }
+    for (int j = 0; j < 6; ++j) tau[j] = np_clipv(tau[j], -b->max_torque, b->max_torque);
+}
+
+/* BalanceDriver.act (actuation "muscle"): excitations into ctrl[ctrl0 + k], reserves / residual into
+   qfrc_applied (minus what the last call applied). Returns bls_fista's count. */
+static int bal_act(balance_args *b, double t)
+{
+    double *tau = b->tau;
+    bal_joint_torques(b, t, tau);
+    for (int j = 0; j < 6; ++j) b->last_torque[j] = tau[j];
+    const int nv = b->nv, nm = b->nm, m = 6, n = nm, cols = nm + 6, rows = 2 * 6 + nm;
+    double *ap = b->applied_new;
+    for (int j = 0; j < nv; ++j) ap[j] = 0.0;
+    if (b->residual_scale > 0.0) {
+        for (int p = 0; p < 3; ++p) {
+            const int c = b->pel[p];
+            const double q = b->qpos[b->qadr[c]], qd = b->qvel[b->dadr[c]];
+            const double ref_q = p == 0 ? q : b->qref[c];      /* ref_q[0] = q[0]: no forward spring */
+            const double r = b->kp_res[p] * (ref_q - q) + b->kd_res[p] * (b->qdref[c] - qd);
+            b->last_residual[p] = b->residual_scale * r;
+            ap[b->pel_dofs[p]] = b->last_residual[p];
+        }
+    }
+    for (int k = 0; k < nm; ++k) {
+        const int a = b->mus[k];
+        b->ln[k] = b->act_len[a];
+        b->vel[k] = b->act_vel[a];
+        b->actv[k] = b->act[a];
+    }
+    balance_muscle_matrix(nm, b->mus, b->moment, b->rowadr, b->rownnz, b->colind, nv, b->qpos, b->ln, b->vel,
+                          b->lr, b->acc0m, b->prm, b->stride, b->n_ind, b->dadr, b->nc, b->cda, b->ccol, b->cqb,
+                          b->cx0, b->coef, 6, b->legs, b->tpa, b->passive, b->rowbuf, b->gain, b->bias, b->d1);
+    reachable_c(nm, b->actv, b->dyn, b->control_dt, b->amin, b->lo, b->hi);
+    /* muscle_solver.torques_to_activations' stacked rows; the constant entries are set at bind time */
+    for (int l = 0; l < m; ++l) {
+        for (int k = 0; k < n; ++k) b->a_rows[(long)l * cols + k] = b->tpa[(long)l * nm + k];
+        b->b_rows[l] = tau[l] - b->passive[l];
+    }
+    for (int l = m; l < rows; ++l) b->b_rows[l] = 0.0;
+    const double rl = b->reserve_limit;
+    for (int k = 0; k < n; ++k) {
+        b->blo[k] = b->lo[k];
+        b->bhi[k] = b->hi[k];
+        b->x0[k] = np_clipv(b->last_activation[k], b->lo[k], b->hi[k]);
+    }
+    for (int l = 0; l < m; ++l) {
+        b->blo[n + l] = -rl;
+        b->bhi[n + l] = rl;
+        b->x0[n + l] = b->last_reserve[l];
+    }
+    const int it = bls_fista(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, 0, b->x,
+                             b->work, b->scratch);
+    const double *x = b->x;
+    for (int k = 0; k < n; ++k) b->last_activation[k] = x[k];
+    for (int l = 0; l < m; ++l) {
+        const double r = x[n + l];
+        b->last_reserve[l] = r;
+        double s = 0.0;
+        for (int k = 0; k < n; ++k) s += b->tpa[(long)l * nm + k] * x[k];
+        b->last_unmet[l] = tau[l] - (s + b->passive[l] + r);
+        ap[b->leg_dofs[l]] += r;
+    }
+    excitation_c(nm, b->actv, x, b->dyn, b->control_dt, b->u);
+    for (int k = 0; k < nm; ++k) b->ctrl[b->ctrl0 + k] = b->u[k];
+    for (int j = 0; j < nv; ++j) {
+        b->qfrc_applied[j] += ap[j] - b->applied[j];
+        b->applied[j] = ap[j];
+    }
+    return it;
+}
+
+/* one control call of the compiled BalanceDriver outside the step loop (tests, the Python side) */
+int balance_act_ext(balance_args *b, double t) { return bal_act(b, t); }
+
 /* ---------------------------------------------------------------- whole physics steps (StepLoop) */
 typedef void (*mj_step_fn)(const void *m, void *d);
 
@@ -564,6 +805,7 @@ typedef struct {
     double u, excitation, activation, alpha, tau_act, tau_deact;
     int n_spring, n_tab, k_tx;
     double period, ground_speed;
+    void *balance;                   /* balance_args of driver 3 */
 } loop_args;
 
 /* hil_sim.actuator.PneumaticActuator.step, operation for operation */
@@ -628,8 +870,8 @@ void plant_half2(loop_args *s)
 }
 
 /* n whole steps with the driver in C: driver 0 = none this run (the caller guarantees no control step
-   falls inside), 1 = muscles off (ctrl[0:n_muscles] = 0), 2 = SpringTrackingDriver table + muscles off.
-   Returns 0, or the contact pass's error code (< 0) after mj_step1 of the failing step (not counted). */
+   falls inside), 1 = muscles off (ctrl[0:n_muscles] = 0), 2 = SpringTrackingDriver table + muscles off,
+   3 = the compiled BalanceDriver (`balance`, hil_sim.muscle_solver.BalanceLoop). Returns 0, or the contact pass's error code (< 0) after mj_step1 of the failing step (not counted). */
 int plant_steps(loop_args *s, int n)
 {
     for (int k = 0; k < n; ++k) {
@@ -638,8 +880,12 @@ int plant_steps(loop_args *s, int n)
         const int r = plant_forces(s->forces);
         if (r < 0) return r;
         if (s->driver && s->steps % s->control_every == 0) {
-            if (s->driver == 2) spring_act(s);
-            for (int j = 0; j < s->n_muscles; ++j) s->ctrl[j] = 0.0;
+            if (s->driver == 3) {
+                bal_act((balance_args *)s->balance, (double)s->steps * s->dt);
+            } else {
+                if (s->driver == 2) spring_act(s);
+                for (int j = 0; j < s->n_muscles; ++j) s->ctrl[j] = 0.0;
+            }
         }
         if (s->act_ctrl >= 0) actuator_step(s);
         s->step2(s->m, s->d);
@@ -665,6 +911,7 @@ _LOOP_FIELDS = (
     + [(n, ctypes.c_double) for n in ("u", "excitation", "activation", "alpha", "tau_act", "tau_deact")]
     + [(n, ctypes.c_int) for n in ("n_spring", "n_tab", "k_tx")]
     + [(n, ctypes.c_double) for n in ("period", "ground_speed")]
+    + [("balance", _P)]
 )
 _FIELDS = (
     [(n, _P) for n in ("geom_xpos", "cvel", "subtree_com", "xipos", "xmat", "site_xpos", "xfrc", "biasprm",
@@ -688,6 +935,11 @@ class _LoopArgs(ctypes.Structure):
 
 class _PpArgs(ctypes.Structure):
     _fields_ = _PP_FIELDS
+
+
+class BalArgs(ctypes.Structure):
+    """ctypes view of the C `balance_args` (see `_BAL_FIELDS`)."""
+    _fields_ = [(n, {"I": ctypes.c_int, "D": ctypes.c_double}.get(k, _P)) for n, k in _BAL_FIELDS]
 
 
 _MJ: ctypes.CDLL | None = None
@@ -759,6 +1011,8 @@ def _load() -> ctypes.CDLL | None:
         lib.fd_accel_matrix.restype = None
         lib.spline_eval3.restype = None
         lib.tracking_solve.restype = ctypes.c_int
+        lib.balance_act_ext.restype = ctypes.c_int
+        lib.balance_act_ext.argtypes = [ctypes.POINTER(BalArgs), ctypes.c_double]
         lib.spline_eval3.argtypes = [ctypes.c_double] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] + [
             ctypes.c_void_p] * 4
         lib.fd_accel_matrix.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int] + [ctypes.c_void_p] * 2 + [
@@ -927,7 +1181,7 @@ class FdAccelMatrix:
 
 
 #: driver codes of `plant_steps`: the Python driver is called between the halves; 1 muscles off; 2 spring table
-DRIVER_PYTHON, DRIVER_MUSCLES_OFF, DRIVER_SPRING = 0, 1, 2
+DRIVER_PYTHON, DRIVER_MUSCLES_OFF, DRIVER_SPRING, DRIVER_BALANCE = 0, 1, 2, 3
 
 
 class StepLoop:
@@ -958,6 +1212,8 @@ class StepLoop:
         a.qpos_spring = m.qpos_spring.ctypes.data
         a.dt = plant.dt
         a.n_muscles = len(range(*plant._muscle_ctrl.indices(m.nu)))
+        self._ctrl0 = plant._muscle_ctrl.indices(m.nu)[0]
+        self._balance = None
         a.act_ctrl = int(plant._act_id) if plant.has_orthosis else -1
         pp = getattr(plant, "_pp", None)
         self._keep = [m, d, pp]
@@ -999,9 +1255,18 @@ class StepLoop:
 
     # -- driver
     def bind_driver(self, code: int, driver=None, control_every: int = 1) -> None:
-        """Driver of the whole-C steps (`DRIVER_*`); `driver` is the SpringTrackingDriver for DRIVER_SPRING."""
+        """Driver of the whole-C steps (`DRIVER_*`); `driver` is the SpringTrackingDriver for DRIVER_SPRING,
+        the compiled BalanceDriver (`hil_sim.muscle_solver.compile_balance_driver`) for DRIVER_BALANCE."""
         a = self._args
         a.driver, a.control_every = code, control_every
+        self._balance = None
+        a.balance = None
+        if code == DRIVER_BALANCE:
+            from hil_sim.muscle_solver import BalanceLoop
+
+            m, d = self._keep[0], self._keep[1]
+            self._balance = BalanceLoop(driver, m, d, ctrl0=self._ctrl0)
+            a.balance = ctypes.cast(self._balance.ref, _P)
         if code == DRIVER_SPRING:
             tab = np.ascontiguousarray(driver._tab, dtype=np.float64)
             qadr = np.ascontiguousarray(driver._qadr, dtype=np.int32)
@@ -1018,7 +1283,15 @@ class StepLoop:
         contact error (then done < n); pass it to `raise_error` once the plant's counters are updated."""
         a = self._args
         a.steps = step0
-        r = self._steps(self._ref, n)
+        bal = self._balance
+        if bal is None:
+            r = self._steps(self._ref, n)
+        else:                               # the compiled BalanceDriver: its state in and out around the run
+            bal.load()
+            try:
+                r = self._steps(self._ref, n)
+            finally:
+                bal.store()
         return a.steps - step0, r
 
     def raise_error(self, code: int) -> None:
