@@ -91,3 +91,58 @@ def test_env_path_points_is_honoured_and_validated():
         assert env.plant.path_points == mode
     with pytest.raises(ConfigError, match="env.path_points"):
         load_config(WARM, {"path_points": "slides"})
+
+
+def test_warm_start_keeps_a_given_actor_and_finetune_anchors_to_it(tmp_path):
+    """`warm_start(actor_from=...)` keeps an existing actor bit for bit (here the shipped 75 % ONNX) and only
+    trains critics for it; `stage2_hil_finetune` trains from it with the actor regulariser, checkpoints,
+    and resumes (anchored to the init_from actor again), and a bad config is refused clearly."""
+    import dataclasses
+
+    import torch
+    import yaml
+    from stable_baselines3 import SAC
+
+    from training.evaluate import load_policy
+    from training.stage2_hil_finetune import finetune
+
+    onnx = "device/policies/orthosis_hil_w75.onnx"
+    init = tmp_path / "init.zip"
+    rep = warm_start("training/configs/stage2_hil_init_n16.yaml", 75.0, init, critic_steps=300, actor_from=onnx)
+    assert rep["actor_from"] == onnx and rep["samples"] == 0 and rep["critic_warmup_steps"] == 300
+    ref, got = load_policy(onnx), load_policy(str(init))
+    obs = np.random.default_rng(0).normal(scale=0.3, size=(50, 8)).astype(np.float32)
+    assert max(abs(float(ref(o)[0]) - float(got(o)[0])) for o in obs) < 1e-5
+
+    cfg = yaml.safe_load(open("training/configs/stage2_hil_n16.yaml"))
+    cfg.update(total_steps=640, checkpoint_every=320, init_from=str(init), run_dir=str(tmp_path / "run"))
+    cfg["sac"]["learning_starts"] = 100
+    cfg["env"]["max_episode_s"] = 1.0
+    path = tmp_path / "ft.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    final = finetune(str(path), 75.0, 1000.0, steps=320)
+    assert final.name == "sac_320_steps.zip"
+    final = finetune(str(path), 75.0, 1000.0)                                 # resume to 640
+    assert final.name == "sac_640_steps.zip"
+    m = SAC.load(str(final), device="cpu")
+    warm = SAC.load(str(init), device="cpu")
+    with torch.no_grad():
+        x = torch.as_tensor(obs)
+        moved = float((m.policy.actor(x, deterministic=True) - warm.policy.actor(x, deterministic=True)).abs().max())
+    assert 0 < moved < 0.2                     # it learned, and the strong anchor kept it near the warm start
+    bad = dict(cfg, init_from=str(tmp_path / "missing.zip"))
+    path.write_text(yaml.safe_dump(bad))
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        finetune(str(path), 75.0, 1.0)
+    path.write_text(yaml.safe_dump(dict(cfg, sac=dict(cfg["sac"], fast=False))))
+    with pytest.raises(ValueError, match="sac.fast"):
+        finetune(str(path), 75.0, 1.0)
+    with pytest.raises(ValueError, match="actor layers"):
+        from training.config import load_config
+        from training.envs_hil_stage2 import HilStage2Env
+        from training.stage2_hil_init import load_actor
+        from training.train import build_sac
+
+        c = load_config("training/configs/stage2_hil_init_n16.yaml")
+        c = dataclasses.replace(c, sac=dataclasses.replace(c.sac, net_arch=(8, 8)), run_dir=str(tmp_path / "x"))
+        load_actor(build_sac(c, HilStage2Env(c.env)).policy.actor, onnx)

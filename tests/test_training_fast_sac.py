@@ -231,3 +231,59 @@ def test_sample_action_with_ou_noise_matches_sb3():
     for (a_r, b_r), (a_f, b_f) in zip(*out):
         assert np.max(np.abs(a_r - a_f)) <= 1e-6 and np.max(np.abs(b_r - b_f)) <= 1e-6
     assert len({float(a[0][0, 0]) for a in out[1]}) >= 3                  # the noise moves the action (some clip)
+
+
+def test_anchor_actor_numpy_gradient_equals_torch_autograd():
+    """anchor_actor's term through the hand-written numpy backward == torch autograd of the same loss."""
+    from training.fast_sac import anchor_actor
+
+    _ref, fast = _pair(0.005)
+    ref_actor = __import__("copy").deepcopy(fast.actor)
+    with torch.no_grad():                                   # a reference actor away from the current one
+        for prm in ref_actor.parameters():
+            prm.add_(0.2 * torch.randn_like(prm))
+    twin = _model(FastSAC, 0.005)
+    twin.policy.load_state_dict(fast.policy.state_dict())
+    out = []
+    for m, path in ((fast, "numpy"), (twin, "torch")):
+        anchor_actor(m, 50.0, ref_actor)
+        parts = m._lean_parts()
+        parts["numpy"] = path == "numpy"
+        np.random.seed(2)
+        torch.manual_seed(2)
+        m.train(3, 256)
+        out.append((m.policy.state_dict(), m.logger.name_to_value["train/actor_loss"]))
+    (sa, la), (sb, lb) = out
+    assert abs(la - lb) <= 1e-5 * max(1.0, abs(la))
+    for k in sa:
+        assert float((sa[k] - sb[k]).abs().max()) <= 1e-5, k
+
+
+def test_anchor_actor_pulls_the_deterministic_action_to_the_reference():
+    from training.fast_sac import anchor_actor
+
+    _ref, fast = _pair(0.005)
+    _r2, plain = _pair(0.005)
+    target = __import__("copy").deepcopy(fast.actor)
+    with torch.no_grad():
+        target.mu.bias.add_(0.8)                            # the reference acts ~0.8 higher (in [-1, 1] space)
+    obs = torch.as_tensor(fast.replay_buffer.observations[:2000, 0], dtype=torch.float32)
+
+    def gap(m):
+        with torch.no_grad():
+            return float((torch.tanh(m.actor.get_action_dist_params(obs)[0])
+                          - torch.tanh(target.get_action_dist_params(obs)[0])).abs().mean())
+    g0 = gap(fast)
+    anchor_actor(fast, 100.0, target)
+    for m in (fast, plain):
+        np.random.seed(5)
+        torch.manual_seed(5)
+        for _ in range(10):
+            m.train(32, 256)
+    assert gap(fast) < 0.5 * g0 and gap(fast) < 0.5 * gap(plain)     # without the term the gap stays
+    anchor_actor(fast, 0.0)
+    assert fast._anchor is None
+    with pytest.raises(ValueError, match="weight"):
+        anchor_actor(fast, -1.0)
+    with pytest.raises(TypeError, match="FastSAC"):
+        anchor_actor(_model(SAC, 0.005), 1.0)

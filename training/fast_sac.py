@@ -26,8 +26,9 @@ replay sample converted per step). `FastSAC.train` does the same computation wit
 - numpy's BLAS held to one thread (`threadpoolctl`; OpenBLAS threads cost ~10x on small matmuls).
 
 Also here: `AsymmetricSACPolicy` (the actor reads the first 8 observations, the critics all of them:
-`env.privileged_critic`), `actor_only` (its actor as an ordinary 8-observation SB3 zip for `afo-export`)
-and `fix_log_std` (`sac.fixed_log_std`).
+`env.privileged_critic`), `actor_only` (its actor as an ordinary 8-observation SB3 zip for `afo-export`),
+`fix_log_std` (`sac.fixed_log_std`) and `anchor_actor` (an actor regulariser toward a reference actor, e.g.
+the warm start: `training.stage2_hil_finetune`).
 
 Twin critics, the min over them, the target-entropy rule of alpha, gamma, tau, the target update
 interval and the learning-rate schedule are SB3's. `tests/test_training_fast_sac.py` checks that one
@@ -184,6 +185,44 @@ def fix_log_std(model: SAC, value: float) -> None:
         model._lean = None
 
 
+def anchor_actor(model: FastSAC, weight: float, reference=None) -> None:
+    """Add weight * mean_batch ||tanh(mu(s)) - tanh(mu_ref(s))||^2 to the actor loss (the deterministic
+    action, in SB3's [-1, 1] action space, pulled toward the reference actor's on the replay states; the
+    idea of TD3+BC's behaviour term, here toward a warm start instead of the data). `reference`: an SB3
+    `Actor` with the same layers (default: a frozen copy of the model's actor now, i.e. call it right after
+    loading the warm start). weight 0 removes the term (the update is then SB3's again). Why (issue 7): at
+    75 % the 16-step SAC improved its Eq. 7 return while the ankle RMSE, the issue's measure, got worse than
+    the warm start's; the term bounds how far the policy moves from it. Needs the numpy or torch lean path
+    (Linear/ReLU nets)."""
+    import copy
+
+    weight = float(weight)
+    if not (math.isfinite(weight) and weight >= 0.0):
+        raise ValueError(f"anchor_actor: weight must be a finite number >= 0, got {weight!r}")
+    if not isinstance(model, FastSAC):
+        raise TypeError("anchor_actor needs a FastSAC model (sac.fast: true)")
+    if weight == 0.0:
+        model._anchor = None
+        return
+    ref = copy.deepcopy(reference if reference is not None else model.actor)
+    for prm in ref.parameters():
+        prm.requires_grad_(False)
+    pi = _layers(ref.latent_pi)
+    if pi is None:
+        raise ValueError("anchor_actor: the reference actor must be a Linear/ReLU MLP")
+    lin = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for k, m in pi if k == "linear"]
+    model._anchor = {"weight": weight, "np_pi": lin,
+                     "np_mu": (ref.mu.weight.detach().numpy().copy(), ref.mu.bias.detach().numpy().copy())}
+
+
+def _anchor_action(anchor: dict, obs: np.ndarray) -> np.ndarray:
+    """tanh(mu_ref(obs)) of `anchor_actor`'s frozen reference (numpy)."""
+    h = obs
+    for w, b in anchor["np_pi"]:
+        h = np.maximum(h @ w.T + b, np.float32(0))
+    return np.tanh(h @ anchor["np_mu"][0].T + anchor["np_mu"][1])
+
+
 _BLAS_LIMITED = False
 
 
@@ -205,6 +244,7 @@ class FastSAC(SAC):
     def _setup_model(self) -> None:
         super()._setup_model()
         self._lean = None
+        self._anchor = None          # anchor_actor: actor regulariser toward a reference actor
         _one_blas_thread()
 
     def _lean_parts(self):
@@ -318,6 +358,8 @@ class FastSAC(SAC):
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         p = self._lean_parts()
         if not p["ok"]:
+            if getattr(self, "_anchor", None) is not None:
+                raise RuntimeError("anchor_actor needs FastSAC's lean update (Linear/ReLU nets, no gSDE)")
             return super().train(gradient_steps, batch_size)
         if p["numpy"]:
             return self._train_numpy(p, gradient_steps, batch_size)
@@ -364,6 +406,12 @@ class FastSAC(SAC):
             q_pi = th.cat([_forward(qin, q) for q in p["q"]], dim=1)
             min_q, _ = th.min(q_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_q).mean()
+            anchor = getattr(self, "_anchor", None)
+            if anchor is not None:
+                o = obs if p["actor_obs"] is None else obs[:, :p["actor_obs"]]
+                a_det = th.tanh(_forward(_forward(o, p["pi"]), p["mu"]))
+                a_ref = th.as_tensor(_anchor_action(anchor, o.detach().numpy()))
+                actor_loss = actor_loss + anchor["weight"] * ((a_det - a_ref) ** 2).sum(dim=1).mean()
             trainable = [q for q in a_params if q.requires_grad]
             grads = th.autograd.grad(actor_loss, trainable)
             for prm, gr in zip(trainable, grads):
@@ -442,8 +490,17 @@ class FastSAC(SAC):
                 sel = (pick == i).astype(np.float32).reshape(-1, 1)
                 if sel.any():
                     g_a += _np_mlp_backward(q, cache, -sel * np.float32(1.0 / B), need_params=False)[1][:, -n_act:]
-            ga = [(prm, th.from_numpy(gr)) for prm, gr in zip(a_t, _np_actor_backward(apar, pi, g_a, ent_coef, B))
-                  if prm.requires_grad]
+            g_mean_extra = None
+            anchor = getattr(self, "_anchor", None)
+            if anchor is not None:               # + w * mean ||tanh(mu) - a_ref||^2 (anchor_actor)
+                o = obs if na is None else obs[:, :na]
+                a_det = np.tanh(pi["mean"])
+                diff = a_det - _anchor_action(anchor, o).astype(np.float32)
+                actor_losses[-1] += float(anchor["weight"] * np.mean(np.sum(diff * diff, axis=1)))
+                g_mean_extra = (np.float32(2 * anchor["weight"] / B) * diff * (np.float32(1) - a_det * a_det)
+                                ).astype(np.float32)
+            ga = [(prm, th.from_numpy(gr)) for prm, gr in
+                  zip(a_t, _np_actor_backward(apar, pi, g_a, ent_coef, B, g_mean_extra)) if prm.requires_grad]
             _adam(self.actor.optimizer, [x for x, _ in ga], [y for _, y in ga])
             if step % self.target_update_interval == 0:
                 with th.no_grad():
@@ -504,9 +561,11 @@ def _np_actor(par: dict, obs: np.ndarray, eps: np.ndarray) -> dict:
             "logp": logp.reshape(-1, 1).astype(np.float32)}
 
 
-def _np_actor_backward(par: dict, pi: dict, g_a: np.ndarray, alpha: np.float32, B: int) -> list:
+def _np_actor_backward(par: dict, pi: dict, g_a: np.ndarray, alpha: np.float32, B: int,
+                       g_mean_extra: np.ndarray | None = None) -> list:
     """Gradients (actor parameter order: latent_pi layers, mu, log_std) of mean(alpha * logp - minQ),
-    given g_a = d(-mean minQ)/d action (before the tanh)."""
+    given g_a = d(-mean minQ)/d action (before the tanh); `g_mean_extra`: a further loss term's gradient
+    w.r.t. the Gaussian mean (anchor_actor)."""
     x, mean, std, a, one_m = pi["x"], pi["mean"], pi["std"], pi["a"], pi["one_m"]
     k = alpha * np.float32(1.0 / B)
     d = x - mean
@@ -514,6 +573,8 @@ def _np_actor_backward(par: dict, pi: dict, g_a: np.ndarray, alpha: np.float32, 
     # logp = -d^2 / (2 var) - log std - c - log(1 - a^2 + eps_s);  x = mean + eps * std;  a = tanh(x)
     g_x = g_a * one_m + k * (-d / var + np.float32(2) * a * one_m / (one_m + np.float32(_SQUASH_EPS)))
     g_mean = g_x + k * d / var
+    if g_mean_extra is not None:
+        g_mean = g_mean + g_mean_extra
     g_std = g_x * pi["eps"] + k * (d * d / (var * std) - np.float32(1) / std)
     g_ls = g_std * std * pi["clip_ok"]
     hidden = pi["hidden"]

@@ -83,9 +83,42 @@ def ankle_rmse_deg(env, policy, seconds: float = 6.0) -> float:
     return float(np.degrees(np.sqrt(np.mean(np.square(err)))))
 
 
+def load_actor(actor, source: str | Path) -> None:
+    """Copy the deterministic actor (latent_pi, mu) of `source` into the SB3 `actor`: an SB3 SAC zip, or an
+    `afo-export` orthosis ONNX (its initializers `actor.latent_pi.*` / `actor.mu.*`, bit for bit). The
+    log-std head is left as it is (the exported policy does not use it)."""
+    import torch
+
+    source = Path(source)
+    if not source.is_file():
+        raise FileNotFoundError(f"actor source {source} not found")
+    if source.suffix == ".onnx":
+        import onnx
+        from onnx import numpy_helper
+
+        init = {i.name: numpy_helper.to_array(i) for i in onnx.load(str(source)).graph.initializer}
+        state = {k[len("actor."):]: torch.as_tensor(v.copy()) for k, v in init.items() if k.startswith("actor.")}
+    elif source.suffix == ".zip":
+        from stable_baselines3 import SAC
+
+        state = SAC.load(str(source), device="cpu").policy.actor.state_dict()
+    else:
+        raise ValueError(f"actor source {source}: use an SB3 .zip or an orthosis .onnx")
+    own = actor.state_dict()
+    want = {k: tuple(v.shape) for k, v in own.items() if not k.startswith("log_std")}
+    got = {k: tuple(v.shape) for k, v in state.items() if not k.startswith("log_std")}
+    if want != got:
+        raise ValueError(f"{source}: actor layers {got} differ from the config's {want} (sac.net_arch)")
+    own.update({k: v.to(own[k].dtype) for k, v in state.items() if k in want})
+    actor.load_state_dict(own, strict=True)
+
+
 def warm_start(config: str, severity: float, out: str | Path, steps: int = 12000, dagger_rounds: int = 1,
                rule: PlantarAssistRule = PlantarAssistRule(), log_std: float = -1.5, epochs: int = 60,
-               critic_steps: int = 10000, seed: int = 0) -> dict:
+               critic_steps: int = 10000, seed: int = 0, actor_from: str | Path | None = None) -> dict:
+    """The warm start (module doc). `actor_from`: an SB3 SAC zip or orthosis ONNX whose actor (same [16, 16]
+    layers, e.g. a shipped policy) is taken as it is instead of cloning the rule (`load_actor`); the critics then learn its
+    values at this severity with this config (a per-severity warm start of an existing actor)."""
     import torch
 
     from training.bc import FreezeActor, actor_policy, fit_actor
@@ -103,8 +136,12 @@ def warm_start(config: str, severity: float, out: str | Path, steps: int = 12000
     actor = model.policy.actor
     if cfg.sac.fixed_log_std is not None:       # the fine-tune's exploration noise also during the critic warm-up
         log_std = None
-    obs, y = collect(env, rule, steps, seed=seed)
-    mse = fit_actor(actor, obs, y, epochs, 256, 1e-3, log_std, seed)
+    if actor_from is not None:
+        load_actor(actor, actor_from)
+        obs, y, mse, dagger_rounds = np.zeros((0, 8)), None, float("nan"), 0
+    else:
+        obs, y = collect(env, rule, steps, seed=seed)
+        mse = fit_actor(actor, obs, y, epochs, 256, 1e-3, log_std, seed)
     for r in range(dagger_rounds):
         o2, y2 = collect(env, rule, steps // 2, policy=actor_policy(actor), seed=seed + 1000 * (r + 1))
         obs, y = np.concatenate([obs, o2]), np.concatenate([y, y2])
@@ -121,7 +158,8 @@ def warm_start(config: str, severity: float, out: str | Path, steps: int = 12000
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     model.save(str(out))
     return {"out": str(out), "severity": severity, "rule": dataclasses.asdict(rule), "samples": int(len(obs)),
-            "fit_mse": round(mse, 5), "critic_warmup_steps": critic_steps,
+            "actor_from": None if actor_from is None else str(actor_from),
+            "fit_mse": None if actor_from is not None else round(mse, 5), "critic_warmup_steps": critic_steps,
             "ankle_rmse_deg_6s": {"none": round(ankle_rmse_deg(env, None), 3),
                                   "rule": round(ankle_rmse_deg(env, rule), 3),
                                   "cloned_actor": round(ankle_rmse_deg(env, actor_policy(actor)), 3)}}
@@ -137,9 +175,11 @@ def main(argv=None) -> int:
     ap.add_argument("--kd", type=float, default=PlantarAssistRule.kd)
     ap.add_argument("--bias", type=float, default=PlantarAssistRule.bias)
     ap.add_argument("--critic-steps", type=int, default=15000)
+    ap.add_argument("--actor-from", default=None,
+                    help="SB3 SAC zip or orthosis ONNX whose actor to keep instead of cloning the rule")
     a = ap.parse_args(argv)
     print(json.dumps(warm_start(a.config, a.severity, a.out, a.steps, rule=PlantarAssistRule(a.k, a.kd, a.bias),
-                                  critic_steps=a.critic_steps)))
+                                  critic_steps=a.critic_steps, actor_from=a.actor_from)))
     return 0
 
 
