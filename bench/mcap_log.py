@@ -2,10 +2,19 @@
 
 Run: ``.venv/bin/python -m bench.mcap_log [--seconds S] [--rate HZ] [--per-cycle N]``. In one process,
 side by side (alternating 0.5 s segments): a deadline loop (sleep to an absolute deadline) without
-logging, and the same loop logging N realistic messages per cycle (the writer thread keeps running
-through the quiet segments, as it would). Reports the loop's wake-up lateness (µs) in both, the
+logging, and the same loop logging N realistic messages per cycle with ``log()`` (the writer keeps
+running through the quiet segments, as it would). Reports the loop's wake-up lateness (µs) in both, the
 per-call latency of ``log()`` (µs), drops, and then the writer's drain throughput (messages/s) and
-bytes per message. The last line is one JSON object.
+bytes per message.
+
+Then the control thread's cost of the per-period record the device loop hands over
+(``log_cycle``, one period's events as `device.loop` builds them: 5 received frames, a sample, the
+observation, the action, a sent frame, the timing): ``log_cycle_us`` called at once (as a lockstep driver
+does), and ``paced_log_cycle_us`` + ``paced_window_us`` as the paced loop calls them (``log_cycle``
+inside the step, ``write_window`` in the slack after it). Both runs sleep to a deadline between calls,
+so the caches are as cold as in the loop. Runs against whichever `device.logging` is on the path (the
+"before" figures in BENCHMARKS.md: the same file run with ``PYTHONPATH`` on a checkout of the old
+writer). The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -34,6 +43,49 @@ def _msgs(cycle: int, t: int) -> list[tuple[str, dict]]:
         ("/can/tx", {"t_mono": t, "id": 0x90, "data": "0011223344556677"}),
         ("/timing", {"t_mono": t, "cycle": cycle, "period_error_us": 5.0, "compute_us": 30.0, "overrun": False}),
     ]
+
+
+def _events(cycle: int, t: int) -> list[tuple]:
+    """One period's compact record (`device.logging.cycle`), with the types the device loop uses."""
+    ev: list[tuple] = [("/can/rx", fid, bytearray(b"\xf1\x13\x01\x39\x01\x00\x00\x00"), None)
+                       for fid in (0x101, 0x102, 0x103, 0x104, 0x105)]
+    si = {k: 0.1 * j for j, k in enumerate(("orthosis_angle", "cable_force", "cuff_fx", "cuff_fy", "cuff_mz",
+                                             "grf_r_heel", "grf_r_fore", "grf_r_total", "grf_l_total"))}
+    ev.append(("/sensors", t, cycle & 4095, si))
+    ev.append(("/observation", cycle & 4095, [0.1 * i for i in range(8)], tuple(0.2 * i for i in range(8))))
+    ev.append(("/action", cycle & 4095, 0.3, 0.3, 1, "RUNNING", True))
+    ev.append(("/can/tx", 0x90, b"\x00" * 8, None))
+    ev.append(("/timing", cycle, 5.0, 30.0, False))
+    return ev
+
+
+def _cycle_loop(seconds: float, rate: float, logger, paced: bool) -> tuple[list, list]:
+    """The per-period record: `log_cycle` (timed) and, paced, `write_window` after it (timed)."""
+    period = int(1e9 / rate)
+    calls: list[float] = []
+    windows: list[float] = []
+    deadline = time.monotonic_ns() + period
+    end = deadline + int(seconds * 1e9)
+    cycle = 0
+    clock = time.perf_counter_ns
+    while deadline < end:
+        dt = deadline - time.monotonic_ns()
+        if dt > 0:
+            time.sleep(dt * 1e-9)
+        now = time.monotonic_ns()
+        ev = _events(cycle, now)
+        t0 = clock()
+        logger.log_cycle(now, ev)
+        t1 = clock()
+        calls.append((t1 - t0) * 1e-3)
+        if paced:
+            logger.write_window(deadline + period - 350_000)
+            windows.append((clock() - t1) * 1e-3)
+        cycle += 1
+        deadline += period
+    if paced:
+        logger.write_window(None)
+    return calls, windows
 
 
 def _pct(a: list[float]) -> dict[str, float]:
@@ -104,6 +156,20 @@ def main(argv: list[str] | None = None) -> dict:
         st2 = lg2.close()
         size = os.path.getsize(path2)
 
+        # the per-period record, at once and paced (alternating segments, one logger each)
+        path3, path4 = os.path.join(tmp, "cycle.mcap"), os.path.join(tmp, "paced.mcap")
+        lg3, lg4 = McapLogger(path3), McapLogger(path4)
+        direct: list[float] = []
+        paced: list[float] = []
+        window: list[float] = []
+        for _ in range(max(1, round(args.seconds / 0.5))):
+            direct += _cycle_loop(0.5, args.rate, lg3, False)[0]
+            c, w = _cycle_loop(0.5, args.rate, lg4, True)
+            paced += c
+            window += w
+        st3, st4 = lg3.close(), lg4.close()
+        cycle_read = [sum(1 for _ in read_log(p)) for p in (path3, path4)]
+
     out = {
         "bench": "mcap_log",
         "rate_hz": args.rate,
@@ -120,6 +186,15 @@ def main(argv: list[str] | None = None) -> dict:
         "chunks": st.chunks,
         "writer_throughput_msgs_per_s": round(sum(st2.written.values()) / drain_s),
         "bytes_per_message": round(size / max(1, sum(st2.written.values())), 1),
+        "log_cycle_us": _pct(direct),
+        "paced_log_cycle_us": _pct(paced),
+        "paced_window_us": _pct(window),
+        "cycle_records": len(direct) + len(paced),
+        "cycle_messages_written": sum(st3.written.values()) + sum(st4.written.values()),
+        "cycle_messages_read_back": sum(cycle_read),
+        "cycle_dropped": sum(st3.dropped.values()) + sum(st4.dropped.values()),
+        "logger_module": McapLogger.__module__ + " @ " + os.path.dirname(sys.modules[McapLogger.__module__].__file__),
+        "loadavg_1m": os.getloadavg()[0],
         "switch_interval_s": sys.getswitchinterval(),
         "cpu_count": os.cpu_count(),
     }
@@ -127,6 +202,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"lateness logging {out['lateness_us_with_logging']}")
     print(f"log() call us    {out['log_call_us']}")
     print(f"writer {out['writer_throughput_msgs_per_s']} msg/s, {out['bytes_per_message']} B/msg")
+    print(f"log_cycle us     {out['log_cycle_us']}")
+    print(f"paced log_cycle  {out['paced_log_cycle_us']}  + write_window {out['paced_window_us']}")
     print(json.dumps(out))
     return out
 

@@ -8,7 +8,8 @@ explicit reset, and its MCAP log, read back with the mcap library, must name the
 
 Kinds: the 13 of `hil_sim.faults.FAULT_KINDS` (lockstep, deterministic) plus the host faults
 `policy_replaced` (the policy file is overwritten on disk, later restored), `log_disk_full` (the log's
-filesystem is full: `hil_sim.faults.FullDisk`; recovery is not expected: the device refuses to run
+filesystem is full: `hil_sim.faults.FullDisk`'s law, applied in the log writer process by
+`McapLogger.inject_disk_full()`; recovery is not expected: the device refuses to run
 without a log) and `overrun_burst` (a policy stalls 8 ms per call; real time, because overruns exist
 only on the wall clock; run at 200 Hz with a 500 Hz MCU so that the shared 2-core test machine does
 not overrun on its own before the injection).
@@ -31,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil_sim.faults import FAULT_KINDS, HOST_KINDS, FaultInjector, FullDisk, parse_faults
+from hil_sim.faults import FAULT_KINDS, HOST_KINDS, FaultInjector, parse_faults
 
 #: kind -> injection parameters (frames default to every sensor frame).
 CASES: dict[str, dict] = {
@@ -281,9 +282,8 @@ def run_lockstep_case(kind: str, out: Path, opts: MatrixOptions, repeat: int = 0
                 policy.write_bytes(host["saved"] + b"tampered")       # same path, other bytes
                 res.detectable_t = t
             elif kind == "log_disk_full":
-                fd = logger._stream.fd
-                reserve = logger._stream.reserve
-                host["disk"] = FullDisk(fd, freed_by=(str(reserve),) if reserve else ()).install()
+                # FullDisk's law inside the log writer process (the process that writes the file)
+                host["disk"] = logger.inject_disk_full()
                 logger.flush(timeout=5.0)   # the writer meets the full disk now (wall time, not sim)
                 if logger.failure is not None:
                     res.detectable_t = t

@@ -1,7 +1,9 @@
-"""SIGKILL durability: a process logging at a high rate is killed; the file keeps every finished chunk."""
+"""SIGKILL durability: a process logging at a high rate is killed; its writer process finishes the file with
+every record handed over; killing the writer too keeps every finished chunk."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -10,6 +12,7 @@ import textwrap
 import time
 from pathlib import Path
 
+from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from device.logging import read_log
@@ -19,6 +22,7 @@ CHILD = textwrap.dedent(
     import sys, time
     from device.logging import McapLogger
     lg = McapLogger(sys.argv[1], chunk_size=64 * 1024, queue_size=1_000_000)
+    print("writer", lg.writer_tid, flush=True)
     i = 0
     last = -1
     while True:
@@ -28,48 +32,97 @@ CHILD = textwrap.dedent(
             i += 1
         d = lg.stats().durable
         if d != last:
-            print("durable", d, flush=True)
+            print("durable", d, i, flush=True)
             last = d
         time.sleep(0.001)  # ~20 k messages/s
     """
 )
 
 
-def test_sigkill_keeps_all_but_the_last_chunk(tmp_path: Path):
-    path = tmp_path / "killed.mcap"
+def _start_child(path: Path) -> tuple[subprocess.Popen, int]:
     root = Path(__file__).resolve().parent.parent
     env = {**os.environ, "PYTHONPATH": str(root)}
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True,
-                            env=env, cwd=root)
-    durable = 0
+                            env=env, cwd=root, start_new_session=True)
+    assert proc.stdout is not None
+    first = proc.stdout.readline().split()
+    assert first and first[0] == "writer", first
+    return proc, int(first[1])
+
+
+def _wait_durable(proc: subprocess.Popen, n: int) -> tuple[int, int]:
+    durable = handed = 0
+    deadline = time.monotonic() + 60
+    while durable < n and time.monotonic() < deadline:  # at least a few 64 KiB chunks on disk
+        line = proc.stdout.readline()
+        if not line:
+            break
+        durable, handed = max(durable, int(line.split()[1])), max(handed, int(line.split()[2]))
+    assert durable >= n, "the child never got several chunks to the file"
+    return durable, handed
+
+
+def _wait_gone(pid: int, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"writer process {pid} still running {timeout} s after its producer died")
+
+
+def test_sigkill_of_the_producer_loses_nothing_it_handed_over(tmp_path: Path):
+    """The logging process is SIGKILLed: its writer process reads what was handed over to the end and
+    finishes the file (footer), so every message logged before the kill is in it, gap-free."""
+    path = tmp_path / "killed.mcap"
+    proc, writer = _start_child(path)
     try:
-        deadline = time.monotonic() + 60
-        assert proc.stdout is not None
-        while durable < 6000 and time.monotonic() < deadline:  # at least a few 64 KiB chunks on disk
-            line = proc.stdout.readline()
-            if not line:
-                break
-            durable = max(durable, int(line.split()[1]))
-        assert durable >= 6000, "the child never got several chunks to the file"
+        durable, handed = _wait_durable(proc, 6000)
     finally:
         proc.send_signal(signal.SIGKILL)
         rest, _ = proc.communicate(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     for line in rest.splitlines():  # everything the child reported before it died
-        durable = max(durable, int(line.split()[1]))
+        handed = max(handed, int(line.split()[2]))
+    _wait_gone(writer)
 
+    r = read_log(path)
+    seqs = [m["seq"] for t, _, m in r]
+    assert r.complete and not r.truncated, r.report()            # summary and footer written after the kill
+    assert seqs == list(range(len(seqs))), "messages must be a gap-free prefix"
+    assert len(seqs) >= handed >= durable, f"read {len(seqs)}, but {handed} were handed over before the kill"
+    stats = r.metadata["afo_log_stats"]
+    assert json.loads(stats["producer_closed"]) is False         # ended by EOF, not by close()
+    # what the producer had handed over when it died (its counter page) is exactly what the file holds
+    assert json.loads(stats["handed_over_records"]) == len(seqs)
+    assert json.loads(stats["handed_over_can_rx"]) == len(seqs)
+    assert not list(tmp_path.glob(".*.reserve-*"))
+
+    # mcap's own reader (seeking, with the summary section) reads the whole file
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == len(seqs)
+
+
+def test_sigkill_of_producer_and_writer_keeps_all_finished_chunks(tmp_path: Path):
+    """Both processes SIGKILLed at once: the file is torn, but reads back to its last complete chunk."""
+    path = tmp_path / "both.mcap"
+    proc, writer = _start_child(path)
+    try:
+        durable, _ = _wait_durable(proc, 6000)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)   # the writer is in the producer's process group
+        proc.communicate(timeout=30)
+    _wait_gone(writer)
     r = read_log(path)
     seqs = [m["seq"] for t, _, m in r]
     assert r.truncated and not r.complete, r.report()
     assert seqs == list(range(len(seqs))), "messages must be a gap-free prefix"
-    assert len(seqs) >= durable, f"read {len(seqs)}, but {durable} were reported durable before the kill"
-    # at most the chunk in progress (plus what was still queued) is lost: one 64 KiB chunk holds < 1000
-    # of these messages, and the child never queued far ahead at this rate
-    assert r.chunks >= 3
-
-    # mcap's own stream reader opens the file and reads the same complete chunks before the damage
+    assert len(seqs) >= durable and r.chunks >= 3
     n = 0
-    with open(path, "rb") as f:
+    with open(path, "rb") as f:  # mcap's stream reader reads the same complete chunks before the damage
         try:
             for rec in StreamReader(f, validate_crcs=True).records:
                 n += type(rec).__name__ == "Message"
@@ -97,9 +150,9 @@ def test_normal_exit_without_close_finishes_the_file(tmp_path: Path):
     assert r.complete and int(r.metadata["afo_log_stats"]["chunks"]) >= 1
 
 
-def test_device_run_killed_with_sigkill_leaves_a_readable_log(tmp_path: Path):
-    """`afo-device run` (scripted MCU, real loop and logger) SIGKILLed mid-run: the MCAP file reads
-    back up to its last complete chunk, and what it holds is a gap-free prefix of the run."""
+def test_device_run_killed_with_sigkill_leaves_a_complete_log(tmp_path: Path):
+    """`afo-device run` (scripted MCU, real loop and logger) SIGKILLed mid-run: the writer process
+    finishes the MCAP file, which holds every frame the loop handed over, gap-free."""
     import yaml
 
     root = Path(__file__).resolve().parent.parent
@@ -129,14 +182,22 @@ def test_device_run_killed_with_sigkill_leaves_a_readable_log(tmp_path: Path):
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
+    deadline = time.monotonic() + 30
     r = read_log(logs[0])
     msgs = list(r)
-    assert r.truncated and not r.complete, r.report()
-    assert "afo_run" in r.metadata and "afo_log_stats" not in r.metadata  # opened, never closed
+    while not r.complete and time.monotonic() < deadline:  # the writer finishes the file after the kill
+        time.sleep(0.1)
+        r = read_log(logs[0])
+        msgs = list(r)
+    assert r.complete and not r.truncated, r.report()
+    stats = r.metadata["afo_log_stats"]
+    assert "afo_run" in r.metadata and json.loads(stats["producer_closed"]) is False
     topics = {t for t, _, _ in msgs}
     assert {"/can/rx", "/can/tx", "/sensors", "/observation", "/action", "/timing"} <= topics
     cycles = [m["cycle"] for t, _, m in msgs if t == "/timing"]
     assert len(cycles) > 100 and cycles == list(range(cycles[0], cycles[0] + len(cycles)))
-    assert all(m["ok"] for t, _, m in msgs if t == "/can/rx")
-    # more than 6 x 64 KiB were on disk at the kill: all of it but the chunk in progress reads back
+    rx = [m for t, _, m in msgs if t == "/can/rx"]
+    assert all(m["ok"] for m in rx)
+    # every /can/rx frame the loop handed over before it died is in the file (none lost)
+    assert json.loads(stats["handed_over_can_rx"]) == len(rx)
     assert r.chunks >= 5

@@ -4,7 +4,6 @@ controller runs a real ONNX Runtime policy against the scripted MCU on a python-
 
 from __future__ import annotations
 
-import errno
 import os
 import shutil
 import uuid
@@ -108,16 +107,9 @@ def test_log_write_failure_is_the_safe_state(policy_copy, tmp_path, capsys):
     rig = Rig(policy_copy, tmp_path, logger)
     try:
         rig.run_until_running()
-        real_write = os.write
-
-        def full(fd, data):
-            if fd == logger._stream.fd:
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-            return real_write(fd, data)
-
-        os.write = full
+        disk = logger.inject_disk_full(reserve_usable=False)   # every write of the log file fails
         try:
-            for _ in range(200):                          # the writer thread hits ENOSPC on its next chunk
+            for _ in range(200):                          # the writer process hits ENOSPC on its next chunk
                 rig.step()
                 logger.flush(timeout=0.2)
                 if logger.failure is not None:
@@ -126,7 +118,7 @@ def test_log_write_failure_is_the_safe_state(policy_copy, tmp_path, capsys):
             assert rig.ctl.safety.state is not State.FAULT or "log write failed" in rig.ctl.safety.reason
             out = rig.step()
         finally:
-            os.write = real_write
+            disk.remove()
         assert out.state is State.FAULT and out.command == 0.0 and out.valve == 0
         assert rig.ctl.safety.reason.startswith("log write failed")
         rig.ctl.request_reset()
@@ -146,21 +138,20 @@ def test_log_disk_reserve_lifecycle(tmp_path):
     stale = tmp_path / f".old.mcap.reserve-{dead.pid}"
     stale.write_bytes(b"\0" * 10)
     lg = open_run_logger(tmp_path / "run.mcap")
-    mine = tmp_path / f".run.mcap.reserve-{os.getpid()}"
+    mine = tmp_path / f".run.mcap.reserve-{lg.writer_tid}"         # named after the writer process
+    assert lg.reserve_path == mine
     assert mine.stat().st_size == 1 << 20 and not stale.exists()   # a killed run's reserve is reclaimed
     lg.close()
     assert not mine.exists()
 
 
 def test_full_disk_uses_the_reserve_for_the_reason_and_the_footer(tmp_path):
-    from hil_sim.faults import FullDisk
-
     path = tmp_path / "run.mcap"
     lg = open_run_logger(path)
     for i in range(2000):
         lg.log("/can/rx", i + 1, {"id": 257, "data": "00" * 8, "ok": True, "error": None})
     lg.flush()
-    with FullDisk(lg._stream.fd, freed_by=(str(lg._stream.reserve),)) as disk:
+    with lg.inject_disk_full() as disk:   # FullDisk's law, in the writer process
         for i in range(2000):
             lg.log("/can/rx", 10_000 + i, {"id": 257, "data": "00" * 8, "ok": True, "error": None})
         lg.flush()
@@ -174,7 +165,11 @@ def test_full_disk_uses_the_reserve_for_the_reason_and_the_footer(tmp_path):
     msgs = r.read_all()
     assert r.complete, r.report()                            # footer written from the reserve
     assert msgs[-1][0] == "/safety/state" and msgs[-1][2]["reason"] == "log write failed"
-    assert sum(t == "/can/rx" for t, _, _ in msgs) == stats.accepted["/can/rx"]
+    in_file = sum(t == "/can/rx" for t, _, _ in msgs)
+    assert in_file == stats.written["/can/rx"] >= 2000
+    # every /can/rx message is accounted for: written, or dropped (refused by log() once the disk was
+    # known full, or not written by the writer, which keeps the reserve for the reason and the footer)
+    assert in_file + stats.dropped["/can/rx"] == 4001 and stats.accepted["/can/rx"] >= in_file
 
 
 def test_stuck_encoder_rule():

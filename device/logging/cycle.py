@@ -24,11 +24,25 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from device.observation import OBSERVATION_NAMES
+__all__ = ["CYCLE_TOPICS", "expand_cycle", "expand_event", "set_observation_names"]
 
-__all__ = ["CYCLE_TOPICS", "expand_cycle", "expand_event"]
+# shared by every /observation message (never mutated); `device.observation.OBSERVATION_NAMES`, imported
+# on first use (it pulls in numpy, which the log writer process does not need: its parent sends them)
+_NAMES: list[str] | None = None
 
-_NAMES = list(OBSERVATION_NAMES)  # shared by every /observation message (never mutated)
+
+def set_observation_names(names: Sequence[str]) -> None:
+    """The names every /observation message carries (default: `device.observation.OBSERVATION_NAMES`)."""
+    global _NAMES
+    _NAMES = [str(n) for n in names]
+
+
+def _names() -> list[str]:
+    if _NAMES is None:
+        from device.observation import OBSERVATION_NAMES
+
+        set_observation_names(OBSERVATION_NAMES)
+    return _NAMES  # type: ignore[return-value]
 CYCLE_TOPICS = frozenset({"/can/rx", "/can/tx", "/sensors", "/observation", "/action", "/timing"})
 
 
@@ -49,7 +63,7 @@ def expand_event(t_ns: int, ev: Sequence[Any]) -> tuple[str, int, dict]:
         msg.update(ev[3])
         return topic, t, msg
     if topic == "/observation":
-        return topic, t_ns, {"t_mono": t_ns, "sample_id": ev[1], "values": list(ev[2]), "names": _NAMES,
+        return topic, t_ns, {"t_mono": t_ns, "sample_id": ev[1], "values": list(ev[2]), "names": _NAMES or _names(),
                              "policy_input": list(ev[3])}
     if topic == "/action":
         return topic, t_ns, {"t_mono": t_ns, "sample_id": ev[1], "raw": ev[2], "command": ev[3], "valve": ev[4],

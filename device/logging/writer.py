@@ -1,46 +1,57 @@
-"""MCAP logger that keeps all file work off the control thread.
+"""MCAP logger whose file work runs in its own process, off the control thread and out of its GIL.
 
-The control loop calls `McapLogger.log(topic, t_mono_ns, message)`: a dict look-up and a deque
-append (no lock, no I/O, never blocks). When the bounded queue is full the message is dropped and
-counted. A writer thread drains the queue, encodes JSON, and writes MCAP with small chunks through an
-unbuffered file descriptor, so every finished chunk is in the OS page cache at once: a SIGKILL loses
-at most the chunk being filled. Chunks are also closed after `max_chunk_age_s` so a quiet log is
-durable too. The writer gives the GIL back (``time.sleep(0)``) after at most `yield_after_us` of work,
-so the control thread waits at most about that long for the GIL when it wakes. (Without that, a busy
-thread keeps the GIL up to ``sys.getswitchinterval()``, 5 ms by default; a real-time loop should also
-lower that interval.)
+The control loop calls `McapLogger.log_cycle(t_mono_ns, events)` once per period (or
+`log(topic, t_mono_ns, message)` for single messages): the record is encoded with `marshal` (events)
+or JSON (single messages) and written to a pipe in one non-blocking system call, a few µs. A writer
+process (`device.logging.writer_process`, started by the logger) reads the pipe, expands, encodes and
+writes MCAP with small chunks through an unbuffered descriptor.
+
+Durability: what the loop handed over is in the kernel's pipe buffer at once, so a SIGKILLed (or crashed)
+controller loses nothing it handed over: the writer reads to EOF, writes it all and finishes the file
+(summary, footer), and records in the file's ``afo_log_stats`` how much the controller had handed over
+(``handed_over_records``, ``handed_over_can_rx``, from a page both processes share) and that the producer
+vanished (``producer_closed: false``). Only killing the writer too leaves a torn file, readable to its
+last complete chunk; chunks are also closed after `max_chunk_age_s`, so a quiet log is durable too.
+
+Back-pressure: at most `queue_size` records in flight (handed over, not yet read by the writer); more
+are refused and counted as dropped, never blocking. A full pipe (1 MiB) spills into a bounded buffer in
+this process that the next calls push on (`spill_bytes`). A full disk, a failed writer or a writer that
+died is reported by `failure` (a plain attribute, read by the loop every period: a status thread fills
+it from the writer's reports), so the loop latches the safe state.
 """
 
 from __future__ import annotations
 
 import atexit
-import errno
+import fcntl
 import json
+import marshal
+import mmap
 import os
+import select
 import socket
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 import weakref
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from mcap.writer import CompressionType, Writer
-
-from device.logging.cycle import expand_event
+from device.logging import writer_process as wp
 from device.logging.encode import encode_message
 from device.logging.schemas import STANDARD_TOPICS, check_schema, generic_schema
 
-_COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+_COMPRESSIONS = ("none", "lz4", "zstd")
 PROFILE = "afo-device"
 _OPEN: weakref.WeakSet[McapLogger] = weakref.WeakSet()
 #: Topics still accepted once the disk is full and the writer lives on its reserve (see `reserve_bytes`).
 ESSENTIAL_TOPICS = frozenset({"/safety/state", "/run/summary"})
-_MESSAGE_RECORD_OVERHEAD = 31  # MCAP Message record: opcode, length, channel, sequence, two times
-_TYPICAL_MESSAGE_BYTES = 400
-FLUSH_OVERDUE_NS = 20_000_000  # a chunk-closing write deferred this long starts in any open window  # upper end of one standard-topic message record (JSON), bytes
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
+_F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 
 
 @atexit.register
@@ -48,6 +59,17 @@ def _close_open_loggers() -> None:
     """At interpreter exit, finish every log that was not closed (queued messages, footer)."""
     for lg in list(_OPEN):
         lg.close(timeout=5.0)
+
+
+def _after_fork_in_child() -> None:
+    # a forked copy of this process must not hold the pipes' write ends open: the writer would never
+    # see EOF while the copy lives
+    for lg in list(_OPEN):
+        lg._forget_after_fork()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 class LogError(RuntimeError):
@@ -62,9 +84,11 @@ class UnknownTopic(ValueError):
 class LogStats:
     """Per-topic message counts and writer totals.
 
-    accepted: queued by `log()`; dropped: refused because the queue was full or the log closed;
-    written: handed to the MCAP writer; errors: could not be encoded (first reason in `first_error`);
-    sanitized: had NaN/inf written as null; durable: messages inside chunks already written to the OS.
+    accepted: handed over by `log()` / `log_cycle()`; dropped: refused (too many in flight, closed, disk
+    full) or, after a full disk, not written by the writer; written: put into the MCAP file; errors: could
+    not be encoded (first reason in `first_error`); sanitized: had NaN/inf written as null; durable:
+    messages inside chunks already written to the OS; in_flight: records handed over and not yet read by
+    the writer process; writer_pid: that process.
     """
 
     accepted: dict[str, int] = field(default_factory=dict)
@@ -77,6 +101,8 @@ class LogStats:
     bytes_written: int = 0
     first_error: Optional[str] = None
     writer_failed: Optional[str] = None
+    in_flight: int = 0
+    writer_pid: Optional[int] = None
 
     def as_dict(self) -> dict[str, Any]:
         return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
@@ -91,8 +117,15 @@ class LogStats:
         return "\n".join(lines)
 
 
+def _add_counts(a: Mapping[str, int], b: Mapping[str, int]) -> dict[str, int]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = out.get(k, 0) + v
+    return out
+
+
 def _remove_stale_reserves(directory: Path) -> None:
-    """Delete disk reserves left by killed processes (``.<log>.reserve-<pid>`` whose pid is gone)."""
+    """Delete disk reserves left by killed writers (``.<log>.reserve-<pid>`` whose pid is gone)."""
     try:
         stale = list(directory.glob(".*.reserve-*"))
     except OSError:
@@ -112,101 +145,81 @@ def _remove_stale_reserves(directory: Path) -> None:
             continue
 
 
-class _FdStream:
-    """Write-through file: every write goes to the OS immediately (mcap needs write/tell/flush).
-
-    With `reserve_bytes` > 0 a hidden sibling ``.<log>.reserve-<pid>`` of that size holds disk space
-    (deleted at close; one left by a killed process is removed by the next logger in that directory): the first
-    ENOSPC deletes it and the write is retried, so the record in flight is not torn and the log can
-    still take the reason of the fault and its footer (`disk_full` says this happened).
-    """
-
-    def __init__(self, path: Path, fsync: bool, reserve_bytes: int = 0) -> None:
+def _make_reserve(path: Path, pid: int, size: int) -> Optional[Path]:
+    """A hidden sibling of `size` bytes named after the writer process (None: no space / no fallocate)."""
+    _remove_stale_reserves(path.parent)
+    rp = path.with_name(f".{path.name}.reserve-{pid}")
+    try:
+        rfd = os.open(rp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
-            self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        except OSError as e:
-            raise LogError(f"cannot create log file {path}: {e.strerror}; choose a writable log directory") from None
-        self.pos = 0
-        self.fsync = fsync
-        self.disk_full: Optional[str] = None
-        self.reserve: Optional[Path] = None
-        if reserve_bytes > 0:
-            _remove_stale_reserves(path.parent)
-            rp = path.with_name(f".{path.name}.reserve-{os.getpid()}")
-            try:
-                rfd = os.open(rp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-                try:
-                    os.posix_fallocate(rfd, 0, reserve_bytes)
-                finally:
-                    os.close(rfd)
-                self.reserve = rp
-            except OSError:   # no space even for the reserve, or no fallocate: run without one
-                try:
-                    rp.unlink()
-                except OSError:
-                    pass
-
-    def _release_reserve(self, exc: OSError) -> bool:
-        self.disk_full = self.disk_full or f"{type(exc).__name__}: {exc}"
-        if self.reserve is None:
-            return False
+            os.posix_fallocate(rfd, 0, size)
+        finally:
+            os.close(rfd)
+        return rp
+    except OSError:
         try:
-            self.reserve.unlink()
+            rp.unlink()
         except OSError:
             pass
-        self.reserve = None
-        return True
+        return None
 
-    def write(self, data: bytes) -> int:
-        view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self.fd, view)
-            except OSError as e:
-                if e.errno in (errno.ENOSPC, errno.EDQUOT) and self._release_reserve(e):
-                    continue
-                raise
-            view = view[n:]
-        self.pos += len(data)
-        return len(data)
 
-    def tell(self) -> int:
-        return self.pos
+def _shared_page() -> int:
+    """An fd of a zeroed page both processes map (memfd on Linux, else an unlinked temp file)."""
+    size = wp.SHM_SLOTS * 8
+    if hasattr(os, "memfd_create"):
+        fd = os.memfd_create("afo-log-counters", 0)
+    else:
+        fd, name = tempfile.mkstemp(prefix="afo-log-counters-")
+        os.unlink(name)
+    os.ftruncate(fd, size)
+    return fd
 
-    def flush(self) -> None:
-        if self.fsync:
-            os.fsync(self.fd)
 
-    def close(self) -> None:
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-        if self.reserve is not None:
-            try:
-                self.reserve.unlink()
-            except OSError:
-                pass
-            self.reserve = None
+class DiskFullInjection:
+    """Handle of `McapLogger.inject_disk_full()`: `remove()` ends it; `refused` / `written` are the
+    writer's refused writes and bytes written since (as of its last report)."""
+
+    def __init__(self, logger: McapLogger) -> None:
+        self._logger = logger
+
+    @property
+    def refused(self) -> int:
+        return int((self._logger._child.get("disk_simulation") or {}).get("refused", 0))
+
+    @property
+    def written(self) -> int:
+        return int((self._logger._child.get("disk_simulation") or {}).get("written", 0))
+
+    def remove(self) -> None:
+        if not self._logger._closed:
+            self._logger._control((wp.REC_DISK_OK,))
+
+    def __enter__(self) -> DiskFullInjection:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.remove()
 
 
 class McapLogger:
-    """Non-blocking MCAP logger (JSON messages, jsonschema schemas). Open = started; call `close()`.
+    """Non-blocking MCAP logger (JSON messages, jsonschema schemas) with its own writer process.
 
-    path: output ``.mcap`` file (created/truncated). topics: extra ``{topic: schema}`` besides the
-    standard ones. queue_size: messages buffered before drops. chunk_size: bytes per MCAP chunk
-    (what a SIGKILL can lose). max_chunk_age_s: close a chunk at the latest this long after its first
-    message. compression: ``none`` | ``lz4`` | ``zstd``. fsync: also fsync each chunk (power loss).
-    metadata: strings stored in the file's ``afo_run`` metadata record. poll_s: writer's idle wait.
-    yield_after_us: longest stretch of writer work between GIL hand-backs. reserve_bytes: disk space held
-    in a hidden sibling file for a full disk: once used, only `ESSENTIAL_TOPICS` are accepted (the rest are
-    counted as dropped) and `failure` reports it, so the loop goes safe and the log still shows why.
-    writer_nice: nice increment
-    of the writer thread only (Linux). Default 0: a de-prioritised writer can be preempted while it
-    holds the GIL, which then delays the control thread (priority inversion). flush_window_us: inside a
-    write window (`write_window`), the write that closes a chunk (0.2-2 ms of Python) starts only with at
-    least this much window left.
-    `log_cycle` takes one control period's compact record (`device.logging.cycle`); `queue_size` counts
-    queue entries (a message or a whole record).
+    Open = started; call `close()` (also done at interpreter exit). path: output ``.mcap`` file
+    (created/truncated here: a bad path raises `LogError` at once). topics: extra ``{topic: schema}``
+    besides the standard ones. queue_size: records in flight (handed over, not yet read by the writer)
+    before drops. chunk_size: bytes per MCAP chunk (what killing the writer too can lose).
+    max_chunk_age_s: close a chunk at the latest this long after its first message. compression:
+    ``none`` | ``lz4`` | ``zstd``. fsync: also fsync each chunk (power loss). metadata: strings stored
+    in the file's ``afo_run`` metadata record. writer_nice: nice increment of the writer process.
+    reserve_bytes: disk space held in a hidden sibling file for a full disk: once used, only
+    `ESSENTIAL_TOPICS` are accepted (the rest are counted as dropped) and `failure` reports it, so the
+    loop goes safe and the log still shows why. pipe_bytes: kernel pipe buffer asked for (Linux caps it
+    at /proc/sys/fs/pipe-max-size). spill_bytes: bytes kept here while the pipe is full.
+
+    `log_cycle` takes one control period's compact record (`device.logging.cycle`); its events must hold
+    Python values only (int, float, bool, str, None, bytes, and lists / tuples / dicts of them), as the
+    loop builds them: they cross to the writer with `marshal` (never pickle).
     """
 
     def __init__(
@@ -220,14 +233,13 @@ class McapLogger:
         compression: str = "none",
         fsync: bool = False,
         metadata: Optional[Mapping[str, str]] = None,
-        poll_s: float = 0.002,
-        yield_after_us: float = 100.0,
         writer_nice: int = 0,
         reserve_bytes: int = 0,
-        flush_window_us: float = 500.0,
+        pipe_bytes: int = 1 << 20,
+        spill_bytes: int = 16 << 20,
     ) -> None:
-        if compression not in _COMPRESSION:
-            raise LogError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
+        if compression not in _COMPRESSIONS:
+            raise LogError(f"compression must be one of {sorted(_COMPRESSIONS)}, got {compression!r}")
         if queue_size < 1 or chunk_size < 1024 or not max_chunk_age_s > 0:
             raise LogError("queue_size must be >= 1, chunk_size >= 1024 bytes, max_chunk_age_s > 0")
         self.path = Path(path)
@@ -235,89 +247,257 @@ class McapLogger:
         for t, s in (topics or {}).items():
             self._schemas[t] = check_schema(t, s)
         self._cap = queue_size
-        self._queue: deque = deque()
-        self._stats = LogStats()
-        self._accepted = self._stats.accepted
-        self._dropped = self._stats.dropped
-        for t in self._schemas:
-            self._accepted[t] = 0
-            self._dropped[t] = 0
+        self._accepted: dict[str, int] = {t: 0 for t in self._schemas}
+        self._dropped: dict[str, int] = {t: 0 for t in self._schemas}
+        self._errors: dict[str, int] = {}
+        self._sanitized: dict[str, int] = {}
+        self._first_error: Optional[str] = None
         self._closed = False
-        self._stop = threading.Event()
-        self._idle = threading.Event()
-        self._flush_request = threading.Event()
-        # write window (see `write_window`): None = write whenever there is work
-        self._window_end: Optional[int] = None
-        self._window_open = threading.Event()
-        self._chunk_age = max_chunk_age_s
-        self._poll = poll_s
-        self._yield_ns = int(yield_after_us * 1000)
-        self._nice = writer_nice
+        self._refuse = False          # closed, failed or disk full: log_cycle refuses
+        self._disk_full: Optional[str] = None
+        self._writer_failed: Optional[str] = None
+        self._failure: Optional[str] = None
+        self._child: dict[str, Any] = {}   # the writer's last report
+        self._final = False
+        self._flushed = 0
+        self._token = 0
+        self._cond = threading.Condition()
+        self._send_lock = threading.Lock()
+        self._spill = bytearray()
+        self._spill_cap = spill_bytes
+        self._paced = False             # between write_window(until) and write_window(None)
+        self._stash: list = []          # cycle records put aside during a paced step
+        self._n_records = 0
         self.nice_note: Optional[str] = None
         self.writer_tid: Optional[int] = None
-        self._stream = _FdStream(self.path, fsync, reserve_bytes)
         try:
-            self._writer = Writer(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
-            self._writer.start(profile=PROFILE, library="afo-controller device.logging")
-            meta = {
-                "wall_time_ns_at_open": str(time.time_ns()),
-                "monotonic_ns_at_open": str(time.monotonic_ns()),
-                "host": socket.gethostname(),
-                "pid": str(os.getpid()),
-            }
-            meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
-            self._writer.add_metadata("afo_run", meta)
-        except Exception as e:
-            self._stream.close()
-            raise LogError(f"cannot start the MCAP log {self.path}: {e}") from e
-        self._channels: dict[str, int] = {}
-        self._chunk_size = chunk_size
-        self._chunk_bytes = 0  # message bytes in the open chunk (predicts the write that closes it)
-        self._flush_budget_ns = int(flush_window_us * 1000)
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        self._thread.start()
+            file_fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as e:
+            raise LogError(f"cannot create log file {self.path}: {e.strerror}; "
+                           f"choose a writable log directory") from None
+        fds: list[int] = [file_fd]
+        try:
+            data_r, self._w = os.pipe()
+            fds.append(data_r)
+            status_r, status_w = os.pipe()
+            fds.append(status_w)
+            shm_fd = _shared_page()
+            fds.append(shm_fd)
+            try:
+                fcntl.fcntl(self._w, _F_SETPIPE_SZ, pipe_bytes)
+            except OSError:
+                pass   # the default pipe size (64 KiB) then; the spill buffer covers bursts
+            os.set_blocking(self._w, False)
+            self._mm = mmap.mmap(shm_fd, wp.SHM_SLOTS * 8)
+            self._shm = memoryview(self._mm).cast("q")
+            env = dict(os.environ)
+            env["PYTHONPATH"] = os.pathsep.join(p for p in (_PACKAGE_ROOT, env.get("PYTHONPATH")) if p)
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "device.logging.writer_process", str(data_r), str(status_w),
+                 str(file_fd), str(shm_fd)],
+                pass_fds=(data_r, status_w, file_fd, shm_fd), stdin=subprocess.DEVNULL, env=env,
+                cwd=_PACKAGE_ROOT)
+        except OSError as e:
+            for fd in fds:
+                os.close(fd)
+            raise LogError(f"cannot start the MCAP log writer for {self.path}: {e}") from e
+        for fd in fds:   # the writer holds them now
+            os.close(fd)
+        self.writer_tid = self._proc.pid
+        reserve = _make_reserve(self.path, self._proc.pid, reserve_bytes) if reserve_bytes > 0 else None
+        self.reserve_path: Optional[Path] = reserve
+        if writer_nice and hasattr(os, "setpriority"):
+            try:
+                pid = self._proc.pid
+                os.setpriority(os.PRIO_PROCESS, pid, os.getpriority(os.PRIO_PROCESS, pid) + writer_nice)
+            except OSError as e:
+                self.nice_note = f"writer process priority unchanged: {e.strerror}"
+        meta = {
+            "wall_time_ns_at_open": str(time.time_ns()),
+            "monotonic_ns_at_open": str(time.monotonic_ns()),
+            "host": socket.gethostname(),
+            "pid": str(os.getpid()),
+            "writer_pid": str(self._proc.pid),
+        }
+        meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
+        names = None
+        cyc = sys.modules.get("device.logging.cycle")
+        if cyc is not None and getattr(cyc, "_NAMES", None):
+            names = list(cyc._NAMES)
+        else:
+            obs = sys.modules.get("device.observation")
+            if obs is not None:
+                names = list(obs.OBSERVATION_NAMES)
+        cfg = {"schemas": self._schemas, "essential_topics": sorted(ESSENTIAL_TOPICS), "chunk_size": chunk_size,
+               "compression": compression, "fsync": fsync, "max_chunk_age_s": max_chunk_age_s,
+               "metadata": meta, "profile": PROFILE, "reserve": str(reserve) if reserve else None,
+               "observation_names": names}
+        self._status = os.fdopen(status_r, "rb", buffering=0)
+        self._reader = threading.Thread(target=self._read_status, name="mcap-writer-status", daemon=True)
+        self._reader.start()
+        self._control((wp.REC_CONFIG, json.dumps(cfg)))
         _OPEN.add(self)
 
     # ------------------------------------------------------------------ control-thread API
     def log(self, topic: str, t_mono_ns: int, message: dict) -> bool:
-        """Queue one message (never blocks). False = dropped (queue full or closed), counted.
+        """Hand one message over (never blocks; JSON-encoded here). False = dropped (too many in flight,
+        closed, or disk full and not an essential topic), counted.
 
         Meant for one producer thread (the control loop); counts from concurrent producers may be off.
-
-        The dict is handed over: do not change it afterwards. A message without ``t_mono`` gets
-        ``t_mono = t_mono_ns``. An unregistered topic raises `UnknownTopic`.
+        A message without ``t_mono`` gets ``t_mono = t_mono_ns``. An unregistered topic raises
+        `UnknownTopic`. An unencodable message is accepted and counted in `errors` (not written).
         """
         acc = self._accepted
         if topic not in acc:
             raise UnknownTopic(f"log topic {topic!r} is not registered; call register_topic({topic!r}, schema) "
                                f"first (registered: {sorted(acc)})")
-        if self._closed or len(self._queue) >= self._cap or (
-            self._stream.disk_full is not None and topic not in ESSENTIAL_TOPICS
-        ):
+        if (self._closed or self._writer_failed is not None or self._n_records - self._shm[wp.SHM_RECEIVED] >= self._cap
+                or (self._disk_full is not None and topic not in ESSENTIAL_TOPICS)):
             self._dropped[topic] += 1
             return False
-        self._queue.append((topic, t_mono_ns, message))
-        acc[topic] += 1
-        return True
+        if self._stash:
+            self._flush_stash()   # keep the file in call order
+        acc[topic] += 1   # (also when unencodable: accepted, counted in errors)
+        try:
+            if not isinstance(message, dict):
+                raise TypeError(f"message must be a dict, got {type(message).__name__}")
+            if "t_mono" not in message:
+                message = {"t_mono": t_mono_ns, **message}
+            data, sanitized = encode_message(message)
+            t = int(t_mono_ns)
+            if t < 0:
+                raise ValueError(f"t_mono_ns must be >= 0 (monotonic ns), got {t_mono_ns!r}")
+        except Exception as e:  # noqa: BLE001 - one bad message must not stop the log
+            self._errors[topic] = self._errors.get(topic, 0) + 1
+            if self._first_error is None:
+                self._first_error = f"{topic}: {type(e).__name__}: {e}"
+            return True
+        if sanitized:
+            self._sanitized[topic] = self._sanitized.get(topic, 0) + 1
+        shm = self._shm
+        self._n_records += 1
+        shm[wp.SHM_HANDED_RECORDS] = self._n_records   # before the write: a kill in between counts as lost
+        if topic == "/can/rx":
+            shm[wp.SHM_HANDED_RX] = acc[topic]
+        payload = marshal.dumps((wp.REC_MESSAGE, topic, t, data))
+        if self._send(len(payload).to_bytes(4, "little") + payload):
+            return True
+        self._n_records -= 1
+        shm[wp.SHM_HANDED_RECORDS] = self._n_records
+        acc[topic] -= 1
+        if topic == "/can/rx":
+            shm[wp.SHM_HANDED_RX] = acc[topic]
+        self._dropped[topic] += 1
+        return False
 
     def log_cycle(self, t_mono_ns: int, events: list) -> bool:
-        """Queue one control period's compact record (never blocks): the event tuples of
-        `device.logging.cycle`, expanded by the writer thread into the standard messages (one queue
-        entry for all of them). False = dropped (queue full, closed, or disk full), counted per topic.
+        """Hand one control period's compact record over (never blocks): the event tuples of
+        `device.logging.cycle`, expanded by the writer process into the standard messages. False =
+        dropped (too many in flight, closed, failed, or disk full), counted per topic.
 
-        The list is handed over: do not change it afterwards. Per-topic `counts()` are updated here, so
-        they are exact while the record is still queued.
+        In a paced loop (after `write_window(until_ns)`, until `write_window(None)`) the record is only
+        put aside here (a list append inside the control step) and encoded and written by the next
+        `write_window` call, which the loop makes in its slack right after the step, or by any other
+        call; otherwise it is written at once. The list must not be changed afterwards.
         """
+        if self._paced:
+            if self._refuse:
+                return self._drop_cycle(events)
+            self._stash.append((t_mono_ns, events))
+            return True
+        if self._stash:
+            self._flush_stash()
+        return self._write_cycles(((t_mono_ns, events),))
+
+    def _flush_stash(self) -> None:
+        stash = self._stash
+        self._stash = []
+        self._write_cycles(stash)
+
+    def _write_cycles(self, records) -> bool:
+        """Encode records (t, events) and write them in one system call; False if any was dropped."""
         acc = self._accepted
-        if self._closed or len(self._queue) >= self._cap or self._stream.disk_full is not None:
-            dropped = self._dropped
+        shm = self._shm
+        frames = []
+        taken = []
+        ok = True
+        for t_ns, events in records:
+            if self._refuse or self._n_records - shm[wp.SHM_RECEIVED] >= self._cap:
+                ok = self._drop_cycle(events)
+                continue
+            try:
+                payload = marshal.dumps((wp.REC_CYCLE, t_ns, events))
+            except ValueError as e:   # an object marshal cannot take: the record is refused, counted
+                self._errors["cycle record"] = self._errors.get("cycle record", 0) + 1
+                if self._first_error is None:
+                    self._first_error = (f"cycle record: {e} (events must hold Python values, "
+                                         f"see device.logging.cycle)")
+                ok = self._drop_cycle(events)
+                continue
             for ev in events:
-                dropped[ev[0]] += 1
-            return False
-        self._queue.append((None, t_mono_ns, events))
+                acc[ev[0]] += 1
+            self._n_records += 1
+            frames.append(len(payload).to_bytes(4, "little"))
+            frames.append(payload)
+            taken.append(events)
+        if not frames:
+            return ok
+        # handed-over counters before the write: a kill in between counts the records as lost
+        shm[wp.SHM_HANDED_RECORDS] = self._n_records
+        shm[wp.SHM_HANDED_RX] = acc["/can/rx"]
+        if self._send(b"".join(frames)):
+            return ok
+        for events in taken:   # no room even in the spill buffer: dropped after all
+            for ev in events:
+                acc[ev[0]] -= 1
+            self._drop_cycle(events)
+        self._n_records -= len(taken)
+        shm[wp.SHM_HANDED_RECORDS] = self._n_records
+        shm[wp.SHM_HANDED_RX] = acc["/can/rx"]
+        return False
+
+    def _drop_cycle(self, events: list) -> bool:
+        dropped = self._dropped
         for ev in events:
-            acc[ev[0]] += 1
+            dropped[ev[0]] += 1
+        return False
+
+    def _send(self, frame: bytes) -> bool:
+        """Write length-prefixed records to the pipe without blocking; a full pipe: the rest waits in
+        the spill buffer (pushed on by the next calls). False = no room even there (dropped)."""
+        with self._send_lock:
+            spill = self._spill
+            if spill:
+                self._push_spill()
+                if len(spill) + len(frame) > self._spill_cap:
+                    return False
+                spill += frame
+                self._push_spill()
+                return True
+            try:
+                n = os.write(self._w, frame)
+            except BlockingIOError:
+                n = 0
+            except OSError as e:
+                self._writer_gone(e)
+                return False
+            if n < len(frame):
+                spill += frame[n:]
         return True
+
+    def _push_spill(self) -> None:
+        spill = self._spill
+        try:
+            while spill:
+                n = os.write(self._w, spill)
+                del spill[:n]
+        except BlockingIOError:
+            pass
+        except OSError as e:
+            self._writer_gone(e)
+
+    def _writer_gone(self, e: BaseException) -> None:
+        self._set_failure(f"log writer process gone ({type(e).__name__}: {e})", failed=True)
 
     def register_topic(self, topic: str, schema: Optional[dict] = None) -> None:
         """Add a topic (with its JSON schema, or a permissive one). Idempotent for the same schema."""
@@ -325,57 +505,102 @@ class McapLogger:
         old = self._schemas.get(topic)
         if old is not None and old != schema:
             raise ValueError(f"topic {topic} is already registered with a different schema")
-        self._schemas[topic] = schema
+        if old is None:
+            self._schemas[topic] = schema
+            self._control((wp.REC_TOPIC, topic, json.dumps(schema)))
         self._accepted.setdefault(topic, 0)
         self._dropped.setdefault(topic, 0)
 
     def counts(self) -> dict[str, int]:
         """Messages logged (accepted into the log) per topic; dropped ones are not counted here."""
+        if self._stash:
+            self._flush_stash()
         return dict(self._accepted)
 
     def stats(self) -> LogStats:
-        """A snapshot of all counters."""
-        s = self._stats
-        return LogStats(**{k: (dict(v) if isinstance(v, dict) else v) for k, v in s.__dict__.items()})
+        """A snapshot of all counters (the writer's per-topic figures as of its last report; exact after
+        `flush()` and `close()`)."""
+        if self._stash:
+            self._flush_stash()
+        c = self._child
+        shm = self._shm if not self._final else None
+        return LogStats(
+            accepted=dict(self._accepted),
+            dropped={k: v for k, v in _add_counts(self._dropped, c.get("dropped", {})).items()},
+            written=dict(c.get("written", {})),
+            errors=_add_counts(self._errors, c.get("errors", {})),
+            sanitized=_add_counts(self._sanitized, c.get("sanitized", {})),
+            chunks=max(int(c.get("chunks", 0)), shm[wp.SHM_CHUNKS] if shm is not None else 0),
+            durable=max(int(c.get("durable", 0)), shm[wp.SHM_DURABLE] if shm is not None else 0),
+            bytes_written=max(int(c.get("bytes_written", 0)), shm[wp.SHM_BYTES] if shm is not None else 0),
+            first_error=self._first_error or c.get("first_error"),
+            writer_failed=self._writer_failed,
+            in_flight=(self._n_records - shm[wp.SHM_RECEIVED]) if shm is not None else 0,
+            writer_pid=self._proc.pid,
+        )
 
     @property
     def failure(self) -> Optional[str]:
-        """Why the writer stopped writing the file (e.g. ``OSError: [Errno 28] No space left on
-        device``), or None while it works. Cheap: the control loop reads it every period."""
-        return self._stats.writer_failed or (
-            None if self._stream.disk_full is None else f"disk full ({self._stream.disk_full}); writing on the reserve"
-        )
+        """Why the log is no longer fully written (e.g. ``OSError: [Errno 28] No space left on device``,
+        ``disk full (...); writing on the reserve``, the writer process gone), or None while it works.
+        Cheap (an attribute): the control loop reads it every period."""
+        return self._failure
 
     @property
     def topics(self) -> dict[str, dict]:
         return dict(self._schemas)
 
     def flush(self, timeout: float = 5.0) -> bool:
-        """Wait until everything queued so far is written and its chunk closed. False on timeout."""
-        if self._closed or not self._thread.is_alive():
+        """Wait until everything handed over so far is written and its chunk closed. False on timeout."""
+        if self._closed or self._final:
             return self._closed
-        self._idle.clear()
-        self._flush_request.set()
-        return self._idle.wait(timeout)
+        if self._stash:
+            self._flush_stash()
+        with self._cond:
+            self._token += 1
+            token = self._token
+        self._control((wp.REC_FLUSH, token), timeout)
+        with self._cond:
+            return self._cond.wait_for(lambda: self._flushed >= token or self._final, timeout) and not (
+                self._flushed < token)
 
     def write_window(self, until_ns: Optional[int]) -> None:
-        """Let the writer thread work only until `until_ns` (`time.monotonic_ns` clock), then wait for
-        the next window; None lifts the restriction. The paced control loop opens a window each time
-        it goes to sleep and closes it before its next wake-up, so the writer's Python work (JSON, MCAP
-        records) never competes with `step()` for the GIL. A writer kept out for 50 ms writes anyway
-        (the log must not fall behind when the loop stalls)."""
-        self._window_end = until_ns
-        self._window_open.set()
+        """The paced loop calls this in its slack after each step (until the next wake-up), and with None
+        when it stops. Here it writes the records `log_cycle` put aside during the step, so their encoding
+        and the system call never run inside `step()`. (The writer itself is another process and needs
+        no window: it never takes this process's GIL.)"""
+        self._paced = until_ns is not None
+        if self._stash:
+            self._flush_stash()
+
+    def inject_disk_full(self, reserve_usable: bool = True) -> DiskFullInjection:
+        """Fault injection (tests, the HIL fault matrix): from now on the writer's writes to the log fail
+        with ENOSPC, except into the space freed by deleting its reserve (`reserve_usable`), partial
+        writes included, as on a real full disk (`hil_sim.faults.FullDisk`'s law, inside the writer
+        process). `remove()` on the handle frees the disk again."""
+        self._control((wp.REC_DISK_FULL, bool(reserve_usable)))
+        return DiskFullInjection(self)
 
     def close(self, timeout: float = 10.0) -> LogStats:
-        """Stop accepting, write what is queued, finish the MCAP file (summary, footer). Idempotent."""
+        """Stop accepting, let the writer write what was handed over and finish the MCAP file (summary,
+        footer), wait for it to exit. Idempotent."""
         if not self._closed:
-            self.write_window(None)
-            self._closed = True
-            self._stop.set()
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                self._stats.writer_failed = self._stats.writer_failed or f"writer did not finish within {timeout} s"
+            if self._stash:
+                self._flush_stash()
+            self._closed = self._refuse = True
+            parent = {"accepted": self._accepted, "dropped": self._dropped, "errors": self._errors,
+                      "sanitized": self._sanitized, "first_error": self._first_error}
+            self._control((wp.REC_CLOSE, json.dumps(parent)), timeout)
+            try:
+                os.close(self._w)   # EOF for the writer
+            except OSError:
+                pass
+            try:
+                self._proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self._set_failure(f"writer did not finish within {timeout} s", failed=True)
+            self._reader.join(timeout=max(1.0, timeout))
+            _OPEN.discard(self)
         return self.stats()
 
     def __enter__(self) -> McapLogger:
@@ -384,159 +609,89 @@ class McapLogger:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-    # ------------------------------------------------------------------ writer thread
-    def _channel(self, topic: str) -> int:
-        ch = self._channels.get(topic)
-        if ch is None:
-            schema = self._schemas[topic]
-            sid = self._writer.register_schema(
-                name=str(schema.get("title", topic)), encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            ch = self._channels[topic] = self._writer.register_channel(topic, "json", sid)
-        return ch
-
-    def _write_one(self, topic: str, t_ns: int, message: Any) -> None:
-        st = self._stats
-        try:
-            if not isinstance(message, dict):
-                raise TypeError(f"message must be a dict, got {type(message).__name__}")
-            if "t_mono" not in message:
-                message = {"t_mono": t_ns, **message}
-            data, sanitized = encode_message(message)
-            t = int(t_ns)
-            if t < 0:
-                raise ValueError(f"t_mono_ns must be >= 0 (monotonic ns), got {t_ns!r}")
-        except Exception as e:  # noqa: BLE001 - one bad message must not stop the log
-            self._record_error(topic, e)
-            return
-        if sanitized:
-            st.sanitized[topic] = st.sanitized.get(topic, 0) + 1
-        before = self._stream.pos
-        self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
-        self._chunk_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
-        st.written[topic] = st.written.get(topic, 0) + 1
-        self._pending += 1
-        if self._pending == 1:
-            self._chunk_opened = time.monotonic()
-        if self._stream.pos != before:  # the chunk (including this message) went to the file
-            self._chunk_done()
-
-    def _chunk_full_next(self) -> bool:
-        """Whether the next message will probably close the chunk (the costly write)."""
-        return self._chunk_bytes + _TYPICAL_MESSAGE_BYTES > self._chunk_size
-
-    def _record_error(self, topic: str, e: BaseException) -> None:
-        st = self._stats
-        st.errors[topic] = st.errors.get(topic, 0) + 1
-        if st.first_error is None:
-            st.first_error = f"{topic}: {type(e).__name__}: {e}"
-
-    def _chunk_done(self) -> None:
-        self._chunk_bytes = 0
-        st = self._stats
-        st.chunks += 1
-        st.durable += self._pending
-        st.bytes_written = self._stream.pos
-        self._pending = 0
-        self._stream.flush()
-
-    def _close_chunk(self) -> None:
-        if self._pending:
-            self._writer.flush()
-            self._chunk_done()
-
-    def _lower_priority(self) -> None:
-        self.writer_tid = threading.get_native_id()
-        if not self._nice or not hasattr(os, "setpriority"):
-            return
-        try:  # on Linux PRIO_PROCESS with a thread id changes that thread only
-            tid = self.writer_tid
-            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + self._nice)
-        except OSError as e:
-            self.nice_note = f"writer thread priority unchanged: {e.strerror}"
-
-    def _run(self) -> None:
-        self._lower_priority()
-        q = self._queue
-        pop = q.popleft
-        local: deque = deque()  # messages expanded from a cycle record, written one by one
-        lpop = local.popleft
-        clock = time.perf_counter_ns
-        slice_ns = self._yield_ns
-        flush_ns = self._flush_budget_ns
-        self._pending = 0
-        self._chunk_opened = 0.0
-        deferred_since: Optional[int] = None  # since when a chunk-closing write waits for a long window
-        try:
-            mono = time.monotonic_ns
-            window = self._window_open
+    # ------------------------------------------------------------------ plumbing
+    def _control(self, rec: tuple, timeout: float = 5.0) -> None:
+        """A control record (config, topic, flush, close, injection): pushed through even when the pipe is
+        full (waits up to `timeout` for room), never refused."""
+        payload = marshal.dumps(rec)
+        frame = len(payload).to_bytes(4, "little") + payload
+        end = time.monotonic() + timeout
+        with self._send_lock:
+            self._spill += frame
             while True:
-                t_yield = clock()
-                forced_until = 0
-                while q or local:
-                    end = self._window_end
-                    if end is not None and clock() >= forced_until:
-                        now = mono()
-                        # a write that closes the chunk takes ~0.2-2 ms: start it only with that much
-                        # window left, so it never runs into the control thread's critical section;
-                        # deferred for FLUSH_OVERDUE_NS, it takes whatever window there is
-                        need = 0
-                        if self._chunk_full_next():
-                            if deferred_since is None:
-                                deferred_since = now
-                            if now - deferred_since < FLUSH_OVERDUE_NS:
-                                need = flush_ns
-                        if now >= end - need:
-                            window.clear()
-                            end = self._window_end
-                            if end is not None and mono() >= end - need:
-                                # outside the window: no GIL until it opens; kept out 50 ms: write a slice
-                                if not window.wait(0.05):
-                                    forced_until = clock() + slice_ns
-                            t_yield = clock()
-                            continue
-                    item = lpop() if local else pop()
-                    if item[0] is None:  # a cycle record: expand, then write its messages one by one
-                        t_rec = item[1]
-                        try:
-                            local.extend(expand_event(t_rec, ev) for ev in item[2])
-                        except Exception as e:  # noqa: BLE001 - one bad record must not stop the log
-                            self._record_error("cycle record", e)
-                        continue
-                    self._write_one(*item)
-                    if deferred_since is not None and not self._chunk_full_next():
-                        deferred_since = None
-                    if clock() - t_yield >= slice_ns:
-                        time.sleep(0)  # give the GIL back to the control thread
-                        t_yield = clock()
-                end = self._window_end
-                if end is not None and mono() >= end and not self._flush_request.is_set() and not self._stop.is_set():
-                    window.clear()
-                    if window.wait(0.05) or not self._pending:
-                        continue             # (a chunk kept waiting 50 ms may close below)
-                if self._pending and time.monotonic() - self._chunk_opened >= self._chunk_age:
-                    self._close_chunk()
-                if self._flush_request.is_set() and not q:
-                    self._flush_request.clear()
-                    self._close_chunk()
-                    self._idle.set()
-                if self._stop.is_set() and not q:
+                self._push_spill()
+                left = end - time.monotonic()
+                if not self._spill or self._writer_failed is not None or left <= 0:
                     break
-                self._stop.wait(self._poll)
-            self._close_chunk()
-            # values as JSON text (MCAP metadata is string -> string)
-            self._writer.add_metadata("afo_log_stats", {k: json.dumps(v) for k, v in self._stats.as_dict().items()})
-            self._writer.finish()
-            self._stats.bytes_written = self._stream.pos
-        except Exception as e:  # noqa: BLE001 - disk full etc.: report, keep what is written
-            self._stats.writer_failed = f"{type(e).__name__}: {e}"
-            self._closed = True
+                try:
+                    select.select([], [self._w], [], min(left, 0.05))
+                except (OSError, ValueError):
+                    break
+
+    def _set_failure(self, why: str, failed: bool = False, disk_full: bool = False) -> None:
+        if failed and self._writer_failed is None:
+            self._writer_failed = why
+        if disk_full and self._disk_full is None:
+            self._disk_full = why
+        self._refuse = True if (self._writer_failed or self._disk_full or self._closed) else self._refuse
+        if self._failure is None or failed:
+            self._failure = (self._writer_failed if self._writer_failed is not None
+                             else f"disk full ({self._disk_full}); writing on the reserve")
+
+    def _read_status(self) -> None:
+        f = self._status
+        buf = b""
+        try:
+            while True:
+                try:
+                    chunk = f.read(65536)
+                except OSError:
+                    break
+                if not chunk:
+                    break
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                for line in lines:
+                    try:
+                        rep = json.loads(line)
+                    except ValueError:
+                        continue
+                    self._on_report(rep)
         finally:
-            self._stream.close()
-            self._idle.set()
+            rc = self._proc.wait()
+            with self._cond:
+                if not self._final and not self._closed:
+                    self._set_failure(f"log writer process ended unexpectedly (exit code {rc})", failed=True)
+                self._final = True
+                self._cond.notify_all()
+            f.close()
+
+    def _on_report(self, rep: dict) -> None:
+        self._child = rep
+        if rep.get("disk_full"):
+            self._set_failure(rep["disk_full"], disk_full=True)
+        if rep.get("writer_failed"):
+            self._set_failure(rep["writer_failed"], failed=True)
+        with self._cond:
+            if "flushed" in rep:
+                self._flushed = max(self._flushed, int(rep["flushed"]))
+            if rep.get("event") == "final":
+                self._final = True
+            self._cond.notify_all()
+
+    def _forget_after_fork(self) -> None:
+        try:
+            os.close(self._w)
+        except OSError:
+            pass
+        self._closed = self._refuse = self._final = True
 
 
 def open_run_logger(path: str | Path, **options: Any) -> McapLogger:
     """The device's run log: standard topics, 64 KiB chunks, 1 MiB disk reserve (see `McapLogger`)."""
     options.setdefault("reserve_bytes", 1 << 20)
     return McapLogger(path, **options)
+
+
+__all__ = ["ESSENTIAL_TOPICS", "DiskFullInjection", "LogError", "LogStats", "McapLogger", "UnknownTopic",
+           "open_run_logger"]
