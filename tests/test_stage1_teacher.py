@@ -1,0 +1,138 @@
+"""Stage 1 teacher diagnosis and variants (issue 6): the muscle-capacity check along the reference
+(`training.stage1_capacity`) and `training.stage1_teacher.UprightBalanceDriver` (opt-in stance-leg load
+compensation on hil_sim.balance_driver.BalanceDriver)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+
+from training.config import load_config
+
+CFG = "training/configs/stage1_bc_balance.yaml"
+
+
+@pytest.fixture(scope="module")
+def env():
+    from training.envs_plant import PlantStage1Env
+
+    return PlantStage1Env(dataclasses.replace(load_config(CFG).env, random_init_phase=False))
+
+
+def test_options_validated():
+    from training.stage1_teacher import UprightOptions
+
+    with pytest.raises(ValueError, match="grf_comp"):
+        UprightOptions(grf_comp=(0.0, 1.0))
+    with pytest.raises(ValueError, match="height_kp"):
+        UprightOptions(height_kp=float("nan"))
+
+
+def test_default_options_are_the_parent_driver(env):
+    """No option set: the subclass's excitations equal BalanceDriver's over a 0.5 s walk (to 1e-6: a reset
+    plant keeps the previous episode's contact sites, round-off apart), a knee compensation changes them."""
+    from training.stage1_teacher import UprightOptions, attach
+
+    runs = []
+    for opts in (None, UprightOptions(), UprightOptions(grf_comp=(0.0, 1.0, 0.0))):
+        attach(env, None, opts)
+        env.reset(seed=0)
+        labels = []
+        for _ in range(100):
+            _o, _r, term, _t, info = env.step(None)
+            labels.append(info["teacher_action"])
+            assert not term
+        runs.append(np.array(labels))
+    env._held.teacher = None
+    np.testing.assert_allclose(runs[1], runs[0], atol=1e-6, rtol=0)
+    assert np.max(np.abs(runs[2] - runs[0])) > 1e-2
+
+
+def test_contact_moments_equal_applied_contact_forces(env):
+    """contact_moments (J^T F of the six sphere forces on the leg coordinates) equals what MuJoCo's own
+    mj_applyFT makes of the same forces at the same points, projected on the independent coordinates."""
+    from training.stage1_teacher import UprightOptions, attach
+
+    drv = attach(env, None, UprightOptions(grf_comp=(0.0, 1.0, 0.0)))
+    env.reset(seed=0)
+    checked = 0
+    for _ in range(120):
+        env.step(None)
+        p, m, d = env.plant, env.model, env.data
+        if not np.any(p.foot_forces):
+            continue
+        qf = np.zeros(m.nv)
+        pts = d.geom_xpos[p._sphere_geoms].copy()
+        pts[:, 2] -= p._sphere_radii
+        for i, f in enumerate(p.foot_forces):
+            mujoco.mj_applyFT(m, d, np.asarray(f, float), np.zeros(3), pts[i], int(p._sphere_bodies[i]), qf)
+        want = (drv.coords.jacobian(d).T @ qf)[drv._legs]
+        got = drv.contact_moments(m, d)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        checked += 1
+    env._held.teacher = None
+    assert checked > 50
+    # a loaded foot in front of nothing else: the vertical load loads the stance knee (non-zero moment)
+    assert np.any(np.abs(got[[1, 4]]) > 1.0)
+
+
+def test_knee_compensation_adds_the_negated_contact_moment(env):
+    """grf_comp knee 1: the stance knee torque is the parent's plus -contact moment (before the clip)."""
+    from training.stage1_teacher import UprightOptions, attach
+
+    drv = attach(env, None, UprightOptions(grf_comp=(0.0, 1.0, 0.0)))
+    env.reset(seed=0)
+    seen = 0
+    for _ in range(80):
+        env.step(None)
+        c = drv.last_comp
+        st = drv.stance
+        assert c[3 * (1 - st):3 * (1 - st) + 3].tolist() == [0.0, 0.0, 0.0]     # swing leg untouched
+        assert c[3 * st] == 0.0 and c[3 * st + 2] == 0.0                      # only the knee
+        seen += abs(c[3 * st + 1]) > 1.0
+    env._held.teacher = None
+    assert seen > 10
+
+
+def test_walk_metrics_of_the_default_teacher(env):
+    from training.stage1_teacher import evaluate_teacher
+
+    res = evaluate_teacher(env, None, None, starts=(None,), limit_s=1.0)
+    r = res["rows"][0]
+    assert r["walked_s"] == 1.0 and res["n_full"] == 1
+    assert 0.0 < r["joint_rmse_deg"] < 60.0 and len(r["per_joint"]) == 7
+    assert r["ref_stance_knee_r_deg"] < 0.0           # knee flexion is negative
+
+
+@pytest.fixture(scope="module")
+def capacity_report():
+    from training.stage1_capacity import run
+
+    return run(CFG, samples=20, out=None)
+
+
+def test_capacity_covers_the_reference_moments(capacity_report):
+    """The healthy muscles at the reference state cover the reference ID moments at every sampled phase,
+    per joint and jointly (18 activations in [0, 1] for the 6 moments at once)."""
+    s = capacity_report["summary"]["per_joint"]
+    for name, v in s.items():
+        assert v["required_id"]["phases_over_capacity"] == [], name
+        assert v["unmet_joint_solution"]["max_abs"] < 1.0, name
+        lo, hi = v["capacity_range"]
+        assert lo < 0.0 < hi
+
+
+def test_mj_inverse_agrees_with_the_reference_inverse_dynamics(capacity_report):
+    """mj_inverse on this model with the measured GRF at its CoP gives leg moments close to OpenSim's ID
+    (same subject scaling), and a small pelvis residual in mid-stance."""
+    rows = capacity_report["rows"]
+    mid = [r for r in rows if 0.15 <= r["phase"] <= 0.45]
+    ident = np.array([r["required_id"] for r in rows])
+    mj = np.array([r["required_mj"] for r in rows])
+    for j in range(6):
+        assert np.corrcoef(ident[:, j], mj[:, j])[0, 1] > 0.8, j
+    bw = capacity_report["summary"]["model_mass_kg"] * 9.81
+    assert max(abs(r["pelvis_residual_mj"][1]) for r in mid) < 0.15 * bw

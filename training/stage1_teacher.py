@@ -1,0 +1,421 @@
+"""Stage 1 teacher variants and their measurement (issue 6: a teacher that walks closer to the reference).
+
+`UprightBalanceDriver` is `hil_sim.balance_driver.BalanceDriver` with opt-in additions on the stance leg
+(all default off = the parent's torques):
+
+* `grf_comp` (per joint: hip, knee, ankle; 0..1): static load compensation from the measured contact. The
+  foot's Hertz wrench (what the plant wrote into `data.xfrc_applied` of calcn / toes this step) mapped onto
+  the leg coordinates by the contact bodies' Jacobians (J^T F, independent coordinates): the joint moment
+  the ground load exerts on each joint at the CURRENT pose. Its negative, scaled, is added to that leg's
+  torque, so the muscles hold the body's weight at whatever pose it is in and the PD only has to move
+  the pose (without it the knee PD must sag until kp * error balances the load: the crouch).
+  `comp_ff_knee`: the reference-moment feed-forward kept on a compensated knee (the compensation
+  replaces it).
+* `height_kp`, `height_kd` (N*m per m, per m/s): stance knee extension torque from the pelvis height error
+  to the reference's (pelvis height control, joint-space).
+
+`walk_metrics` walks a teacher alone in `PlantStage1Env` from one start and measures what `afo-train eval
+stage1` measures (clock-time joint RMSE, vGRF correlation) and the gait-cycle-normalised ones, forward
+speed, heel strikes and the mean stance-knee angle against the reference's. `python -m training.stage1_teacher
+--set grf_comp=0,1,0` prints them for phase 0 and the given reset seeds (random phases).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from hil_sim.balance_driver import BalanceDriver, BalanceGains
+
+
+@dataclasses.dataclass(frozen=True)
+class UprightOptions:
+    """Opt-in stance-leg additions of `UprightBalanceDriver` (defaults: none)."""
+
+    grf_comp: tuple[float, float, float] = (0.0, 0.0, 0.0)   # hip, knee, ankle fraction of -J^T F_contact
+    comp_ff_knee: float = 1.0                              # fraction of the knee's reference feed-forward kept
+    height_kp: float = 0.0                                 # N*m per m of pelvis height error (stance knee)
+    height_kd: float = 0.0                                 # N*m per m/s
+    swing_comp: bool = False                               # also compensate a loaded swing-labelled leg
+
+    def __post_init__(self):
+        if len(self.grf_comp) != 3 or not all(np.isfinite(self.grf_comp)):
+            raise ValueError(f"grf_comp must be 3 finite numbers (hip, knee, ankle), got {self.grf_comp!r}")
+        for k in ("comp_ff_knee", "height_kp", "height_kd"):
+            if not np.isfinite(getattr(self, k)):
+                raise ValueError(f"{k} must be finite, got {getattr(self, k)!r}")
+
+
+class UprightBalanceDriver(BalanceDriver):
+    """BalanceDriver + the stance-leg additions of `UprightOptions` (see the module doc)."""
+
+    def __init__(self, model: mujoco.MjModel, *args, options: UprightOptions = UprightOptions(), **kw):
+        super().__init__(model, *args, **kw)
+        self.options = options
+        self._jp = np.zeros((3, model.nv))
+        self._jr = np.zeros((3, model.nv))
+        self._knee = (1, 4)
+        self.last_comp = np.zeros(6)
+        self.plant = None                    # set by `attach`: full contact forces for grf_comp
+
+    def contact_moments(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """(6,) LEG_DOFS generalized forces (N*m) the foot contacts exert on the legs now. With `plant`
+        set (the MujocoPlant whose step loop calls this driver): each foot sphere's full Hunt-Crossley
+        force (`plant.foot_forces`: Hertz + dissipation + friction, world N) at the bottom of its sphere;
+        else the Hertz wrenches in `data.xfrc_applied` of calcn / toes only."""
+        jac = self.coords.jacobian(data)
+        q = np.zeros(model.nv)
+        p = self.plant
+        if p is not None:
+            pts = data.geom_xpos[p._sphere_geoms].copy()
+            pts[:, 2] -= p._sphere_radii
+            for i, f in enumerate(p.foot_forces):
+                if not np.any(f):
+                    continue
+                mujoco.mj_jac(model, data, self._jp, None, pts[i], int(p._sphere_bodies[i]))
+                q += self._jp.T @ f
+        else:
+            for feet in self._feet:
+                for b in feet:
+                    w = data.xfrc_applied[b]
+                    if not np.any(w):
+                        continue
+                    mujoco.mj_jacBodyCom(model, data, self._jp, self._jr, int(b))
+                    q += self._jp.T @ w[:3] + self._jr.T @ w[3:]
+        return (jac.T @ q)[self._legs]
+
+    def joint_torques(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        tau = super().joint_torques(model, data, t)
+        o = self.options
+        if not any(o.grf_comp) and o.height_kp == 0.0 and o.height_kd == 0.0:
+            return tau
+        g = self.gains
+        st = self.stance
+        tau = tau.copy()
+        comp = np.zeros(6)
+        if any(o.grf_comp):
+            qc = -self.contact_moments(model, data)
+            sides = (0, 1) if o.swing_comp else (st,)
+            for s in sides:
+                comp[3 * s:3 * s + 3] = np.asarray(o.grf_comp) * qc[3 * s:3 * s + 3]
+            if o.comp_ff_knee != 1.0 and o.grf_comp[1] != 0.0:
+                ff = g.feedforward * self._lookup(self._mom, self.t_ref)
+                for s in sides:
+                    comp[3 * s + 1] -= (1.0 - o.comp_ff_knee) * ff[3 * s + 1]
+        if o.height_kp or o.height_kd:
+            c = self.coords
+            q_ref = self._lookup(self._q_tab, self.t_ref)
+            qd_ref = self._lookup(self._qd_tab, self.t_ref)
+            ez = q_ref[self._ty] - data.qpos[c.qadr[self._ty]]
+            ezd = qd_ref[self._ty] - data.qvel[c.dadr[self._ty]]
+            comp[3 * st + 1] += o.height_kp * ez + o.height_kd * ezd
+        self.last_comp = comp
+        return np.clip(tau + comp, -g.max_torque, g.max_torque)
+
+
+def attach(env, gains: BalanceGains | None = None, options: UprightOptions | None = None) -> BalanceDriver:
+    """Put an UprightBalanceDriver (or the plain BalanceDriver with `options` None) into `env`'s plant loop
+    as its teacher (replacing one that is there), as `PlantStage1Env.balance_teacher` does."""
+    gains = gains or BalanceGains()
+    if options is None:
+        drv = BalanceDriver(env.model, env.ref, gains=gains, control_dt=env.cfg.control_dt,
+                            foot_sink_m=env.cfg.foot_sink_m, solver="c")
+    else:
+        drv = UprightBalanceDriver(env.model, env.ref, gains=gains, control_dt=env.cfg.control_dt,
+                                   foot_sink_m=env.cfg.foot_sink_m, solver="c", options=options)
+    if options is not None:
+        drv.plant = env.plant
+    env._held.teacher = drv
+    return drv
+
+
+def walk_metrics(env, start: int | None, limit_s: float = 10.0, act=None) -> dict[str, Any]:
+    """Walk `env` from phase 0 (`start` None) or a random phase (reset seed `start`) with `act(obs)` (None:
+    the attached teacher drives) up to `limit_s`; the eval's clock-time metrics and the own-cycle ones."""
+    from hil_sim.drivers import HUMAN_ANGLE_JOINTS
+    from training.evaluate import _phase_bins, gait_cycle_errors
+
+    env.cfg = dataclasses.replace(env.cfg, random_init_phase=start is not None, max_episode_s=limit_s + 1.0)
+    o, _ = env.reset(seed=0 if start is None else int(start))
+    x0 = float(env.q()[env._tx])
+    qs, qrs, ph, grf = [], [], [], []
+    for _ in range(int(round(limit_s / env.cfg.control_dt))):
+        o, _r, term, _t, _i = env.step(None if act is None else act(o))
+        if term:
+            break
+        q_ref, _ = env.reference_state(env.t)
+        qs.append(env.q()[env._ang])
+        qrs.append(q_ref[env._ang])
+        ph.append(float(env.ref.phase(env.t)))
+        grf.append(env.grf()[0][1])
+    walked = env.steps * env.cfg.control_dt
+    q, qr, ph, grf = np.array(qs), np.array(qrs), np.array(ph), np.array(grf)
+    out: dict[str, Any] = {"start": "phase0" if start is None else int(start), "walked_s": round(walked, 3),
+                           "speed_m_s": round((float(env.q()[env._tx]) - x0) / max(walked, 1e-9), 3)}
+    if len(q) < 20:
+        return out
+    rm = np.degrees(np.sqrt(np.mean((q - qr) ** 2, axis=0)))
+    grid = np.linspace(0, 1, 50, endpoint=False)
+    meas = np.array([env.ref.at_phase(p).grf_r[1] for p in grid])
+    sim = _phase_bins(ph, grf)
+    ok = np.isfinite(sim)
+    corr = float(np.corrcoef(sim[ok], meas[ok])[0, 1]) if ok.sum() > 5 and np.std(sim[ok]) > 0 else None
+    bw = env.body_weight_n
+    cyc = gait_cycle_errors(env, q, grf / bw, env.cfg.control_dt)
+    kr = HUMAN_ANGLE_JOINTS.index("knee_angle_r")
+    stance = grf / bw > 0.1
+    out |= {"joint_rmse_deg": round(float(np.mean(rm)), 2),
+            "per_joint": [round(float(x), 1) for x in rm],
+            "grf_vertical_corr": None if corr is None else round(corr, 3),
+            "cycle_rmse_deg": None if cyc["joint_rmse_deg"] is None else round(cyc["joint_rmse_deg"], 2),
+            "cycle_per_joint": None if cyc["joint_rmse_deg_per_joint"] is None
+            else [round(v, 1) for v in cyc["joint_rmse_deg_per_joint"].values()],
+            "cycle_grf_corr": None if cyc["grf_vertical_corr"] is None else round(cyc["grf_vertical_corr"], 3),
+            "cycle_s": round(cyc.get("cycle_s_mean", float("nan")), 3),
+            "heel_strikes_r": cyc["right_heel_strikes"],
+            "stance_knee_r_deg": round(float(np.degrees(np.mean(q[stance, kr]))), 1) if stance.any() else None,
+            "ref_stance_knee_r_deg": round(float(np.degrees(np.mean(
+                [env.reference_state(p * env.ref.period)[0][env._ang][kr] for p in np.linspace(0, 0.6, 60)]))), 1)}
+    return out
+
+
+def evaluate_teacher(env, gains=None, options=None, starts=(None,), limit_s: float = 10.0) -> dict[str, Any]:
+    """`walk_metrics` of the teacher (gains, options) over `starts`, with the means."""
+    attach(env, gains, options)
+    rows = [walk_metrics(env, s, limit_s) for s in starts]
+    env._held.teacher = None
+    full = [r for r in rows if r["walked_s"] >= limit_s - 1e-9]
+
+    def mean(k):
+        v = [r[k] for r in rows if r.get(k) is not None]
+        return round(float(np.mean(v)), 3) if v else None
+    return {"rows": rows, "n_full": len(full), "n": len(rows), "walked_mean_s": mean("walked_s"),
+            "joint_rmse_deg_mean": mean("joint_rmse_deg"), "cycle_rmse_deg_mean": mean("cycle_rmse_deg"),
+            "grf_corr_mean": mean("grf_vertical_corr"), "cycle_grf_corr_mean": mean("cycle_grf_corr"),
+            "speed_mean": mean("speed_m_s")}
+
+
+def _parse_set(items: list[str]) -> tuple[dict, dict]:
+    gains, opts = {}, {}
+    opt_fields = {f.name for f in dataclasses.fields(UprightOptions)}
+    for it in items:
+        k, _, v = it.partition("=")
+        vals = [float(x) for x in v.split(",")]
+        if k in opt_fields:
+            opts[k] = tuple(vals) if k == "grf_comp" else (bool(vals[0]) if k == "swing_comp" else vals[0])
+        else:
+            gains[k] = vals[0]
+    return gains, opts
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import torch
+
+    from training.bc import teacher_gains
+    from training.config import load_config
+    from training.envs_plant import PlantStage1Env
+
+    ap = argparse.ArgumentParser(prog="python -m training.stage1_teacher", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="training/configs/stage1_bc_balance.yaml")
+    ap.add_argument("--set", nargs="*", default=[], help="BalanceGains or UprightOptions field=value (grf_comp=h,k,a)")
+    ap.add_argument("--gains-json", default=None, help="JSON file of BalanceGains overrides (applied first)")
+    ap.add_argument("--starts", default="phase0", help="comma list: phase0 and/or reset seeds")
+    ap.add_argument("--limit", type=float, default=10.0)
+    ap.add_argument("--plain", action="store_true", help="the parent BalanceDriver (no options)")
+    ap.add_argument("--from-state", default=None, help="tuner state JSON: start from its best gains + options")
+    ap.add_argument("--tune", default=None, metavar="STATE.json", help="run the sep-CMA-ES tuner (resumable)")
+    ap.add_argument("--generations", type=int, default=20)
+    ap.add_argument("--popsize", type=int, default=10)
+    ap.add_argument("--sigma", type=float, default=0.2)
+    ap.add_argument("--workers", type=int, default=1)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = load_config(a.config)
+    if a.tune:
+        starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
+        tune(a.tune, cfg.env, teacher_gains(dict(cfg.bc.get("teacher_gains") or {})), a.generations, a.popsize,
+             a.sigma, 0, starts, a.limit, a.workers, log=lambda s: print(s, flush=True))
+        return 0
+    env = PlantStage1Env(dataclasses.replace(cfg.env, residual_scale=0.0))
+    base = dict(cfg.bc.get("teacher_gains") or {})
+    if a.gains_json:
+        base |= json.load(open(a.gains_json))
+    o0: dict = {}
+    if a.from_state:
+        best = json.load(open(a.from_state))["best"]
+        base |= best["gains"]
+        o0 = dict(best["options"])
+    g, o = _parse_set(a.set)
+    o = o0 | o
+    if "grf_comp" in o:
+        o["grf_comp"] = tuple(o["grf_comp"])
+    gains = teacher_gains(base | g)
+    starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
+    res = evaluate_teacher(env, gains, None if a.plain else UprightOptions(**o), starts, a.limit)
+    for r in res["rows"]:
+        print(json.dumps(r))
+    print(json.dumps({k: v for k, v in res.items() if k != "rows"} | {"set": a.set}))
+    return 0
+
+
+
+# ----------------------------------------------------------------------------- tuning (sep-CMA-ES)
+#: UprightOptions fields the tuner moves: (name, index or None, start, scale, lo, hi) - additive, clipped.
+TUNED_OPTIONS = (("grf_comp", 0, 0.0, 0.2, -0.5, 1.0), ("grf_comp", 1, 0.8, 0.2, 0.0, 1.5),
+                 ("grf_comp", 2, 0.0, 0.2, -0.5, 1.0), ("comp_ff_knee", None, 1.0, 0.3, 0.0, 1.5))
+
+
+def decode(x: np.ndarray, base: BalanceGains) -> tuple[dict[str, float], dict[str, Any]]:
+    """CMA-ES vector -> (BalanceGains overrides, UprightOptions fields): the first len(TUNED_GAINS) entries
+    as `training.bc._gains_from` (around `base`), then TUNED_OPTIONS (start + x * scale, clipped)."""
+    from training.bc import TUNED_GAINS, _gains_from
+
+    n = len(TUNED_GAINS)
+    g = _gains_from(x[:n], base)
+    comp = [0.0, 0.0, 0.0]
+    opts: dict[str, Any] = {}
+    for v, (name, idx, start, scale, lo, hi) in zip(x[n:], TUNED_OPTIONS, strict=True):
+        val = float(np.clip(start + v * scale, lo, hi))
+        if idx is None:
+            opts[name] = val
+        else:
+            comp[idx] = val
+    opts["grf_comp"] = tuple(comp)
+    return g, opts
+
+
+def candidate_cost(env, gains: dict, opts: dict, starts, limit_s: float) -> tuple[float, list]:
+    """`training.bc.teacher_cost`'s cost (5 per s not walked + clock-time joint RMSE + 10 per m/s below the
+    reference speed, mean over starts) for an UprightBalanceDriver with (gains, opts)."""
+    rows = []
+    attach(env, dataclasses.replace(BalanceGains(), **gains), UprightOptions(**opts))
+    for s in starts:
+        r = walk_metrics(env, s, limit_s)
+        rows.append({k: r.get(k) for k in ("start", "walked_s", "joint_rmse_deg", "speed_m_s", "cycle_rmse_deg",
+                                           "grf_vertical_corr", "stance_knee_r_deg")})
+    env._held.teacher = None
+    v_ref = float(env.ground_speed)
+    cost = float(np.mean([5.0 * (limit_s - r["walked_s"]) + (r["joint_rmse_deg"] if r["joint_rmse_deg"] is not None
+                                                             else 45.0)
+                          + 10.0 * max(0.0, v_ref - r["speed_m_s"]) for r in rows]))
+    return cost, rows
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(env_cfg) -> None:
+    import torch
+
+    from training.envs_plant import PlantStage1Env
+
+    torch.set_num_threads(1)
+    _WORKER["env"] = PlantStage1Env(dataclasses.replace(env_cfg, residual_scale=0.0))
+
+
+def _worker_eval(args) -> tuple[float, list]:
+    gains, opts, starts, limit_s = args
+    return candidate_cost(_WORKER["env"], gains, opts, starts, limit_s)
+
+
+def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize: int = 10, sigma0: float = 0.2,
+         seed: int = 0, starts=(None,), limit_s: float = 10.0, workers: int = 1, log=print) -> dict[str, Any]:
+    """Separable CMA-ES (as `training.bc.tune_balance_teacher`) over TUNED_GAINS + TUNED_OPTIONS of the
+    UprightBalanceDriver teacher, minimising `candidate_cost`; state in `state_path` (JSON) after every
+    generation, resumed from it; candidates drawn from seed + generation (a resumed run draws what an
+    uninterrupted one would). `workers` > 1: candidates evaluated in that many processes."""
+    import multiprocessing as mp
+    import time
+    from pathlib import Path
+
+    from training.bc import TUNED_GAINS
+
+    n = len(TUNED_GAINS) + len(TUNED_OPTIONS)
+    lam, mu = int(popsize), int(popsize) // 2
+    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+    w /= w.sum()
+    mueff = 1.0 / float(np.sum(w ** 2))
+    cs = (mueff + 2) / (n + mueff + 5)
+    ds = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + cs
+    cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
+    c1 = 2 / ((n + 1.3) ** 2 + mueff) * (n + 2) / 3
+    cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff) * (n + 2) / 3)
+    chi = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
+    p = Path(state_path)
+    if p.is_file():
+        st = json.loads(p.read_text())
+    else:
+        st = {"gen": 0, "m": [0.0] * n, "sigma": sigma0, "C": [1.0] * n, "ps": [0.0] * n, "pc": [0.0] * n,
+              "best": None, "history": [], "evals": 0, "wall_s": 0.0, "starts": list(starts), "limit_s": limit_s,
+              "base": dataclasses.asdict(base)}
+    ctx = mp.get_context("fork")
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(env_cfg,)) if workers > 1 else None
+    if pool is None:
+        _worker_init(env_cfg)
+
+    def evaluate(cands):
+        jobs = [(g, o, tuple(starts), limit_s) for g, o in cands]
+        return pool.map(_worker_eval, jobs) if pool is not None else [_worker_eval(j) for j in jobs]
+    try:
+        if st["best"] is None:
+            t0 = time.perf_counter()
+            g0, o0 = decode(np.zeros(n), base)
+            (cost, rows), = evaluate([(g0, o0)])
+            st["best"] = {"cost": cost, "gains": g0, "options": o0, "rows": rows, "gen": 0}
+            st["start_point"] = {"cost": cost, "rows": rows}
+            st["wall_s"] += time.perf_counter() - t0
+            log(f"tune: start cost {cost:.2f} {rows}")
+        m, sigma = np.array(st["m"]), float(st["sigma"])
+        C, ps, pc = np.array(st["C"]), np.array(st["ps"]), np.array(st["pc"])
+        while st["gen"] < generations:
+            t0 = time.perf_counter()
+            rng = np.random.default_rng(seed + 1000 * st["gen"])
+            z = rng.standard_normal((lam, n))
+            y = z * np.sqrt(C)
+            x = m + sigma * y
+            cands = [decode(x[k], base) for k in range(lam)]
+            res = evaluate(cands)
+            costs = [c for c, _ in res]
+            for k, (c, rows) in enumerate(res):
+                if c < st["best"]["cost"]:
+                    st["best"] = {"cost": c, "gains": cands[k][0], "options": cands[k][1], "rows": rows,
+                                  "gen": st["gen"] + 1}
+            order = np.argsort(costs)[:mu]
+            yw = w @ y[order]
+            zw = w @ z[order]
+            m = m + sigma * yw
+            ps = (1 - cs) * ps + np.sqrt(cs * (2 - cs) * mueff) * zw
+            hs = float(np.linalg.norm(ps) / np.sqrt(1 - (1 - cs) ** (2 * (st["gen"] + 1)))
+                       < (1.4 + 2 / (n + 1)) * chi)
+            pc = (1 - cc) * pc + hs * np.sqrt(cc * (2 - cc) * mueff) * yw
+            C = (1 - c1 - cmu) * C + c1 * pc ** 2 + cmu * (w @ (y[order] ** 2))
+            sigma *= float(np.exp((cs / ds) * (np.linalg.norm(ps) / chi - 1)))
+            st["gen"] += 1
+            st["evals"] += lam
+            st["wall_s"] += time.perf_counter() - t0
+            st["history"].append({"gen": st["gen"], "best_cost": float(min(costs)),
+                                  "median_cost": float(np.median(costs)), "sigma": sigma,
+                                  "best_rows": res[int(np.argmin(costs))][1]})
+            mg, mo = decode(m, base)
+            st.update(m=m.tolist(), sigma=sigma, C=C.tolist(), ps=ps.tolist(), pc=pc.tolist(),
+                      mean_gains=mg, mean_options=mo)
+            tmp = p.with_suffix(".tmp")
+            p.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(st, indent=1))
+            tmp.replace(p)
+            log(f"tune: gen {st['gen']}: best {min(costs):.2f} median {np.median(costs):.2f} sigma {sigma:.3f} "
+                f"overall best {st['best']['cost']:.2f} {st['best']['rows']} ({st['wall_s']:.0f} s)")
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    return st
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())
