@@ -76,6 +76,10 @@ class BoundedLeastSquares:
         self._p = addr
         self._pw, self._ps = ctypes.c_void_p(self._work.ctypes.data), ctypes.c_void_p(self._scratch.ctypes.data)
         self.last_bisection_steps = 0
+        self._fast = lib.bls_fista_fast
+        self.power_state = np.zeros(n + 1)  # solve_fast's warm start: Ritz vector + lambda (zero: none)
+        self._pv = ctypes.c_void_p(self.power_state.ctypes.data)
+        self.last_power_iterations = 0
 
     def solve(self, a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray,
               x0: np.ndarray | None = None, iterations: int = 60) -> np.ndarray:
@@ -101,6 +105,18 @@ class BoundedLeastSquares:
             x0p = p["x0"]
         self.last_bisection_steps = self._fn(m, n, p["a"], p["b"], p["lo"], p["hi"], x0p, int(iterations), 0,
                                              p["x"], self._pw, self._ps)
+        return self.x.copy()
+
+
+    def solve_fast(self, iterations: int = 60, x0: bool = False) -> np.ndarray:
+        """`solve` on this object's own buffers (`a`, `b`, `lo`, `hi`, and `x0` if `x0`) with the "fast"
+        solver (`bls_fista_fast` in C: lambda_max by power iteration warm-started from `power_state`
+        instead of Householder + bisection, vectorised loops; the same FISTA). Equal to `solve` to ~1e-10
+        relative; `last_power_iterations` (< 0: it fell back to the exact solve)."""
+        p = self._p
+        self.last_power_iterations = self._fast(self.m, self.n, p["a"], p["b"], p["lo"], p["hi"],
+                                                p["x0"] if x0 else None, int(iterations), p["x"], self._pw,
+                                                self._ps, self._pv)
         return self.x.copy()
 
 
@@ -298,19 +314,27 @@ def loop_eligible(driver) -> str | None:
     return None
 
 
-def compile_balance_driver(driver, model):
+def compile_balance_driver(driver, model, solver: str = "exact"):
     """Opt-in: run a `BalanceDriver`'s whole control law in C inside `MujocoPlant`'s step loop (one C call
     per `plant.step(n)`, no Python per control period; `hil_sim.plant_kernel.StepLoop` driver 3). The
     driver is first accelerated (`accelerate_balance_driver`): where the step loop cannot run it (Python
     step loop, `AFO_PLANT_LOOP=python`) it keeps that accelerated Python path, and the compiled loop is
     bitwise that path (`tests/test_drivers_balance_compiled.py`). Sets `driver.step_loop = "c"`; the
     driver's diagnostics (`t_ref`, `stance`, `last_*`, the phase machine) are written back after every
-    `plant.step`. Raises ValueError for a driver the C code does not cover (`loop_eligible`)."""
+    `plant.step`. Raises ValueError for a driver the C code does not cover (`loop_eligible`).
+
+    `solver`: "exact" (default; `bls_fista`, bitwise the Python driver) or "fast" (`bls_fista_fast`:
+    the same static optimisation with lambda_max by warm-started power iteration, ~3x faster; activations
+    equal to the exact solve to ~1e-10 per call, so a walk follows the exact one for a while and then
+    drifts apart like any round-off change of a chaotic gait; the Python fallback stays exact)."""
+    if solver not in ("exact", "fast"):
+        raise ValueError(f"compile_balance_driver: solver must be 'exact' or 'fast', got {solver!r}")
     why = loop_eligible(driver)
     if why is not None:
         raise ValueError(f"compile_balance_driver: {why}")
     accelerate_balance_driver(driver, model)
     driver.step_loop = "c"
+    driver.step_loop_solver = solver
     return driver
 
 
@@ -351,7 +375,7 @@ class BalanceLoop:
             ("ln", nm), ("vel", nm), ("actv", nm), ("lo", nm), ("hi", nm), ("tpa", 6 * nm), ("passive", 6),
             ("rowbuf", nv), ("gain", nm), ("bias", nm), ("d1", max(1, len(mm._cda))), ("a_rows", rows * cols),
             ("b_rows", rows), ("blo", cols), ("bhi", cols), ("x0", cols), ("x", cols),
-            ("work", rows * cols + cols * cols + 7 * cols), ("scratch", cols * cols), ("u", nm))}
+            ("work", rows * cols + cols * cols + 7 * cols), ("scratch", cols * cols), ("u", nm), ("pstate", cols + 1))}
         # the constant rows of muscle_solver.torques_to_activations' stacked problem, as it writes them
         a_rows = b["a_rows"].reshape(rows, cols)
         a_rows[:6, nm:] = np.eye(6)
@@ -401,6 +425,7 @@ class BalanceLoop:
             float(pm.t_enter)
         a.t_ref = float(drv.t_ref)
         a.residual_scale = float(drv.residual_scale)
+        a.fast = int(getattr(drv, "step_loop_solver", "exact") == "fast")
         b["last_activation"][:] = drv.last_activation
         b["last_reserve"][:] = drv.last_reserve
         b["last_residual"][:] = drv.last_residual

@@ -37,12 +37,13 @@ _BAL_FIELDS: tuple[tuple[str, str], ...] = tuple(
         "lr", "acc0m", "prm", "cx0", "coef", "dyn", "last_torque", "last_reserve", "last_residual",
         "last_activation", "last_unmet", "applied", "applied_new", "qref", "qdref", "tau", "ln", "vel", "actv", "lo",
         "hi", "tpa", "passive", "rowbuf", "gain", "bias", "d1", "a_rows", "b_rows", "blo", "bhi", "x0", "x", "work",
-        "scratch", "u")]
+        "scratch", "u", "pstate")]
     + [(n, "i") for n in ("rowadr", "rownnz", "colind", "qadr", "dadr", "mus", "legs", "pel", "leg_dofs",
                           "pel_dofs", "foot_body", "cda", "ccol", "cqb")]
     + [(n, "I") for n in ("n_ind", "nv", "nm", "ctrl0", "tilt", "tx", "hip_r", "hip_l", "pelvis_body", "ankle_r",
                           "ankle_l", "n_tab", "stride", "nc", "iterations", "double_stance_share", "torso_additive",
-                          "swing_hip_world", "knee_scaled", "stance", "swing_lifted", "strikes")]
+                          "swing_hip_world", "knee_scaled", "stance", "swing_lifted", "strikes", "fast",
+                          "solver_count")]
     + [(n, "D") for n in ("bw", "period", "kp_swing_hip", "kd_swing_hip", "kp_torso", "kd_torso", "c_d", "c_v",
                           "feedforward", "max_torque", "reserve_limit", "residual_scale", "lead_s", "torso_lean",
                           "stance_knee_scale", "ground_speed", "touchdown_bw", "liftoff_bw", "min_step",
@@ -362,6 +363,188 @@ int bls_fista(int m, int n, const double *a, const double *b, const double *lo, 
     for (int j = 0; j < n; ++j) x[j] = x[j] / scale[j];
     return converged ? it : -it;
 }
+
+/* bls_fista with the same problem, normalisation, step rule and iteration, computed faster (opt-in
+   "fast" solver of the compiled BalanceDriver): lambda_max(h) by power iteration warm-started from the
+   previous call's Ritz vector `v` (n + 1 doubles kept by the caller, the last the previous lambda; all
+   zero = start from ones): 12 Lanczos
+   steps and Sturm bisection of the small tridiagonal, warm-bracketed (if that fails, the exact solve bls_fista is used),
+   instead of Householder + Sturm bisection of the full matrix; the iteration on the free variables only
+   (lo < hi: a variable with lo == hi stays at its bound in bls_fista too); loops vectorised (-O3). The
+   Lanczos value equals lambda_max to ~1e-15 relative on the driver's problems, so x equals bls_fista's
+   to round-off amplified by the 60 iterations (tests/test_drivers_balance_compiled.py). Returns the
+   bisection steps (>= 0), or -(bisection steps) - 1000 when it fell back to bls_fista. work: as bls_fista's. */
+#pragma GCC push_options
+#pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
+int bls_fista_fast(int m, int n, const double *a, const double *b, const double *lo, const double *hi,
+                   const double *x0, int iterations, double *x, double *work, double *scratch, double *v)
+{
+    if (m < 7) return -bls_fista(m, n, a, b, lo, hi, x0, iterations, 0, x, work, scratch) - 1000;
+    double *an = work, *h = an + (long)m * n, *g0 = h + (long)n * n, *scale = g0 + n, *y = scale + n;
+    double *xn = y + n, *los = xn + n, *his = los + n, *w = his + n;
+    for (int j = 0; j < n; ++j) scale[j] = 0.0;
+    for (int i = 0; i < m; ++i)
+        for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
+    for (int j = 0; j < n; ++j) { const double s = sqrt(scale[j]); scale[j] = s == 0.0 ? 1.0 : 1.0 / s; }
+    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
+    for (int j = 0; j < n; ++j) g0[j] = 0.0;
+    for (int i = 0; i < m; ++i) {
+        double *ai = an + (long)i * n;
+        for (int j = 0; j < n; ++j) ai[j] = a[(long)i * n + j] * scale[j];
+        const double bi = b[i];
+        for (int j = 0; j < n; ++j) {
+            const double aij = ai[j];
+            if (aij == 0.0) continue;
+            double *hj = h + (long)j * n;
+            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
+            g0[j] += aij * bi;
+        }
+    }
+    /* lambda_max by Lanczos (h symmetric positive semi-definite), started from the previous call's
+       Ritz vector v: K steps, then the largest eigenvalue of the K x K tridiagonal by Newton's method from
+       above (monotone for the largest root), and the Ritz vector kept in v for the next call */
+    enum { KMAX = 12 };
+    const int K = n < KMAX ? n : KMAX;
+    double al[KMAX], be[KMAX + 1];
+    double *qb = scratch;                           /* K x n Lanczos vectors (scratch: n * n >= K * n) */
+    double nv = 0.0;
+    for (int j = 0; j < n; ++j) nv += v[j] * v[j];
+    if (!(nv > 0.0) || nv != nv || nv > 1e300) { for (int j = 0; j < n; ++j) v[j] = 1.0; nv = (double)n; }
+    nv = 1.0 / sqrt(nv);
+    for (int j = 0; j < n; ++j) qb[j] = v[j] * nv;
+    int kk = 0;
+    be[0] = 0.0;
+    for (kk = 0; kk < K; ++kk) {
+        const double *qk = qb + (long)kk * n;
+        for (int j = 0; j < n; ++j) {
+            const double *restrict hj = h + (long)j * n;
+            double acc = 0.0;
+            for (int q = 0; q < n; ++q) acc += hj[q] * qk[q];
+            w[j] = acc;
+        }
+        double a_k = 0.0;
+        for (int j = 0; j < n; ++j) a_k += qk[j] * w[j];
+        al[kk] = a_k;
+        if (kk > 0) { const double *qp = qk - n; for (int j = 0; j < n; ++j) w[j] -= a_k * qk[j] + be[kk] * qp[j]; }
+        else for (int j = 0; j < n; ++j) w[j] -= a_k * qk[j];
+        double bb = 0.0;
+        for (int j = 0; j < n; ++j) bb += w[j] * w[j];
+        bb = sqrt(bb);
+        be[kk + 1] = bb;
+        if (kk + 1 == K || !(bb > 1e-14 * fabs(al[0]))) { ++kk; break; }
+        double *qn = qb + (long)(kk + 1) * n;
+        const double inv = 1.0 / bb;
+        for (int j = 0; j < n; ++j) qn[j] = w[j] * inv;
+    }
+    /* T's largest eigenvalue by bisection on the Sturm count (the LDL^T pivots of T - x I), from the
+       bracket [x_prev (1 - 1e-6), x_prev (1 + 1e-6)] around the previous call's value v[n] when it
+       holds, else [max diagonal, Gershgorin bound]; to 1e-15 relative */
+    double glo = -INFINITY, ghi = -INFINITY;
+    for (int i = 0; i < kk; ++i) {
+        const double r = al[i] + (i > 0 ? fabs(be[i]) : 0.0) + (i + 1 < kk ? fabs(be[i + 1]) : 0.0);
+        if (r > ghi) ghi = r;
+        if (al[i] > glo) glo = al[i];
+    }
+#define STURM_BELOW(xx, cnt) do { double piv_ = al[0] - (xx); int c_ = piv_ < 0.0; \
+        for (int i_ = 1; i_ < kk; ++i_) { const double pq_ = piv_ != 0.0 ? piv_ : 1e-300; \
+            piv_ = al[i_] - (xx) - be[i_] * be[i_] / pq_; c_ += piv_ < 0.0; } (cnt) = c_; } while (0)
+    if (v[n] > 0.0) {
+        const double wl = v[n] * (1.0 - 1e-6), wh = v[n] * (1.0 + 1e-6);
+        int cl, ch;
+        STURM_BELOW(wh, ch);
+        STURM_BELOW(wl, cl);
+        if (ch == kk && cl < kk) { glo = wl; ghi = wh; }
+    }
+    int it = 0, ok = 1;
+    for (it = 0; it < 200 && ghi - glo > 1e-15 * fabs(ghi); ++it) {
+        const double xm = 0.5 * (glo + ghi);
+        int below;
+        STURM_BELOW(xm, below);
+        if (below == kk) ghi = xm; else glo = xm;
+    }
+#undef STURM_BELOW
+    double lam = 0.5 * (glo + ghi);
+    if (!(lam == lam)) ok = 0;
+    if (ok) {                                       /* Ritz vector: T's eigenvector by its recurrence */
+        double sv[KMAX], sn = 0.0;
+        sv[0] = 1.0;
+        for (int i = 1; i < kk; ++i) {
+            const double prev2 = i >= 2 ? sv[i - 2] * be[i - 1] : 0.0;
+            sv[i] = ((lam - al[i - 1]) * sv[i - 1] - prev2) / be[i];
+            if (!(fabs(sv[i]) < 1e150)) { kk = i; break; }
+        }
+        for (int i = 0; i < kk; ++i) sn += sv[i] * sv[i];
+        for (int j = 0; j < n; ++j) {
+            double acc = 0.0;
+            for (int i = 0; i < kk; ++i) acc += sv[i] * qb[(long)i * n + j];
+            v[j] = acc;
+        }
+        (void)sn;
+    }
+    if (!ok || !(lam > 0.0)) {
+        for (int j = 0; j <= n; ++j) v[j] = 0.0;
+        return -bls_fista(m, n, a, b, lo, hi, x0, iterations, 0, x, work, scratch) - 1000;
+    }
+    v[n] = lam;
+    const double lip = 1.0 / lam;
+    /* the free variables (lo < hi) in a compact problem: a fixed one stays at its bound in every
+       iteration (clip to lo == hi), so its h column only adds a constant to the gradient */
+    int *free_idx = (int *)(void *)los;             /* n ints fit in n doubles */
+    int nf = 0;
+    for (int j = 0; j < n; ++j) {
+        const double s = 1.0 / scale[j];           /* the column norm */
+        const double l = lo[j] * s, u = hi[j] * s;
+        double z = x0 ? x0[j] * s : 0.0;
+        z = z > l ? z : l;
+        z = z < u ? z : u;
+        x[j] = z;                                   /* x: the full normalised iterate */
+        y[j] = u;                                   /* y: upper bounds for now */
+        w[j] = l;
+        if (l < u) free_idx[nf++] = j;
+    }
+    double *hf = scratch, *gf = an, *xf = an + n, *yf = an + 2 * n, *xnf = an + 3 * n, *hyf = an + 4 * n;
+    double *lf = an + 5 * n, *uf = an + 6 * n;      /* an (m x n >= 7 n doubles: m >= 7) is free now */
+    for (int p = 0; p < nf; ++p) {
+        const int j = free_idx[p];
+        double g = g0[j];
+        for (int q = 0; q < n; ++q) {
+            if (w[q] < y[q]) continue;              /* free: in the compact matrix */
+            if (x[q] != 0.0) g -= h[(long)j * n + q] * x[q];
+        }
+        gf[p] = g;
+        lf[p] = w[j];
+        uf[p] = y[j];
+        xf[p] = x[j];
+        yf[p] = x[j];
+        for (int r = 0; r < nf; ++r) hf[(long)p * nf + r] = h[(long)j * n + free_idx[r]];
+    }
+    double tk = 1.0;
+    for (int k = 0; k < iterations; ++k) {
+        for (int r = 0; r < nf; ++r) {
+            const double *restrict hr = hf + (long)r * nf;
+            double acc = 0.0;
+            for (int q = 0; q < nf; ++q) acc += hr[q] * yf[q];
+            hyf[r] = acc;
+        }
+        for (int r = 0; r < nf; ++r) {
+            double z = yf[r] - (hyf[r] - gf[r]) * lip;
+            z = z > lf[r] ? z : lf[r];
+            z = z < uf[r] ? z : uf[r];
+            xnf[r] = z;
+        }
+        const double tn = 0.5 * (1.0 + sqrt(1.0 + 4.0 * tk * tk));
+        const double beta = (tk - 1.0) / tn;
+        for (int r = 0; r < nf; ++r) {
+            yf[r] = xnf[r] + beta * (xnf[r] - xf[r]);
+            xf[r] = xnf[r];
+        }
+        tk = tn;
+    }
+    for (int p = 0; p < nf; ++p) x[free_idx[p]] = xf[p];
+    for (int j = 0; j < n; ++j) x[j] = x[j] * scale[j];
+    return it;
+}
+#pragma GCC pop_options
 
 /* ---------------------------------------------------------------- muscle laws (hil_sim/cmc_driver.py) */
 /* cmc_driver.muscle_gain / muscle_bias (MuJoCo's mju_muscleGain / mju_muscleBias, vectorised) operation
@@ -762,8 +945,12 @@ static int bal_act(balance_args *b, double t)
         b->bhi[n + l] = rl;
         b->x0[n + l] = b->last_reserve[l];
     }
-    const int it = bls_fista(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, 0, b->x,
-                             b->work, b->scratch);
+    const int it = b->fast
+        ? bls_fista_fast(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, b->x, b->work,
+                         b->scratch, b->pstate)
+        : bls_fista(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, 0, b->x, b->work,
+                    b->scratch);
+    b->solver_count = it;
     const double *x = b->x;
     for (int k = 0; k < n; ++k) b->last_activation[k] = x[k];
     for (int l = 0; l < m; ++l) {
@@ -1001,6 +1188,9 @@ def _load() -> ctypes.CDLL | None:
         lib.plant_steps.restype = ctypes.c_int
         lib.plant_steps.argtypes = [ctypes.POINTER(_LoopArgs), ctypes.c_int]
         lib.bls_fista.restype = ctypes.c_int
+        lib.bls_fista_fast.restype = ctypes.c_int
+        lib.bls_fista_fast.argtypes = [ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 5 + [ctypes.c_int] + [
+            ctypes.c_void_p] * 4
         lib.muscle_gain_bias.restype = None
         lib.pp_pre_ext.restype = None
         lib.excitation_c.restype = None

@@ -138,3 +138,66 @@ def test_ineligible_drivers_are_refused_with_the_reason():
         pass
 
     assert "not a BalanceDriver" in loop_eligible(Sub(probe.model))
+
+
+def test_fast_solver_equals_the_exact_one_on_the_walks_problems():
+    """`solver="fast"` (`bls_fista_fast`: lambda_max by warm-started Lanczos + bisection of the small
+    tridiagonal, the iteration on the free variables, vectorised loops) against `bls_fista` on the static
+    optimisations of a real walk: activations within 1e-9 (observed ~1e-13: lambda_max agrees to ~1e-15,
+    the rest is summation order amplified by 60 FISTA iterations). A walk with the fast solver then
+    follows the exact one closely (chaotic gait: round-off grows, so only 1e-4 rad is asserted at 1 s)."""
+    from hil_sim.muscle_solver import BoundedLeastSquares
+
+    ex = _plant(compiled=True)
+    fa = _plant(compiled=True)
+    fa.driver.step_loop_solver = "fast"
+    bl = None
+    worst = 0.0
+    for _ in range(20):
+        ex.step(20)
+        fa.step(20)
+        bl = ex._loop._balance
+        b = bl._buf
+        rows, cols = len(b["b_rows"]), len(b["x"])
+        sv = BoundedLeastSquares(rows, cols)
+        sv.a[:] = b["a_rows"].reshape(rows, cols)
+        sv.b[:], sv.lo[:], sv.hi[:], sv.x0[:] = b["b_rows"], b["blo"], b["bhi"], b["x0"]
+        x_exact = sv.solve(sv.a, sv.b, sv.lo, sv.hi, x0=sv.x0, iterations=ex.driver.gains.iterations)
+        x_fast = sv.solve_fast(ex.driver.gains.iterations, x0=True)
+        assert sv.last_power_iterations >= 0                      # no fallback to the exact solve
+        assert np.array_equal(x_exact, b["x"])                    # the loop's own exact solve
+        worst = max(worst, float(np.abs(x_fast - x_exact).max()))
+    assert worst <= 1e-9
+    assert fa._loop._balance.args.fast == 1 and ex._loop._balance.args.fast == 0
+    assert float(np.abs(fa.data.qpos - ex.data.qpos).max()) <= 1e-4
+    assert not fa.fallen
+
+
+def test_compile_balance_driver_rejects_an_unknown_solver():
+    probe = MujocoPlant(ModelVariant())
+    with pytest.raises(ValueError, match="solver"):
+        compile_balance_driver(BalanceDriver(probe.model), probe.model, solver="quick")
+
+
+def test_fast_solver_random_problems_fixed_variables_and_small_m():
+    """bls_fista_fast on random bounded least squares: variables with lo == hi != 0 (folded into the
+    gradient), a cold and a warm start, and m < 7 (the exact solve is used) - equal to bls_fista to 1e-9."""
+    from hil_sim.muscle_solver import BoundedLeastSquares
+
+    rng = np.random.default_rng(7)
+    for m, n in ((30, 24), (12, 9), (5, 4)):
+        sv = BoundedLeastSquares(m, n)
+        for trial in range(6):
+            sv.a[:] = rng.normal(size=(m, n)) * rng.uniform(0.1, 50.0, size=n)
+            sv.b[:] = rng.normal(size=m) * 20.0
+            sv.lo[:] = rng.uniform(-1.0, 0.2, size=n)
+            sv.hi[:] = sv.lo + rng.uniform(0.0, 1.5, size=n)
+            fixed = rng.random(n) < 0.25
+            sv.hi[fixed] = sv.lo[fixed]
+            sv.x0[:] = rng.uniform(-1.0, 1.0, size=n)
+            exact = sv.solve(sv.a, sv.b, sv.lo, sv.hi, x0=sv.x0, iterations=60)
+            fast = sv.solve_fast(60, x0=True)
+            assert np.abs(fast - exact).max() <= 1e-9 * max(1.0, np.abs(exact).max()), (m, n, trial)
+            assert np.allclose(fast[fixed], sv.lo[fixed], rtol=1e-14, atol=1e-15)   # scaled and back
+            if m < 7:
+                assert sv.last_power_iterations < 0                # fell back to the exact solve
