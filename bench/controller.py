@@ -97,9 +97,11 @@ def _percentiles(values: np.ndarray) -> dict:
 
 
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
-                   warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = ()) -> dict:
+                   warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = (),
+                   rx_kernel: bool | None = None) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
-    timing summary and frame counts."""
+    timing summary and frame counts. `rx_kernel`: as `Controller` takes it (None: the compiled receive
+    path where available, False: the pure-Python reference path)."""
     channel = f"bench-{uuid.uuid4().hex}"
     cfg = config_from_dict(
         {
@@ -117,7 +119,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     mcu_bus = can.Bus(interface="virtual", channel=channel)
     logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz.mcap")
     try:
-        ctl = build_controller(cfg, bus=bus, logger=logger)
+        ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
         cpu_ns: list[int] = []
         step = ctl.step
@@ -174,6 +176,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         "faults": summary.faults,
         "overrun_rule": f"{cfg.safety.overrun_burst} overruns within {cfg.safety.overrun_window_s:g} s (shipped default)",
         "realtime_notes": summary.realtime_notes,
+        "rx_backend": ctl.rx_backend,
     }
 
 
@@ -247,13 +250,14 @@ def policy_call_us(n: int = 20000) -> dict:
     return {"p50": float(p50), "p99": float(p99)}
 
 
-AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin); "full": all but 100 us of the period
-    "idle300": (300.0, False),      # the loop before warm_spin: sleep, then an idle 300 us spin
-    "warm300": (300.0, True),       # the shipped config: the 300 us spin filled with dry runs
-    "idle1000": (1000.0, False),
-    "warm1000": (1000.0, True),
-    "idlefull": ("full", False),    # dedicated-core mode: never sleeps
-    "warmfull": ("full", True),
+AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path); "full": all but 100 us of the period
+    "idle300": (300.0, False, None),   # the shipped config: sleep, then an idle 300 us spin (compiled receive path)
+    "warm300": (300.0, True, None),    # the 300 us spin filled with dry runs
+    "idle1000": (1000.0, False, None),
+    "warm1000": (1000.0, True, None),
+    "idlefull": ("full", False, None),  # dedicated-core mode: never sleeps
+    "warmfull": ("full", True, None),
+    "py300": (300.0, False, False),    # idle300 on the pure-Python receive path (AFO_DEVICE_KERNEL=python)
 }
 
 
@@ -265,13 +269,14 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
     for r in range(rounds):
         order = variants[r % len(variants):] + variants[:r % len(variants)]
         for v in order:
-            spin, warm = AB_VARIANTS[v]
+            spin, warm, rx = AB_VARIANTS[v]
             if spin == "full":
                 spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
-            res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo)
+            res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx)
             seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
                            "cpu_p50": res["compute_cpu_us"]["p50"], "period_p99": res["period_error_us"]["p99"],
                            "overruns": res["overruns"], "final_state": res["final_state"],
+                           "rx_backend": res["rx_backend"],
                            "load": res["load_start_end"][0][:1]})
             print(f"ab round {r} {v}: compute p50 {res['compute_us']['p50']:.1f} us (cpu {res['compute_cpu_us']['p50']:.1f}) "
                   f"period p99 {res['period_error_us']['p99']:.1f} us load {res['load_start_end'][0][:1]}",

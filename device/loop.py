@@ -26,6 +26,7 @@ import gc
 import math
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -43,6 +44,7 @@ from device.logging.cycle import expand_cycle
 from device.observation import OBSERVATION_NAMES, ObservationBuilder, Sample, SampleAssembler
 from device.plausibility import ActuatorVentDetector, StuckEncoderDetector
 from device.protocol import Contract, CounterChecker, FrameError
+from device.protocol.counter import JUMPED, REPEATED
 from device.protocol.counter import OK as COUNTER_OK
 from device.safety import CycleInputs, SafetySupervisor, State, first_limit_violation, first_non_finite
 from device.timing import (
@@ -77,6 +79,16 @@ WARM_MARGIN_NS = 20_000  # realtime.warm_spin: the last dry run ends at least th
 WRITER_GUARD_NS = 50_000  # the log writer's window closes this long before the pre-deadline wake-up
 MCU_RESET_GRACE_NS = 50_000_000  # after a fault reset, MCU FAULT reports this young are stale
 SENSOR_FRAMES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
+_ZERO8 = bytes(8)
+_IDS_STRUCTS: dict[int, struct.Struct] = {}
+
+
+def _ids_struct(n: int) -> struct.Struct:
+    """``struct.Struct('<nH')``, cached per n (the receive kernel's id array)."""
+    st = _IDS_STRUCTS.get(n)
+    if st is None:
+        st = _IDS_STRUCTS[n] = struct.Struct(f"<{n}H")
+    return st
 
 
 class Policy(Protocol):
@@ -149,7 +161,11 @@ class Controller:
         calibration: Optional[Calibration] = None,
         logger: Optional[Logger] = None,
         clock: Callable[[], int] = time.monotonic_ns,
+        rx_kernel: Optional[bool] = None,
     ) -> None:
+        """`rx_kernel`: use the compiled receive path (`device.rx_kernel`): None = where it is available
+        (``AFO_DEVICE_KERNEL=python`` turns it off), False = never, True = required (raises
+        `SetupError` where it cannot be used)."""
         self.config = config
         self.bus = bus
         self.policy = policy
@@ -207,6 +223,11 @@ class Controller:
         self._send_bus = make_send(bus)
         self._max_frames = config.realtime.max_frames_per_cycle
         self._auto_start = config.safety.auto_start
+        self._rx: Any = None  # device.rx_kernel.RxKernel, when the compiled receive path is used
+        self.rx_kernel_note: Optional[str] = None  # why not, when it is not
+        self._si_names: dict[int, tuple[str, ...]] = {}
+        if rx_kernel is not False:
+            self._setup_rx_kernel(sensors.required_frames, required=bool(rx_kernel))
         self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see dry_run)
         self._warm_sample: Optional[Sample] = None
         # state
@@ -244,6 +265,26 @@ class Controller:
         self._pacer: Optional[DeadlinePacer] = None
         self._artifact_checked = False  # precheck_artifact() ran for the next step
         self._artifact_reason: Optional[str] = None
+
+    def _setup_rx_kernel(self, required_frames: tuple[str, ...], required: bool) -> None:
+        from device import rx_kernel
+
+        why = rx_kernel.unavailable_reason()
+        if why is None:
+            try:
+                self._rx = rx_kernel.RxKernel(self.codec, self.observation.model, required_frames, self._max_frames)
+                self._si_names = {m: rx_kernel.si_names(m) for m in range(32)}
+            except (RuntimeError, ValueError, AttributeError, TypeError) as exc:
+                why = f"{type(exc).__name__}: {exc}"
+        if why is not None:
+            self.rx_kernel_note = why
+            if required:
+                raise SetupError(f"the compiled receive kernel was required but cannot be used: {why}")
+
+    @property
+    def rx_backend(self) -> str:
+        """``"c"`` (compiled receive kernel) or ``"python"`` (the reference path)."""
+        return "python" if self._rx is None else "c"
 
     # ------------------------------------------------------------------ external requests
     def request_estop(self) -> None:
@@ -458,22 +499,137 @@ class Controller:
                 if sample is not None:
                     self._consume_sample(sample, inp)
                     latest = sample
-            elif arb == self._id_status:
-                sig = dec.signals
-                state = int(sig["McuState"])
-                if state == 4 and now_ns < self._ignore_mcu_fault_until:
-                    continue  # sent before the MCU saw our ResetFault pulse
-                inp.last_mcu_status_ns = now_ns
-                inp.mcu_state = state
-                inp.mcu_reset_count = int(sig["ResetCount"])
-            elif arb == self._id_pc_control:  # another node (an operator panel) asserting e-stop
-                if dec.signals.get("EStop", 0) >= 0.5:
-                    self._estop_request = True
+            else:
+                self._other_frame(now_ns, arb, dec.signals, inp)
         return latest
 
-    def _consume_sample(self, sample: Sample, inp: CycleInputs) -> None:
+    def _other_frame(self, now_ns: int, arb: int, sig: dict, inp: CycleInputs) -> None:
+        """A good non-sensor frame: MCU_STATUS (health) or another node's PC_CONTROL (e-stop)."""
+        if arb == self._id_status:
+            state = int(sig["McuState"])
+            if state == 4 and now_ns < self._ignore_mcu_fault_until:
+                return  # sent before the MCU saw our ResetFault pulse
+            inp.last_mcu_status_ns = now_ns
+            inp.mcu_state = state
+            inp.mcu_reset_count = int(sig["ResetCount"])
+        elif arb == self._id_pc_control:  # another node (an operator panel) asserting e-stop
+            if sig.get("EStop", 0) >= 0.5:
+                self._estop_request = True
+
+    def _drain_kernel(self, now_ns: int, inp: CycleInputs) -> Optional[Sample]:
+        """`_drain` through the compiled receive kernel (`device.rx_kernel`): decode + E2E + counter +
+        sample assembly + SI in one C call for the whole drain; then, in frame order, the log events,
+        the errors, the samples (`_consume_sample`) and the non-sensor frames, as `_drain` does them.
+        Frames the kernel does not take (error frames, 29-bit or foreign ids, payloads that are not
+        8 bytes) go through `_rx_python`, the reference path's handling of them."""
+        latest: Optional[Sample] = None
+        try:
+            frames = self._drain_bus(self._max_frames)
+        except (can.CanError, OSError) as exc:
+            self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
+            frames = getattr(exc, "frames", None)  # taken before the error: still used and logged
+        if not frames:
+            return None
+        n = len(frames)
+        self.frames_received += n
+        ids = [m.arbitration_id for m in frames]
+        datas = [m.data for m in frames]
+        blob = b"".join(datas)
+        if len(blob) != 8 * n or True in [m.is_error_frame or m.is_extended_id for m in frames]:
+            # rare: leave such frames to the Python path (0xFFFF), keep the others' slots 8 bytes
+            kid = [0xFFFF if (m.is_error_frame or m.is_extended_id or len(d) != 8 or not 0 <= a < 2048) else a
+                   for m, a, d in zip(frames, ids, datas)]
+            blob = b"".join([d if k != 0xFFFF else _ZERO8 for k, d in zip(kid, datas)])
+            idb = _ids_struct(n).pack(*kid)
+        else:
+            idb = _ids_struct(n).pack(*ids)
+        rx = self._rx
+        r = rx.run(n, idb, blob)
+        ev = self._ev if self._logger is not None else None
+        if r < 256:  # every frame a sensor frame, counters ok, no sample completed
+            if ev is not None:
+                ev.extend([("/can/rx", a, d, None) for a, d in zip(ids, datas)])
+            return None
+        codes = rx.codes[:n]
+        samples = rx.samples
+        names = self._si_names
+        decoders = self._decoders
+        for i in range(n):
+            c = codes[i]
+            arb = ids[i]
+            data = datas[i]
+            if c == 0:
+                if ev is not None:
+                    ev.append(("/can/rx", arb, data, None))
+                continue
+            kind = c & 15
+            if kind >= 2:
+                if kind == 2:  # bad CRC: the reference decoder words the error
+                    try:
+                        decoders[arb](data)
+                        err = "BadCrc: E2E CRC mismatch (receive kernel)"
+                    except FrameError as exc:
+                        err = f"{type(exc).__name__}: {exc}"
+                    self._rx_error(now_ns, arb, data, err, inp, e2e=True)
+                else:
+                    self._rx_python(now_ns, frames[i], inp, ev)
+                continue
+            verdict = (c >> 4) & 3
+            if verdict:
+                v = REPEATED if verdict == 1 else JUMPED[(c >> 8) & 15]
+                err = f"counter {v.kind}" + (f" ({v.lost} lost)" if v.lost else "")
+                self._rx_error(now_ns, arb, data, err, inp, e2e=True)
+                if verdict == 1:
+                    continue
+            elif ev is not None:
+                ev.append(("/can/rx", arb, data, None))
+            if kind == 1:
+                self._other_frame(now_ns, arb, decoders[arb](data).signals, inp)
+                continue
+            k = c >> 16
+            if k:
+                b = (k - 1) * 16
+                vals = samples[b:b + 16]
+                si = dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])]))
+                sample = Sample(int(vals[0]), now_ns, None)
+                self._consume_sample(sample, inp, si)
+                latest = sample
+        return latest
+
+    def _rx_python(self, now_ns: int, msg: Any, inp: CycleInputs, ev: Optional[list]) -> None:
+        """A frame the receive kernel leaves to Python: an error frame, a foreign or 29-bit id, or a
+        contract frame whose payload is not 8 bytes (as `_drain` handles them: none reaches the
+        counters or the assembler)."""
+        data = msg.data
+        arb = msg.arbitration_id
+        if msg.is_error_frame:
+            self._rx_error(now_ns, arb, data, "CAN error frame", inp, e2e=False)
+            return
+        decode = self._decoders.get(arb)
+        if decode is None or msg.is_extended_id:
+            self.foreign_frames += 1
+            if ev is not None:
+                sec, k = self._foreign_window
+                if now_ns // 1_000_000_000 != sec:
+                    sec, k = now_ns // 1_000_000_000, 0
+                if k < FOREIGN_LOG_PER_S:
+                    self._foreign_window = (sec, k + 1)
+                    ev.append(("/can/rx", arb, data, "foreign id (not in the CAN contract)"))
+                else:
+                    self._foreign_window = (sec, k)
+                    self.foreign_unlogged += 1
+            return
+        try:
+            decode(data)
+        except FrameError as exc:
+            self._rx_error(now_ns, arb, data, f"{type(exc).__name__}: {exc}", inp, e2e=True)
+            return
+        # an 8-byte contract frame is always the kernel's: reaching here is a bug, never silent
+        self._rx_error(now_ns, arb, data, "internal: frame not taken by the receive kernel", inp, e2e=True)
+
+    def _consume_sample(self, sample: Sample, inp: CycleInputs, si: Optional[dict] = None) -> None:
         self._warm_sample = sample
-        obs = self.observation.update(sample)
+        obs = self.observation.update(sample, si)
         self.samples += 1
         self.sample_id = sample.sample_id
         inp.last_sample_ns = sample.t_ns
@@ -511,12 +667,14 @@ class Controller:
                     self._reset_pulse = True
                     self.counters.reset()
                     self.assembler.reset()  # sample ids restart when the MCU reboots
+                    if self._rx is not None:
+                        self._rx.reset()
                     # the MCU clears its own fault on our ResetFault pulse: forget its last status and
                     # ignore FAULT reports already in flight for a moment, then arm on a fresh status
                     inp.mcu_state = None
                     inp.last_mcu_status_ns = None
                     self._ignore_mcu_fault_until = now_ns + MCU_RESET_GRACE_NS
-            new = self._drain(now_ns, inp)
+            new = self._drain(now_ns, inp) if self._rx is None else self._drain_kernel(now_ns, inp)
             if new is not None:
                 self._check(now_ns, inp)
             self.policy_evaluated = False
@@ -560,7 +718,7 @@ class Controller:
             for arb, data in self._warm_frames.items():
                 decoders[arb](data)
             sample = self._warm_sample
-            if sample is not None:
+            if sample is not None and sample.frames is not None:
                 self.observation._to_si(sample.frames)
             pol = self.obs_policy
             buf = getattr(self.policy, "obs_buffer", None)
@@ -933,12 +1091,15 @@ def build_controller(
     logger: Optional[Logger] = None,
     policy: Optional[Policy] = None,
     clock: Callable[[], int] = time.monotonic_ns,
+    rx_kernel: Optional[bool] = None,
 ) -> Controller:
-    """A controller wired from `config`; pass `bus` / `logger` / `policy` to override them."""
+    """A controller wired from `config`; pass `bus` / `logger` / `policy` to override them, `rx_kernel`
+    as `Controller` takes it (None: the compiled receive path where available)."""
     from device.protocol import load_contract
 
     calibration = load_calibration_for(config)
     policy = policy if policy is not None else load_policy_for(config)
     codec = load_contract()
     bus = bus if bus is not None else open_bus(config)
-    return Controller(config, bus, policy, codec, calibration=calibration, logger=logger, clock=clock)
+    return Controller(config, bus, policy, codec, calibration=calibration, logger=logger, clock=clock,
+                      rx_kernel=rx_kernel)

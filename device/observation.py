@@ -63,13 +63,14 @@ SAMPLE_ID_MOD = 4096
 class Sample(NamedTuple):
     """One consistent MCU sample: decoded signals of every required frame, same `sample_id`.
 
-    `t_ns`: receive time of the frame that completed it (host monotonic clock, ns). (A tuple: one is
-    built per sample in the control loop.)
+    `t_ns`: receive time of the frame that completed it (host monotonic clock, ns). `frames` is None
+    when the compiled receive path (`device.rx_kernel`) assembled it (its SI values come with it
+    instead). (A tuple: one is built per sample in the control loop.)
     """
 
     sample_id: int
     t_ns: int
-    frames: dict[str, dict[str, float]]
+    frames: Optional[dict[str, dict[str, float]]]
 
 
 class SampleAssembler:
@@ -386,9 +387,12 @@ class ObservationBuilder:
         self._t_s += dt
         return dt
 
-    def update(self, sample: Sample) -> list[float]:
-        """Consume one consistent sample; returns the observation in INTERFACES.md §3 order."""
-        si = self._to_si(sample.frames)
+    def update(self, sample: Sample, si: Optional[dict[str, float]] = None) -> list[float]:
+        """Consume one consistent sample; returns the observation in INTERFACES.md §3 order. `si`: the
+        sample already in SI units (`make_si_converter`'s values, e.g. from `device.rx_kernel`); it
+        becomes `self.si`."""
+        if si is None:
+            si = self._to_si(sample.frames)
         dt = self._advance_time(sample)
         t = self.t_s = self._t_s
         angle = si["orthosis_angle"]

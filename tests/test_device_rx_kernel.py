@@ -1,0 +1,342 @@
+"""The compiled receive path (`device.rx_kernel`) decides and computes exactly what the pure-Python
+reference path of the loop does: two controllers, one on each path, get the same random frame streams
+(valid, corrupted CRC, repeated / jumped counters, missing, late and duplicated frames, foreign and
+29-bit ids, error frames, short payloads, random payload bits, MCU status, another node's e-stop,
+fault resets) and must send, log and decide the same, with the same SI values bit for bit
+(compared by `repr`, which round-trips every float exactly). Plus the fallback: without the kernel
+(`AFO_DEVICE_KERNEL=python`) the loop runs on the Python path, and requiring the kernel then fails
+with a clear error."""
+
+from __future__ import annotations
+
+import os
+import random
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_device_support import make_policy_onnx
+
+from device import rx_kernel
+from device.calibration import Calibration, FsrCalibration
+from device.config import config_from_dict
+from device.loop import Controller, load_policy_for
+from device.protocol import FrameError, load_contract
+from device.protocol.crc import frame_crc
+
+ROOT = Path(__file__).resolve().parents[1]
+T0 = 10**10
+PERIOD = 2_000_000
+
+needs_kernel = pytest.mark.skipif(not rx_kernel.available(),
+                                  reason=f"receive kernel unavailable: {rx_kernel.unavailable_reason()}")
+
+
+@pytest.fixture(scope="module")
+def codec():
+    return load_contract()
+
+
+@pytest.fixture(scope="module")
+def policy_path(tmp_path_factory) -> Path:
+    return make_policy_onnx(tmp_path_factory.mktemp("policy") / "tiny.onnx")
+
+
+class CaptureLogger:
+    """A logger that keeps every period's events as text (floats exactly, by repr)."""
+
+    def __init__(self) -> None:
+        self.events: list[str] = []
+        self.failure = None
+
+    def log_cycle(self, t_ns: int, ev: list) -> None:
+        self.events.append(f"{t_ns} {ev!r}")
+
+    def log(self, topic: str, t_ns: int, msg: dict) -> None:
+        self.events.append(f"{topic} {t_ns} {msg!r}")
+
+    def counts(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        pass
+
+
+class Pair:
+    """The same controller twice, Python path and kernel path, each on its own virtual channel."""
+
+    def __init__(self, codec, policy_path: Path, tmp: Path, overrides: dict, calibration=None) -> None:
+        self.ctls: list[Controller] = []
+        self.tx: list[can.BusABC] = []
+        self.buses: list[can.BusABC] = []
+        self.logs: list[CaptureLogger] = []
+        for kernel in (False, True):
+            channel = f"rxk-{uuid.uuid4().hex}"
+            cfg = config_from_dict({"bus": {"interface": "virtual", "channel": channel},
+                                    "policy": {"path": str(policy_path)}, **overrides}, tmp)
+            bus = can.Bus(interface="virtual", channel=channel)
+            tx = can.Bus(interface="virtual", channel=channel)
+            lg = CaptureLogger()
+            cal = calibration if calibration is not None else Calibration(body_weight_n=cfg.sensors.body_weight_n)
+            ctl = Controller(cfg, bus, load_policy_for(cfg), codec, calibration=cal, logger=lg, rx_kernel=kernel)
+            assert ctl.rx_backend == ("c" if kernel else "python")
+            self.ctls.append(ctl)
+            self.tx.append(tx)
+            self.buses += [bus, tx]
+            self.logs.append(lg)
+
+    def send(self, msgs: list[can.Message]) -> None:
+        for tx in self.tx:
+            for m in msgs:
+                tx.send(m)
+
+    def step(self, now_ns: int) -> None:
+        outs = [c.step(now_ns) for c in self.ctls]
+        a, b = self.ctls
+        assert repr(outs[0]) == repr(outs[1])
+        for attr in ("frames_received", "frames_sent", "e2e_errors", "bus_errors", "foreign_frames",
+                     "foreign_unlogged", "samples", "sample_id", "policy_evaluations"):
+            assert getattr(a, attr) == getattr(b, attr), attr
+        assert repr(a.observation.si) == repr(b.observation.si)
+        assert repr((a.obs, a.obs_policy, a.raw_action)) == repr((b.obs, b.obs_policy, b.raw_action))
+        assert [(t.to_state, t.reason) for t in a.safety.transitions] == [
+            (t.to_state, t.reason) for t in b.safety.transitions]
+        assert self.logs[0].events == self.logs[1].events
+
+    def close(self) -> None:
+        for bus in self.buses:
+            bus.shutdown()
+
+
+class Stream:
+    """An MCU-like frame source with injected faults (probabilities in `p`)."""
+
+    SENSORS = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
+
+    def __init__(self, codec, rng: random.Random, p: dict) -> None:
+        self.codec = codec
+        self.rng = rng
+        self.p = p
+        self.sid = rng.randrange(4096)
+        self.counter = {f.frame_id: rng.randrange(16) for f in codec.frames}
+        self.recent: list[can.Message] = []
+
+    def _frame(self, name: str, sid: int, payload: bytes | None = None) -> can.Message:
+        rng = self.rng
+        fid = self.codec.frame_id(name)
+        c = self.counter[fid]
+        self.counter[fid] = (c + 1) & 15
+        if rng.random() < self.p["counter"]:
+            c = rng.randrange(16)  # repeated or jumped (or, by chance, right)
+        data = bytearray(payload if payload is not None else rng.randbytes(8))
+        w12 = c | (sid << 4)
+        data[1], data[2] = w12 & 0xFF, w12 >> 8
+        data[0] = frame_crc(fid, data)
+        if rng.random() < self.p["crc"]:
+            bit = rng.randrange(64)
+            data[bit // 8] ^= 1 << (bit % 8)
+        return can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False)
+
+    def _plausible(self, name: str) -> bytes:
+        """A payload inside the sensor limits most of the time (so the controllers reach RUNNING)."""
+        rng = self.rng
+        codes = {"ENCODER": {"EncCount": rng.uniform(-0.5, 0.5)}, "LOADCELL": {"LcCode": rng.uniform(0, 500)},
+                 "FT_CUFF": {"FxCode": rng.uniform(-50, 50), "FyCode": rng.uniform(-50, 50),
+                             "MzCode": rng.uniform(-5, 5)},
+                 "FSR_RIGHT": {"HeelCode": rng.randrange(2000), "ForeCode": rng.randrange(2000)},
+                 "FSR_LEFT": {"HeelCode": rng.randrange(2000), "ForeCode": rng.randrange(2000)}}[name]
+        return self.codec.encode(name, codes, 0, 0)
+
+    def period(self) -> list[can.Message]:
+        rng, p = self.rng, self.p
+        out: list[can.Message] = []
+        for _ in range(rng.choice((0, 1, 1, 1, 2))):  # samples sent this period
+            self.sid = (self.sid + (rng.randrange(2, 6) if rng.random() < p["sid_jump"] else 1)) % 4096
+            names = [n for n in self.SENSORS if n != "FSR_LEFT" or rng.random() < 0.5]
+            rng.shuffle(names)
+            for name in names:
+                if rng.random() < p["drop"]:
+                    continue
+                payload = None if rng.random() < p["random_bits"] else self._plausible(name)
+                out.append(self._frame(name, self.sid, payload))
+        if rng.random() < 0.3:
+            state = rng.choice((2, 2, 2, 1, 3, 4)) if rng.random() < p["mcu_state"] else 2
+            payload = self.codec.encode("MCU_STATUS", {"McuState": state, "FaultFlags": 0, "ResetCount": 0,
+                                                       "UptimeMs": rng.randrange(65536)}, 0, 0)
+            out.append(self._frame("MCU_STATUS", rng.randrange(4096), payload))
+        if rng.random() < p["estop"]:
+            payload = self.codec.encode("PC_CONTROL", {"Enable": 1, "EStop": 1, "ResetFault": 0}, 0, 0)
+            out.append(self._frame("PC_CONTROL", 0, payload))
+        if self.recent and rng.random() < p["dup"]:  # a late duplicate or a frame of an older sample
+            out.insert(rng.randrange(len(out) + 1), rng.choice(self.recent))
+        if rng.random() < p["odd"]:
+            kind = rng.randrange(5)
+            fid = rng.choice([f.frame_id for f in self.codec.frames])
+            if kind == 0:
+                out.append(can.Message(arbitration_id=0x7A5, data=rng.randbytes(8), is_extended_id=False))
+            elif kind == 1:
+                out.append(can.Message(arbitration_id=fid, data=rng.randbytes(8), is_extended_id=True))
+            elif kind == 2:
+                out.append(can.Message(arbitration_id=0, is_error_frame=True, data=b""))
+            elif kind == 3:
+                out.append(can.Message(arbitration_id=fid, data=rng.randbytes(rng.randrange(8)),
+                                       is_extended_id=False))
+            else:
+                m = self._frame(rng.choice(self.SENSORS), self.sid)
+                out.append(m)
+        self.recent = (self.recent + out)[-12:]
+        return out
+
+
+def _run(pair: Pair, stream: Stream, periods: int, rng: random.Random, reset_p: float) -> None:
+    for k in range(periods):
+        pair.send(stream.period())
+        if rng.random() < reset_p:
+            for c in pair.ctls:
+                c.request_reset()
+        pair.step(T0 + k * PERIOD)
+
+
+CLEAN = {"counter": 0.0, "crc": 0.0, "sid_jump": 0.0, "drop": 0.0, "random_bits": 0.0, "mcu_state": 0.0,
+         "estop": 0.0, "dup": 0.0, "odd": 0.0}
+FAULTY = {"counter": 0.03, "crc": 0.03, "sid_jump": 0.05, "drop": 0.05, "random_bits": 0.05, "mcu_state": 0.05,
+          "estop": 0.005, "dup": 0.05, "odd": 0.05}
+
+
+@needs_kernel
+@pytest.mark.parametrize("probs, overrides", [
+    (CLEAN, {}),
+    (FAULTY, {}),
+    (FAULTY, {"sensors": {"required_frames": ["ENCODER", "FSR_RIGHT", "FSR_LEFT"], "left_grf": "fsr"}}),
+    (FAULTY, {"sensors": {"mcu_rate_hz": 500, "left_grf": "zero"}, "delay": {"mode": "none"}}),
+], ids=["clean", "faulty", "fsr-left-required", "fixed-rate"])
+def test_the_kernel_path_equals_the_python_path(codec, policy_path, tmp_path, probs, overrides):
+    rng = random.Random(len(repr(overrides)) * 7 + (probs is FAULTY))
+    pair = Pair(codec, policy_path, tmp_path, overrides)
+    try:
+        _run(pair, Stream(codec, rng, probs), 1500, rng, reset_p=0.01 if probs is FAULTY else 0.0)
+        a, b = pair.ctls
+        if probs is CLEAN:
+            assert a.samples > 1000 and a.e2e_errors == 0, a.safety.reason
+            assert a.safety.state.name == "RUNNING", a.safety.reason
+        else:  # the faults were really exercised
+            assert a.e2e_errors > 20 and a.foreign_frames > 0 and a.bus_errors > 0 and a.safety.fault_count > 0
+        ks = b._rx.assembler_stats()
+        assert ks["completed"] == a.assembler.completed
+        assert ks["dropped_partial"] == a.assembler.dropped_partial
+        assert ks["stale_frames"] == a.assembler.stale_frames
+        stats = {fid: (s.ok, s.repeated, s.jumped, s.lost) for fid, s in a.counters.stats.items() if
+                 (s.ok, s.repeated, s.jumped, s.lost) != (0, 0, 0, 0)}
+        assert b._rx.counter_stats() == stats
+        assert b._rx.last_counters() == a.counters.last
+    finally:
+        pair.close()
+
+
+@needs_kernel
+def test_the_kernel_path_equals_the_python_path_with_a_calibrated_sensor_model(codec, policy_path, tmp_path):
+    cal = Calibration(body_weight_n=650.0, fsr=FsrCalibration(zero_heel_code=41, zero_fore_code=7))
+    overrides = {"sensors": {"loadcell_zero_code": 120, "encoder_zero_rad": 0.05, "encoder_sign": -1,
+                             "fsr_f_half_n": 450.0}}
+    rng = random.Random(11)
+    pair = Pair(codec, policy_path, tmp_path, overrides, calibration=cal)
+    try:
+        _run(pair, Stream(codec, rng, FAULTY), 800, rng, reset_p=0.01)
+        assert pair.ctls[0].samples > 300
+    finally:
+        pair.close()
+
+
+@needs_kernel
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1),
+       p=st.fixed_dictionaries({k: st.sampled_from((0.0, 0.02, 0.1, 0.3)) for k in CLEAN}),
+       reset_p=st.sampled_from((0.0, 0.02, 0.2)))
+def test_hypothesis_streams_give_the_same_decisions_on_both_paths(codec, policy_path, tmp_path, seed, p, reset_p):
+    rng = random.Random(seed)
+    pair = Pair(codec, policy_path, tmp_path, {})
+    try:
+        _run(pair, Stream(codec, rng, p), 120, rng, reset_p)
+    finally:
+        pair.close()
+
+
+@needs_kernel
+def test_every_single_bit_flip_is_rejected_like_the_reference_decoder(codec):
+    """Kernel-level: for random valid frames of every id, each of the 64 single-bit flips gets the same
+    verdict from the kernel (code 2 = bad CRC) as from the reference decoder (BadCrc), and an intact
+    frame is taken."""
+    from device.config import SensorConfig
+    from device.observation import sensor_model_for
+
+    k = rx_kernel.RxKernel(codec, sensor_model_for(SensorConfig(), Calibration(body_weight_n=700.0)),
+                           ("ENCODER", "FSR_RIGHT"), 65)
+    with pytest.raises(ValueError, match="at most 65"):  # never past its buffers
+        k.run(66, bytes(132), bytes(528))
+    rng = random.Random(5)
+    for _ in range(40):
+        for spec in codec.frames:
+            data = bytearray(rng.randbytes(8))
+            data[0] = frame_crc(spec.frame_id, data)
+            frames = [bytes(data)]
+            for bit in range(64):
+                d = bytearray(data)
+                d[bit // 8] ^= 1 << (bit % 8)
+                frames.append(bytes(d))
+            n = len(frames)
+            k.reset()
+            k.run(n, bytes(b for _ in range(n) for b in spec.frame_id.to_bytes(2, "little")), b"".join(frames))
+            codes = k.codes[:n]
+            for d, c in zip(frames, codes):
+                try:
+                    codec.decoder(spec.frame_id)(d)
+                    ref_bad = False
+                except FrameError:
+                    ref_bad = True
+                assert ((c & 15) == 2) == ref_bad
+
+
+def _in_subprocess(code: str, env: dict) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env={**os.environ, **env},
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_without_the_kernel_the_loop_runs_on_the_python_path_and_requiring_it_fails_clearly(tmp_path):
+    code = f"""
+import can, uuid
+from device.config import config_from_dict
+from device.loop import build_controller, SetupError
+from device.scripted_mcu import ScriptedMcu
+from device import rx_kernel
+ch = f"x-{{uuid.uuid4().hex}}"
+cfg = config_from_dict({{"bus": {{"interface": "virtual", "channel": ch}}}}, {str(ROOT / "device")!r})
+bus, mb = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+ctl = build_controller(cfg, bus=bus)
+mcu = ScriptedMcu(mb)
+for k in range(300):
+    mcu.step(k * 0.002)
+    ctl.step(10**10 + k * 2_000_000)
+print("backend", ctl.rx_backend, ctl.samples > 200, ctl.safety.state.name)
+print("reason", rx_kernel.unavailable_reason())
+try:
+    build_controller(cfg, bus=bus, rx_kernel=True)
+except SetupError as exc:
+    print("required:", exc)
+bus.shutdown(); mb.shutdown()
+"""
+    r = _in_subprocess(code, {"AFO_DEVICE_KERNEL": "python"})
+    assert r.returncode == 0, r.stderr
+    assert "backend python True RUNNING" in r.stdout
+    assert "reason disabled by AFO_DEVICE_KERNEL=python" in r.stdout
+    assert "required: the compiled receive kernel was required but cannot be used: disabled by" in r.stdout
+    # a missing compiler (empty cache, no cc on PATH) is the same fallback, with the reason
+    r = _in_subprocess(code, {"AFO_DEVICE_KERNEL_CACHE": str(tmp_path / "cache"), "PATH": str(tmp_path),
+                              "CC": ""})
+    assert r.returncode == 0, r.stderr
+    assert "backend python True RUNNING" in r.stdout
+    assert "no C compiler" in r.stdout
