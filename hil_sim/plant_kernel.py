@@ -376,6 +376,7 @@ int bls_fista(int m, int n, const double *a, const double *b, const double *lo, 
    bisection steps (>= 0), or -(bisection steps) - 1000 when it fell back to bls_fista. work: as bls_fista's. */
 #pragma GCC push_options
 #pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
+__attribute__((target_clones("avx2", "default")))
 int bls_fista_fast(int m, int n, const double *a, const double *b, const double *lo, const double *hi,
                    const double *x0, int iterations, double *x, double *work, double *scratch, double *v)
 {
@@ -437,7 +438,7 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
         for (int j = 0; j < n; ++j) qn[j] = w[j] * inv;
     }
     /* T's largest eigenvalue by bisection on the Sturm count (the LDL^T pivots of T - x I), from the
-       bracket [x_prev (1 - 1e-6), x_prev (1 + 1e-6)] around the previous call's value v[n] when it
+       bracket [x_prev (1 - 1e-4), x_prev (1 + 1e-4)] around the previous call's value v[n] when it
        holds, else [max diagonal, Gershgorin bound]; to 1e-15 relative */
     double glo = -INFINITY, ghi = -INFINITY;
     for (int i = 0; i < kk; ++i) {
@@ -449,7 +450,7 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
         for (int i_ = 1; i_ < kk; ++i_) { const double pq_ = piv_ != 0.0 ? piv_ : 1e-300; \
             piv_ = al[i_] - (xx) - be[i_] * be[i_] / pq_; c_ += piv_ < 0.0; } (cnt) = c_; } while (0)
     if (v[n] > 0.0) {
-        const double wl = v[n] * (1.0 - 1e-6), wh = v[n] * (1.0 + 1e-6);
+        const double wl = v[n] * (1.0 - 1e-4), wh = v[n] * (1.0 + 1e-4);
         int cl, ch;
         STURM_BELOW(wh, ch);
         STURM_BELOW(wl, cl);
