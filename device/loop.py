@@ -535,32 +535,53 @@ class Controller:
         ids = [m.arbitration_id for m in frames]
         datas = [m.data for m in frames]
         blob = b"".join(datas)
-        if len(blob) != 8 * n or True in [m.is_error_frame or m.is_extended_id for m in frames]:
-            # rare: leave such frames to the Python path (0xFFFF), keep the others' slots 8 bytes
+        idb = None
+        if len(blob) == 8 * n and True not in [m.is_error_frame or m.is_extended_id for m in frames]:
+            try:
+                idb = _ids_struct(n).pack(*ids)
+            except struct.error:  # an id beyond 16 bits on a standard frame: not ours either
+                pass
+        if idb is None:
+            # rare: leave such frames to the Python path (id 0xFFFF), keep the others' slots 8 bytes
             kid = [0xFFFF if (m.is_error_frame or m.is_extended_id or len(d) != 8 or not 0 <= a < 2048) else a
                    for m, a, d in zip(frames, ids, datas)]
             blob = b"".join([d if k != 0xFFFF else _ZERO8 for k, d in zip(kid, datas)])
             idb = _ids_struct(n).pack(*kid)
-        else:
-            idb = _ids_struct(n).pack(*ids)
         rx = self._rx
         r = rx.run(n, idb, blob)
         ev = self._ev if self._logger is not None else None
-        if r < 256:  # every frame a sensor frame, counters ok, no sample completed
-            if ev is not None:
-                ev.extend([("/can/rx", a, d, None) for a, d in zip(ids, datas)])
-            return None
-        codes = rx.codes[:n]
         samples = rx.samples
         names = self._si_names
+        if r < 256:  # the usual case: sensor frames only, counters ok; samples completed (r) or not
+            pos = 0
+            for k in range(r):
+                vals = samples[16 * k:16 * k + 16]
+                i = int(vals[14]) + 1
+                if ev is not None:
+                    ev.extend([("/can/rx", a, d, None) for a, d in zip(ids[pos:i], datas[pos:i])])
+                pos = i
+                sample = Sample(int(vals[0]), now_ns, None)
+                self._consume_sample(sample, inp, dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])])))
+                latest = sample
+            if ev is not None and pos < n:
+                ev.extend([("/can/rx", a, d, None) for a, d in zip(ids[pos:], datas[pos:])])
+            return latest
+        codes = rx.codes[:n]
         decoders = self._decoders
         for i in range(n):
             c = codes[i]
             arb = ids[i]
             data = datas[i]
-            if c == 0:
+            if c & 0xFFFF == 0:
                 if ev is not None:
                     ev.append(("/can/rx", arb, data, None))
+                if c:
+                    k = c >> 16
+                    b = (k - 1) * 16
+                    vals = samples[b:b + 16]
+                    sample = Sample(int(vals[0]), now_ns, None)
+                    self._consume_sample(sample, inp, dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])])))
+                    latest = sample
                 continue
             kind = c & 15
             if kind >= 2:

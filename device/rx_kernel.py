@@ -56,7 +56,7 @@ V_OK, V_REPEATED, V_JUMPED = 0, 1, 2
 #: SI values of a completed sample, in `make_si_converter`'s order (absent optional frames left out)
 SI_NAMES = ("orthosis_angle", "cable_force", "cuff_fx", "cuff_fy", "cuff_mz", "grf_r_heel", "grf_r_fore",
             "grf_r_total", "grf_l_heel", "grf_l_fore", "grf_l_total")
-SAMPLE_STRIDE = 16  # doubles per completed sample: sample id, present mask, <= 11 SI values, count at 15
+SAMPLE_STRIDE = 16  # doubles per completed sample: id, mask, <= 11 SI values, frame index at 14, count at 15
 ROLES = ("ENCODER", "LOADCELL", "FT_CUFF", "FSR_RIGHT", "FSR_LEFT")
 ROLE_SIGNALS = {"ENCODER": ("EncCount",), "LOADCELL": ("LcCode",), "FT_CUFF": ("FxCode", "FyCode", "MzCode"),
                 "FSR_RIGHT": ("HeelCode", "ForeCode"), "FSR_LEFT": ("HeelCode", "ForeCode")}
@@ -159,8 +159,8 @@ void rx_reset(rx_state *s, int counters, int assembler)
 }
 
 /* n frames: ids[i] (0xFFFF = not for the kernel), data[8 i .. 8 i + 7]. Returns the number of
-   completed samples (written to samples[16 k ..]) + 256 x the number of frames whose code is not
-   "sensor frame taken, counter ok, no sample completed" (0); codes[i] as documented in device/rx_kernel.py. */
+   completed samples (written to samples[16 k ..]) + 256 x the number of frames whose code, sample
+   index aside, is not 0 ("sensor frame taken, counter ok"); codes[i] as documented in device/rx_kernel.py. */
 int rx_batch(rx_state *s, int n, const uint16_t *ids, const uint8_t *data, int32_t *codes, double *samples)
 {
     int nsamp = 0, special = 0;
@@ -234,10 +234,11 @@ int rx_batch(rx_state *s, int n, const uint16_t *ids, const uint8_t *data, int32
         s->last_sid = sid;
         s->completed += 1;
         to_si(s, &done, samples + 16 * nsamp);
+        samples[16 * nsamp + 14] = (double)i;  /* the frame that completed it */
         nsamp += 1;
         codes[i] = code | (nsamp << 16);
     }
-    for (int i = 0; i < n; ++i) special += codes[i] != 0;
+    for (int i = 0; i < n; ++i) special += (codes[i] & 0xFFFF) != 0;
     return nsamp + 256 * special;
 }
 
@@ -383,8 +384,9 @@ class RxKernel:
     uint16 ids (0xFFFF: leave the frame to Python), `data_bytes` the ``8 n`` payload bytes; afterwards
     ``codes[i]`` is frame i's result code and ``samples[16 k : 16 k + 16]`` completed sample k: sample
     id, present-frame mask (bit i = `ROLES[i]`), the present `SI_NAMES` values in order (absent
-    optional frames left out), and at index 15 how many values there are. `special` counts frames
-    whose code is not 0 (sensor frame taken, counter ok, no sample completed).
+    optional frames left out), at index 14 the index of the frame that completed it and at index 15
+    how many values there are. `special` counts frames whose code, the completed-sample index aside,
+    is not 0 (sensor frame taken, counter ok).
     """
 
     def __init__(self, codec, model, required: tuple[str, ...], max_frames: int) -> None:
