@@ -5,8 +5,12 @@
 Ours (single thread, one process), all on the same model (scaled 9-DOF human + orthosis, soleus -87.5 %),
 MujocoPlant's default kinematic moving path points unless a row says `joints` (the slide-joint model);
 `rows` in the JSON names the driver, dt, path points and step loop of each:
-  * `realtime_factor` (`_cpu`: per process CPU second): the full plant - MuJoCo + Hunt-Crossley feet +
-    EFM cuff + pneumatic actuator - driven by driver (b) of issue 4, the CMC-like tracking controller
+  * `realtime_factor` (`_cpu`: per process CPU second; since 22 Dec round 2): the full plant - MuJoCo +
+    Hunt-Crossley feet + EFM cuff + pneumatic actuator (firing in 30-60 % of the cycle) - driven by driver
+    (b) `hil_sim.balance_driver.BalanceDriver` (muscles only, no pelvis support, every 2.5 ms) with its
+    whole control law compiled into the C step loop (`hil_sim.muscle_solver.compile_balance_driver`,
+    exact solver: bitwise the Python driver); `realtime_factor_fast`: the same with `solver="fast"`.
+  * `realtime_factor_tracking` (the headline before): driver (b) as the CMC-like tracking controller
     `hil_sim.drivers.TrackingDriver` (MuJoCo inverse dynamics of its healthy internal model, muscles by
     static optimisation, pelvis residuals; every 5 ms) with its C solver (`TrackingGains.solver="c"`);
     `..._full_numpy`: the same with the numpy solver (before), `..._full_joints`: on the slide-joint model.
@@ -291,9 +295,11 @@ def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> di
 
 
 def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actuation: str = "muscle",
-                  path_points: str = DEFAULT_PP, accelerate: bool = False) -> MujocoPlant:
+                  path_points: str = DEFAULT_PP, accelerate: bool = False, compiled: str | None = None) -> MujocoPlant:
     """The full plant driven by driver (b) `BalanceDriver` (default: muscles, healthy muscle model);
-    `accelerate`: its muscle mapping in C (`hil_sim.muscle_solver.accelerate_balance_driver`)."""
+    `accelerate`: its muscle mapping in C (`hil_sim.muscle_solver.accelerate_balance_driver`);
+    `compiled` ("exact" / "fast"): its whole control law in the C step loop
+    (`hil_sim.muscle_solver.compile_balance_driver` with that solver; "exact" is bitwise `accelerate`)."""
     import dataclasses
 
     from hil_sim.balance_driver import BalanceDriver, BalanceGains
@@ -306,6 +312,10 @@ def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actu
         from hil_sim.muscle_solver import accelerate_balance_driver
 
         accelerate_balance_driver(drv, probe.model)
+    if compiled is not None:
+        from hil_sim.muscle_solver import compile_balance_driver
+
+        compile_balance_driver(drv, probe.model, solver=compiled)
     return MujocoPlant(variant, driver=drv, path_points=path_points)
 
 
@@ -500,11 +510,20 @@ def main(argv: list[str] | None = None) -> int:
         unsupported_c = time_walk(balance_plant(healthy, 0.0), walk_s, assist=False)
     with balance_solver("laws_c"):
         unsupported_acc = time_walk(balance_plant(healthy, 0.0, accelerate=True), walk_s, assist=False)
+        unsupported_comp = time_walk(balance_plant(healthy, 0.0, compiled="exact"), walk_s, assist=False)
+        unsupported_fast = time_walk(balance_plant(healthy, 0.0, compiled="fast"), walk_s, assist=False)
     timed = {}
-    for mode in ("numpy", "laws_c", "c", "accelerated"):
-        with balance_solver("laws_c" if mode == "accelerated" else mode):
-            timed[mode] = time_walk(balance_plant(healthy, args.balance_residual, accelerate=mode == "accelerated"),
-                                    ours_s)
+    for mode in ("numpy", "laws_c", "c", "accelerated", "compiled", "compiled_fast"):
+        comp = {"compiled": "exact", "compiled_fast": "fast"}.get(mode)
+        with balance_solver("laws_c" if mode in ("accelerated", "compiled", "compiled_fast") else mode):
+            timed[mode] = time_walk(balance_plant(healthy, args.balance_residual, accelerate=mode == "accelerated",
+                                                  compiled=comp), ours_s)
+    # the headline driver (b): BalanceDriver compiled into the step loop (exact solver: bitwise the Python
+    # driver), timed like the other rows (time_plant: actuator firing in 30-60 % of the cycle, no fall stop)
+    comp_plant = balance_plant(healthy, 0.0, compiled="exact")
+    comp = time_plant(comp_plant, ours_s)
+    comp_fast_plant = balance_plant(healthy, 0.0, compiled="fast")
+    comp_fast = time_plant(comp_fast_plant, ours_s)
 
     try:
         osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
@@ -512,7 +531,8 @@ def main(argv: list[str] | None = None) -> int:
         osim_res = {"rtf": None, "error": f"{type(exc).__name__}: {exc}"}
     inter = None
     if osim_res["rtf"] is not None:
-        plants = {"full": full_plant, "full_numpy": full_np_plant, "physics": spring,
+        plants = {"balance_compiled": comp_plant, "balance_compiled_fast": comp_fast_plant,
+                  "full": full_plant, "full_numpy": full_np_plant, "physics": spring,
                   "physics_python_loop": spring_py, "physics_joints": spring_j, "dt5ms": spring5,
                   "hybrid": hybrid, "hybrid_joints": hybrid_j, "standing": held}
         for p in plants.values():
@@ -536,10 +556,24 @@ def main(argv: list[str] | None = None) -> int:
         "quick": args.quick,
         "dt_s": full_plant.dt,
         "path_points_default": DEFAULT_PP,
-        "realtime_factor": round(full["rtf"], 3),
-        "realtime_factor_cpu": cpu(full),
-        "us_per_step": round(full["us_per_step"], 1),
+        "driver_b": "hil_sim.balance_driver.BalanceDriver compiled into the step loop (compile_balance_driver, "
+                    "exact solver: bitwise the Python driver); TrackingDriver rows: realtime_factor_tracking*",
+        "realtime_factor": round(comp["rtf"], 3),
+        "realtime_factor_cpu": cpu(comp),
+        "us_per_step": round(comp["us_per_step"], 1),
+        "realtime_factor_fast": round(comp_fast["rtf"], 3),
+        "realtime_factor_fast_cpu": cpu(comp_fast),
+        "us_per_step_fast": round(comp_fast["us_per_step"], 1),
+        "realtime_factor_tracking": round(full["rtf"], 3),
+        "realtime_factor_tracking_cpu": cpu(full),
+        "us_per_step_tracking": round(full["us_per_step"], 1),
         "rows": {
+            "balance_compiled": {"driver": "BalanceDriver in the C step loop (driver (b), every 2.5 ms, exact solver)",
+                                 "dt_ms": 2.5, "path_points": DEFAULT_PP, "loop": comp_plant.step_backend,
+                                 "model": "healthy + orthosis (actuator pattern on)"},
+            "balance_compiled_fast": {"driver": "BalanceDriver in the C step loop, solver='fast'", "dt_ms": 2.5,
+                                      "path_points": DEFAULT_PP, "loop": comp_fast_plant.step_backend,
+                                      "model": "healthy + orthosis (actuator pattern on)"},
             "full": {"driver": "hil_sim.drivers.TrackingDriver (driver (b), every 5 ms, C solver)", "dt_ms": 2.5,
                      "path_points": DEFAULT_PP, "loop": full_plant.step_backend},
             "full_numpy": {"driver": "TrackingDriver, solver='numpy' (before)", "dt_ms": 2.5,
@@ -580,11 +614,13 @@ def main(argv: list[str] | None = None) -> int:
         "realtime_factor_raw_mujoco_joints": round(raw_j["rtf"], 1),
         "us_per_step_raw_mujoco_joints": round(raw_j["us_per_step"], 1),
         "realtime_factor_per_cpu_s": {k: cpu(r) for k, r in (
-            ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
+            ("balance_compiled", comp), ("balance_compiled_fast", comp_fast), ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
             ("physics_python_loop", physics_py), ("physics_joints", physics_j), ("dt5ms", physics5),
             ("hybrid", hyb), ("hybrid_joints", hyb_j), ("standing", same))},
         "opensim_realtime_factor": None if osim_res["rtf"] is None else round(osim_res["rtf"], 4),
         "opensim": osim_res,
+        "ratio_driver_b_vs_opensim": ratio(comp),
+        "ratio_driver_b_fast_vs_opensim": ratio(comp_fast),
         "ratio_full_vs_opensim": ratio(full),
         "ratio_physics_vs_opensim": ratio(physics),
         "ratio_physics_joints_vs_opensim": ratio(physics_j),
@@ -592,7 +628,8 @@ def main(argv: list[str] | None = None) -> int:
         "interleaved": inter,
         "balance_driver": {
             "unsupported": brief(unsupported), "unsupported_c_solver": brief(unsupported_c),
-            "unsupported_accelerated": brief(unsupported_acc),
+            "unsupported_accelerated": brief(unsupported_acc), "unsupported_compiled": brief(unsupported_comp),
+            "unsupported_compiled_fast": brief(unsupported_fast),
             "unsupported_joints_plant": brief(unsupported_joints), "torque_walker": brief(torque_walker),
             "timed": {k: {"sim_s": r["sim_s"], "us_per_step": round(r["us_per_step"], 1),
                           "rtf": None if r["rtf"] is None else round(r["rtf"], 3),
@@ -602,14 +639,17 @@ def main(argv: list[str] | None = None) -> int:
             "realtime_factor_c_solver": None if timed["c"]["rtf"] is None else round(timed["c"]["rtf"], 3),
             "realtime_factor_numpy": None if timed["numpy"]["rtf"] is None else round(timed["numpy"]["rtf"], 3),
             "realtime_factor_accelerated": None if timed["accelerated"]["rtf"] is None
-            else round(timed["accelerated"]["rtf"], 3)},
+            else round(timed["accelerated"]["rtf"], 3),
+            "realtime_factor_compiled": None if timed["compiled"]["rtf"] is None else round(timed["compiled"]["rtf"], 3),
+            "realtime_factor_compiled_fast": None if timed["compiled_fast"]["rtf"] is None
+            else round(timed["compiled_fast"]["rtf"], 3)},
         "profile_us_per_step": parts,
         "equivalence": equiv,
-        "sim_seconds": {"full": full["sim_s"], "physics": physics["sim_s"], "hybrid": hyb["sim_s"],
+        "sim_seconds": {"driver_b": comp["sim_s"], "full": full["sim_s"], "physics": physics["sim_s"], "hybrid": hyb["sim_s"],
                         "standing": same["sim_s"], "opensim": osim_s},
         "efm_backend": getattr(full_plant, "_efm", None) and full_plant._efm.backend,
         "contact_backend": getattr(full_plant, "contact_backend", "python"),
-        "fallen": {"full": full["fallen"], "full_numpy": full_np["fallen"], "physics": physics["fallen"],
+        "fallen": {"balance_compiled": comp["fallen"], "balance_compiled_fast": comp_fast["fallen"], "full": full["fallen"], "full_numpy": full_np["fallen"], "physics": physics["fallen"],
                    "physics_joints": physics_j["fallen"], "physics_dt5ms": physics5["fallen"],
                    "hybrid": hyb["fallen"], "hybrid_joints": hyb_j["fallen"]},
         "load_average_1min": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
