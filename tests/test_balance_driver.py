@@ -203,3 +203,18 @@ def test_torque_walker_30s_contact_stability_without_pelvis_support():
     drv = BalanceDriver(probe.model, gains=TORQUE_WALKER_GAINS, actuation="torque")
     plant = MujocoPlant(ModelVariant(), driver=drv, path_points="joints")
     _walk_30s_checks(plant, drv)
+
+
+@pytest.mark.parametrize("solver", ["exact", "fast"])
+def test_compiled_muscle_walker_30s_contact_stability(solver):
+    """Driver (b) with its whole control law in the C step loop (`compile_balance_driver`; "exact" is
+    bitwise the Python driver, "fast" its faster static optimisation): the same 30 s checks as the
+    Python driver's slow test, cheap enough for the fast suite (~1-2 CPU s of physics)."""
+    from hil_sim.muscle_solver import compile_balance_driver
+
+    probe = MujocoPlant(ModelVariant())
+    drv = compile_balance_driver(BalanceDriver(probe.model), probe.model, solver=solver)
+    plant = MujocoPlant(ModelVariant(), driver=drv)
+    assert plant._bind_step_loop() == 3                    # hil_sim.plant_kernel.DRIVER_BALANCE
+    _walk_30s_checks(plant, drv)
+    assert np.allclose(drv.last_reserve, 0.0)
