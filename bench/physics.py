@@ -9,7 +9,8 @@ MujocoPlant's default kinematic moving path points unless a row says `joints` (t
     Hunt-Crossley feet + EFM cuff + pneumatic actuator (firing in 30-60 % of the cycle) - driven by driver
     (b) `hil_sim.balance_driver.BalanceDriver` (muscles only, no pelvis support, every 2.5 ms) with its
     whole control law compiled into the C step loop (`hil_sim.muscle_solver.compile_balance_driver`,
-    exact solver: bitwise the Python driver); `realtime_factor_fast`: the same with `solver="fast"`.
+    exact solver: bitwise the Python driver); `realtime_factor_fast`: the same with `solver="fast"`;
+    `realtime_factor_fast_control_5ms`: fast, the driver called every 5 ms (opt-in `control_dt=0.005`).
   * `realtime_factor_tracking` (the headline before): driver (b) as the CMC-like tracking controller
     `hil_sim.drivers.TrackingDriver` (MuJoCo inverse dynamics of its healthy internal model, muscles by
     static optimisation, pelvis residuals; every 5 ms) with its C solver (`TrackingGains.solver="c"`);
@@ -295,18 +296,20 @@ def time_walk(plant: MujocoPlant, sim_seconds: float, assist: bool = True) -> di
 
 
 def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actuation: str = "muscle",
-                  path_points: str = DEFAULT_PP, accelerate: bool = False, compiled: str | None = None) -> MujocoPlant:
+                  path_points: str = DEFAULT_PP, accelerate: bool = False, compiled: str | None = None,
+                  control_dt: float = 0.0025) -> MujocoPlant:
     """The full plant driven by driver (b) `BalanceDriver` (default: muscles, healthy muscle model);
     `accelerate`: its muscle mapping in C (`hil_sim.muscle_solver.accelerate_balance_driver`);
     `compiled` ("exact" / "fast"): its whole control law in the C step loop
-    (`hil_sim.muscle_solver.compile_balance_driver` with that solver; "exact" is bitwise `accelerate`)."""
+    (`hil_sim.muscle_solver.compile_balance_driver` with that solver; "exact" is bitwise `accelerate`);
+    `control_dt`: the driver's control period (s; default 2.5 ms = every physics step)."""
     import dataclasses
 
     from hil_sim.balance_driver import BalanceDriver, BalanceGains
 
     probe = MujocoPlant(variant, path_points=path_points)
     gains = dataclasses.replace(gains or BalanceGains(), residual_scale=residual_scale)
-    drv = BalanceDriver(probe.model, gains=gains, actuation=actuation,
+    drv = BalanceDriver(probe.model, gains=gains, actuation=actuation, control_dt=control_dt,
                         healthy_strength={m: variant.strength(m) for m in variant.weakness})
     if accelerate:
         from hil_sim.muscle_solver import accelerate_balance_driver
@@ -512,6 +515,8 @@ def main(argv: list[str] | None = None) -> int:
         unsupported_acc = time_walk(balance_plant(healthy, 0.0, accelerate=True), walk_s, assist=False)
         unsupported_comp = time_walk(balance_plant(healthy, 0.0, compiled="exact"), walk_s, assist=False)
         unsupported_fast = time_walk(balance_plant(healthy, 0.0, compiled="fast"), walk_s, assist=False)
+        unsupported_5ms = time_walk(balance_plant(healthy, 0.0, compiled="fast", control_dt=0.005), walk_s,
+                                    assist=False)
     timed = {}
     for mode in ("numpy", "laws_c", "c", "accelerated", "compiled", "compiled_fast"):
         comp = {"compiled": "exact", "compiled_fast": "fast"}.get(mode)
@@ -524,6 +529,8 @@ def main(argv: list[str] | None = None) -> int:
     comp = time_plant(comp_plant, ours_s)
     comp_fast_plant = balance_plant(healthy, 0.0, compiled="fast")
     comp_fast = time_plant(comp_fast_plant, ours_s)
+    comp_5ms_plant = balance_plant(healthy, 0.0, compiled="fast", control_dt=0.005)   # opt-in: control every 5 ms
+    comp_5ms = time_plant(comp_5ms_plant, ours_s)
 
     try:
         osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
@@ -532,6 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     inter = None
     if osim_res["rtf"] is not None:
         plants = {"balance_compiled": comp_plant, "balance_compiled_fast": comp_fast_plant,
+                  "balance_compiled_fast_5ms": comp_5ms_plant,
                   "full": full_plant, "full_numpy": full_np_plant, "physics": spring,
                   "physics_python_loop": spring_py, "physics_joints": spring_j, "dt5ms": spring5,
                   "hybrid": hybrid, "hybrid_joints": hybrid_j, "standing": held}
@@ -564,6 +572,8 @@ def main(argv: list[str] | None = None) -> int:
         "realtime_factor_fast": round(comp_fast["rtf"], 3),
         "realtime_factor_fast_cpu": cpu(comp_fast),
         "us_per_step_fast": round(comp_fast["us_per_step"], 1),
+        "realtime_factor_fast_control_5ms": round(comp_5ms["rtf"], 3),
+        "realtime_factor_fast_control_5ms_cpu": cpu(comp_5ms),
         "realtime_factor_tracking": round(full["rtf"], 3),
         "realtime_factor_tracking_cpu": cpu(full),
         "us_per_step_tracking": round(full["us_per_step"], 1),
@@ -574,6 +584,10 @@ def main(argv: list[str] | None = None) -> int:
             "balance_compiled_fast": {"driver": "BalanceDriver in the C step loop, solver='fast'", "dt_ms": 2.5,
                                       "path_points": DEFAULT_PP, "loop": comp_fast_plant.step_backend,
                                       "model": "healthy + orthosis (actuator pattern on)"},
+            "balance_compiled_fast_5ms": {"driver": "BalanceDriver in the C step loop, solver='fast', control_dt 5 ms "
+                                          "(opt-in)", "dt_ms": 2.5, "path_points": DEFAULT_PP,
+                                          "loop": comp_5ms_plant.step_backend,
+                                          "model": "healthy + orthosis (actuator pattern on)"},
             "full": {"driver": "hil_sim.drivers.TrackingDriver (driver (b), every 5 ms, C solver)", "dt_ms": 2.5,
                      "path_points": DEFAULT_PP, "loop": full_plant.step_backend},
             "full_numpy": {"driver": "TrackingDriver, solver='numpy' (before)", "dt_ms": 2.5,
@@ -614,13 +628,15 @@ def main(argv: list[str] | None = None) -> int:
         "realtime_factor_raw_mujoco_joints": round(raw_j["rtf"], 1),
         "us_per_step_raw_mujoco_joints": round(raw_j["us_per_step"], 1),
         "realtime_factor_per_cpu_s": {k: cpu(r) for k, r in (
-            ("balance_compiled", comp), ("balance_compiled_fast", comp_fast), ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
+            ("balance_compiled", comp), ("balance_compiled_fast", comp_fast),
+            ("balance_compiled_fast_5ms", comp_5ms), ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
             ("physics_python_loop", physics_py), ("physics_joints", physics_j), ("dt5ms", physics5),
             ("hybrid", hyb), ("hybrid_joints", hyb_j), ("standing", same))},
         "opensim_realtime_factor": None if osim_res["rtf"] is None else round(osim_res["rtf"], 4),
         "opensim": osim_res,
         "ratio_driver_b_vs_opensim": ratio(comp),
         "ratio_driver_b_fast_vs_opensim": ratio(comp_fast),
+        "ratio_driver_b_fast_5ms_vs_opensim": ratio(comp_5ms),
         "ratio_full_vs_opensim": ratio(full),
         "ratio_physics_vs_opensim": ratio(physics),
         "ratio_physics_joints_vs_opensim": ratio(physics_j),
@@ -630,6 +646,7 @@ def main(argv: list[str] | None = None) -> int:
             "unsupported": brief(unsupported), "unsupported_c_solver": brief(unsupported_c),
             "unsupported_accelerated": brief(unsupported_acc), "unsupported_compiled": brief(unsupported_comp),
             "unsupported_compiled_fast": brief(unsupported_fast),
+            "unsupported_compiled_fast_control_5ms": brief(unsupported_5ms),
             "unsupported_joints_plant": brief(unsupported_joints), "torque_walker": brief(torque_walker),
             "timed": {k: {"sim_s": r["sim_s"], "us_per_step": round(r["us_per_step"], 1),
                           "rtf": None if r["rtf"] is None else round(r["rtf"], 3),
