@@ -393,6 +393,7 @@ class BalanceDriver:
 
     def reset(self, model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> None:
         """Back to the right heel strike; forget the applied forces (the plant zeroes qfrc_applied)."""
+        self.resets = getattr(self, "resets", -1) + 1     # counted: a compiled loop restarts its solver state too
         self.phase_machine.reset(0.0, RIGHT)
         self.t_ref = 0.0
         self.stance = RIGHT

@@ -1478,7 +1478,8 @@ class StepLoop:
         if bal is None:
             r = self._steps(self._ref, n)
         else:                               # the compiled BalanceDriver: its state in and out around the run
-            bal.load()
+            bal.load()                      # (may rebuild its args: bind them every run)
+            a.balance = ctypes.cast(bal.ref, _P)
             try:
                 r = self._steps(self._ref, n)
             finally:

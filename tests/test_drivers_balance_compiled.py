@@ -201,3 +201,19 @@ def test_fast_solver_random_problems_fixed_variables_and_small_m():
             assert np.allclose(fast[fixed], sv.lo[fixed], rtol=1e-14, atol=1e-15)   # scaled and back
             if m < 7:
                 assert sv.last_power_iterations < 0                # fell back to the exact solve
+
+
+def test_fast_solver_run_after_reset_repeats_the_first_run():
+    """Lockstep determinism with solver="fast": its warm start (Lanczos vector) is cleared on the driver's
+    reset, so a run after `plant.reset()` is bitwise the first run; new gains rebuild the C arguments."""
+    p = _plant(compiled=True)
+    p.driver.step_loop_solver = "fast"
+    p.step(200)
+    first = p.data.qpos.copy()
+    p.reset()
+    p.step(200)
+    assert np.array_equal(first, p.data.qpos)
+    p.driver.gains = dataclasses.replace(p.driver.gains, kp_torso=p.driver.gains.kp_torso * 1.01)
+    p.step(20)                                   # rebuilt from the new gains, bound again: still runs in C
+    assert p._loop._balance.args.kp_torso == pytest.approx(p.driver.gains.kp_torso)
+    assert np.isfinite(p.data.qpos).all()
