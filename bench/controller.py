@@ -250,6 +250,27 @@ def policy_call_us(n: int = 20000) -> dict:
     return {"p50": float(p50), "p99": float(p99)}
 
 
+def baseline_run(tree: Path, rate_hz: float, seconds: float, fifo: int) -> dict:
+    """`controller_run` (with the MCAP logger) of another source tree's `bench.controller`, in a subprocess
+    whose imports resolve to that tree (its `device` package), same arguments; its result dict."""
+    import subprocess
+
+    tree = tree.resolve()
+    if not (tree / "bench" / "controller.py").is_file() or not (tree / "device" / "loop.py").is_file():
+        raise SystemExit(f"--baseline-tree {tree}: needs bench/controller.py and device/loop.py (a source tree)")
+    code = ("import json, sys, tempfile; from pathlib import Path; from bench.controller import controller_run; "
+            f"td = tempfile.mkdtemp(); r = controller_run({rate_hz!r}, {seconds!r}, Path(td), fifo={fifo!r}); "
+            "print(json.dumps(r))")
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tree, env=env, capture_output=True, text=True,
+                          timeout=seconds * 3 + 300)
+    if proc.returncode != 0:
+        raise SystemExit(f"baseline run in {tree} failed:\n{proc.stderr[-2000:]}")
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    res["tree"] = str(tree)
+    return res
+
+
 AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path); "full": all but 100 us of the period
     "idle300": (300.0, False, None),   # the shipped config: sleep, then an idle 300 us spin (compiled receive path)
     "warm300": (300.0, True, None),    # the 300 us spin filled with dry runs
@@ -304,6 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ab", default=None,
                     help=f"interleaved A/B of loop variants instead ({','.join(AB_VARIANTS)}), e.g. idle300,warm300")
     ap.add_argument("--ab-rounds", type=int, default=3, help="A/B rounds (each runs every variant once)")
+    ap.add_argument("--baseline-tree", type=Path, default=None,
+                    help="also run the `controller` measurement with the code of this source tree (e.g. an older "
+                         "commit: git archive COMMIT device bench | tar -x -C DIR), in a subprocess, alternating "
+                         "the order per rate; reports compute and period-error ratios new / baseline")
+    ap.add_argument("--skip-nolog", action="store_true", help="leave out the controller_nolog measurement")
     args = ap.parse_args(argv)
     if args.ab:
         variants = [v.strip() for v in args.ab.split(",") if v.strip()]
@@ -326,9 +352,15 @@ def main(argv: list[str] | None = None) -> int:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is in the dev extras
         tqdm = None
-    kinds = ("spin", "controller", "controller_nolog") + (("pace",) if args.sched_fifo > 0 else ())
+    kinds = ("spin", "controller") + (() if args.skip_nolog else ("controller_nolog",)) + (
+        ("pace",) if args.sched_fifo > 0 else ())
     load_at_start = _load()
-    jobs = [(r, kind) for r in rates for kind in kinds]
+    jobs = []
+    for i, r in enumerate(rates):
+        ks = list(kinds)
+        if args.baseline_tree is not None:  # baseline before the new code at every other rate
+            ks.insert(1 if i % 2 == 0 else 2, "baseline")
+        jobs += [(r, kind) for kind in ks]
     bar = tqdm(total=len(jobs), desc="bench.controller", file=sys.stderr) if tqdm else None
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as td:
@@ -338,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
                 bar.set_postfix_str(f"{key} {kind} {seconds:g}s")
             if kind == "spin":
                 r = spin_floor(rate, seconds)
+            elif kind == "baseline":
+                r = baseline_run(args.baseline_tree, rate, seconds, args.sched_fifo)
             elif kind == "pace":
                 cfg_spin = 300.0 if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
                 r = spin_floor(rate, seconds, spin_us=cfg_spin, fifo=args.sched_fifo)
@@ -357,6 +391,7 @@ def main(argv: list[str] | None = None) -> int:
            "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
            "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {},
            "spin_margin_us": args.spin_margin_us, "warm_spin": not args.idle_spin, "sched_fifo": args.sched_fifo,
+           "baseline_tree": None if args.baseline_tree is None else str(args.baseline_tree),
            "load_average_at_start": load_at_start}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]
@@ -367,6 +402,16 @@ def main(argv: list[str] | None = None) -> int:
         if pace is not None:
             pp99 = pace["period_error_us"]["p99"]
             pace_ratio = c["period_error_us"]["p99"] / pp99 if pp99 > 0 else float("inf")
+        base = r.get("baseline")
+        if base is not None:
+            bc = base["compute_us"]["p50"]
+            bp = base["period_error_us"]["p99"]
+            r["new_vs_baseline"] = {
+                "compute_p50": c["compute_us"]["p50"] / bc if bc > 0 else None,
+                "compute_cpu_p50": c["compute_cpu_us"]["p50"] / base["compute_cpu_us"]["p50"],
+                "period_error_p99": c["period_error_us"]["p99"] / bp if bp > 0 else None,
+                "baseline_period_error_p99_vs_spin": bp / spin_p99 if spin_p99 > 0 else None,
+            }
         out["rates"][key] = {
             **r,
             "period_error_p99_vs_spin": ratio,
@@ -383,10 +428,17 @@ def main(argv: list[str] | None = None) -> int:
         if pace is not None:
             print(f"{key} pacing alone (sleep + {pace['spin_us']:g} us spin, SCHED_FIFO {pace['sched_fifo']}): "
                   f"period error p99 {pace['period_error_us']['p99']:.2f} us; controller / pacing x{pace_ratio:.2f}")
-        n = r["controller_nolog"]
-        print(f"{key} without MCAP logging: compute p50 {n['compute_us']['p50']:.1f} us (thread CPU p50 "
-              f"{n['compute_cpu_us']['p50']:.1f}) p99 "
-              f"{n['compute_us']['p99']:.1f}; period error p99 {n['period_error_us']['p99']:.1f} us")
+        if base is not None:
+            rr = r["new_vs_baseline"]
+            print(f"{key} baseline ({args.baseline_tree}): compute p50 {base['compute_us']['p50']:.1f} us (thread CPU "
+                  f"p50 {base['compute_cpu_us']['p50']:.1f}) p99 {base['compute_us']['p99']:.1f}; period error p99 "
+                  f"{base['period_error_us']['p99']:.1f} us; end state {base['final_state']}; new / baseline: "
+                  f"compute p50 x{rr['compute_p50']:.3f}, period error p99 x{rr['period_error_p99']:.3f}")
+        n = r.get("controller_nolog")
+        if n is not None:
+            print(f"{key} without MCAP logging: compute p50 {n['compute_us']['p50']:.1f} us (thread CPU p50 "
+                  f"{n['compute_cpu_us']['p50']:.1f}) p99 "
+                  f"{n['compute_us']['p99']:.1f}; period error p99 {n['period_error_us']['p99']:.1f} us")
     for key, r in lockstep.items():
         print(f"{key} lockstep (warm, back to back): step p50 {r['step_us']['p50']:.1f} us p99 "
               f"{r['step_us']['p99']:.1f} ({r['final_state']})")

@@ -550,12 +550,12 @@ class Controller:
         rx = self._rx
         r = rx.run(n, idb, blob)
         ev = self._ev if self._logger is not None else None
-        samples = rx.samples
+        samples = rx.read_sample  # (struct.unpack_from on the buffer: cheaper than slicing a ctypes array)
         names = self._si_names
         if r < 256:  # the usual case: sensor frames only, counters ok; samples completed (r) or not
             pos = 0
             for k in range(r):
-                vals = samples[16 * k:16 * k + 16]
+                vals = samples(k)
                 i = int(vals[14]) + 1
                 if ev is not None:
                     ev.extend([("/can/rx", a, d, None) for a, d in zip(ids[pos:i], datas[pos:i])])
@@ -566,7 +566,7 @@ class Controller:
             if ev is not None and pos < n:
                 ev.extend([("/can/rx", a, d, None) for a, d in zip(ids[pos:], datas[pos:])])
             return latest
-        codes = rx.codes[:n]
+        codes = rx.read_codes(n)
         decoders = self._decoders
         for i in range(n):
             c = codes[i]
@@ -576,9 +576,7 @@ class Controller:
                 if ev is not None:
                     ev.append(("/can/rx", arb, data, None))
                 if c:
-                    k = c >> 16
-                    b = (k - 1) * 16
-                    vals = samples[b:b + 16]
+                    vals = samples((c >> 16) - 1)
                     sample = Sample(int(vals[0]), now_ns, None)
                     self._consume_sample(sample, inp, dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])])))
                     latest = sample
@@ -609,8 +607,7 @@ class Controller:
                 continue
             k = c >> 16
             if k:
-                b = (k - 1) * 16
-                vals = samples[b:b + 16]
+                vals = samples(k - 1)
                 si = dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])]))
                 sample = Sample(int(vals[0]), now_ns, None)
                 self._consume_sample(sample, inp, si)

@@ -32,6 +32,7 @@ import hashlib
 import os
 import shlex
 import shutil
+import struct
 import subprocess
 import tempfile
 from pathlib import Path
@@ -350,9 +351,10 @@ def _load() -> Optional[ctypes.CDLL]:
         lib.rx_state_size.argtypes = []
         if lib.rx_state_size() != ctypes.sizeof(_State):
             raise RuntimeError(f"rx_state layout mismatch ({lib.rx_state_size()} vs {ctypes.sizeof(_State)} bytes)")
+        # rx_batch(state*, int n, const uint16_t *ids, const uint8_t *data, int32_t *codes, double *samples):
+        # no argtypes, called with ready c_void_p objects, an int and two bytes (ctypes' default
+        # conversions; ~25 % less call overhead than converting through argtypes, measured cold)
         lib.rx_batch.restype = ctypes.c_int
-        lib.rx_batch.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_char_p,
-                                 ctypes.c_void_p, ctypes.c_void_p]
         lib.rx_reset.restype = None
         lib.rx_reset.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
         lib.rx_init_crc.restype = None
@@ -448,15 +450,35 @@ class RxKernel:
         self._codes_addr = ctypes.addressof(self.codes)
         self._samples_addr = ctypes.addressof(self.samples)
         batch = lib.rx_batch
-        addr, ca, sa = self._addr, self._codes_addr, self._samples_addr
+        addr, ca, sa = (ctypes.c_void_p(a) for a in (self._addr, self._codes_addr, self._samples_addr))
 
         def run(n: int, ids: bytes, data: bytes) -> int:
+            if n.__class__ is not int or ids.__class__ is not bytes or data.__class__ is not bytes:
+                raise TypeError("receive kernel: run(int, bytes, bytes)")
             if not 0 <= n <= max_frames or len(ids) != 2 * n or len(data) != 8 * n:
                 raise ValueError(f"receive kernel: {n} frames (at most {max_frames}) need {2 * n} id bytes and "
                                  f"{8 * n} data bytes, got {len(ids)} and {len(data)}")
             return batch(addr, n, ids, data, ca, sa)
 
         self.run = run
+        unpack_sample = struct.Struct(f"={SAMPLE_STRIDE}d").unpack_from
+        smv = memoryview(self.samples).cast("B")
+        cmv = memoryview(self.codes).cast("B")
+        code_structs: dict[int, struct.Struct] = {}
+
+        def read_sample(k: int) -> tuple:
+            """Completed sample k of the last `run` (16 floats)."""
+            return unpack_sample(smv, 8 * SAMPLE_STRIDE * k)
+
+        def read_codes(n: int) -> tuple:
+            """The first n result codes of the last `run`."""
+            st = code_structs.get(n)
+            if st is None:
+                st = code_structs[n] = struct.Struct(f"={n}i")
+            return st.unpack_from(cmv, 0)
+
+        self.read_sample = read_sample
+        self.read_codes = read_codes
 
     @staticmethod
     def _check_exact(model) -> None:
