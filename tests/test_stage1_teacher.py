@@ -136,3 +136,33 @@ def test_mj_inverse_agrees_with_the_reference_inverse_dynamics(capacity_report):
         assert np.corrcoef(ident[:, j], mj[:, j])[0, 1] > 0.8, j
     bw = capacity_report["summary"]["model_mass_kg"] * 9.81
     assert max(abs(r["pelvis_residual_mj"][1]) for r in mid) < 0.15 * bw
+
+
+def test_leg_angle_phase_only_advances_within_its_limits():
+    """LegAnglePhase pushes the contact phase's reference time ahead towards the time the reference leg had
+    the current leg angle, in single support only, at most max_rate x the clock, never past max_frac of the
+    reference step, and never back."""
+    from hil_sim.balance_driver import ContactPhase
+    from training.stage1_teacher import LegAnglePhase
+
+    inner = ContactPhase((0.0, 0.6), 1.2)
+    tables = [(np.array([-0.3, 0.3]), np.array([0.0, 0.6]))] * 2     # angle -0.3 .. 0.3 rad over 0.6 s
+    pm = LegAnglePhase(inner, 1.0, tables, dt=0.005, max_rate=2.0, max_frac=0.9)
+    pm.reset(0.0)
+    angle = {"v": 0.3}
+    pm.angle = lambda side: angle["v"]
+    # double support (the swing foot has not lifted yet): no push
+    assert pm.update(0.005, 0.5, 0.5) == pytest.approx(0.005)
+    # lifted: the leg says 0.6 s, the rate limit allows one extra period per period
+    t_ref = pm.update(0.010, 0.8, 0.0)
+    assert t_ref == pytest.approx(0.015)
+    for k in range(3, 61):
+        t_ref = pm.update(0.005 * k, 0.8, 0.0)
+    # pushed at 2x the clock until max_frac of the step (0.54 s, reached at t = 0.275 s), then the clock runs on
+    assert t_ref == pytest.approx(0.54 + (0.3 - 0.275))
+    angle["v"] = -0.3                                    # the leg says "early": the reference does not go back
+    assert pm.update(2.0, 0.8, 0.0) >= 0.54 - 1e-12
+    with pytest.raises(ValueError, match="leg_phase"):
+        from training.stage1_teacher import UprightOptions
+
+        UprightOptions(leg_phase=1.5)

@@ -42,13 +42,46 @@ class UprightOptions:
     height_kp: float = 0.0                                 # N*m per m of pelvis height error (stance knee)
     height_kd: float = 0.0                                 # N*m per m/s
     swing_comp: bool = False                               # also compensate a loaded swing-labelled leg
+    leg_phase: float = 0.0                                 # 0..1: reference time advanced by the stance leg angle
 
     def __post_init__(self):
         if len(self.grf_comp) != 3 or not all(np.isfinite(self.grf_comp)):
             raise ValueError(f"grf_comp must be 3 finite numbers (hip, knee, ankle), got {self.grf_comp!r}")
+        if not 0.0 <= float(self.leg_phase) <= 1.0:
+            raise ValueError(f"leg_phase must be in [0, 1], got {self.leg_phase!r}")
         for k in ("comp_ff_knee", "height_kp", "height_kd"):
             if not np.isfinite(getattr(self, k)):
                 raise ValueError(f"{k} must be finite, got {getattr(self, k)!r}")
+
+
+class LegAnglePhase:
+    """`ContactPhase` (wrapped; its attributes pass through) whose reference time is pushed ahead, never
+    back, by the stance leg's world angle: the elapsed stance time at which the reference's stance leg
+    (hip joint -> ankle joint, rad from vertical, + = hip ahead of the ankle) had the angle the walker's
+    stance leg has now (a thigh/leg-angle phase variable, as prosthesis controllers use). `gain` 0..1 of
+    the way to it. `angle(stance)` gives the current angle (set by the driver before each update);
+    `table[side]` = (angles increasing, elapsed s)."""
+
+    def __init__(self, inner, gain: float, tables, dt: float, max_rate: float = 2.0, max_frac: float = 0.9):
+        self.inner, self.gain, self.tables = inner, float(gain), tables
+        self.dt, self.max_rate, self.max_frac = float(dt), float(max_rate), float(max_frac)
+        self.angle = None
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def update(self, t: float, load_r: float, load_l: float) -> float:
+        pm = self.inner
+        pm.update(t, load_r, load_l)
+        if self.angle is not None and self.gain > 0.0 and pm.swing_lifted:
+            # single support only; at most max_rate x the clock; never past max_frac of the reference step
+            phi, el = self.tables[pm.stance]
+            now = pm.elapsed(t)
+            el_kin = min(float(np.interp(self.angle(pm.stance), phi, el)), self.max_frac * pm.step_s[pm.stance],
+                         now + (self.max_rate - 1.0) * self.dt)
+            if el_kin > now:
+                pm.t_enter = float(t) - (now + self.gain * (el_kin - now))
+        return pm.reference_time(t)
 
 
 class UprightBalanceDriver(BalanceDriver):
@@ -57,11 +90,42 @@ class UprightBalanceDriver(BalanceDriver):
     def __init__(self, model: mujoco.MjModel, *args, options: UprightOptions = UprightOptions(), **kw):
         super().__init__(model, *args, **kw)
         self.options = options
+        self._hip_jnt = (model.joint("hip_flexion_r").id, model.joint("hip_flexion_l").id)
+        if options.leg_phase > 0.0:
+            self.phase_machine = LegAnglePhase(self.phase_machine, options.leg_phase, self._leg_tables(model),
+                                               self.control_dt)
         self._jp = np.zeros((3, model.nv))
         self._jr = np.zeros((3, model.nv))
         self._knee = (1, 4)
         self.last_comp = np.zeros(6)
         self.plant = None                    # set by `attach`: full contact forces for grf_comp
+
+    def _leg_angles(self, data: mujoco.MjData) -> tuple[float, float]:
+        out = []
+        for side in (0, 1):
+            h, a = data.xanchor[self._hip_jnt[side]], data.xanchor[self._ankle_jnt[side]]
+            out.append(float(np.arctan2(h[0] - a[0], h[2] - a[2])))
+        return out[0], out[1]
+
+    def _leg_tables(self, model: mujoco.MjModel):
+        """Per side: the reference stance leg angle over that leg's stance (heel strike -> the other's heel
+        strike), made increasing, and the elapsed stance time (s) of each sample."""
+        s = mujoco.MjData(model)
+        pm = self.phase_machine
+        tables = []
+        for side in (0, 1):
+            el = np.linspace(0.0, pm.step_s[side], 60)
+            phi = []
+            for e in el:
+                s.qpos[:] = model.qpos0
+                s.qvel[:] = 0.0
+                t_ref = (pm.t_strike[side] + e) % self._period
+                self.coords.set_state(s, self._lookup(self._q_raw_tab, t_ref), self._lookup(self._qd_tab, t_ref))
+                mujoco.mj_kinematics(model, s)
+                phi.append(self._leg_angles(s)[side])
+            phi = np.maximum.accumulate(np.array(phi))
+            tables.append((phi, el))
+        return tables
 
     def contact_moments(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """(6,) LEG_DOFS generalized forces (N*m) the foot contacts exert on the legs now. With `plant`
@@ -90,6 +154,8 @@ class UprightBalanceDriver(BalanceDriver):
         return (jac.T @ q)[self._legs]
 
     def joint_torques(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> np.ndarray:
+        if isinstance(self.phase_machine, LegAnglePhase):
+            self.phase_machine.angle = lambda side: self._leg_angles(data)[side]
         tau = super().joint_torques(model, data, t)
         o = self.options
         if not any(o.grf_comp) and o.height_kp == 0.0 and o.height_kd == 0.0:
@@ -144,10 +210,17 @@ def walk_metrics(env, start: int | None, limit_s: float = 10.0, act=None) -> dic
     o, _ = env.reset(seed=0 if start is None else int(start))
     x0 = float(env.q()[env._tx])
     qs, qrs, ph, grf = [], [], [], []
+    tch = env._held.teacher
+    pm = getattr(tch, "phase_machine", None)
+    knees = (env.coords.index("knee_angle_r"), env.coords.index("knee_angle_l"))
+    landings = []                      # (knee angle at the strike, deg; step time / reference step)
     for _ in range(int(round(limit_s / env.cfg.control_dt))):
+        before = (pm.strikes, pm.stance, pm.elapsed(env.plant.time)) if pm is not None else None
         o, _r, term, _t, _i = env.step(None if act is None else act(o))
         if term:
             break
+        if pm is not None and pm.strikes != before[0]:
+            landings.append((float(np.degrees(env.q()[knees[pm.stance]])), before[2] / pm.step_s[before[1]]))
         q_ref, _ = env.reference_state(env.t)
         qs.append(env.q()[env._ang])
         qrs.append(q_ref[env._ang])
@@ -157,6 +230,10 @@ def walk_metrics(env, start: int | None, limit_s: float = 10.0, act=None) -> dic
     q, qr, ph, grf = np.array(qs), np.array(qrs), np.array(ph), np.array(grf)
     out: dict[str, Any] = {"start": "phase0" if start is None else int(start), "walked_s": round(walked, 3),
                            "speed_m_s": round((float(env.q()[env._tx]) - x0) / max(walked, 1e-9), 3)}
+    if len(landings) > 2:              # the teacher's heel strikes after the first (a reset transient)
+        lk = np.array(landings[1:])
+        out["landing_knee_deg"] = round(float(np.mean(lk[:, 0])), 1)
+        out["step_fraction_of_reference"] = round(float(np.mean(lk[:, 1])), 3)
     if len(q) < 20:
         return out
     rm = np.degrees(np.sqrt(np.mean((q - qr) ** 2, axis=0)))
@@ -266,8 +343,9 @@ def _main(argv: list[str] | None = None) -> int:
 
 # ----------------------------------------------------------------------------- tuning (sep-CMA-ES)
 #: UprightOptions fields the tuner moves: (name, index or None, start, scale, lo, hi) - additive, clipped.
-TUNED_OPTIONS = (("grf_comp", 0, 0.0, 0.2, -0.5, 1.0), ("grf_comp", 1, 0.8, 0.2, 0.0, 1.5),
-                 ("grf_comp", 2, 0.0, 0.2, -0.5, 1.0), ("comp_ff_knee", None, 1.0, 0.3, 0.0, 1.5))
+TUNED_OPTIONS = (("grf_comp", 0, 0.0, 0.2, -0.5, 1.0), ("grf_comp", 1, 0.7, 0.2, 0.0, 1.5),
+                 ("grf_comp", 2, 0.0, 0.2, -0.5, 1.0), ("comp_ff_knee", None, 1.0, 0.3, 0.0, 1.5),
+                 ("leg_phase", None, 0.5, 0.25, 0.0, 1.0))
 
 
 def decode(x: np.ndarray, base: BalanceGains) -> tuple[dict[str, float], dict[str, Any]]:
