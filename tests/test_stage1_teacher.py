@@ -123,6 +123,7 @@ def test_capacity_covers_the_reference_moments(capacity_report):
         assert v["unmet_joint_solution"]["max_abs"] < 1.0, name
         lo, hi = v["capacity_range"]
         assert lo < 0.0 < hi
+        assert 0.0 < v["max_utilisation"]["share"] < 0.8, name     # 0.26-0.52 at 100 samples
 
 
 def test_mj_inverse_agrees_with_the_reference_inverse_dynamics(capacity_report):

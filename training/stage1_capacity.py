@@ -199,6 +199,12 @@ def run(config: str, samples: int, out: str | None) -> dict:
         summary["per_joint"][name]["unmet_joint_solution"] = {
             "rms": float(np.sqrt(np.mean(un ** 2))), "max_abs": float(np.max(np.abs(un))),
             "phases_over_5nm": [round(rows[i]["phase"], 3) for i in np.flatnonzero(np.abs(un) > 5.0)]}
+        util = []
+        for row in rows:            # share of the muscles' range beyond passive the requirement takes
+            req, hi, lo, pas = row["required_id"][j], row["max"][j], row["min"][j], row["passive"][j]
+            util.append((req - pas) / (hi - pas) if req > pas else (req - pas) / (lo - pas) if req < pas else 0.0)
+        k = int(np.argmax(util))
+        summary["per_joint"][name]["max_utilisation"] = {"share": float(util[k]), "phase": rows[k]["phase"]}
         summary["per_joint"][name]["capacity_range"] = [float(min(r["min"][j] for r in rows)),
                                                          float(max(r["max"][j] for r in rows))]
     rows = [{k: (np.round(v, 3).tolist() if isinstance(v, list) else round(v, 4)) for k, v in r.items()} for r in rows]
@@ -225,7 +231,8 @@ def _print(rep: dict) -> None:
               f"mj {v['required_mj']['peak_neg']:.0f}..{v['required_mj']['peak_pos']:.0f} over at "
               f"{v['required_mj']['phases_over_capacity']}; joint-solution unmet rms "
               f"{v['unmet_joint_solution']['rms']:.1f} max {v['unmet_joint_solution']['max_abs']:.1f} "
-              f"at {v['unmet_joint_solution']['phases_over_5nm']}")
+              f"at {v['unmet_joint_solution']['phases_over_5nm']}; max utilisation "
+              f"{v['max_utilisation']['share']:.2f} at phase {v['max_utilisation']['phase']:.2f}")
     print("phase  knee_r(deg)  ID knee_r  max/min knee_r  unmet_r | vasti_r ln flv | rect_fem_r ln flv | pelvis res mj")
     iv, ir = s["muscles"].index("vasti_r"), s["muscles"].index("rect_fem_r")
     for row in rep["rows"][::max(1, len(rep["rows"]) // 25)]:
