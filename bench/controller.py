@@ -3,6 +3,8 @@ loop (this machine's scheduling floor) measured in the same run.
 
     python -m bench.controller            # >= 60 s per measurement
     python -m bench.controller --quick    # 5 s per measurement
+    python -m bench.controller --baseline-tree /tmp/old --skip-nolog   # + the old code, same run
+    python -m bench.controller --ab idle300,py300 --seconds 10 --ab-rounds 6   # A/B of loop variants
 
 For each rate:
 * ``spin``: the same `DeadlinePacer`, busy-waiting the whole period (never sleeps), no work: how
@@ -14,7 +16,11 @@ For each rate:
   after each wake-up (`before_step`); its time counts in neither metric (on the device that work is
   the MCU's).
 * ``lockstep``: `step()` back to back on a simulated clock (20 000 periods, with logging): the code's
-  own cost per period with warm caches.
+  own cost per period with warm caches, on the compiled receive path (`device.rx_kernel`) and on the
+  pure-Python path, alternating 3 times (median ratio reported).
+* ``baseline`` (with ``--baseline-tree DIR``): ``controller`` run by another source tree's code (an
+  older commit, ``git archive COMMIT device bench | tar -x -C DIR``) in a subprocess, in the same run
+  (before the new code at the first rate, after it at the second): ratios new / baseline.
 Compute latency = one `step()` (drain + decode + E2E + observation + delay + policy + safety + send +
 logging calls), wall clock, as the loop measures it. Period error = wake-up lateness behind each
 absolute deadline. Also reported, to tell work from preemption on a shared machine: the same
@@ -180,7 +186,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     }
 
 
-def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path) -> dict:
+def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path, rx_kernel: bool | None = None) -> dict:
     """`step()` called back to back on a simulated clock (no sleeping, so caches stay warm and the
     thread is rarely preempted), same config, policy, bus and logger as `controller`: the code's own
     cost per period, for comparison with the paced figures on a loaded machine."""
@@ -190,11 +196,11 @@ def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path) -> dict:
                             "safety": {"overrun_burst": 10**6}}, ROOT)
     bus = can.Bus(interface="virtual", channel=channel)
     mcu_bus = can.Bus(interface="virtual", channel=channel)
-    logger = open_run_logger(log_dir / f"lockstep_{int(rate_hz)}hz.mcap")
+    logger = open_run_logger(log_dir / f"lockstep_{int(rate_hz)}hz_{uuid.uuid4().hex[:8]}.mcap")
     wall = np.empty(cycles)
     clock = time.perf_counter_ns
     try:
-        ctl = build_controller(cfg, bus=bus, logger=logger)
+        ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
         period = int(round(1e9 / rate_hz))
         t0 = 10**10
@@ -207,7 +213,23 @@ def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path) -> dict:
     finally:
         bus.shutdown()
         mcu_bus.shutdown()
-    return {"cycles": cycles, "final_state": ctl.safety.state.name, "step_us": _percentiles(wall[1000:] * 1e-3)}
+    return {"cycles": cycles, "final_state": ctl.safety.state.name, "step_us": _percentiles(wall[1000:] * 1e-3),
+            "rx_backend": ctl.rx_backend}
+
+
+def lockstep_ab(rate_hz: float, cycles: int, log_dir: Path, rounds: int = 3) -> dict:
+    """`lockstep_step_us` on the compiled receive path and on the Python path, alternating `rounds` times
+    (so that the machine's load drifts over both alike): each round's p50 and the median ratio."""
+    rows: dict[str, list[float]] = {"c": [], "python": []}
+    last: dict[str, dict] = {}
+    for i in range(rounds):
+        for kernel in ((None, False) if i % 2 == 0 else (False, None)):
+            r = lockstep_step_us(rate_hz, cycles, log_dir, rx_kernel=kernel)
+            rows[r["rx_backend"]].append(r["step_us"]["p50"])
+            last[r["rx_backend"]] = r
+    ratios = sorted(c / p for c, p in zip(rows["c"], rows["python"])) if rows["c"] else []
+    return {**last.get("c", last.get("python", {})), "p50_rounds": rows,
+            "c_over_python_p50_median": ratios[len(ratios) // 2] if ratios else None}
 
 
 def virtual_bus_us(n: int = 5000) -> dict:
@@ -382,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
-        lockstep = {f"{int(r)}hz": lockstep_step_us(r, 20000, Path(td)) for r in rates}
+        lockstep = {f"{int(r)}hz": lockstep_ab(r, 20000 if not args.quick else 5000, Path(td)) for r in rates}
     if bar:
         bar.close()
     pol = policy_call_us()
@@ -441,7 +463,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{n['compute_us']['p99']:.1f}; period error p99 {n['period_error_us']['p99']:.1f} us")
     for key, r in lockstep.items():
         print(f"{key} lockstep (warm, back to back): step p50 {r['step_us']['p50']:.1f} us p99 "
-              f"{r['step_us']['p99']:.1f} ({r['final_state']})")
+              f"{r['step_us']['p99']:.1f} ({r['final_state']}); p50 per round, compiled receive path "
+              f"{[round(x, 1) for x in r['p50_rounds']['c']]} vs Python {[round(x, 1) for x in r['p50_rounds']['python']]}"
+              f" us, median ratio {r['c_over_python_p50_median']}")
     print(f"policy call alone: p50 {pol['p50']:.2f} us, p99 {pol['p99']:.2f} us; virtual bus per frame: "
           f"send {vbus['send']:.1f} us, recv {vbus['recv']:.1f} us")
     print(json.dumps(out))
