@@ -74,6 +74,18 @@ class _BatchingBus:
             self.bus.send_many(out)
 
 
+def _no_gc_pauses() -> None:
+    """The emulated MCU and the other nodes stand for separate hardware, which has no garbage collector:
+    freeze what was built and switch automatic collection off for the phase (a collection of this
+    process's heap stalled the emulator for tens of ms at ~35 s into a run, which the controller then
+    saw as a stale-sensor fault). Reference counting still frees everything without cycles."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+
+
 def role_main(a: argparse.Namespace) -> int:
     """A child node: `mcu` (HIL MCU emulator in real time, playback plant) or `flood`
     (`ForeignTraffic`). Prints READY once on the bus, starts on a line on stdin, runs `--duration` s,
@@ -97,6 +109,7 @@ def role_main(a: argparse.Namespace) -> int:
         mcu = McuEmulator(batching, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, FaultInjector([]),
                           contract=codec)
         rt = RealtimeMcu(plant, mcu, hil.mcu.rate_hz, on_tick=batching.flush)
+        _no_gc_pauses()
         print("READY", flush=True)
         sys.stdin.readline()
         rt.start(a.duration)
@@ -114,6 +127,7 @@ def role_main(a: argparse.Namespace) -> int:
     else:
         bus = LocalCanBus(a.channel, receive=False)
         flood = ForeignTraffic(bus, a.flood_hz, [f.frame_id for f in codec.frames])
+        _no_gc_pauses()
         print("READY", flush=True)
         sys.stdin.readline()
         flood.start()
@@ -203,7 +217,7 @@ def _controller_result(ctl, cfg, summary, wall: float, logged: int, flood_sent: 
 
 
 def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
-                    switch_interval_us: float | None = None) -> dict:
+                    switch_interval_us: float | None = None, rt_writer: bool = False) -> dict:
     """One phase with the MCU emulator and the flooder in their own processes on the `afo-local` bus."""
     from device.logging import open_run_logger
     from device.loop import build_controller
@@ -214,7 +228,7 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     transport = TransportConfig(kind="local", channel=channel)
     cfg = _device_config(transport, out, fifo, switch_interval_us)
     log_path = out / f"{name}.mcap"
-    logger = open_run_logger(log_path)
+    logger = open_run_logger(log_path, rt_writer=rt_writer)
     ctl = build_controller(cfg, logger=logger)   # listens on the local bus before the others join
     box: dict = {}
     load_before = _load()
@@ -256,7 +270,9 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
         "phase": name, "mode": "processes (afo-local bus)", "duration_s": duration_s, "wall_s": wall,
         "controller_thread_stuck": stuck, "queued_at_stop": queued_at_stop, "log_read_error": log_error,
         "log_writer": {"dropped": getattr(log_stats, "dropped", None),
-                       "writer_failed": getattr(log_stats, "writer_failed", None)},
+                       "writer_failed": getattr(log_stats, "writer_failed", None),
+                       "pipe_full": getattr(log_stats, "pipe_full", None),
+                       "spill_max_bytes": getattr(log_stats, "spill_max", None)},
         "load_avg_1min_before_after": [load_before[:1], load_after[:1]],
         "flood_hz_target": flood_hz,
         "flood_sent": flood_sent,
@@ -362,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
                          "0: the shipped config (normal scheduling)")
     ap.add_argument("--switch-interval-us", type=float, default=None,
                     help="realtime.switch_interval_us (GIL hand-over) instead of the shipped config's")
+    ap.add_argument("--rt-writer", action="store_true",
+                    help="log writer process one SCHED_FIFO priority below the loop (McapLogger(rt_writer=True))")
     ap.add_argument("--in-process", action="store_true",
                     help="the earlier set-up: MCU and flood as threads of this process on a virtual bus")
     ap.add_argument("--role", choices=("mcu", "flood"), default=None, help=argparse.SUPPRESS)
@@ -371,7 +389,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.role is not None:
         a.fifo = a.child_fifo
         return role_main(a)
-    run_phase = phase if a.in_process else phase_processes
+    if a.in_process:
+        run_phase = phase
+    else:
+        def run_phase(*args):
+            return phase_processes(*args, rt_writer=a.rt_writer)
     with tempfile.TemporaryDirectory() as td:
         out = Path(a.out) if a.out else Path(td)
         out.mkdir(parents=True, exist_ok=True)
@@ -382,6 +404,7 @@ def main(argv: list[str] | None = None) -> int:
         phases.append(run_phase("flood", a.duration, a.flood_hz, a.drain_s, out, a.sched_fifo, a.switch_interval_us))
     fl = phases[-1]
     res = {"bench": "bus_load", "flood_hz": a.flood_hz, "duration_s": a.duration, "sched_fifo": a.sched_fifo,
+           "rt_writer": a.rt_writer,
            "mode": "in-process (virtual bus)" if a.in_process else "processes (afo-local bus)",
            "phases": phases,
            "ok": {"bus_ge_4000_fps_for_60s": fl["flood_hz_achieved"] >= 4000 and a.duration >= 60,

@@ -3,13 +3,15 @@
 Runs, one after the other (about 12 min on the shared 2-core VM):
   1. `afo-hil faultmatrix --out DIR/faultmatrix --repeats 5`   (every fault kind, 5 gait phases)
   2. `python -m bench.fuzz --n 1000000 --out DIR/fuzz`          (10^6 inputs)
-  3. `python -m bench.sigkill --runs 24`                        (SIGKILL durability)
+  3. `python -m bench.sigkill --runs 24`                        (SIGKILL durability: the controller killed,
+     `... --sched-fifo 10` (the same under SCHED_FIFO)             its log writer finishes the file; and the
+     `... --kill both`                                            controller killed with its writer)
   4. `python -m bench.bus_load --duration 60 --baseline 20`     (foreign-id flood; MCU and flooder in their
                                                                 own processes; `--sched-fifo N` passes on)
   5. `python -m bench.reliability_figures`                      (DIR/figures/*.png)
 Each step's last JSON line is saved as DIR/<step>.json; the last line printed here is one JSON object
 with the headline of each step (the numbers RELIABILITY.md quotes). `--quick` runs a reduced form
-(1 run per kind, 10^4 fuzz inputs, 3 kills, 10 s flood) in about 2 min.
+(1 run per kind, 10^4 fuzz inputs, 3 kills per SIGKILL campaign, 10 s flood) in about 3 min.
 """
 
 from __future__ import annotations
@@ -52,15 +54,22 @@ def main(argv: list[str] | None = None) -> int:
                                                      "--repeats", "1" if q else "5"], out)
     fm = json.loads((out / "faultmatrix" / "fault_matrix.json").read_text()) if (out / "faultmatrix" / "fault_matrix.json").exists() else {}
     steps["fuzz"] = _run("fuzz", py + ["bench.fuzz", "--n", "10000" if q else "1000000", "--out", str(out / "fuzz")], out)
-    steps["sigkill"] = _run("sigkill", py + ["bench.sigkill", "--runs", "3" if q else "24"], out)
+    kills = "3" if q else "24"
+    steps["sigkill"] = _run("sigkill", py + ["bench.sigkill", "--runs", kills], out)
+    steps["sigkill_fifo"] = _run("sigkill_fifo", py + ["bench.sigkill", "--runs", kills, "--sched-fifo", "10",
+                                                       "--seed", "1"], out)
+    steps["sigkill_both"] = _run("sigkill_both", py + ["bench.sigkill", "--runs", kills, "--kill", "both",
+                                                       "--seed", "2"], out)
     steps["bus_load"] = _run("bus_load", py + ["bench.bus_load", "--duration", "10" if q else "60",
                                                "--baseline", "5" if q else "20", "--sched-fifo", str(a.sched_fifo)],
                              out)
     steps["figures"] = _run("figures", py + ["bench.reliability_figures", "--matrix",
                                              str(out / "faultmatrix" / "fault_matrix.json"), "--sigkill",
-                                             str(out / "sigkill.json"), "--out", str(out / "figures")], out)
+                                             str(out / "sigkill.json"), "--sigkill-fifo",
+                                             str(out / "sigkill_fifo.json"), "--sigkill-both",
+                                             str(out / "sigkill_both.json"), "--out", str(out / "figures")], out)
     kinds = fm.get("kinds", {})
-    fz, sk, bl = steps["fuzz"]["result"], steps["sigkill"]["result"], steps["bus_load"]["result"]
+    fz, bl = steps["fuzz"]["result"], steps["bus_load"]["result"]
     flood = (bl.get("phases") or [{}])[-1]
     summary = {
         "bench": "reliability", "quick": q, "out": str(out),
@@ -73,8 +82,10 @@ def main(argv: list[str] | None = None) -> int:
             "crashes": sum(len(v["crashes"]) for v in kinds.values()),
         },
         "fuzz": {k: fz.get(k) for k in ("inputs", "unhandled", "crashes")},
-        "sigkill": {k: sk.get(k) for k in ("runs", "all_open_with_mcap", "all_gap_free", "lost_frames_median",
-                                           "lost_frames_max", "lost_chunks_max", "runs_losing_at_most_last_chunk")},
+        **{name: {k: steps[name]["result"].get(k) for k in (
+            "runs", "all_open_with_mcap", "all_complete", "all_gap_free", "lost_handed_over_total",
+            "lost_handed_over_max", "lost_frames_median", "lost_frames_max", "lost_chunks_median", "lost_chunks_max",
+            "runs_losing_at_most_last_chunk")} for name in ("sigkill", "sigkill_fifo", "sigkill_both")},
         "bus_load": {"ok": bl.get("ok"), "sched_fifo": a.sched_fifo, "flood_hz": flood.get("flood_hz_achieved"),
                      "own_frames_lost": flood.get("own_frames_lost"), "control_rate_hz": flood.get("control_rate_hz")},
         "wall_s": {k: v["wall_s"] for k, v in steps.items()},

@@ -50,36 +50,61 @@ def fault_matrix_figure(report: dict, path: Path) -> Path:
     return path
 
 
-def sigkill_figure(res: dict, path: Path) -> Path:
+def sigkill_figure(runs: list[tuple[str, dict]], path: Path) -> Path:
+    """One group of bars per campaign (label, last JSON line of bench.sigkill): frames lost end to end
+    per run, in chunks; for controller-only kills also the frames the logging lost (handed over - in
+    the file)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in res["rows"] if "error" not in r]
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.bar([r["run"] for r in rows], [r["lost_chunks"] for r in rows], color="tab:blue")
-    ax.axhline(1.0, color="tab:red", lw=1, ls="--", label="one 64 KiB chunk")
-    ax.set_xlabel("run (SIGKILL at a random moment)")
-    ax.set_ylabel("frames lost / frames per chunk")
-    ax.set_title(f"SIGKILL: {len(rows)} runs, lost frames median {res['lost_frames_median']}, max {res['lost_frames_max']}")
-    ax.legend(loc="upper right")
+    fig, axes = plt.subplots(len(runs), 1, figsize=(8, 2.6 * len(runs) + 0.6), squeeze=False)
+    for ax, (label, res) in zip(axes[:, 0], runs):
+        rows = [r for r in res["rows"] if "error" not in r]
+        x = [r["run"] for r in rows]
+        ax.bar(x, [r["lost_chunks"] or 0 for r in rows], color="tab:blue", width=0.8,
+               label="lost end to end (MCU sent - in the file; includes frames still on the bus)")
+        per_chunk = [r.get("rx_frames_per_chunk") or 0 for r in rows]
+        handed = [r.get("lost_handed_over") for r in rows]
+        if any(h is not None for h in handed):
+            ax.plot(x, [(h or 0) / c if c else 0 for h, c in zip(handed, per_chunk)], "o", color="tab:green",
+                    label="lost by the logging (handed over - in the file)")
+        ax.axhline(1.0, color="tab:red", lw=1, ls="--", label="one 64 KiB chunk")
+        ax.set_ylabel("frames / chunk")
+        extra = "" if res.get("lost_handed_over_max") is None else (
+            f", handed over - logged max {res['lost_handed_over_max']}")
+        ax.set_title(f"{label}: {len(rows)} runs, lost frames median {res['lost_frames_median']}, "
+                     f"max {res['lost_frames_max']}{extra}", fontsize=9)
+        ax.legend(loc="upper right", fontsize=7)
+    axes[-1, 0].set_xlabel("run (SIGKILL at a random moment)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
 
+def _last_json(path: str) -> dict:
+    return json.loads(Path(path).read_text().strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.reliability_figures", description=__doc__.split("\n")[0])
     ap.add_argument("--matrix", required=True)
-    ap.add_argument("--sigkill", required=True)
+    ap.add_argument("--sigkill", required=True, help="bench.sigkill JSON (controller killed)")
+    ap.add_argument("--sigkill-fifo", default=None, help="bench.sigkill --sched-fifo JSON (optional)")
+    ap.add_argument("--sigkill-both", default=None, help="bench.sigkill --kill both JSON (optional)")
     ap.add_argument("--out", default="docs/reliability")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     files = [str(fault_matrix_figure(json.loads(Path(a.matrix).read_text()), out / "fault_matrix.png")),
-             str(sigkill_figure(json.loads(Path(a.sigkill).read_text().strip().splitlines()[-1]), out / "sigkill.png"))]
+             str(sigkill_figure(
+                 [(label, _last_json(p)) for label, p in (
+                     ("controller SIGKILLed, normal scheduling", a.sigkill),
+                     ("controller SIGKILLed, SCHED_FIFO", a.sigkill_fifo),
+                     ("controller and log writer SIGKILLed together", a.sigkill_both)) if p],
+                 out / "sigkill.png"))]
     print(json.dumps({"figures": files}))
     return 0
 

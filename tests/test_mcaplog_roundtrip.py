@@ -163,15 +163,16 @@ def test_bad_paths_and_options(tmp_path):
         list(read_log(tmp_path / "missing.mcap"))
 
 
-def test_writer_nice_lowers_only_the_writer_thread(tmp_path):
+def test_writer_nice_lowers_only_the_writer_process(tmp_path):
     import os
     import threading
 
     me = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     lg = McapLogger(tmp_path / "nice.mcap", writer_nice=3)
     assert lg.flush()
-    assert lg.writer_tid is not None and lg.nice_note is None
-    assert os.getpriority(os.PRIO_PROCESS, lg.writer_tid) == min(19, me + 3)
+    assert lg.writer_pid is not None and lg.writer_pid != os.getpid() and lg.nice_note is None
+    assert lg.writer_tid is None   # (rt_writer=False: a SCHED_FIFO loop leaves the writer alone)
+    assert os.getpriority(os.PRIO_PROCESS, lg.writer_pid) == min(19, me + 3)
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == me
     lg.close()
 
@@ -192,3 +193,45 @@ def test_inspector_cli(tmp_path, capsys):
     assert main([str(cut)]) == 2
     assert "TRUNCATED" in capsys.readouterr().out
     assert main([str(tmp_path / "none.mcap")]) == 1
+
+
+def test_a_stalled_writer_spills_in_order_and_catches_up(tmp_path):
+    """The writer process stopped (SIGSTOP) while the producer logs: the pipe fills, the records wait in
+    the spill queue, nothing blocks; resumed, the writer gets every record, in order."""
+    import os
+    import signal
+
+    path = tmp_path / "spill.mcap"
+    lg = McapLogger(path, pipe_bytes=4096)
+    os.kill(lg.writer_pid, signal.SIGSTOP)
+    try:
+        t0 = time.perf_counter()
+        for i in range(3000):
+            assert lg.log_cycle(i + 1, [("/timing", i, 1.0, 2.0, False), ("/can/rx", 0x101, bytes(8), None)])
+        assert time.perf_counter() - t0 < 30   # (never waited for the stopped writer)
+        st = lg.stats()
+        assert st.pipe_full >= 1 and st.spill_max > 4096 and st.in_flight > 0
+    finally:
+        os.kill(lg.writer_pid, signal.SIGCONT)
+    st = lg.close()
+    assert st.writer_failed is None and sum(st.dropped.values()) == 0
+    cycles = [m["cycle"] for t, _, m in read_log(path) if t == "/timing"]
+    assert cycles == list(range(3000))
+
+
+def test_paced_records_keep_their_order(tmp_path):
+    """In a paced loop `log_cycle` only puts its record aside; `write_window` (or any other call) writes
+    it, so the file order is still the call order."""
+    path = tmp_path / "paced.mcap"
+    lg = McapLogger(path)
+    lg.write_window(time.monotonic_ns() + 10**9)   # as Controller.run() after a step
+    lg.log_cycle(10, [("/timing", 0, 1.0, 2.0, False)])
+    lg.log("/safety/state", 11, {"state": "FAULT", "reason": "x"})   # written after the record above
+    lg.log_cycle(12, [("/timing", 1, 1.0, 2.0, False)])
+    assert lg.counts()["/timing"] == 2
+    lg.log_cycle(13, [("/timing", 2, 1.0, 2.0, False)])
+    lg.write_window(None)
+    lg.log_cycle(14, [("/timing", 3, 1.0, 2.0, False)])
+    lg.close()
+    got = [(t, ts) for t, ts, _ in read_log(path)]
+    assert got == [("/timing", 10), ("/safety/state", 11), ("/timing", 12), ("/timing", 13), ("/timing", 14)]

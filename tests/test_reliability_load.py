@@ -31,14 +31,27 @@ def test_flood_from_other_processes_on_the_local_bus_loses_no_own_frames(tmp_pat
     assert r["mcu"]["commands_applied"] + r["mcu"]["commands_ignored"] > 500
 
 
-def test_sigkilled_controller_leaves_a_readable_gap_free_log(tmp_path):
+def test_sigkilled_controller_leaves_a_complete_log_with_every_frame_handed_over(tmp_path):
+    import random
+
+    row = sigkill.one_run(0, random.Random(1), tmp_path, 1.5, 2.5)
+    assert "error" not in row, row
+    assert row["returncode"] == -signal.SIGKILL and row["writers_left"] == 0
+    # the log writer process finished the file after the kill: summary + footer, nothing handed over lost
+    assert row["complete"] and row["producer_closed"] is False
+    assert row["chunks"] >= 1 and row["can_rx_logged"] > 100 and row["encoder_sample_gaps"] == 0
+    assert row["handed_over_can_rx"] == row["can_rx_logged"] and row["lost_handed_over"] == 0
+    assert row["lost_frames"] is not None and row["at_most_last_chunk_lost"]
+
+
+def test_controller_and_writer_killed_together_leave_a_log_readable_to_its_last_chunk(tmp_path):
     import random
 
     # killed 1.5-2.5 s after the log appears: past the 1 s chunk age, so at least one chunk is complete
-    # even when a loaded machine fills chunks slowly (0.6-1.2 s sometimes killed it before the first one)
-    row = sigkill.one_run(0, random.Random(1), tmp_path, 1.5, 2.5)
+    row = sigkill.one_run(0, random.Random(2), tmp_path, 1.5, 2.5, kill="both")
     assert "error" not in row, row
-    assert row["returncode"] == -signal.SIGKILL
+    assert row["returncode"] == -signal.SIGKILL and row["writers_left"] == 0
+    assert not row["complete"] and row["lost_handed_over"] is None   # the counter page died with the writer
     assert row["chunks"] >= 1 and row["can_rx_logged"] > 100
     assert row["encoder_sample_gaps"] == 0 and row["torn_tail_lt_one_chunk"]   # every written chunk reads
     assert row["lost_frames"] is not None

@@ -2,7 +2,7 @@
 
 The control loop does not build ~10-40 JSON-ready dicts per period any more: it appends one small tuple
 per event to a list (`Event`) and hands the whole list to the logger once per period
-(`McapLogger.log_cycle`). The writer thread expands it with `expand_cycle` into exactly the messages the
+(`McapLogger.log_cycle`). The writer process expands it with `expand_cycle` into exactly the messages the
 loop used to log one by one, on the same topics with the same fields and schemas, so the MCAP file (and
 every reader: `mcap`, Foxglove, `device.logging.reader`, calibration) is unchanged. A logger without
 `log_cycle` gets the same expansion through its `log()` at the end of the period.

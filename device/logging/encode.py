@@ -1,4 +1,4 @@
-"""JSON encoding of log messages (runs on the writer thread, never on the control thread).
+"""JSON encoding of log messages (in the writer process, and in `McapLogger.log()` for single messages).
 
 Non-finite floats are not JSON: they are written as null and counted by the caller. numpy scalars
 and arrays are written as numbers and lists, bytes as hex strings, dataclass-like objects as dicts.

@@ -36,6 +36,7 @@ import tempfile
 import threading
 import time
 import weakref
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,7 @@ _OPEN: weakref.WeakSet[McapLogger] = weakref.WeakSet()
 ESSENTIAL_TOPICS = frozenset({"/safety/state", "/run/summary"})
 _PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
+SPILL_PUSH_BYTES = 256 * 1024   # spilled bytes one call moves on at most (bounds its cost to ~0.1 ms)
 
 
 @atexit.register
@@ -88,7 +90,8 @@ class LogStats:
     full) or, after a full disk, not written by the writer; written: put into the MCAP file; errors: could
     not be encoded (first reason in `first_error`); sanitized: had NaN/inf written as null; durable:
     messages inside chunks already written to the OS; in_flight: records handed over and not yet read by
-    the writer process; writer_pid: that process.
+    the writer process; writer_pid: that process; pipe_full: writes that found the pipe full (their
+    records waited in the spill queue); spill_max: most bytes that ever waited there.
     """
 
     accepted: dict[str, int] = field(default_factory=dict)
@@ -103,6 +106,8 @@ class LogStats:
     writer_failed: Optional[str] = None
     in_flight: int = 0
     writer_pid: Optional[int] = None
+    pipe_full: int = 0
+    spill_max: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
@@ -215,7 +220,10 @@ class McapLogger:
     reserve_bytes: disk space held in a hidden sibling file for a full disk: once used, only
     `ESSENTIAL_TOPICS` are accepted (the rest are counted as dropped) and `failure` reports it, so the
     loop goes safe and the log still shows why. pipe_bytes: kernel pipe buffer asked for (Linux caps it
-    at /proc/sys/fs/pipe-max-size). spill_bytes: bytes kept here while the pipe is full.
+    at /proc/sys/fs/pipe-max-size). spill_bytes: bytes kept here while the pipe is full. rt_writer:
+    expose the writer's pid as `writer_tid`, so that a loop under SCHED_FIFO puts the writer one
+    priority below itself; off by default: the writer needs no real-time priority (nothing handed over
+    is lost while it lags), and a FIFO writer competes with the loop for the CPUs.
 
     `log_cycle` takes one control period's compact record (`device.logging.cycle`); its events must hold
     Python values only (int, float, bool, str, None, bytes, and lists / tuples / dicts of them), as the
@@ -237,6 +245,7 @@ class McapLogger:
         reserve_bytes: int = 0,
         pipe_bytes: int = 1 << 20,
         spill_bytes: int = 16 << 20,
+        rt_writer: bool = False,
     ) -> None:
         if compression not in _COMPRESSIONS:
             raise LogError(f"compression must be one of {sorted(_COMPRESSIONS)}, got {compression!r}")
@@ -262,25 +271,33 @@ class McapLogger:
         self._flushed = 0
         self._token = 0
         self._cond = threading.Condition()
-        self._send_lock = threading.Lock()
-        self._spill = bytearray()
+        self._send_lock = threading.RLock()
+        self._spill: deque = deque()    # records (or their rest) not yet in the pipe, oldest first
+        self._spill_len = 0
         self._spill_cap = spill_bytes
+        self.pipe_full = 0              # writes that found the pipe full (records spilled)
+        self.spill_max = 0              # most bytes ever waiting in the spill queue
         self._paced = False             # between write_window(until) and write_window(None)
-        self._stash: list = []          # cycle records put aside during a paced step
+        self._stash: deque = deque()    # cycle records put aside during a paced step (append / popleft:
+        #                                 safe against another thread flushing at the same time)
         self._n_records = 0
         self.nice_note: Optional[str] = None
-        self.writer_tid: Optional[int] = None
+        self.writer_tid: Optional[int] = None   # set (= writer_pid) only with rt_writer
+        self.writer_pid: Optional[int] = None
         try:
             file_fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         except OSError as e:
             raise LogError(f"cannot create log file {self.path}: {e.strerror}; "
                            f"choose a writable log directory") from None
-        fds: list[int] = [file_fd]
+        fds: list[int] = [file_fd]   # handed to the writer (closed here once it runs)
+        mine: list[int] = []         # kept here (closed here only if the start fails)
         try:
             data_r, self._w = os.pipe()
             fds.append(data_r)
+            mine.append(self._w)
             status_r, status_w = os.pipe()
             fds.append(status_w)
+            mine.append(status_r)
             shm_fd = _shared_page()
             fds.append(shm_fd)
             try:
@@ -298,12 +315,13 @@ class McapLogger:
                 pass_fds=(data_r, status_w, file_fd, shm_fd), stdin=subprocess.DEVNULL, env=env,
                 cwd=_PACKAGE_ROOT)
         except OSError as e:
-            for fd in fds:
+            for fd in fds + mine:
                 os.close(fd)
             raise LogError(f"cannot start the MCAP log writer for {self.path}: {e}") from e
         for fd in fds:   # the writer holds them now
             os.close(fd)
-        self.writer_tid = self._proc.pid
+        self.writer_pid = self._proc.pid
+        self.writer_tid = self._proc.pid if rt_writer else None
         reserve = _make_reserve(self.path, self._proc.pid, reserve_bytes) if reserve_bytes > 0 else None
         self.reserve_path: Optional[Path] = reserve
         if writer_nice and hasattr(os, "setpriority"):
@@ -411,8 +429,12 @@ class McapLogger:
 
     def _flush_stash(self) -> None:
         stash = self._stash
-        self._stash = []
-        self._write_cycles(stash)
+        with self._send_lock:   # (re-entrant: _send takes it too) one flusher at a time, in order
+            records = []
+            while stash:
+                records.append(stash.popleft())
+            if records:
+                self._write_cycles(records)
 
     def _write_cycles(self, records) -> bool:
         """Encode records (t, events) and write them in one system call; False if any was dropped."""
@@ -464,16 +486,16 @@ class McapLogger:
 
     def _send(self, frame: bytes) -> bool:
         """Write length-prefixed records to the pipe without blocking; a full pipe: the rest waits in
-        the spill buffer (pushed on by the next calls). False = no room even there (dropped)."""
+        the spill queue (pushed on by the next calls, a bounded amount per call, in order). False = no
+        room even there (dropped)."""
         with self._send_lock:
-            spill = self._spill
-            if spill:
-                self._push_spill()
-                if len(spill) + len(frame) > self._spill_cap:
-                    return False
-                spill += frame
-                self._push_spill()
-                return True
+            if self._spill:
+                self._push_spill(SPILL_PUSH_BYTES)
+                if self._spill:
+                    if self._spill_len + len(frame) > self._spill_cap:
+                        return False
+                    self._queue_spill(frame)
+                    return True
             try:
                 n = os.write(self._w, frame)
             except BlockingIOError:
@@ -482,15 +504,34 @@ class McapLogger:
                 self._writer_gone(e)
                 return False
             if n < len(frame):
-                spill += frame[n:]
+                self.pipe_full += 1
+                self._queue_spill(memoryview(frame)[n:])
         return True
 
-    def _push_spill(self) -> None:
+    def _queue_spill(self, data) -> None:
+        self._spill.append(data)
+        self._spill_len += len(data)
+        if self._spill_len > self.spill_max:
+            self.spill_max = self._spill_len
+
+    def _push_spill(self, limit: Optional[int] = None) -> None:
+        """Move spilled records into the pipe (up to about `limit` bytes, None: as much as fits); a
+        partly written record keeps its rest at the head (no copying of what waits behind it)."""
         spill = self._spill
+        moved = 0
         try:
-            while spill:
-                n = os.write(self._w, spill)
-                del spill[:n]
+            while spill and (limit is None or moved < limit):
+                batch = [spill[i] for i in range(min(len(spill), 64))]
+                n = os.writev(self._w, batch)
+                moved += n
+                self._spill_len -= n
+                for item in batch:
+                    if n >= len(item):
+                        n -= len(item)
+                        spill.popleft()
+                    else:
+                        spill[0] = memoryview(item)[n:]
+                        return   # the pipe is full again
         except BlockingIOError:
             pass
         except OSError as e:
@@ -536,7 +577,7 @@ class McapLogger:
             first_error=self._first_error or c.get("first_error"),
             writer_failed=self._writer_failed,
             in_flight=(self._n_records - shm[wp.SHM_RECEIVED]) if shm is not None else 0,
-            writer_pid=self._proc.pid,
+            writer_pid=self._proc.pid, pipe_full=self.pipe_full, spill_max=self.spill_max,
         )
 
     @property
@@ -617,7 +658,7 @@ class McapLogger:
         frame = len(payload).to_bytes(4, "little") + payload
         end = time.monotonic() + timeout
         with self._send_lock:
-            self._spill += frame
+            self._queue_spill(frame)
             while True:
                 self._push_spill()
                 left = end - time.monotonic()
