@@ -261,6 +261,41 @@ def walk_metrics(env, start: int | None, limit_s: float = 10.0, act=None) -> dic
     return out
 
 
+def trace(env, start: int | None = None, limit_s: float = 3.0, every: int = 10, log=print) -> list[dict]:
+    """Walk the attached teacher and log, every `every` control periods: stance leg, right-foot load (BW),
+    right knee angle vs the teacher's target (deg), the wanted right knee torque, the right knee moment the
+    muscles deliver (actuator_moment x actuator_force on the knee and its coupled dofs, N*m), the static
+    optimisation's unmet part, and pelvis height vs the target (m)."""
+    tch = env._held.teacher
+    env.cfg = dataclasses.replace(env.cfg, random_init_phase=start is not None, max_episode_s=limit_s + 1.0)
+    env.reset(seed=0 if start is None else int(start))
+    m, d = env.model, env.data
+    kr, ty = env.coords.index("knee_angle_r"), env.coords.index("pelvis_ty")
+    mom = np.zeros((m.nu, m.nv))
+    rows = []
+    for k in range(int(round(limit_s / env.cfg.control_dt))):
+        _o, _r, term, _t, _i = env.step(None)
+        if term:
+            log(f"fell at {env.t - env.t0:.3f} s")
+            break
+        if k % every:
+            continue
+        mujoco.mju_sparse2dense(mom, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+        qm = mom[env.muscle_ids].T @ d.actuator_force[env.muscle_ids]
+        delivered = (tch.coords.jacobian(d).T @ qm)[tch._legs]
+        q_tgt = tch._lookup(tch._q_tab, tch.t_ref)
+        q = env.q()
+        row = {"t": round(env.t - env.t0, 3), "stance": int(tch.stance), "t_ref": round(float(tch.t_ref), 3),
+               "load_r_bw": round(float(env.grf()[0][1] / env.body_weight_n), 2),
+               "knee_r_deg": round(float(np.degrees(q[kr])), 1), "knee_r_target_deg": round(float(np.degrees(q_tgt[kr])), 1),
+               "knee_r_wanted_nm": round(float(tch.last_torque[1]), 1), "knee_r_muscles_nm": round(float(delivered[1]), 1),
+               "knee_r_unmet_nm": round(float(tch.last_unmet[1]), 1),
+               "pelvis_ty": round(float(q[ty]), 3), "pelvis_ty_target": round(float(q_tgt[ty]), 3)}
+        rows.append(row)
+        log(json.dumps(row))
+    return rows
+
+
 def evaluate_teacher(env, gains=None, options=None, starts=(None,), limit_s: float = 10.0) -> dict[str, Any]:
     """`walk_metrics` of the teacher (gains, options) over `starts`, with the means."""
     attach(env, gains, options)
@@ -305,6 +340,7 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=float, default=10.0)
     ap.add_argument("--plain", action="store_true", help="the parent BalanceDriver (no options)")
     ap.add_argument("--from-state", default=None, help="tuner state JSON: start from its best gains + options")
+    ap.add_argument("--trace", action="store_true", help="log the teacher's knee torques (first start, --limit s)")
     ap.add_argument("--tune", default=None, metavar="STATE.json", help="run the sep-CMA-ES tuner (resumable)")
     ap.add_argument("--generations", type=int, default=20)
     ap.add_argument("--popsize", type=int, default=10)
@@ -333,6 +369,15 @@ def _main(argv: list[str] | None = None) -> int:
         o["grf_comp"] = tuple(o["grf_comp"])
     gains = teacher_gains(base | g)
     starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
+    if a.trace:
+        attach(env, gains, None if a.plain else UprightOptions(**o))
+        rows = trace(env, starts[0], a.limit)
+        st = [r for r in rows if r["stance"] == 0 and r["load_r_bw"] > 0.3 and r["t"] > 0.5]
+        if st:
+            print(json.dumps({"right_stance_samples": len(st), **{k: round(float(np.mean([r[k] for r in st])), 1)
+                              for k in ("knee_r_deg", "knee_r_target_deg", "knee_r_wanted_nm", "knee_r_muscles_nm",
+                                        "knee_r_unmet_nm")}}))
+        return 0
     res = evaluate_teacher(env, gains, None if a.plain else UprightOptions(**o), starts, a.limit)
     for r in res["rows"]:
         print(json.dumps(r))
