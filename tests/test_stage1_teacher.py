@@ -167,3 +167,19 @@ def test_leg_angle_phase_only_advances_within_its_limits():
         from training.stage1_teacher import UprightOptions
 
         UprightOptions(leg_phase=1.5)
+
+
+def test_swing_hip_bump_only_in_the_reference_swing(env):
+    from hil_sim.balance_driver import BalanceDriver
+    from training.stage1_teacher import UprightBalanceDriver, UprightOptions
+
+    plain = BalanceDriver(env.model, env.ref, control_dt=0.005)
+    bumped = UprightBalanceDriver(env.model, env.ref, control_dt=0.005, options=UprightOptions(swing_hip_extra=0.2))
+    j = plain.coords.index("hip_flexion_r")
+    diff = bumped._q_tab[:, j] - plain._q_tab[:, j]
+    ts = np.arange(plain._n + 1) * (plain._period / plain._n)
+    loaded = np.array([env.ref.grf(t)[0][1] for t in ts]) >= 20.0
+    assert np.max(diff) == pytest.approx(0.2, abs=2e-3)
+    assert np.all(diff[loaded] == 0.0)
+    other = [k for k in range(plain._q_tab.shape[1]) if k != j and k != plain.coords.index("hip_flexion_l")]
+    assert np.array_equal(bumped._q_tab[:, other], plain._q_tab[:, other])

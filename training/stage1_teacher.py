@@ -43,13 +43,14 @@ class UprightOptions:
     height_kd: float = 0.0                                 # N*m per m/s
     swing_comp: bool = False                               # also compensate a loaded swing-labelled leg
     leg_phase: float = 0.0                                 # 0..1: reference time advanced by the stance leg angle
+    swing_hip_extra: float = 0.0                           # rad of extra swing-hip flexion at mid-swing (sin bump)
 
     def __post_init__(self):
         if len(self.grf_comp) != 3 or not all(np.isfinite(self.grf_comp)):
             raise ValueError(f"grf_comp must be 3 finite numbers (hip, knee, ankle), got {self.grf_comp!r}")
         if not 0.0 <= float(self.leg_phase) <= 1.0:
             raise ValueError(f"leg_phase must be in [0, 1], got {self.leg_phase!r}")
-        for k in ("comp_ff_knee", "height_kp", "height_kd"):
+        for k in ("comp_ff_knee", "height_kp", "height_kd", "swing_hip_extra"):
             if not np.isfinite(getattr(self, k)):
                 raise ValueError(f"{k} must be finite, got {getattr(self, k)!r}")
 
@@ -91,6 +92,8 @@ class UprightBalanceDriver(BalanceDriver):
         super().__init__(model, *args, **kw)
         self.options = options
         self._hip_jnt = (model.joint("hip_flexion_r").id, model.joint("hip_flexion_l").id)
+        if options.swing_hip_extra != 0.0:
+            self._add_hip_bump(options.swing_hip_extra)
         if options.leg_phase > 0.0:
             self.phase_machine = LegAnglePhase(self.phase_machine, options.leg_phase, self._leg_tables(model),
                                                self.control_dt)
@@ -99,6 +102,20 @@ class UprightBalanceDriver(BalanceDriver):
         self._knee = (1, 4)
         self.last_comp = np.zeros(6)
         self.plant = None                    # set by `attach`: full contact forces for grf_comp
+
+    def _add_hip_bump(self, extra: float) -> None:
+        """Extra hip flexion over each leg's reference swing (the knee bump's shape, `swing_bump_skew`) in the
+        targets (`_q_tab`, `_qd_tab`; the world-frame swing hip target is built from them)."""
+        from hil_sim.balance_driver import _swing_bump
+
+        ref = self.reference
+        ts = np.arange(self._n + 1) * (self._period / self._n)
+        for side, hip in enumerate(("hip_flexion_r", "hip_flexion_l")):
+            load = np.array([ref.grf(t)[side][1] for t in ts])
+            bump = _swing_bump(ts, load < 20.0, self._period, self.gains.swing_bump_skew)
+            j = self.coords.index(hip)
+            self._q_tab[:, j] += extra * bump
+            self._qd_tab[:, j] += extra * np.gradient(bump, ts)
 
     def _leg_angles(self, data: mujoco.MjData) -> tuple[float, float]:
         out = []
