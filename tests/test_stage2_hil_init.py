@@ -59,13 +59,10 @@ def test_warm_start_clones_the_rule_and_loads_as_init_from(tmp_path):
 
 
 @pytest.mark.slow
-# afo-train eval, 22 Dec venv: 2.713 / 2.801 / 2.912 deg vs unassisted 5.417 / 5.877 / 6.309 deg. At 75 % the
-# shipped network misses "<= half of unassisted" by 0.005 deg (2.713 > 2.708; it gave 2.69 vs 5.44 in the 17 Dec
-# venv; the same number with this session's code and mujoco 4.1 or 4.2, so another package moved it). Strict
-# xfail: a 75 % policy that meets the goal turns this into a failure, so the mark has to go with it.
-@pytest.mark.parametrize("severity", [
-    pytest.param(75.0, marks=pytest.mark.xfail(strict=True, reason="issue 7 open: 2.713 > 0.5 x 5.417 deg")),
-    87.5, 93.75])
+# afo-train eval, 22 Dec: 2.694 / 2.801 / 2.912 deg vs unassisted 5.417 / 5.877 / 6.309 deg (the 75 % policy is SAC
+# from the 75 % warm start, stage2_hil_n16_w75.yaml, 2 500 steps; the previous 75 % artifact missed the half by
+# 0.005 deg: 2.713 > 2.708).
+@pytest.mark.parametrize("severity", [75.0, 87.5, 93.75])
 def test_shipped_hil_policy_meets_the_issue_7_goal(tmp_path, severity):
     """afo-train eval on the shipped artifact: ankle RMSE <= 3 deg and <= half of unassisted, 10 s, no fall."""
     from training.cli import main
