@@ -22,6 +22,7 @@ from typing import Optional
 
 import can
 
+from device.busio import _virtual_send, make_drain
 from device.protocol import Contract, FrameError, load_contract
 
 __all__ = ["GaitScript", "ScriptedMcu", "gait_sample"]
@@ -89,20 +90,33 @@ class ScriptedMcu:
         self.status_silent = False  # fault injection: no MCU_STATUS
         self._thread: Optional[threading.Thread] = None
         self._stop = threading.Event()
+        # the loop's own bus fast paths (device.busio): one drain per poll, and for a virtual bus a send
+        # without python-can's deepcopy (lighter on the thread it shares with a co-simulated controller)
+        self._encoders = {f.name: self.codec.encoder(f.name) for f in self.codec.frames}
+        self._ids = {f.name: f.frame_id for f in self.codec.frames}
+        self._fast_send = _virtual_send(bus)
+        self._msg = can.Message(is_extended_id=False, dlc=8)
+        self._drain = make_drain(bus)
 
     def _send(self, name: str, signals: dict, sample_id: int = 0) -> None:
         c = self.counters.get(name, 0)
         self.counters[name] = (c + 1) & 0xF
-        data = bytearray(self.codec.encode(name, signals, counter=c, sample_id=sample_id))
+        data = self._encoders[name](signals, c, sample_id)
         if self.corrupt_next_crc > 0:
             self.corrupt_next_crc -= 1
-            data[0] ^= 0x5A
-        self.bus.send(can.Message(arbitration_id=self.codec.frame_id(name), data=data, is_extended_id=False))
+            data = bytes((data[0] ^ 0x5A,)) + data[1:]
+        if self._fast_send is not None:  # a virtual bus: what VirtualBus.send does, lighter (device.busio)
+            msg = self._msg
+            msg.arbitration_id = self._ids[name]
+            msg.data = data
+            self._fast_send(msg)
+        else:
+            self.bus.send(can.Message(arbitration_id=self._ids[name], data=bytearray(data), is_extended_id=False))
         self.frames_sent += 1
 
     def poll(self, t_s: float) -> None:
         """Handle every PC frame waiting on the bus."""
-        while (msg := self.bus.recv(timeout=0)) is not None:
+        for msg in self._drain(1 << 16):
             try:
                 dec = self.codec.decode(msg.arbitration_id, bytes(msg.data))
             except FrameError:
