@@ -236,6 +236,11 @@ static int pp_post(const pp_args *p)
    1 / lambda_max(h) as numpy's eigvalsh gives it: Householder tridiagonalisation of h, then bisection
    on the Sturm count to 2e-16 relative. x0 may be NULL (start at 0). max_power is unused (kept for
    the ABI). Returns the bisection steps used. */
+/* -O3 with an AVX2 clone (chosen at load time): the elementwise loops vectorise, no operation is
+   reordered or fused (fp-contract off, no associative math), so the results stay bitwise the -O2 ones */
+#pragma GCC push_options
+#pragma GCC optimize ("O3", "fp-contract=off")
+__attribute__((target_clones("avx2", "default")))
 int bls_fista(int m, int n, const double *a, const double *b, const double *lo, const double *hi,
               const double *x0, int iterations, int max_power, double *x, double *work, double *v)
 {
@@ -363,6 +368,7 @@ int bls_fista(int m, int n, const double *a, const double *b, const double *lo, 
     for (int j = 0; j < n; ++j) x[j] = x[j] / scale[j];
     return converged ? it : -it;
 }
+#pragma GCC pop_options
 
 /* bls_fista with the same problem, normalisation, step rule and iteration, computed faster (opt-in
    "fast" solver of the compiled BalanceDriver): lambda_max(h) by power iteration warm-started from the
