@@ -324,7 +324,7 @@ def compile_balance_driver(driver, model, solver: str = "exact"):
     `plant.step`. Raises ValueError for a driver the C code does not cover (`loop_eligible`).
 
     `solver`: "exact" (default; `bls_fista`, bitwise the Python driver) or "fast" (`bls_fista_fast`:
-    the same static optimisation with lambda_max by warm-started power iteration, ~3x faster; activations
+    the same static optimisation with lambda_max by warm-started Lanczos, the solve ~3x faster; activations
     equal to the exact solve to ~1e-10 per call, so a walk follows the exact one for a while and then
     drifts apart like any round-off change of a chaotic gait; the Python fallback stays exact)."""
     if solver not in ("exact", "fast"):
