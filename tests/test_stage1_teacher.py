@@ -29,6 +29,8 @@ def test_options_validated():
         UprightOptions(grf_comp=(0.0, 1.0))
     with pytest.raises(ValueError, match="height_kp"):
         UprightOptions(height_kp=float("nan"))
+    with pytest.raises(ValueError, match="swing_extend"):
+        UprightOptions(swing_extend=0.5, swing_extend_from=1.0)
 
 
 def test_default_options_are_the_parent_driver(env):

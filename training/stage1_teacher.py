@@ -44,12 +44,17 @@ class UprightOptions:
     swing_comp: bool = False                               # also compensate a loaded swing-labelled leg
     leg_phase: float = 0.0                                 # 0..1: reference time advanced by the stance leg angle
     swing_hip_extra: float = 0.0                           # rad of extra swing-hip flexion at mid-swing (sin bump)
+    swing_extend: float = 0.0                              # 0..1: late-swing knee target pulled to the landing pose
+    swing_extend_from: float = 0.5                         # ... from this fraction of the reference step on
 
     def __post_init__(self):
         if len(self.grf_comp) != 3 or not all(np.isfinite(self.grf_comp)):
             raise ValueError(f"grf_comp must be 3 finite numbers (hip, knee, ankle), got {self.grf_comp!r}")
         if not 0.0 <= float(self.leg_phase) <= 1.0:
             raise ValueError(f"leg_phase must be in [0, 1], got {self.leg_phase!r}")
+        if not (0.0 <= float(self.swing_extend) <= 1.0 and 0.0 <= float(self.swing_extend_from) < 1.0):
+            raise ValueError(f"swing_extend must be in [0, 1] and swing_extend_from in [0, 1), got "
+                             f"{self.swing_extend!r}, {self.swing_extend_from!r}")
         for k in ("comp_ff_knee", "height_kp", "height_kd", "swing_hip_extra"):
             if not np.isfinite(getattr(self, k)):
                 raise ValueError(f"{k} must be finite, got {getattr(self, k)!r}")
@@ -175,7 +180,7 @@ class UprightBalanceDriver(BalanceDriver):
             self.phase_machine.angle = lambda side: self._leg_angles(data)[side]
         tau = super().joint_torques(model, data, t)
         o = self.options
-        if not any(o.grf_comp) and o.height_kp == 0.0 and o.height_kd == 0.0:
+        if not any(o.grf_comp) and o.height_kp == 0.0 and o.height_kd == 0.0 and o.swing_extend == 0.0:
             return tau
         g = self.gains
         st = self.stance
@@ -190,6 +195,19 @@ class UprightBalanceDriver(BalanceDriver):
                 ff = g.feedforward * self._lookup(self._mom, self.t_ref)
                 for s in sides:
                     comp[3 * s + 1] -= (1.0 - o.comp_ff_knee) * ff[3 * s + 1]
+        if o.swing_extend > 0.0:
+            # the swing knee's target moves (smoothstep in the step fraction) to the knee angle the reference
+            # lands with: kp_knee x the target shift (the PD's error term is linear in the target)
+            pm = self.phase_machine
+            sw = 1 - st
+            x = (pm.elapsed(t) / pm.step_s[st] - o.swing_extend_from) / max(1e-9, 1.0 - o.swing_extend_from)
+            x = min(max(x, 0.0), 1.0)
+            w = o.swing_extend * x * x * (3.0 - 2.0 * x)
+            if w > 0.0:
+                kn = self._legs[3 * sw + 1]
+                target = self._lookup(self._q_tab, self.t_ref)[kn]
+                landing = self._lookup(self._q_raw_tab, pm.t_strike[sw])[kn]
+                comp[3 * sw + 1] += g.kp_knee * w * (landing - target)
         if o.height_kp or o.height_kd:
             c = self.coords
             q_ref = self._lookup(self._q_tab, self.t_ref)
