@@ -347,10 +347,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ab", default=None,
                     help=f"interleaved A/B of loop variants instead ({','.join(AB_VARIANTS)}), e.g. idle300,warm300")
     ap.add_argument("--ab-rounds", type=int, default=3, help="A/B rounds (each runs every variant once)")
-    ap.add_argument("--baseline-tree", type=Path, default=None,
+    ap.add_argument("--baseline-tree", type=Path, action="append", default=None,
                     help="also run the `controller` measurement with the code of this source tree (e.g. an older "
                          "commit: git archive COMMIT device bench | tar -x -C DIR), in a subprocess, alternating "
-                         "the order per rate; reports compute and period-error ratios new / baseline")
+                         "the order per rate; reports compute and period-error ratios new / baseline (repeatable)")
     ap.add_argument("--skip-nolog", action="store_true", help="leave out the controller_nolog measurement")
     args = ap.parse_args(argv)
     if args.ab:
@@ -380,8 +380,8 @@ def main(argv: list[str] | None = None) -> int:
     jobs = []
     for i, r in enumerate(rates):
         ks = list(kinds)
-        if args.baseline_tree is not None:  # baseline before the new code at every other rate
-            ks.insert(1 if i % 2 == 0 else 2, "baseline")
+        for j in range(len(args.baseline_tree or ())):  # baselines before the new code at every other rate
+            ks.insert(1 + j if i % 2 == 0 else 2 + j, f"baseline{j}")
         jobs += [(r, kind) for kind in ks]
     bar = tqdm(total=len(jobs), desc="bench.controller", file=sys.stderr) if tqdm else None
     results: dict[str, dict] = {}
@@ -392,8 +392,8 @@ def main(argv: list[str] | None = None) -> int:
                 bar.set_postfix_str(f"{key} {kind} {seconds:g}s")
             if kind == "spin":
                 r = spin_floor(rate, seconds)
-            elif kind == "baseline":
-                r = baseline_run(args.baseline_tree, rate, seconds, args.sched_fifo)
+            elif kind.startswith("baseline"):
+                r = baseline_run(args.baseline_tree[int(kind[8:])], rate, seconds, args.sched_fifo)
             elif kind == "pace":
                 cfg_spin = 300.0 if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
                 r = spin_floor(rate, seconds, spin_us=cfg_spin, fifo=args.sched_fifo)
@@ -413,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
            "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
            "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {},
            "spin_margin_us": args.spin_margin_us, "warm_spin": not args.idle_spin, "sched_fifo": args.sched_fifo,
-           "baseline_tree": None if args.baseline_tree is None else str(args.baseline_tree),
+           "baseline_trees": [str(t) for t in args.baseline_tree or ()],
            "load_average_at_start": load_at_start}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]
@@ -424,11 +424,11 @@ def main(argv: list[str] | None = None) -> int:
         if pace is not None:
             pp99 = pace["period_error_us"]["p99"]
             pace_ratio = c["period_error_us"]["p99"] / pp99 if pp99 > 0 else float("inf")
-        base = r.get("baseline")
-        if base is not None:
+        for j in range(len(args.baseline_tree or ())):
+            base = r[f"baseline{j}"]
             bc = base["compute_us"]["p50"]
             bp = base["period_error_us"]["p99"]
-            r["new_vs_baseline"] = {
+            r[f"new_vs_baseline{j}"] = {
                 "compute_p50": c["compute_us"]["p50"] / bc if bc > 0 else None,
                 "compute_cpu_p50": c["compute_cpu_us"]["p50"] / base["compute_cpu_us"]["p50"],
                 "period_error_p99": c["period_error_us"]["p99"] / bp if bp > 0 else None,
@@ -450,9 +450,9 @@ def main(argv: list[str] | None = None) -> int:
         if pace is not None:
             print(f"{key} pacing alone (sleep + {pace['spin_us']:g} us spin, SCHED_FIFO {pace['sched_fifo']}): "
                   f"period error p99 {pace['period_error_us']['p99']:.2f} us; controller / pacing x{pace_ratio:.2f}")
-        if base is not None:
-            rr = r["new_vs_baseline"]
-            print(f"{key} baseline ({args.baseline_tree}): compute p50 {base['compute_us']['p50']:.1f} us (thread CPU "
+        for j in range(len(args.baseline_tree or ())):
+            base, rr = r[f"baseline{j}"], r[f"new_vs_baseline{j}"]
+            print(f"{key} baseline{j} ({args.baseline_tree[j]}): compute p50 {base['compute_us']['p50']:.1f} us (thread CPU "
                   f"p50 {base['compute_cpu_us']['p50']:.1f}) p99 {base['compute_us']['p99']:.1f}; period error p99 "
                   f"{base['period_error_us']['p99']:.1f} us; end state {base['final_state']}; new / baseline: "
                   f"compute p50 x{rr['compute_p50']:.3f}, period error p99 x{rr['period_error_p99']:.3f}")
