@@ -1,4 +1,6 @@
-"""Benchmark: CAN codec (decode + E2E check, encode + E2E) vs cantools decode of the same frames.
+"""Benchmark: CAN codec (decode + E2E check, encode + E2E) vs cantools decode of the same frames; and the
+loop's compiled receive path (`device.rx_kernel`: decode + E2E + alive counter + sample assembly + SI in
+C, one ctypes call per batch) on the same frames, in one call and in batches of 5 (a period's drain).
 
 Run: ``.venv/bin/python -m bench.codec [--frames N] [--repeats R]``. Prints a human summary and, as
 its last line, one JSON object. Times are µs per frame, best (min) and median of R timed passes over
@@ -78,6 +80,34 @@ def main(argv: list[str] | None = None) -> dict:
         "ours_decode_e2e_encoder_frame": _time_pass(ours_decode_encoder_only, args.repeats, n_enc),
         "ours_encode_e2e": _time_pass(ours_encode, args.repeats, n),
     }
+    try:  # the loop's compiled receive path: decode + E2E + counter + sample assembly + SI, per frame
+        import struct
+
+        from device import rx_kernel
+        from device.calibration import Calibration
+        from device.config import SensorConfig
+        from device.observation import sensor_model_for
+
+        if rx_kernel.available():
+            model = sensor_model_for(SensorConfig(), Calibration(body_weight_n=700.0))
+            kern = rx_kernel.RxKernel(db, model, SensorConfig().required_frames, n)
+            ids_all = struct.pack(f"<{n}H", *[fid for fid, _ in pairs])
+            blob_all = b"".join(d for _, d in pairs)
+            chunks = [(len(c), struct.pack(f"<{len(c)}H", *[f for f, _ in c]), b"".join(d for _, d in c))
+                      for c in (pairs[i:i + 5] for i in range(0, n, 5))]
+            run = kern.run
+
+            def kernel_one_call():
+                run(n, ids_all, blob_all)
+
+            def kernel_batches_of_5():  # the loop's drain size (4-5 frames a period)
+                for k, ids, blob in chunks:
+                    run(k, ids, blob)
+
+            results["rx_kernel_one_call"] = _time_pass(kernel_one_call, args.repeats, n)
+            results["rx_kernel_batches_of_5"] = _time_pass(kernel_batches_of_5, args.repeats, n)
+    except (ImportError, RuntimeError, ValueError):
+        pass
     cantools_version = None
     try:
         import cantools  # dev dependency, benchmark only
