@@ -47,6 +47,10 @@ def cmd_check(args: argparse.Namespace) -> int:
     except SetupError as exc:
         return _fail(str(exc))
     desc = runner.describe() if hasattr(runner, "describe") else {}
+    from device import rx_kernel
+
+    why = rx_kernel.unavailable_reason()  # builds the kernel here on first use
+    rx = "compiled (device.rx_kernel)" if why is None else f"pure Python ({why})"
     print(
         f"ok: config {args.config}; policy {cfg.policy.path.name} sha256 {desc.get('sha256', '?')[:12]} "
         f"({desc.get('stage', '?')}, {len(desc.get('observations', []))} obs); calibration "
@@ -54,7 +58,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         f"delay {cal.actuator.delay_s * 1e3:g} ms); loop {cfg.rate_hz:g} Hz, policy every "
         f"{cfg.policy.control_period_s * 1e3:g} ms ({1 / cfg.policy.control_period_s:g} Hz), "
         f"delay mode {cfg.delay.mode}; "
-        f"bus {cfg.bus.interface}:{cfg.bus.channel} (not opened)"
+        f"bus {cfg.bus.interface}:{cfg.bus.channel} (not opened); receive path {rx}"
     )
     return 0
 

@@ -39,6 +39,9 @@ def test_check_default_config_ok(capsys):
     assert main(["check", "--config", str(DEFAULT)]) == 0
     out = capsys.readouterr().out
     assert out.startswith("ok:") and shipped in out and "not opened" in out
+    from device import rx_kernel
+
+    assert ("receive path compiled" if rx_kernel.available() else "receive path pure Python") in out
 
 
 def test_check_pins_sha256(tmp_path, capsys):
