@@ -185,3 +185,19 @@ def test_swing_hip_bump_only_in_the_reference_swing(env):
     assert np.all(diff[loaded] == 0.0)
     other = [k for k in range(plain._q_tab.shape[1]) if k != j and k != plain.coords.index("hip_flexion_l")]
     assert np.array_equal(bumped._q_tab[:, other], plain._q_tab[:, other])
+
+
+def test_touchdown_summary_matches_its_rows(capacity_report):
+    """The reference's foot touchdown on this model's floor: the first sample at or after the measured heel
+    strike whose lowest foot sphere is at or below the floor, and the one before it above."""
+    rows = capacity_report["rows"]
+    phases = [r["phase"] for r in rows]
+    for side, name in enumerate(("right", "left")):
+        td = capacity_report["summary"]["touchdown"][name]
+        k = phases.index(td["model_touchdown_phase"])
+        assert rows[k]["foot_clearance_m"][side] <= 0.0
+        s = phases.index(td["measured_heel_strike_phase"])
+        assert rows[s]["grf_vertical_n"][side] > 20.0 >= rows[s - 1]["grf_vertical_n"][side]
+        if k != s:
+            assert rows[k - 1]["foot_clearance_m"][side] > 0.0
+        assert td["heel_height_at_strike_m"] == pytest.approx(rows[s]["heel_height_m"][side], abs=1e-3)  # rows rounded

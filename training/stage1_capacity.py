@@ -172,10 +172,15 @@ def run(config: str, samples: int, out: str | None) -> dict:
     for t in ts:
         cap = capacity(env, drv, float(t))
         ms = muscle_state(env, drv)
+        z = env.data.geom_xpos[env.plant._sphere_geoms, 2] - env.plant._sphere_radii     # sphere bottoms, m
+        clearance = [float(z[:3].min()), float(z[3:].min())]
+        heel = [float(z[0]), float(z[3])]
         mj_legs, mj_pel = mj_inverse_moments(env, float(t), cop(float(t)))
         rows.append({"t": float(t), "phase": float(t / ref.period), **{k: np.asarray(v).tolist() for k, v in cap.items()
                                                                       if k != "tpa"},
                      "required_mj": mj_legs.tolist(), "pelvis_residual_mj": mj_pel.tolist(),
+                     "foot_clearance_m": clearance, "heel_height_m": heel,
+                     "grf_vertical_n": [float(g[1]) for g in ref.grf(float(t))],
                      "l_norm": ms["l_norm"].tolist(), "flv": ms["flv"].tolist(),
                      "q_knee": [float(env.q()[env.coords.index(k)]) for k in ("knee_angle_r", "knee_angle_l")]})
     ms = muscle_state(env, drv)
@@ -207,6 +212,18 @@ def run(config: str, samples: int, out: str | None) -> dict:
         summary["per_joint"][name]["max_utilisation"] = {"share": float(util[k]), "phase": rows[k]["phase"]}
         summary["per_joint"][name]["capacity_range"] = [float(min(r["min"][j] for r in rows)),
                                                          float(max(r["max"][j] for r in rows))]
+    # where the reference, put on this model's floor, has each foot touch down vs its measured heel strike
+    summary["touchdown"] = {}
+    for side, name in enumerate(("right", "left")):
+        load = np.array([r["grf_vertical_n"][side] for r in rows])
+        clr = np.array([r["foot_clearance_m"][side] for r in rows])
+        n = len(rows)
+        strike = next(k for k in range(n) if load[k] > 20.0 and load[k - 1] <= 20.0)
+        touch = next((strike + k) % n for k in range(n) if clr[(strike + k) % n] <= 0.0)
+        summary["touchdown"][name] = {"measured_heel_strike_phase": rows[strike]["phase"],
+                                      "model_touchdown_phase": rows[touch]["phase"],
+                                      "heel_height_at_strike_m": rows[strike]["heel_height_m"][side],
+                                      "min_swing_clearance_m": float(clr[load < 20.0].min())}
     rows = [{k: (np.round(v, 3).tolist() if isinstance(v, list) else round(v, 4)) for k, v in r.items()} for r in rows]
     rep = {"config": config, "samples": samples, "summary": summary, "rows": rows,
            "moments_order": list(MOMENTS)}
@@ -233,6 +250,10 @@ def _print(rep: dict) -> None:
               f"{v['unmet_joint_solution']['rms']:.1f} max {v['unmet_joint_solution']['max_abs']:.1f} "
               f"at {v['unmet_joint_solution']['phases_over_5nm']}; max utilisation "
               f"{v['max_utilisation']['share']:.2f} at phase {v['max_utilisation']['phase']:.2f}")
+    for name, v in s["touchdown"].items():
+        print(f"{name} foot on this floor: measured heel strike at phase {v['measured_heel_strike_phase']:.2f}, "
+              f"heel {100 * v['heel_height_at_strike_m']:.1f} cm above the floor then; the model's foot touches at "
+              f"{v['model_touchdown_phase']:.2f}; min swing clearance {100 * v['min_swing_clearance_m']:.1f} cm")
     print("phase  knee_r(deg)  ID knee_r  max/min knee_r  unmet_r | vasti_r ln flv | rect_fem_r ln flv | pelvis res mj")
     iv, ir = s["muscles"].index("vasti_r"), s["muscles"].index("rect_fem_r")
     for row in rep["rows"][::max(1, len(rep["rows"]) // 25)]:
