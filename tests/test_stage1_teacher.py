@@ -191,12 +191,12 @@ def test_touchdown_summary_matches_its_rows(capacity_report):
     """The reference's foot touchdown on this model's floor: the first sample at or after the measured heel
     strike whose lowest foot sphere is at or below the floor, and the one before it above."""
     rows = capacity_report["rows"]
-    phases = [r["phase"] for r in rows]
+    phases = np.array([r["phase"] for r in rows])             # rounded in the rows
     for side, name in enumerate(("right", "left")):
         td = capacity_report["summary"]["touchdown"][name]
-        k = phases.index(td["model_touchdown_phase"])
+        k = int(np.argmin(np.abs(phases - td["model_touchdown_phase"])))
         assert rows[k]["foot_clearance_m"][side] <= 0.0
-        s = phases.index(td["measured_heel_strike_phase"])
+        s = int(np.argmin(np.abs(phases - td["measured_heel_strike_phase"])))
         assert rows[s]["grf_vertical_n"][side] > 20.0 >= rows[s - 1]["grf_vertical_n"][side]
         if k != s:
             assert rows[k - 1]["foot_clearance_m"][side] > 0.0
