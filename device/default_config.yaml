@@ -11,7 +11,7 @@ bus:                              # passed to can.Bus(interface=, channel=, bitr
 
 policy:
   path: policies/orthosis_hil_w87.5.onnx   # Stage 2 orthosis policy, moderate (87.5 % soleus weakness), trained on the HIL plant
-  sha256: a36e9a575fc780bbb1c1df3f4b65b8946b876405606c4d5d1780f7442d1bc852   # pins the artifact
+  sha256: d21e15aa979fd5abee29300f030debaae46a51334c1caa0eb94b32cee4664abd   # pins the artifact
   control_period_s: 0.005         # trained period (artifact checked, 5 %); the policy runs at it, action held
 
 calibration:

@@ -130,7 +130,7 @@ def warm_start(config: str, severity: float, out: str | Path, steps: int = 12000
     cfg = with_severity(load_config(config), severity)
     if cfg.env.physics != "hil":
         raise ValueError(f"{config}: env.physics must be 'hil' (this warm start is for the HIL Stage 2 env)")
-    cfg = dataclasses.replace(cfg, run_dir=str(Path(out).with_suffix("")))
+    cfg = dataclasses.replace(cfg, run_dir=str(Path(out).with_suffix("")), seed=cfg.seed + seed)
     env = HilStage2Env(cfg.env)
     model = build_sac(cfg, env)
     actor = model.policy.actor
@@ -175,11 +175,12 @@ def main(argv=None) -> int:
     ap.add_argument("--kd", type=float, default=PlantarAssistRule.kd)
     ap.add_argument("--bias", type=float, default=PlantarAssistRule.bias)
     ap.add_argument("--critic-steps", type=int, default=15000)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the rule rollouts and of the SAC model")
     ap.add_argument("--actor-from", default=None,
                     help="SB3 SAC zip or orthosis ONNX whose actor to keep instead of cloning the rule")
     a = ap.parse_args(argv)
     print(json.dumps(warm_start(a.config, a.severity, a.out, a.steps, rule=PlantarAssistRule(a.k, a.kd, a.bias),
-                                  critic_steps=a.critic_steps, actor_from=a.actor_from)))
+                                  critic_steps=a.critic_steps, seed=a.seed, actor_from=a.actor_from)))
     return 0
 
 
