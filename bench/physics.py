@@ -10,7 +10,8 @@ MujocoPlant's default kinematic moving path points unless a row says `joints` (t
     (b) `hil_sim.balance_driver.BalanceDriver` (muscles only, no pelvis support, every 2.5 ms) with its
     whole control law compiled into the C step loop (`hil_sim.muscle_solver.compile_balance_driver`,
     exact solver: bitwise the Python driver); `realtime_factor_fast`: the same with `solver="fast"`;
-    `realtime_factor_fast_control_5ms`: fast, the driver called every 5 ms (opt-in `control_dt=0.005`).
+    `realtime_factor_fast_control_5ms`: fast, the driver called every 5 ms (opt-in `control_dt=0.005`);
+    `realtime_factor_fast_20_iterations`: fast with 20 FISTA iterations (opt-in `BalanceGains(iterations=20)`).
   * `realtime_factor_tracking` (the headline before): driver (b) as the CMC-like tracking controller
     `hil_sim.drivers.TrackingDriver` (MuJoCo inverse dynamics of its healthy internal model, muscles by
     static optimisation, pelvis residuals; every 5 ms) with its C solver (`TrackingGains.solver="c"`);
@@ -81,6 +82,18 @@ def time_plant(plant: MujocoPlant, sim_seconds: float, chunk_s: float = 0.05) ->
 
 
 DEFAULT_PP = MujocoPlant.__init__.__defaults__[-1]      # MujocoPlant's default path points ("kinematic")
+
+
+def _few_iterations():
+    import dataclasses
+
+    from hil_sim.balance_driver import BalanceGains
+
+    return dataclasses.replace(BalanceGains(), iterations=20)
+
+
+#: driver (b) gains with 20 instead of 60 FISTA iterations of the static optimisation (opt-in row)
+FEW_ITERATIONS = _few_iterations()
 
 
 def spring_plant(variant: ModelVariant, python_loop: bool = False, path_points: str = DEFAULT_PP) -> MujocoPlant:
@@ -517,6 +530,8 @@ def main(argv: list[str] | None = None) -> int:
         unsupported_fast = time_walk(balance_plant(healthy, 0.0, compiled="fast"), walk_s, assist=False)
         unsupported_5ms = time_walk(balance_plant(healthy, 0.0, compiled="fast", control_dt=0.005), walk_s,
                                     assist=False)
+        unsupported_20it = time_walk(balance_plant(healthy, 0.0, FEW_ITERATIONS, compiled="fast"), walk_s,
+                                     assist=False)
     timed = {}
     for mode in ("numpy", "laws_c", "c", "accelerated", "compiled", "compiled_fast"):
         comp = {"compiled": "exact", "compiled_fast": "fast"}.get(mode)
@@ -531,6 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     comp_fast = time_plant(comp_fast_plant, ours_s)
     comp_5ms_plant = balance_plant(healthy, 0.0, compiled="fast", control_dt=0.005)   # opt-in: control every 5 ms
     comp_5ms = time_plant(comp_5ms_plant, ours_s)
+    comp_20it_plant = balance_plant(healthy, 0.0, FEW_ITERATIONS, compiled="fast")   # opt-in: 20 FISTA iterations
+    comp_20it = time_plant(comp_20it_plant, ours_s)
 
     try:
         osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
@@ -539,7 +556,7 @@ def main(argv: list[str] | None = None) -> int:
     inter = None
     if osim_res["rtf"] is not None:
         plants = {"balance_compiled": comp_plant, "balance_compiled_fast": comp_fast_plant,
-                  "balance_compiled_fast_5ms": comp_5ms_plant,
+                  "balance_compiled_fast_5ms": comp_5ms_plant, "balance_compiled_fast_20it": comp_20it_plant,
                   "full": full_plant, "full_numpy": full_np_plant, "physics": spring,
                   "physics_python_loop": spring_py, "physics_joints": spring_j, "dt5ms": spring5,
                   "hybrid": hybrid, "hybrid_joints": hybrid_j, "standing": held}
@@ -574,6 +591,8 @@ def main(argv: list[str] | None = None) -> int:
         "us_per_step_fast": round(comp_fast["us_per_step"], 1),
         "realtime_factor_fast_control_5ms": round(comp_5ms["rtf"], 3),
         "realtime_factor_fast_control_5ms_cpu": cpu(comp_5ms),
+        "realtime_factor_fast_20_iterations": round(comp_20it["rtf"], 3),
+        "realtime_factor_fast_20_iterations_cpu": cpu(comp_20it),
         "realtime_factor_tracking": round(full["rtf"], 3),
         "realtime_factor_tracking_cpu": cpu(full),
         "us_per_step_tracking": round(full["us_per_step"], 1),
@@ -588,6 +607,10 @@ def main(argv: list[str] | None = None) -> int:
                                           "(opt-in)", "dt_ms": 2.5, "path_points": DEFAULT_PP,
                                           "loop": comp_5ms_plant.step_backend,
                                           "model": "healthy + orthosis (actuator pattern on)"},
+            "balance_compiled_fast_20it": {"driver": "BalanceDriver in the C step loop, solver='fast', 20 FISTA "
+                                           "iterations (opt-in BalanceGains(iterations=20))", "dt_ms": 2.5,
+                                           "path_points": DEFAULT_PP, "loop": comp_20it_plant.step_backend,
+                                           "model": "healthy + orthosis (actuator pattern on)"},
             "full": {"driver": "hil_sim.drivers.TrackingDriver (driver (b), every 5 ms, C solver)", "dt_ms": 2.5,
                      "path_points": DEFAULT_PP, "loop": full_plant.step_backend},
             "full_numpy": {"driver": "TrackingDriver, solver='numpy' (before)", "dt_ms": 2.5,
@@ -629,7 +652,7 @@ def main(argv: list[str] | None = None) -> int:
         "us_per_step_raw_mujoco_joints": round(raw_j["us_per_step"], 1),
         "realtime_factor_per_cpu_s": {k: cpu(r) for k, r in (
             ("balance_compiled", comp), ("balance_compiled_fast", comp_fast),
-            ("balance_compiled_fast_5ms", comp_5ms), ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
+            ("balance_compiled_fast_5ms", comp_5ms), ("balance_compiled_fast_20it", comp_20it), ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
             ("physics_python_loop", physics_py), ("physics_joints", physics_j), ("dt5ms", physics5),
             ("hybrid", hyb), ("hybrid_joints", hyb_j), ("standing", same))},
         "opensim_realtime_factor": None if osim_res["rtf"] is None else round(osim_res["rtf"], 4),
@@ -637,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
         "ratio_driver_b_vs_opensim": ratio(comp),
         "ratio_driver_b_fast_vs_opensim": ratio(comp_fast),
         "ratio_driver_b_fast_5ms_vs_opensim": ratio(comp_5ms),
+        "ratio_driver_b_fast_20it_vs_opensim": ratio(comp_20it),
         "ratio_full_vs_opensim": ratio(full),
         "ratio_physics_vs_opensim": ratio(physics),
         "ratio_physics_joints_vs_opensim": ratio(physics_j),
@@ -647,6 +671,7 @@ def main(argv: list[str] | None = None) -> int:
             "unsupported_accelerated": brief(unsupported_acc), "unsupported_compiled": brief(unsupported_comp),
             "unsupported_compiled_fast": brief(unsupported_fast),
             "unsupported_compiled_fast_control_5ms": brief(unsupported_5ms),
+            "unsupported_compiled_fast_20_iterations": brief(unsupported_20it),
             "unsupported_joints_plant": brief(unsupported_joints), "torque_walker": brief(torque_walker),
             "timed": {k: {"sim_s": r["sim_s"], "us_per_step": round(r["us_per_step"], 1),
                           "rtf": None if r["rtf"] is None else round(r["rtf"], 3),
