@@ -7,8 +7,9 @@ outside the CAN contract, 20 % of them 29-bit) at `--flood-hz`. A baseline phase
 runs first, as this machine's reference.
 
 Default: every node in its own process, as on a real bus: the controller in this process (its loop
-thread and its log writer, nothing else), the MCU emulator (`--role mcu`) and the flooder
-(`--role flood`) in child processes of `python -m bench.bus_load`, on the `afo-local` bus
+thread; its MCAP log writer is its own child process, `device.logging`), the MCU emulator
+(`--role mcu`) and the flooder (`--role flood`) in child processes of `python -m bench.bus_load`
+(without GC pauses: they stand for separate hardware), on the `afo-local` bus
 (`device.localbus`: unix-domain sockets, nothing on the network). `--in-process`: the earlier set-up,
 MCU thread, flood thread and controller in one interpreter on a python-can virtual bus.
 

@@ -8,8 +8,8 @@ after that). `--mcu inprocess` runs the MCU inside the controller (`--scripted-m
 
 - `--kill controller` (default) SIGKILLs the controller only: its MCAP writer process (`device.logging`)
   then reads what was handed over to EOF and finishes the file; the bench waits for that (footer, or
-  the writer gone). `--kill both` SIGKILLs the controller's whole process group at once, the writer
-  included (the harsh case: a torn file);
+  the writer gone). `--kill both` SIGKILLs the writer and the controller back to back (the harsh
+  case: a torn file);
 - the file is opened with the mcap library (`mcap.stream_reader.StreamReader`, CRCs checked) and with
   the device's reader; every complete chunk must read; what follows the last complete record (the torn
   tail) must be smaller than one chunk plus its index records (at most the last chunk is lost);
@@ -199,8 +199,13 @@ def _run_and_kill(i, rng, run_dir, cfg, extra, mcu, min_s, max_s, kill="controll
     writers = _children(proc.pid)
     sent = mcu.frames_sent if mcu is not None else None
     t_kill = time.monotonic_ns()
-    if kill == "both":
-        os.killpg(proc.pid, signal.SIGKILL)   # the controller and its writer process together
+    if kill == "both":   # the log writer (its own session) and the controller, back to back
+        for pid in writers:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.send_signal(signal.SIGKILL)
     else:
         proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=30)

@@ -22,7 +22,7 @@ CHILD = textwrap.dedent(
     import sys, time
     from device.logging import McapLogger
     lg = McapLogger(sys.argv[1], chunk_size=64 * 1024, queue_size=1_000_000)
-    print("writer", lg.writer_tid, flush=True)
+    print("writer", lg.writer_pid, flush=True)
     i = 0
     last = -1
     while True:
@@ -43,7 +43,7 @@ def _start_child(path: Path) -> tuple[subprocess.Popen, int]:
     root = Path(__file__).resolve().parent.parent
     env = {**os.environ, "PYTHONPATH": str(root)}
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True,
-                            env=env, cwd=root, start_new_session=True)
+                            env=env, cwd=root)
     assert proc.stdout is not None
     first = proc.stdout.readline().split()
     assert first and first[0] == "writer", first
@@ -113,7 +113,8 @@ def test_sigkill_of_producer_and_writer_keeps_all_finished_chunks(tmp_path: Path
     try:
         durable, _ = _wait_durable(proc, 6000)
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)   # the writer is in the producer's process group
+        os.kill(writer, signal.SIGKILL)       # (the writer runs in its own session)
+        proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=30)
     _wait_gone(writer)
     r = read_log(path)

@@ -223,7 +223,14 @@ class McapLogger:
     at /proc/sys/fs/pipe-max-size). spill_bytes: bytes kept here while the pipe is full. rt_writer:
     expose the writer's pid as `writer_tid`, so that a loop under SCHED_FIFO puts the writer one
     priority below itself; off by default: the writer needs no real-time priority (nothing handed over
-    is lost while it lags), and a FIFO writer competes with the loop for the CPUs.
+    is lost while it lags), and a FIFO writer competes with the loop for the CPUs. start_timeout_s: the
+    constructor returns once the writer runs (start-up takes a core for ~0.2-0.5 s, which must not
+    overlap a control loop's first periods); `LogError` if it does not within this time.
+
+    The writer runs in its own session: with Linux autogroup scheduling (the default on desktops and this
+    VM) a process shares its session's CPU share, and a writer in the controller's session took CPU time
+    from the control loop under load (overrun bursts before any fault was injected). It also keeps a
+    terminal's Ctrl-C away from it (it ignores SIGINT / SIGTERM / SIGHUP anyway and ends at EOF).
 
     `log_cycle` takes one control period's compact record (`device.logging.cycle`); its events must hold
     Python values only (int, float, bool, str, None, bytes, and lists / tuples / dicts of them), as the
@@ -246,6 +253,7 @@ class McapLogger:
         pipe_bytes: int = 1 << 20,
         spill_bytes: int = 16 << 20,
         rt_writer: bool = False,
+        start_timeout_s: float = 60.0,
     ) -> None:
         if compression not in _COMPRESSIONS:
             raise LogError(f"compression must be one of {sorted(_COMPRESSIONS)}, got {compression!r}")
@@ -268,6 +276,7 @@ class McapLogger:
         self._failure: Optional[str] = None
         self._child: dict[str, Any] = {}   # the writer's last report
         self._final = False
+        self._ready = False
         self._flushed = 0
         self._token = 0
         self._cond = threading.Condition()
@@ -313,7 +322,7 @@ class McapLogger:
                 [sys.executable, "-m", "device.logging.writer_process", str(data_r), str(status_w),
                  str(file_fd), str(shm_fd)],
                 pass_fds=(data_r, status_w, file_fd, shm_fd), stdin=subprocess.DEVNULL, env=env,
-                cwd=_PACKAGE_ROOT)
+                cwd=_PACKAGE_ROOT, start_new_session=True)   # own session: see the class docstring
         except OSError as e:
             for fd in fds + mine:
                 os.close(fd)
@@ -355,6 +364,14 @@ class McapLogger:
         self._reader.start()
         self._control((wp.REC_CONFIG, json.dumps(cfg)))
         _OPEN.add(self)
+        # wait until the writer runs: its start-up (interpreter, mcap) takes a core for ~0.2-0.5 s, which
+        # must not overlap the first periods of a control loop started right after opening the log
+        with self._cond:
+            self._cond.wait_for(lambda: self._ready or self._final, start_timeout_s)
+        if not self._ready:
+            self.close(timeout=1.0)
+            raise LogError(f"the MCAP log writer for {self.path} did not start within {start_timeout_s} s "
+                           f"({self._failure or 'no report'}); see its message on stderr")
 
     # ------------------------------------------------------------------ control-thread API
     def log(self, topic: str, t_mono_ns: int, message: dict) -> bool:
@@ -716,7 +733,9 @@ class McapLogger:
         with self._cond:
             if "flushed" in rep:
                 self._flushed = max(self._flushed, int(rep["flushed"]))
-            if rep.get("event") == "final":
+            if rep.get("event") == "ready":
+                self._ready = True
+            elif rep.get("event") == "final":
                 self._final = True
             self._cond.notify_all()
 

@@ -387,6 +387,7 @@ def run(data_fd: int, status_fd: int, file_fd: int, shm_fd: int, poll_s: float =
                     if rec[0] != REC_CONFIG:
                         raise RuntimeError("the first record must be the configuration")
                     writer = _Writer(json.loads(rec[1]), file_fd, status_fd, shm)
+                    writer.report(event="ready")   # the logger's constructor waits for this
                     continue
                 if writer.writer_failed is not None:   # broken file: read on to EOF, count, write nothing
                     if rec[0] in (REC_CYCLE, REC_MESSAGE):
