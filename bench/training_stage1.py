@@ -76,7 +76,9 @@ def walks(policy: str | None, config: str, starts: int, teacher: bool, limit_s: 
         from hil_sim.balance_driver import BalanceGains
 
         gains = dataclasses.replace(BalanceGains(), **dict(cfg.bc.get("teacher_gains") or {}))
-        tch = env.balance_teacher(gains)
+        from training.stage1_teacher import options_from
+
+        tch = env.balance_teacher(gains, options_from(cfg.bc.get("teacher_options")))
         env.cfg = dataclasses.replace(env.cfg, random_init_phase=False)
         env.reset(seed=0)
         t0 = _t.perf_counter()
@@ -87,7 +89,8 @@ def walks(policy: str | None, config: str, starts: int, teacher: bool, limit_s: 
             env.cfg = dataclasses.replace(env.cfg, random_init_phase=True)
             env.reset(seed=s)
             rows.append(_rollout(env, lambda o: None, limit_s))
-        out["teacher"] = {"gains_overrides": dict(cfg.bc.get("teacher_gains") or {}), "phase0": first,
+        out["teacher"] = {"gains_overrides": dict(cfg.bc.get("teacher_gains") or {}),
+                          "options": dict(cfg.bc.get("teacher_options") or {}), "phase0": first,
                           **summary(rows)}
         env._held.teacher = None
     return out

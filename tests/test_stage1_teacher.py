@@ -201,3 +201,22 @@ def test_touchdown_summary_matches_its_rows(capacity_report):
         if k != s:
             assert rows[k - 1]["foot_clearance_m"][side] > 0.0
         assert td["heel_height_at_strike_m"] == pytest.approx(rows[s]["heel_height_m"][side], abs=1e-3)  # rows rounded
+
+
+def test_teacher_options_from_the_config(env):
+    """bc.teacher_options -> UprightOptions (errors name the field); the env builds the subclass with them."""
+    from training.stage1_teacher import UprightBalanceDriver, UprightOptions, options_from
+
+    assert options_from(None) is None
+    o = options_from({"grf_comp": [0.0, 0.7, 0.0], "leg_phase": 0.5})
+    assert o == UprightOptions(grf_comp=(0.0, 0.7, 0.0), leg_phase=0.5)
+    for bad, match in (({"knee_comp": 1.0}, "knee_comp"), ({"grf_comp": [1.0]}, "grf_comp"),
+                       ({"leg_phase": "high"}, "leg_phase"), ({"swing_comp": 1}, "swing_comp")):
+        with pytest.raises(ValueError, match=match):
+            options_from(bad)
+    cfg = load_config("training/configs/stage1_bc_balance_upright.yaml")
+    assert options_from(cfg.bc["teacher_options"]).leg_phase > 0.0
+    env._held.teacher = None
+    t = env.balance_teacher(None, o)
+    assert isinstance(t, UprightBalanceDriver) and t.options == o and t.plant is env.plant
+    env._held.teacher = None

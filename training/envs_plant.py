@@ -164,15 +164,20 @@ class PlantStage1Env(gym.Env):
                               ground_offset=self.ground_offset, ground_speed=self.ground_speed,
                               internal_model=healthy_internal_model(self.model), control_dt=self.cfg.control_dt)
 
-    def balance_teacher(self, gains=None):
+    def balance_teacher(self, gains=None, options=None):
         """Attach `hil_sim.balance_driver.BalanceDriver` (healthy model, `gains`: BalanceGains or None
         for its defaults, control_dt = env.control_dt, the compiled muscle solver) as the plant-loop
-        teacher; returns it.
+        teacher; returns it. `options` (`training.stage1_teacher.UprightOptions`): the
+        `UprightBalanceDriver` subclass with those stance-leg additions instead.
         `step(None)` then lets it drive; `info["teacher_action"]` is its excitation (18, 0..1) for the
         state the observation of that step was taken in."""
         from hil_sim.balance_driver import BalanceDriver, BalanceGains
 
         if self._held.teacher is None:
+            if options is not None:
+                from training.stage1_teacher import attach
+
+                return attach(self, gains or BalanceGains(), options)
             self._held.teacher = BalanceDriver(self.model, self.ref, gains=gains or BalanceGains(),
                                                control_dt=self.cfg.control_dt, foot_sink_m=self.cfg.foot_sink_m,
                                                solver="c")

@@ -60,6 +60,30 @@ class UprightOptions:
                 raise ValueError(f"{k} must be finite, got {getattr(self, k)!r}")
 
 
+def options_from(raw: dict | None) -> UprightOptions | None:
+    """`bc.teacher_options` (UprightOptions fields) -> UprightOptions (None: none given); an unknown field or
+    a bad value is a ValueError naming it."""
+    if raw is None:
+        return None
+    fields = {f.name for f in dataclasses.fields(UprightOptions)}
+    out = {}
+    for k, v in dict(raw).items():
+        if k not in fields:
+            raise ValueError(f"bc.teacher_options.{k}: not an UprightOptions field (training.stage1_teacher); "
+                             f"known: {sorted(fields)}")
+        if k == "grf_comp":
+            if not (isinstance(v, (list, tuple)) and len(v) == 3):
+                raise ValueError(f"bc.teacher_options.grf_comp: 3 numbers (hip, knee, ankle), got {v!r}")
+            v = tuple(float(x) for x in v)
+        elif k == "swing_comp":
+            if not isinstance(v, bool):
+                raise ValueError(f"bc.teacher_options.swing_comp: true or false, got {v!r}")
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"bc.teacher_options.{k}: a number, got {v!r}")
+        out[k] = v
+    return UprightOptions(**out)
+
+
 class LegAnglePhase:
     """`ContactPhase` (wrapped; its attributes pass through) whose reference time is pushed ahead, never
     back, by the stance leg's world angle: the elapsed stance time at which the reference's stance leg
