@@ -19,11 +19,12 @@ values before a policy gradient may move it: with random critics the first actor
 within 5k steps. The saved SB3 zip is an `init_from` for `afo-train stage2` (same net_arch, fresh buffer). Prints one JSON line: fit MSE and the 6 s ankle RMSE
 (deg, phase 0) of no assist, the rule and the cloned actor.
 
-On the kinematic-path-point plant (`env.path_points: kinematic`) the 87.5 % warm start's actor is itself
-the shipped HIL policy at 75 and 87.5 %: one-step-TD SAC fine-tuning from it (stage2_hil_warm.yaml) switched
-the assist off. The 93.75 % policy is SAC-trained from the warm start of `stage2_hil_init_n16.yaml` with
-`stage2_hil_n16.yaml` (16-step returns, privileged critics, pinned exploration noise; BENCHMARKS.md
-`## training`). With `sac.fixed_log_std` in the config the clone leaves the log-std alone and the critic
+On the kinematic-path-point plant (`env.path_points: kinematic`) one-step-TD SAC fine-tuning from the 87.5 %
+warm start (stage2_hil_warm.yaml) switched the assist off. All three shipped HIL policies are SAC-trained with
+16-step returns, privileged critics and pinned exploration noise (BENCHMARKS.md `## training`): 93.75 % from the
+87.5 % warm start of `stage2_hil_init_n16.yaml` (`stage2_hil_n16.yaml`), 75 % from a 75 % warm start of it
+(`stage2_hil_n16_w75.yaml`), 87.5 % from a warm start that kept the previous 87.5 % actor (`--actor-from`) with
+critics trained for it (`stage2_hil_n16_reg30_w87.5.yaml`, with `training.stage2_hil_finetune`'s actor regulariser). With `sac.fixed_log_std` in the config the clone leaves the log-std alone and the critic
 warm-up explores with the pinned noise.
 """
 

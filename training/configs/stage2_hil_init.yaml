@@ -2,8 +2,8 @@
 # the SAC model the cloned actor lives in and the critic warm-up run (actor frozen) - Table II SAC, fixed small
 # entropy weight (the fine-tuning runs stage2_hil_warm*.yaml load these weights with init_from, so ent_coef
 # must be fixed there too). Same plant, driver and reward as stage2_hil.yaml.
-# The shipped orthosis_hil_w*.onnx (all three severities) are the actor of the 87.5 % warm start made with
-# this file (kinematic path points): afo-export runs/stage2_hil_init_kin_w87.5.zip --training-config <this file>.
+# Until 22 Dec the shipped orthosis_hil_w75/w87.5.onnx were the actor of the 87.5 % warm start made with this file
+# (kinematic path points); the 87.5 % policy SAC-trained from it (stage2_hil_n16_reg30_w87.5.yaml) replaced them.
 stage: stage2
 total_steps: 15000          # unused: the warm start runs its own critic_steps (default 15000)
 checkpoint_every: 2500

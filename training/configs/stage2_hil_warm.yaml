@@ -1,8 +1,8 @@
 # Stage 2 HIL, warm-started SAC fine-tune (shipped before the kinematic path points; since then NOT shipped: on
 # the kinematic-path-point model every checkpoint 2.5k-10k is worse than the warm start itself, 3.4-4.8 vs
-# 2.69-2.81 deg, BENCHMARKS.md ## training; the shipped orthosis_hil_w75/w87.5.onnx are the warm start's actor,
-# w93.75 is SAC-trained with stage2_hil_n16.yaml (16-step returns: why one-step TD failed, BENCHMARKS.md), and
-# this file is the eval config of `afo-train eval stage2`). SAC from an actor cloned from a
+# 2.69-2.81 deg, BENCHMARKS.md ## training; the shipped orthosis_hil_w*.onnx are SAC-trained with 16-step returns:
+# stage2_hil_n16.yaml / stage2_hil_n16_w75.yaml / stage2_hil_n16_reg30_w87.5.yaml (why one-step TD failed,
+# BENCHMARKS.md), and this file is the eval config of `afo-train eval stage2`). SAC from an actor cloned from a
 # plantarflexion assist rule, critics pre-trained with that actor frozen
 # (python -m training.stage2_hil_init --severity 87.5 --out runs/stage2_hil_init_kin_w87.5.zip), then Table II
 # SAC except the learning rate (1e-4 instead of 7.3e-4: at 7.3e-4 the first actor updates undo the warm
