@@ -1,6 +1,5 @@
-# Stage 2 HIL SAC fine-tune that trains the shipped orthosis_hil_w93.75.onnx (issue 7; the 75 / 87.5 % ones:
-# stage2_hil_n16_w75.yaml / stage2_hil_n16_reg30_w87.5.yaml, the same recipe from other warm starts), from the warm
-# start of training/configs/stage2_hil_init_n16.yaml (87.5 %):
+# Stage 2 HIL SAC fine-tune that trains the shipped orthosis_hil_w*.onnx (issue 7), from the warm start of
+# training/configs/stage2_hil_init_n16.yaml (87.5 %, used for all three severities):
 #   afo-train stage2 --severity W --config training/configs/stage2_hil_n16.yaml
 # Why SAC degraded the warm start before (BENCHMARKS.md ## training): Eq. 10 scores the last 10 applied actions,
 # so a change of action is paid at once, while what the action buys - ankle tracking - comes 80 ms (actuator
