@@ -315,17 +315,34 @@ int bls_fista(int m, int n, const double *a, const double *b, const double *lo, 
     }
     int it = 0;
     double blo = glo, bhi = ghi;
-    for (it = 0; it < 200 && bhi - blo > 2e-16 * fabs(bhi); ++it) {
+    /* Two bisection levels per pass: the Sturm counts at the midpoint and at both possible next midpoints
+       are evaluated together (three independent division chains, latency hidden), then the same decisions
+       as one level at a time are taken: the same points, counts and result, about half the time. */
+    while (it < 200 && bhi - blo > 2e-16 * fabs(bhi)) {
         const double x = 0.5 * (blo + bhi);
-        int below = 0;                              /* eigenvalues < x (Sturm sequence) */
-        double q = d[0] - x;
+        const double xl = 0.5 * (blo + x), xr = 0.5 * (x + bhi);
+        int below = 0, bl = 0, br = 0;              /* eigenvalues < x, < xl, < xr (Sturm sequences) */
+        double q = d[0] - x, ql = d[0] - xl, qr = d[0] - xr;
         if (q < 0.0) ++below;
+        if (ql < 0.0) ++bl;
+        if (qr < 0.0) ++br;
         for (int i = 1; i < n; ++i) {
-            const double qq = q != 0.0 ? q : 1e-300;
-            q = d[i] - x - e[i - 1] * e[i - 1] / qq;
+            const double e2 = e[i - 1] * e[i - 1];
+            const double qq = q != 0.0 ? q : 1e-300, qql = ql != 0.0 ? ql : 1e-300, qqr = qr != 0.0 ? qr : 1e-300;
+            q = d[i] - x - e2 / qq;
+            ql = d[i] - xl - e2 / qql;
+            qr = d[i] - xr - e2 / qqr;
             if (q < 0.0) ++below;
+            if (ql < 0.0) ++bl;
+            if (qr < 0.0) ++br;
         }
         if (below == n) bhi = x; else blo = x;
+        ++it;
+        if (!(it < 200 && bhi - blo > 2e-16 * fabs(bhi))) break;
+        /* the next midpoint 0.5 * (blo + bhi) is xl (bhi became x) or xr (blo became x), bitwise */
+        if (below == n) { if (bl == n) bhi = xl; else blo = xl; }
+        else { if (br == n) bhi = xr; else blo = xr; }
+        ++it;
     }
     const double lam = 0.5 * (blo + bhi);
     const int converged = 1;
