@@ -143,3 +143,15 @@ def test_warm_start_keeps_a_given_actor_and_finetune_anchors_to_it(tmp_path):
         c = load_config("training/configs/stage2_hil_init_n16.yaml")
         c = dataclasses.replace(c, sac=dataclasses.replace(c.sac, net_arch=(8, 8)), run_dir=str(tmp_path / "x"))
         load_actor(build_sac(c, HilStage2Env(c.env)).policy.actor, onnx)
+
+
+@pytest.mark.parametrize("severity", [75.0, 87.5, 93.75])
+def test_shipped_hil_policy_names_the_config_that_trained_it(severity):
+    """Provenance: the contract's training_config_sha256 is that of the named training YAML as it is in the repo
+    (editing a shipping config, even a comment, breaks the link to its artifact)."""
+    import hashlib
+
+    meta = json.loads(open(f"device/policies/orthosis_hil_w{severity:g}.json").read())["contract"]
+    cfg = f"training/configs/{meta['extra']['training_config_source']}"
+    assert hashlib.sha256(open(cfg, "rb").read()).hexdigest() == meta["training_config_sha256"]
+    assert load_config(cfg).env.physics == "hil" and meta["model_variant"]["soleus_weakness_pct"] == severity
