@@ -570,10 +570,15 @@ class McapLogger:
         self._dropped.setdefault(topic, 0)
 
     def counts(self) -> dict[str, int]:
-        """Messages logged (accepted into the log) per topic; dropped ones are not counted here."""
+        """Messages logged per topic: accepted here, less those the writer then did not write (a full
+        disk: it keeps the reserve for the essential topics; as of its last report, exact after `close`)."""
         if self._stash:
             self._flush_stash()
-        return dict(self._accepted)
+        out = dict(self._accepted)
+        for topic, n in (self._child.get("dropped") or {}).items():
+            if topic in out:
+                out[topic] -= n
+        return out
 
     def stats(self) -> LogStats:
         """A snapshot of all counters (the writer's per-topic figures as of its last report; exact after

@@ -96,6 +96,17 @@ class _FdStream:
         s["written"] += n
         return n
 
+    def probe(self) -> None:
+        """A zero-byte write (a flush with nothing to write): on a real disk a no-op; on a simulated full
+        disk it meets the full disk like any write, so a flush right after the injection finds it."""
+        if self._sim is None:
+            return
+        try:
+            self._os_write(memoryview(b""))
+        except OSError as e:
+            if not (e.errno in (errno.ENOSPC, errno.EDQUOT) and self._release_reserve(e)):
+                raise
+
     def _release_reserve(self, exc: OSError) -> bool:
         self.disk_full = self.disk_full or f"{type(exc).__name__}: {exc}"
         if self.reserve is None:
@@ -292,7 +303,11 @@ class _Writer:
         elif kind == REC_TOPIC:
             self.schemas[rec[1]] = json.loads(rec[2])
         elif kind == REC_FLUSH:
-            self.close_chunk()
+            if self.pending:
+                self.close_chunk()
+            else:
+                self.stream.probe()
+                self._check_disk()
             self.report(flushed=rec[1])
         elif kind == REC_CLOSE:
             self.closed_by_producer = json.loads(rec[1]) if len(rec) > 1 and rec[1] else {}
