@@ -138,7 +138,7 @@ def test_log_disk_reserve_lifecycle(tmp_path):
     stale = tmp_path / f".old.mcap.reserve-{dead.pid}"
     stale.write_bytes(b"\0" * 10)
     lg = open_run_logger(tmp_path / "run.mcap")
-    mine = tmp_path / f".run.mcap.reserve-{lg.writer_tid}"         # named after the writer process
+    mine = tmp_path / f".run.mcap.reserve-{lg.writer_pid}"         # named after the writer process
     assert lg.reserve_path == mine
     assert mine.stat().st_size == 1 << 20 and not stale.exists()   # a killed run's reserve is reclaimed
     lg.close()

@@ -210,16 +210,46 @@ def test_policy_artifacts_never_execute_code(tmp_path):
         assert not marker.exists(), f"{name}: loading executed code"
 
 
+# the one marshal use: records on the private pipe from the logger to its own writer process
+_MARSHAL_OK = {("writer.py", "marshal.dumps("), ("writer_process.py", "rec = marshal.loads(p)")}
+
+
 def test_device_sources_have_no_code_loading_paths():
-    """No pickle / unsafe YAML / eval on the device; the one exec is the codec compiled from the DBC."""
+    """No pickle / unsafe YAML / eval on the device; the one exec is the codec compiled from the DBC; the
+    one marshal is the log's own pipe (values only: see the next test)."""
     bad = re.compile(r"\bimport pickle\b|\bpickle\.|\byaml\.load\(|\bunsafe_load\b|\beval\(|\bmarshal\.|"
                      r"\btorch\.load\b|\bexec\(")
     hits = []
     for py in (ROOT / "device").rglob("*.py"):
         for i, line in enumerate(py.read_text().splitlines(), 1):
-            if bad.search(line) and not (py.name == "layout.py" and "exec(code, env)" in line):
-                hits.append(f"{py.relative_to(ROOT)}:{i}: {line.strip()}")
+            if not bad.search(line):
+                continue
+            if py.name == "layout.py" and "exec(code, env)" in line:
+                continue
+            if py.parent.name == "logging" and any(py.name == f and m in line and "marshal.load(" not in line
+                                                   for f, m in _MARSHAL_OK):
+                continue
+            hits.append(f"{py.relative_to(ROOT)}:{i}: {line.strip()}")
     assert not hits, hits
+
+
+def test_log_writer_refuses_a_code_object_on_its_pipe(tmp_path):
+    """marshal can carry code objects; the writer process only ever indexes plain records, so one that is
+    not a tuple of values is counted as an error and never run."""
+    import marshal
+
+    from device.logging import McapLogger, read_log
+
+    marker = tmp_path / "ran"
+    code = compile(f"open({str(marker)!r}, 'w').write('x')", "<evil>", "exec")
+    lg = McapLogger(tmp_path / "x.mcap")
+    payload = marshal.dumps(code)
+    assert lg._send(len(payload).to_bytes(4, "little") + payload)
+    lg.log("/safety/state", 5, {"state": "FAULT", "reason": "after the bad record"})
+    st = lg.close()
+    assert not marker.exists()
+    assert st.writer_failed is None and st.errors.get("record") == 1 and "code" in st.first_error
+    assert [m["reason"] for _, _, m in read_log(tmp_path / "x.mcap")] == ["after the bad record"]
 
 
 def test_dbc_names_cannot_inject_code(tmp_path):

@@ -397,7 +397,14 @@ def run(data_fd: int, status_fd: int, file_fd: int, shm_fd: int, poll_s: float =
             payloads, used = _frames(buf)
             del buf[:used]
             for p in payloads:
-                rec = marshal.loads(p)
+                try:   # (marshal only builds values; a code object in a record is never run, just refused)
+                    rec = marshal.loads(p)
+                except (ValueError, EOFError, TypeError) as e:
+                    rec = e
+                if not (isinstance(rec, tuple) and rec and type(rec[0]) is int):
+                    if writer is not None:
+                        writer._error("record", ValueError(f"not a log record: {type(rec).__name__}"))
+                    continue
                 if writer is None:
                     if rec[0] != REC_CONFIG:
                         raise RuntimeError("the first record must be the configuration")
