@@ -235,3 +235,22 @@ def test_paced_records_keep_their_order(tmp_path):
     lg.close()
     got = [(t, ts) for t, ts, _ in read_log(path)]
     assert got == [("/timing", 10), ("/safety/state", 11), ("/timing", 12), ("/timing", 13), ("/timing", 14)]
+
+
+def test_a_writer_that_dies_is_a_failure_the_loop_sees(tmp_path):
+    """The writer process killed under a running logger: `failure` says so (the loop then latches the
+    safe state), and nothing more is accepted."""
+    import os
+    import signal
+
+    lg = McapLogger(tmp_path / "dead.mcap")
+    assert lg.log_cycle(1, [("/timing", 0, 1.0, 2.0, False)]) and lg.failure is None
+    os.kill(lg.writer_pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while lg.failure is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert lg.failure is not None and "log writer process" in lg.failure
+    assert not lg.log_cycle(2, [("/timing", 1, 1.0, 2.0, False)])
+    assert not lg.log("/timing", 3, {"cycle": 2, "period_error_us": 0, "compute_us": 0, "overrun": False})
+    st = lg.close()
+    assert st.writer_failed is not None and st.dropped["/timing"] == 2
