@@ -13,6 +13,15 @@
   replaces it).
 * `height_kp`, `height_kd` (N*m per m, per m/s): stance knee extension torque from the pelvis height error
   to the reference's (pelvis height control, joint-space).
+* `leg_phase` (0..1): `LegAnglePhase`, the contact phase's reference time pushed ahead (never back; single
+  support; <= 2x the clock; <= 0.9 of the reference step) towards the time the reference's stance leg had the
+  walker's current stance-leg angle (a leg-angle phase variable).
+* `swing_extend` (0..1, from `swing_extend_from` of the step): the late-swing knee target pulled to the knee
+  angle the reference lands with; `swing_hip_extra` (rad): a hip-flexion bump over the reference swing.
+
+Measured (BENCHMARKS.md `training_stage1`, 22 Dec): knee compensation + leg phase keep the teacher walking
+(tuned: 13 of 13 starts x 10 s, 21.0 deg against 21.9 deg), but it still lands early with a flexed knee and
+stays crouched; none of these options brings it near the 5 deg goal.
 
 `walk_metrics` walks a teacher alone in `PlantStage1Env` from one start and measures what `afo-train eval
 stage1` measures (clock-time joint RMSE, vGRF correlation) and the gait-cycle-normalised ones, forward
