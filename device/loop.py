@@ -459,19 +459,7 @@ class Controller:
                 continue
             decode = decoders.get(arb)
             if decode is None or msg.is_extended_id:
-                # another node's frame (not in the contract, or a 29-bit id): counted, logged, never
-                # decoded; foreign traffic on a shared bus is not an E2E error of ours
-                self.foreign_frames += 1
-                if ev is not None:
-                    sec, n = self._foreign_window
-                    if now_ns // 1_000_000_000 != sec:
-                        sec, n = now_ns // 1_000_000_000, 0
-                    if n < FOREIGN_LOG_PER_S:
-                        self._foreign_window = (sec, n + 1)
-                        ev.append(("/can/rx", arb, data, "foreign id (not in the CAN contract)"))
-                    else:
-                        self._foreign_window = (sec, n)
-                        self.foreign_unlogged += 1
+                self._foreign(now_ns, arb, data, ev)
                 continue
             try:
                 dec = decode(data)
@@ -614,6 +602,23 @@ class Controller:
                 latest = sample
         return latest
 
+    def _foreign(self, now_ns: int, arb: int, data: Any, ev: Optional[list]) -> None:
+        """Another node's frame (not in the contract, or a 29-bit id): counted, logged (at most
+        `FOREIGN_LOG_PER_S` per second, the rest counted in `foreign_unlogged`), never decoded; foreign
+        traffic on a shared bus is not an E2E error of ours."""
+        self.foreign_frames += 1
+        if ev is None:
+            return
+        sec, n = self._foreign_window
+        if now_ns // 1_000_000_000 != sec:
+            sec, n = now_ns // 1_000_000_000, 0
+        if n < FOREIGN_LOG_PER_S:
+            self._foreign_window = (sec, n + 1)
+            ev.append(("/can/rx", arb, data, "foreign id (not in the CAN contract)"))
+        else:
+            self._foreign_window = (sec, n)
+            self.foreign_unlogged += 1
+
     def _rx_python(self, now_ns: int, msg: Any, inp: CycleInputs, ev: Optional[list]) -> None:
         """A frame the receive kernel leaves to Python: an error frame, a foreign or 29-bit id, or a
         contract frame whose payload is not 8 bytes (as `_drain` handles them: none reaches the
@@ -625,17 +630,7 @@ class Controller:
             return
         decode = self._decoders.get(arb)
         if decode is None or msg.is_extended_id:
-            self.foreign_frames += 1
-            if ev is not None:
-                sec, k = self._foreign_window
-                if now_ns // 1_000_000_000 != sec:
-                    sec, k = now_ns // 1_000_000_000, 0
-                if k < FOREIGN_LOG_PER_S:
-                    self._foreign_window = (sec, k + 1)
-                    ev.append(("/can/rx", arb, data, "foreign id (not in the CAN contract)"))
-                else:
-                    self._foreign_window = (sec, k)
-                    self.foreign_unlogged += 1
+            self._foreign(now_ns, arb, data, ev)
             return
         try:
             decode(data)

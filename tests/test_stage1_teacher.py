@@ -220,3 +220,24 @@ def test_teacher_options_from_the_config(env):
     t = env.balance_teacher(None, o)
     assert isinstance(t, UprightBalanceDriver) and t.options == o and t.plant is env.plant
     env._held.teacher = None
+
+
+def test_upright_tuner_writes_state_and_resumes(tmp_path):
+    """`stage1_teacher.tune`: start point scored, one generation on disk; asking for one more generation
+    resumes (generation 1 not re-run: its history entry is kept as written), the same count is a no-op."""
+    import json
+
+    from hil_sim.balance_driver import BalanceGains
+    from training.stage1_teacher import tune
+
+    cfg = dataclasses.replace(load_config(CFG).env, max_episode_s=0.2)
+    state = tmp_path / "s.json"
+    st = tune(str(state), cfg, BalanceGains(), generations=1, popsize=3, limit_s=0.1, log=lambda s: None)
+    assert st["gen"] == 1 and st["evals"] == 3 and state.is_file()
+    first = json.loads(state.read_text())
+    assert first["history"][0]["gen"] == 1 and first["best"]["cost"] <= first["start_point"]["cost"]
+    st2 = tune(str(state), cfg, BalanceGains(), generations=2, popsize=3, limit_s=0.1, log=lambda s: None)
+    assert st2["gen"] == 2 and st2["evals"] == 6 and st2["history"][0] == first["history"][0]
+    assert st2["m"] != first["m"]  # the second generation moved the mean
+    st3 = tune(str(state), cfg, BalanceGains(), generations=2, popsize=3, limit_s=0.1, log=lambda s: None)
+    assert st3["evals"] == 6

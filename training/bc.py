@@ -406,25 +406,16 @@ def tune_balance_teacher(state_path: str, env_cfg, generations: int, popsize: in
 
     from hil_sim.balance_driver import BalanceGains
     from training.envs import make_env
+    from training.sep_cmaes import SepCmaEs, initial_state
 
     base = BalanceGains()
     n = len(TUNED_GAINS)
-    lam, mu = int(popsize), int(popsize) // 2
-    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
-    w /= w.sum()
-    mueff = 1.0 / float(np.sum(w ** 2))
-    cs = (mueff + 2) / (n + mueff + 5)
-    ds = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + cs
-    cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
-    c1 = 2 / ((n + 1.3) ** 2 + mueff) * (n + 2) / 3
-    cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff) * (n + 2) / 3)
-    chi = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
     p = Path(state_path)
     if p.is_file():
         st = json.loads(p.read_text())
     else:
-        st = {"gen": 0, "m": [0.0] * n, "sigma": sigma0, "C": [1.0] * n, "ps": [0.0] * n, "pc": [0.0] * n,
-              "best": None, "history": [], "evals": 0, "wall_s": 0.0, "starts": list(starts), "limit_s": limit_s}
+        st = {**initial_state(n, sigma0), "best": None, "history": [], "evals": 0, "wall_s": 0.0,
+              "starts": list(starts), "limit_s": limit_s}
     env = make_env("stage1", dataclasses.replace(env_cfg, residual_scale=0.0, max_episode_s=limit_s + 1.0))
     if st["best"] is None:
         t0 = time.perf_counter()
@@ -433,14 +424,11 @@ def tune_balance_teacher(state_path: str, env_cfg, generations: int, popsize: in
         st["default"] = {"cost": cost, "rows": rows}
         st["wall_s"] += time.perf_counter() - t0
         log(f"tune: defaults cost {cost:.2f} {rows}")
-    m, sigma = np.array(st["m"]), float(st["sigma"])
-    C, ps, pc = np.array(st["C"]), np.array(st["ps"]), np.array(st["pc"])
+    es = SepCmaEs(n, popsize, st)
+    lam = es.lam
     while st["gen"] < generations:
         t0 = time.perf_counter()
-        rng = np.random.default_rng(seed + 1000 * st["gen"])
-        z = rng.standard_normal((lam, n))
-        y = z * np.sqrt(C)
-        x = m + sigma * y
+        z, y, x = es.ask(seed, st["gen"])
         costs, rows_all = [], []
         for k in range(lam):
             g = _gains_from(x[k], base)
@@ -449,22 +437,14 @@ def tune_balance_teacher(state_path: str, env_cfg, generations: int, popsize: in
             rows_all.append(rows)
             if c < st["best"]["cost"]:
                 st["best"] = {"cost": c, "gains": g, "rows": rows, "gen": st["gen"] + 1}
-        order = np.argsort(costs)[:mu]
-        yw = w @ y[order]
-        zw = w @ z[order]
-        m = m + sigma * yw
-        ps = (1 - cs) * ps + np.sqrt(cs * (2 - cs) * mueff) * zw
-        hs = float(np.linalg.norm(ps) / np.sqrt(1 - (1 - cs) ** (2 * (st["gen"] + 1))) < (1.4 + 2 / (n + 1)) * chi)
-        pc = (1 - cc) * pc + hs * np.sqrt(cc * (2 - cc) * mueff) * yw
-        C = (1 - c1 - cmu) * C + c1 * pc ** 2 + cmu * (w @ (y[order] ** 2))
-        sigma *= float(np.exp((cs / ds) * (np.linalg.norm(ps) / chi - 1)))
+        es.tell(z, y, costs, st["gen"])
+        sigma = es.sigma
         st["gen"] += 1
         st["evals"] += lam
         st["wall_s"] += time.perf_counter() - t0
         st["history"].append({"gen": st["gen"], "best_cost": float(min(costs)), "median_cost": float(np.median(costs)),
                               "sigma": sigma, "best_rows": rows_all[int(np.argmin(costs))]})
-        st.update(m=m.tolist(), sigma=sigma, C=C.tolist(), ps=ps.tolist(), pc=pc.tolist(),
-                  mean_gains=_gains_from(m, base))
+        st.update(**es.state(), mean_gains=_gains_from(es.m, base))
         tmp = p.with_suffix(".tmp")
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps(st, indent=1))

@@ -525,25 +525,15 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
     from pathlib import Path
 
     from training.bc import TUNED_GAINS
+    from training.sep_cmaes import SepCmaEs, initial_state
 
     n = len(TUNED_GAINS) + len(TUNED_OPTIONS)
-    lam, mu = int(popsize), int(popsize) // 2
-    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
-    w /= w.sum()
-    mueff = 1.0 / float(np.sum(w ** 2))
-    cs = (mueff + 2) / (n + mueff + 5)
-    ds = 1 + 2 * max(0.0, np.sqrt((mueff - 1) / (n + 1)) - 1) + cs
-    cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
-    c1 = 2 / ((n + 1.3) ** 2 + mueff) * (n + 2) / 3
-    cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff) * (n + 2) / 3)
-    chi = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))
     p = Path(state_path)
     if p.is_file():
         st = json.loads(p.read_text())
     else:
-        st = {"gen": 0, "m": [0.0] * n, "sigma": sigma0, "C": [1.0] * n, "ps": [0.0] * n, "pc": [0.0] * n,
-              "best": None, "history": [], "evals": 0, "wall_s": 0.0, "starts": list(starts), "limit_s": limit_s,
-              "base": dataclasses.asdict(base)}
+        st = {**initial_state(n, sigma0), "best": None, "history": [], "evals": 0, "wall_s": 0.0,
+              "starts": list(starts), "limit_s": limit_s, "base": dataclasses.asdict(base)}
     ctx = mp.get_context("fork")
     pool = ctx.Pool(workers, initializer=_worker_init, initargs=(env_cfg,)) if workers > 1 else None
     if pool is None:
@@ -561,14 +551,11 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
             st["start_point"] = {"cost": cost, "rows": rows}
             st["wall_s"] += time.perf_counter() - t0
             log(f"tune: start cost {cost:.2f} {rows}")
-        m, sigma = np.array(st["m"]), float(st["sigma"])
-        C, ps, pc = np.array(st["C"]), np.array(st["ps"]), np.array(st["pc"])
+        es = SepCmaEs(n, popsize, st)
+        lam = es.lam
         while st["gen"] < generations:
             t0 = time.perf_counter()
-            rng = np.random.default_rng(seed + 1000 * st["gen"])
-            z = rng.standard_normal((lam, n))
-            y = z * np.sqrt(C)
-            x = m + sigma * y
+            z, y, x = es.ask(seed, st["gen"])
             cands = [decode(x[k], base) for k in range(lam)]
             res = evaluate(cands)
             costs = [c for c, _ in res]
@@ -576,25 +563,16 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
                 if c < st["best"]["cost"]:
                     st["best"] = {"cost": c, "gains": cands[k][0], "options": cands[k][1], "rows": rows,
                                   "gen": st["gen"] + 1}
-            order = np.argsort(costs)[:mu]
-            yw = w @ y[order]
-            zw = w @ z[order]
-            m = m + sigma * yw
-            ps = (1 - cs) * ps + np.sqrt(cs * (2 - cs) * mueff) * zw
-            hs = float(np.linalg.norm(ps) / np.sqrt(1 - (1 - cs) ** (2 * (st["gen"] + 1)))
-                       < (1.4 + 2 / (n + 1)) * chi)
-            pc = (1 - cc) * pc + hs * np.sqrt(cc * (2 - cc) * mueff) * yw
-            C = (1 - c1 - cmu) * C + c1 * pc ** 2 + cmu * (w @ (y[order] ** 2))
-            sigma *= float(np.exp((cs / ds) * (np.linalg.norm(ps) / chi - 1)))
+            es.tell(z, y, costs, st["gen"])
+            sigma = es.sigma
             st["gen"] += 1
             st["evals"] += lam
             st["wall_s"] += time.perf_counter() - t0
             st["history"].append({"gen": st["gen"], "best_cost": float(min(costs)),
                                   "median_cost": float(np.median(costs)), "sigma": sigma,
                                   "best_rows": res[int(np.argmin(costs))][1]})
-            mg, mo = decode(m, base)
-            st.update(m=m.tolist(), sigma=sigma, C=C.tolist(), ps=ps.tolist(), pc=pc.tolist(),
-                      mean_gains=mg, mean_options=mo)
+            mg, mo = decode(es.m, base)
+            st.update(**es.state(), mean_gains=mg, mean_options=mo)
             tmp = p.with_suffix(".tmp")
             p.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(st, indent=1))
