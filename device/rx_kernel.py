@@ -28,16 +28,13 @@ Result code of frame i (``codes[i]``), bit fields:
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shlex
-import shutil
 import struct
 import subprocess
-import tempfile
 from pathlib import Path
 from typing import Optional
 
+from device.cbuild import build_library, cache_dir
 from device.protocol.layout import HEADER_NAMES
 
 __all__ = [
@@ -313,11 +310,7 @@ _ERROR: Optional[str] = None
 
 
 def _cache_dir() -> Path:
-    env = os.environ.get("AFO_DEVICE_KERNEL_CACHE")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "afo-controller" / "device"
+    return cache_dir("AFO_DEVICE_KERNEL_CACHE", "device")
 
 
 def _load() -> Optional[ctypes.CDLL]:
@@ -327,23 +320,8 @@ def _load() -> Optional[ctypes.CDLL]:
     if os.environ.get("AFO_DEVICE_KERNEL", "auto").lower() == "python":
         _ERROR = "disabled by AFO_DEVICE_KERNEL=python"
         return None
-    tag = hashlib.sha256((_SOURCE + " ".join(_CFLAGS)).encode()).hexdigest()[:16]
     try:
-        cache = _cache_dir()
-        cache.mkdir(parents=True, exist_ok=True)
-        lib_path = cache / f"rx_kernel_{tag}.so"
-        if not lib_path.is_file():
-            compiler = shlex.split(os.environ.get("CC", "")) or [
-                c for c in (shutil.which("cc") or shutil.which("gcc"),) if c]
-            if not compiler:
-                raise RuntimeError("no C compiler (cc/gcc) on PATH")
-            with tempfile.TemporaryDirectory(dir=cache) as tmp:
-                src = Path(tmp) / "rx_kernel.c"
-                src.write_text(_SOURCE)
-                tmp_lib = Path(tmp) / lib_path.name
-                subprocess.run([*compiler, *_CFLAGS, "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
-                               check=True, capture_output=True, timeout=120)
-                os.replace(tmp_lib, lib_path)
+        lib_path = build_library("rx_kernel", _SOURCE, _CFLAGS, _cache_dir())
         # PyDLL: the calls keep the GIL (a CDLL call releases and re-takes it: ~3 us, and the MCAP writer
         # thread may take it meanwhile and hold it for up to the switch interval)
         lib = ctypes.PyDLL(str(lib_path))

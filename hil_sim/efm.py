@@ -38,19 +38,17 @@ equivalent vectorised numpy path when no compiler is available (`AFO_EFM_BACKEND
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
 import os
-import shlex
-import shutil
 import subprocess
-import tempfile
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
+
+from device.cbuild import build_library, cache_dir
 
 EFM_PARAM_KEYS = (
     "stiffness",
@@ -349,11 +347,7 @@ _KERNEL_ERROR: str | None = None
 
 
 def _kernel_cache_dir() -> Path:
-    env = os.environ.get("AFO_EFM_CACHE")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "afo-controller" / "efm"
+    return cache_dir("AFO_EFM_CACHE", "efm")
 
 
 def _load_kernel() -> ctypes.CDLL | None:
@@ -361,25 +355,8 @@ def _load_kernel() -> ctypes.CDLL | None:
     global _KERNEL, _KERNEL_ERROR
     if _KERNEL is not None or _KERNEL_ERROR is not None:
         return _KERNEL
-    tag = hashlib.sha256(_KERNEL_SOURCE.encode()).hexdigest()[:16]
     try:
-        cache = _kernel_cache_dir()
-        cache.mkdir(parents=True, exist_ok=True)
-        lib_path = cache / f"efm_kernel_{tag}.so"
-        if not lib_path.is_file():
-            cc_env = shlex.split(os.environ.get("CC", ""))
-            compiler = cc_env or [c for c in (shutil.which("cc") or shutil.which("gcc"),) if c]
-            if not compiler:
-                raise RuntimeError("no C compiler (cc/gcc) on PATH")
-            with tempfile.TemporaryDirectory(dir=cache) as tmp:
-                src = Path(tmp) / "efm_kernel.c"
-                src.write_text(_KERNEL_SOURCE)
-                tmp_lib = Path(tmp) / lib_path.name
-                subprocess.run(
-                    [*compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
-                    check=True, capture_output=True, timeout=120,
-                )
-                os.replace(tmp_lib, lib_path)  # atomic: concurrent builders never see a partial file
+        lib_path = build_library("efm_kernel", _KERNEL_SOURCE, ("-O2",), _kernel_cache_dir())
         lib = ctypes.CDLL(str(lib_path))
         fn = lib.efm_contact
         fn.restype = ctypes.c_int

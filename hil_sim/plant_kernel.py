@@ -14,16 +14,12 @@ tests compare the two).
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shlex
-import shutil
 import subprocess
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
+from device.cbuild import build_library
 from hil_sim import efm
 
 #: Fields of the C `balance_args` (the compiled BalanceDriver, `hil_sim.muscle_solver.BalanceLoop`), by C
@@ -1186,22 +1182,8 @@ def _load() -> ctypes.CDLL | None:
     if os.environ.get("AFO_PLANT_KERNEL", "auto").lower() == "python":
         _ERROR = "disabled by AFO_PLANT_KERNEL=python"
         return None
-    tag = hashlib.sha256((_SOURCE + " ".join(_CFLAGS)).encode()).hexdigest()[:16]
     try:
-        cache = efm._kernel_cache_dir()
-        cache.mkdir(parents=True, exist_ok=True)
-        lib_path = cache / f"plant_kernel_{tag}.so"
-        if not lib_path.is_file():
-            compiler = shlex.split(os.environ.get("CC", "")) or [c for c in (shutil.which("cc") or shutil.which("gcc"),) if c]
-            if not compiler:
-                raise RuntimeError("no C compiler (cc/gcc) on PATH")
-            with tempfile.TemporaryDirectory(dir=cache) as tmp:
-                src = Path(tmp) / "plant_kernel.c"
-                src.write_text(_SOURCE)
-                tmp_lib = Path(tmp) / lib_path.name
-                subprocess.run([*compiler, *_CFLAGS, "-shared", "-fPIC", "-o", str(tmp_lib), str(src), "-lm"],
-                               check=True, capture_output=True, timeout=120)
-                os.replace(tmp_lib, lib_path)
+        lib_path = build_library("plant_kernel", _SOURCE, _CFLAGS, efm._kernel_cache_dir())
         lib = ctypes.CDLL(str(lib_path))
         lib.plant_forces.restype = ctypes.c_int
         lib.plant_forces.argtypes = [ctypes.POINTER(_Args)]
