@@ -431,15 +431,20 @@ class Controller:
         if self._logger is not None:
             self._ev.append(("/can/rx", arb, data, error))
 
+    def _take_frames(self, now_ns: int, inp: CycleInputs) -> Optional[list]:
+        """One non-blocking drain of at most `realtime.max_frames_per_cycle` frames; a bus error is
+        recorded (`_rx_error`) and the frames taken before it are still returned."""
+        try:
+            return self._drain_bus(self._max_frames)
+        except (can.CanError, OSError) as exc:
+            self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
+            return getattr(exc, "frames", None)
+
     def _drain(self, now_ns: int, inp: CycleInputs) -> Optional[Sample]:
         """Receive everything queued (at most `realtime.max_frames_per_cycle`, one non-blocking
         drain, see `device.busio`); returns the newest completed sample."""
         latest: Optional[Sample] = None
-        try:
-            frames = self._drain_bus(self._max_frames)
-        except (can.CanError, OSError) as exc:
-            self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
-            frames = getattr(exc, "frames", None)  # taken before the error: still used and logged
+        frames = self._take_frames(now_ns, inp)
         if not frames:
             return None
         self.frames_received += len(frames)
@@ -511,11 +516,7 @@ class Controller:
         Frames the kernel does not take (error frames, 29-bit or foreign ids, payloads that are not
         8 bytes) go through `_rx_python`, the reference path's handling of them."""
         latest: Optional[Sample] = None
-        try:
-            frames = self._drain_bus(self._max_frames)
-        except (can.CanError, OSError) as exc:
-            self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
-            frames = getattr(exc, "frames", None)  # taken before the error: still used and logged
+        frames = self._take_frames(now_ns, inp)
         if not frames:
             return None
         n = len(frames)

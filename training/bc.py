@@ -406,7 +406,7 @@ def tune_balance_teacher(state_path: str, env_cfg, generations: int, popsize: in
 
     from hil_sim.balance_driver import BalanceGains
     from training.envs import make_env
-    from training.sep_cmaes import SepCmaEs, initial_state
+    from training.sep_cmaes import SepCmaEs, initial_state, save_state
 
     base = BalanceGains()
     n = len(TUNED_GAINS)
@@ -445,10 +445,7 @@ def tune_balance_teacher(state_path: str, env_cfg, generations: int, popsize: in
         st["history"].append({"gen": st["gen"], "best_cost": float(min(costs)), "median_cost": float(np.median(costs)),
                               "sigma": sigma, "best_rows": rows_all[int(np.argmin(costs))]})
         st.update(**es.state(), mean_gains=_gains_from(es.m, base))
-        tmp = p.with_suffix(".tmp")
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(st, indent=1))
-        tmp.replace(p)
+        save_state(p, st)
         log(f"tune: gen {st['gen']}: best {min(costs):.2f} median {np.median(costs):.2f} sigma {sigma:.3f} "
             f"overall best {st['best']['cost']:.2f} {st['best']['rows']} ({st['wall_s']:.0f} s)")
     return st

@@ -8,7 +8,9 @@ generation are drawn from ``seed + 1000 * gen``, so a resumed run draws what an 
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -59,3 +61,12 @@ class SepCmaEs:
         """The resumable part of the state (merge into the tuner's dict)."""
         return {"m": self.m.tolist(), "sigma": self.sigma, "C": self.C.tolist(), "ps": self.ps.tolist(),
                 "pc": self.pc.tolist()}
+
+
+def save_state(path: str | Path, state: dict[str, Any]) -> None:
+    """Write a tuner's state as JSON, atomically (a stop mid-write leaves the previous generation's file)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(state, indent=1))
+    tmp.replace(p)

@@ -525,7 +525,7 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
     from pathlib import Path
 
     from training.bc import TUNED_GAINS
-    from training.sep_cmaes import SepCmaEs, initial_state
+    from training.sep_cmaes import SepCmaEs, initial_state, save_state
 
     n = len(TUNED_GAINS) + len(TUNED_OPTIONS)
     p = Path(state_path)
@@ -573,10 +573,7 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
                                   "best_rows": res[int(np.argmin(costs))][1]})
             mg, mo = decode(es.m, base)
             st.update(**es.state(), mean_gains=mg, mean_options=mo)
-            tmp = p.with_suffix(".tmp")
-            p.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_text(json.dumps(st, indent=1))
-            tmp.replace(p)
+            save_state(p, st)
             log(f"tune: gen {st['gen']}: best {min(costs):.2f} median {np.median(costs):.2f} sigma {sigma:.3f} "
                 f"overall best {st['best']['cost']:.2f} {st['best']['rows']} ({st['wall_s']:.0f} s)")
     finally:
