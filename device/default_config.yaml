@@ -66,7 +66,7 @@ delay:
     poly_order: 2
 
 realtime:
-  sched_fifo_priority: 0          # > 0 needs CAP_SYS_NICE / rtprio limit
+  sched_fifo_priority: 0          # > 0 needs CAP_SYS_NICE / rtprio limit; use 10 on the orthosis PC (README)
   cpu_affinity: []
   mlockall: false
   gc_freeze: true
