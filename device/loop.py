@@ -540,7 +540,6 @@ class Controller:
         r = rx.run(n, idb, blob)
         ev = self._ev if self._logger is not None else None
         samples = rx.read_sample  # (struct.unpack_from on the buffer: cheaper than slicing a ctypes array)
-        names = self._si_names
         if r < 256:  # the usual case: sensor frames only, counters ok; samples completed (r) or not
             pos = 0
             for k in range(r):
@@ -549,9 +548,7 @@ class Controller:
                 if ev is not None:
                     ev.extend([("/can/rx", a, d, None) for a, d in zip(ids[pos:i], datas[pos:i])])
                 pos = i
-                sample = Sample(int(vals[0]), now_ns, None)
-                self._consume_sample(sample, inp, dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])])))
-                latest = sample
+                latest = self._kernel_sample(vals, now_ns, inp)
             if ev is not None and pos < n:
                 ev.extend([("/can/rx", a, d, None) for a, d in zip(ids[pos:], datas[pos:])])
             return latest
@@ -565,10 +562,7 @@ class Controller:
                 if ev is not None:
                     ev.append(("/can/rx", arb, data, None))
                 if c:
-                    vals = samples((c >> 16) - 1)
-                    sample = Sample(int(vals[0]), now_ns, None)
-                    self._consume_sample(sample, inp, dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])])))
-                    latest = sample
+                    latest = self._kernel_sample(samples((c >> 16) - 1), now_ns, inp)
                 continue
             kind = c & 15
             if kind >= 2:
@@ -596,12 +590,15 @@ class Controller:
                 continue
             k = c >> 16
             if k:
-                vals = samples(k - 1)
-                si = dict(zip(names[int(vals[1])], vals[2:2 + int(vals[15])]))
-                sample = Sample(int(vals[0]), now_ns, None)
-                self._consume_sample(sample, inp, si)
-                latest = sample
+                latest = self._kernel_sample(samples(k - 1), now_ns, inp)
         return latest
+
+    def _kernel_sample(self, vals: tuple, now_ns: int, inp: CycleInputs) -> Sample:
+        """Consume one sample the receive kernel completed: `vals` is its result slot (`device.rx_kernel.SAMPLE_STRIDE`:
+        sample id, present-frame mask, the SI values, at 14 its completing frame, at 15 the value count)."""
+        sample = Sample(int(vals[0]), now_ns, None)
+        self._consume_sample(sample, inp, dict(zip(self._si_names[int(vals[1])], vals[2:2 + int(vals[15])])))
+        return sample
 
     def _foreign(self, now_ns: int, arb: int, data: Any, ev: Optional[list]) -> None:
         """Another node's frame (not in the contract, or a 29-bit id): counted, logged (at most
