@@ -205,9 +205,7 @@ def _run_and_kill(i, rng, run_dir, cfg, extra, mcu, min_s, max_s, kill="controll
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-        proc.send_signal(signal.SIGKILL)
-    else:
-        proc.send_signal(signal.SIGKILL)
+    proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=30)
     t_dead = time.monotonic()
     while any(_alive(w) for w in writers) and time.monotonic() - t_dead < 60:
