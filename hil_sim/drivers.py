@@ -500,30 +500,20 @@ class TrackingDriver:
         forward_with_path_points(im, s, self._pp, self._pp_c)
         dadr = ic.dadr
         acc0 = s.qacc[dadr]
-        if self._fd is not None and self._tc is not None:
+        if self._tc is not None:             # set exactly when _fd is
             # the whole problem in one compiled call (arms, gains, rows, FISTA)
             self._fd.run(acc0)
-            r_max = self.residual_scale * np.asarray(g.residual_limit)
-            n = len(self.muscle_ids)
-            lower, upper = self._bounds
-            lower[n:] = -r_max
-            upper[n:] = r_max
-            if g.excitation_weight > 0:
-                self._b_rows[len(c.names) + n + 3:] = np.sqrt(g.excitation_weight) * self.reference.excitations(t)
-            x0 = np.concatenate([self._last_a, np.clip(self.last_residual, -r_max, r_max)])
+            x0 = self._variable_rows(t)
             sol, self.last_unmatched = self._tc.solve(s, acc_des, acc0, x0, g.iterations)
             return self._finish(model, data, sol)
-        if self._fd is not None:
-            bmat = self._fd.run(acc0)
-        else:
-            bmat = self._bmat
-            delta = 10.0
-            vel = mujoco.mjtStage.mjSTAGE_VEL
-            for k, dof in enumerate(dadr.tolist()):
-                s.qfrc_applied[dof] += delta
-                mujoco.mj_forwardSkip(im, s, vel, 1)
-                bmat[:, k] = (s.qacc[dadr] - acc0) / delta
-                s.qfrc_applied[dof] -= delta
+        bmat = self._bmat
+        delta = 10.0
+        vel = mujoco.mjtStage.mjSTAGE_VEL
+        for k, dof in enumerate(dadr.tolist()):
+            s.qfrc_applied[dof] += delta
+            mujoco.mj_forwardSkip(im, s, vel, 1)
+            bmat[:, k] = (s.qacc[dadr] - acc0) / delta
+            s.qfrc_applied[dof] -= delta
         jac = ic.jacobian(s)
         mujoco.mju_sparse2dense(self._moment, s.actuator_moment, s.moment_rownnz, s.moment_rowadr,
                                 s.moment_colind)
@@ -542,18 +532,26 @@ class TrackingDriver:
         a_rows[:n_ind, :n] = cols_a * rw
         a_rows[:n_ind, n:] = cols_r * rw
         b_rows[:n_ind] = (acc_des - acc0) * self._row_w
-        if g.excitation_weight > 0:
-            b_rows[n_ind + n + 3:] = np.sqrt(g.excitation_weight) * self.reference.excitations(t)
-        r_max = self.residual_scale * np.asarray(g.residual_limit)
+        x0 = self._variable_rows(t)
         lower, upper = self._bounds
-        lower[n:] = -r_max
-        upper[n:] = r_max
-        x0 = np.concatenate([self._last_a, np.clip(self.last_residual, -r_max, r_max)])
         from hil_sim.muscle_solver import bounded_least_squares as solve
 
         sol = solve(a_rows, b_rows, lower, upper, x0=x0, iterations=g.iterations)
         self.last_unmatched = (acc_des - acc0 - (cols_a @ sol[:n] + cols_r @ sol[n:]))
         return self._finish(model, data, sol)
+
+    def _variable_rows(self, t: float) -> np.ndarray:
+        """The per-call parts of `_act_c`'s preallocated problem: the residual bounds (scaled by
+        `residual_scale`) in `_bounds`, the excitation rows of `_b_rows`; returns the warm start x0."""
+        g = self.gains
+        n = len(self.muscle_ids)
+        if g.excitation_weight > 0:
+            self._b_rows[len(self.coords.names) + n + 3:] = np.sqrt(g.excitation_weight) * self.reference.excitations(t)
+        r_max = self.residual_scale * np.asarray(g.residual_limit)
+        lower, upper = self._bounds
+        lower[n:] = -r_max
+        upper[n:] = r_max
+        return np.concatenate([self._last_a, np.clip(self.last_residual, -r_max, r_max)])
 
     def _finish(self, model: mujoco.MjModel, data: mujoco.MjData, sol: np.ndarray) -> np.ndarray:
         """Apply a solution [a (18), r (3)]: pelvis residual (N, N*m) into qfrc_applied, muscle excitations out."""
