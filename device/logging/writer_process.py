@@ -33,13 +33,10 @@ from typing import Any, Optional
 SHM_HANDED_RECORDS = 0   # P: records handed over (accepted by log / log_cycle)
 SHM_HANDED_RX = 1        # P: /can/rx messages handed over
 SHM_RECEIVED = 2         # W: records read from the pipe
-SHM_RECEIVED_RX = 3      # W: /can/rx messages read from the pipe
-SHM_CHUNKS = 4           # W: chunks written
-SHM_DURABLE = 5          # W: messages inside written chunks
-SHM_BYTES = 6            # W: bytes in the file
-SHM_FLAGS = 7            # W: 1 disk full (on the reserve), 2 writer failed, 4 finished
+SHM_CHUNKS = 3           # W: chunks written
+SHM_DURABLE = 4          # W: messages inside written chunks
+SHM_BYTES = 5            # W: bytes in the file
 SHM_SLOTS = 16
-FLAG_DISK_FULL, FLAG_FAILED, FLAG_FINISHED = 1, 2, 4
 
 # record kinds
 REC_CYCLE, REC_MESSAGE, REC_TOPIC, REC_FLUSH, REC_CLOSE, REC_DISK_FULL, REC_DISK_OK, REC_CONFIG = range(8)
@@ -194,11 +191,9 @@ class _Writer:
     def _update_shm(self) -> None:
         shm = self.shm
         shm[SHM_RECEIVED] = self.received
-        shm[SHM_RECEIVED_RX] = self.received_rx
         shm[SHM_CHUNKS] = self.chunks
         shm[SHM_DURABLE] = self.durable
         shm[SHM_BYTES] = self.stream.pos
-        shm[SHM_FLAGS] = (FLAG_DISK_FULL if self.stream.disk_full else 0) | (FLAG_FAILED if self.writer_failed else 0)
 
     def stats(self) -> dict[str, Any]:
         return {"written": self.written, "errors": self.errors, "sanitized": self.sanitized,
@@ -342,7 +337,6 @@ class _Writer:
         self.mcap.add_metadata("afo_log_stats", {k: json.dumps(v) for k, v in meta.items()})
         self.mcap.finish()
         self._update_shm()
-        self.shm[SHM_FLAGS] |= FLAG_FINISHED
 
 
 def _no_raw_bytes(o: Any) -> None:
