@@ -589,7 +589,7 @@ class McapLogger:
         shm = self._shm if not self._final else None
         return LogStats(
             accepted=dict(self._accepted),
-            dropped={k: v for k, v in _add_counts(self._dropped, c.get("dropped", {})).items()},
+            dropped=_add_counts(self._dropped, c.get("dropped", {})),
             written=dict(c.get("written", {})),
             errors=_add_counts(self._errors, c.get("errors", {})),
             sanitized=_add_counts(self._sanitized, c.get("sanitized", {})),
