@@ -689,18 +689,23 @@ void fd_accel_matrix(mj_fwdskip_fn fwd, const void *m, void *d, double *qfrc, co
     }
 }
 
+/* Python float a % b (CPython float_rem; also np.mod's remainder, numpy's divmod) */
+static double py_mod(double a, double b)
+{
+    double r = fmod(a, b);
+    if (r != 0.0) { if ((b < 0.0) != (r < 0.0)) r += b; }
+    else r = copysign(0.0, b);
+    return r;
+}
+
 /* hil_sim.reference.PeriodicCubicSpline.__call__ at one time t for derivatives 0, 1 and 2 at once, the
-   numpy expressions operation for operation (np.mod as numpy's divmod, a**3 = pow(a, 3), a**2 = a*a):
+   numpy expressions operation for operation (np.mod by py_mod, a**3 = pow(a, 3), a**2 = a*a):
    bitwise the numpy values. knots: nh + 1; h: nh; y, mm: (nh + 1) x k. rate (k) is added as
    ReferenceGait.q / qd do (q + rate * t, qd + rate); out: q, qd, qdd (k each). */
 void spline_eval3(double t, double t0, double period, int nh, const double *knots, const double *h,
                   const double *y, const double *mm, int k, const double *rate, double *q, double *qd, double *qdd)
 {
-    const double x = t - t0;
-    double md = fmod(x, period);
-    if (md != 0.0) { if ((period < 0.0) != (md < 0.0)) md += period; }
-    else md = copysign(0.0, period);
-    const double tt = t0 + md;
+    const double tt = t0 + py_mod(t - t0, period);
     int lo = 0, hi = nh + 1;                        /* searchsorted(knots, tt, side="right") */
     while (lo < hi) { const int mid = (lo + hi) / 2; if (knots[mid] <= tt) lo = mid + 1; else hi = mid; }
     int i = lo - 1;
@@ -790,14 +795,6 @@ int pp_post_ext(const pp_args *p) { return pp_post(p); }
    accelerated Python driver's. last_unmet (a diagnostic) sums in its own order. The struct
    balance_args is generated from hil_sim.plant_kernel._BAL_FIELDS. */
 typedef void (*mj_subtreevel_fn)(const void *m, void *d);
-
-static double py_mod(double a, double b)          /* Python float a % b (CPython float_rem) */
-{
-    double r = fmod(a, b);
-    if (r != 0.0) { if ((b < 0.0) != (r < 0.0)) r += b; }
-    else r = copysign(0.0, b);
-    return r;
-}
 
 static int bal_index(const balance_args *b, double t, double *f)    /* BalanceDriver._lookup's row */
 {
