@@ -486,20 +486,18 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
     double lam = 0.5 * (glo + ghi);
     if (!(lam == lam)) ok = 0;
     if (ok) {                                       /* Ritz vector: T's eigenvector by its recurrence */
-        double sv[KMAX], sn = 0.0;
+        double sv[KMAX];
         sv[0] = 1.0;
         for (int i = 1; i < kk; ++i) {
             const double prev2 = i >= 2 ? sv[i - 2] * be[i - 1] : 0.0;
             sv[i] = ((lam - al[i - 1]) * sv[i - 1] - prev2) / be[i];
             if (!(fabs(sv[i]) < 1e150)) { kk = i; break; }
         }
-        for (int i = 0; i < kk; ++i) sn += sv[i] * sv[i];
         for (int j = 0; j < n; ++j) {
             double acc = 0.0;
             for (int i = 0; i < kk; ++i) acc += sv[i] * qb[(long)i * n + j];
             v[j] = acc;
         }
-        (void)sn;
     }
     if (!ok || !(lam > 0.0)) {
         for (int j = 0; j <= n; ++j) v[j] = 0.0;
