@@ -179,6 +179,17 @@ def test_config_sac_fast_selects_fastsac_and_validates(tmp_path):
     bad.write_text("stage: stage2\nenv:\n  privileged_critic: true\n")
     with pytest.raises(ConfigError, match="privileged_critic"):
         load_config(bad)
+    for reg in ("-1", ".nan", "true"):
+        bad.write_text(f"stage: stage2\nsac:\n  actor_reg: {reg}\n")
+        with pytest.raises(ConfigError, match="sac.actor_reg must be"):
+            load_config(bad)
+    bad.write_text("stage: stage2\nsac:\n  actor_reg: 30\n")           # no init_from to pull toward
+    with pytest.raises(ConfigError, match="needs sac.fast: true and init_from"):
+        load_config(bad)
+    bad.write_text("stage: stage2\ninit_from: w.zip\nsac:\n  actor_reg: 30\n  fast: false\n")
+    with pytest.raises(ConfigError, match="needs sac.fast: true and init_from"):
+        load_config(bad)
+    assert cfg.sac.actor_reg == 0.0
 
 
 def test_fast_update_equals_sb3_with_n_step_returns():

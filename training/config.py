@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ class SacConfig:
     critic_net_arch: Any = None          # critic hidden widths if not net_arch (the actor, exported, keeps net_arch)
     action_noise: Any = None             # {sigma, theta}: Ornstein-Uhlenbeck exploration noise added to the sample
     fixed_log_std: Any = None            # a number: the actor's exploration log-std pinned to it (fast_sac.fix_log_std)
+    actor_reg: float = 0.0               # > 0: actor pulled toward the init_from actor with this weight (fast_sac.anchor_actor)
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,11 @@ def validate(cfg: RunConfig) -> None:
             raise ConfigError(f"sac.action_noise: null or {{sigma: >0, theta: >0}} (Ornstein-Uhlenbeck, dt 0.01), got {an!r}")
     if s.n_steps < 1:
         raise ConfigError(f"sac.n_steps must be >= 1, got {s.n_steps}")
+    if not (isinstance(s.actor_reg, (int, float)) and not isinstance(s.actor_reg, bool)
+            and math.isfinite(s.actor_reg) and s.actor_reg >= 0):
+        raise ConfigError(f"sac.actor_reg must be a finite number >= 0, got {s.actor_reg!r}")
+    if s.actor_reg > 0 and not (s.fast and cfg.init_from):
+        raise ConfigError("sac.actor_reg > 0 needs sac.fast: true and init_from (the actor it pulls toward)")
     if s.critic_net_arch is not None and not (isinstance(s.critic_net_arch, (list, tuple)) and s.critic_net_arch
                                               and all(isinstance(x, int) and x > 0 for x in s.critic_net_arch)):
         raise ConfigError(f"sac.critic_net_arch: null or a list of positive layer widths, got {s.critic_net_arch!r}")

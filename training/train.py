@@ -158,6 +158,11 @@ def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: in
     env.reset(seed=cfg.seed)
     env.action_space.seed(cfg.seed)
     total = int(total_steps or cfg.total_steps)
+    anchor = None
+    if cfg.sac.actor_reg > 0:  # the actor the update is pulled toward: init_from's, also after a resume
+        if not Path(cfg.init_from).is_file():
+            raise FileNotFoundError(f"init_from {cfg.init_from} not found")
+        anchor = SAC.load(cfg.init_from, device="cpu").policy.actor
     latest = latest_checkpoint(run)
     if latest is not None:
         model = sac_class(cfg).load(latest[0], env=env, device="cpu")
@@ -184,6 +189,10 @@ def train(cfg: RunConfig, config_path: str | Path | None = None, total_steps: in
             info = behaviour_clone(model, cfg, env.unwrapped)
             (run / "bc.json").write_text(__import__("json").dumps(info))
         reset = True
+    if anchor is not None:
+        from training.fast_sac import anchor_actor
+
+        anchor_actor(model, cfg.sac.actor_reg, anchor)
     remaining = total - model.num_timesteps
     cb = CheckpointAndProgress(run, cfg.checkpoint_every, total, cfg.anneal_residual_steps,
                                cfg.env.residual_scale)
