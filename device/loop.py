@@ -869,8 +869,8 @@ class Controller:
             if prio > 0 and isinstance(tid, int) and hasattr(os, "SCHED_FIFO") and (
                 os.sched_getscheduler(0) == os.SCHED_FIFO
             ):
-                # the log writer takes the GIL too: under normal scheduling, unrelated load can preempt
-                # it while it holds the GIL and stall this SCHED_FIFO thread (priority inversion)
+                # a logger that names a writer thread (McapLogger only with rt_writer: its writer process's
+                # tid) gets SCHED_FIFO just below this thread, so unrelated load cannot starve it
                 note = set_thread_fifo(tid, max(prio - 1, 1))
                 self.realtime_notes.append(f"log writer {note}")
                 writer_fifo = tid if "not set" not in note else None
@@ -884,7 +884,8 @@ class Controller:
         stop_deadline: Optional[int] = None
         stats = self.stats
         n = 0
-        # the MCAP writer works while this thread sleeps; it is parked before the wake-up
+        # the logger's write_window (McapLogger: writing the records log_cycle put aside) runs in this
+        # thread's slack, closed WRITER_GUARD_NS before the pre-deadline wake-up
         window = getattr(self.logger, "write_window", None) if clock is time.monotonic_ns else None
         close_ns = spin_ns + WRITER_GUARD_NS
         warm = self.dry_run if self.config.realtime.warm_spin else None
