@@ -365,6 +365,7 @@ class BalanceDriver:
         self._bw = float(model.body_subtreemass[0]) * 9.81
         self._applied = np.zeros(model.nv)
         self._zeros = np.zeros(len(MUSCLES))
+        self.resets = -1                     # reset() calls, this first one not counted
         self.reset()
 
     # -------------------------------------------------------------- reference
@@ -393,7 +394,7 @@ class BalanceDriver:
 
     def reset(self, model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> None:
         """Back to the right heel strike; forget the applied forces (the plant zeroes qfrc_applied)."""
-        self.resets = getattr(self, "resets", -1) + 1     # counted: a compiled loop restarts its solver state too
+        self.resets += 1                     # counted: a compiled loop restarts its solver state too
         self.phase_machine.reset(0.0, RIGHT)
         self.t_ref = 0.0
         self.stance = RIGHT

@@ -412,7 +412,7 @@ class BalanceLoop:
         a.control_dt, a.amin = float(drv.control_dt), float(g.min_activation)
         self.args = a
         self.ref = ctypes.byref(a)
-        self._resets = getattr(drv, "resets", 0)
+        self._resets = drv.resets
         self._act = plant_kernel.library().balance_act_ext
 
     def load(self) -> None:
@@ -421,8 +421,8 @@ class BalanceLoop:
         if drv.gains is not self._gains:
             self._build()
             a, b = self.args, self._buf
-        if getattr(drv, "resets", 0) != self._resets:         # the driver was reset: so is the fast solver's
-            self._resets = getattr(drv, "resets", 0)            # warm start (a reset run repeats a fresh one)
+        if drv.resets != self._resets:                # the driver was reset: so is the fast solver's
+            self._resets = drv.resets                   # warm start (a reset run repeats a fresh one)
             b["pstate"][:] = 0.0
         pm = drv.phase_machine
         a.stance, a.swing_lifted, a.strikes, a.t_enter = int(pm.stance), int(bool(pm.swing_lifted)), int(pm.strikes), \
