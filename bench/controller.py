@@ -104,10 +104,16 @@ def _percentiles(values: np.ndarray) -> dict:
 
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
                    warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = (),
-                   rx_kernel: bool | None = None) -> dict:
+                   rx_kernel: bool | None = None, mcu: str = "process") -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts. `rx_kernel`: as `Controller` takes it (None: the compiled receive
-    path where available, False: the pure-Python reference path)."""
+    path where available, False: the pure-Python reference path). `mcu`: ``"process"`` (the HIL MCU
+    emulator in its own process, `bench.bus_load --role mcu`, on the `afo-local` bus, its own 1 kHz
+    clock) or ``"thread"`` (`ScriptedMcu` co-simulated in the loop thread on a python-can virtual bus)."""
+    if mcu not in ("process", "thread"):
+        raise ValueError(f"mcu must be 'process' or 'thread', got {mcu!r}")
+    if mcu == "process":
+        return _controller_run_process(rate_hz, seconds, log_dir, spin_us, warm_spin, fifo, affinity, rx_kernel)
     channel = f"bench-{uuid.uuid4().hex}"
     cfg = config_from_dict(
         {
@@ -127,26 +133,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     try:
         ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
-        cpu_ns: list[int] = []
-        step = ctl.step
-        thread_ns = time.thread_time_ns
-
-        def cpu_timed_step(now_ns, deadline_ns=None):  # the loop calls self.step: this, for the bench
-            c = thread_ns()
-            out = step(now_ns, deadline_ns)
-            cpu_ns.append(thread_ns() - c)
-            return out
-
-        ctl.step = cpu_timed_step
-        gc_pauses: dict[int, list[float]] = {0: [], 1: [], 2: []}
-        gc_t = [0]
-
-        def on_gc(phase: str, info: dict) -> None:  # collector pauses (any thread), us
-            if phase == "start":
-                gc_t[0] = time.perf_counter_ns()
-            else:
-                gc_pauses[info["generation"]].append((time.perf_counter_ns() - gc_t[0]) * 1e-3)
-
+        cpu_ns, gc_pauses, on_gc = _instrument(ctl)
         gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
         t0 = time.monotonic_ns()
@@ -162,8 +149,13 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     finally:
         bus.shutdown()
         mcu_bus.shutdown()
+    return _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "thread")
+
+
+def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, mcu: str) -> dict:
     t = summary.timing
     return {
+        "mcu": mcu,
         "load_start_end": [load_start, _load()],
         "involuntary_context_switches": switches,
         "cyclic_garbage_after_run": garbage,
@@ -184,6 +176,88 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         "realtime_notes": summary.realtime_notes,
         "rx_backend": ctl.rx_backend,
     }
+
+
+def _instrument(ctl) -> tuple[list, dict, object]:
+    """Wrap `ctl.step` to record its thread CPU time; a GC callback recording collector pauses."""
+    cpu_ns: list[int] = []
+    step = ctl.step
+    thread_ns = time.thread_time_ns
+
+    def cpu_timed_step(now_ns, deadline_ns=None):  # the loop calls self.step: this, for the bench
+        c = thread_ns()
+        out = step(now_ns, deadline_ns)
+        cpu_ns.append(thread_ns() - c)
+        return out
+
+    ctl.step = cpu_timed_step
+    gc_pauses: dict[int, list[float]] = {0: [], 1: [], 2: []}
+    gc_t = [0]
+
+    def on_gc(phase: str, info: dict) -> None:  # collector pauses (any thread), us
+        if phase == "start":
+            gc_t[0] = time.perf_counter_ns()
+        else:
+            gc_pauses[info["generation"]].append((time.perf_counter_ns() - gc_t[0]) * 1e-3)
+
+    return cpu_ns, gc_pauses, on_gc
+
+
+def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None, spin_us, warm_spin, fifo: int,
+                            affinity: tuple, rx_kernel) -> dict:
+    """`controller_run` with the MCU in its own process: the HIL MCU emulator of `bench.bus_load`
+    (`--role mcu`: playback plant, 1 kHz on its own clock, 5 sensor frames per sample + MCU_STATUS,
+    without GC pauses), the controller on the `afo-local` bus in this process, as on the orthosis PC."""
+    from bench.bus_load import _child_result, _spawn
+    from hil_sim.demo import load_hil_config
+
+    channel = f"bench-{uuid.uuid4().hex[:12]}"
+    mcu_hz = load_hil_config().mcu.rate_hz
+    cfg = config_from_dict(
+        {
+            "rate_hz": rate_hz,
+            "bus": {"interface": "afo-local", "channel": channel},
+            "policy": {"path": str(POLICY)},
+            "sensors": {"mcu_rate_hz": mcu_hz},
+            "realtime": {"sched_fifo_priority": fifo, "cpu_affinity": affinity,
+                         **({"spin_us": spin_us} if spin_us is not None else {}),
+                         **({"warm_spin": warm_spin} if warm_spin is not None else {})},
+        },
+        ROOT,
+    )
+    logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz_{channel}.mcap")
+    ctl = build_controller(cfg, logger=logger, rx_kernel=rx_kernel)  # listens before the MCU joins
+    proc = None
+    try:
+        # the MCU is separate hardware: under FIFO keep it off the load too (one priority below the loop)
+        proc = _spawn("mcu", channel, seconds + 3.0, fifo - 1 if fifo > 1 else 0)
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        t_go = time.monotonic()
+        while ctl.bus.peer_count < 1 and time.monotonic() - t_go < 5:
+            ctl.bus.drain(10**6)  # reads the MCU's HELLO (frames before the run are not the run's)
+            time.sleep(0.002)
+        time.sleep(0.2)
+        ctl.bus.drain(10**6)
+        cpu_ns, gc_pauses, on_gc = _instrument(ctl)
+        gc.callbacks.append(on_gc)
+        load_start, switches = _load(), _invol_switches()
+        ctl.run(duration_s=seconds)
+        switches = _invol_switches() - switches
+        gc.callbacks.remove(on_gc)
+        summary = ctl.finish()
+        garbage = gc.collect()
+        mcu_res = _child_result(proc, 60)
+        proc = None
+    finally:
+        if proc is not None:
+            proc.kill()
+            proc.wait()
+        ctl.bus.shutdown()
+    res = _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "process")
+    res["mcu_process"] = {k: mcu_res.get(k) for k in ("frames_sent", "achieved_hz", "missed", "watchdog_trips",
+                                                      "tx_dropped", "error", "sched")}
+    return res
 
 
 def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path, rx_kernel: bool | None = None) -> dict:
@@ -272,16 +346,18 @@ def policy_call_us(n: int = 20000) -> dict:
     return {"p50": float(p50), "p99": float(p99)}
 
 
-def baseline_run(tree: Path, rate_hz: float, seconds: float, fifo: int) -> dict:
+def baseline_run(tree: Path, rate_hz: float, seconds: float, fifo: int, mcu: str = "process") -> dict:
     """`controller_run` (with the MCAP logger) of another source tree's `bench.controller`, in a subprocess
-    whose imports resolve to that tree (its `device` package), same arguments; its result dict."""
+    whose imports resolve to that tree (its `device` package), same arguments (`mcu` only where that
+    tree's `controller_run` takes it: older trees co-simulate the MCU in the loop thread); its result dict."""
     import subprocess
 
     tree = tree.resolve()
     if not (tree / "bench" / "controller.py").is_file() or not (tree / "device" / "loop.py").is_file():
         raise SystemExit(f"--baseline-tree {tree}: needs bench/controller.py and device/loop.py (a source tree)")
-    code = ("import json, sys, tempfile; from pathlib import Path; from bench.controller import controller_run; "
-            f"td = tempfile.mkdtemp(); r = controller_run({rate_hz!r}, {seconds!r}, Path(td), fifo={fifo!r}); "
+    code = ("import inspect, json, sys, tempfile; from pathlib import Path; from bench.controller import controller_run; "
+            f"kw = {{'mcu': {mcu!r}}} if 'mcu' in inspect.signature(controller_run).parameters else {{}}; "
+            f"td = tempfile.mkdtemp(); r = controller_run({rate_hz!r}, {seconds!r}, Path(td), fifo={fifo!r}, **kw); "
             "print(json.dumps(r))")
     env = {**os.environ, "PYTHONPATH": str(tree)}
     proc = subprocess.run([sys.executable, "-c", code], cwd=tree, env=env, capture_output=True, text=True,
@@ -304,7 +380,8 @@ AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path); "
 }
 
 
-def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fifo: int, log_dir: Path) -> dict:
+def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fifo: int, log_dir: Path,
+            mcu: str = "process") -> dict:
     """Interleaved A/B: each round runs every variant once for `seconds` (order rotated per round),
     so that the machine's load drifts over all of them alike; per variant the median over rounds of
     each segment's compute p50, and every segment's figures."""
@@ -315,7 +392,7 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
             spin, warm, rx = AB_VARIANTS[v]
             if spin == "full":
                 spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
-            res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx)
+            res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx, mcu=mcu)
             seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
                            "cpu_p50": res["compute_cpu_us"]["p50"], "period_p99": res["period_error_us"]["p99"],
                            "overruns": res["overruns"], "final_state": res["final_state"],
@@ -352,6 +429,10 @@ def main(argv: list[str] | None = None) -> int:
                          "commit: git archive COMMIT device bench | tar -x -C DIR), in a subprocess, alternating "
                          "the order per rate; reports compute and period-error ratios new / baseline (repeatable)")
     ap.add_argument("--skip-nolog", action="store_true", help="leave out the controller_nolog measurement")
+    ap.add_argument("--mcu", choices=("process", "thread", "both"), default="process",
+                    help="process: the HIL MCU emulator in its own process on the afo-local bus (default, as on the "
+                         "device); thread: ScriptedMcu co-simulated in the loop thread on a virtual bus (the earlier "
+                         "rounds); both: `controller` in process mode plus `controller_thread` (--ab: process)")
     args = ap.parse_args(argv)
     if args.ab:
         variants = [v.strip() for v in args.ab.split(",") if v.strip()]
@@ -361,10 +442,12 @@ def main(argv: list[str] | None = None) -> int:
         secs = args.seconds if args.seconds is not None else 10.0
         rate = float(args.rates.split(",")[0])
         with tempfile.TemporaryDirectory() as td:
-            ab = ab_runs(variants, rate, secs, args.ab_rounds, args.sched_fifo, Path(td))
+            ab = ab_runs(variants, rate, secs, args.ab_rounds, args.sched_fifo, Path(td),
+                         mcu="thread" if args.mcu == "thread" else "process")
         for v, r in ab.items():
             print(f"{v}: median of segment compute p50 {r['median_compute_p50_us']:.1f} us")
         print(json.dumps({"bench": "controller", "mode": "ab", "rate_hz": rate, "seconds_per_segment": secs,
+                          "mcu": "thread" if args.mcu == "thread" else "process",
                           "rounds": args.ab_rounds, "sched_fifo": args.sched_fifo, "variants": ab,
                           "load_average_end": _load()}))
         return 0
@@ -374,8 +457,9 @@ def main(argv: list[str] | None = None) -> int:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is in the dev extras
         tqdm = None
-    kinds = ("spin", "controller") + (() if args.skip_nolog else ("controller_nolog",)) + (
-        ("pace",) if args.sched_fifo > 0 else ())
+    main_mcu = "thread" if args.mcu == "thread" else "process"
+    kinds = ("spin", "controller") + (("controller_thread",) if args.mcu == "both" else ()) + (
+        () if args.skip_nolog else ("controller_nolog",)) + (("pace",) if args.sched_fifo > 0 else ())
     load_at_start = _load()
     jobs = []
     for i, r in enumerate(rates):
@@ -393,14 +477,15 @@ def main(argv: list[str] | None = None) -> int:
             if kind == "spin":
                 r = spin_floor(rate, seconds)
             elif kind.startswith("baseline"):
-                r = baseline_run(args.baseline_tree[int(kind[8:])], rate, seconds, args.sched_fifo)
+                r = baseline_run(args.baseline_tree[int(kind[8:])], rate, seconds, args.sched_fifo, main_mcu)
             elif kind == "pace":
                 cfg_spin = 300.0 if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
                 r = spin_floor(rate, seconds, spin_us=cfg_spin, fifo=args.sched_fifo)
             else:
                 spin = None if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
-                r = controller_run(rate, seconds, Path(td) if kind == "controller" else None, spin,
-                                   warm_spin=False if args.idle_spin else None, fifo=args.sched_fifo)
+                r = controller_run(rate, seconds, None if kind == "controller_nolog" else Path(td), spin,
+                                   warm_spin=False if args.idle_spin else None, fifo=args.sched_fifo,
+                                   mcu="thread" if kind == "controller_thread" else main_mcu)
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
@@ -413,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
            "machine": platform.machine(), "cpu_count": os.cpu_count(), "policy_call_us": pol,
            "virtual_bus_frame_us": vbus, "lockstep": lockstep, "rates": {},
            "spin_margin_us": args.spin_margin_us, "warm_spin": not args.idle_spin, "sched_fifo": args.sched_fifo,
-           "baseline_trees": [str(t) for t in args.baseline_tree or ()],
+           "baseline_trees": [str(t) for t in args.baseline_tree or ()], "mcu": args.mcu,
            "load_average_at_start": load_at_start}
     for key, r in results.items():
         spin_p99 = r["spin"]["period_error_us"]["p99"]
@@ -456,6 +541,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"p50 {base['compute_cpu_us']['p50']:.1f}) p99 {base['compute_us']['p99']:.1f}; period error p99 "
                   f"{base['period_error_us']['p99']:.1f} us; end state {base['final_state']}; new / baseline: "
                   f"compute p50 x{rr['compute_p50']:.3f}, period error p99 x{rr['period_error_p99']:.3f}")
+        th = r.get("controller_thread")
+        if th is not None:
+            print(f"{key} MCU co-simulated in the loop thread (virtual bus): compute p50 {th['compute_us']['p50']:.1f} us "
+                  f"(thread CPU p50 {th['compute_cpu_us']['p50']:.1f}) p99 {th['compute_us']['p99']:.1f}; period error "
+                  f"p99 {th['period_error_us']['p99']:.1f} us; overruns {th['overruns']}/{th['cycles']}; "
+                  f"end state {th['final_state']}")
         n = r.get("controller_nolog")
         if n is not None:
             print(f"{key} without MCAP logging: compute p50 {n['compute_us']['p50']:.1f} us (thread CPU p50 "

@@ -162,10 +162,15 @@ class Controller:
         logger: Optional[Logger] = None,
         clock: Callable[[], int] = time.monotonic_ns,
         rx_kernel: Optional[bool] = None,
+        step_kernel: Optional[bool] = None,
     ) -> None:
         """`rx_kernel`: use the compiled receive path (`device.rx_kernel`): None = where it is available
         (``AFO_DEVICE_KERNEL=python`` turns it off), False = never, True = required (raises
-        `SetupError` where it cannot be used)."""
+        `SetupError` where it cannot be used). `step_kernel`: on the compiled receive path, also fuse the
+        observation, delay compensation, plausibility and range checks and the drain's log events into
+        the same call (`device.step_kernel`, a CPython extension): None = where it is available and the
+        config allows it (delay mode none / scale_shift), False = the `device.rx_kernel` path, True =
+        required (`SetupError` where it cannot be used)."""
         self.config = config
         self.bus = bus
         self.policy = policy
@@ -226,8 +231,18 @@ class Controller:
         self._rx: Any = None  # device.rx_kernel.RxKernel, when the compiled receive path is used
         self.rx_kernel_note: Optional[str] = None  # why not, when it is not
         self._si_names: dict[int, tuple[str, ...]] = {}
+        self._step: Any = None  # device.step_kernel.StepKernel, when the fused kernel is used
+        self.step_kernel_note: Optional[str] = None  # why not, when it is not
+        self._stuck = StuckEncoderDetector(self.calibration.body_weight_n)
         if rx_kernel is not False:
             self._setup_rx_kernel(sensors.required_frames, required=bool(rx_kernel))
+        if step_kernel and rx_kernel is False:
+            raise SetupError("step_kernel=True needs the compiled receive path (rx_kernel not False)")
+        if step_kernel is not False and self._rx is not None:
+            self._setup_step_kernel(required=bool(step_kernel))
+        elif step_kernel:
+            raise SetupError(f"the fused step kernel was required but cannot be used: no compiled receive "
+                             f"path ({self.rx_kernel_note})")
         self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see dry_run)
         self._warm_sample: Optional[Sample] = None
         # state
@@ -259,7 +274,6 @@ class Controller:
         self.last_output = CycleOutput(0.0, 0, self.safety.state, 0)
         self.realtime_notes: list[str] = []
         self._log_failure: Optional[str] = None  # the logger broke: latched fault (see _watch)
-        self._stuck = StuckEncoderDetector(self.calibration.body_weight_n)
         self._stuck_reason: Optional[str] = None
         self._vent_check = ActuatorVentDetector()
         self._pacer: Optional[DeadlinePacer] = None
@@ -280,6 +294,27 @@ class Controller:
             self.rx_kernel_note = why
             if required:
                 raise SetupError(f"the compiled receive kernel was required but cannot be used: {why}")
+
+    def _setup_step_kernel(self, required: bool) -> None:
+        from device import step_kernel
+
+        why = step_kernel.unavailable_reason() or step_kernel.supports(self.config)
+        if why is None:
+            try:
+                self._step = step_kernel.StepKernel(self._rx, self.config, self.observation, self.delay, self._stuck,
+                                                    self._obs_limits, self._si_limits)
+            except (RuntimeError, ValueError, AttributeError, TypeError) as exc:
+                why = f"{type(exc).__name__}: {exc}"
+        if why is not None:
+            self.step_kernel_note = why
+            if required:
+                raise SetupError(f"the fused step kernel was required but cannot be used: {why}")
+
+    @property
+    def step_backend(self) -> str:
+        """``"c"`` (the fused step kernel, `device.step_kernel`) or ``"python"`` (observation, delay and
+        checks in Python, after either receive path)."""
+        return "python" if self._step is None else "c"
 
     @property
     def rx_backend(self) -> str:
@@ -552,7 +587,16 @@ class Controller:
             if ev is not None and pos < n:
                 ev.extend([("/can/rx", a, d, None) for a, d in zip(ids[pos:], datas[pos:])])
             return latest
-        codes = rx.read_codes(n)
+        return self._kernel_walk(now_ns, inp, frames, ids, datas, rx.read_codes(n), ev,
+                                 lambda k: self._kernel_sample(samples(k), now_ns, inp))
+
+    def _kernel_walk(self, now_ns: int, inp: CycleInputs, frames: list, ids: list, datas: list, codes: tuple,
+                     ev: Optional[list], take: Callable[[int], Any]) -> Any:
+        """The frames of one kernel call in order, by their result codes (`device.rx_kernel`): log events,
+        errors, non-sensor frames and, through `take(slot)`, the samples they completed, as `_drain`
+        does them; returns the last `take` result (None: no sample)."""
+        latest = None
+        n = len(frames)
         decoders = self._decoders
         for i in range(n):
             c = codes[i]
@@ -562,7 +606,7 @@ class Controller:
                 if ev is not None:
                     ev.append(("/can/rx", arb, data, None))
                 if c:
-                    latest = self._kernel_sample(samples((c >> 16) - 1), now_ns, inp)
+                    latest = take((c >> 16) - 1)
                 continue
             kind = c & 15
             if kind >= 2:
@@ -590,8 +634,30 @@ class Controller:
                 continue
             k = c >> 16
             if k:
-                latest = self._kernel_sample(samples(k - 1), now_ns, inp)
+                latest = take(k - 1)
         return latest
+
+
+    def _drain_step(self, now_ns: int, inp: CycleInputs) -> bool:
+        """`_drain` + `_consume_sample` + `_check` through the fused kernel (`device.step_kernel`): one C
+        call for the whole drain when every frame is a good sensor frame; otherwise the kernel's result
+        codes are walked here (`_kernel_walk`) and it consumes each completed sample. Returns whether
+        the Python `_check` must still run (a sample came in and the kernel left the check to it)."""
+        frames = self._take_frames(now_ns, inp)
+        if not frames:
+            return False
+        if frames.__class__ is not list:
+            frames = list(frames)
+        self.frames_received += len(frames)
+        ev = self._ev if self._logger is not None else None
+        k = self._step
+        r = k.drain(frames, now_ns, ev, self, inp)
+        if r >= 0:
+            return r & 1 == 1
+        consume = k.consume
+        latest = self._kernel_walk(now_ns, inp, frames, [m.arbitration_id for m in frames], [m.data for m in frames],
+                                   k.codes(len(frames)), ev, lambda j: consume(j, now_ns, ev, self, inp) + 1)
+        return latest is not None
 
     def _kernel_sample(self, vals: tuple, now_ns: int, inp: CycleInputs) -> Sample:
         """Consume one sample the receive kernel completed: `vals` is its result slot (`device.rx_kernel.SAMPLE_STRIDE`:
@@ -685,9 +751,13 @@ class Controller:
                     inp.mcu_state = None
                     inp.last_mcu_status_ns = None
                     self._ignore_mcu_fault_until = now_ns + MCU_RESET_GRACE_NS
-            new = self._drain(now_ns, inp) if self._rx is None else self._drain_kernel(now_ns, inp)
-            if new is not None:
-                self._check(now_ns, inp)
+            if self._step is not None:
+                if self._drain_step(now_ns, inp):
+                    self._check(now_ns, inp)
+            else:
+                new = self._drain(now_ns, inp) if self._rx is None else self._drain_kernel(now_ns, inp)
+                if new is not None:
+                    self._check(now_ns, inp)
             self.policy_evaluated = False
             if self.obs_policy is not None and self._policy_due(now_ns if deadline_ns is None else deadline_ns):
                 self._run_policy(inp)
@@ -1104,9 +1174,10 @@ def build_controller(
     policy: Optional[Policy] = None,
     clock: Callable[[], int] = time.monotonic_ns,
     rx_kernel: Optional[bool] = None,
+    step_kernel: Optional[bool] = None,
 ) -> Controller:
     """A controller wired from `config`; pass `bus` / `logger` / `policy` to override them, `rx_kernel`
-    as `Controller` takes it (None: the compiled receive path where available)."""
+    and `step_kernel` as `Controller` takes them (None: the compiled paths where available)."""
     from device.protocol import load_contract
 
     calibration = load_calibration_for(config)
@@ -1114,4 +1185,4 @@ def build_controller(
     codec = load_contract()
     bus = bus if bus is not None else open_bus(config)
     return Controller(config, bus, policy, codec, calibration=calibration, logger=logger, clock=clock,
-                      rx_kernel=rx_kernel)
+                      rx_kernel=rx_kernel, step_kernel=step_kernel)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Optional
 
-__all__ = ["StuckEncoderDetector"]
+__all__ = ["ActuatorVentDetector", "StuckEncoderDetector", "stuck_reason"]
 
 
 class StuckEncoderDetector:
@@ -42,9 +42,14 @@ class StuckEncoderDetector:
         held = t_ns - self._since
         change = (self._hi - self._lo) / self._bw
         if held >= self.window_ns and change > self.load_change_bw:
-            return (f"sensor stuck: orthosis encoder at {angle_rad:.4f} rad for {held * 1e-6:.0f} ms while the "
-                    f"right foot load changed by {change:.2f} BW")
+            return stuck_reason(angle_rad, held, change)
         return None
+
+
+def stuck_reason(angle_rad: float, held_ns: int, change_bw: float) -> str:
+    """The fault reason of a stuck encoder (`StuckEncoderDetector`; the fused step kernel words it so too)."""
+    return (f"sensor stuck: orthosis encoder at {angle_rad:.4f} rad for {held_ns * 1e-6:.0f} ms while the "
+            f"right foot load changed by {change_bw:.2f} BW")
 
 
 class ActuatorVentDetector:
