@@ -278,16 +278,28 @@ class EfmContact:
 _N_IN = 13  # per sphere: centre(3) radius(1) velocity(3) angular velocity(3) reference point(3)
 _N_OUT = 11  # per sphere: force(3) torque(3) point(3) energy(1) n_springs(1)
 
+#: faces per culling block of the C kernel (`efm_contact_blocked`; the C macro has the same value)
+EFM_BLOCK = 4
+
 _KERNEL_SOURCE = r"""
 #include <math.h>
 /* EFM springs of one fixed mesh against n_spheres spheres; the law and layouts are in hil_sim/efm.py.
    in:  per sphere c[3] r v[3] w[3] ref[3];  par: k c_d mu_s mu_d mu_v v_tr;
    out: per sphere F[3] T[3] P[3] E n.
    Returns the number of force-carrying springs, or -(s+1) if sphere s has a non-finite input or r <= 0
-   (then nothing is written for it or any later sphere). */
-int efm_contact(int n_faces, const double *cen, const double *area, const double *lo, const double *hi,
-                int n_spheres, const double *in, const double *par, double *out)
+   (then nothing is written for it or any later sphere).
+   efm_contact_blocked: the same, with the faces in consecutive blocks of EFM_BLOCK (n_blocks > 0; blocks:
+   per block the lo[3], hi[3] of its face centroids): a block whose box is at least r from the centre is
+   skipped whole. Exact: every face in it has d2 >= (box distance)^2 >= r^2 (floating-point subtraction,
+   squaring and addition are monotone), which the face loop skips too, so the faces that count are
+   visited in the same order and the results are bitwise efm_contact's. */
+#define EFM_BLOCK 4
+int efm_contact_blocked(int n_faces, const double *cen, const double *area, const double *lo, const double *hi,
+                        int n_blocks, const double *blocks, int n_spheres, const double *in, const double *par,
+                        double *out)
 {
+    const int bsize = n_blocks > 0 ? EFM_BLOCK : n_faces;
+    if (n_blocks <= 0) n_blocks = 1;
     const double k = par[0], cd = par[1], mus = par[2], mud = par[3], muv = par[4], vtr = par[5];
     int total = 0;
     for (int s = 0; s < n_spheres; ++s) {
@@ -301,7 +313,17 @@ int efm_contact(int n_faces, const double *cen, const double *area, const double
         int n = 0;
         int near = cx + r > lo[0] && cx - r < hi[0] && cy + r > lo[1] && cy - r < hi[1]
                    && cz + r > lo[2] && cz - r < hi[2];
-        for (int i = 0; near && i < n_faces; ++i) {
+        for (int bk = 0; near && bk < n_blocks; ++bk) {
+          if (bsize != n_faces) {
+            const double *bb = blocks + 6 * bk;
+            double ex = bb[0] - cx, ey = bb[1] - cy, ez = bb[2] - cz;     /* distance to the box per axis */
+            const double fx_ = cx - bb[3], fy_ = cy - bb[4], fz_ = cz - bb[5];
+            ex = ex > fx_ ? ex : fx_; ey = ey > fy_ ? ey : fy_; ez = ez > fz_ ? ez : fz_;
+            ex = ex > 0.0 ? ex : 0.0; ey = ey > 0.0 ? ey : 0.0; ez = ez > 0.0 ? ez : 0.0;
+            if (!(ex * ex + ey * ey + ez * ez < r2)) continue;
+          }
+          const int i1 = (bk + 1) * bsize < n_faces ? (bk + 1) * bsize : n_faces;
+          for (int i = bk * bsize; i < i1; ++i) {
             const double rx = cen[3 * i] - cx, ry = cen[3 * i + 1] - cy, rz = cen[3 * i + 2] - cz;
             const double d2 = rx * rx + ry * ry + rz * rz;
             if (!(d2 < r2) || d2 <= 0.0) continue;
@@ -331,6 +353,7 @@ int efm_contact(int n_faces, const double *cen, const double *area, const double
             const double m = sqrt(fx * fx + fy * fy + fz * fz);
             P[0] += m * px; P[1] += m * py; P[2] += m * pz; wsum += m;
             ++n;
+          }
         }
         o[0] = F[0]; o[1] = F[1]; o[2] = F[2]; o[3] = T[0]; o[4] = T[1]; o[5] = T[2];
         if (wsum > 0.0) { o[6] = P[0] / wsum; o[7] = P[1] / wsum; o[8] = P[2] / wsum; }
@@ -339,6 +362,12 @@ int efm_contact(int n_faces, const double *cen, const double *area, const double
         total += n;
     }
     return total;
+}
+
+int efm_contact(int n_faces, const double *cen, const double *area, const double *lo, const double *hi,
+                int n_spheres, const double *in, const double *par, double *out)
+{
+    return efm_contact_blocked(n_faces, cen, area, lo, hi, 0, 0, n_spheres, in, par, out);
 }
 """
 
@@ -361,6 +390,10 @@ def _load_kernel() -> ctypes.CDLL | None:
         fn = lib.efm_contact
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int] + [ctypes.c_void_p] * 3
+        fb = lib.efm_contact_blocked
+        fb.restype = ctypes.c_int
+        fb.argtypes = ([ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_int, ctypes.c_void_p, ctypes.c_int]
+                       + [ctypes.c_void_p] * 3)
         _KERNEL = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         detail = getattr(exc, "stderr", b"") or b""
@@ -396,13 +429,13 @@ class EfmBatch:
         self.potential_energy, self.springs = o[:, 9], o[:, 10]
         if mesh._fn is not None:
             m = mesh
-            self._args = (m.n_faces, m._addr_cen, m._addr_area, m._addr_lo, m._addr_hi, n_spheres,
-                          i.ctypes.data, m._addr_par, o.ctypes.data)
+            self._args = (m.n_faces, m._addr_cen, m._addr_area, m._addr_lo, m._addr_hi, m.n_blocks,
+                          m._addr_blocks, n_spheres, i.ctypes.data, m._addr_par, o.ctypes.data)
 
     def run(self) -> int:
         """Evaluate all spheres; returns the number of force-carrying springs. Raises ValueError (naming
         the sphere) on a non-finite input or a radius <= 0, leaving the outputs zero."""
-        fn = self.mesh._fn
+        fn = self.mesh._fn_blocked
         if fn is not None:
             total = fn(*self._args)
             if total >= 0:
@@ -448,7 +481,14 @@ class EfmMesh:
         self._hi = np.ascontiguousarray(self.centroids.max(axis=0))
         self._pp = np.einsum("ij,ij->i", self.centroids, self.centroids)
         self._par = self.params.as_array()
-        for a in (self.vertices, self.centroids, self.normals, self.areas, self._lo, self._hi, self._pp, self._par):
+        # the C kernel's face blocks (EFM_BLOCK consecutive faces): lo[3], hi[3] of their centroids
+        nb = -(-len(self.centroids) // EFM_BLOCK)
+        self._blocks = np.ascontiguousarray(np.array(
+            [np.concatenate([self.centroids[i * EFM_BLOCK:(i + 1) * EFM_BLOCK].min(axis=0),
+                             self.centroids[i * EFM_BLOCK:(i + 1) * EFM_BLOCK].max(axis=0)]) for i in range(nb)],
+            dtype=float).reshape(nb, 6))
+        for a in (self.vertices, self.centroids, self.normals, self.areas, self._lo, self._hi, self._pp, self._par,
+                  self._blocks):
             a.setflags(write=False)
         choice = (backend or os.environ.get("AFO_EFM_BACKEND") or "auto").lower()
         if choice not in ("auto", "c", "numpy"):
@@ -460,14 +500,21 @@ class EfmMesh:
             warnings.warn(f"EFM C kernel unavailable ({_KERNEL_ERROR}); using the slower numpy path", stacklevel=2)
         self.backend = "c" if kernel is not None else "numpy"
         self._fn = kernel.efm_contact if kernel is not None else None
+        self._fn_blocked = kernel.efm_contact_blocked if kernel is not None else None
         # Buffer addresses, looked up once (numpy's .ctypes.data costs about a microsecond per access).
         self._addr_cen, self._addr_area = self.centroids.ctypes.data, self.areas.ctypes.data
         self._addr_lo, self._addr_hi, self._addr_par = self._lo.ctypes.data, self._hi.ctypes.data, self._par.ctypes.data
+        self._addr_blocks = self._blocks.ctypes.data
         self._batches: dict[int, EfmBatch] = {}
 
     @property
     def n_faces(self) -> int:
         return int(self.faces.shape[0])
+
+    @property
+    def n_blocks(self) -> int:
+        """Face blocks of the C kernel's culling (`EFM_BLOCK` consecutive faces each)."""
+        return int(self._blocks.shape[0])
 
     def batch(self, n_spheres: int) -> EfmBatch:
         """A new preallocated batch for `n_spheres` spheres (see `EfmBatch`)."""

@@ -74,6 +74,8 @@ typedef struct {
     int n_faces;
     const double *cen, *area, *lo, *hi, *par;
     double *efm_in, *efm_out;
+    int n_blocks;                    /* the mesh's face blocks (efm_contact_blocked) */
+    const double *blocks;
 } plant_args;
 
 int plant_forces(const plant_args *a)
@@ -140,7 +142,8 @@ int plant_forces(const plant_args *a)
             q[10 + j] = 0.0;
         }
     }
-    int n = efm_contact(a->n_faces, a->cen, a->area, a->lo, a->hi, 2, a->efm_in, a->par, a->efm_out);
+    int n = efm_contact_blocked(a->n_faces, a->cen, a->area, a->lo, a->hi, a->n_blocks, a->blocks, 2, a->efm_in,
+                                a->par, a->efm_out);
     if (n < 0) return n;
     const double *e0 = a->efm_out, *e1 = a->efm_out + 11;
     const double flx = e0[0] + e1[0], fly = e0[1] + e1[1], flz = e0[2] + e1[2];
@@ -1008,6 +1011,8 @@ typedef struct {
     int n_spring, n_tab, k_tx;
     double period, ground_speed;
     void *balance;                   /* balance_args of driver 3 */
+    void **timer_cb;                 /* &mjcb_time: NULL inside plant_steps (no clock reads per MuJoCo stage) */
+    void *timer_orig;                /* what it held when the library was loaded (restored after the run) */
 } loop_args;
 
 /* hil_sim.actuator.PneumaticActuator.step, operation for operation */
@@ -1074,7 +1079,21 @@ void plant_half2(loop_args *s)
 /* n whole steps with the driver in C: driver 0 = none this run (the caller guarantees no control step
    falls inside), 1 = muscles off (ctrl[0:n_muscles] = 0), 2 = SpringTrackingDriver table + muscles off,
    3 = the compiled BalanceDriver (`balance`, hil_sim.muscle_solver.BalanceLoop). Returns 0, or the contact pass's error code (< 0) after mj_step1 of the failing step (not counted). */
+static int plant_steps_run(loop_args *s, int n);
+
 int plant_steps(loop_args *s, int n)
+{
+    /* MuJoCo times each stage of mj_step through mjcb_time (the Python bindings install a clock there):
+       ~30 clock reads per step that only fill data.timer, which nothing here reads. Off for the run;
+       the original pointer (read once at load, not the current value, so concurrent runs cannot leave
+       it NULL) is put back after it. No effect on any simulated quantity. */
+    if (s->timer_cb) *s->timer_cb = 0;
+    const int r = plant_steps_run(s, n);
+    if (s->timer_cb) *s->timer_cb = s->timer_orig;
+    return r;
+}
+
+static int plant_steps_run(loop_args *s, int n)
 {
     for (int k = 0; k < n; ++k) {
         const int e = step1_pp(s);
@@ -1113,7 +1132,7 @@ _LOOP_FIELDS = (
     + [(n, ctypes.c_double) for n in ("u", "excitation", "activation", "alpha", "tau_act", "tau_deact")]
     + [(n, ctypes.c_int) for n in ("n_spring", "n_tab", "k_tx")]
     + [(n, ctypes.c_double) for n in ("period", "ground_speed")]
-    + [("balance", _P)]
+    + [("balance", _P), ("timer_cb", _P), ("timer_orig", _P)]
 )
 _FIELDS = (
     [(n, _P) for n in ("geom_xpos", "cvel", "subtree_com", "xipos", "xmat", "site_xpos", "xfrc", "biasprm",
@@ -1124,6 +1143,7 @@ _FIELDS = (
     + [(n, ctypes.c_int) for n in ("has_cuff", "lower", "tibia", "cuff_origin", "shin_geom0", "shin_geom1",
                                    "n_faces")]
     + [(n, _P) for n in ("cen", "area", "lo", "hi", "par", "efm_in", "efm_out")]
+    + [("n_blocks", ctypes.c_int), ("blocks", _P)]
 )
 
 
@@ -1168,6 +1188,17 @@ _ERROR: str | None = None
 #: (no fused multiply-add), so the C stays bitwise the Python/numpy code it mirrors. (-O3 passed the bitwise
 #: tests too but gave no measurable end-to-end gain on the loaded VM, 22 Dec.)
 _CFLAGS: tuple[str, ...] = ("-O2", "-ffp-contract=off")
+
+
+_TIMER: list = []          # [(address of mjcb_time, its value at first use)]
+
+
+def _timer_callback() -> tuple[int, int | None]:
+    """(address of libmujoco's `mjcb_time`, the value it held when first read here)."""
+    if not _TIMER:
+        cb = ctypes.c_void_p.in_dll(_mujoco_lib(), "mjcb_time")
+        _TIMER.append((ctypes.addressof(cb), cb.value))
+    return _TIMER[0]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -1282,6 +1313,7 @@ class PlantKernel:
             args.cen, args.area, args.lo, args.hi, args.par = (mesh._addr_cen, mesh._addr_area, mesh._addr_lo,
                                                                mesh._addr_hi, mesh._addr_par)
             args.efm_in, args.efm_out = b.inputs.ctypes.data, b.outputs.ctypes.data
+            args.n_blocks, args.blocks = mesh.n_blocks, mesh._addr_blocks
             self._batch = b
         self._args = args
         self._ref = ctypes.byref(args)
@@ -1399,6 +1431,8 @@ class StepLoop:
         a.m, a.d = m._address, d._address
         a.step1 = ctypes.cast(mj.mj_step1, _P).value
         a.step2 = ctypes.cast(mj.mj_step2, _P).value
+        if os.environ.get("AFO_MUJOCO_TIMERS", "0") != "1":   # 1: keep MuJoCo's stage timers (data.timer)
+            a.timer_cb, a.timer_orig = _timer_callback()
         a.ctrl = d.ctrl.ctypes.data
         a.qpos_spring = m.qpos_spring.ctypes.data
         a.dt = plant.dt
