@@ -134,6 +134,7 @@ class PlantStage1Env(gym.Env):
         self.sim = _SimView(self)
         self.t0 = self.t = 0.0
         self.steps = 0
+        self._start = None                   # set_start_reference: another reference's state at reset
 
     # the interface training.bc / evaluate use -----------------------------------------------------
     def target(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -146,6 +147,28 @@ class PlantStage1Env(gym.Env):
     def reference_state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         q, qd, _ = self.target(t)
         return q, qd
+
+    def set_start_reference(self, reference=None) -> None:
+        """Start episodes (`reset`) in the state of `reference` (a `ReferenceGait`, e.g.
+        `training.reference_fit.FittedReference`, put on this floor as the env's own) instead of the env's
+        reference; rewards and every metric stay on the env's reference. None: back to the env's own."""
+        if reference is None:
+            self._start = None
+            return
+        feet = [self.model.geom(n).id for n in _FEET_R + _FEET_L]
+        profile = ground_height_profile(self.model, reference, feet)
+        sink = self.cfg.foot_sink_m
+        ci = self.coords.ref_index
+        tx = self._tx
+
+        def state(t: float) -> tuple[np.ndarray, np.ndarray]:
+            q = reference.q(t)[ci]
+            qd = reference.qd(t)[ci].copy()
+            q_own, qd_own = self.reference_state(t)
+            q[tx], qd[tx] = q_own[tx], qd_own[tx]            # forward position and speed as the env's own
+            q[self.coords.index("pelvis_ty")] += profile(t) - sink
+            return q, qd
+        self._start = state
 
     def q(self) -> np.ndarray:
         return self.data.qpos[self.coords.qadr].copy()
@@ -209,7 +232,7 @@ class PlantStage1Env(gym.Env):
         self.steps = 0
         p, d = self.plant, self.data
         p.reset()
-        q, qd = self.reference_state(self.t)
+        q, qd = (self._start or self.reference_state)(self.t)
         self.coords.set_state(d, q, qd)
         d.act[self.muscle_ids] = self.ref.excitations(self.t)
         d.qfrc_applied[:] = 0.0

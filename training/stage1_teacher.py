@@ -252,15 +252,18 @@ class UprightBalanceDriver(BalanceDriver):
         return np.clip(tau + comp, -g.max_torque, g.max_torque)
 
 
-def attach(env, gains: BalanceGains | None = None, options: UprightOptions | None = None) -> BalanceDriver:
+def attach(env, gains: BalanceGains | None = None, options: UprightOptions | None = None,
+           reference=None) -> BalanceDriver:
     """Put an UprightBalanceDriver (or the plain BalanceDriver with `options` None) into `env`'s plant loop
-    as its teacher (replacing one that is there), as `PlantStage1Env.balance_teacher` does."""
+    as its teacher (replacing one that is there), as `PlantStage1Env.balance_teacher` does. `reference`: the
+    ReferenceGait the teacher tracks (default the env's; e.g. `training.reference_fit.FittedReference`)."""
     gains = gains or BalanceGains()
+    ref = env.ref if reference is None else reference
     if options is None:
-        drv = BalanceDriver(env.model, env.ref, gains=gains, control_dt=env.cfg.control_dt,
+        drv = BalanceDriver(env.model, ref, gains=gains, control_dt=env.cfg.control_dt,
                             foot_sink_m=env.cfg.foot_sink_m, solver="c")
     else:
-        drv = UprightBalanceDriver(env.model, env.ref, gains=gains, control_dt=env.cfg.control_dt,
+        drv = UprightBalanceDriver(env.model, ref, gains=gains, control_dt=env.cfg.control_dt,
                                    foot_sink_m=env.cfg.foot_sink_m, solver="c", options=options)
     if options is not None:
         drv.plant = env.plant
@@ -364,9 +367,11 @@ def trace(env, start: int | None = None, limit_s: float = 3.0, every: int = 10, 
     return rows
 
 
-def evaluate_teacher(env, gains=None, options=None, starts=(None,), limit_s: float = 10.0) -> dict[str, Any]:
-    """`walk_metrics` of the teacher (gains, options) over `starts`, with the means."""
-    attach(env, gains, options)
+def evaluate_teacher(env, gains=None, options=None, starts=(None,), limit_s: float = 10.0,
+                     reference=None) -> dict[str, Any]:
+    """`walk_metrics` of the teacher (gains, options; tracking `reference`, default the env's) over
+    `starts`, with the means (metrics always against the env's own reference)."""
+    attach(env, gains, options, reference)
     rows = [walk_metrics(env, s, limit_s) for s in starts]
     env._held.teacher = None
     full = [r for r in rows if r["walked_s"] >= limit_s - 1e-9]
@@ -414,15 +419,32 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--popsize", type=int, default=10)
     ap.add_argument("--sigma", type=float, default=0.2)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--fitted", default=None, metavar="FIT_OPTIONS",
+                    help="the teacher tracks training.reference_fit's reference fitted to this model; the value: "
+                         "'default' or FitOptions field=value pairs separated by ';' (e.g. 'moments=mj')")
+    ap.add_argument("--start-fitted", action="store_true", help="with --fitted: episodes start in the fitted "
+                    "reference's state (metrics stay on the original reference)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     cfg = load_config(a.config)
     if a.tune:
         starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
-        tune(a.tune, cfg.env, teacher_gains(dict(cfg.bc.get("teacher_gains") or {})), a.generations, a.popsize,
-             a.sigma, 0, starts, a.limit, a.workers, log=lambda s: print(s, flush=True))
+        center = None
+        base_g = teacher_gains(dict(cfg.bc.get("teacher_gains") or {}))
+        if a.from_state:
+            best = json.load(open(a.from_state))["best"]
+            center = (best["gains"], best["options"])
+        tune(a.tune, cfg.env, base_g, a.generations, a.popsize, a.sigma, 0, starts, a.limit, a.workers,
+             log=lambda s: print(s, flush=True), fit=a.fitted, start_fitted=a.start_fitted, start=center)
         return 0
     env = PlantStage1Env(dataclasses.replace(cfg.env, residual_scale=0.0))
+    fitted = None
+    if a.fitted:
+        from training.reference_fit import fit_options_from, fit_reference
+
+        fitted = fit_reference(env.model, env.ref, fit_options_from(a.fitted)).reference
+        if a.start_fitted:
+            env.set_start_reference(fitted)
     base = dict(cfg.bc.get("teacher_gains") or {})
     if a.gains_json:
         base |= json.load(open(a.gains_json))
@@ -438,7 +460,7 @@ def _main(argv: list[str] | None = None) -> int:
     gains = teacher_gains(base | g)
     starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
     if a.trace:
-        attach(env, gains, None if a.plain else UprightOptions(**o))
+        attach(env, gains, None if a.plain else UprightOptions(**o), fitted)
         rows = trace(env, starts[0], a.limit)
         st = [r for r in rows if r["stance"] == 0 and r["load_r_bw"] > 0.3 and r["t"] > 0.5]
         if st:
@@ -446,7 +468,7 @@ def _main(argv: list[str] | None = None) -> int:
                               for k in ("knee_r_deg", "knee_r_target_deg", "knee_r_wanted_nm", "knee_r_muscles_nm",
                                         "knee_r_unmet_nm")}}))
         return 0
-    res = evaluate_teacher(env, gains, None if a.plain else UprightOptions(**o), starts, a.limit)
+    res = evaluate_teacher(env, gains, None if a.plain else UprightOptions(**o), starts, a.limit, fitted)
     for r in res["rows"]:
         print(json.dumps(r))
     print(json.dumps({k: v for k, v in res.items() if k != "rows"} | {"set": a.set}))
@@ -461,16 +483,29 @@ TUNED_OPTIONS = (("grf_comp", 0, 0.0, 0.2, -0.5, 1.0), ("grf_comp", 1, 0.7, 0.2,
                  ("leg_phase", None, 0.5, 0.25, 0.0, 1.0))
 
 
-def decode(x: np.ndarray, base: BalanceGains) -> tuple[dict[str, float], dict[str, Any]]:
+def encode_options(opts: dict) -> np.ndarray:
+    """UprightOptions fields -> the TUNED_OPTIONS part of a CMA-ES vector (the inverse of `decode`'s, within
+    the clipping): x = (value - start) / scale."""
+    out = []
+    for name, idx, start, scale, _lo, _hi in TUNED_OPTIONS:
+        v = opts.get(name, start if idx is None else (0.0, 0.7, 0.0)[idx])
+        v = v[idx] if idx is not None else v
+        out.append((float(v) - start) / scale)
+    return np.array(out)
+
+
+def decode(x: np.ndarray, base: BalanceGains, x_opt: np.ndarray | None = None) -> tuple[dict[str, float], dict[str, Any]]:
     """CMA-ES vector -> (BalanceGains overrides, UprightOptions fields): the first len(TUNED_GAINS) entries
-    as `training.bc._gains_from` (around `base`), then TUNED_OPTIONS (start + x * scale, clipped)."""
+    as `training.bc._gains_from` (around `base`), then TUNED_OPTIONS (start + (x_opt + x) * scale, clipped;
+    `x_opt`: `encode_options` of a centre, default 0 = the TUNED_OPTIONS starts)."""
     from training.bc import TUNED_GAINS, _gains_from
 
     n = len(TUNED_GAINS)
     g = _gains_from(x[:n], base)
     comp = [0.0, 0.0, 0.0]
     opts: dict[str, Any] = {}
-    for v, (name, idx, start, scale, lo, hi) in zip(x[n:], TUNED_OPTIONS, strict=True):
+    xo = x[n:] if x_opt is None else x[n:] + x_opt
+    for v, (name, idx, start, scale, lo, hi) in zip(xo, TUNED_OPTIONS, strict=True):
         val = float(np.clip(start + v * scale, lo, hi))
         if idx is None:
             opts[name] = val
@@ -480,11 +515,12 @@ def decode(x: np.ndarray, base: BalanceGains) -> tuple[dict[str, float], dict[st
     return g, opts
 
 
-def candidate_cost(env, gains: dict, opts: dict, starts, limit_s: float) -> tuple[float, list]:
+def candidate_cost(env, gains: dict, opts: dict, starts, limit_s: float, reference=None) -> tuple[float, list]:
     """`training.bc.teacher_cost`'s cost (5 per s not walked + clock-time joint RMSE + 10 per m/s below the
-    reference speed, mean over starts) for an UprightBalanceDriver with (gains, opts)."""
+    reference speed, mean over starts) for an UprightBalanceDriver with (gains, opts) tracking `reference`
+    (default the env's; the cost is always on the env's own reference)."""
     rows = []
-    attach(env, dataclasses.replace(BalanceGains(), **gains), UprightOptions(**opts))
+    attach(env, dataclasses.replace(BalanceGains(), **gains), UprightOptions(**opts), reference)
     for s in starts:
         r = walk_metrics(env, s, limit_s)
         rows.append({k: r.get(k) for k in ("start", "walked_s", "joint_rmse_deg", "speed_m_s", "cycle_rmse_deg",
@@ -500,26 +536,38 @@ def candidate_cost(env, gains: dict, opts: dict, starts, limit_s: float) -> tupl
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(env_cfg) -> None:
+def _worker_init(env_cfg, fit=None, start_fitted: bool = False) -> None:
     import torch
 
     from training.envs_plant import PlantStage1Env
 
     torch.set_num_threads(1)
-    _WORKER["env"] = PlantStage1Env(dataclasses.replace(env_cfg, residual_scale=0.0))
+    env = PlantStage1Env(dataclasses.replace(env_cfg, residual_scale=0.0))
+    _WORKER["env"] = env
+    _WORKER["reference"] = None
+    if fit is not None:
+        from training.reference_fit import fit_options_from, fit_reference
+
+        _WORKER["reference"] = fit_reference(env.model, env.ref, fit_options_from(fit)).reference
+        if start_fitted:
+            env.set_start_reference(_WORKER["reference"])
 
 
 def _worker_eval(args) -> tuple[float, list]:
     gains, opts, starts, limit_s = args
-    return candidate_cost(_WORKER["env"], gains, opts, starts, limit_s)
+    return candidate_cost(_WORKER["env"], gains, opts, starts, limit_s, _WORKER["reference"])
 
 
 def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize: int = 10, sigma0: float = 0.2,
-         seed: int = 0, starts=(None,), limit_s: float = 10.0, workers: int = 1, log=print) -> dict[str, Any]:
+         seed: int = 0, starts=(None,), limit_s: float = 10.0, workers: int = 1, log=print, fit=None,
+         start_fitted: bool = False, start: tuple[dict, dict] | None = None) -> dict[str, Any]:
     """Separable CMA-ES (as `training.bc.tune_balance_teacher`) over TUNED_GAINS + TUNED_OPTIONS of the
     UprightBalanceDriver teacher, minimising `candidate_cost`; state in `state_path` (JSON) after every
     generation, resumed from it; candidates drawn from seed + generation (a resumed run draws what an
-    uninterrupted one would). `workers` > 1: candidates evaluated in that many processes."""
+    uninterrupted one would). `workers` > 1: candidates evaluated in that many processes. `fit` (None, or
+    `training.reference_fit.fit_options_from`'s spec, e.g. "default"): the teacher tracks the reference
+    fitted to the model (kept in the state; `start_fitted`: episodes start in its state). `start`: (gains,
+    options) the search is centred on (default: `base` and TUNED_OPTIONS' start values); kept in the state."""
     import multiprocessing as mp
     import time
     from pathlib import Path
@@ -534,10 +582,24 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
     else:
         st = {**initial_state(n, sigma0), "best": None, "history": [], "evals": 0, "wall_s": 0.0,
               "starts": list(starts), "limit_s": limit_s, "base": dataclasses.asdict(base)}
+        if fit is not None:
+            st["fit"], st["start_fitted"] = fit, bool(start_fitted)
+        if start is not None:
+            st["start_center"] = {"gains": dict(start[0]), "options": dict(start[1])}
+    fit, start_fitted = st.get("fit"), bool(st.get("start_fitted", False))
+    if st.get("start_center") is not None:
+        base = dataclasses.replace(base, **st["start_center"]["gains"])
+        x_opt = encode_options(st["start_center"]["options"])
+    else:
+        x_opt = None
     ctx = mp.get_context("fork")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(env_cfg,)) if workers > 1 else None
+    pool = (ctx.Pool(workers, initializer=_worker_init, initargs=(env_cfg, fit, start_fitted)) if workers > 1
+            else None)
     if pool is None:
-        _worker_init(env_cfg)
+        _worker_init(env_cfg, fit, start_fitted)
+
+    def dec(xv):
+        return decode(xv, base, x_opt)
 
     def evaluate(cands):
         jobs = [(g, o, tuple(starts), limit_s) for g, o in cands]
@@ -545,7 +607,7 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
     try:
         if st["best"] is None:
             t0 = time.perf_counter()
-            g0, o0 = decode(np.zeros(n), base)
+            g0, o0 = dec(np.zeros(n))
             (cost, rows), = evaluate([(g0, o0)])
             st["best"] = {"cost": cost, "gains": g0, "options": o0, "rows": rows, "gen": 0}
             st["start_point"] = {"cost": cost, "rows": rows}
@@ -556,7 +618,7 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
         while st["gen"] < generations:
             t0 = time.perf_counter()
             z, y, x = es.ask(seed, st["gen"])
-            cands = [decode(x[k], base) for k in range(lam)]
+            cands = [dec(x[k]) for k in range(lam)]
             res = evaluate(cands)
             costs = [c for c, _ in res]
             for k, (c, rows) in enumerate(res):
@@ -571,7 +633,7 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
             st["history"].append({"gen": st["gen"], "best_cost": float(min(costs)),
                                   "median_cost": float(np.median(costs)), "sigma": sigma,
                                   "best_rows": res[int(np.argmin(costs))][1]})
-            mg, mo = decode(es.m, base)
+            mg, mo = dec(es.m)
             st.update(**es.state(), mean_gains=mg, mean_options=mo)
             save_state(p, st)
             log(f"tune: gen {st['gen']}: best {min(costs):.2f} median {np.median(costs):.2f} sigma {sigma:.3f} "
