@@ -1,5 +1,7 @@
-"""The compiled receive path (`device.rx_kernel`) decides and computes exactly what the pure-Python
-reference path of the loop does: two controllers, one on each path, get the same random frame streams
+"""The compiled receive path (`device.rx_kernel`) and the fused step kernel (`device.step_kernel`: the
+receive kernel + observation + delay compensation + plausibility and range checks + the drain's log
+events in one CPython-extension call) decide and compute exactly what the pure-Python reference path
+of the loop does: two controllers, one on the Python path and one on a compiled path, get the same random frame streams
 (valid, corrupted CRC, repeated / jumped counters, missing, late and duplicated frames, foreign and
 29-bit ids, error frames, short payloads, random payload bits, MCU status, another node's e-stop,
 fault resets) and must send, log and decide the same, with the same SI values bit for bit
@@ -11,8 +13,10 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import subprocess
 import sys
+import tempfile
 import uuid
 from pathlib import Path
 
@@ -22,10 +26,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_device_support import make_policy_onnx
 
-from device import rx_kernel
-from device.calibration import Calibration, FsrCalibration
+from device import rx_kernel, step_kernel
+from device.calibration import Calibration, ChannelCalibration, FsrCalibration
 from device.config import config_from_dict
-from device.loop import Controller, load_policy_for
+from device.localbus import LocalCanBus
+from device.loop import Controller, SetupError, load_policy_for
 from device.protocol import FrameError, load_contract
 from device.protocol.crc import frame_crc
 
@@ -35,6 +40,10 @@ PERIOD = 2_000_000
 
 needs_kernel = pytest.mark.skipif(not rx_kernel.available(),
                                   reason=f"receive kernel unavailable: {rx_kernel.unavailable_reason()}")
+needs_step = pytest.mark.skipif(not step_kernel.available(),
+                                reason=f"fused step kernel unavailable: {step_kernel.unavailable_reason()}")
+#: the compiled paths compared with the Python path: the receive kernel alone, and the fused step kernel
+PATHS = [pytest.param("rx", id="rx_kernel"), pytest.param("step", id="step_kernel", marks=needs_step)]
 
 
 @pytest.fixture(scope="module")
@@ -70,21 +79,32 @@ class CaptureLogger:
 class Pair:
     """The same controller twice, Python path and kernel path, each on its own virtual channel."""
 
-    def __init__(self, codec, policy_path: Path, tmp: Path, overrides: dict, calibration=None) -> None:
+    def __init__(self, codec, policy_path: Path, tmp: Path, overrides: dict, calibration=None, path: str = "step",
+                 logging: bool = True, transport: str = "virtual") -> None:
         self.ctls: list[Controller] = []
         self.tx: list[can.BusABC] = []
         self.buses: list[can.BusABC] = []
         self.logs: list[CaptureLogger] = []
+        self.dirs: list[str] = []
         for kernel in (False, True):
             channel = f"rxk-{uuid.uuid4().hex}"
             cfg = config_from_dict({"bus": {"interface": "virtual", "channel": channel},
                                     "policy": {"path": str(policy_path)}, **overrides}, tmp)
-            bus = can.Bus(interface="virtual", channel=channel)
-            tx = can.Bus(interface="virtual", channel=channel)
+            if transport == "local":  # the afo-local bus: frames arrive as device.localbus.RxFrame tuples
+                base = tempfile.mkdtemp(prefix="lb")  # short: unix socket paths are limited to 107 bytes
+                self.dirs.append(base)
+                bus = LocalCanBus(channel[:12], dir=base)
+                tx = LocalCanBus(channel[:12], receive=False, dir=base)
+            else:
+                bus = can.Bus(interface="virtual", channel=channel)
+                tx = can.Bus(interface="virtual", channel=channel)
             lg = CaptureLogger()
             cal = calibration if calibration is not None else Calibration(body_weight_n=cfg.sensors.body_weight_n)
-            ctl = Controller(cfg, bus, load_policy_for(cfg), codec, calibration=cal, logger=lg, rx_kernel=kernel)
+            fused = kernel and path == "step"
+            ctl = Controller(cfg, bus, load_policy_for(cfg), codec, calibration=cal, logger=lg if logging else None,
+                             rx_kernel=kernel, step_kernel=fused if kernel else False)
             assert ctl.rx_backend == ("c" if kernel else "python")
+            assert ctl.step_backend == ("c" if fused else "python")
             self.ctls.append(ctl)
             self.tx.append(tx)
             self.buses += [bus, tx]
@@ -111,6 +131,8 @@ class Pair:
     def close(self) -> None:
         for bus in self.buses:
             bus.shutdown()
+        for d in self.dirs:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 class Stream:
@@ -209,15 +231,20 @@ FAULTY = {"counter": 0.03, "crc": 0.03, "sid_jump": 0.05, "drop": 0.05, "random_
 
 
 @needs_kernel
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("probs, overrides", [
     (CLEAN, {}),
     (FAULTY, {}),
     (FAULTY, {"sensors": {"required_frames": ["ENCODER", "FSR_RIGHT", "FSR_LEFT"], "left_grf": "fsr"}}),
     (FAULTY, {"sensors": {"mcu_rate_hz": 500, "left_grf": "zero"}, "delay": {"mode": "none"}}),
-], ids=["clean", "faulty", "fsr-left-required", "fixed-rate"])
-def test_the_kernel_path_equals_the_python_path(codec, policy_path, tmp_path, probs, overrides):
+    (FAULTY, {"delay": {"scale_shift": {"angle_scale": 1.3, "angle_shift_rad": 0.02, "grf_scale": 1.2,
+                                        "grf_shift_bw": -0.05}},
+              "safety": {"sensor_limits": {"orthosis_angle": [-0.45, 0.45], "cable_force": [-100.0, 400.0],
+                                           "grf_r_vertical": [-0.1, 2.5], "cuff_fx": [-40.0, 40.0]}}}),
+], ids=["clean", "faulty", "fsr-left-required", "fixed-rate", "scale-shift-tight-limits"])
+def test_the_kernel_path_equals_the_python_path(codec, policy_path, tmp_path, probs, overrides, path):
     rng = random.Random(len(repr(overrides)) * 7 + (probs is FAULTY))
-    pair = Pair(codec, policy_path, tmp_path, overrides)
+    pair = Pair(codec, policy_path, tmp_path, overrides, path=path)
     try:
         _run(pair, Stream(codec, rng, probs), 1500, rng, reset_p=0.01 if probs is FAULTY else 0.0)
         a, b = pair.ctls
@@ -239,12 +266,15 @@ def test_the_kernel_path_equals_the_python_path(codec, policy_path, tmp_path, pr
 
 
 @needs_kernel
-def test_the_kernel_path_equals_the_python_path_with_a_calibrated_sensor_model(codec, policy_path, tmp_path):
-    cal = Calibration(body_weight_n=650.0, fsr=FsrCalibration(zero_heel_code=41, zero_fore_code=7))
+@pytest.mark.parametrize("path", PATHS)
+def test_the_kernel_path_equals_the_python_path_with_a_calibrated_sensor_model(codec, policy_path, tmp_path, path):
+    cal = Calibration(body_weight_n=650.0, fsr=FsrCalibration(zero_heel_code=41, zero_fore_code=7),
+                      channels={"orthosis_angle": ChannelCalibration(scale=1.1, offset=-0.01),
+                                "grf_r_vertical": ChannelCalibration(scale=0.9, offset=0.02)})
     overrides = {"sensors": {"loadcell_zero_code": 120, "encoder_zero_rad": 0.05, "encoder_sign": -1,
                              "fsr_f_half_n": 450.0}}
     rng = random.Random(11)
-    pair = Pair(codec, policy_path, tmp_path, overrides, calibration=cal)
+    pair = Pair(codec, policy_path, tmp_path, overrides, calibration=cal, path=path)
     try:
         _run(pair, Stream(codec, rng, FAULTY), 800, rng, reset_p=0.01)
         assert pair.ctls[0].samples > 300
@@ -256,12 +286,89 @@ def test_the_kernel_path_equals_the_python_path_with_a_calibrated_sensor_model(c
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2**32 - 1),
        p=st.fixed_dictionaries({k: st.sampled_from((0.0, 0.02, 0.1, 0.3)) for k in CLEAN}),
-       reset_p=st.sampled_from((0.0, 0.02, 0.2)))
-def test_hypothesis_streams_give_the_same_decisions_on_both_paths(codec, policy_path, tmp_path, seed, p, reset_p):
+       reset_p=st.sampled_from((0.0, 0.02, 0.2)),
+       path=st.sampled_from(("rx", "step") if step_kernel.available() else ("rx",)),
+       logging=st.booleans())
+def test_hypothesis_streams_give_the_same_decisions_on_both_paths(codec, policy_path, tmp_path, seed, p, reset_p,
+                                                                  path, logging):
     rng = random.Random(seed)
-    pair = Pair(codec, policy_path, tmp_path, {})
+    pair = Pair(codec, policy_path, tmp_path, {}, path=path, logging=logging)
     try:
         _run(pair, Stream(codec, rng, p), 120, rng, reset_p)
+    finally:
+        pair.close()
+
+
+@needs_kernel
+@pytest.mark.parametrize("path", PATHS)
+def test_the_kernel_paths_equal_the_python_path_on_the_afo_local_bus(codec, policy_path, tmp_path, path):
+    """Frames drained from the `afo-local` bus are `RxFrame` tuples, not `can.Message`s: same decisions."""
+    rng = random.Random(23)
+    pair = Pair(codec, policy_path, tmp_path, {}, path=path, transport="local")
+    try:
+        _run(pair, Stream(codec, rng, FAULTY), 600, rng, reset_p=0.01)
+        a = pair.ctls[0]
+        assert a.samples > 300 and a.e2e_errors > 5 and a.foreign_frames > 0
+    finally:
+        pair.close()
+
+
+@needs_step
+def test_predictive_delay_keeps_the_receive_kernel_path_and_requiring_the_fused_kernel_fails_clearly(
+        codec, policy_path, tmp_path):
+    cfg = config_from_dict({"bus": {"interface": "virtual", "channel": f"p-{uuid.uuid4().hex}"},
+                            "policy": {"path": str(policy_path)}, "delay": {"mode": "predictive"}}, tmp_path)
+    bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
+    try:
+        ctl = Controller(cfg, bus, load_policy_for(cfg), codec)
+        assert (ctl.rx_backend, ctl.step_backend) == ("c", "python")
+        assert "delay.mode 'predictive'" in ctl.step_kernel_note
+        with pytest.raises(SetupError, match="fused step kernel was required but cannot be used: delay.mode"):
+            Controller(cfg, bus, load_policy_for(cfg), codec, step_kernel=True)
+        with pytest.raises(SetupError, match="needs the compiled receive path"):
+            Controller(cfg, bus, load_policy_for(cfg), codec, rx_kernel=False, step_kernel=True)
+    finally:
+        bus.shutdown()
+
+
+#: wrong kernels (each one small change in the C source) the comparison must catch
+MUTATIONS = {
+    "velocity sub-step": ("(int64_t)(k->wc * dt / 0.25) + 1", "(int64_t)(k->wc * dt / 0.26) + 1"),
+    "scale-shift offset": ("p[2] = k->ss_as * obs[2] + k->ss_ab;", "p[2] = k->ss_as * obs[2];"),
+    "stride median": ("k->median = a[n / 2];", "k->median = a[0];"),
+    "mirror lag": ("return k->mv[k->mhead];", "return k->mv[(k->mhead + 1) % MIRROR_CAP];"),
+    "SI range check": ("if (!(k->si_lim_lo[q] <= x && x <= k->si_lim_hi[q])) return 0;", "(void)x;"),
+    "stuck-encoder window": ("held >= k->st_window &&", "held > 2 * k->st_window &&"),
+}
+
+
+@needs_step
+@pytest.mark.parametrize("mutation", list(MUTATIONS))
+def test_a_wrong_fused_kernel_fails_the_comparison(codec, policy_path, tmp_path, monkeypatch, mutation):
+    """Mutation check of the harness: the same comparison as above with a kernel built from a source with
+    one small mistake must fail (a harness that passes a wrong kernel proves nothing)."""
+    old, new = MUTATIONS[mutation]
+    assert step_kernel._EXT.count(old) == 1, old
+    monkeypatch.setattr(step_kernel, "_EXT", step_kernel._EXT.replace(old, new))
+    monkeypatch.setattr(step_kernel, "_MOD", None)
+    monkeypatch.setattr(step_kernel, "_ERROR", None)
+    monkeypatch.setenv("AFO_DEVICE_KERNEL_CACHE", str(tmp_path / "cache"))
+    assert step_kernel.available(), step_kernel.unavailable_reason()
+    overrides = {"safety": {"sensor_limits": {"cable_force": [-100.0, 300.0]}}}
+    if mutation == "scale-shift offset":
+        overrides = {"delay": {"scale_shift": {"angle_scale": 1.2, "angle_shift_rad": 0.02}}}
+    elif mutation == "stuck-encoder window":  # an encoder that repeats its reading while the load changes
+        overrides = {}
+    rng = random.Random(3)
+    pair = Pair(codec, policy_path, tmp_path, overrides)
+    stream = Stream(codec, rng, CLEAN)
+    if mutation == "stuck-encoder window":
+        enc = codec.encode("ENCODER", {"EncCount": 0.1}, 0, 0)
+        plausible = stream._plausible
+        stream._plausible = lambda name: enc if name == "ENCODER" else plausible(name)
+    try:
+        with pytest.raises(AssertionError):
+            _run(pair, stream, 1500, rng, reset_p=0.05)
     finally:
         pair.close()
 
@@ -310,9 +417,10 @@ def test_without_the_kernel_the_loop_runs_on_the_python_path_and_requiring_it_fa
     code = f"""
 import can, uuid
 from device.config import config_from_dict
+from device.localbus import LocalCanBus
 from device.loop import build_controller, SetupError
 from device.scripted_mcu import ScriptedMcu
-from device import rx_kernel
+from device import rx_kernel, step_kernel
 ch = f"x-{{uuid.uuid4().hex}}"
 cfg = config_from_dict({{"bus": {{"interface": "virtual", "channel": ch}}}}, {str(ROOT / "device")!r})
 bus, mb = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
