@@ -45,6 +45,69 @@ def _load() -> list[float]:
         return []
 
 
+def _low_priority(nice: int) -> str:
+    """This process (a testbed node, started in its own session by `_spawn`) at low CPU priority: its
+    session's autogroup nice and its own nice set to `nice` (as `/tmp/tasks/lowprio` does): on Linux with
+    autogroup scheduling a session's processes share one CPU share, so the process nice alone would not
+    lower it against the controller's session. 0: unchanged."""
+    if nice <= 0:
+        return "nice 0"
+    notes = []
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+        notes.append(f"autogroup nice {nice}")
+    except OSError as exc:
+        notes.append(f"autogroup not set ({exc.strerror})")
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        notes.append(f"nice {nice}")
+    except OSError as exc:
+        notes.append(f"nice not set ({exc.strerror})")
+    return ", ".join(notes)
+
+
+def _autogroup(pid: int | str = "self") -> str:
+    try:
+        return Path(f"/proc/{pid}/autogroup").read_text().strip()
+    except OSError:
+        return "?"
+
+
+def _steal_s() -> float | None:
+    """The machine's steal time so far (s, all CPUs; /proc/stat): time its virtual CPUs wanted to run
+    but the hypervisor ran something else."""
+    try:
+        with open("/proc/stat") as f:
+            return int(f.readline().split()[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _cpu_seconds(pid) -> float | None:
+    """User + system CPU time of process `pid` so far (s), from /proc/PID/stat."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _main_thread_fifo(prio: int):
+    """The calling thread under SCHED_FIFO `prio` (> 0), its old scheduling kept for `restore()`; None
+    when `prio` is 0 or FIFO is not permitted."""
+    if prio <= 0:
+        return None
+    from device.timing import SchedulingState
+
+    state = SchedulingState()
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError):
+        return None
+    return state
+
+
 def _set_fifo(prio: int) -> str:
     """This thread (and the threads it starts later) under SCHED_FIFO `prio`; a note of the outcome."""
     if prio <= 0:
@@ -87,6 +150,150 @@ def _no_gc_pauses() -> None:
     gc.disable()
 
 
+class StallProbe:
+    """`--probe`: per control period (the loop's `after_step` hook, in the loop thread), what the loop
+    thread and the machine did since the previous period, kept only for periods that stalled.
+
+    Per period: CLOCK_MONOTONIC, the thread's CPU time, minor / major page faults and voluntary /
+    involuntary context switches (`getrusage(RUSAGE_THREAD)`), its `/proc/thread-self/schedstat` (time
+    on the CPU, time runnable but waiting for it), the other threads' CPU time in this process (their
+    schedstat, by name) and the machine's steal / iowait time (`/proc/stat`). A period whose wall time
+    since the previous one exceeds `stall_ms` or that overran is recorded with all deltas, so a stall can
+    be read as: CPU spent in the loop thread (own work: GC, page faults), runnable but waiting (preempted
+    by a higher priority task), blocked (voluntary switches without CPU: the GIL, a system call), or
+    none of these (the vCPU was not running: steal)."""
+
+    def __init__(self, ctl, stall_ms: float = 3.0, keep: int = 400) -> None:
+        import resource
+
+        self.ctl = ctl   # the controller (its overrun flag and timing), or None (another paced thread: the MCU)
+        self.t0_ns = time.monotonic_ns()
+        self.stall_ns = int(stall_ms * 1e6)
+        self.keep = keep
+        self._ru = resource.getrusage
+        self._who = resource.RUSAGE_THREAD
+        self.events: list = []
+        self.periods = 0
+        self.stalls = 0
+        self._prev = None
+        self._fds: dict = {}
+        self._stat_fd = os.open("/proc/stat", os.O_RDONLY)
+        self._self_fd = -1
+        self.threads: list = []
+        lg = getattr(ctl, "logger", None)   # McapLogger: records handed over vs read by its writer process
+        self._shm = getattr(lg, "_shm", None)
+        self._lg = lg
+        self.writer_backlog_max = 0
+        from device.logging.writer_process import SHM_RECEIVED
+
+        self._slot = SHM_RECEIVED
+
+    def _open_threads(self) -> None:
+        me = threading.get_native_id()
+        names = {t.native_id: t.name for t in threading.enumerate()}
+        self._self_fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+            try:
+                comm = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+                pol = os.sched_getscheduler(tid)
+                prio = os.sched_getparam(tid).sched_priority
+            except OSError:
+                continue
+            self.threads.append({"tid": tid, "comm": comm, "name": names.get(tid, "(native)"), "policy": {0: "SCHED_OTHER", 1: "SCHED_FIFO"}.get(pol, pol),
+                                 "priority": prio, "loop": tid == me})
+            if tid != me:
+                self._fds[f"{comm}:{tid}"] = os.open(f"/proc/self/task/{tid}/schedstat", os.O_RDONLY)
+
+    def _sample(self):
+        r = self._ru(self._who)
+        own = os.pread(self._self_fd, 96, 0)
+        others = {k: os.pread(fd, 96, 0) for k, fd in self._fds.items()}
+        stat = os.pread(self._stat_fd, 4096, 0)
+        return (time.monotonic_ns(), r.ru_utime + r.ru_stime, r.ru_minflt, r.ru_majflt, r.ru_nvcsw, r.ru_nivcsw,
+                own, others, stat)
+
+    @staticmethod
+    def _steal_iowait(stat: bytes) -> tuple:
+        # "cpu  user nice system idle iowait irq softirq steal ..." in USER_HZ (10 ms) ticks
+        f = stat.split(b"\n", 1)[0].split()
+        return int(f[5]), int(f[8])
+
+    def after_step(self, _deadline_ns: int) -> None:
+        if self._self_fd < 0:
+            self._open_threads()
+        cur = self._sample()
+        if self._shm is not None:
+            backlog = self._lg._n_records - self._shm[self._slot]
+            if backlog > self.writer_backlog_max:
+                self.writer_backlog_max = backlog
+        prev, self._prev = self._prev, cur
+        self.periods += 1
+        if prev is None:
+            return
+        wall = cur[0] - prev[0]
+        overrun = bool(getattr(self.ctl, "_pending_overrun", False))
+        if wall < self.stall_ns and not overrun:
+            return
+        self.stalls += 1
+        if len(self.events) >= self.keep:
+            return
+        own0, own1 = (tuple(int(x) for x in s.split()[:2]) for s in (prev[6], cur[6]))
+        st0, st1 = self._steal_iowait(prev[8]), self._steal_iowait(cur[8])
+        others = {}
+        for k, b in cur[7].items():
+            a = prev[7].get(k)
+            if a is not None:
+                d = int(b.split()[0]) - int(a.split()[0])
+                if d:
+                    others[k] = round(d * 1e-6, 3)
+        ctl = self.ctl
+        ev: dict = {"t_s": round((cur[0] - self.t0_ns) * 1e-9, 4)}
+        if ctl is not None:
+            st = ctl.stats
+            t0 = ctl._pacer.start_ns if ctl._pacer is not None else cur[0]
+            ev = {"t_s": round((cur[0] - t0) * 1e-9, 4), "overrun": overrun,
+                  "compute_us": round(st.compute_us[-1], 1) if len(st.compute_us) else None,
+                  "period_error_us": round(st.period_error_us[-1], 1) if len(st.period_error_us) else None}
+        self.events.append({
+            **ev, "mono_s": round(cur[0] * 1e-9, 4), "wall_ms": round(wall * 1e-6, 3),
+            "cpu_ms": round((cur[1] - prev[1]) * 1e3, 3),
+            "on_cpu_ms": round((own1[0] - own0[0]) * 1e-6, 3), "runnable_wait_ms": round((own1[1] - own0[1]) * 1e-6, 3),
+            "minflt": cur[2] - prev[2], "majflt": cur[3] - prev[3], "nvcsw": cur[4] - prev[4], "nivcsw": cur[5] - prev[5],
+            "other_threads_cpu_ms": others, "steal_ticks": st1[1] - st0[1], "iowait_ticks": st1[0] - st0[0],
+        })
+
+    @staticmethod
+    def cause(ev: dict, period_ms: float) -> str:
+        """What a recorded stall was, from its deltas: `preempted` (runnable, waiting for a CPU: a higher
+        priority or, under normal scheduling, another task ran), `blocked` (more than the one voluntary
+        switch of the period's sleep with little CPU: waiting for the GIL or in a system call),
+        `page faults`, `own CPU` (the thread ran longer than a period: its own work), else `off CPU
+        unaccounted` (neither running nor runnable nor blocked: the virtual CPU was not running, i.e.
+        hypervisor steal, or interrupts)."""
+        excess = ev["wall_ms"] - period_ms
+        if excess <= 0:
+            return "none (a late wake-up made up within the period)"
+        if ev["runnable_wait_ms"] >= 0.5 * excess:
+            return "preempted"
+        if ev["nvcsw"] > 1 and ev["on_cpu_ms"] < 0.5 * ev["wall_ms"]:
+            return "blocked"
+        if ev["majflt"] or ev["minflt"] > 50:
+            return "page faults"
+        if ev["on_cpu_ms"] >= period_ms:
+            return "own CPU"
+        return "off CPU unaccounted (steal / interrupts)"
+
+    def result(self, period_ms: float = 2.0) -> dict:
+        causes: dict = {}
+        for ev in self.events:
+            c = ev["cause"] = self.cause(ev, period_ms)
+            causes[c] = causes.get(c, 0) + 1
+        return {"periods": self.periods, "stalls": self.stalls, "stall_ms": self.stall_ns * 1e-6,
+                "causes_of_recorded_stalls": causes,
+                "writer_backlog_max_records": self.writer_backlog_max,
+                "threads": self.threads, "events": self.events}
+
+
 def role_main(a: argparse.Namespace) -> int:
     """A child node: `mcu` (HIL MCU emulator in real time, playback plant) or `flood`
     (`ForeignTraffic`). Prints READY once on the bus, starts on a line on stdin, runs `--duration` s,
@@ -96,6 +303,7 @@ def role_main(a: argparse.Namespace) -> int:
     from hil_sim.faults import FaultInjector, ForeignTraffic
 
     note = _set_fifo(a.fifo)
+    nice_note = _low_priority(a.testbed_nice)
     codec = load_contract()
     if a.role == "mcu":
         from hil_sim.demo import load_hil_config, make_plant
@@ -109,7 +317,14 @@ def role_main(a: argparse.Namespace) -> int:
         plant, _ = make_plant("playback", hil, 87.5, hil.seed)
         mcu = McuEmulator(batching, plant, SensorSuite(hil.sensors, hil.seed), hil.mcu, FaultInjector([]),
                           contract=codec)
-        rt = RealtimeMcu(plant, mcu, hil.mcu.rate_hz, on_tick=batching.flush)
+        probe = StallProbe(None) if a.probe else None
+
+        def on_tick(*_args) -> None:
+            batching.flush()
+            if probe is not None:
+                probe.after_step(0)
+
+        rt = RealtimeMcu(plant, mcu, hil.mcu.rate_hz, on_tick=on_tick)
         _no_gc_pauses()
         print("READY", flush=True)
         sys.stdin.readline()
@@ -124,7 +339,10 @@ def role_main(a: argparse.Namespace) -> int:
                "achieved_hz": rt.stats.achieved_rate_hz, "missed": rt.stats.missed, "ticks": rt.stats.ticks,
                "tx_dropped": bus.tx_dropped, "error": None if rt.error is None else repr(rt.error),
                "stopped_monotonic_ns": stopped,
-               "sched": note, "pid": os.getpid()}
+               "sched": note, "priority": nice_note, "autogroup": _autogroup(), "pid": os.getpid(),
+               "cpu_s": _cpu_seconds(os.getpid()),
+               "max_lateness_ms": round(max(rt.stats.lateness_us, default=0.0) * 1e-3, 3),
+               **({"probe": probe.result(1e3 / hil.mcu.rate_hz)} if probe is not None else {})}
     else:
         bus = LocalCanBus(a.channel, receive=False)
         flood = ForeignTraffic(bus, a.flood_hz, [f.frame_id for f in codec.frames])
@@ -135,16 +353,21 @@ def role_main(a: argparse.Namespace) -> int:
         time.sleep(a.duration)
         flood.stop()
         res = {"role": "flood", "sent": flood.sent, "errors": flood.errors, "wall_s": flood.wall_s,
-               "tx_dropped": bus.tx_dropped, "sched": note, "pid": os.getpid()}
+               "tx_dropped": bus.tx_dropped, "sched": note, "priority": nice_note, "autogroup": _autogroup(),
+               "pid": os.getpid(), "cpu_s": _cpu_seconds(os.getpid())}
     bus.shutdown()
     print(json.dumps(res), flush=True)
     return 0
 
 
-def _spawn(role: str, channel: str, duration_s: float, fifo: int, flood_hz: float = 0.0) -> subprocess.Popen:
+def _spawn(role: str, channel: str, duration_s: float, fifo: int, flood_hz: float = 0.0,
+           nice: int = 0, probe: bool = False) -> subprocess.Popen:
+    """A testbed node (`role_main`) in its own session (so its own autogroup: see `_low_priority`)."""
     cmd = [sys.executable, "-m", "bench.bus_load", "--role", role, "--channel", channel,
-           "--duration", str(duration_s), "--child-fifo", str(fifo), "--flood-hz", str(flood_hz)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+           "--duration", str(duration_s), "--child-fifo", str(fifo), "--flood-hz", str(flood_hz),
+           "--testbed-nice", str(nice)] + (["--probe"] if probe else [])
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            start_new_session=True)
     line = proc.stdout.readline()
     if line.strip() != "READY":
         proc.kill()
@@ -218,7 +441,8 @@ def _controller_result(ctl, cfg, summary, wall: float, logged: int, flood_sent: 
 
 
 def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
-                    switch_interval_us: float | None = None, rt_writer: bool = False) -> dict:
+                    switch_interval_us: float | None = None, rt_writer: bool = False, probe: bool = False,
+                    testbed_nice: int = 19) -> dict:
     """One phase with the MCU emulator and the flooder in their own processes on the `afo-local` bus."""
     from device.logging import open_run_logger
     from device.loop import build_controller
@@ -231,16 +455,24 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     log_path = out / f"{name}.mcap"
     logger = open_run_logger(log_path, rt_writer=rt_writer)
     ctl = build_controller(cfg, logger=logger)   # listens on the local bus before the others join
+    stall_probe = StallProbe(ctl) if probe else None
     box: dict = {}
     load_before = _load()
-    # the emulated MCU and the other nodes are separate hardware: under FIFO keep them off the load too
-    mcu_proc = _spawn("mcu", channel, duration_s, fifo - 1 if fifo > 0 else 0)
-    flood_proc = _spawn("flood", channel, duration_s, fifo - 2 if fifo > 2 else (1 if fifo > 0 else 0), flood_hz) \
-        if flood_hz > 0 else None
+    steal_before = _steal_s()
+    # the emulated MCU and the other nodes are separate hardware: keep them off the controller's CPU
+    # (under FIFO one and two priorities below the loop; either way their own session at low nice)
+    mcu_proc = _spawn("mcu", channel, duration_s, fifo - 1 if fifo > 0 else 0, nice=testbed_nice, probe=probe)
+    flood_proc = _spawn("flood", channel, duration_s, fifo - 2 if fifo > 2 else (1 if fifo > 0 else 0), flood_hz,
+                        nice=testbed_nice) if flood_hz > 0 else None
 
     def controller() -> None:
-        box["summary"] = ctl.run()
+        box["summary"] = ctl.run(after_step=stall_probe.after_step if stall_probe is not None else None)
 
+    # Under FIFO this (main) thread runs at the loop's priority while the loop runs: it shares the loop's
+    # GIL, and a normal-priority thread that holds the GIL and is preempted (here by the MCU process,
+    # FIFO 9, that its "go" wakes) stalls the FIFO loop for as long (priority inversion; measured with
+    # --probe: a 2.9 ms late period 0.2 s into every FIFO run, 16 GIL waits, 0.13 ms of this thread's CPU).
+    main_sched = _main_thread_fifo(fifo)
     th = threading.Thread(target=controller, name="device-loop", daemon=True)
     t0 = time.perf_counter()
     th.start()
@@ -253,9 +485,13 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     flood = _child_result(flood_proc, 60) if flood_proc is not None else None
     mcu_stopped_ns = mcu["stopped_monotonic_ns"]  # faults after this are the end of the phase (no MCU), not load
     _drain_and_stop(ctl, th, drain_s)
+    if main_sched is not None:
+        main_sched.restore()   # the rest (closing the log, reading it back) is not real time
     stuck = th.is_alive()
     wall = time.perf_counter() - t0
     load_after = _load()
+    writer_cpu_s = _cpu_seconds(logger.writer_pid)
+    steal_after = _steal_s()
     # frames that reached the controller's socket after its loop stopped (not lost: never read)
     queued_at_stop = 0 if stuck else len(ctl.bus.drain(10**9))
     summary = ctl.finish(close_logger=False)
@@ -270,11 +506,15 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     return {
         "phase": name, "mode": "processes (afo-local bus)", "duration_s": duration_s, "wall_s": wall,
         "controller_thread_stuck": stuck, "queued_at_stop": queued_at_stop, "log_read_error": log_error,
+        "testbed_priority": {"mcu": mcu.get("priority"), "flood": (flood or {}).get("priority"),
+                             "controller_autogroup": _autogroup(), "mcu_autogroup": mcu.get("autogroup")},
         "log_writer": {"dropped": getattr(log_stats, "dropped", None),
+                       "cpu_s_during_phase": writer_cpu_s,
                        "writer_failed": getattr(log_stats, "writer_failed", None),
                        "pipe_full": getattr(log_stats, "pipe_full", None),
                        "spill_max_bytes": getattr(log_stats, "spill_max", None)},
         "load_avg_1min_before_after": [load_before[:1], load_after[:1]],
+        "steal_s_during_phase": None if None in (steal_before, steal_after) else round(steal_after - steal_before, 2),
         "flood_hz_target": flood_hz,
         "flood_sent": flood_sent,
         "flood_hz_achieved": (flood_sent / flood["wall_s"]) if flood and flood["wall_s"] else 0.0,
@@ -286,6 +526,7 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
         "own_frames_received": own_received,
         "own_frames_lost": mcu["frames_sent"] - own_received - queued_at_stop,
         **_controller_result(ctl, cfg, summary, wall, logged, flood_sent, mcu_stopped_ns, fifo, []),
+        **({"probe": stall_probe.result(1e3 / cfg.rate_hz)} if stall_probe is not None else {}),
     }
 
 
@@ -381,6 +622,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="realtime.switch_interval_us (GIL hand-over) instead of the shipped config's")
     ap.add_argument("--rt-writer", action="store_true",
                     help="log writer process one SCHED_FIFO priority below the loop (McapLogger(rt_writer=True))")
+    ap.add_argument("--testbed-nice", type=int, default=19,
+                    help="the MCU emulator and flooder processes: their own session (autogroup) at this nice and "
+                         "process nice (they stand for other hardware; 0: unchanged)")
+    ap.add_argument("--probe", action="store_true",
+                    help="record what the loop thread and the machine did in every stalled period (StallProbe)")
     ap.add_argument("--in-process", action="store_true",
                     help="the earlier set-up: MCU and flood as threads of this process on a virtual bus")
     ap.add_argument("--role", choices=("mcu", "flood"), default=None, help=argparse.SUPPRESS)
@@ -394,7 +640,7 @@ def main(argv: list[str] | None = None) -> int:
         run_phase = phase
     else:
         def run_phase(*args):
-            return phase_processes(*args, rt_writer=a.rt_writer)
+            return phase_processes(*args, rt_writer=a.rt_writer, probe=a.probe, testbed_nice=a.testbed_nice)
     with tempfile.TemporaryDirectory() as td:
         out = Path(a.out) if a.out else Path(td)
         out.mkdir(parents=True, exist_ok=True)

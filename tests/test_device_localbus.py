@@ -9,6 +9,7 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -140,21 +141,46 @@ def test_frames_from_another_process_all_arrive_and_none_is_invented(base):
         rx.shutdown()
 
 
+def _drain_all(bus: LocalCanBus) -> int:
+    """Frames `bus` can read now, read to the end (a drain that finds nothing: its sockets are empty, or
+    hold only part of a record). No clock involved: for frames sent by this process, whose sends have
+    returned, every byte is already in the receiving socket."""
+    n = 0
+    while True:
+        got = bus.drain(1 << 20)
+        if not got:
+            return n
+        n += len(got)
+
+
 def test_a_full_peer_loses_frames_without_blocking_or_raising(base):
     ch = _ch()
     slow, fast = LocalCanBus(ch, dir=base), LocalCanBus(ch, dir=base)
     try:
         _settle(slow, fast)
+        assert fast.peer_count == 1 and all(not p.sock.getblocking() for p in fast._peers)
         msg = can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False)
-        t = time.monotonic()
-        for _ in range(1000):
-            fast.send_many([msg] * 500)  # 500 000 frames (12 MB); `slow` never reads
-        assert time.monotonic() - t < 60
+        box: dict = {}
+
+        def flood() -> None:
+            try:
+                for _ in range(1000):
+                    fast.send_many([msg] * 500)  # 500 000 frames (12 MB); `slow` never reads
+            except BaseException as exc:  # noqa: BLE001 - reported below
+                box["error"] = exc
+            box["done"] = True
+
+        th = threading.Thread(target=flood, daemon=True)
+        th.start()
+        th.join(600)  # a blocking send would never return (slow never reads): only a hang guard
+        assert box.get("done") and "error" not in box, box
         assert fast.tx_dropped > 0
-        got = len(_drain_until(slow, 500_000, 3))
-        fast.send(msg)  # completes a record left half-written, then this one
-        got += len(_drain_until(slow, 1, 3))
+        got = _drain_all(slow)
+        assert 0 < got < 500_000
+        fast.send(msg)  # completes a record left half-written (if any), then this one
+        got += _drain_all(slow)
         assert got + fast.tx_dropped == 500_001  # every frame either arrived whole or is counted lost
+        assert all(not p.buf for p in slow._peers)  # nothing left half-received
     finally:
         slow.shutdown()
         fast.shutdown()
