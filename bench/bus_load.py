@@ -442,7 +442,7 @@ def _controller_result(ctl, cfg, summary, wall: float, logged: int, flood_sent: 
 
 def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
                     switch_interval_us: float | None = None, rt_writer: bool = False, probe: bool = False,
-                    testbed_nice: int = 19) -> dict:
+                    testbed_nice: int = 19, mcu_nice: int | None = None) -> dict:
     """One phase with the MCU emulator and the flooder in their own processes on the `afo-local` bus."""
     from device.logging import open_run_logger
     from device.loop import build_controller
@@ -461,7 +461,8 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     steal_before = _steal_s()
     # the emulated MCU and the other nodes are separate hardware: keep them off the controller's CPU
     # (under FIFO one and two priorities below the loop; either way their own session at low nice)
-    mcu_proc = _spawn("mcu", channel, duration_s, fifo - 1 if fifo > 0 else 0, nice=testbed_nice, probe=probe)
+    mcu_proc = _spawn("mcu", channel, duration_s, fifo - 1 if fifo > 0 else 0,
+                      nice=testbed_nice if mcu_nice is None else mcu_nice, probe=probe)
     flood_proc = _spawn("flood", channel, duration_s, fifo - 2 if fifo > 2 else (1 if fifo > 0 else 0), flood_hz,
                         nice=testbed_nice) if flood_hz > 0 else None
 
@@ -625,6 +626,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--testbed-nice", type=int, default=19,
                     help="the MCU emulator and flooder processes: their own session (autogroup) at this nice and "
                          "process nice (they stand for other hardware; 0: unchanged)")
+    ap.add_argument("--mcu-nice", type=int, default=None,
+                    help="the MCU emulator's nice instead of --testbed-nice (its own session either way)")
     ap.add_argument("--probe", action="store_true",
                     help="record what the loop thread and the machine did in every stalled period (StallProbe)")
     ap.add_argument("--in-process", action="store_true",
@@ -640,7 +643,8 @@ def main(argv: list[str] | None = None) -> int:
         run_phase = phase
     else:
         def run_phase(*args):
-            return phase_processes(*args, rt_writer=a.rt_writer, probe=a.probe, testbed_nice=a.testbed_nice)
+            return phase_processes(*args, rt_writer=a.rt_writer, probe=a.probe, testbed_nice=a.testbed_nice,
+                                   mcu_nice=a.mcu_nice)
     with tempfile.TemporaryDirectory() as td:
         out = Path(a.out) if a.out else Path(td)
         out.mkdir(parents=True, exist_ok=True)
