@@ -6,8 +6,11 @@ Runs, one after the other (about 12 min on the shared 2-core VM):
   3. `python -m bench.sigkill --runs 24`                        (SIGKILL durability: the controller killed,
      `... --sched-fifo 10` (the same under SCHED_FIFO)             its log writer finishes the file; and the
      `... --kill both`                                            controller killed with its writer)
-  4. `python -m bench.bus_load --duration 60 --baseline 20`     (foreign-id flood; MCU and flooder in their
-                                                                own processes; `--sched-fifo N` passes on)
+  4. `python -m bench.bus_load --duration 60 --baseline 20 --probe`  (foreign-id flood; MCU and flooder in
+     `... --sched-fifo 10`                                      their own processes at low priority; normal
+                                                                scheduling (`--sched-fifo N` passes on) and
+                                                                SCHED_FIFO 10 (`--bus-load-fifo`, 0: skip);
+                                                                the probe names the cause of every stall)
   5. `python -m bench.reliability_figures`                      (DIR/figures/*.png)
 Each step's last JSON line is saved as DIR/<step>.json; the last line printed here is one JSON object
 with the headline of each step (the numbers RELIABILITY.md quotes). `--quick` runs a reduced form
@@ -37,13 +40,31 @@ def _run(name: str, cmd: list[str], out: Path) -> dict:
     return {"returncode": p.returncode, "wall_s": round(time.perf_counter() - t, 1), "result": res}
 
 
+def _bus_load_headline(bl: dict) -> dict:
+    """The flood phase of a `bench.bus_load` result: the load goal's items and what the stalls were."""
+    flood = (bl.get("phases") or [{}])[-1]
+    timing = flood.get("timing") or {}
+    probe = flood.get("probe") or {}
+    return {"ok": bl.get("ok"), "sched_fifo": bl.get("sched_fifo"), "flood_hz": flood.get("flood_hz_achieved"),
+            "own_frames_lost": flood.get("own_frames_lost"), "control_rate_hz": flood.get("control_rate_hz"),
+            "overruns": timing.get("overruns"), "period_error_max_us": (timing.get("period_error_us") or {}).get("max"),
+            "faults_while_mcu_ran": flood.get("faults_while_mcu_ran"), "transitions": flood.get("transitions"),
+            "load_avg_1min_before_after": flood.get("load_avg_1min_before_after"),
+            "steal_s_during_phase": flood.get("steal_s_during_phase"),
+            "stall_causes": probe.get("causes_of_recorded_stalls"),
+            "mcu_missed_ticks": flood.get("mcu_missed")}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.reliability", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/reliability")
     ap.add_argument("--quick", action="store_true", help="reduced form (about 2 min)")
     ap.add_argument("--sched-fifo", type=int, default=0,
-                    help="bus load under SCHED_FIFO (loop N, MCU N-1, flood N-2; the robust figures on a shared "
-                         "machine); 0: normal scheduling, the shipped config")
+                    help="the first bus-load run under SCHED_FIFO (loop N, MCU N-1, flood N-2); 0: normal "
+                         "scheduling, the shipped config")
+    ap.add_argument("--bus-load-fifo", type=int, default=10,
+                    help="a second bus-load run with the loop under SCHED_FIFO at this priority (as README "
+                         "recommends for the orthosis PC); 0: no second run")
     a = ap.parse_args(argv)
     out = Path(a.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -60,17 +81,17 @@ def main(argv: list[str] | None = None) -> int:
                                                        "--seed", "1"], out)
     steps["sigkill_both"] = _run("sigkill_both", py + ["bench.sigkill", "--runs", kills, "--kill", "both",
                                                        "--seed", "2"], out)
-    steps["bus_load"] = _run("bus_load", py + ["bench.bus_load", "--duration", "10" if q else "60",
-                                               "--baseline", "5" if q else "20", "--sched-fifo", str(a.sched_fifo)],
-                             out)
+    bl_args = ["bench.bus_load", "--duration", "10" if q else "60", "--baseline", "5" if q else "20", "--probe"]
+    steps["bus_load"] = _run("bus_load", py + bl_args + ["--sched-fifo", str(a.sched_fifo)], out)
+    if a.bus_load_fifo > 0 and a.bus_load_fifo != a.sched_fifo:
+        steps["bus_load_fifo"] = _run("bus_load_fifo", py + bl_args + ["--sched-fifo", str(a.bus_load_fifo)], out)
     steps["figures"] = _run("figures", py + ["bench.reliability_figures", "--matrix",
                                              str(out / "faultmatrix" / "fault_matrix.json"), "--sigkill",
                                              str(out / "sigkill.json"), "--sigkill-fifo",
                                              str(out / "sigkill_fifo.json"), "--sigkill-both",
                                              str(out / "sigkill_both.json"), "--out", str(out / "figures")], out)
     kinds = fm.get("kinds", {})
-    fz, bl = steps["fuzz"]["result"], steps["bus_load"]["result"]
-    flood = (bl.get("phases") or [{}])[-1]
+    fz = steps["fuzz"]["result"]
     summary = {
         "bench": "reliability", "quick": q, "out": str(out),
         "faultmatrix": {
@@ -86,8 +107,7 @@ def main(argv: list[str] | None = None) -> int:
             "runs", "all_open_with_mcap", "all_complete", "all_gap_free", "lost_handed_over_total",
             "lost_handed_over_max", "lost_frames_median", "lost_frames_max", "lost_chunks_median", "lost_chunks_max",
             "runs_losing_at_most_last_chunk")} for name in ("sigkill", "sigkill_fifo", "sigkill_both")},
-        "bus_load": {"ok": bl.get("ok"), "sched_fifo": a.sched_fifo, "flood_hz": flood.get("flood_hz_achieved"),
-                     "own_frames_lost": flood.get("own_frames_lost"), "control_rate_hz": flood.get("control_rate_hz")},
+        **{name: _bus_load_headline(steps[name]["result"]) for name in ("bus_load", "bus_load_fifo") if name in steps},
         "wall_s": {k: v["wall_s"] for k, v in steps.items()},
         "returncodes": {k: v["returncode"] for k, v in steps.items()},
     }
