@@ -593,3 +593,34 @@ class BalanceDriver:
         data.qfrc_applied[:] += applied - self._applied
         self._applied = applied
         return out
+
+
+#: driver (b)'s speed configuration (`fast_balance_driver`): the paper's 0.005 s control period, the whole
+#: control law compiled into the plant's C step loop, the "adaptive" static optimisation
+FAST_CONTROL_DT = 0.005
+FAST_SOLVER = "adaptive"
+
+
+def fast_balance_driver(model: mujoco.MjModel, gains: BalanceGains = BalanceGains(), **kw) -> BalanceDriver:
+    """Driver (b) as the HIL's fast default: a `BalanceDriver` on `model` (the plant's) controlling every
+    `FAST_CONTROL_DT` s (the paper's control period), its whole control law in the C step loop
+    (`hil_sim.muscle_solver.compile_balance_driver`) with the `FAST_SOLVER` static optimisation (lambda_max
+    kept between control calls under a Weyl bound, warm-started FISTA stopped on its projected-gradient
+    step). `kw`: the other `BalanceDriver` arguments (not `control_dt`). Where the C code cannot run
+    it (no C compiler, `AFO_MUSCLE_SOLVER=python`) a warning says so and the Python driver is returned
+    at the same control period (its exact solver). Walk statistics beside the exact driver's: BENCHMARKS.md
+    `## physics`."""
+    if "control_dt" in kw:
+        raise ValueError("fast_balance_driver fixes control_dt to FAST_CONTROL_DT; build a BalanceDriver "
+                         "directly for another period")
+    from hil_sim import muscle_solver
+
+    drv = BalanceDriver(model, gains=gains, control_dt=FAST_CONTROL_DT, **kw)
+    why = muscle_solver.loop_eligible(drv)
+    if why is not None:
+        import warnings
+
+        warnings.warn(f"fast_balance_driver: the compiled driver is unavailable ({why}); the Python "
+                      "BalanceDriver runs instead", stacklevel=2)
+        return drv
+    return muscle_solver.compile_balance_driver(drv, model, solver=FAST_SOLVER)

@@ -80,6 +80,10 @@ class BoundedLeastSquares:
         self.power_state = np.zeros(n + 1)  # solve_fast's warm start: Ritz vector + lambda (zero: none)
         self._pv = ctypes.c_void_p(self.power_state.ctypes.data)
         self.last_power_iterations = 0
+        self._adaptive = lib.bls_fista_adaptive
+        #: solve_adaptive's state (`bls_fista_adaptive`'s st: Ritz vector, lambda, kept lambda and matrix, counts)
+        self.adaptive_state = np.zeros(n + 6 + n * n)
+        self._pa = ctypes.c_void_p(self.adaptive_state.ctypes.data)
 
     def solve(self, a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray,
               x0: np.ndarray | None = None, iterations: int = 60) -> np.ndarray:
@@ -117,6 +121,19 @@ class BoundedLeastSquares:
         self.last_power_iterations = self._fast(self.m, self.n, p["a"], p["b"], p["lo"], p["hi"],
                                                 p["x0"] if x0 else None, int(iterations), p["x"], self._pw,
                                                 self._ps, self._pv)
+        return self.x.copy()
+
+
+    def solve_adaptive(self, iterations: int = 60, x0: bool = False, tol: float = 1e-4, lambda_every: int = 50,
+                       lambda_bound: float = 0.15, lambda_safety: float = 1e-3) -> np.ndarray:
+        """`solve` on this object's own buffers with the "adaptive" solver (`bls_fista_adaptive`: lambda_max
+        kept in `adaptive_state` between calls under a Weyl bound, FISTA with restart stopped when its
+        projected-gradient step is <= `tol`, at most `iterations`); `last_iterations`: this call's."""
+        p = self._p
+        self.last_iterations = self._adaptive(self.m, self.n, p["a"], p["b"], p["lo"], p["hi"],
+                                              p["x0"] if x0 else None, int(iterations), float(tol),
+                                              int(lambda_every), float(lambda_bound), float(lambda_safety), p["x"],
+                                              self._pw, self._ps, self._pa)
         return self.x.copy()
 
 
@@ -314,7 +331,17 @@ def loop_eligible(driver) -> str | None:
     return None
 
 
-def compile_balance_driver(driver, model, solver: str = "exact"):
+#: `compile_balance_driver` solvers -> the C loop's code
+SOLVER_CODES = {"exact": 0, "fast": 1, "adaptive": 2}
+#: the "adaptive" solver's options (`compile_balance_driver(..., solver="adaptive", **options)`):
+#: tol - stop when the projected-gradient step max |x_new - y| is <= tol (activations); lambda_every -
+#: recompute lambda_max at least every this many control calls; lambda_bound - and whenever the
+#: normalised matrix moved by more than lambda_bound * lambda_max (Frobenius) since; lambda_safety - the
+#: step is 1 / (lambda_ref (1 + lambda_safety) + ||h - h_ref||_F), never above 1 / lambda_max (Weyl).
+ADAPTIVE_DEFAULTS = {"tol": 1e-4, "lambda_every": 50, "lambda_bound": 0.15, "lambda_safety": 1e-3}
+
+
+def compile_balance_driver(driver, model, solver: str = "exact", **options):
     """Opt-in: run a `BalanceDriver`'s whole control law in C inside `MujocoPlant`'s step loop (one C call
     per `plant.step(n)`, no Python per control period; `hil_sim.plant_kernel.StepLoop` driver 3). The
     driver is first accelerated (`accelerate_balance_driver`): where the step loop cannot run it (Python
@@ -326,15 +353,31 @@ def compile_balance_driver(driver, model, solver: str = "exact"):
     `solver`: "exact" (default; `bls_fista`, bitwise the Python driver) or "fast" (`bls_fista_fast`:
     the same static optimisation with lambda_max by warm-started Lanczos, the solve ~3x faster; activations
     equal to the exact solve to ~1e-10 per call, so a walk follows the exact one for a while and then
-    drifts apart like any round-off change of a chaotic gait; the Python fallback stays exact)."""
-    if solver not in ("exact", "fast"):
-        raise ValueError(f"compile_balance_driver: solver must be 'exact' or 'fast', got {solver!r}")
+    drifts apart like any round-off change of a chaotic gait; the Python fallback stays exact) or
+    "adaptive" (`bls_fista_adaptive`: the fast solver's lambda_max kept between control calls under a
+    Weyl bound, FISTA warm-started from the previous call with adaptive restart and a stopping rule on
+    the projected-gradient step, at most `gains.iterations` iterations; `options`: `ADAPTIVE_DEFAULTS`'s
+    keys; a different, looser solve than "exact" - its walk is checked by its statistics, not to
+    round-off; `driver.solver_stats` after each `plant.step`)."""
+    if solver not in SOLVER_CODES:
+        raise ValueError(f"compile_balance_driver: solver must be one of {tuple(SOLVER_CODES)}, got {solver!r}")
+    unknown = set(options) - set(ADAPTIVE_DEFAULTS)
+    if unknown or (options and solver != "adaptive"):
+        raise ValueError(f"compile_balance_driver: options {sorted(options)} are for solver='adaptive' only, "
+                         f"with keys {sorted(ADAPTIVE_DEFAULTS)}")
+    opt = {**ADAPTIVE_DEFAULTS, **options}
+    if not (opt["tol"] >= 0.0 and opt["lambda_every"] >= 1 and opt["lambda_bound"] >= 0.0
+            and opt["lambda_safety"] >= 0.0):
+        raise ValueError(f"compile_balance_driver: adaptive options must be tol >= 0, lambda_every >= 1, "
+                         f"lambda_bound >= 0, lambda_safety >= 0; got {opt}")
     why = loop_eligible(driver)
     if why is not None:
         raise ValueError(f"compile_balance_driver: {why}")
     accelerate_balance_driver(driver, model)
     driver.step_loop = "c"
     driver.step_loop_solver = solver
+    if solver == "adaptive":
+        driver.step_loop_options = opt
     return driver
 
 
@@ -375,7 +418,8 @@ class BalanceLoop:
             ("ln", nm), ("vel", nm), ("actv", nm), ("lo", nm), ("hi", nm), ("tpa", 6 * nm), ("passive", 6),
             ("rowbuf", nv), ("gain", nm), ("bias", nm), ("d1", max(1, len(mm._cda))), ("a_rows", rows * cols),
             ("b_rows", rows), ("blo", cols), ("bhi", cols), ("x0", cols), ("x", cols),
-            ("work", rows * cols + cols * cols + 7 * cols), ("scratch", cols * cols), ("u", nm), ("pstate", cols + 1))}
+            ("work", rows * cols + cols * cols + 7 * cols), ("scratch", cols * cols), ("u", nm), ("pstate", cols + 1),
+            ("wstate", cols + 6 + cols * cols))}
         # the constant rows of muscle_solver.torques_to_activations' stacked problem, as it writes them
         a_rows = b["a_rows"].reshape(rows, cols)
         a_rows[:6, nm:] = np.eye(6)
@@ -424,12 +468,18 @@ class BalanceLoop:
         if drv.resets != self._resets:                # the driver was reset: so is the fast solver's
             self._resets = drv.resets                   # warm start (a reset run repeats a fresh one)
             b["pstate"][:] = 0.0
+            b["wstate"][:] = 0.0
         pm = drv.phase_machine
         a.stance, a.swing_lifted, a.strikes, a.t_enter = int(pm.stance), int(bool(pm.swing_lifted)), int(pm.strikes), \
             float(pm.t_enter)
         a.t_ref = float(drv.t_ref)
         a.residual_scale = float(drv.residual_scale)
-        a.fast = int(getattr(drv, "step_loop_solver", "exact") == "fast")
+        solver = getattr(drv, "step_loop_solver", "exact")
+        a.fast = SOLVER_CODES[solver]
+        if solver == "adaptive":
+            opt = {**ADAPTIVE_DEFAULTS, **getattr(drv, "step_loop_options", {})}
+            a.tol, a.lam_every = float(opt["tol"]), int(opt["lambda_every"])
+            a.lam_bound, a.lam_safety = float(opt["lambda_bound"]), float(opt["lambda_safety"])
         b["last_activation"][:] = drv.last_activation
         b["last_reserve"][:] = drv.last_reserve
         b["last_residual"][:] = drv.last_residual
@@ -446,6 +496,10 @@ class BalanceLoop:
         for name in ("last_activation", "last_reserve", "last_residual", "last_torque", "last_unmet"):
             setattr(drv, name, b[name].copy())
         drv._applied = b["applied"].copy()
+        if a.fast == 2:
+            ws, n = b["wstate"], len(b["x"])
+            drv.solver_stats = {"iterations_last": int(ws[n + 3]), "iterations_total": int(ws[n + 5]),
+                                "exact_lambdas": int(ws[n + 4])}
 
     def act(self, t: float) -> np.ndarray:
         """One control call at plant time t (after mj_step1 and the contact pass): writes the excitations

@@ -33,18 +33,18 @@ _BAL_FIELDS: tuple[tuple[str, str], ...] = tuple(
         "lr", "acc0m", "prm", "cx0", "coef", "dyn", "last_torque", "last_reserve", "last_residual",
         "last_activation", "last_unmet", "applied", "applied_new", "qref", "qdref", "tau", "ln", "vel", "actv", "lo",
         "hi", "tpa", "passive", "rowbuf", "gain", "bias", "d1", "a_rows", "b_rows", "blo", "bhi", "x0", "x", "work",
-        "scratch", "u", "pstate")]
+        "scratch", "u", "pstate", "wstate")]
     + [(n, "i") for n in ("rowadr", "rownnz", "colind", "qadr", "dadr", "mus", "legs", "pel", "leg_dofs",
                           "pel_dofs", "foot_body", "cda", "ccol", "cqb")]
     + [(n, "I") for n in ("n_ind", "nv", "nm", "ctrl0", "tilt", "tx", "hip_r", "hip_l", "pelvis_body", "ankle_r",
                           "ankle_l", "n_tab", "stride", "nc", "iterations", "double_stance_share", "torso_additive",
                           "swing_hip_world", "knee_scaled", "stance", "swing_lifted", "strikes", "fast",
-                          "solver_count")]
+                          "solver_count", "lam_every")]
     + [(n, "D") for n in ("bw", "period", "kp_swing_hip", "kd_swing_hip", "kp_torso", "kd_torso", "c_d", "c_v",
                           "feedforward", "max_torque", "reserve_limit", "residual_scale", "lead_s", "torso_lean",
                           "stance_knee_scale", "ground_speed", "touchdown_bw", "liftoff_bw", "min_step",
                           "max_stretch", "strike_offset", "sync", "t_enter", "control_dt", "amin", "t_ref", "bal_d",
-                          "bal_v")]
+                          "bal_v", "tol", "lam_bound", "lam_safety")]
 )
 _C_TYPES = {"f": "void *", "v": "void *", "d": "double *", "i": "int *", "I": "int ", "D": "double "}
 
@@ -567,6 +567,254 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
 }
 #pragma GCC pop_options
 
+/* bls_fista_fast's lambda_max (Lanczos from v's Ritz vector, Sturm bisection warm-bracketed by v[n]; the
+   same code) for bls_fista_adaptive: returns lambda, or <= 0 / NaN when it failed (then v is zeroed);
+   v[n] is set to lambda on success. scratch: n * n doubles, w: n doubles. */
+#pragma GCC push_options
+#pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
+__attribute__((target_clones("avx2", "default")))
+static double lanczos_lmax(int n, const double *h, double *scratch, double *w, double *v)
+{
+    enum { KMAX = 12 };
+    const int K = n < KMAX ? n : KMAX;
+    double al[KMAX], be[KMAX + 1];
+    double *qb = scratch;                           /* K x n Lanczos vectors (scratch: n * n >= K * n) */
+    double nv = 0.0;
+    for (int j = 0; j < n; ++j) nv += v[j] * v[j];
+    if (!(nv > 0.0) || nv != nv || nv > 1e300) { for (int j = 0; j < n; ++j) v[j] = 1.0; nv = (double)n; }
+    nv = 1.0 / sqrt(nv);
+    for (int j = 0; j < n; ++j) qb[j] = v[j] * nv;
+    int kk = 0;
+    be[0] = 0.0;
+    for (kk = 0; kk < K; ++kk) {
+        const double *qk = qb + (long)kk * n;
+        for (int j = 0; j < n; ++j) {
+            const double *restrict hj = h + (long)j * n;
+            double acc = 0.0;
+            for (int q = 0; q < n; ++q) acc += hj[q] * qk[q];
+            w[j] = acc;
+        }
+        double a_k = 0.0;
+        for (int j = 0; j < n; ++j) a_k += qk[j] * w[j];
+        al[kk] = a_k;
+        if (kk > 0) { const double *qp = qk - n; for (int j = 0; j < n; ++j) w[j] -= a_k * qk[j] + be[kk] * qp[j]; }
+        else for (int j = 0; j < n; ++j) w[j] -= a_k * qk[j];
+        double bb = 0.0;
+        for (int j = 0; j < n; ++j) bb += w[j] * w[j];
+        bb = sqrt(bb);
+        be[kk + 1] = bb;
+        if (kk + 1 == K || !(bb > 1e-14 * fabs(al[0]))) { ++kk; break; }
+        double *qn = qb + (long)(kk + 1) * n;
+        const double inv = 1.0 / bb;
+        for (int j = 0; j < n; ++j) qn[j] = w[j] * inv;
+    }
+    /* T's largest eigenvalue by bisection on the Sturm count (the LDL^T pivots of T - x I), from the
+       bracket [x_prev (1 - 1e-4), x_prev (1 + 1e-4)] around the previous call's value v[n] when it
+       holds, else [max diagonal, Gershgorin bound]; to 1e-15 relative */
+    double glo = -INFINITY, ghi = -INFINITY;
+    for (int i = 0; i < kk; ++i) {
+        const double r = al[i] + (i > 0 ? fabs(be[i]) : 0.0) + (i + 1 < kk ? fabs(be[i + 1]) : 0.0);
+        if (r > ghi) ghi = r;
+        if (al[i] > glo) glo = al[i];
+    }
+#define STURM_BELOW(xx, cnt) do { double piv_ = al[0] - (xx); int c_ = piv_ < 0.0; \
+        for (int i_ = 1; i_ < kk; ++i_) { const double pq_ = piv_ != 0.0 ? piv_ : 1e-300; \
+            piv_ = al[i_] - (xx) - be[i_] * be[i_] / pq_; c_ += piv_ < 0.0; } (cnt) = c_; } while (0)
+    if (v[n] > 0.0) {
+        const double wl = v[n] * (1.0 - 1e-4), wh = v[n] * (1.0 + 1e-4);
+        int cl, ch;
+        STURM_BELOW(wh, ch);
+        STURM_BELOW(wl, cl);
+        if (ch == kk && cl < kk) { glo = wl; ghi = wh; }
+    }
+    int it = 0, ok = 1;
+    for (it = 0; it < 200 && ghi - glo > 1e-15 * fabs(ghi); ++it) {
+        const double xm = 0.5 * (glo + ghi);
+        int below;
+        STURM_BELOW(xm, below);
+        if (below == kk) ghi = xm; else glo = xm;
+    }
+#undef STURM_BELOW
+    double lam = 0.5 * (glo + ghi);
+    if (!(lam == lam)) ok = 0;
+    if (ok) {                                       /* Ritz vector: T's eigenvector by its recurrence */
+        double sv[KMAX];
+        sv[0] = 1.0;
+        for (int i = 1; i < kk; ++i) {
+            const double prev2 = i >= 2 ? sv[i - 2] * be[i - 1] : 0.0;
+            sv[i] = ((lam - al[i - 1]) * sv[i - 1] - prev2) / be[i];
+            if (!(fabs(sv[i]) < 1e150)) { kk = i; break; }
+        }
+        for (int j = 0; j < n; ++j) {
+            double acc = 0.0;
+            for (int i = 0; i < kk; ++i) acc += sv[i] * qb[(long)i * n + j];
+            v[j] = acc;
+        }
+    }
+    if (!ok || !(lam > 0.0)) {
+        for (int j = 0; j <= n; ++j) v[j] = 0.0;
+        return 0.0;
+    }
+    v[n] = lam;
+    return lam;
+}
+#pragma GCC pop_options
+
+/* The "adaptive" solver of the compiled BalanceDriver (opt-in): the same stacked problem and
+   normalisation as bls_fista_fast, with
+   * lambda_max kept between calls: computed by bls_fista_fast's Lanczos (called with 0 iterations) every
+     `every` calls, or when the normalised matrix h has moved from the one it was computed on by more
+     than bound * lambda in Frobenius norm; in between the step is 1 / L with
+     L = lambda_ref * (1 + safety) + ||h - h_ref||_F >= lambda_max(h) (Weyl: |lambda_max(h) - lambda_max(h_ref)|
+     <= ||h - h_ref||_2 <= ||h - h_ref||_F), so the step never exceeds 1 / lambda_max;
+   * FISTA warm-started from x0 (the caller's previous solution), with adaptive restart (momentum reset
+     when it points uphill, O'Donoghue & Candes 2015) and stopped when the projected-gradient step
+     max_j |x_new_j - y_j| (in the caller's units: activations) is <= tol, or after max_iter iterations.
+   st (kept by the caller, zero = fresh): [0, n] bls_fista_fast's Ritz vector and lambda, n + 1 lambda_ref,
+   n + 2 calls since the exact lambda, n + 3 iterations of the last call, n + 4 exact lambdas so far,
+   n + 5 iterations so far, n + 6 .. n + 6 + n * n h_ref. Returns the iterations of this call (>= 0), or
+   bls_fista_fast's code when it had to solve the whole problem itself (fallback). */
+#pragma GCC push_options
+#pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
+__attribute__((target_clones("avx2", "default")))
+int bls_fista_adaptive(int m, int n, const double *a, const double *b, const double *lo, const double *hi,
+                       const double *x0, int max_iter, double tol, int every, double bound, double safety,
+                       double *x, double *work, double *scratch, double *st)
+{
+    double *an = work, *h = an + (long)m * n, *g0 = h + (long)n * n, *scale = g0 + n, *y = scale + n;
+    double *w = y + 4 * n;                          /* as bls_fista_fast's layout */
+    double *href = st + n + 6;
+    double lam = 0.0;
+    if (m < 7) {                                    /* too small for the compact layout: bls_fista_fast's fallback */
+        st[n + 1] = 0.0;
+        return bls_fista_fast(m, n, a, b, lo, hi, x0, max_iter, x, work, scratch, st);
+    }
+    /* h = an^T an, g0 = an^T b with an = a scaled to unit columns (bls_fista_fast's quantities), the
+       upper triangle accumulated over the rows' nonzeros and mirrored */
+    for (int j = 0; j < n; ++j) scale[j] = 0.0;
+    for (int i = 0; i < m; ++i)
+        for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
+    for (int j = 0; j < n; ++j) { const double sq = sqrt(scale[j]); scale[j] = sq == 0.0 ? 1.0 : 1.0 / sq; }
+    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
+    for (int j = 0; j < n; ++j) g0[j] = 0.0;
+    int *nz = (int *)(void *)w;                     /* the row's nonzero columns (n ints fit in w) */
+    for (int i = 0; i < m; ++i) {
+        double *ai = an + (long)i * n;
+        const double bi = b[i];
+        int c = 0;
+        for (int j = 0; j < n; ++j) {
+            const double v = a[(long)i * n + j] * scale[j];
+            ai[j] = v;
+            if (v != 0.0) nz[c++] = j;
+        }
+        for (int p = 0; p < c; ++p) {
+            const int j = nz[p];
+            const double aij = ai[j];
+            double *hj = h + (long)j * n;
+            for (int q = p; q < c; ++q) hj[nz[q]] += aij * ai[nz[q]];
+            g0[j] += aij * bi;
+        }
+    }
+    for (int j = 0; j < n; ++j)
+        for (int k = j + 1; k < n; ++k) h[(long)k * n + j] = h[(long)j * n + k];
+    int exact = !(st[n + 1] > 0.0) || st[n + 2] >= (double)every;
+    if (!exact) {
+        double df = 0.0;
+        for (int j = 0; j < n * n; ++j) { const double e = h[j] - href[j]; df += e * e; }
+        df = sqrt(df);
+        if (df == df && df <= bound * st[n + 1]) lam = st[n + 1] * (1.0 + safety) + df;
+        else exact = 1;
+    }
+    if (exact) {
+        const double l = lanczos_lmax(n, h, scratch, w, st);
+        if (!(l > 0.0)) {                           /* Lanczos failed: bls_fista_fast solves it (its fallback) */
+            st[n + 1] = 0.0;
+            return bls_fista_fast(m, n, a, b, lo, hi, x0, max_iter, x, work, scratch, st);
+        }
+        st[n + 1] = l;
+        st[n + 2] = 0.0;
+        st[n + 4] += 1.0;
+        for (int j = 0; j < n * n; ++j) href[j] = h[j];
+        lam = l * (1.0 + safety);
+    }
+    st[n + 2] += 1.0;
+    const double lip = 1.0 / lam;
+    /* the free variables in a compact problem (as bls_fista_fast) */
+    int *free_idx = (int *)(void *)(y + 2 * n);
+    int nf = 0;
+    for (int j = 0; j < n; ++j) {
+        const double sc = 1.0 / scale[j];
+        const double l = lo[j] * sc, u = hi[j] * sc;
+        double z = x0 ? x0[j] * sc : 0.0;
+        z = z > l ? z : l;
+        z = z < u ? z : u;
+        x[j] = z;
+        y[j] = u;
+        w[j] = l;
+        if (l < u) free_idx[nf++] = j;
+    }
+    double *hf = scratch, *gf = an, *xf = an + n, *yf = an + 2 * n, *xnf = an + 3 * n, *hyf = an + 4 * n;
+    double *lf = an + 5 * n, *uf = an + 6 * n, *sf = y + n;
+    for (int p = 0; p < nf; ++p) {
+        const int j = free_idx[p];
+        double g = g0[j];
+        for (int q = 0; q < n; ++q) {
+            if (w[q] < y[q]) continue;
+            if (x[q] != 0.0) g -= h[(long)j * n + q] * x[q];
+        }
+        gf[p] = g;
+        lf[p] = w[j];
+        uf[p] = y[j];
+        xf[p] = x[j];
+        yf[p] = x[j];
+        sf[p] = scale[j];
+        for (int r = 0; r < nf; ++r) hf[(long)p * nf + r] = h[(long)j * n + free_idx[r]];
+    }
+    double tk = 1.0;
+    int k = 0;
+    while (k < max_iter) {
+        for (int r = 0; r < nf; ++r) {
+            const double *restrict hr = hf + (long)r * nf;
+            double acc = 0.0;
+            for (int q = 0; q < nf; ++q) acc += hr[q] * yf[q];
+            hyf[r] = acc;
+        }
+        double step = 0.0, dir = 0.0;
+        for (int r = 0; r < nf; ++r) {
+            double z = yf[r] - (hyf[r] - gf[r]) * lip;
+            z = z > lf[r] ? z : lf[r];
+            z = z < uf[r] ? z : uf[r];
+            xnf[r] = z;
+            const double e = fabs(z - yf[r]) * sf[r];
+            step = e > step ? e : step;
+            dir += (yf[r] - z) * (z - xf[r]);
+        }
+        ++k;
+        if (step <= tol) {
+            for (int r = 0; r < nf; ++r) xf[r] = xnf[r];
+            break;
+        }
+        if (dir > 0.0) {                            /* restart: momentum off */
+            tk = 1.0;
+            for (int r = 0; r < nf; ++r) { yf[r] = xnf[r]; xf[r] = xnf[r]; }
+            continue;
+        }
+        const double tn = 0.5 * (1.0 + sqrt(1.0 + 4.0 * tk * tk));
+        const double beta = (tk - 1.0) / tn;
+        for (int r = 0; r < nf; ++r) {
+            yf[r] = xnf[r] + beta * (xnf[r] - xf[r]);
+            xf[r] = xnf[r];
+        }
+        tk = tn;
+    }
+    for (int p = 0; p < nf; ++p) x[free_idx[p]] = xf[p];
+    for (int j = 0; j < n; ++j) x[j] = x[j] * scale[j];
+    st[n + 3] = (double)k;
+    st[n + 5] += (double)k;
+    return k;
+}
+#pragma GCC pop_options
+
 /* ---------------------------------------------------------------- muscle laws (hil_sim/cmc_driver.py) */
 /* cmc_driver.muscle_gain / muscle_bias (MuJoCo's mju_muscleGain / mju_muscleBias, vectorised) operation
    for operation as the numpy versions evaluate them (elementwise IEEE operations, no contraction): the
@@ -963,7 +1211,10 @@ static int bal_act(balance_args *b, double t)
         b->bhi[n + l] = rl;
         b->x0[n + l] = b->last_reserve[l];
     }
-    const int it = b->fast
+    const int it = b->fast == 2
+        ? bls_fista_adaptive(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, b->tol,
+                             b->lam_every, b->lam_bound, b->lam_safety, b->x, b->work, b->scratch, b->wstate)
+        : b->fast
         ? bls_fista_fast(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, b->x, b->work,
                          b->scratch, b->pstate)
         : bls_fista(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, 0, b->x, b->work,
@@ -1223,6 +1474,10 @@ def _load() -> ctypes.CDLL | None:
         lib.bls_fista_fast.restype = ctypes.c_int
         lib.bls_fista_fast.argtypes = [ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 5 + [ctypes.c_int] + [
             ctypes.c_void_p] * 4
+        lib.bls_fista_adaptive.restype = ctypes.c_int
+        lib.bls_fista_adaptive.argtypes = ([ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 5
+                                           + [ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_double,
+                                              ctypes.c_double] + [ctypes.c_void_p] * 4)
         lib.muscle_gain_bias.restype = None
         lib.pp_pre_ext.restype = None
         lib.excitation_c.restype = None

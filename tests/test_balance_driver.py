@@ -191,6 +191,10 @@ def test_muscle_walker_30s_without_pelvis_support_or_reserves():
     plant = MujocoPlant(ModelVariant(), driver=drv, path_points="kinematic")
     _walk_30s_checks(plant, drv)
     assert np.allclose(drv.last_reserve, 0.0)
+    if solver == "speed_configuration":          # the stopping rule and the kept lambda_max do their work
+        calls = plant.time / drv.control_dt
+        assert drv.solver_stats["iterations_total"] < 0.5 * drv.gains.iterations * calls
+        assert 0 < drv.solver_stats["exact_lambdas"] < 0.5 * calls
 
 
 @pytest.mark.slow
@@ -205,16 +209,26 @@ def test_torque_walker_30s_contact_stability_without_pelvis_support():
     _walk_30s_checks(plant, drv)
 
 
-@pytest.mark.parametrize("solver", ["exact", "fast"])
+@pytest.mark.parametrize("solver", ["exact", "fast", "speed_configuration"])
 def test_compiled_muscle_walker_30s_contact_stability(solver):
     """Driver (b) with its whole control law in the C step loop (`compile_balance_driver`; "exact" is
-    bitwise the Python driver, "fast" its faster static optimisation): the same 30 s checks as the
-    Python driver's slow test, cheap enough for the fast suite (~1-2 CPU s of physics)."""
+    bitwise the Python driver, "fast" its faster static optimisation, "speed_configuration" the HIL's fast
+    default `fast_balance_driver`: 5 ms control, the adaptive solver - bench.physics's headline): the same
+    30 s checks as the Python driver's slow test, cheap enough for the fast suite (~1-2 CPU s of physics)."""
+    from hil_sim.balance_driver import FAST_CONTROL_DT, fast_balance_driver
     from hil_sim.muscle_solver import compile_balance_driver
 
     probe = MujocoPlant(ModelVariant())
-    drv = compile_balance_driver(BalanceDriver(probe.model), probe.model, solver=solver)
+    if solver == "speed_configuration":
+        drv = fast_balance_driver(probe.model)
+        assert drv.step_loop_solver == "adaptive" and drv.control_dt == FAST_CONTROL_DT
+    else:
+        drv = compile_balance_driver(BalanceDriver(probe.model), probe.model, solver=solver)
     plant = MujocoPlant(ModelVariant(), driver=drv)
     assert plant._bind_step_loop() == 3                    # hil_sim.plant_kernel.DRIVER_BALANCE
     _walk_30s_checks(plant, drv)
     assert np.allclose(drv.last_reserve, 0.0)
+    if solver == "speed_configuration":          # the stopping rule and the kept lambda_max do their work
+        calls = plant.time / drv.control_dt
+        assert drv.solver_stats["iterations_total"] < 0.5 * drv.gains.iterations * calls
+        assert 0 < drv.solver_stats["exact_lambdas"] < 0.5 * calls
