@@ -319,3 +319,67 @@ def neutral_qpos(model: mujoco.MjModel) -> np.ndarray:
 def total_mass(model: mujoco.MjModel) -> float:
     """Mass of everything attached to the world, kg."""
     return float(model.body_subtreemass[0])
+
+
+#: geoms the physics reads (contact spheres, EFM shin spheres, the floor); all others are drawn only
+PHYSICS_GEOM_PREFIXES: tuple[str, ...] = ("hc_", "efm_shin_")
+PHYSICS_GEOMS: tuple[str, ...] = ("ground-plane",)
+_INERTIA_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_iquat")
+
+
+def is_physics_geom(name: str) -> bool:
+    """True for a geom the physics reads (kept in a physics-only model)."""
+    return name in PHYSICS_GEOMS or name.startswith(PHYSICS_GEOM_PREFIXES)
+
+
+def physics_only_edit(compiled: mujoco.MjModel):
+    """An `MjSpec` edit for a physics-only model: every geom but the ones the physics reads
+    (`is_physics_geom`) and every mesh removed, each body's inertia made explicit with the values
+    `compiled` (the same spec, compiled whole) has, so bodies, inertias, sites, tendons, actuators and
+    equalities are unchanged; MuJoCo then no longer poses the drawn-only geoms every step."""
+
+    def edit(spec: mujoco.MjSpec) -> None:
+        for body in spec.bodies:
+            if body.name == "world":
+                continue
+            b = compiled.body(body.name)
+            body.explicitinertial = True
+            body.mass = float(b.mass[0])
+            body.ipos, body.iquat, body.inertia = b.ipos.copy(), b.iquat.copy(), b.inertia.copy()
+        for g in list(spec.geoms):
+            if not is_physics_geom(g.name):
+                spec.delete(g)
+        for mesh in list(spec.meshes):
+            spec.delete(mesh)
+
+    return edit
+
+
+def check_same_physics(full: mujoco.MjModel, phys: mujoco.MjModel) -> None:
+    """Raise RuntimeError unless `phys` has `full`'s bodies, inertias, dofs, sites, tendons, actuators and
+    equalities (the arrays the dynamics reads, compared bitwise)."""
+    fields = _INERTIA_FIELDS + ("body_subtreemass", "qpos0", "dof_M0", "dof_invweight0", "body_pos", "body_quat",
+                                "site_pos", "site_quat", "tendon_length0", "actuator_acc0", "actuator_gainprm",
+                                "actuator_biasprm", "actuator_gear", "actuator_lengthrange", "eq_data", "jnt_axis")
+    for f in fields:
+        a, b = getattr(full, f), getattr(phys, f)
+        if a.shape != b.shape or not np.array_equal(a, b):
+            raise RuntimeError(f"physics-only model differs from the full one in {f}")
+    for n in ("nbody", "njnt", "nv", "nq", "nsite", "ntendon", "nwrap", "nu", "na", "neq"):
+        if getattr(full, n) != getattr(phys, n):
+            raise RuntimeError(f"physics-only model differs from the full one in {n}")
+
+
+def build_physics_model(variant: ModelVariant | None = None) -> mujoco.MjModel:
+    """`build_model(variant)` without the drawn-only geoms and meshes (`physics_only_edit`): the same
+    dynamics (checked, `check_same_physics`), cheaper kinematics. Render from `build_model`'s model."""
+    variant = variant if variant is not None else ModelVariant()
+    full = build_model(variant)
+    spec = build_spec(variant)
+    for name in MUSCLES:                     # build_model's scaled length ranges
+        spec.actuator(name).lengthrange = full.actuator_lengthrange[full.actuator(name).id].copy()
+    physics_only_edit(full)(spec)
+    model = spec.compile()
+    model.actuator_lengthrange[:] = full.actuator_lengthrange
+    check_same_physics(full, model)
+    return model

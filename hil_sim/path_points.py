@@ -121,6 +121,17 @@ def reduced_model(variant: ModelVariant, spec_edit=None) -> tuple[mujoco.MjModel
     return model, pp
 
 
+def physics_reduced_model(variant: ModelVariant) -> tuple[mujoco.MjModel, PathPointMap]:
+    """`reduced_model(variant)` without the drawn-only geoms and meshes (`hil_sim.model.physics_only_edit`):
+    the same dynamics (checked bitwise, `hil_sim.model.check_same_physics`), cheaper kinematics."""
+    from hil_sim.model import check_same_physics, physics_only_edit
+
+    full, _ = reduced_model(variant)
+    model, pp = reduced_model(variant, spec_edit=physics_only_edit(full))
+    check_same_physics(full, model)
+    return model, pp
+
+
 class PathPointMap:
     """Per-step kinematic update of the removed path-point slides (see module docstring).
 

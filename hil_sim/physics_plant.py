@@ -170,6 +170,9 @@ class MujocoPlant:
     `seed`: reset perturbation seed; `init_noise_rad`: std of random joint-angle offsets at reset.
     `gait_period_s`: period used for `gait_phase` when the driver has no `phase(t)`.
     `soleus_weakness_pct`: shorthand for `ModelVariant.soleus(pct)` when no variant is given.
+    `visual`: True (default) steps the full model; False steps a physics-only model (the drawn-only geoms and
+    meshes removed, inertias explicit: the same dynamics, bitwise the same trajectories, cheaper kinematics;
+    `visual_state()` gives the full model posed like the plant, for rendering).
     `path_points`: "kinematic" (default: the conversion's path-point slide joints removed and the points
     moved by their OpenSim couplings each step, `hil_sim.path_points`; nv 14, about half MuJoCo's cost)
     or "joints" (the conversion's moving muscle path points as slide joints held by joint equalities,
@@ -182,19 +185,18 @@ class MujocoPlant:
     def __init__(self, variant: ModelVariant | None = None, driver=None, seed: int | None = None,
                  actuator: PneumaticParams | None = None, contact: HuntCrossleyParams | None = None,
                  efm_params: dict | None = None, init_noise_rad: float = 0.0, gait_period_s: float = 1.12,
-                 soleus_weakness_pct: float | None = None, path_points: str = "kinematic"):
+                 soleus_weakness_pct: float | None = None, path_points: str = "kinematic", visual: bool = True):
         if variant is None and soleus_weakness_pct is not None:
             variant = ModelVariant.soleus(float(soleus_weakness_pct))
         self.variant = variant or ModelVariant()
-        if path_points == "joints":
-            self.model, self._pp = build_model(self.variant), None
-        elif path_points == "kinematic":
-            from hil_sim.path_points import reduced_model
-
-            self.model, self._pp = reduced_model(self.variant)
-        else:
+        if path_points not in PATH_POINT_MODES:
             raise ValueError(f"path_points must be one of {PATH_POINT_MODES} ('kinematic' is the default), "
                              f"got {path_points!r}")
+        if not isinstance(visual, bool):
+            raise ValueError(f"visual must be True (the full model, default) or False (physics-only), got {visual!r}")
+        self.visual = visual
+        self.model, self._pp = self._build(visual, path_points)
+        self._visual = None                  # (model, data, path-point map) for rendering a physics-only plant
         self.path_points = path_points
         self.data = mujoco.MjData(self.model)
         m, d = self.model, self.data
@@ -259,6 +261,37 @@ class MujocoPlant:
         self._setup_contact_kernel()
         self._setup_step_loop()
         self.reset(seed)
+
+    def _build(self, visual: bool, path_points: str):
+        """(model, path-point map or None) of this plant's variant: the full model, or without the
+        drawn-only geoms and meshes (`visual=False`: `hil_sim.model.build_physics_model`)."""
+        from hil_sim.model import build_physics_model
+        from hil_sim.path_points import physics_reduced_model, reduced_model
+
+        if path_points == "joints":
+            return (build_model(self.variant) if visual else build_physics_model(self.variant)), None
+        return reduced_model(self.variant) if visual else physics_reduced_model(self.variant)
+
+    def visual_state(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        """(model, data) to render this plant's current pose: the plant's own for a full (`visual=True`)
+        plant; for a physics-only plant the full model (built once) with qpos / qvel / act copied over and
+        its kinematics (path points included) computed."""
+        if self.visual:
+            return self.model, self.data
+        if self._visual is None:
+            vm, vpp = self._build(True, self.path_points)
+            self._visual = (vm, mujoco.MjData(vm), vpp)
+        vm, vd, vpp = self._visual
+        d = self.data
+        vd.qpos[:], vd.qvel[:], vd.act[:], vd.ctrl[:] = d.qpos, d.qvel, d.act, d.ctrl
+        vd.time = d.time
+        vm.site_pos[:] = self.model.site_pos          # the moving contact-point sites (same sites in both)
+        if vpp is not None:
+            vpp.pre(vm, vd)
+        mujoco.mj_forward(vm, vd)
+        if vpp is not None:
+            vpp.post(vm, vd)
+        return vm, vd
 
     def _setup_contact_kernel(self) -> None:
         """Both contact passes in one compiled call (`hil_sim.plant_kernel`) when it can be built, else

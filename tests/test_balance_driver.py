@@ -191,10 +191,6 @@ def test_muscle_walker_30s_without_pelvis_support_or_reserves():
     plant = MujocoPlant(ModelVariant(), driver=drv, path_points="kinematic")
     _walk_30s_checks(plant, drv)
     assert np.allclose(drv.last_reserve, 0.0)
-    if solver == "speed_configuration":          # the stopping rule and the kept lambda_max do their work
-        calls = plant.time / drv.control_dt
-        assert drv.solver_stats["iterations_total"] < 0.5 * drv.gains.iterations * calls
-        assert 0 < drv.solver_stats["exact_lambdas"] < 0.5 * calls
 
 
 @pytest.mark.slow

@@ -58,7 +58,7 @@ def test_adaptive_step_never_exceeds_one_over_lambda_max():
     st = sv.adaptive_state
     exact_before = 0
     x = None
-    for k in range(300):
+    for _ in range(300):
         a[:6, :18] *= 1.0 + 0.01 * rng.normal(size=(6, 18))   # ~1 % per call
         sv.a[:], sv.b[:], sv.lo[:], sv.hi[:] = a, b, lo, hi
         if x is not None:
