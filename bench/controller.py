@@ -104,16 +104,20 @@ def _percentiles(values: np.ndarray) -> dict:
 
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
                    warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = (),
-                   rx_kernel: bool | None = None, mcu: str = "process") -> dict:
+                   rx_kernel: bool | None = None, mcu: str = "process", step_kernel: bool | None = None,
+                   phases: bool = False) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts. `rx_kernel`: as `Controller` takes it (None: the compiled receive
-    path where available, False: the pure-Python reference path). `mcu`: ``"process"`` (the HIL MCU
+    path where available, False: the pure-Python reference path), `step_kernel` likewise for the fused
+    step kernel (`device.step_kernel`; False: the round-3 `device.rx_kernel` path). `phases`: also time
+    the parts of each `step()` (per-phase wrappers, ~1 µs each; see `_phase_timers`). `mcu`: ``"process"`` (the HIL MCU
     emulator in its own process, `bench.bus_load --role mcu`, on the `afo-local` bus, its own 1 kHz
     clock) or ``"thread"`` (`ScriptedMcu` co-simulated in the loop thread on a python-can virtual bus)."""
     if mcu not in ("process", "thread"):
         raise ValueError(f"mcu must be 'process' or 'thread', got {mcu!r}")
     if mcu == "process":
-        return _controller_run_process(rate_hz, seconds, log_dir, spin_us, warm_spin, fifo, affinity, rx_kernel)
+        return _controller_run_process(rate_hz, seconds, log_dir, spin_us, warm_spin, fifo, affinity, rx_kernel,
+                                       step_kernel, phases)
     channel = f"bench-{uuid.uuid4().hex}"
     cfg = config_from_dict(
         {
@@ -131,8 +135,9 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     mcu_bus = can.Bus(interface="virtual", channel=channel)
     logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz.mcap")
     try:
-        ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel)
+        ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
+        timers = _phase_timers(ctl) if phases else None
         cpu_ns, gc_pauses, on_gc = _instrument(ctl)
         gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
@@ -149,13 +154,15 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     finally:
         bus.shutdown()
         mcu_bus.shutdown()
-    return _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "thread")
+    return _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "thread", timers)
 
 
-def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, mcu: str) -> dict:
+def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, mcu: str, timers=None) -> dict:
     t = summary.timing
     return {
         "mcu": mcu,
+        "step_backend": ctl.step_backend,
+        **({"phases_us": _phase_summary(timers, ctl)} if timers is not None else {}),
         "load_start_end": [load_start, _load()],
         "involuntary_context_switches": switches,
         "cyclic_garbage_after_run": garbage,
@@ -176,6 +183,54 @@ def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses,
         "realtime_notes": summary.realtime_notes,
         "rx_backend": ctl.rx_backend,
     }
+
+
+#: the parts of one step() timed by `phases` (method names of Controller / its safety supervisor)
+PHASES = ("_take_frames", "_drain_step", "_drain_kernel", "_drain", "_check", "_run_policy", "_watch", "update",
+          "_transmit", "_emit")
+
+
+def _phase_timers(ctl) -> dict:
+    """Wrap the parts of `ctl.step` in perf_counter_ns timers (instance attributes shadow the methods; each
+    wrapper adds ~1 µs). Per period one row: the cycle number, whether the policy ran, and each part's ns
+    (0: not called). `_take_frames` (the bus drain) is inside the drain methods' time."""
+    import functools
+
+    rows: dict[str, list] = {name: [] for name in PHASES}
+    rows["cycle"] = []
+    clock = time.perf_counter_ns
+    for name in PHASES:
+        owner = ctl.safety if name == "update" else ctl
+        fn = getattr(owner, name)
+        acc = rows[name]
+
+        def timed(*a, _fn=fn, _acc=acc, **kw):
+            t = clock()
+            try:
+                return _fn(*a, **kw)
+            finally:
+                _acc.append((ctl.cycle, clock() - t))
+
+        setattr(owner, name, functools.wraps(fn)(timed))
+    return rows
+
+
+def _phase_summary(rows: dict, ctl) -> dict:
+    """Per part: p50 over the periods that called it, split by whether the policy ran that period."""
+    evaluated = {c for c, _ in rows["_run_policy"]}
+    out = {}
+    for name in PHASES:
+        vals = rows[name]
+        if not vals:
+            continue
+        per: dict[int, int] = {}
+        for c, ns in vals:
+            per[c] = per.get(c, 0) + ns
+        pol = [ns for c, ns in per.items() if c in evaluated]
+        nopol = [ns for c, ns in per.items() if c not in evaluated]
+        out[name] = {"p50_no_policy": float(np.median(nopol)) * 1e-3 if nopol else None,
+                     "p50_policy": float(np.median(pol)) * 1e-3 if pol else None, "periods": len(per)}
+    return out
 
 
 def _instrument(ctl) -> tuple[list, dict, object]:
@@ -204,7 +259,7 @@ def _instrument(ctl) -> tuple[list, dict, object]:
 
 
 def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None, spin_us, warm_spin, fifo: int,
-                            affinity: tuple, rx_kernel) -> dict:
+                            affinity: tuple, rx_kernel, step_kernel=None, phases: bool = False) -> dict:
     """`controller_run` with the MCU in its own process: the HIL MCU emulator of `bench.bus_load`
     (`--role mcu`: playback plant, 1 kHz on its own clock, 5 sensor frames per sample + MCU_STATUS,
     without GC pauses), the controller on the `afo-local` bus in this process, as on the orthosis PC."""
@@ -226,7 +281,7 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
         ROOT,
     )
     logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz_{channel}.mcap")
-    ctl = build_controller(cfg, logger=logger, rx_kernel=rx_kernel)  # listens before the MCU joins
+    ctl = build_controller(cfg, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)  # listens first
     proc = None
     try:
         # the MCU is separate hardware: under FIFO keep it off the load too (one priority below the loop)
@@ -239,6 +294,7 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
             time.sleep(0.002)
         time.sleep(0.2)
         ctl.bus.drain(10**6)
+        timers = _phase_timers(ctl) if phases else None
         cpu_ns, gc_pauses, on_gc = _instrument(ctl)
         gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
@@ -254,13 +310,14 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
             proc.kill()
             proc.wait()
         ctl.bus.shutdown()
-    res = _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "process")
+    res = _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "process", timers)
     res["mcu_process"] = {k: mcu_res.get(k) for k in ("frames_sent", "achieved_hz", "missed", "watchdog_trips",
                                                       "tx_dropped", "error", "sched")}
     return res
 
 
-def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path, rx_kernel: bool | None = None) -> dict:
+def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path, rx_kernel: bool | None = None,
+                     step_kernel: bool | None = None) -> dict:
     """`step()` called back to back on a simulated clock (no sleeping, so caches stay warm and the
     thread is rarely preempted), same config, policy, bus and logger as `controller`: the code's own
     cost per period, for comparison with the paced figures on a loaded machine."""
@@ -274,7 +331,7 @@ def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path, rx_kernel: bool
     wall = np.empty(cycles)
     clock = time.perf_counter_ns
     try:
-        ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel)
+        ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
         period = int(round(1e9 / rate_hz))
         t0 = 10**10
@@ -288,22 +345,32 @@ def lockstep_step_us(rate_hz: float, cycles: int, log_dir: Path, rx_kernel: bool
         bus.shutdown()
         mcu_bus.shutdown()
     return {"cycles": cycles, "final_state": ctl.safety.state.name, "step_us": _percentiles(wall[1000:] * 1e-3),
-            "rx_backend": ctl.rx_backend}
+            "rx_backend": ctl.rx_backend, "step_backend": ctl.step_backend}
+
+
+LOCKSTEP_PATHS = {"step": (None, None), "rx": (None, False), "python": (False, False)}  # (rx_kernel, step_kernel)
 
 
 def lockstep_ab(rate_hz: float, cycles: int, log_dir: Path, rounds: int = 3) -> dict:
-    """`lockstep_step_us` on the compiled receive path and on the Python path, alternating `rounds` times
-    (so that the machine's load drifts over both alike): each round's p50 and the median ratio."""
-    rows: dict[str, list[float]] = {"c": [], "python": []}
+    """`lockstep_step_us` on the fused step kernel (`step`), on round 3's compiled receive path (`rx`) and on
+    the Python path, the order rotated per round, `rounds` times (so that the machine's load drifts over all
+    alike): each round's p50 and the median ratios to the Python path."""
+    rows: dict[str, list[float]] = {k: [] for k in LOCKSTEP_PATHS}
     last: dict[str, dict] = {}
+    names = list(LOCKSTEP_PATHS)
     for i in range(rounds):
-        for kernel in ((None, False) if i % 2 == 0 else (False, None)):
-            r = lockstep_step_us(rate_hz, cycles, log_dir, rx_kernel=kernel)
-            rows[r["rx_backend"]].append(r["step_us"]["p50"])
-            last[r["rx_backend"]] = r
-    ratios = sorted(c / p for c, p in zip(rows["c"], rows["python"])) if rows["c"] else []
-    return {**last.get("c", last.get("python", {})), "p50_rounds": rows,
-            "c_over_python_p50_median": ratios[len(ratios) // 2] if ratios else None}
+        for name in names[i % 3:] + names[:i % 3]:
+            r = lockstep_step_us(rate_hz, cycles, log_dir, *LOCKSTEP_PATHS[name])
+            got = "python" if r["rx_backend"] == "python" else ("step" if r["step_backend"] == "c" else "rx")
+            rows[got].append(r["step_us"]["p50"])
+            last[got] = r
+
+    def median_ratio(a: str) -> float | None:
+        ratios = sorted(x / y for x, y in zip(rows[a], rows["python"]))
+        return ratios[len(ratios) // 2] if ratios else None
+
+    return {**last.get("step", last.get("rx", last.get("python", {}))), "p50_rounds": rows,
+            "step_over_python_p50_median": median_ratio("step"), "rx_over_python_p50_median": median_ratio("rx")}
 
 
 def virtual_bus_us(n: int = 5000) -> dict:
@@ -369,19 +436,21 @@ def baseline_run(tree: Path, rate_hz: float, seconds: float, fifo: int, mcu: str
     return res
 
 
-AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path); "full": all but 100 us of the period
-    "idle300": (300.0, False, None),   # the shipped config: sleep, then an idle 300 us spin (compiled receive path)
-    "warm300": (300.0, True, None),    # the 300 us spin filled with dry runs
-    "idle1000": (1000.0, False, None),
-    "warm1000": (1000.0, True, None),
-    "idlefull": ("full", False, None),  # dedicated-core mode: never sleeps
-    "warmfull": ("full", True, None),
-    "py300": (300.0, False, False),    # idle300 on the pure-Python receive path (AFO_DEVICE_KERNEL=python)
+AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path, fused step kernel); "full": all
+    # but 100 us of the period
+    "idle300": (300.0, False, None, None),   # the shipped config: sleep, then an idle 300 us spin (fused kernel)
+    "warm300": (300.0, True, None, None),    # the 300 us spin filled with dry runs
+    "idle1000": (1000.0, False, None, None),
+    "warm1000": (1000.0, True, None, None),
+    "idlefull": ("full", False, None, None),  # dedicated-core mode: never sleeps
+    "warmfull": ("full", True, None, None),
+    "rx300": (300.0, False, None, False),    # idle300 on round 3's path: compiled receive kernel, Python for the rest
+    "py300": (300.0, False, False, False),   # idle300 on the pure-Python path (AFO_DEVICE_KERNEL=python)
 }
 
 
 def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fifo: int, log_dir: Path,
-            mcu: str = "process") -> dict:
+            mcu: str = "process", phases: bool = False) -> dict:
     """Interleaved A/B: each round runs every variant once for `seconds` (order rotated per round),
     so that the machine's load drifts over all of them alike; per variant the median over rounds of
     each segment's compute p50, and every segment's figures."""
@@ -389,14 +458,16 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
     for r in range(rounds):
         order = variants[r % len(variants):] + variants[:r % len(variants)]
         for v in order:
-            spin, warm, rx = AB_VARIANTS[v]
+            spin, warm, rx, fused = AB_VARIANTS[v]
             if spin == "full":
                 spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
-            res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx, mcu=mcu)
+            res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx, mcu=mcu,
+                                 step_kernel=fused, phases=phases)
             seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
                            "cpu_p50": res["compute_cpu_us"]["p50"], "period_p99": res["period_error_us"]["p99"],
                            "overruns": res["overruns"], "final_state": res["final_state"],
-                           "rx_backend": res["rx_backend"],
+                           "rx_backend": res["rx_backend"], "step_backend": res["step_backend"],
+                           **({"phases_us": res["phases_us"]} if phases else {}),
                            "load": res["load_start_end"][0][:1]})
             print(f"ab round {r} {v}: compute p50 {res['compute_us']['p50']:.1f} us (cpu {res['compute_cpu_us']['p50']:.1f}) "
                   f"period p99 {res['period_error_us']['p99']:.1f} us load {res['load_start_end'][0][:1]}",
@@ -429,6 +500,8 @@ def main(argv: list[str] | None = None) -> int:
                          "commit: git archive COMMIT device bench | tar -x -C DIR), in a subprocess, alternating "
                          "the order per rate; reports compute and period-error ratios new / baseline (repeatable)")
     ap.add_argument("--skip-nolog", action="store_true", help="leave out the controller_nolog measurement")
+    ap.add_argument("--phases", action="store_true",
+                    help="--ab only: also time the parts of each step() (per-phase wrappers, ~1 us each)")
     ap.add_argument("--mcu", choices=("process", "thread", "both"), default="process",
                     help="process: the HIL MCU emulator in its own process on the afo-local bus (default, as on the "
                          "device); thread: ScriptedMcu co-simulated in the loop thread on a virtual bus (the earlier "
@@ -443,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
         rate = float(args.rates.split(",")[0])
         with tempfile.TemporaryDirectory() as td:
             ab = ab_runs(variants, rate, secs, args.ab_rounds, args.sched_fifo, Path(td),
-                         mcu="thread" if args.mcu == "thread" else "process")
+                         mcu="thread" if args.mcu == "thread" else "process", phases=args.phases)
         for v, r in ab.items():
             print(f"{v}: median of segment compute p50 {r['median_compute_p50_us']:.1f} us")
         print(json.dumps({"bench": "controller", "mode": "ab", "rate_hz": rate, "seconds_per_segment": secs,
@@ -553,10 +626,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"{n['compute_cpu_us']['p50']:.1f}) p99 "
                   f"{n['compute_us']['p99']:.1f}; period error p99 {n['period_error_us']['p99']:.1f} us")
     for key, r in lockstep.items():
+        pr = {k: [round(x, 1) for x in v] for k, v in r["p50_rounds"].items()}
         print(f"{key} lockstep (warm, back to back): step p50 {r['step_us']['p50']:.1f} us p99 "
-              f"{r['step_us']['p99']:.1f} ({r['final_state']}); p50 per round, compiled receive path "
-              f"{[round(x, 1) for x in r['p50_rounds']['c']]} vs Python {[round(x, 1) for x in r['p50_rounds']['python']]}"
-              f" us, median ratio {r['c_over_python_p50_median']}")
+              f"{r['step_us']['p99']:.1f} ({r['final_state']}); p50 per round: fused step kernel {pr['step']}, "
+              f"receive kernel {pr['rx']}, Python {pr['python']} us; median ratios to Python: step "
+              f"{r['step_over_python_p50_median']}, rx {r['rx_over_python_p50_median']}")
     print(f"policy call alone: p50 {pol['p50']:.2f} us, p99 {pol['p99']:.2f} us; virtual bus per frame: "
           f"send {vbus['send']:.1f} us, recv {vbus['recv']:.1f} us")
     print(json.dumps(out))

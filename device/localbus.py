@@ -275,14 +275,14 @@ class LocalCanBus(can.BusABC):
                 self._drop(p)
 
     # ------------------------------------------------------------------ receiving
-    def _read_all(self) -> list:
+    def _read_chunks(self) -> list:
         """One non-blocking `poll` of every connection (and the listener), one read of each that has
-        data; the frames, oldest first per peer. (No exception-raising calls on idle sockets: a
-        non-blocking `accept` / `recv` that finds nothing costs ~10-30 us on a loaded machine.)"""
+        data; ``(peer, chunk)`` per read, each chunk whole records (a partial record is kept for the next
+        read). (No exception-raising calls on idle sockets: a non-blocking `accept` / `recv` that finds
+        nothing costs ~10-30 us on a loaded machine.)"""
         ready = self._poller.poll(0)
         if not ready:
             return []
-        out: list = []
         by_fd = self._by_fd
         peers = []
         for fd, _ev in ready:
@@ -291,6 +291,7 @@ class LocalCanBus(can.BusABC):
                 peers.append(p)
             elif fd == self._listener_fd:
                 peers += self._accept()  # read at once: a joiner sends its HELLO right after connecting
+        out = []
         for p in peers:
             try:
                 chunk = p.sock.recv(1 << 16)
@@ -310,14 +311,55 @@ class LocalCanBus(can.BusABC):
                 chunk = chunk[:cut]
             else:
                 p.buf = b""
-            for ts, arb, flags, dlc, payload in RECORD.iter_unpack(chunk):
-                if flags & F_CONTROL:
-                    p.wants = arb == HELLO_WANTS_FRAMES
-                    self._rebuild()
-                    continue
-                out.append(tuple_new(RxFrame, (arb, payload if dlc == 8 else payload[:dlc], flags & 1 == 1,
-                                               flags & 2 == 2, flags & 4 == 4, ts, dlc)))
+            if chunk:
+                out.append((p, chunk))
         return out
+
+    def _parse(self, p: _Peer, chunk: bytes, out: list) -> None:
+        """The frames of one read from peer `p` appended to `out` (control records applied)."""
+        for ts, arb, flags, dlc, payload in RECORD.iter_unpack(chunk):
+            if flags & F_CONTROL:
+                p.wants = arb == HELLO_WANTS_FRAMES
+                self._rebuild()
+                continue
+            out.append(tuple_new(RxFrame, (arb, payload if dlc == 8 else payload[:dlc], flags & 1 == 1,
+                                           flags & 2 == 2, flags & 4 == 4, ts, dlc)))
+
+    def _read_all(self) -> list:
+        """Every frame one `_read_chunks` gets, oldest first per peer."""
+        out: list = []
+        for p, chunk in self._read_chunks():
+            self._parse(p, chunk, out)
+        return out
+
+    def drain_records(self, max_frames: int) -> Optional[tuple[bytes, int]]:
+        """`drain` for the control loop's fused kernel (`device.step_kernel`), without building a tuple
+        per frame: when everything one read gets is plain classic data frames (no flags, 8 data bytes),
+        at most `max_frames`, and nothing is pending or filtered, the wire records themselves (24 bytes
+        each, `RECORD`) and their count; otherwise None, with the frames parsed into the pending queue,
+        so that the next `drain` returns them (nothing lost, same order). `frames_of(records)` turns
+        such records into the `RxFrame`s `drain` would have returned. Never blocks."""
+        if self._closed:
+            raise can.CanOperationError("afo-local bus is shut down")
+        if self._pending or self._filters is not None:
+            return None
+        chunks = self._read_chunks()
+        if not chunks:
+            return b"", 0
+        blob = chunks[0][1] if len(chunks) == 1 else b"".join([c for _, c in chunks])
+        n = len(blob) // RECORD_SIZE
+        if n <= max_frames and not blob[12::RECORD_SIZE].strip(b"\0") and blob[13::RECORD_SIZE].count(8) == n:
+            return blob, n
+        pend = self._pending
+        for p, chunk in chunks:
+            self._parse(p, chunk, pend)
+        return None
+
+    @staticmethod
+    def frames_of(records: bytes) -> list:
+        """The `RxFrame`s of plain data-frame records (as `drain_records` returns them)."""
+        return [tuple_new(RxFrame, (arb, payload, False, False, False, ts, 8))
+                for ts, arb, _flags, _dlc, payload in RECORD.iter_unpack(records)]
 
     def drain(self, max_frames: int) -> list:
         """Every frame received so far (at most `max_frames`, the rest kept for the next call), as

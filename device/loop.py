@@ -243,6 +243,9 @@ class Controller:
         elif step_kernel:
             raise SetupError(f"the fused step kernel was required but cannot be used: no compiled receive "
                              f"path ({self.rx_kernel_note})")
+        # the afo-local bus hands the fused kernel its wire records (no tuple per frame; device.localbus)
+        self._drain_records = getattr(bus, "drain_records", None) if (
+            self._step is not None and callable(getattr(bus, "frames_of", None))) else None
         self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see dry_run)
         self._warm_sample: Optional[Sample] = None
         # state
@@ -302,7 +305,7 @@ class Controller:
         if why is None:
             try:
                 self._step = step_kernel.StepKernel(self._rx, self.config, self.observation, self.delay, self._stuck,
-                                                    self._obs_limits, self._si_limits)
+                                                    self._obs_limits, self._si_limits, self.codec)
             except (RuntimeError, ValueError, AttributeError, TypeError) as exc:
                 why = f"{type(exc).__name__}: {exc}"
         if why is not None:
@@ -643,14 +646,39 @@ class Controller:
         call for the whole drain when every frame is a good sensor frame; otherwise the kernel's result
         codes are walked here (`_kernel_walk`) and it consumes each completed sample. Returns whether
         the Python `_check` must still run (a sample came in and the kernel left the check to it)."""
-        frames = self._take_frames(now_ns, inp)
+        ev = self._ev if self._logger is not None else None
+        k = self._step
+        frames = None
+        records = self._drain_records
+        if records is not None:  # the afo-local bus: its wire records straight into the kernel
+            try:
+                got = records(self._max_frames)
+            except (can.CanError, OSError) as exc:
+                self._rx_error(now_ns, -1, b"", f"bus error: {exc}", inp, e2e=False)
+                return False
+            if got is not None:
+                blob, n = got
+                if not n:
+                    return False
+                r = k.drain_records(blob, now_ns, ev, self, inp)
+                if r != -2:
+                    self.frames_received += n
+                    if r >= 0:
+                        return r & 1 == 1
+                frames = self.bus.frames_of(blob)
+                if r == -1:
+                    consume = k.consume
+                    latest = self._kernel_walk(now_ns, inp, frames, [m.arbitration_id for m in frames],
+                                               [m.data for m in frames], k.codes(n), ev,
+                                               lambda j: consume(j, now_ns, ev, self, inp) + 1)
+                    return latest is not None
+        if frames is None:
+            frames = self._take_frames(now_ns, inp)
         if not frames:
             return False
         if frames.__class__ is not list:
             frames = list(frames)
         self.frames_received += len(frames)
-        ev = self._ev if self._logger is not None else None
-        k = self._step
         r = k.drain(frames, now_ns, ev, self, inp)
         if r >= 0:
             return r & 1 == 1

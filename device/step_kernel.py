@@ -102,6 +102,9 @@ typedef struct {
     PyObject *a_obs, *a_pol, *a_sid, *a_samples, *a_si, *a_values, *a_t_s, *a_last_sample, *a_stuck;
     PyObject *a_non_finite, *a_out_of_range;
     PyObject *a_arb, *a_data, *a_err, *a_ext;
+    /* non-sensor contract frames taken on the fast path (Controller._other_frame) */
+    int id_status, q_state, q_reset, id_pcctl, q_estop;
+    PyObject *a_ignore, *a_last_status, *a_mcu_state, *a_mcu_reset, *a_estop_req;
     /* last sample consumed */
     PyObject *last_si, *last_obs, *last_pol;
     double last_si_v[NSI]; int last_si_present[NSI];
@@ -119,6 +122,8 @@ static void Step_dealloc(StepObject *k)
     Py_XDECREF(k->a_stuck); Py_XDECREF(k->a_non_finite); Py_XDECREF(k->a_out_of_range);
     Py_XDECREF(k->a_arb); Py_XDECREF(k->a_data); Py_XDECREF(k->a_err); Py_XDECREF(k->a_ext);
     Py_XDECREF(k->last_si); Py_XDECREF(k->last_obs); Py_XDECREF(k->last_pol);
+    Py_XDECREF(k->a_ignore); Py_XDECREF(k->a_last_status); Py_XDECREF(k->a_mcu_state); Py_XDECREF(k->a_mcu_reset);
+    Py_XDECREF(k->a_estop_req);
     Py_TYPE(k)->tp_free((PyObject *)k);
 }
 
@@ -411,6 +416,103 @@ static int take_frame(StepObject *k, PyObject *msg, int i, PyObject **data_out, 
     return 0;
 }
 
+/* payload signal q of frame slot `slot` in data d, DBC-scaled (as rx_batch and the Python decoder) */
+static double signal_value(const rx_state *s, int slot, int q, const uint8_t *d)
+{
+    const frame_spec *fs = &s->fr[slot];
+    uint64_t w = 0;
+    for (int j = 7; j >= 0; --j) w = (w << 8) | d[j];
+    const int ln = fs->len[q];
+    uint64_t raw = (w >> fs->start[q]) & ((ln >= 64) ? ~0ULL : ((1ULL << ln) - 1));
+    int64_t v = (int64_t)raw;
+    if (fs->sgn[q] && (raw >> (ln - 1)) & 1) v -= (int64_t)1 << ln;
+    double x = (double)v;
+    if (fs->has_f[q]) x = x * fs->f[q];
+    if (fs->has_o[q]) x = x + fs->o[q];
+    return x;
+}
+
+/* a good non-sensor contract frame i (Controller._other_frame): MCU_STATUS -> the MCU health inputs,
+   another node's PC_CONTROL with EStop -> the e-stop request; others are only logged */
+static int other_frame(StepObject *k, int i, PyObject *now, int64_t now_ns, PyObject *ctl, PyObject *inp)
+{
+    const int id = k->ids[i];
+    const uint8_t *d = k->data + 8 * i;
+    const int slot = k->s->slot_of_id[id];
+    if (id == k->id_status) {
+        const long state = (long)signal_value(k->s, slot, k->q_state, d);
+        if (state == 4) {
+            PyObject *until = PyObject_GetAttr(ctl, k->a_ignore);
+            if (until == NULL) return -1;
+            const int64_t u = PyLong_AsLongLong(until);
+            Py_DECREF(until);
+            if (u == -1 && PyErr_Occurred()) return -1;
+            if (now_ns < u) return 0;  /* sent before the MCU saw our ResetFault pulse */
+        }
+        const long reset = (long)signal_value(k->s, slot, k->q_reset, d);
+        if (PyObject_SetAttr(inp, k->a_last_status, now) < 0) return -1;
+        if (setattr_steal(inp, k->a_mcu_state, PyLong_FromLong(state)) < 0) return -1;
+        if (setattr_steal(inp, k->a_mcu_reset, PyLong_FromLong(reset)) < 0) return -1;
+    } else if (id == k->id_pcctl && k->q_estop >= 0) {
+        if (signal_value(k->s, slot, k->q_estop, d) >= 0.5 && PyObject_SetAttr(ctl, k->a_estop_req, Py_True) < 0)
+            return -1;
+    }
+    return 0;
+}
+
+/* after ids / data are filled: the receive kernel, then (fast path) events, samples, check */
+static PyObject *finish(StepObject *k, Py_ssize_t n, int simple, PyObject **arbs, PyObject **datas, PyObject *now,
+                        int64_t now_ns, PyObject *ev, PyObject *ctl, PyObject *inp)
+{
+    const int r = rx_batch(k->s, (int)n, k->ids, k->data, k->codes, k->samples);
+    if (!simple) return PyLong_FromLong(-1);
+    if (r >= 256) {  /* only good non-sensor contract frames besides the sensor frames: still ours */
+        for (Py_ssize_t i = 0; i < n; ++i) {
+            const int c = k->codes[i] & 0xFFFF;
+            if (c != 0 && c != 1) return PyLong_FromLong(-1);
+        }
+    }
+    const int nsamp = r & 255;
+    int pos = 0;
+    for (int j = 0; j < nsamp; ++j) {
+        const int upto = (int)k->samples[16 * j + 14] + 1;
+        for (; pos < upto; ++pos) {
+            if (ev != Py_None) {
+                PyObject *tup = PyTuple_Pack(4, k->t_rx, arbs[pos], datas[pos], Py_None);
+                if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); return NULL; }
+                Py_DECREF(tup);
+            }
+            if ((k->codes[pos] & 0xFFFF) == 1 && other_frame(k, (int)pos, now, now_ns, ctl, inp) < 0) return NULL;
+        }
+        if (consume(k, j, now, now_ns, ev, ctl) < 0) return NULL;
+    }
+    for (; pos < n; ++pos) {
+        if (ev != Py_None) {
+            PyObject *tup = PyTuple_Pack(4, k->t_rx, arbs[pos], datas[pos], Py_None);
+            if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); return NULL; }
+            Py_DECREF(tup);
+        }
+        if ((k->codes[pos] & 0xFFFF) == 1 && other_frame(k, (int)pos, now, now_ns, ctl, inp) < 0) return NULL;
+    }
+    int need_py = 0;
+    if (nsamp > 0) {
+        if (publish(k, now, ctl, inp, nsamp) < 0) return NULL;
+        int c = check(k, inp, ev);
+        if (c < 0) return NULL;
+        need_py = !c;
+    }
+    return PyLong_FromLong(2 * nsamp + need_py);
+}
+
+static int common_args(StepObject *k, PyObject *const *args, int64_t *now_ns)
+{
+    PyObject *ev = args[2];
+    if (ev != Py_None && !PyList_CheckExact(ev)) { PyErr_SetString(PyExc_TypeError, "ev must be a list or None"); return -1; }
+    *now_ns = PyLong_AsLongLong(args[1]);
+    if (*now_ns == -1 && PyErr_Occurred()) return -1;
+    return 0;
+}
+
 /* drain(frames, now_ns, ev, ctl, inp) -> int
    >= 0: everything done here; 2 * samples + 1 when the Python _check must decide (else + 0)
    -1: some frame needs the Python walk of the result codes (`codes`, `consume`) */
@@ -420,63 +522,68 @@ static PyObject *Step_drain(StepObject *k, PyObject *const *args, Py_ssize_t nar
         PyErr_SetString(PyExc_TypeError, "drain(frames: list, now_ns: int, ev, ctl, inp)");
         return NULL;
     }
-    PyObject *frames = args[0], *now = args[1], *ev = args[2], *ctl = args[3], *inp = args[4];
-    if (ev != Py_None && !PyList_CheckExact(ev)) { PyErr_SetString(PyExc_TypeError, "ev must be a list or None"); return NULL; }
+    int64_t now_ns;
+    if (common_args(k, args, &now_ns) < 0) return NULL;
+    PyObject *frames = args[0];
     const Py_ssize_t n = PyList_GET_SIZE(frames);
     if (n > k->max_frames) { PyErr_Format(PyExc_ValueError, "step kernel: %zd frames, at most %d", n, k->max_frames); return NULL; }
-    const int64_t now_ns = PyLong_AsLongLong(now);
-    if (now_ns == -1 && PyErr_Occurred()) return NULL;
     PyObject *datas[n > 0 ? n : 1], *arbs[n > 0 ? n : 1];
     Py_ssize_t got = 0;
     int simple = 1;
+    PyObject *result = NULL;
     for (; got < n; ++got) {
         datas[got] = arbs[got] = NULL;
         if (take_frame(k, PyList_GET_ITEM(frames, got), (int)got, &datas[got], &arbs[got]) < 0) {
             got += datas[got] != NULL;
-            goto fail;
+            goto done;
         }
         if (k->ids[got] == 0xFFFF) simple = 0;
     }
-    const int r = rx_batch(k->s, (int)n, k->ids, k->data, k->codes, k->samples);
-    PyObject *result = NULL;
-    if (!simple || r >= 256) {
-        result = PyLong_FromLong(-1);
-    } else {
-        const int nsamp = r;
-        int pos = 0;
-        for (int j = 0; j < nsamp; ++j) {
-            const int upto = (int)k->samples[16 * j + 14] + 1;
-            if (ev != Py_None) {
-                for (; pos < upto; ++pos) {
-                    PyObject *tup = PyTuple_Pack(4, k->t_rx, arbs[pos], datas[pos], Py_None);
-                    if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); goto fail; }
-                    Py_DECREF(tup);
-                }
-            }
-            pos = upto;
-            if (consume(k, j, now, now_ns, ev, ctl) < 0) goto fail;
-        }
-        if (ev != Py_None) {
-            for (; pos < n; ++pos) {
-                PyObject *tup = PyTuple_Pack(4, k->t_rx, arbs[pos], datas[pos], Py_None);
-                if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); goto fail; }
-                Py_DECREF(tup);
-            }
-        }
-        int need_py = 0;
-        if (nsamp > 0) {
-            if (publish(k, now, ctl, inp, nsamp) < 0) goto fail;
-            int c = check(k, inp, ev);
-            if (c < 0) goto fail;
-            need_py = !c;
-        }
-        result = PyLong_FromLong(2 * nsamp + need_py);
-    }
+    result = finish(k, n, simple, arbs, datas, args[1], now_ns, args[2], args[3], args[4]);
+done:
     for (Py_ssize_t i = 0; i < got; ++i) { Py_XDECREF(datas[i]); Py_XDECREF(arbs[i]); }
     return result;
-fail:
+}
+
+/* drain_records(records: bytes, now_ns, ev, ctl, inp) -> int: `drain` on afo-local wire records
+   (device.localbus.RECORD, 24 bytes: timestamp, id, flags, dlc, data; drain_records checked that flags
+   are 0 and dlc 8). -2: an id outside 0..2047, nothing done (the caller takes the frames another way);
+   else as `drain` (for -1 the caller walks `codes` with localbus.LocalCanBus.frames_of(records)). */
+static PyObject *Step_drain_records(StepObject *k, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5 || !PyBytes_CheckExact(args[0]) || !PyLong_CheckExact(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "drain_records(records: bytes, now_ns: int, ev, ctl, inp)");
+        return NULL;
+    }
+    int64_t now_ns;
+    if (common_args(k, args, &now_ns) < 0) return NULL;
+    const Py_ssize_t len = PyBytes_GET_SIZE(args[0]);
+    if (len % 24) { PyErr_SetString(PyExc_ValueError, "drain_records: whole 24-byte records expected"); return NULL; }
+    const Py_ssize_t n = len / 24;
+    if (n > k->max_frames) { PyErr_Format(PyExc_ValueError, "step kernel: %zd frames, at most %d", n, k->max_frames); return NULL; }
+    const uint8_t *rec = (const uint8_t *)PyBytes_AS_STRING(args[0]);
+    for (Py_ssize_t i = 0; i < n; ++i) {
+        const uint8_t *r = rec + 24 * i;
+        const uint32_t id = (uint32_t)r[8] | ((uint32_t)r[9] << 8) | ((uint32_t)r[10] << 16) | ((uint32_t)r[11] << 24);
+        if (id >= 2048 || r[12] != 0 || r[13] != 8) return PyLong_FromLong(-2);
+        k->ids[i] = (uint16_t)id;
+        memcpy(k->data + 8 * i, r + 16, 8);
+    }
+    PyObject *ev = args[2];
+    PyObject *datas[n > 0 ? n : 1], *arbs[n > 0 ? n : 1];
+    Py_ssize_t got = 0;
+    PyObject *result = NULL;
+    if (ev != Py_None) {  /* the /can/rx events hold the payload and id objects, as RxFrame has them */
+        for (; got < n; ++got) {
+            arbs[got] = PyLong_FromLong(k->ids[got]);
+            datas[got] = PyBytes_FromStringAndSize((const char *)rec + 24 * got + 16, 8);
+            if (arbs[got] == NULL || datas[got] == NULL) { ++got; goto done; }
+        }
+    }
+    result = finish(k, n, 1, arbs, datas, args[1], now_ns, ev, args[3], args[4]);
+done:
     for (Py_ssize_t i = 0; i < got; ++i) { Py_XDECREF(datas[i]); Py_XDECREF(arbs[i]); }
-    return NULL;
+    return result;
 }
 
 /* consume(j, now_ns, ev, ctl, inp): completed sample slot j of the last drain (the Python walk) */
@@ -512,6 +619,7 @@ static PyObject *Step_codes(StepObject *k, PyObject *arg)
 
 static PyMethodDef Step_methods[] = {
     {"drain", (PyCFunction)(void (*)(void))Step_drain, METH_FASTCALL, "one drain: see device/step_kernel.py"},
+    {"drain_records", (PyCFunction)(void (*)(void))Step_drain_records, METH_FASTCALL, "one drain of afo-local records"},
     {"consume", (PyCFunction)(void (*)(void))Step_consume, METH_FASTCALL, "consume a completed sample slot"},
     {"codes", (PyCFunction)Step_codes, METH_O, "the first n result codes of the last drain"},
     {NULL, NULL, 0, NULL}
@@ -539,7 +647,7 @@ static int seq_doubles(PyObject *seq, double *out, int n, const char *what)
     return 0;
 }
 
-/* new(owner, state_addr, max_frames, observation, stuck_fmt, params: 22 floats, affine: 16 floats,
+/* new(owner, state_addr, max_frames, observation, stuck_fmt, params: 27 floats, affine: 16 floats,
        obs_limits: [(i, lo, hi)], si_limits: [(i, lo, hi)], si_names: tuple of 12 str) */
 static PyObject *mod_new(PyObject *self, PyObject *args)
 {
@@ -548,8 +656,8 @@ static PyObject *mod_new(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "OKiOOOOOOO", &owner, &addr, &max_frames, &observation, &stuck_fmt, &params,
                           &affine, &obs_lim, &si_lim, &names)) return NULL;
     if (max_frames < 1 || max_frames > 65535) { PyErr_SetString(PyExc_ValueError, "max_frames out of range"); return NULL; }
-    double p[22], a[16];
-    if (seq_doubles(params, p, 22, "params") < 0 || seq_doubles(affine, a, 16, "affine") < 0) return NULL;
+    double p[27], a[16];
+    if (seq_doubles(params, p, 27, "params") < 0 || seq_doubles(affine, a, 16, "affine") < 0) return NULL;
     StepObject *k = PyObject_New(StepObject, &StepType);
     if (k == NULL) return NULL;
     char *base = (char *)&k->s;
@@ -572,6 +680,8 @@ static PyObject *mod_new(PyObject *self, PyObject *args)
     k->left_mode = (int)p[9]; k->bw = p[10]; k->identity = p[11] != 0.0;
     k->delay_mode = (int)p[12]; k->ss_as = p[13]; k->ss_ab = p[14]; k->ss_gs = p[15]; k->ss_gb = p[16];
     k->st_bw = p[17]; k->st_window = (int64_t)p[18]; k->st_change = p[19];
+    k->id_status = (int)p[22]; k->q_state = (int)p[23]; k->q_reset = (int)p[24];
+    k->id_pcctl = (int)p[25]; k->q_estop = (int)p[26];
     for (int i = 0; i < 8; ++i) { k->aff_s[i] = a[2 * i]; k->aff_o[i] = a[2 * i + 1]; }
     PyObject *lims[2] = {obs_lim, si_lim};
     for (int w = 0; w < 2; ++w) {
@@ -597,6 +707,8 @@ static PyObject *mod_new(PyObject *self, PyObject *args)
     INTERN(a_obs, "obs") INTERN(a_pol, "obs_policy") INTERN(a_sid, "sample_id") INTERN(a_samples, "samples")
     INTERN(a_si, "si") INTERN(a_values, "values") INTERN(a_t_s, "t_s") INTERN(a_last_sample, "last_sample_ns")
     INTERN(a_stuck, "_stuck_reason") INTERN(a_non_finite, "non_finite") INTERN(a_out_of_range, "out_of_range")
+    INTERN(a_ignore, "_ignore_mcu_fault_until") INTERN(a_last_status, "last_mcu_status_ns")
+    INTERN(a_mcu_state, "mcu_state") INTERN(a_mcu_reset, "mcu_reset_count") INTERN(a_estop_req, "_estop_request")
     INTERN(a_arb, "arbitration_id") INTERN(a_data, "data") INTERN(a_err, "is_error_frame") INTERN(a_ext, "is_extended_id")
 #undef INTERN
     return (PyObject *)k;
@@ -686,7 +798,20 @@ class StepKernel:
     ``codes(n)``: see the module docstring; ``run`` / ``read_sample`` / ``reset`` / the statistics are
     the receive kernel's."""
 
-    def __init__(self, rx, config, observation, delay, stuck, obs_limits, si_limits: dict) -> None:
+    @staticmethod
+    def _other_frames(codec) -> list[float]:
+        """MCU_STATUS id and the payload indices of McuState and ResetCount, PC_CONTROL id and of EStop
+        (-1: none), in the receive kernel's payload order (the DBC's signals without the E2E header)."""
+        from device.protocol.layout import HEADER_NAMES
+
+        def payload(name: str) -> list[str]:
+            return [sg.name for sg in codec.frame(name).signals if sg.name not in HEADER_NAMES]
+
+        st, pc = payload("MCU_STATUS"), payload("PC_CONTROL")
+        return [float(codec.frame_id("MCU_STATUS")), float(st.index("McuState")), float(st.index("ResetCount")),
+                float(codec.frame_id("PC_CONTROL")), float(pc.index("EStop") if "EStop" in pc else -1)]
+
+    def __init__(self, rx, config, observation, delay, stuck, obs_limits, si_limits: dict, codec) -> None:
         from device.delay import NoCompensation, ScaleShift
         from device.plausibility import stuck_reason
 
@@ -711,7 +836,7 @@ class StepKernel:
                   vel._wc, vel._wc2, vel._zw2, stride.threshold_bw, stride.default_stride_s, stride.min_stride_s,
                   float(left), float(observation.body_weight_n), 1.0 if observation._identity else 0.0,
                   float(dmode), *map(float, ss), float(stuck._bw), float(stuck.window_ns), float(stuck.load_change_bw),
-                  0.0, 0.0]
+                  0.0, 0.0, *self._other_frames(codec)]
         affine = [float(x) for sc in observation._affine for x in sc]
         names = KERNEL_SI_NAMES
         obs_lim = [(i, float(lo), float(hi)) for i, lo, hi, _name in obs_limits]
@@ -721,5 +846,6 @@ class StepKernel:
         self._k = mod.new(rx, rx._addr, rx.max_frames, observation, stuck_reason, params, affine, obs_lim, si_lim,
                           tuple(names))
         self.drain = self._k.drain
+        self.drain_records = self._k.drain_records
         self.consume = self._k.consume
         self.codes = self._k.codes

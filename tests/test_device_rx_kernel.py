@@ -305,10 +305,24 @@ def test_the_kernel_paths_equal_the_python_path_on_the_afo_local_bus(codec, poli
     """Frames drained from the `afo-local` bus are `RxFrame` tuples, not `can.Message`s: same decisions."""
     rng = random.Random(23)
     pair = Pair(codec, policy_path, tmp_path, {}, path=path, transport="local")
+    b = pair.ctls[1]
+    took = []
+    if path == "step":  # the fused kernel reads the bus's wire records (LocalCanBus.drain_records)
+        assert b._drain_records is not None
+        records = b._drain_records
+
+        def counted(n):
+            got = records(n)
+            took.append(got is not None and got[1] > 0)
+            return got
+
+        b._drain_records = counted
     try:
         _run(pair, Stream(codec, rng, FAULTY), 600, rng, reset_p=0.01)
         a = pair.ctls[0]
         assert a.samples > 300 and a.e2e_errors > 5 and a.foreign_frames > 0
+        if path == "step":  # both ways were taken: records, and frames for the odd ones
+            assert 100 < sum(took) < len(took), (sum(took), len(took))
     finally:
         pair.close()
 
@@ -339,6 +353,8 @@ MUTATIONS = {
     "mirror lag": ("return k->mv[k->mhead];", "return k->mv[(k->mhead + 1) % MIRROR_CAP];"),
     "SI range check": ("if (!(k->si_lim_lo[q] <= x && x <= k->si_lim_hi[q])) return 0;", "(void)x;"),
     "stuck-encoder window": ("held >= k->st_window &&", "held > 2 * k->st_window &&"),
+    "another node's e-stop": ("k->q_estop, d) >= 0.5", "k->q_estop, d) >= 1.5"),
+    "MCU state": ("k->a_mcu_state, PyLong_FromLong(state))", "k->a_mcu_state, PyLong_FromLong(2))"),
 }
 
 
@@ -357,12 +373,12 @@ def test_a_wrong_fused_kernel_fails_the_comparison(codec, policy_path, tmp_path,
     overrides = {"safety": {"sensor_limits": {"cable_force": [-100.0, 300.0]}}}
     if mutation == "scale-shift offset":
         overrides = {"delay": {"scale_shift": {"angle_scale": 1.2, "angle_shift_rad": 0.02}}}
-    elif mutation == "stuck-encoder window":  # an encoder that repeats its reading while the load changes
+    elif mutation in ("stuck-encoder window", "another node's e-stop", "MCU state"):
         overrides = {}
     rng = random.Random(3)
     pair = Pair(codec, policy_path, tmp_path, overrides)
-    stream = Stream(codec, rng, CLEAN)
-    if mutation == "stuck-encoder window":
+    stream = Stream(codec, rng, {**CLEAN, "estop": 0.01, "mcu_state": 0.5})
+    if mutation == "stuck-encoder window":  # an encoder that repeats its reading while the load changes
         enc = codec.encode("ENCODER", {"EncCount": 0.1}, 0, 0)
         plausible = stream._plausible
         stream._plausible = lambda name: enc if name == "ENCODER" else plausible(name)
