@@ -99,6 +99,30 @@ def test_knee_compensation_adds_the_negated_contact_moment(env):
     assert seen > 10
 
 
+def test_ff_extra_adds_the_reference_moment_on_both_legs(env):
+    """ff_extra (hip, knee, ankle): the torque is the parent's plus those multiples of the mass-scaled
+    reference moment at the teacher's reference time, on both legs (same state, same phase)."""
+    from training.stage1_teacher import UprightOptions, attach
+
+    ff = (0.2, 0.3, 0.4)
+    drv = attach(env, None, UprightOptions(ff_extra=ff))
+    env.reset(seed=0)
+    for _ in range(30):
+        env.step(None)
+    plain = attach(env, None, UprightOptions())
+    for d in (drv, plain):
+        d.phase_machine.reset(env.plant.time, drv.stance, drv.t_ref)
+    t = env.plant.time
+    tau_ff = drv.joint_torques(env.model, env.data, t)
+    tau = plain.joint_torques(env.model, env.data, t)
+    env._held.teacher = None
+    want = np.tile(ff, 2) * drv._lookup(drv._mom, drv.t_ref)
+    assert np.max(np.abs(want)) > 1.0
+    np.testing.assert_allclose(tau_ff - tau, want, atol=1e-9)
+    with pytest.raises(ValueError, match="ff_extra"):
+        UprightOptions(ff_extra=(0.0, 1.0))
+
+
 def test_walk_metrics_of_the_default_teacher(env):
     from training.stage1_teacher import evaluate_teacher
 

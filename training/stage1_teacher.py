@@ -55,10 +55,14 @@ class UprightOptions:
     swing_hip_extra: float = 0.0                           # rad of extra swing-hip flexion at mid-swing (sin bump)
     swing_extend: float = 0.0                              # 0..1: late-swing knee target pulled to the landing pose
     swing_extend_from: float = 0.5                         # ... from this fraction of the reference step on
+    ff_extra: tuple[float, float, float] = (0.0, 0.0, 0.0)  # hip, knee, ankle: extra multiples of the reference
+    #                                                        moment added to both legs (on top of `feedforward`)
 
     def __post_init__(self):
         if len(self.grf_comp) != 3 or not all(np.isfinite(self.grf_comp)):
             raise ValueError(f"grf_comp must be 3 finite numbers (hip, knee, ankle), got {self.grf_comp!r}")
+        if len(self.ff_extra) != 3 or not all(np.isfinite(self.ff_extra)):
+            raise ValueError(f"ff_extra must be 3 finite numbers (hip, knee, ankle), got {self.ff_extra!r}")
         if not 0.0 <= float(self.leg_phase) <= 1.0:
             raise ValueError(f"leg_phase must be in [0, 1], got {self.leg_phase!r}")
         if not (0.0 <= float(self.swing_extend) <= 1.0 and 0.0 <= float(self.swing_extend_from) < 1.0):
@@ -80,9 +84,9 @@ def options_from(raw: dict | None) -> UprightOptions | None:
         if k not in fields:
             raise ValueError(f"bc.teacher_options.{k}: not an UprightOptions field (training.stage1_teacher); "
                              f"known: {sorted(fields)}")
-        if k == "grf_comp":
+        if k in ("grf_comp", "ff_extra"):
             if not (isinstance(v, (list, tuple)) and len(v) == 3):
-                raise ValueError(f"bc.teacher_options.grf_comp: 3 numbers (hip, knee, ankle), got {v!r}")
+                raise ValueError(f"bc.teacher_options.{k}: 3 numbers (hip, knee, ankle), got {v!r}")
             v = tuple(float(x) for x in v)
         elif k == "swing_comp":
             if not isinstance(v, bool):
@@ -213,12 +217,15 @@ class UprightBalanceDriver(BalanceDriver):
             self.phase_machine.angle = lambda side: self._leg_angles(data)[side]
         tau = super().joint_torques(model, data, t)
         o = self.options
-        if not any(o.grf_comp) and o.height_kp == 0.0 and o.height_kd == 0.0 and o.swing_extend == 0.0:
+        if (not any(o.grf_comp) and o.height_kp == 0.0 and o.height_kd == 0.0 and o.swing_extend == 0.0
+                and not any(o.ff_extra)):
             return tau
         g = self.gains
         st = self.stance
         tau = tau.copy()
         comp = np.zeros(6)
+        if any(o.ff_extra):
+            comp += np.tile(np.asarray(o.ff_extra, dtype=float), 2) * self._lookup(self._mom, self.t_ref)
         if any(o.grf_comp):
             qc = -self.contact_moments(model, data)
             sides = (0, 1) if o.swing_comp else (st,)
@@ -392,7 +399,7 @@ def _parse_set(items: list[str]) -> tuple[dict, dict]:
         k, _, v = it.partition("=")
         vals = [float(x) for x in v.split(",")]
         if k in opt_fields:
-            opts[k] = tuple(vals) if k == "grf_comp" else (bool(vals[0]) if k == "swing_comp" else vals[0])
+            opts[k] = tuple(vals) if k in ("grf_comp", "ff_extra") else (bool(vals[0]) if k == "swing_comp" else vals[0])
         else:
             gains[k] = vals[0]
     return gains, opts
@@ -455,8 +462,9 @@ def _main(argv: list[str] | None = None) -> int:
         o0 = dict(best["options"])
     g, o = _parse_set(a.set)
     o = o0 | o
-    if "grf_comp" in o:
-        o["grf_comp"] = tuple(o["grf_comp"])
+    for k in ("grf_comp", "ff_extra"):
+        if k in o:
+            o[k] = tuple(o[k])
     gains = teacher_gains(base | g)
     starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
     if a.trace:
