@@ -41,28 +41,41 @@ Last line: one JSON object.
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import json
 import os
-import platform
-import time
-from pathlib import Path
 
-import mujoco
-import numpy as np
+# single-threaded means one thread: OpenBLAS's worker threads (numpy's BLAS, started by the first
+# matrix product of a driver's setup) spin on the second core and count in the process CPU time
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from hil_sim.contact import HuntCrossleyParams
-from hil_sim.drivers import LEG_DOFS
-from hil_sim.model import FOOT_SPHERES, SUBJECT01_SEGMENTS, ModelVariant
-from hil_sim.physics_plant import MujocoPlant, PoseHoldDriver, SpringTrackingDriver
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hil_sim.contact import HuntCrossleyParams  # noqa: E402
+from hil_sim.drivers import LEG_DOFS  # noqa: E402
+from hil_sim.model import FOOT_SPHERES, SUBJECT01_SEGMENTS, ModelVariant  # noqa: E402
+from hil_sim.physics_plant import MujocoPlant, PoseHoldDriver, SpringTrackingDriver  # noqa: E402
 
 HOLD_PELVIS = ("pelvis_tx", "pelvis_tilt")     # held upright; the vertical is left to the feet
 OSIM_MODEL = Path(os.environ.get("AFO_OSIM_DIR", Path(__file__).resolve().parents[1] / "hil_sim" / "assets" / "gait10dof18musc" / "osim")) / "subject01.osim"
 
 
+def _gait_phase(plant: MujocoPlant) -> float:
+    """`plant.truth().gait_phase` (the same expression) without building the whole SensorTruth (~25 us,
+    ~1.3 us per physics step at 20 steps per call: harness cost, not physics)."""
+    fn = getattr(plant.driver, "phase", None)
+    return float(fn(plant.time)) if callable(fn) else (plant.time % plant.gait_period_s) / plant.gait_period_s
+
+
 def _assist_pattern(plant: MujocoPlant) -> None:
-    plant.set_actuator_command(1.0 if 0.3 < plant.truth().gait_phase < 0.6 else 0.0)
+    plant.set_actuator_command(1.0 if 0.3 < _gait_phase(plant) < 0.6 else 0.0)
 
 
 def time_plant(plant: MujocoPlant, sim_seconds: float, chunk_s: float = 0.05) -> dict:
@@ -96,13 +109,15 @@ def _few_iterations():
 FEW_ITERATIONS = _few_iterations()
 
 
-def spring_plant(variant: ModelVariant, python_loop: bool = False, path_points: str = DEFAULT_PP) -> MujocoPlant:
+def spring_plant(variant: ModelVariant, python_loop: bool = False, path_points: str = DEFAULT_PP,
+                 visual: bool = True) -> MujocoPlant:
     """The reference spring walk (`SpringTrackingDriver`, vertical support 5000 N/m) on `variant`;
     `python_loop`: the plant's Python step loop instead of the C one (same numbers, the old speed);
-    `path_points`: `MujocoPlant`'s option (default "kinematic"; "joints": the slide-joint model)."""
-    probe = MujocoPlant(variant, path_points=path_points)
+    `path_points`: `MujocoPlant`'s option (default "kinematic"; "joints": the slide-joint model);
+    `visual`: False steps the physics-only model (bitwise the same walk)."""
+    probe = MujocoPlant(variant, path_points=path_points, visual=visual)
     plant = MujocoPlant(variant, driver=SpringTrackingDriver(probe.model, vertical_support=5000.0),
-                        path_points=path_points)
+                        path_points=path_points, visual=visual)
     if python_loop:
         plant._loop = None
         plant.step_backend = "python"
@@ -335,6 +350,28 @@ def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actu
     return MujocoPlant(variant, driver=drv, path_points=path_points)
 
 
+#: what `realtime_factor` measures (the JSON's `realtime_factor_config`)
+SPEED_CONFIG = ("driver (b) speed configuration: hil_sim.balance_driver.fast_balance_driver (BalanceDriver every "
+                "0.005 s, the paper's control period; whole control law in the C step loop; solver 'adaptive': "
+                "lambda_max kept under a Weyl bound, warm-started FISTA stopped on its projected-gradient step) "
+                "on MujocoPlant(visual=False) (physics-only model: bitwise the full model's dynamics); healthy "
+                "human + orthosis (actuator firing in 30-60 % of the cycle), Hunt-Crossley feet, EFM cuff")
+
+
+def speed_plant(variant: ModelVariant, visual: bool = False, residual_scale: float = 0.0) -> MujocoPlant:
+    """The headline plant: driver (b)'s speed configuration (`hil_sim.balance_driver.fast_balance_driver`)
+    on the physics-only model (`visual=False`; True: the same on the full model)."""
+    import dataclasses
+
+    from hil_sim.balance_driver import BalanceGains, fast_balance_driver
+
+    probe = MujocoPlant(variant, visual=visual)
+    gains = dataclasses.replace(BalanceGains(), residual_scale=residual_scale)
+    drv = fast_balance_driver(probe.model, gains=gains,
+                              healthy_strength={m: variant.strength(m) for m in variant.weakness})
+    return MujocoPlant(variant, driver=drv, visual=visual)
+
+
 def opensim_forward(sim_seconds: float, pelvis_ty: float, accuracy: float = 1e-3,
                     hold: tuple[str, ...] = (), stiffness: float = 2000.0, damping: float = 100.0) -> dict:
     """OpenSim 4.6 forward dynamics of subject01 with Hunt-Crossley foot spheres (Table I), muscles passive.
@@ -483,6 +520,8 @@ def main(argv: list[str] | None = None) -> int:
 
     spring = spring_plant(variant)                       # default: kinematic path points, C loop, dt 2.5 ms
     physics = time_plant(spring, spring_s)
+    spring_po = spring_plant(variant, visual=False)      # the same on the physics-only model (bitwise the same)
+    physics_po = time_plant(spring_po, spring_s)
     spring_py = spring_plant(variant, python_loop=True)  # the Python step loop (same numbers, old speed)
     physics_py = time_plant(spring_py, spring_s)
     spring_j = spring_plant(variant, path_points=jn)     # slide-joint path points (the old default)
@@ -548,6 +587,19 @@ def main(argv: list[str] | None = None) -> int:
     comp_5ms = time_plant(comp_5ms_plant, ours_s)
     comp_20it_plant = balance_plant(healthy, 0.0, FEW_ITERATIONS, compiled="fast")   # opt-in: 20 FISTA iterations
     comp_20it = time_plant(comp_20it_plant, ours_s)
+    # the headline: driver (b)'s speed configuration (fast_balance_driver) on the physics-only model, and
+    # the same on the full model (what the physics-only model saves)
+    speed_pl = speed_plant(healthy)
+    speed = time_plant(speed_pl, ours_s)
+    speed_full_pl = speed_plant(healthy, visual=True)
+    speed_full = time_plant(speed_full_pl, ours_s)
+    with balance_solver("laws_c"):
+        unsup_speed_pl = speed_plant(healthy)
+        unsupported_speed = time_walk(unsup_speed_pl, walk_s, assist=False)
+    st = getattr(unsup_speed_pl.driver, "solver_stats", None)
+    calls = max(1.0, unsupported_speed["sim_s"] / unsup_speed_pl.driver.control_dt)
+    speed_solver = None if st is None else {**st, "iterations_per_call": round(st["iterations_total"] / calls, 2),
+                                            "exact_lambda_per_call": round(st["exact_lambdas"] / calls, 3)}
 
     try:
         osim_res = opensim_forward(osim_s, pelvis_ty=pelvis_ty, hold=PoseHoldDriver.JOINTS + HOLD_PELVIS)
@@ -555,9 +607,11 @@ def main(argv: list[str] | None = None) -> int:
         osim_res = {"rtf": None, "error": f"{type(exc).__name__}: {exc}"}
     inter = None
     if osim_res["rtf"] is not None:
-        plants = {"balance_compiled": comp_plant, "balance_compiled_fast": comp_fast_plant,
+        plants = {"speed_config": speed_pl, "speed_config_full_model": speed_full_pl,
+                  "balance_compiled": comp_plant, "balance_compiled_fast": comp_fast_plant,
                   "balance_compiled_fast_5ms": comp_5ms_plant, "balance_compiled_fast_20it": comp_20it_plant,
                   "full": full_plant, "full_numpy": full_np_plant, "physics": spring,
+                  "physics_physics_only_model": spring_po,
                   "physics_python_loop": spring_py, "physics_joints": spring_j, "dt5ms": spring5,
                   "hybrid": hybrid, "hybrid_joints": hybrid_j, "standing": held}
         for p in plants.values():
@@ -581,11 +635,19 @@ def main(argv: list[str] | None = None) -> int:
         "quick": args.quick,
         "dt_s": full_plant.dt,
         "path_points_default": DEFAULT_PP,
-        "driver_b": "hil_sim.balance_driver.BalanceDriver compiled into the step loop (compile_balance_driver, "
-                    "exact solver: bitwise the Python driver); TrackingDriver rows: realtime_factor_tracking*",
-        "realtime_factor": round(comp["rtf"], 3),
-        "realtime_factor_cpu": cpu(comp),
-        "us_per_step": round(comp["us_per_step"], 1),
+        "driver_b": "hil_sim.balance_driver.BalanceDriver compiled into the step loop; realtime_factor: its speed "
+                    "configuration (realtime_factor_config); realtime_factor_exact: exact solver every 2.5 ms "
+                    "(bitwise the Python driver; the headline before 22 Dec round 3); TrackingDriver rows: "
+                    "realtime_factor_tracking*",
+        "realtime_factor": round(speed["rtf"], 3),
+        "realtime_factor_cpu": cpu(speed),
+        "realtime_factor_config": SPEED_CONFIG,
+        "us_per_step": round(speed["us_per_step"], 1),
+        "realtime_factor_speed_config_full_model": round(speed_full["rtf"], 3),
+        "realtime_factor_speed_config_full_model_cpu": cpu(speed_full),
+        "realtime_factor_exact": round(comp["rtf"], 3),
+        "realtime_factor_exact_cpu": cpu(comp),
+        "us_per_step_exact": round(comp["us_per_step"], 1),
         "realtime_factor_fast": round(comp_fast["rtf"], 3),
         "realtime_factor_fast_cpu": cpu(comp_fast),
         "us_per_step_fast": round(comp_fast["us_per_step"], 1),
@@ -597,6 +659,14 @@ def main(argv: list[str] | None = None) -> int:
         "realtime_factor_tracking_cpu": cpu(full),
         "us_per_step_tracking": round(full["us_per_step"], 1),
         "rows": {
+            "speed_config": {"driver": "fast_balance_driver: BalanceDriver in the C step loop, control every 5 ms, "
+                             "solver='adaptive' (the headline)", "dt_ms": 2.5, "path_points": DEFAULT_PP,
+                             "loop": speed_pl.step_backend, "model": "healthy + orthosis, physics-only (visual=False)"},
+            "speed_config_full_model": {"driver": "fast_balance_driver", "dt_ms": 2.5, "path_points": DEFAULT_PP,
+                                        "loop": speed_full_pl.step_backend,
+                                        "model": "healthy + orthosis, full model (visual=True)"},
+            "physics_physics_only_model": {"driver": "SpringTrackingDriver", "dt_ms": 2.5, "path_points": DEFAULT_PP,
+                                           "loop": spring_po.step_backend, "model": "physics-only (visual=False)"},
             "balance_compiled": {"driver": "BalanceDriver in the C step loop (driver (b), every 2.5 ms, exact solver)",
                                  "dt_ms": 2.5, "path_points": DEFAULT_PP, "loop": comp_plant.step_backend,
                                  "model": "healthy + orthosis (actuator pattern on)"},
@@ -650,14 +720,18 @@ def main(argv: list[str] | None = None) -> int:
         "us_per_step_raw_mujoco": round(raw["us_per_step"], 1),
         "realtime_factor_raw_mujoco_joints": round(raw_j["rtf"], 1),
         "us_per_step_raw_mujoco_joints": round(raw_j["us_per_step"], 1),
+        "realtime_factor_physics_only_model": round(physics_po["rtf"], 2),
+        "us_per_step_physics_only_model": round(physics_po["us_per_step"], 1),
         "realtime_factor_per_cpu_s": {k: cpu(r) for k, r in (
-            ("balance_compiled", comp), ("balance_compiled_fast", comp_fast),
+            ("speed_config", speed), ("speed_config_full_model", speed_full),
+            ("physics_physics_only_model", physics_po), ("balance_compiled", comp), ("balance_compiled_fast", comp_fast),
             ("balance_compiled_fast_5ms", comp_5ms), ("balance_compiled_fast_20it", comp_20it), ("full", full), ("full_numpy", full_np), ("full_joints", full_j), ("physics", physics),
             ("physics_python_loop", physics_py), ("physics_joints", physics_j), ("dt5ms", physics5),
             ("hybrid", hyb), ("hybrid_joints", hyb_j), ("standing", same))},
         "opensim_realtime_factor": None if osim_res["rtf"] is None else round(osim_res["rtf"], 4),
         "opensim": osim_res,
-        "ratio_driver_b_vs_opensim": ratio(comp),
+        "ratio_driver_b_vs_opensim": ratio(speed),
+        "ratio_driver_b_exact_vs_opensim": ratio(comp),
         "ratio_driver_b_fast_vs_opensim": ratio(comp_fast),
         "ratio_driver_b_fast_5ms_vs_opensim": ratio(comp_5ms),
         "ratio_driver_b_fast_20it_vs_opensim": ratio(comp_20it),
@@ -669,6 +743,7 @@ def main(argv: list[str] | None = None) -> int:
         "balance_driver": {
             "unsupported": brief(unsupported), "unsupported_c_solver": brief(unsupported_c),
             "unsupported_accelerated": brief(unsupported_acc), "unsupported_compiled": brief(unsupported_comp),
+            "unsupported_speed_configuration": {**brief(unsupported_speed), "solver": speed_solver},
             "unsupported_compiled_fast": brief(unsupported_fast),
             "unsupported_compiled_fast_control_5ms": brief(unsupported_5ms),
             "unsupported_compiled_fast_20_iterations": brief(unsupported_20it),
@@ -691,7 +766,9 @@ def main(argv: list[str] | None = None) -> int:
                         "standing": same["sim_s"], "opensim": osim_s},
         "efm_backend": getattr(full_plant, "_efm", None) and full_plant._efm.backend,
         "contact_backend": getattr(full_plant, "contact_backend", "python"),
-        "fallen": {"balance_compiled": comp["fallen"], "balance_compiled_fast": comp_fast["fallen"], "full": full["fallen"], "full_numpy": full_np["fallen"], "physics": physics["fallen"],
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "fallen": {"speed_config": speed["fallen"], "speed_config_full_model": speed_full["fallen"],
+                   "balance_compiled": comp["fallen"], "balance_compiled_fast": comp_fast["fallen"], "full": full["fallen"], "full_numpy": full_np["fallen"], "physics": physics["fallen"],
                    "physics_joints": physics_j["fallen"], "physics_dt5ms": physics5["fallen"],
                    "hybrid": hyb["fallen"], "hybrid_joints": hyb_j["fallen"]},
         "load_average_1min": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],

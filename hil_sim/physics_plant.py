@@ -185,7 +185,7 @@ class MujocoPlant:
     def __init__(self, variant: ModelVariant | None = None, driver=None, seed: int | None = None,
                  actuator: PneumaticParams | None = None, contact: HuntCrossleyParams | None = None,
                  efm_params: dict | None = None, init_noise_rad: float = 0.0, gait_period_s: float = 1.12,
-                 soleus_weakness_pct: float | None = None, path_points: str = "kinematic", visual: bool = True):
+                 soleus_weakness_pct: float | None = None, path_points: str = "kinematic", *, visual: bool = True):
         if variant is None and soleus_weakness_pct is not None:
             variant = ModelVariant.soleus(float(soleus_weakness_pct))
         self.variant = variant or ModelVariant()
