@@ -131,6 +131,7 @@ class LocalCanBus(can.BusABC):
         self._receive = bool(receive)
         self._peers: list[_Peer] = []
         self._senders: list[_Peer] = []  # the peers that want frames (rebuilt on change)
+        self._send_fds: Optional[tuple] = ()  # their fds (None while one has a partial write pending)
         self._pending: deque = deque()  # frames received beyond a drain's bound, or by recv()
         self._listener: Optional[socket.socket] = None
         self._listener_fd = -1
@@ -194,6 +195,13 @@ class LocalCanBus(can.BusABC):
 
     def _rebuild(self) -> None:
         self._senders = [p for p in self._peers if p.wants]
+        self._refresh_fds()
+
+    def _refresh_fds(self) -> None:
+        """The senders' fds for `plain_sender`'s compiled write, or None while a peer has a partial write
+        pending (that one must be finished first, in order)."""
+        snd = self._senders
+        self._send_fds = None if any(p.out for p in snd) else tuple(p.sock.fileno() for p in snd)
 
     def _accept(self) -> list[_Peer]:
         """Accept every pending connection; the new peers."""
@@ -254,6 +262,37 @@ class LocalCanBus(can.BusABC):
         if recs:
             self._write(b"".join(recs), len(recs))
 
+    def plain_sender(self, send_record: Any) -> Any:
+        """``send(arb, data)`` of a plain classic data frame (standard id, 8 data bytes) through
+        `send_record(fds, arb, data, t)`, a compiled writer (`device.step_kernel.record_sender`: the record
+        built and written to every peer in one call, one non-blocking send each); the same record, peers
+        and rules as `send` (a peer with a partial write pending goes the `send` way; a short write is kept
+        and finished first next time; a full buffer loses the frame, counted in `tx_dropped`; a broken
+        peer is dropped). The control loop sends its command frames this way."""
+        wall = time.time
+        pack = RECORD.pack
+
+        def send(arb: int, data: bytes) -> None:
+            if self._closed:
+                raise can.CanOperationError("afo-local bus is shut down")
+            fds = self._send_fds
+            if fds is None:
+                self._write(pack(wall(), arb, 0, 8, data), 1)
+                return
+            bad = send_record(fds, arb, data, wall())
+            if bad is not None:
+                snd = self._senders
+                for p, sent, err, rec in [(snd[i], sent, err, rec) for i, sent, err, rec in bad]:
+                    if sent:
+                        p.out = rec[sent:]
+                    elif err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+                        self.tx_dropped += 1
+                    else:
+                        self._drop(p)
+                self._refresh_fds()
+
+        return send
+
     def _write(self, blob: bytes, n: int) -> None:
         """`blob` (`n` whole records) to every peer that wants frames (a node that joined since this
         node's last read gets frames once that read has seen its HELLO)."""
@@ -273,6 +312,8 @@ class LocalCanBus(can.BusABC):
                 self.tx_dropped += n
             except OSError:
                 self._drop(p)
+        if self._send_fds is None or any(p.out for p in self._senders):
+            self._refresh_fds()
 
     # ------------------------------------------------------------------ receiving
     def _read_chunks(self) -> list:

@@ -244,8 +244,14 @@ class Controller:
             raise SetupError(f"the fused step kernel was required but cannot be used: no compiled receive "
                              f"path ({self.rx_kernel_note})")
         # the afo-local bus hands the fused kernel its wire records (no tuple per frame; device.localbus)
+        # and takes the command frames as records written by one compiled call
         self._drain_records = getattr(bus, "drain_records", None) if (
             self._step is not None and callable(getattr(bus, "frames_of", None))) else None
+        self._send_plain: Optional[Callable[[int, bytes], None]] = None
+        if self._step is not None and callable(getattr(bus, "plain_sender", None)):
+            from device.step_kernel import record_sender
+
+            self._send_plain = bus.plain_sender(record_sender())
         self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see dry_run)
         self._warm_sample: Optional[Sample] = None
         # state
@@ -436,14 +442,18 @@ class Controller:
 
     # ------------------------------------------------------------------ bus I/O
     def _send(self, arb_id: int, data: bytes, now_ns: int) -> None:
-        msg = self._msg
-        msg.arbitration_id = arb_id
-        # immutable bytes (not a fresh bytearray): interfaces only read it, and the virtual bus's
-        # per-receiver deepcopy of a bytes payload is a reference instead of a pickle round trip
-        msg.data = data
-        msg.timestamp = now_ns * 1e-9
         try:
-            self._send_bus(msg)
+            plain = self._send_plain
+            if plain is not None:  # afo-local: the record written by the step kernel (device.localbus)
+                plain(arb_id, data)
+            else:
+                msg = self._msg
+                msg.arbitration_id = arb_id
+                # immutable bytes (not a fresh bytearray): interfaces only read it, and the virtual bus's
+                # per-receiver deepcopy of a bytes payload is a reference instead of a pickle round trip
+                msg.data = data
+                msg.timestamp = now_ns * 1e-9
+                self._send_bus(msg)
         except (can.CanError, OSError, ValueError) as exc:
             self.bus_errors += 1
             self._inp.bus_errors += 1

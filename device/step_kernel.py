@@ -43,6 +43,7 @@ import importlib.machinery
 import importlib.util
 import os
 import subprocess
+import sys
 import sysconfig
 from pathlib import Path
 from typing import Any, Optional
@@ -52,7 +53,7 @@ from device.rx_kernel import _CFLAGS as RX_CFLAGS
 from device.rx_kernel import _SOURCE as RX_SOURCE
 from device.rx_kernel import SI_NAMES, _cache_dir
 
-__all__ = ["StepKernel", "available", "unavailable_reason"]
+__all__ = ["StepKernel", "available", "record_sender", "unavailable_reason"]
 
 MODULE = "afo_step"
 
@@ -60,6 +61,8 @@ _EXT = r"""
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <stddef.h>
+#include <errno.h>
+#include <sys/socket.h>
 """ + RX_SOURCE + r"""
 
 #define NSI 12            /* SI_NAMES (11) + orthosis_velocity */
@@ -716,9 +719,49 @@ static PyObject *mod_new(PyObject *self, PyObject *args)
 
 static PyObject *mod_state_size(PyObject *self, PyObject *noargs) { return PyLong_FromLong(rx_state_size()); }
 
+/* send_record(fds: tuple, arb: int, data: bytes, t: float) -> None | list: one afo-local wire record
+   (device.localbus.RECORD: t, arb, flags 0, dlc 8, data) written to every fd with one non-blocking
+   send each. None: every fd took it whole; else [(index, bytes_sent, errno, record)] for the others
+   (the caller applies the bus's partial-write and drop rules). */
+static PyObject *mod_send_record(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 4 || !PyTuple_CheckExact(args[0]) || !PyLong_CheckExact(args[1]) || !PyBytes_CheckExact(args[2])
+        || PyBytes_GET_SIZE(args[2]) != 8) {
+        PyErr_SetString(PyExc_TypeError, "send_record(fds: tuple, arb: int, data: 8 bytes, t: float)");
+        return NULL;
+    }
+    const unsigned long arb = PyLong_AsUnsignedLong(args[1]);
+    if (arb == (unsigned long)-1 && PyErr_Occurred()) return NULL;
+    if (arb > 0xFFFFFFFFUL) { PyErr_SetString(PyExc_ValueError, "arbitration id beyond 32 bits"); return NULL; }
+    const double t = PyFloat_AsDouble(args[3]);
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    uint8_t rec[24];
+    memcpy(rec, &t, 8);  /* little-endian machine (the struct '<d' layout): checked at load */
+    rec[8] = arb & 0xFF; rec[9] = (arb >> 8) & 0xFF; rec[10] = (arb >> 16) & 0xFF; rec[11] = (arb >> 24) & 0xFF;
+    rec[12] = 0; rec[13] = 8; rec[14] = 0; rec[15] = 0;
+    memcpy(rec + 16, PyBytes_AS_STRING(args[2]), 8);
+    PyObject *bad = NULL;
+    const Py_ssize_t nfd = PyTuple_GET_SIZE(args[0]);
+    for (Py_ssize_t i = 0; i < nfd; ++i) {
+        const int fd = (int)PyLong_AsLong(PyTuple_GET_ITEM(args[0], i));
+        if (fd == -1 && PyErr_Occurred()) { Py_XDECREF(bad); return NULL; }
+        ssize_t k;
+        do { k = send(fd, rec, 24, MSG_DONTWAIT | MSG_NOSIGNAL); } while (k < 0 && errno == EINTR);
+        if (k == 24) continue;
+        if (bad == NULL && (bad = PyList_New(0)) == NULL) return NULL;
+        PyObject *item = Py_BuildValue("(nniy#)", i, (Py_ssize_t)(k < 0 ? 0 : k), k < 0 ? errno : 0,
+                                       (const char *)rec, (Py_ssize_t)24);
+        if (item == NULL || PyList_Append(bad, item) < 0) { Py_XDECREF(item); Py_DECREF(bad); return NULL; }
+        Py_DECREF(item);
+    }
+    if (bad == NULL) Py_RETURN_NONE;
+    return bad;
+}
+
 static PyMethodDef mod_methods[] = {
     {"new", mod_new, METH_VARARGS, "a Step kernel (see device/step_kernel.py)"},
     {"state_size", mod_state_size, METH_NOARGS, "sizeof(rx_state)"},
+    {"send_record", (PyCFunction)(void (*)(void))mod_send_record, METH_FASTCALL, "one afo-local record to fds"},
     {NULL, NULL, 0, NULL}
 };
 
@@ -756,6 +799,8 @@ def _load() -> Any:
         spec = importlib.util.spec_from_file_location(MODULE, str(path), loader=loader)
         mod = importlib.util.module_from_spec(spec)
         loader.exec_module(mod)
+        if sys.byteorder != "little":
+            raise RuntimeError("the step kernel writes little-endian wire records: big-endian host")
         if mod.state_size() != ctypes.sizeof(_State):
             raise RuntimeError(f"rx_state layout mismatch ({mod.state_size()} vs {ctypes.sizeof(_State)} bytes)")
         _MOD = mod
@@ -849,3 +894,10 @@ class StepKernel:
         self.drain_records = self._k.drain_records
         self.consume = self._k.consume
         self.codes = self._k.codes
+
+
+def record_sender() -> Any:
+    """``send_record(fds, arb, data, t)`` of the loaded kernel (`device.localbus.LocalCanBus.plain_sender`
+    takes it), or None where the kernel is unavailable."""
+    mod = _load()
+    return None if mod is None else mod.send_record
