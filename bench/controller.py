@@ -127,7 +127,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
             "sensors": {"mcu_rate_hz": rate_hz},
             "realtime": {"sched_fifo_priority": fifo, "cpu_affinity": affinity,
                          **({"spin_us": spin_us} if spin_us is not None else {}),
-                         **({"warm_spin": warm_spin} if warm_spin is not None else {})},
+                         **_warm_keys(warm_spin)},
         },
         ROOT,
     )
@@ -233,6 +233,16 @@ def _phase_summary(rows: dict, ctl) -> dict:
     return out
 
 
+def _warm_keys(warm_spin) -> dict:
+    """realtime keys for `warm_spin`: None (the config's), a bool (realtime.warm_spin), or "policy"
+    (realtime.warm_policy: one policy call in the spin before policy periods)."""
+    if warm_spin is None:
+        return {}
+    if warm_spin == "policy":
+        return {"warm_policy": True}
+    return {"warm_spin": bool(warm_spin)}
+
+
 def _instrument(ctl) -> tuple[list, dict, object]:
     """Wrap `ctl.step` to record its thread CPU time; a GC callback recording collector pauses."""
     cpu_ns: list[int] = []
@@ -276,7 +286,7 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
             "sensors": {"mcu_rate_hz": mcu_hz},
             "realtime": {"sched_fifo_priority": fifo, "cpu_affinity": affinity,
                          **({"spin_us": spin_us} if spin_us is not None else {}),
-                         **({"warm_spin": warm_spin} if warm_spin is not None else {})},
+                         **_warm_keys(warm_spin)},
         },
         ROOT,
     )
@@ -444,6 +454,7 @@ AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path, fu
     "warm1000": (1000.0, True, None, None),
     "idlefull": ("full", False, None, None),  # dedicated-core mode: never sleeps
     "warmfull": ("full", True, None, None),
+    "warmpol300": (300.0, "policy", None, None),  # idle300 + one policy call in the spin before policy periods
     "rx300": (300.0, False, None, False),    # idle300 on round 3's path: compiled receive kernel, Python for the rest
     "py300": (300.0, False, False, False),   # idle300 on the pure-Python path (AFO_DEVICE_KERNEL=python)
 }

@@ -189,6 +189,11 @@ class RealtimeConfig:
     # ran 15-25 % faster on the shared VM, with 300 no faster (A/B in BENCHMARKS.md `controller`); off by
     # default: a long spin costs half a core at 500 Hz and shortens the log writer's window
     warm_spin: bool = False
+    # in the spin before a period that will evaluate the policy, one ONNX Runtime call on the current
+    # policy input (no effect on what is sent: the step's own call overwrites input and output), so the
+    # step's call finds the session's code and data warm: the call in the step fell from 83-320 to
+    # 30-49 us in the paced loop (A/B in BENCHMARKS.md `controller`, round 4); ignored with warm_spin
+    warm_policy: bool = True
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,8 @@ realtime:
   spin_us: 300.0                  # busy-wait this long before each deadline
   warm_spin: false                # true: fill the spin with dry runs of the hot path (warm caches);
                                   # with spin_us 1000 the step ran 15-25 % faster (BENCHMARKS.md controller)
+  warm_policy: true               # one policy call in the spin before each period that evaluates the
+                                  # policy (no effect on outputs): the step's call 3-4x faster (BENCHMARKS.md)
   switch_interval_us: 200.0       # Python GIL switch interval (logger thread yields sooner)
   max_frames_per_cycle: 256
 

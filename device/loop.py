@@ -850,6 +850,27 @@ class Controller:
         except Exception:  # noqa: BLE001, S110 - warming is optional; the real step reports errors
             pass
 
+    def _policy_will_run(self, t_ns: int) -> bool:
+        """Whether `_policy_due(t_ns)` will be True (without advancing the schedule)."""
+        if self._policy_every_cycle:
+            return True
+        nxt = self._next_policy_ns
+        return nxt is None or t_ns >= nxt - self._policy_slack_ns
+
+    def warm_policy(self) -> None:
+        """One policy evaluation on the current policy input, without effect (nothing sent, logged or
+        decided; the step's own evaluation overwrites the runner's input and output buffers): with
+        `realtime.warm_policy` the paced loop calls it in the spin before a period that evaluates the
+        policy. Never raises."""
+        try:
+            pol = self.obs_policy
+            buf = getattr(self.policy, "obs_buffer", None)
+            if pol is not None and buf is not None and self._inp.non_finite is None:
+                buf[:] = pol
+                self.policy.run_in_place()
+        except Exception:  # noqa: BLE001, S110 - warming is optional; the real step reports errors
+            pass
+
     def _policy_due(self, t_ns: int) -> bool:
         """Whether the policy runs this period (time `t_ns` on the loop grid); advances its schedule."""
         if self._policy_every_cycle:
@@ -998,11 +1019,14 @@ class Controller:
         close_ns = spin_ns + WRITER_GUARD_NS
         warm = self.dry_run if self.config.realtime.warm_spin else None
         warm_ns = [WARM_MARGIN_NS]  # the longest recent dry run (decays slowly)
+        warm_policy = self.config.realtime.warm_policy and warm is None
 
         def before_spin(deadline_ns: int) -> None:
             if before_deadline is not None:
                 before_deadline(deadline_ns)
             self.precheck_artifact()
+            if warm_policy and self._policy_will_run(deadline_ns):
+                self.warm_policy()
             if warm is not None:
                 # realtime.warm_spin: fill the spin with dry runs of the hot path instead of an idle
                 # busy-wait (after the sleep a step ran ~2x slower than back to back: the code and data

@@ -1,7 +1,9 @@
 """The loop's fast paths give exactly what the reference paths give: the bound SI converter vs
 `sample_to_si`, the counting `SampleAssembler` vs the subset rule it replaced, the positional encoders
 vs the dict encoders, the virtual-bus send vs `VirtualBus.send` (a blocked receiver wakes up), and
-`Controller.dry_run` (`realtime.warm_spin`) changes nothing the loop sends, logs or decides."""
+`Controller.dry_run` (`realtime.warm_spin`) and `Controller.warm_policy` (`realtime.warm_policy`) change
+nothing the loop sends, logs or decides, and the paced loop warms the policy exactly before the periods that
+evaluate it."""
 
 from __future__ import annotations
 
@@ -198,5 +200,69 @@ def test_the_paced_loop_with_warm_spin_runs_and_stays_on_its_deadlines(policy_pa
         # dry runs filled the spins (not every one: a thread that wakes late under load has no spin left)
         assert calls[0] > 0
         assert summary.timing.cycles >= 600
+    finally:
+        rig.close()
+
+
+def test_policy_warm_ups_change_nothing_the_loop_sends_logs_or_decides(policy_path, tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    plain = Rig(policy_path, tmp_path / "a", log=True)
+    warmed = Rig(policy_path, tmp_path / "b", log=True)
+    try:
+        orig = warmed.ctl.step
+
+        def step_with_warm_ups(now_ns, deadline_ns=None):
+            warmed.ctl.warm_policy()
+            warmed.ctl.warm_policy()
+            return orig(now_ns, deadline_ns)
+
+        warmed.ctl.step = step_with_warm_ups
+        for rig in (plain, warmed):
+            rig.step(900)
+        assert plain.outputs == warmed.outputs
+        assert plain.ctl.safety.state is State.RUNNING and plain.ctl.policy_evaluations > 300
+        assert plain.ctl.policy_evaluations == warmed.ctl.policy_evaluations
+        assert plain.mcu.commands == warmed.mcu.commands
+        plain.ctl.finish()
+        warmed.ctl.finish()
+        la, lb = read_mcap(plain.log_path), read_mcap(warmed.log_path)
+        for topic in ("/can/tx", "/action", "/observation", "/sensors", "/safety/state"):
+            assert la[topic] == lb[topic], topic
+    finally:
+        plain.close()
+        warmed.close()
+
+
+@pytest.mark.parametrize("rate_hz", [500.0, 1000.0])
+def test_the_paced_loop_warms_the_policy_just_before_the_periods_that_evaluate_it(policy_path, tmp_path, rate_hz):
+    rig = Rig(policy_path, tmp_path, rate_hz=rate_hz, realtime={"warm_policy": True})
+    try:
+        ctl = rig.ctl
+        warmed_at: list[int] = []
+        evaluated_at: list[int] = []
+        orig_warm, orig_run = ctl.warm_policy, ctl._run_policy
+
+        def warm():
+            warmed_at.append(ctl.cycle)
+            orig_warm()
+
+        def run(inp):
+            evaluated_at.append(ctl.cycle)
+            orig_run(inp)
+
+        ctl.warm_policy, ctl._run_policy = warm, run
+        rig.mcu.step(0.0)
+        t0 = [None]
+
+        def mcu_after(deadline_ns):
+            t0[0] = deadline_ns if t0[0] is None else t0[0]
+            rig.mcu.step((deadline_ns - t0[0]) * 1e-9 + rig.dt)
+
+        summary = ctl.run(cycles=500, after_step=mcu_after)
+        assert summary.samples > 400 and len(evaluated_at) > 80
+        # every evaluation was warmed in the spin just before it, and nothing else was
+        assert set(evaluated_at) <= set(warmed_at)
+        assert len(warmed_at) <= len(evaluated_at) + 2
     finally:
         rig.close()
