@@ -163,7 +163,7 @@ class StallProbe:
     by a higher priority task), blocked (voluntary switches without CPU: the GIL, a system call), or
     none of these (the vCPU was not running: steal)."""
 
-    def __init__(self, ctl, stall_ms: float = 3.0, keep: int = 400) -> None:
+    def __init__(self, ctl, stall_ms: float = 3.0, keep: int = 2000) -> None:
         import resource
 
         self.ctl = ctl   # the controller (its overrun flag and timing), or None (another paced thread: the MCU)
@@ -267,12 +267,15 @@ class StallProbe:
         """What a recorded stall was, from its deltas: `preempted` (runnable, waiting for a CPU: a higher
         priority or, under normal scheduling, another task ran), `blocked` (more than the one voluntary
         switch of the period's sleep with little CPU: waiting for the GIL or in a system call),
-        `page faults`, `own CPU` (the thread ran longer than a period: its own work), else `off CPU
-        unaccounted` (neither running nor runnable nor blocked: the virtual CPU was not running, i.e.
-        hypervisor steal, or interrupts)."""
+        `page faults`, `own CPU` (the thread ran longer than a period: its own work, or interrupts,
+        which this kernel charges to the running task), else `off CPU unaccounted` (neither running nor
+        runnable nor blocked: the virtual CPU was not running, i.e. hypervisor steal). A stall of 10 ms
+        or more that the machine's steal time (/proc/stat, 10 ms ticks) covers by half is `host steal`."""
         excess = ev["wall_ms"] - period_ms
         if excess <= 0:
             return "none (a late wake-up made up within the period)"
+        if ev["steal_ticks"] * 10.0 >= 0.5 * excess and excess >= 10.0:
+            return "host steal"   # /proc/stat steal (10 ms ticks) covers the stall: the vCPU was not run
         if ev["runnable_wait_ms"] >= 0.5 * excess:
             return "preempted"
         if ev["nvcsw"] > 1 and ev["on_cpu_ms"] < 0.5 * ev["wall_ms"]:

@@ -11,7 +11,7 @@ Runs, one after the other (about 12 min on the shared 2-core VM):
                                                                 scheduling (`--sched-fifo N` passes on) and
                                                                 SCHED_FIFO 10 (`--bus-load-fifo`, 0: skip);
                                                                 the probe names the cause of every stall)
-  5. `python -m bench.reliability_figures`                      (DIR/figures/*.png)
+  5. `python -m bench.reliability_figures`                      (DIR/figures/*.png, bus_load.png included)
 Each step's last JSON line is saved as DIR/<step>.json; the last line printed here is one JSON object
 with the headline of each step (the numbers RELIABILITY.md quotes). `--quick` runs a reduced form
 (1 run per kind, 10^4 fuzz inputs, 3 kills per SIGKILL campaign, 10 s flood) in about 3 min.
@@ -89,7 +89,9 @@ def main(argv: list[str] | None = None) -> int:
                                              str(out / "faultmatrix" / "fault_matrix.json"), "--sigkill",
                                              str(out / "sigkill.json"), "--sigkill-fifo",
                                              str(out / "sigkill_fifo.json"), "--sigkill-both",
-                                             str(out / "sigkill_both.json"), "--out", str(out / "figures")], out)
+                                             str(out / "sigkill_both.json"), "--out", str(out / "figures")]
+                             + [a for name, label in (("bus_load", "normal scheduling"), ("bus_load_fifo", "SCHED_FIFO"))
+                                if name in steps for a in ("--bus-load", f"{label}={out / (name + '.json')}")], out)
     kinds = fm.get("kinds", {})
     fz = steps["fuzz"]["result"]
     summary = {

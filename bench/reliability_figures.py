@@ -5,7 +5,10 @@
 
 `--sigkill` is the last JSON line of `python -m bench.sigkill`. Writes `fault_matrix.png` (time to the
 safe state per fault kind and run, with the moment each became detectable) and `sigkill.png` (frames
-lost per killed run, in chunks). Prints one JSON object naming the files.
+lost per killed run, in chunks); with `--bus-load LABEL=FILE` (repeatable; `python -m bench.bus_load
+--probe` JSON) also `bus_load.png`: every stalled control period of each run's flood phase (time into
+the phase vs. how long the period took), coloured by the probe's cause, and the FAULT, if any. Prints
+one JSON object naming the files.
 """
 
 from __future__ import annotations
@@ -88,14 +91,65 @@ def _last_json(path: str) -> dict:
     return json.loads(Path(path).read_text().strip().splitlines()[-1])
 
 
+_CAUSE_COLOURS = {"preempted": "tab:orange", "host steal": "tab:red", "blocked": "tab:purple",
+                  "page faults": "tab:brown", "own CPU": "tab:green"}
+
+
+def bus_load_figure(runs: list[tuple[str, dict]], path: Path) -> Path:
+    """One row per run: the flood phase's stalled periods (probe events) and its first FAULT."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bench.bus_load import StallProbe
+
+    fig, ax = plt.subplots(figsize=(10, 0.45 * len(runs) + 1.8))
+    seen: set = set()
+    for i, (_label, res) in enumerate(runs):
+        phase = (res.get("phases") or [{}])[-1]
+        period_ms = 1e3 / float(phase.get("control_rate_target_hz") or 500.0)
+        for ev in (phase.get("probe") or {}).get("events", []):
+            cause = StallProbe.cause(ev, period_ms)
+            if cause.startswith("none"):
+                continue
+            key = "off CPU (steal)" if cause.startswith("off CPU") else cause
+            colour = _CAUSE_COLOURS.get(key, "tab:gray")
+            ax.scatter([ev["t_s"]], [i], s=8 + 6 * min(ev["wall_ms"], 40), color=colour, alpha=0.55,
+                       label=None if key in seen else key, edgecolors="none")
+            seen.add(key)
+        for t, state, _reason in phase.get("transitions") or []:
+            if state == "FAULT" and phase.get("faults_while_mcu_ran"):
+                ax.plot([t], [i], marker="X", color="black", ms=11, label=None if "FAULT" in seen else "FAULT")
+                seen.add("FAULT")
+                break
+    ax.set_yticks(range(len(runs)), [label for label, _ in runs])
+    ax.set_xlabel("time into the 60 s flood phase (s); marker size: how long the stalled period took")
+    ax.set_title("bus load: stalled control periods (> 3 ms or overrun) and their cause (bench.bus_load --probe)")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=4, fontsize=8)
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.reliability_figures", description=__doc__.split("\n")[0])
     ap.add_argument("--matrix", required=True)
     ap.add_argument("--sigkill", required=True, help="bench.sigkill JSON (controller killed)")
     ap.add_argument("--sigkill-fifo", default=None, help="bench.sigkill --sched-fifo JSON (optional)")
     ap.add_argument("--sigkill-both", default=None, help="bench.sigkill --kill both JSON (optional)")
+    ap.add_argument("--bus-load", action="append", default=[], metavar="LABEL=FILE",
+                    help="bench.bus_load --probe JSON of one run, with its row label (repeatable)")
     ap.add_argument("--out", default="docs/reliability")
     a = ap.parse_args(argv)
+    runs = []
+    for item in a.bus_load:
+        label, sep, file = item.partition("=")
+        if not sep or not file:
+            ap.error(f"--bus-load wants LABEL=FILE, got {item!r}")
+        runs.append((label, _last_json(file)))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     files = [str(fault_matrix_figure(json.loads(Path(a.matrix).read_text()), out / "fault_matrix.png")),
@@ -105,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
                      ("controller SIGKILLed, SCHED_FIFO", a.sigkill_fifo),
                      ("controller and log writer SIGKILLed together", a.sigkill_both)) if p],
                  out / "sigkill.png"))]
+    if runs:
+        files.append(str(bus_load_figure(runs, out / "bus_load.png")))
     print(json.dumps({"figures": files}))
     return 0
 
