@@ -10,14 +10,19 @@ For each rate:
 * ``spin``: the same `DeadlinePacer`, busy-waiting the whole period (never sleeps), no work: how
   precisely this machine can hit a deadline at all.
 * ``controller_nolog``: the same without the MCAP logger (its writer thread competes for the GIL).
-* ``controller``: `Controller.run()` unchanged (sleep, then spin the last `realtime.spin_us`) on a
-  python-can virtual bus, with the shipped ONNX policy (ONNX Runtime) and the MCAP logger writing
-  every frame and message on its thread. A scripted MCU is co-simulated in the same thread right
-  after each wake-up (`before_step`); its time counts in neither metric (on the device that work is
-  the MCU's).
-* ``lockstep``: `step()` back to back on a simulated clock (20 000 periods, with logging): the code's
-  own cost per period with warm caches, on the compiled receive path (`device.rx_kernel`) and on the
-  pure-Python path, alternating 3 times (median ratio reported).
+* ``controller``: `Controller.run()` unchanged (sleep, then spin the last `realtime.spin_us`) with the
+  shipped ONNX policy (ONNX Runtime) and the MCAP logger writing every frame and message. The MCU
+  (``--mcu``): ``process`` (default) = the HIL MCU emulator of `bench.bus_load --role mcu` in its own
+  process (1 kHz on its own clock, 5 sensor frames per sample + MCU_STATUS) on the ``afo-local`` bus,
+  as the device sees a separate MCU; ``thread`` = `ScriptedMcu` co-simulated in the loop thread right
+  after each step (`after_step`, not timed) on a python-can virtual bus (rounds 1-3); ``both`` adds
+  that run as ``controller_thread``.
+* ``lockstep``: `step()` back to back on a simulated clock (20 000 periods, with logging, `ScriptedMcu`
+  on a virtual bus): the code's own cost per period with warm caches, on the fused step kernel
+  (`device.step_kernel`), on round 3's compiled receive path (`device.rx_kernel`) and on the
+  pure-Python path, rotated 3 times (median ratios reported).
+* ``--ab A,B,..``: interleaved segments of loop variants (`AB_VARIANTS`); ``--phases`` adds per-part
+  timers of `step()` (drain, check, policy, watch, safety update, transmit, log hand-over).
 * ``baseline`` (with ``--baseline-tree DIR``): ``controller`` run by another source tree's code (an
   older commit, ``git archive COMMIT device bench | tar -x -C DIR``) in a subprocess, in the same run
   (before the new code at the first rate, after it at the second): ratios new / baseline.
@@ -235,11 +240,13 @@ def _phase_summary(rows: dict, ctl) -> dict:
 
 def _warm_keys(warm_spin) -> dict:
     """realtime keys for `warm_spin`: None (the config's), a bool (realtime.warm_spin), or "policy"
-    (realtime.warm_policy: one policy call in the spin before policy periods)."""
+    (realtime.warm_policy: one policy call in the spin before policy periods) or "cold" (warm_policy off)."""
     if warm_spin is None:
         return {}
     if warm_spin == "policy":
         return {"warm_policy": True}
+    if warm_spin == "cold":
+        return {"warm_policy": False}
     return {"warm_spin": bool(warm_spin)}
 
 
@@ -448,13 +455,14 @@ def baseline_run(tree: Path, rate_hz: float, seconds: float, fifo: int, mcu: str
 
 AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path, fused step kernel); "full": all
     # but 100 us of the period
-    "idle300": (300.0, False, None, None),   # the shipped config: sleep, then an idle 300 us spin (fused kernel)
+    "idle300": (300.0, False, None, None),   # the shipped config: sleep, then a 300 us spin (fused kernel, warm_policy)
     "warm300": (300.0, True, None, None),    # the 300 us spin filled with dry runs
     "idle1000": (1000.0, False, None, None),
     "warm1000": (1000.0, True, None, None),
     "idlefull": ("full", False, None, None),  # dedicated-core mode: never sleeps
     "warmfull": ("full", True, None, None),
-    "warmpol300": (300.0, "policy", None, None),  # idle300 + one policy call in the spin before policy periods
+    "warmpol300": (300.0, "policy", None, None),  # one policy call in the spin before policy periods (= idle300)
+    "cold300": (300.0, "cold", None, None),  # idle300 without realtime.warm_policy (the loop before round 4's switch)
     "rx300": (300.0, False, None, False),    # idle300 on round 3's path: compiled receive kernel, Python for the rest
     "py300": (300.0, False, False, False),   # idle300 on the pure-Python path (AFO_DEVICE_KERNEL=python)
 }
