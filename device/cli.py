@@ -51,6 +51,12 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     why = rx_kernel.unavailable_reason()  # builds the kernel here on first use
     rx = "compiled (device.rx_kernel)" if why is None else f"pure Python ({why})"
+    if why is None:
+        from device import step_kernel
+
+        why_step = step_kernel.unavailable_reason() or step_kernel.supports(cfg)
+        rx += ("; fused step kernel (device.step_kernel: receive + observation + delay + checks in one call)"
+               if why_step is None else f"; observation, delay and checks in Python ({why_step})")
     print(
         f"ok: config {args.config}; policy {cfg.policy.path.name} sha256 {desc.get('sha256', '?')[:12]} "
         f"({desc.get('stage', '?')}, {len(desc.get('observations', []))} obs); calibration "
