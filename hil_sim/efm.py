@@ -289,17 +289,38 @@ _KERNEL_SOURCE = r"""
    Returns the number of force-carrying springs, or -(s+1) if sphere s has a non-finite input or r <= 0
    (then nothing is written for it or any later sphere).
    efm_contact_blocked: the same, with the faces in consecutive blocks of EFM_BLOCK (n_blocks > 0; blocks:
-   per block the lo[3], hi[3] of its face centroids): a block whose box is at least r from the centre is
-   skipped whole. Exact: every face in it has d2 >= (box distance)^2 >= r^2 (floating-point subtraction,
-   squaring and addition are monotone), which the face loop skips too, so the faces that count are
-   visited in the same order and the results are bitwise efm_contact's. */
+   6 rows of n_blocks, the lo x/y/z then hi x/y/z of each block's face centroids): a block whose box is at
+   least r (1 + 1e-9) from the centre is skipped whole. Exact: every face in it has d2 >= (box
+   distance)^2 > r^2 (floating-point subtraction, squaring and addition are monotone; the margin covers
+   any contraction), which the face loop skips too, so the faces that count are visited in the same
+   order and the results are bitwise efm_contact's. The box test runs over all blocks at once
+   (vectorised); meshes of more than EFM_MAX_BLOCKS blocks take the plain loop. */
 #define EFM_BLOCK 4
+#define EFM_MAX_BLOCKS 4096
+#pragma GCC push_options
+#pragma GCC optimize ("O3")
+__attribute__((target_clones("avx2", "default")))
+void efm_block_mask(int nb, const double *bx, double cx, double cy, double cz, double r2m, unsigned char *keep)
+{
+    const double *lx = bx, *ly = bx + nb, *lz = bx + 2 * nb, *hx = bx + 3 * nb, *hy = bx + 4 * nb, *hz = bx + 5 * nb;
+    for (int k = 0; k < nb; ++k) {
+        double ex = lx[k] - cx, ey = ly[k] - cy, ez = lz[k] - cz;      /* distance to the box per axis */
+        const double gx = cx - hx[k], gy = cy - hy[k], gz = cz - hz[k];
+        ex = ex > gx ? ex : gx; ey = ey > gy ? ey : gy; ez = ez > gz ? ez : gz;
+        ex = ex > 0.0 ? ex : 0.0; ey = ey > 0.0 ? ey : 0.0; ez = ez > 0.0 ? ez : 0.0;
+        keep[k] = ex * ex + ey * ey + ez * ez < r2m;
+    }
+}
+#pragma GCC pop_options
+
 int efm_contact_blocked(int n_faces, const double *cen, const double *area, const double *lo, const double *hi,
                         int n_blocks, const double *blocks, int n_spheres, const double *in, const double *par,
                         double *out)
 {
+    if (n_blocks > EFM_MAX_BLOCKS) n_blocks = 0;
     const int bsize = n_blocks > 0 ? EFM_BLOCK : n_faces;
     if (n_blocks <= 0) n_blocks = 1;
+    unsigned char keep[EFM_MAX_BLOCKS];
     const double k = par[0], cd = par[1], mus = par[2], mud = par[3], muv = par[4], vtr = par[5];
     int total = 0;
     for (int s = 0; s < n_spheres; ++s) {
@@ -313,15 +334,9 @@ int efm_contact_blocked(int n_faces, const double *cen, const double *area, cons
         int n = 0;
         int near = cx + r > lo[0] && cx - r < hi[0] && cy + r > lo[1] && cy - r < hi[1]
                    && cz + r > lo[2] && cz - r < hi[2];
+        if (near && bsize != n_faces) efm_block_mask(n_blocks, blocks, cx, cy, cz, r2 * (1.0 + 1e-9), keep);
         for (int bk = 0; near && bk < n_blocks; ++bk) {
-          if (bsize != n_faces) {
-            const double *bb = blocks + 6 * bk;
-            double ex = bb[0] - cx, ey = bb[1] - cy, ez = bb[2] - cz;     /* distance to the box per axis */
-            const double fx_ = cx - bb[3], fy_ = cy - bb[4], fz_ = cz - bb[5];
-            ex = ex > fx_ ? ex : fx_; ey = ey > fy_ ? ey : fy_; ez = ez > fz_ ? ez : fz_;
-            ex = ex > 0.0 ? ex : 0.0; ey = ey > 0.0 ? ey : 0.0; ez = ez > 0.0 ? ez : 0.0;
-            if (!(ex * ex + ey * ey + ez * ez < r2)) continue;
-          }
+          if (bsize != n_faces && !keep[bk]) continue;
           const int i1 = (bk + 1) * bsize < n_faces ? (bk + 1) * bsize : n_faces;
           for (int i = bk * bsize; i < i1; ++i) {
             const double rx = cen[3 * i] - cx, ry = cen[3 * i + 1] - cy, rz = cen[3 * i + 2] - cz;
@@ -486,7 +501,7 @@ class EfmMesh:
         self._blocks = np.ascontiguousarray(np.array(
             [np.concatenate([self.centroids[i * EFM_BLOCK:(i + 1) * EFM_BLOCK].min(axis=0),
                              self.centroids[i * EFM_BLOCK:(i + 1) * EFM_BLOCK].max(axis=0)]) for i in range(nb)],
-            dtype=float).reshape(nb, 6))
+            dtype=float).reshape(nb, 6).T)                # (6, nb): lo x, y, z, hi x, y, z rows
         for a in (self.vertices, self.centroids, self.normals, self.areas, self._lo, self._hi, self._pp, self._par,
                   self._blocks):
             a.setflags(write=False)
@@ -514,7 +529,7 @@ class EfmMesh:
     @property
     def n_blocks(self) -> int:
         """Face blocks of the C kernel's culling (`EFM_BLOCK` consecutive faces each)."""
-        return int(self._blocks.shape[0])
+        return int(self._blocks.shape[1])
 
     def batch(self, n_spheres: int) -> EfmBatch:
         """A new preallocated batch for `n_spheres` spheres (see `EfmBatch`)."""

@@ -456,7 +456,10 @@ class BalanceLoop:
         a.control_dt, a.amin = float(drv.control_dt), float(g.min_activation)
         self.args = a
         self.ref = ctypes.byref(a)
+        self.ref_address = ctypes.addressof(a)
+        self._n_cols = cols
         self._resets = drv.resets
+        self._solver_key = None
         self._act = plant_kernel.library().balance_act_ext
 
     def load(self) -> None:
@@ -474,12 +477,15 @@ class BalanceLoop:
             float(pm.t_enter)
         a.t_ref = float(drv.t_ref)
         a.residual_scale = float(drv.residual_scale)
-        solver = getattr(drv, "step_loop_solver", "exact")
-        a.fast = SOLVER_CODES[solver]
-        if solver == "adaptive":
-            opt = {**ADAPTIVE_DEFAULTS, **getattr(drv, "step_loop_options", {})}
-            a.tol, a.lam_every = float(opt["tol"]), int(opt["lambda_every"])
-            a.lam_bound, a.lam_safety = float(opt["lambda_bound"]), float(opt["lambda_safety"])
+        key = (getattr(drv, "step_loop_solver", "exact"), getattr(drv, "step_loop_options", None))
+        if key != self._solver_key:                   # the solver settings, set when they change
+            solver, opt = key
+            a.fast = SOLVER_CODES[solver]
+            if solver == "adaptive":
+                opt = {**ADAPTIVE_DEFAULTS, **(opt or {})}
+                a.tol, a.lam_every = float(opt["tol"]), int(opt["lambda_every"])
+                a.lam_bound, a.lam_safety = float(opt["lambda_bound"]), float(opt["lambda_safety"])
+            self._solver_key = key
         b["last_activation"][:] = drv.last_activation
         b["last_reserve"][:] = drv.last_reserve
         b["last_residual"][:] = drv.last_residual
@@ -493,11 +499,14 @@ class BalanceLoop:
         drv.stance = a.stance
         drv.t_ref = a.t_ref
         drv.last_balance = (a.bal_d, a.bal_v)
-        for name in ("last_activation", "last_reserve", "last_residual", "last_torque", "last_unmet"):
-            setattr(drv, name, b[name].copy())
+        drv.last_activation = b["last_activation"].copy()
+        drv.last_reserve = b["last_reserve"].copy()
+        drv.last_residual = b["last_residual"].copy()
+        drv.last_torque = b["last_torque"].copy()
+        drv.last_unmet = b["last_unmet"].copy()
         drv._applied = b["applied"].copy()
         if a.fast == 2:
-            ws, n = b["wstate"], len(b["x"])
+            ws, n = b["wstate"], self._n_cols
             drv.solver_stats = {"iterations_last": int(ws[n + 3]), "iterations_total": int(ws[n + 5]),
                                 "exact_lambdas": int(ws[n + 4])}
 

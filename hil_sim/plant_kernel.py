@@ -1746,7 +1746,7 @@ class StepLoop:
 
             m, d = self._keep[0], self._keep[1]
             self._balance = BalanceLoop(driver, m, d, ctrl0=self._ctrl0)
-            a.balance = ctypes.cast(self._balance.ref, _P)
+            a.balance = self._balance.ref_address
         if code == DRIVER_SPRING:
             tab = np.ascontiguousarray(driver._tab, dtype=np.float64)
             qadr = np.ascontiguousarray(driver._qadr, dtype=np.int32)
@@ -1768,7 +1768,7 @@ class StepLoop:
             r = self._steps(self._ref, n)
         else:                               # the compiled BalanceDriver: its state in and out around the run
             bal.load()                      # (may rebuild its args: bind them every run)
-            a.balance = ctypes.cast(bal.ref, _P)
+            a.balance = bal.ref_address
             try:
                 r = self._steps(self._ref, n)
             finally:

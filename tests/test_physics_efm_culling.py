@@ -29,7 +29,7 @@ def _plain(mesh, inputs: np.ndarray) -> tuple[int, np.ndarray]:
 def test_blocks_cover_every_face_in_order(mesh):
     c = mesh.centroids
     assert mesh.n_blocks == -(-mesh.n_faces // efm.EFM_BLOCK)
-    for i, b in enumerate(mesh._blocks):
+    for i, b in enumerate(mesh._blocks.T):
         faces = c[i * efm.EFM_BLOCK:(i + 1) * efm.EFM_BLOCK]
         assert np.all(faces >= b[:3]) and np.all(faces <= b[3:])
 
