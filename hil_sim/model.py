@@ -336,9 +336,12 @@ def physics_only_edit(compiled: mujoco.MjModel):
     """An `MjSpec` edit for a physics-only model: every geom but the ones the physics reads
     (`is_physics_geom`) and every mesh removed, each body's inertia made explicit with the values
     `compiled` (the same spec, compiled whole) has, so bodies, inertias, sites, tendons, actuators and
-    equalities are unchanged; MuJoCo then no longer poses the drawn-only geoms every step."""
+    equalities are unchanged; MuJoCo then no longer poses the drawn-only geoms every step. Constraint
+    island discovery is switched off too (`mjDSBL_ISLAND`: the 4 joint equalities form one island; the
+    same trajectories bitwise, `tests/test_physics_visual.py`)."""
 
     def edit(spec: mujoco.MjSpec) -> None:
+        spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
         for body in spec.bodies:
             if body.name == "world":
                 continue
