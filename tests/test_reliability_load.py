@@ -55,3 +55,38 @@ def test_controller_and_writer_killed_together_leave_a_log_readable_to_its_last_
     assert row["chunks"] >= 1 and row["can_rx_logged"] > 100
     assert row["encoder_sample_gaps"] == 0 and row["torn_tail_lt_one_chunk"]   # every written chunk reads
     assert row["lost_frames"] is not None
+
+
+def _ev(**kw):
+    ev = {"wall_ms": 2.0, "runnable_wait_ms": 0.0, "nvcsw": 1, "on_cpu_ms": 0.5, "majflt": 0, "minflt": 0,
+          "steal_ticks": 0}
+    ev.update(kw)
+    return ev
+
+
+def test_stall_probe_names_the_cause_of_a_stall():
+    cause = bus_load.StallProbe.cause
+    assert cause(_ev(wall_ms=1.9), 2.0).startswith("none")
+    assert cause(_ev(wall_ms=6.0, runnable_wait_ms=3.5), 2.0) == "preempted"
+    assert cause(_ev(wall_ms=5.0, nvcsw=16, on_cpu_ms=0.5), 2.0) == "blocked"   # the GIL: many waits, no CPU
+    assert cause(_ev(wall_ms=5.0, minflt=400), 2.0) == "page faults"
+    assert cause(_ev(wall_ms=5.0, on_cpu_ms=4.5), 2.0) == "own CPU"
+    assert cause(_ev(wall_ms=7.0), 2.0).startswith("off CPU")                   # not run, not runnable, not blocked
+    assert cause(_ev(wall_ms=103.0, on_cpu_ms=1.4, steal_ticks=10), 2.0) == "host steal"
+    assert cause(_ev(wall_ms=6.0, steal_ticks=1), 2.0).startswith("off CPU")    # 10 ms ticks: too coarse below 10 ms
+
+
+def test_stall_probe_records_a_long_period_with_its_sleep():
+    import time
+
+    probe = bus_load.StallProbe(None, stall_ms=3.0)
+    probe.after_step(0)
+    probe.after_step(0)        # back to back (a stall only if this process was preempted in between)
+    time.sleep(0.02)           # at least one voluntary switch, almost no CPU
+    probe.after_step(0)
+    res = probe.result(period_ms=2.0)
+    assert res["periods"] == 3 and 1 <= res["stalls"] == len(res["events"]) <= 2
+    ev = res["events"][-1]
+    assert ev["wall_ms"] >= 20.0 and ev["nvcsw"] >= 1 and ev["on_cpu_ms"] < ev["wall_ms"]
+    assert ev["cause"] in ("off CPU unaccounted (steal / interrupts)", "preempted", "host steal")
+    assert any(t["loop"] for t in res["threads"])
