@@ -73,12 +73,9 @@ def walks(policy: str | None, config: str, starts: int, teacher: bool, limit_s: 
     if teacher:
         import time as _t
 
-        from hil_sim.balance_driver import BalanceGains
+        from training.stage1_teacher import attach_from_bc
 
-        gains = dataclasses.replace(BalanceGains(), **dict(cfg.bc.get("teacher_gains") or {}))
-        from training.stage1_teacher import options_from
-
-        tch = env.balance_teacher(gains, options_from(cfg.bc.get("teacher_options")))
+        tch = attach_from_bc(env, cfg.bc)
         env.cfg = dataclasses.replace(env.cfg, random_init_phase=False)
         env.reset(seed=0)
         t0 = _t.perf_counter()
@@ -90,7 +87,8 @@ def walks(policy: str | None, config: str, starts: int, teacher: bool, limit_s: 
             env.reset(seed=s)
             rows.append(_rollout(env, lambda o: None, limit_s))
         out["teacher"] = {"gains_overrides": dict(cfg.bc.get("teacher_gains") or {}),
-                          "options": dict(cfg.bc.get("teacher_options") or {}), "phase0": first,
+                          "options": dict(cfg.bc.get("teacher_options") or {}),
+                          "reference": cfg.bc.get("teacher_reference") or "original", "phase0": first,
                           **summary(rows)}
         env._held.teacher = None
     return out

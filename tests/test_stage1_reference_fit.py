@@ -143,3 +143,28 @@ def test_balance_driver_and_env_start_on_the_fitted_reference(env, fit):
     env.set_start_reference(None)
     env._held.teacher = None
     assert loads["fitted"] >= 10 and loads["fitted"] > loads["original"]
+
+
+def test_bc_section_names_the_fitted_teacher(env):
+    """bc.teacher_reference / teacher_start_fitted (training.stage1_teacher.attach_from_bc): the teacher
+    tracks a FittedReference and the env starts in its state; start_fitted alone is refused."""
+    from hil_sim.balance_driver import BalanceDriver
+    from training.reference_fit import FittedReference
+    from training.stage1_teacher import UprightBalanceDriver, attach_from_bc
+
+    with pytest.raises(ValueError, match="teacher_reference"):
+        attach_from_bc(env, {"teacher_start_fitted": True})
+    with pytest.raises(ValueError, match="unknown field"):
+        attach_from_bc(env, {"teacher_reference": {"clearence_m": 0.01}})
+    drv = attach_from_bc(env, {"teacher_reference": {"iterations": 4}, "teacher_start_fitted": True,
+                               "teacher_gains": {"feedforward": 1.0}})
+    assert type(drv) is BalanceDriver and isinstance(drv.reference, FittedReference)
+    assert drv.gains.feedforward == 1.0 and env._start is not None
+    env.reset(seed=0)
+    q_start = env.q()
+    env.set_start_reference(None)
+    env.reset(seed=0)
+    assert 0.001 < np.max(np.abs(q_start - env.q())) < 0.1
+    drv = attach_from_bc(env, {"teacher_options": {"leg_phase": 0.5}})
+    assert isinstance(drv, UprightBalanceDriver) and drv.reference is env.ref
+    env._held.teacher = None

@@ -23,6 +23,8 @@ SAC steps (critic warm-up on the cloned policy's data before the policy gradient
 `bc.teacher: balance` (HIL plant env only): the teacher is `hil_sim.balance_driver.BalanceDriver`
 (default gains, or `bc.teacher_gains` overrides, e.g. from `python -m training.bc tune-teacher`;
 `bc.teacher_options`: `training.stage1_teacher.UprightBalanceDriver` with those UprightOptions;
+`bc.teacher_reference`: the teacher tracks `training.reference_fit`'s reference fitted to the model, with
+`bc.teacher_start_fitted` episodes start in its state; `training.stage1_teacher.attach_from_bc`;
 with the defaults it walks the kinematic-path-point plant with the orthosis, actuator off, 30 s without
 support), run inside the plant's step loop by `PlantStage1Env.balance_teacher()`. Its act() is called
 every control period on the state the plant is in, also while the student drives, so its contact-phase
@@ -244,9 +246,9 @@ def _behaviour_clone(model, cfg, env) -> dict[str, Any]:
     if teacher == "balance":
         if not hasattr(env, "balance_teacher"):
             raise ValueError("bc.teacher: balance needs the HIL plant env (env.physics: hil)")
-        from training.stage1_teacher import options_from
+        from training.stage1_teacher import attach_from_bc
 
-        env.balance_teacher(teacher_gains(bc.get("teacher_gains")), options_from(bc.get("teacher_options")))
+        attach_from_bc(env, bc)
 
         def gather(n, policy=None, beta=1.0, seed=None):
             return collect_balance(env, n, policy=policy, beta=beta, rng=rng, seed=seed)

@@ -278,6 +278,29 @@ def attach(env, gains: BalanceGains | None = None, options: UprightOptions | Non
     return drv
 
 
+def attach_from_bc(env, bc: dict) -> BalanceDriver:
+    """The teacher a config's `bc` section names, attached to `env` (as `attach`): `teacher_gains`
+    (BalanceGains overrides), `teacher_options` (UprightOptions; none: the plain BalanceDriver) and
+    `teacher_reference` (none: the env's reference; else `training.reference_fit.fit_options_from`'s spec,
+    e.g. "default": the reference fitted to the env's model; `teacher_start_fitted: true` then also starts
+    the env's episodes in its state)."""
+    from training.bc import teacher_gains
+
+    gains = teacher_gains(bc.get("teacher_gains"))
+    opts = options_from(bc.get("teacher_options"))
+    ref = None
+    spec = bc.get("teacher_reference")
+    if spec is not None:
+        from training.reference_fit import fit_options_from, fit_reference
+
+        ref = fit_reference(env.model, env.ref, fit_options_from(spec)).reference
+        if bool(bc.get("teacher_start_fitted", False)):
+            env.set_start_reference(ref)
+    elif bc.get("teacher_start_fitted"):
+        raise ValueError("bc.teacher_start_fitted needs bc.teacher_reference (the fitted reference to start in)")
+    return attach(env, gains, opts, ref)
+
+
 def walk_metrics(env, start: int | None, limit_s: float = 10.0, act=None) -> dict[str, Any]:
     """Walk `env` from phase 0 (`start` None) or a random phase (reset seed `start`) with `act(obs)` (None:
     the attached teacher drives) up to `limit_s`; the eval's clock-time metrics and the own-cycle ones."""
@@ -418,7 +441,8 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gains-json", default=None, help="JSON file of BalanceGains overrides (applied first)")
     ap.add_argument("--starts", default="phase0", help="comma list: phase0 and/or reset seeds")
     ap.add_argument("--limit", type=float, default=10.0)
-    ap.add_argument("--plain", action="store_true", help="the parent BalanceDriver (no options)")
+    ap.add_argument("--plain", action="store_true", help="the parent BalanceDriver (no options); with --tune: "
+                    "the search centred on no options")
     ap.add_argument("--from-state", default=None, help="tuner state JSON: start from its best gains + options")
     ap.add_argument("--trace", action="store_true", help="log the teacher's knee torques (first start, --limit s)")
     ap.add_argument("--tune", default=None, metavar="STATE.json", help="run the sep-CMA-ES tuner (resumable)")
@@ -436,11 +460,19 @@ def _main(argv: list[str] | None = None) -> int:
     cfg = load_config(a.config)
     if a.tune:
         starts = tuple(None if s == "phase0" else int(s) for s in a.starts.split(","))
+        g_set, o_set = _parse_set(a.set)
+        base_d = dict(cfg.bc.get("teacher_gains") or {})
+        if a.gains_json:
+            base_d |= json.load(open(a.gains_json))
+        base_g = teacher_gains(base_d | g_set)
         center = None
-        base_g = teacher_gains(dict(cfg.bc.get("teacher_gains") or {}))
         if a.from_state:
             best = json.load(open(a.from_state))["best"]
             center = (best["gains"], best["options"])
+        elif a.plain or o_set:
+            # centred on the given options, the others off (--plain: all off = the parent driver)
+            o_c = {"grf_comp": (0.0, 0.0, 0.0), "comp_ff_knee": 1.0, "leg_phase": 0.0} | o_set
+            center = ({}, o_c)
         tune(a.tune, cfg.env, base_g, a.generations, a.popsize, a.sigma, 0, starts, a.limit, a.workers,
              log=lambda s: print(s, flush=True), fit=a.fitted, start_fitted=a.start_fitted, start=center)
         return 0
