@@ -568,7 +568,7 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
 #pragma GCC pop_options
 
 /* bls_fista_fast's lambda_max (Lanczos from v's Ritz vector, Sturm bisection warm-bracketed by v[n]; the
-   same code) for bls_fista_adaptive: returns lambda, or <= 0 / NaN when it failed (then v is zeroed);
+   same code, but the bisection stops at 1e-9 relative and returns the bracket's upper end) for bls_fista_adaptive: returns lambda, or <= 0 / NaN when it failed (then v is zeroed);
    v[n] is set to lambda on success. scratch: n * n doubles, w: n doubles. */
 #pragma GCC push_options
 #pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
@@ -628,14 +628,14 @@ static double lanczos_lmax(int n, const double *h, double *scratch, double *w, d
         if (ch == kk && cl < kk) { glo = wl; ghi = wh; }
     }
     int it = 0, ok = 1;
-    for (it = 0; it < 200 && ghi - glo > 1e-15 * fabs(ghi); ++it) {
+    for (it = 0; it < 200 && ghi - glo > 1e-9 * fabs(ghi); ++it) {
         const double xm = 0.5 * (glo + ghi);
         int below;
         STURM_BELOW(xm, below);
         if (below == kk) ghi = xm; else glo = xm;
     }
 #undef STURM_BELOW
-    double lam = 0.5 * (glo + ghi);
+    double lam = ghi;                       /* the bracket's upper end: >= the Ritz value */
     if (!(lam == lam)) ok = 0;
     if (ok) {                                       /* Ritz vector: T's eigenvector by its recurrence */
         double sv[KMAX];
@@ -689,34 +689,25 @@ int bls_fista_adaptive(int m, int n, const double *a, const double *b, const dou
         st[n + 1] = 0.0;
         return bls_fista_fast(m, n, a, b, lo, hi, x0, max_iter, x, work, scratch, st);
     }
-    /* h = an^T an, g0 = an^T b with an = a scaled to unit columns (bls_fista_fast's quantities), the
-       upper triangle accumulated over the rows' nonzeros and mirrored */
+    /* h = an^T an, g0 = an^T b with an = a scaled to unit columns: bls_fista_fast's quantities, the same loops */
     for (int j = 0; j < n; ++j) scale[j] = 0.0;
     for (int i = 0; i < m; ++i)
         for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
     for (int j = 0; j < n; ++j) { const double sq = sqrt(scale[j]); scale[j] = sq == 0.0 ? 1.0 : 1.0 / sq; }
     for (int j = 0; j < n * n; ++j) h[j] = 0.0;
     for (int j = 0; j < n; ++j) g0[j] = 0.0;
-    int *nz = (int *)(void *)w;                     /* the row's nonzero columns (n ints fit in w) */
     for (int i = 0; i < m; ++i) {
         double *ai = an + (long)i * n;
+        for (int j = 0; j < n; ++j) ai[j] = a[(long)i * n + j] * scale[j];
         const double bi = b[i];
-        int c = 0;
         for (int j = 0; j < n; ++j) {
-            const double v = a[(long)i * n + j] * scale[j];
-            ai[j] = v;
-            if (v != 0.0) nz[c++] = j;
-        }
-        for (int p = 0; p < c; ++p) {
-            const int j = nz[p];
             const double aij = ai[j];
-            double *hj = h + (long)j * n;
-            for (int q = p; q < c; ++q) hj[nz[q]] += aij * ai[nz[q]];
+            if (aij == 0.0) continue;
+            double *restrict hj = h + (long)j * n;
+            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
             g0[j] += aij * bi;
         }
     }
-    for (int j = 0; j < n; ++j)
-        for (int k = j + 1; k < n; ++k) h[(long)k * n + j] = h[(long)j * n + k];
     int exact = !(st[n + 1] > 0.0) || st[n + 2] >= (double)every;
     if (!exact) {
         double df = 0.0;
