@@ -453,6 +453,8 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fitted", default=None, metavar="FIT_OPTIONS",
                     help="the teacher tracks training.reference_fit's reference fitted to this model; the value: "
                          "'default' or FitOptions field=value pairs separated by ';' (e.g. 'moments=mj')")
+    ap.add_argument("--support", type=float, default=0.0, help="the env's pelvis support (env.residual_scale: PD to "
+                    "the reference pelvis + 0.5 BW up, scaled; default 0 = none); not with --tune")
     ap.add_argument("--start-fitted", action="store_true", help="with --fitted: episodes start in the fitted "
                     "reference's state (metrics stay on the original reference)")
     a = ap.parse_args(argv)
@@ -476,7 +478,7 @@ def _main(argv: list[str] | None = None) -> int:
         tune(a.tune, cfg.env, base_g, a.generations, a.popsize, a.sigma, 0, starts, a.limit, a.workers,
              log=lambda s: print(s, flush=True), fit=a.fitted, start_fitted=a.start_fitted, start=center)
         return 0
-    env = PlantStage1Env(dataclasses.replace(cfg.env, residual_scale=0.0))
+    env = PlantStage1Env(dataclasses.replace(cfg.env, residual_scale=float(a.support)))
     fitted = None
     if a.fitted:
         from training.reference_fit import fit_options_from, fit_reference
