@@ -298,9 +298,9 @@ _KERNEL_SOURCE = r"""
 #define EFM_BLOCK 4
 #define EFM_MAX_BLOCKS 4096
 #pragma GCC push_options
-#pragma GCC optimize ("O3")
+#pragma GCC optimize ("O3", "finite-math-only", "no-signed-zeros")   /* inputs are checked finite first */
 __attribute__((target_clones("avx2", "default")))
-void efm_block_mask(int nb, const double *bx, double cx, double cy, double cz, double r2m, unsigned char *keep)
+void efm_block_dist2(int nb, const double *bx, double cx, double cy, double cz, double *dist2)
 {
     const double *lx = bx, *ly = bx + nb, *lz = bx + 2 * nb, *hx = bx + 3 * nb, *hy = bx + 4 * nb, *hz = bx + 5 * nb;
     for (int k = 0; k < nb; ++k) {
@@ -308,7 +308,7 @@ void efm_block_mask(int nb, const double *bx, double cx, double cy, double cz, d
         const double gx = cx - hx[k], gy = cy - hy[k], gz = cz - hz[k];
         ex = ex > gx ? ex : gx; ey = ey > gy ? ey : gy; ez = ez > gz ? ez : gz;
         ex = ex > 0.0 ? ex : 0.0; ey = ey > 0.0 ? ey : 0.0; ez = ez > 0.0 ? ez : 0.0;
-        keep[k] = ex * ex + ey * ey + ez * ez < r2m;
+        dist2[k] = ex * ex + ey * ey + ez * ez;
     }
 }
 #pragma GCC pop_options
@@ -320,7 +320,7 @@ int efm_contact_blocked(int n_faces, const double *cen, const double *area, cons
     if (n_blocks > EFM_MAX_BLOCKS) n_blocks = 0;
     const int bsize = n_blocks > 0 ? EFM_BLOCK : n_faces;
     if (n_blocks <= 0) n_blocks = 1;
-    unsigned char keep[EFM_MAX_BLOCKS];
+    double bd2[EFM_MAX_BLOCKS];     /* squared distance from the sphere centre to each block's box */
     const double k = par[0], cd = par[1], mus = par[2], mud = par[3], muv = par[4], vtr = par[5];
     int total = 0;
     for (int s = 0; s < n_spheres; ++s) {
@@ -334,9 +334,10 @@ int efm_contact_blocked(int n_faces, const double *cen, const double *area, cons
         int n = 0;
         int near = cx + r > lo[0] && cx - r < hi[0] && cy + r > lo[1] && cy - r < hi[1]
                    && cz + r > lo[2] && cz - r < hi[2];
-        if (near && bsize != n_faces) efm_block_mask(n_blocks, blocks, cx, cy, cz, r2 * (1.0 + 1e-9), keep);
+        const double r2m = r2 * (1.0 + 1e-9);
+        if (near && bsize != n_faces) efm_block_dist2(n_blocks, blocks, cx, cy, cz, bd2);
         for (int bk = 0; near && bk < n_blocks; ++bk) {
-          if (bsize != n_faces && !keep[bk]) continue;
+          if (bsize != n_faces && !(bd2[bk] < r2m)) continue;
           const int i1 = (bk + 1) * bsize < n_faces ? (bk + 1) * bsize : n_faces;
           for (int i = bk * bsize; i < i1; ++i) {
             const double rx = cen[3 * i] - cx, ry = cen[3 * i + 1] - cy, rz = cen[3 * i + 2] - cz;
