@@ -5,18 +5,23 @@
 Ours (single thread, one process), all on the same model (scaled 9-DOF human + orthosis, soleus -87.5 %),
 MujocoPlant's default kinematic moving path points unless a row says `joints` (the slide-joint model);
 `rows` in the JSON names the driver, dt, path points and step loop of each:
-  * `realtime_factor` (`_cpu`: per process CPU second; since 22 Dec round 2): the full plant - MuJoCo +
-    Hunt-Crossley feet + EFM cuff + pneumatic actuator (firing in 30-60 % of the cycle) - driven by driver
-    (b) `hil_sim.balance_driver.BalanceDriver` (muscles only, no pelvis support, every 2.5 ms) with its
-    whole control law compiled into the C step loop (`hil_sim.muscle_solver.compile_balance_driver`,
-    exact solver: bitwise the Python driver); `realtime_factor_fast`: the same with `solver="fast"`;
+  * `realtime_factor` (`_cpu`: per process CPU second; since 22 Dec round 3, `realtime_factor_config` says
+    what it is): the full plant - MuJoCo + Hunt-Crossley feet + EFM cuff + pneumatic actuator (firing in
+    30-60 % of the cycle) - driven by driver (b)'s speed configuration, the HIL's fast default
+    `hil_sim.balance_driver.fast_balance_driver` (muscles only, no pelvis support, control every 5 ms, the
+    whole control law in the C step loop, solver "adaptive"), on the physics-only model
+    (`MujocoPlant(visual=False)`, bitwise the full model's dynamics); `..._speed_config_full_model`: the same
+    on the full model. `realtime_factor_exact` (the headline of round 2): every 2.5 ms, exact solver
+    (`hil_sim.muscle_solver.compile_balance_driver`, bitwise the Python driver); `realtime_factor_fast`: the
+    same with `solver="fast"`;
     `realtime_factor_fast_control_5ms`: fast, the driver called every 5 ms (opt-in `control_dt=0.005`);
     `realtime_factor_fast_20_iterations`: fast with 20 FISTA iterations (opt-in `BalanceGains(iterations=20)`).
   * `realtime_factor_tracking` (the headline before): driver (b) as the CMC-like tracking controller
     `hil_sim.drivers.TrackingDriver` (MuJoCo inverse dynamics of its healthy internal model, muscles by
     static optimisation, pelvis residuals; every 5 ms) with its C solver (`TrackingGains.solver="c"`);
     `..._full_numpy`: the same with the numpy solver (before), `..._full_joints`: on the slide-joint model.
-  * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone),
+  * `realtime_factor_physics`: the same plant with the cheap `SpringTrackingDriver` (the physics alone;
+    `..._physics_only_model`: on the physics-only model),
     dt 2.5 ms, whole steps in C (`hil_sim.plant_kernel.StepLoop`); `..._physics_python_loop`: the
     plant's Python step loop (bitwise the same numbers); `..._physics_joints`: the slide-joint model (the
     default before); `..._physics_dt5ms`: a 5 ms step (`ModelVariant(timestep=0.005)`).
@@ -36,6 +41,8 @@ tx/tilt held by `SpringGeneralizedForce`s like ours, `osim.Manager` (RK-Merson, 
 `interleaved`: our plants and OpenSim timed again in alternating chunks (1 s of each of ours, 0.1 s of
 OpenSim, 8 rounds), so that a load change on a shared machine hits both sides alike: its ratios are the
 ones to quote on a loaded machine. `realtime_factor_per_cpu_s`: sim seconds per process CPU second.
+The timed loops step 20 physics steps per `plant.step` call and set the actuator command from the driver's
+gait phase between calls (`_gait_phase`, the value `truth().gait_phase` has); one BLAS thread.
 Last line: one JSON object.
 """
 
