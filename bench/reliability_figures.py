@@ -104,7 +104,7 @@ def bus_load_figure(runs: list[tuple[str, dict]], path: Path) -> Path:
 
     from bench.bus_load import StallProbe
 
-    fig, ax = plt.subplots(figsize=(10, 0.45 * len(runs) + 1.8))
+    fig, ax = plt.subplots(figsize=(10, 0.45 * len(runs) + 2.6))
     seen: set = set()
     for i, (_label, res) in enumerate(runs):
         phase = (res.get("phases") or [{}])[-1]
@@ -113,7 +113,7 @@ def bus_load_figure(runs: list[tuple[str, dict]], path: Path) -> Path:
             cause = StallProbe.cause(ev, period_ms)
             if cause.startswith("none"):
                 continue
-            key = "off CPU (steal)" if cause.startswith("off CPU") else cause
+            key = "off CPU (vCPU not run)" if cause.startswith("off CPU") else cause
             colour = _CAUSE_COLOURS.get(key, "tab:gray")
             ax.scatter([ev["t_s"]], [i], s=8 + 6 * min(ev["wall_ms"], 40), color=colour, alpha=0.55,
                        label=None if key in seen else key, edgecolors="none")
@@ -124,9 +124,9 @@ def bus_load_figure(runs: list[tuple[str, dict]], path: Path) -> Path:
                 seen.add("FAULT")
                 break
     ax.set_yticks(range(len(runs)), [label for label, _ in runs])
-    ax.set_xlabel("time into the 60 s flood phase (s); marker size: how long the stalled period took")
+    ax.set_xlabel("time into the flood phase (s, from the controller's first period); marker size: how long the period took")
     ax.set_title("bus load: stalled control periods (> 3 ms or overrun) and their cause (bench.bus_load --probe)")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=4, fontsize=8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18 - 0.6 / (len(runs) + 2)), ncol=6, fontsize=8)
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
