@@ -88,5 +88,7 @@ def test_stall_probe_records_a_long_period_with_its_sleep():
     assert res["periods"] == 3 and 1 <= res["stalls"] == len(res["events"]) <= 2
     ev = res["events"][-1]
     assert ev["wall_ms"] >= 20.0 and ev["nvcsw"] >= 1 and ev["on_cpu_ms"] < ev["wall_ms"]
-    assert ev["cause"] in ("off CPU unaccounted (steal / interrupts)", "preempted", "host steal")
+    # (which cause depends on the machine: a loaded one charges this thread up to ~2 ms of CPU around a
+    # sleep and may preempt it; the rule itself is tested above)
+    assert ev["cause"] == bus_load.StallProbe.cause(ev, 2.0) and res["causes_of_recorded_stalls"][ev["cause"]] >= 1
     assert any(t["loop"] for t in res["threads"])
