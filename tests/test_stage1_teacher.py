@@ -123,6 +123,18 @@ def test_ff_extra_adds_the_reference_moment_on_both_legs(env):
         UprightOptions(ff_extra=(0.0, 1.0))
 
 
+def test_vref_scale_scales_the_balance_speed_reference(env):
+    from training.stage1_teacher import UprightOptions, attach
+
+    base = attach(env, None, UprightOptions())._vref.copy()
+    drv = attach(env, None, UprightOptions(vref_scale=0.5))
+    env._held.teacher = None
+    np.testing.assert_allclose(drv._vref, 0.5 * base)
+    assert np.max(np.abs(base)) > 0.5
+    with pytest.raises(ValueError, match="vref_scale"):
+        UprightOptions(vref_scale=-1.0)
+
+
 def test_walk_metrics_of_the_default_teacher(env):
     from training.stage1_teacher import evaluate_teacher
 

@@ -57,6 +57,7 @@ class UprightOptions:
     swing_extend_from: float = 0.5                         # ... from this fraction of the reference step on
     ff_extra: tuple[float, float, float] = (0.0, 0.0, 0.0)  # hip, knee, ankle: extra multiples of the reference
     #                                                        moment added to both legs (on top of `feedforward`)
+    vref_scale: float = 1.0                                # the reference COM speed the swing-hip c_v term compares with
 
     def __post_init__(self):
         if len(self.grf_comp) != 3 or not all(np.isfinite(self.grf_comp)):
@@ -68,6 +69,8 @@ class UprightOptions:
         if not (0.0 <= float(self.swing_extend) <= 1.0 and 0.0 <= float(self.swing_extend_from) < 1.0):
             raise ValueError(f"swing_extend must be in [0, 1] and swing_extend_from in [0, 1), got "
                              f"{self.swing_extend!r}, {self.swing_extend_from!r}")
+        if not (np.isfinite(self.vref_scale) and self.vref_scale >= 0.0):
+            raise ValueError(f"vref_scale must be a number >= 0, got {self.vref_scale!r}")
         for k in ("comp_ff_knee", "height_kp", "height_kd", "swing_hip_extra"):
             if not np.isfinite(getattr(self, k)):
                 raise ValueError(f"{k} must be finite, got {getattr(self, k)!r}")
@@ -133,6 +136,8 @@ class UprightBalanceDriver(BalanceDriver):
     def __init__(self, model: mujoco.MjModel, *args, options: UprightOptions = UprightOptions(), **kw):
         super().__init__(model, *args, **kw)
         self.options = options
+        if options.vref_scale != 1.0:
+            self._vref = self._vref * float(options.vref_scale)
         self._hip_jnt = (model.joint("hip_flexion_r").id, model.joint("hip_flexion_l").id)
         if options.swing_hip_extra != 0.0:
             self._add_hip_bump(options.swing_hip_extra)
