@@ -360,7 +360,8 @@ def balance_plant(variant: ModelVariant, residual_scale: float, gains=None, actu
 #: what `realtime_factor` measures (the JSON's `realtime_factor_config`)
 SPEED_CONFIG = ("driver (b) speed configuration: hil_sim.balance_driver.fast_balance_driver (BalanceDriver every "
                 "0.005 s, the paper's control period; whole control law in the C step loop; solver 'adaptive': "
-                "lambda_max kept under a Weyl bound, warm-started FISTA stopped on its projected-gradient step) "
+                "the static optimisation on its rank-6-plus-diagonal structure, warm-started FISTA stopped on its "
+                "projected-gradient step) "
                 "on MujocoPlant(visual=False) (physics-only model: bitwise the full model's dynamics); healthy "
                 "human + orthosis (actuator firing in 30-60 % of the cycle), Hunt-Crossley feet, EFM cuff")
 

@@ -604,9 +604,9 @@ FAST_SOLVER = "adaptive"
 def fast_balance_driver(model: mujoco.MjModel, gains: BalanceGains = BalanceGains(), **kw) -> BalanceDriver:
     """Driver (b) as the HIL's fast default: a `BalanceDriver` on `model` (the plant's) controlling every
     `FAST_CONTROL_DT` s (the paper's control period), its whole control law in the C step loop
-    (`hil_sim.muscle_solver.compile_balance_driver`) with the `FAST_SOLVER` static optimisation (lambda_max
-    kept between control calls under a Weyl bound, warm-started FISTA stopped on its projected-gradient
-    step). `kw`: the other `BalanceDriver` arguments (not `control_dt`). Where the C code cannot run
+    (`hil_sim.muscle_solver.compile_balance_driver`) with the `FAST_SOLVER` static optimisation (the stacked
+    problem solved on its rank-6-plus-diagonal structure with a step <= 1 / lambda_max, warm-started FISTA
+    stopped on its projected-gradient step). `kw`: the other `BalanceDriver` arguments (not `control_dt`). Where the C code cannot run
     it (no C compiler, `AFO_MUSCLE_SOLVER=python`) a warning says so and the Python driver is returned
     at the same control period (its exact solver). Walk statistics beside the exact driver's: BENCHMARKS.md
     `## physics`."""

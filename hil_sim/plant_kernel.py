@@ -1157,6 +1157,138 @@ static void bal_joint_torques(balance_args *b, double t, double *tau)
 
 /* BalanceDriver.act (actuation "muscle"): excitations into ctrl[ctrl0 + k], reserves / residual into
    qfrc_applied (minus what the last call applied). Returns bls_fista's count. */
+/* BalanceDriver's stacked static optimisation solved on its structure (solver "adaptive" inside the step
+   loop): min ||T z - c||^2 + ew^2 ||a||^2 + rw^2 ||r||^2 over z = (a (nm), r (m)), lo <= z <= hi, with
+   T = [tpa | I] (m x (nm + m)) - the problem muscle_solver.torques_to_activations stacks into 2 m + nm rows,
+   with the same column normalisation. The Hessian of the free variables is low rank plus diagonal,
+   S_F T_F^T T_F S_F + diag(D_F s_F^2), so nothing of size n x n is formed: each iteration costs 2 m nf, and
+   the step is 1 / L with L = lambda_max(G) (1 + safety) + max_F D s^2 >= lambda_max (Weyl), G = T_F S_F^2 T_F^T
+   (m x m, its lambda_max by bls_fista_fast's Lanczos + Sturm bisection, warm-started from st[0..m]).
+   FISTA from x0 with adaptive restart, stopped when the projected-gradient step is <= tol (activation
+   units) or after max_iter. Statistics in st as bls_fista_adaptive's (n + 3 last iterations, n + 4
+   lambda_max computations, n + 5 iterations). Returns the iterations, or -1 when the Lanczos failed (the
+   caller then solves the stacked problem with bls_fista_adaptive). */
+#pragma GCC push_options
+#pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
+__attribute__((target_clones("avx2", "default")))
+int bal_solve_structured(int m, int nm, const double *tpa, const double *c, double ew, double rw,
+                         const double *lo, const double *hi, const double *x0, int max_iter, double tol,
+                         double safety, double *x, double *work, double *scratch, double *st)
+{
+    const int n = nm + m;
+    double *sc = work, *tf = sc + n, *dg = tf + (long)m * n, *gf = dg + n, *lf = gf + n, *uf = lf + n;
+    double *xf = uf + n, *yf = xf + n, *xnf = yf + n, *sf = xnf + n, *hy = sf + n, *cf = hy + n, *v6 = cf + m;
+    double *g6 = scratch;                           /* m x m, then Lanczos scratch (n * n >= m * m doubles) */
+    int *fidx = (int *)(void *)(v6 + m);            /* n ints */
+    for (int j = 0; j < n; ++j) {                   /* column norms of the stacked matrix */
+        double q = j < nm ? ew * ew : rw * rw;
+        if (j < nm) for (int l = 0; l < m; ++l) q += tpa[(long)l * nm + j] * tpa[(long)l * nm + j];
+        else q += 1.0;
+        const double sq = sqrt(q);
+        sc[j] = sq == 0.0 ? 1.0 : 1.0 / sq;
+    }
+    for (int l = 0; l < m; ++l) cf[l] = c[l];
+    int nf = 0;
+    double dmax = 0.0;
+    for (int j = 0; j < n; ++j) {
+        const double s = sc[j], is = 1.0 / s;
+        const double l = lo[j] * is, u = hi[j] * is;
+        if (!(l < u)) {                             /* fixed at its bound: moves the target */
+            const double z = lo[j];
+            if (z != 0.0) {
+                if (j < nm) for (int r = 0; r < m; ++r) cf[r] -= tpa[(long)r * nm + j] * z;
+                else cf[j - nm] -= z;
+            }
+            x[j] = z;
+            continue;
+        }
+        double z = x0 ? x0[j] * is : 0.0;
+        z = z > l ? z : l;
+        z = z < u ? z : u;
+        const int p = nf++;
+        fidx[p] = j;
+        lf[p] = l; uf[p] = u; xf[p] = z; yf[p] = z; sf[p] = s;
+        const double d = (j < nm ? ew * ew : rw * rw) * s * s;
+        dg[p] = d;
+        dmax = d > dmax ? d : dmax;
+    }
+    if (nf == 0) return 0;
+    for (int l = 0; l < m; ++l) {                   /* tf = T_F S_F (m x nf) */
+        double *row = tf + (long)l * nf;
+        for (int p = 0; p < nf; ++p) {
+            const int j = fidx[p];
+            row[p] = (j < nm ? tpa[(long)l * nm + j] : (j - nm == l ? 1.0 : 0.0)) * sf[p];
+        }
+    }
+    for (int p = 0; p < nf; ++p) {                  /* gf = S_F T_F^T cf */
+        double g = 0.0;
+        for (int l = 0; l < m; ++l) g += tf[(long)l * nf + p] * cf[l];
+        gf[p] = g;
+    }
+    for (int l = 0; l < m; ++l)                     /* G = tf tf^T */
+        for (int k = l; k < m; ++k) {
+            double acc = 0.0;
+            const double *rl = tf + (long)l * nf, *rk = tf + (long)k * nf;
+            for (int p = 0; p < nf; ++p) acc += rl[p] * rk[p];
+            g6[l * m + k] = g6[k * m + l] = acc;
+        }
+    double gcopy[36];
+    if (m > 6) return -1;
+    for (int q = 0; q < m * m; ++q) gcopy[q] = g6[q];
+    const double lam = lanczos_lmax(m, gcopy, scratch, hy, st);
+    if (!(lam > 0.0)) return -1;
+    st[n + 4] += 1.0;
+    const double lip = 1.0 / (lam * (1.0 + safety) + dmax);
+    double tk = 1.0;
+    int k = 0;
+    while (k < max_iter) {
+        for (int l = 0; l < m; ++l) {               /* v6 = tf y */
+            const double *restrict rl = tf + (long)l * nf;
+            double acc = 0.0;
+            for (int p = 0; p < nf; ++p) acc += rl[p] * yf[p];
+            v6[l] = acc;
+        }
+        for (int p = 0; p < nf; ++p) hy[p] = dg[p] * yf[p];
+        for (int l = 0; l < m; ++l) {               /* hy += tf^T v6 */
+            const double *restrict rl = tf + (long)l * nf;
+            const double vl = v6[l];
+            for (int p = 0; p < nf; ++p) hy[p] += rl[p] * vl;
+        }
+        double step = 0.0, dir = 0.0;
+        for (int p = 0; p < nf; ++p) {
+            double z = yf[p] - (hy[p] - gf[p]) * lip;
+            z = z > lf[p] ? z : lf[p];
+            z = z < uf[p] ? z : uf[p];
+            xnf[p] = z;
+            const double e = fabs(z - yf[p]) * sf[p];
+            step = e > step ? e : step;
+            dir += (yf[p] - z) * (z - xf[p]);
+        }
+        ++k;
+        if (step <= tol) {
+            for (int p = 0; p < nf; ++p) xf[p] = xnf[p];
+            break;
+        }
+        if (dir > 0.0) {
+            tk = 1.0;
+            for (int p = 0; p < nf; ++p) { yf[p] = xnf[p]; xf[p] = xnf[p]; }
+            continue;
+        }
+        const double tn = 0.5 * (1.0 + sqrt(1.0 + 4.0 * tk * tk));
+        const double beta = (tk - 1.0) / tn;
+        for (int p = 0; p < nf; ++p) {
+            yf[p] = xnf[p] + beta * (xnf[p] - xf[p]);
+            xf[p] = xnf[p];
+        }
+        tk = tn;
+    }
+    for (int p = 0; p < nf; ++p) x[fidx[p]] = xf[p] * sf[p];
+    st[n + 3] = (double)k;
+    st[n + 5] += (double)k;
+    return k;
+}
+#pragma GCC pop_options
+
 static int bal_act(balance_args *b, double t)
 {
     double *tau = b->tau;
@@ -1202,7 +1334,12 @@ static int bal_act(balance_args *b, double t)
         b->bhi[n + l] = rl;
         b->x0[n + l] = b->last_reserve[l];
     }
-    const int it = b->fast == 2
+    int it = -1;
+    if (b->fast == 2)                 /* "adaptive": on the problem's structure, the stacked rows as fallback */
+        it = bal_solve_structured(m, nm, b->tpa, b->b_rows, b->a_rows[(long)m * cols], b->a_rows[(long)(m + nm) * cols + nm],
+                                  b->blo, b->bhi, b->x0, b->iterations, b->tol, b->lam_safety, b->x, b->work,
+                                  b->scratch, b->wstate);
+    if (it < 0) it = b->fast == 2
         ? bls_fista_adaptive(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, b->tol,
                              b->lam_every, b->lam_bound, b->lam_safety, b->x, b->work, b->scratch, b->wstate)
         : b->fast
@@ -1465,6 +1602,10 @@ def _load() -> ctypes.CDLL | None:
         lib.bls_fista_fast.restype = ctypes.c_int
         lib.bls_fista_fast.argtypes = [ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 5 + [ctypes.c_int] + [
             ctypes.c_void_p] * 4
+        lib.bal_solve_structured.restype = ctypes.c_int
+        lib.bal_solve_structured.argtypes = ([ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 2
+                                             + [ctypes.c_double] * 2 + [ctypes.c_void_p] * 3
+                                             + [ctypes.c_int, ctypes.c_double, ctypes.c_double] + [ctypes.c_void_p] * 4)
         lib.bls_fista_adaptive.restype = ctypes.c_int
         lib.bls_fista_adaptive.argtypes = ([ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 5
                                            + [ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_double,

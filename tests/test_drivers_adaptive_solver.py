@@ -101,3 +101,49 @@ def test_compile_balance_driver_refuses_bad_adaptive_options():
         ms.compile_balance_driver(BalanceDriver(model), model, solver="adaptive", tolerance=1e-3)
     with pytest.raises(ValueError, match="lambda_every"):
         ms.compile_balance_driver(BalanceDriver(model), model, solver="adaptive", lambda_every=0)
+
+
+def _structured(tpa, c, ew, rw, lo, hi, x0, iterations, tol, safety=1e-3):
+    """`bal_solve_structured` (the compiled driver's "adaptive" solve) called directly."""
+    from hil_sim import plant_kernel
+
+    lib = plant_kernel.library()
+    m, nm = tpa.shape
+    n = nm + m
+    f = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
+    tpa, c, lo, hi = f(tpa), f(c), f(lo), f(hi)
+    x0 = None if x0 is None else f(x0)
+    x, work, scratch, st = np.zeros(n), np.zeros(2 * n * n + 10 * n), np.zeros(n * n), np.zeros(n + 6 + n * n)
+    it = lib.bal_solve_structured(m, nm, tpa.ctypes.data, c.ctypes.data, ew, rw, lo.ctypes.data, hi.ctypes.data,
+                                  None if x0 is None else x0.ctypes.data, iterations, tol, safety, x.ctypes.data,
+                                  work.ctypes.data, scratch.ctypes.data, st.ctypes.data)
+    return x, it
+
+
+@pytest.mark.parametrize("case", ["reserves_fixed", "reserves_free", "muscles_pinned"])
+def test_structured_solve_equals_the_stacked_bounded_least_squares(case):
+    """The loop's structured solve minimises the same stacked problem torques_to_activations builds."""
+    rng = np.random.default_rng({"reserves_fixed": 1, "reserves_free": 2, "muscles_pinned": 3}[case])
+    ew, rw = 0.1, 1.0
+    for _ in range(5):
+        a, b, lo, hi = _driver_shaped(rng, ew=ew)
+        a[6 + 18 + np.arange(6), 18 + np.arange(6)] = rw
+        if case == "reserves_free":
+            lo[18:], hi[18:] = -5.0, 5.0
+        if case == "muscles_pinned":
+            hi[:3] = lo[:3] = 0.2                     # three muscles fixed at a nonzero activation
+        tpa, c = a[:6, :18], b[:6]
+        ref = ms.bounded_least_squares(a, b, lo, hi, iterations=40000)
+        got, it = _structured(tpa, c, ew, rw, lo, hi, None, 40000, 1e-13)
+        assert 0 < it < 40000
+        f_got, f_ref = float(np.sum((a @ got - b) ** 2)), float(np.sum((a @ ref - b) ** 2))
+        # the same minimum (some of these problems are nearly flat along a direction: the minimiser is
+        # known only to ~1e-5 there, the reference itself moves that much between 4e4 and 4e5 iterations)
+        assert f_got <= f_ref * (1.0 + 1e-12) + 1e-12
+        np.testing.assert_allclose(got, ref, atol=1e-4)
+        assert np.all(got >= lo - 1e-12) and np.all(got <= hi + 1e-12)
+        start = np.clip(ref + 0.01, lo, hi)           # near the answer, as from the previous period
+        warm, it_warm = _structured(tpa, c, ew, rw, lo, hi, start, 60, 1e-4)
+        f_warm, f_start = float(np.sum((a @ warm - b) ** 2)), float(np.sum((a @ start - b) ** 2))
+        assert it_warm < 60                           # stopped by the rule
+        assert f_warm - f_ref <= 0.01 * (f_start - f_ref) + 1e-9 * f_ref      # most of the way to the minimum
