@@ -108,6 +108,28 @@ def _main_thread_fifo(prio: int):
     return state
 
 
+def set_fair_slice(slice_us: float, tid: int = 0) -> str:
+    """EEVDF (Linux >= 6.12): request a base slice of `slice_us` for thread `tid` (0: the caller) under
+    SCHED_OTHER via sched_setattr(sched_runtime): a task with a shorter slice gets an earlier virtual
+    deadline and may preempt a running task when it wakes (the kernel's PREEMPT_SHORT). A note of the
+    outcome (x86-64 / aarch64 Linux only)."""
+    import ctypes
+    import platform
+    import struct
+
+    nr = {"x86_64": 314, "aarch64": 274}.get(platform.machine())
+    if nr is None:
+        return f"fair slice not set (no sched_setattr number for {platform.machine()})"
+    # struct sched_attr (VER0, 48 bytes): size, policy, flags, nice, priority, runtime, deadline, period
+    attr = struct.pack("=IIQiIQQQ", 48, os.SCHED_OTHER, 0, os.getpriority(os.PRIO_PROCESS, tid), 0,
+                       int(slice_us * 1e3), 0, 0)
+    buf = ctypes.create_string_buffer(attr, len(attr))
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.syscall(nr, tid, buf, 0) != 0:
+        return f"fair slice not set ({os.strerror(ctypes.get_errno())})"
+    return f"fair slice {slice_us:g} us"
+
+
 def _set_fifo(prio: int) -> str:
     """This thread (and the threads it starts later) under SCHED_FIFO `prio`; a note of the outcome."""
     if prio <= 0:
@@ -445,7 +467,7 @@ def _controller_result(ctl, cfg, summary, wall: float, logged: int, flood_sent: 
 
 def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: float, out: Path, fifo: int = 0,
                     switch_interval_us: float | None = None, rt_writer: bool = False, probe: bool = False,
-                    testbed_nice: int = 19, mcu_nice: int | None = None) -> dict:
+                    testbed_nice: int = 19, mcu_nice: int | None = None, fair_slice_us: float = 0.0) -> dict:
     """One phase with the MCU emulator and the flooder in their own processes on the `afo-local` bus."""
     from device.logging import open_run_logger
     from device.loop import build_controller
@@ -469,8 +491,20 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     flood_proc = _spawn("flood", channel, duration_s, fifo - 2 if fifo > 2 else (1 if fifo > 0 else 0), flood_hz,
                         nice=testbed_nice) if flood_hz > 0 else None
 
+    hook = stall_probe.after_step if stall_probe is not None else None
+    if fair_slice_us and fifo <= 0:
+        inner = hook
+
+        def hook(deadline_ns: int) -> None:   # noqa: F811 - once, in the loop thread, then the probe
+            nonlocal hook_state
+            if hook_state is None:
+                hook_state = set_fair_slice(fair_slice_us)
+            if inner is not None:
+                inner(deadline_ns)
+    hook_state = None
+
     def controller() -> None:
-        box["summary"] = ctl.run(after_step=stall_probe.after_step if stall_probe is not None else None)
+        box["summary"] = ctl.run(after_step=hook)
 
     # Under FIFO this (main) thread runs at the loop's priority while the loop runs: it shares the loop's
     # GIL, and a normal-priority thread that holds the GIL and is preempted (here by the MCU process,
@@ -510,6 +544,7 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     return {
         "phase": name, "mode": "processes (afo-local bus)", "duration_s": duration_s, "wall_s": wall,
         "controller_thread_stuck": stuck, "queued_at_stop": queued_at_stop, "log_read_error": log_error,
+        "loop_fair_slice": hook_state,
         "testbed_priority": {"mcu": mcu.get("priority"), "flood": (flood or {}).get("priority"),
                              "controller_autogroup": _autogroup(), "mcu_autogroup": mcu.get("autogroup")},
         "log_writer": {"dropped": getattr(log_stats, "dropped", None),
@@ -631,6 +666,8 @@ def main(argv: list[str] | None = None) -> int:
                          "process nice (they stand for other hardware; 0: unchanged)")
     ap.add_argument("--mcu-nice", type=int, default=None,
                     help="the MCU emulator's nice instead of --testbed-nice (its own session either way)")
+    ap.add_argument("--fair-slice-us", type=float, default=0.0,
+                    help="experiment, normal scheduling only: the loop thread's EEVDF slice (sched_setattr), us")
     ap.add_argument("--probe", action="store_true",
                     help="record what the loop thread and the machine did in every stalled period (StallProbe)")
     ap.add_argument("--in-process", action="store_true",
@@ -647,7 +684,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         def run_phase(*args):
             return phase_processes(*args, rt_writer=a.rt_writer, probe=a.probe, testbed_nice=a.testbed_nice,
-                                   mcu_nice=a.mcu_nice)
+                                   mcu_nice=a.mcu_nice, fair_slice_us=a.fair_slice_us)
     with tempfile.TemporaryDirectory() as td:
         out = Path(a.out) if a.out else Path(td)
         out.mkdir(parents=True, exist_ok=True)
