@@ -308,6 +308,17 @@ class StallProbe:
             return "own CPU"
         return "off CPU unaccounted (steal / interrupts)"
 
+    def close(self) -> None:
+        """Close the /proc files it keeps open (idempotent)."""
+        for fd in [self._stat_fd, self._self_fd, *self._fds.values()]:
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._stat_fd = self._self_fd = -1
+        self._fds = {}
+
     def result(self, period_ms: float = 2.0) -> dict:
         causes: dict = {}
         for ev in self.events:
@@ -357,6 +368,8 @@ def role_main(a: argparse.Namespace) -> int:
         rt.join(a.duration + 30)
         rt.stop()
         stopped = time.monotonic_ns()  # CLOCK_MONOTONIC: the same clock in every process
+        if probe is not None:
+            probe.close()
         batching.flush()
         res = {"role": "mcu", "frames_sent": mcu.stats.frames_sent, "frames_received": mcu.stats.frames_received,
                "commands_applied": mcu.stats.commands_applied,
@@ -525,6 +538,8 @@ def phase_processes(name: str, duration_s: float, flood_hz: float, drain_s: floa
     _drain_and_stop(ctl, th, drain_s)
     if main_sched is not None:
         main_sched.restore()   # the rest (closing the log, reading it back) is not real time
+    if stall_probe is not None and not th.is_alive():
+        stall_probe.close()
     stuck = th.is_alive()
     wall = time.perf_counter() - t0
     load_after = _load()

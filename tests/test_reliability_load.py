@@ -92,3 +92,5 @@ def test_stall_probe_records_a_long_period_with_its_sleep():
     # sleep and may preempt it; the rule itself is tested above)
     assert ev["cause"] == bus_load.StallProbe.cause(ev, 2.0) and res["causes_of_recorded_stalls"][ev["cause"]] >= 1
     assert any(t["loop"] for t in res["threads"])
+    probe.close()
+    probe.close()   # idempotent
