@@ -1,6 +1,6 @@
 """The whole reliability campaign (issue 9) from one command: `python -m bench.reliability --out DIR`.
 
-Runs, one after the other (about 12 min on the shared 2-core VM):
+Runs, one after the other (about 12-17 min on the shared 2-core VM, depending on its load):
   1. `afo-hil faultmatrix --out DIR/faultmatrix --repeats 5`   (every fault kind, 5 gait phases)
   2. `python -m bench.fuzz --n 1000000 --out DIR/fuzz`          (10^6 inputs)
   3. `python -m bench.sigkill --runs 24`                        (SIGKILL durability: the controller killed,
