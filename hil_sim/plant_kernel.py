@@ -568,7 +568,8 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
 #pragma GCC pop_options
 
 /* bls_fista_fast's lambda_max (Lanczos from v's Ritz vector, Sturm bisection warm-bracketed by v[n]; the
-   same code, but the bisection stops at 1e-9 relative and returns the bracket's upper end) for bls_fista_adaptive: returns lambda, or <= 0 / NaN when it failed (then v is zeroed);
+   same code, but the bisection stops at 1e-6 relative - the callers' safety factor is 1e-3 - and returns the
+   bracket's upper end) for bls_fista_adaptive and bal_solve_structured: returns lambda, or <= 0 / NaN when it failed (then v is zeroed);
    v[n] is set to lambda on success. scratch: n * n doubles, w: n doubles. */
 #pragma GCC push_options
 #pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
@@ -628,7 +629,7 @@ static double lanczos_lmax(int n, const double *h, double *scratch, double *w, d
         if (ch == kk && cl < kk) { glo = wl; ghi = wh; }
     }
     int it = 0, ok = 1;
-    for (it = 0; it < 200 && ghi - glo > 1e-9 * fabs(ghi); ++it) {
+    for (it = 0; it < 200 && ghi - glo > 1e-6 * fabs(ghi); ++it) {
         const double xm = 0.5 * (glo + ghi);
         int below;
         STURM_BELOW(xm, below);
