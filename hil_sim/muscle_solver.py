@@ -335,11 +335,10 @@ def loop_eligible(driver) -> str | None:
 SOLVER_CODES = {"exact": 0, "fast": 1, "adaptive": 2}
 #: the "adaptive" solver's options (`compile_balance_driver(..., solver="adaptive", **options)`):
 #: tol - stop when the projected-gradient step max |x_new - y| is <= tol (activations); lambda_safety -
-#: relative margin on the lambda_max bound of the step; lambda_every / lambda_bound - only for the
-#: generic `bls_fista_adaptive` (`BoundedLeastSquares.solve_adaptive`, the loop's fallback): recompute
-#: lambda_max at least every this many calls, and whenever the normalised matrix moved by more than
-#: lambda_bound * lambda_max (Frobenius) since; in between the step is 1 / (lambda_ref (1 + lambda_safety)
-#: + ||h - h_ref||_F), never above 1 / lambda_max (Weyl).
+#: relative margin on the lambda_max bound of the step; lambda_every / lambda_bound - recompute lambda_max
+#: at least every this many calls, and whenever its matrix (the loop's 6 x 6 G, or the generic
+#: `bls_fista_adaptive`'s normalised h) moved by more than lambda_bound * lambda_max (Frobenius) since; in
+#: between the step uses lambda_ref (1 + lambda_safety) + ||M - M_ref||_F, never above 1 / lambda_max (Weyl).
 ADAPTIVE_DEFAULTS = {"tol": 1e-4, "lambda_every": 50, "lambda_bound": 0.15, "lambda_safety": 1e-3}
 
 
@@ -358,11 +357,12 @@ def compile_balance_driver(driver, model, solver: str = "exact", **options):
     drifts apart like any round-off change of a chaotic gait; the Python fallback stays exact) or
     "adaptive" (in the step loop `bal_solve_structured`: the same stacked problem solved on its structure -
     the free variables' Hessian is rank 6 plus diagonal, so each FISTA iteration costs 2 x 6 x 18 and the
-    step is 1 / L with L = lambda_max of a 6 x 6 matrix (1 + lambda_safety) + the largest diagonal term,
-    >= lambda_max by Weyl -, FISTA warm-started from the previous call with adaptive restart and a
-    stopping rule on the projected-gradient step (`tol`, activations), at most `gains.iterations`
-    iterations; where that cannot run, `bls_fista_adaptive` on the stacked rows, which keeps lambda_max
-    between calls under a Weyl bound (`lambda_every`, `lambda_bound`); `options`: `ADAPTIVE_DEFAULTS`'s
+    step is 1 / L with L = lambda_max of a 6 x 6 matrix G (1 + lambda_safety) + the largest diagonal term,
+    >= lambda_max by Weyl, lambda_max(G) kept between calls under a Weyl bound (`lambda_every`,
+    `lambda_bound`) -, FISTA warm-started from the previous call with adaptive restart and a stopping
+    rule on the projected-gradient step (`tol`, activations), at most `gains.iterations` iterations; where
+    that cannot run, `bls_fista_adaptive` on the stacked rows, which keeps its lambda_max the same way;
+    `options`: `ADAPTIVE_DEFAULTS`'s
     keys; a different, looser solve than "exact" - its walk is checked by its statistics, not to
     round-off; `driver.solver_stats` after each `plant.step`)."""
     if solver not in SOLVER_CODES:

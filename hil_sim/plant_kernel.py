@@ -1164,7 +1164,8 @@ static void bal_joint_torques(balance_args *b, double t, double *tau)
    with the same column normalisation. The Hessian of the free variables is low rank plus diagonal,
    S_F T_F^T T_F S_F + diag(D_F s_F^2), so nothing of size n x n is formed: each iteration costs 2 m nf, and
    the step is 1 / L with L = lambda_max(G) (1 + safety) + max_F D s^2 >= lambda_max (Weyl), G = T_F S_F^2 T_F^T
-   (m x m, its lambda_max by bls_fista_fast's Lanczos + Sturm bisection, warm-started from st[0..m]).
+   (m x m, its lambda_max by bls_fista_fast's Lanczos + Sturm bisection, warm-started from st[0..m], kept
+   between calls under the Weyl bound below).
    FISTA from x0 with adaptive restart, stopped when the projected-gradient step is <= tol (activation
    units) or after max_iter. Statistics in st as bls_fista_adaptive's (n + 3 last iterations, n + 4
    lambda_max computations, n + 5 iterations). Returns the iterations, or -1 when the Lanczos failed (the
@@ -1174,7 +1175,8 @@ static void bal_joint_torques(balance_args *b, double t, double *tau)
 __attribute__((target_clones("avx2", "default")))
 int bal_solve_structured(int m, int nm, const double *tpa, const double *c, double ew, double rw,
                          const double *lo, const double *hi, const double *x0, int max_iter, double tol,
-                         double safety, double *x, double *work, double *scratch, double *st)
+                         int every, double bound, double safety, double *x, double *work, double *scratch,
+                         double *st)
 {
     const int n = nm + m;
     double *sc = work, *tf = sc + n, *dg = tf + (long)m * n, *gf = dg + n, *lf = gf + n, *uf = lf + n;
@@ -1233,13 +1235,28 @@ int bal_solve_structured(int m, int nm, const double *tpa, const double *c, doub
             for (int p = 0; p < nf; ++p) acc += rl[p] * rk[p];
             g6[l * m + k] = g6[k * m + l] = acc;
         }
-    double gcopy[36];
+    /* lambda_max(G) kept between calls as bls_fista_adaptive keeps its own: lambda_ref (1 + safety) +
+       ||G - G_ref||_F >= lambda_max(G) (Weyl); recomputed every `every` calls or when G moved by more than
+       bound * lambda_ref */
+    double *gref = st + n + 6, df = 0.0;
     if (m > 6) return -1;
-    for (int q = 0; q < m * m; ++q) gcopy[q] = g6[q];
-    const double lam = lanczos_lmax(m, gcopy, scratch, hy, st);
-    if (!(lam > 0.0)) return -1;
-    st[n + 4] += 1.0;
-    const double lip = 1.0 / (lam * (1.0 + safety) + dmax);
+    int exact = !(st[n + 1] > 0.0) || st[n + 2] >= (double)every;
+    if (!exact) {
+        for (int q = 0; q < m * m; ++q) { const double e = g6[q] - gref[q]; df += e * e; }
+        df = sqrt(df);
+        if (!(df <= bound * st[n + 1])) exact = 1;
+    }
+    if (exact) {
+        for (int q = 0; q < m * m; ++q) gref[q] = g6[q];     /* (the Lanczos below reuses scratch = g6) */
+        const double lam = lanczos_lmax(m, gref, scratch, hy, st);
+        if (!(lam > 0.0)) { st[n + 1] = 0.0; return -1; }
+        st[n + 1] = lam;
+        st[n + 2] = 0.0;
+        st[n + 4] += 1.0;
+        df = 0.0;
+    }
+    st[n + 2] += 1.0;
+    const double lip = 1.0 / (st[n + 1] * (1.0 + safety) + df + dmax);
     double tk = 1.0;
     int k = 0;
     while (k < max_iter) {
@@ -1338,8 +1355,8 @@ static int bal_act(balance_args *b, double t)
     int it = -1;
     if (b->fast == 2)                 /* "adaptive": on the problem's structure, the stacked rows as fallback */
         it = bal_solve_structured(m, nm, b->tpa, b->b_rows, b->a_rows[(long)m * cols], b->a_rows[(long)(m + nm) * cols + nm],
-                                  b->blo, b->bhi, b->x0, b->iterations, b->tol, b->lam_safety, b->x, b->work,
-                                  b->scratch, b->wstate);
+                                  b->blo, b->bhi, b->x0, b->iterations, b->tol, b->lam_every, b->lam_bound,
+                                  b->lam_safety, b->x, b->work, b->scratch, b->wstate);
     if (it < 0) it = b->fast == 2
         ? bls_fista_adaptive(rows, cols, b->a_rows, b->b_rows, b->blo, b->bhi, b->x0, b->iterations, b->tol,
                              b->lam_every, b->lam_bound, b->lam_safety, b->x, b->work, b->scratch, b->wstate)
@@ -1606,7 +1623,8 @@ def _load() -> ctypes.CDLL | None:
         lib.bal_solve_structured.restype = ctypes.c_int
         lib.bal_solve_structured.argtypes = ([ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 2
                                              + [ctypes.c_double] * 2 + [ctypes.c_void_p] * 3
-                                             + [ctypes.c_int, ctypes.c_double, ctypes.c_double] + [ctypes.c_void_p] * 4)
+                                             + [ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_double,
+                                                ctypes.c_double] + [ctypes.c_void_p] * 4)
         lib.bls_fista_adaptive.restype = ctypes.c_int
         lib.bls_fista_adaptive.argtypes = ([ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 5
                                            + [ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_double,

@@ -224,7 +224,7 @@ def test_compiled_muscle_walker_30s_contact_stability(solver):
     assert plant._bind_step_loop() == 3                    # hil_sim.plant_kernel.DRIVER_BALANCE
     _walk_30s_checks(plant, drv)
     assert np.allclose(drv.last_reserve, 0.0)
-    if solver == "speed_configuration":          # the stopping rule does its work (<= 30 of the 60 iterations)
+    if solver == "speed_configuration":          # the stopping rule and the kept lambda_max do their work
         calls = plant.time / drv.control_dt
         assert drv.solver_stats["iterations_total"] < 0.5 * drv.gains.iterations * calls
-        assert drv.solver_stats["exact_lambdas"] > 0.9 * calls     # the structured solve: lambda_max every call
+        assert 0 < drv.solver_stats["exact_lambdas"] < 0.5 * calls

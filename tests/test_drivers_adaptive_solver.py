@@ -103,7 +103,7 @@ def test_compile_balance_driver_refuses_bad_adaptive_options():
         ms.compile_balance_driver(BalanceDriver(model), model, solver="adaptive", lambda_every=0)
 
 
-def _structured(tpa, c, ew, rw, lo, hi, x0, iterations, tol, safety=1e-3):
+def _structured(tpa, c, ew, rw, lo, hi, x0, iterations, tol, safety=1e-3, every=50, bound=0.15, st=None):
     """`bal_solve_structured` (the compiled driver's "adaptive" solve) called directly."""
     from hil_sim import plant_kernel
 
@@ -113,9 +113,11 @@ def _structured(tpa, c, ew, rw, lo, hi, x0, iterations, tol, safety=1e-3):
     f = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
     tpa, c, lo, hi = f(tpa), f(c), f(lo), f(hi)
     x0 = None if x0 is None else f(x0)
-    x, work, scratch, st = np.zeros(n), np.zeros(2 * n * n + 10 * n), np.zeros(n * n), np.zeros(n + 6 + n * n)
+    x, work, scratch = np.zeros(n), np.zeros(2 * n * n + 10 * n), np.zeros(n * n)
+    st = np.zeros(n + 6 + n * n) if st is None else st
     it = lib.bal_solve_structured(m, nm, tpa.ctypes.data, c.ctypes.data, ew, rw, lo.ctypes.data, hi.ctypes.data,
-                                  None if x0 is None else x0.ctypes.data, iterations, tol, safety, x.ctypes.data,
+                                  None if x0 is None else x0.ctypes.data, iterations, tol, every, bound, safety,
+                                  x.ctypes.data,
                                   work.ctypes.data, scratch.ctypes.data, st.ctypes.data)
     return x, it
 
@@ -147,3 +149,29 @@ def test_structured_solve_equals_the_stacked_bounded_least_squares(case):
         f_warm, f_start = float(np.sum((a @ warm - b) ** 2)), float(np.sum((a @ start - b) ** 2))
         assert it_warm < 60                           # stopped by the rule
         assert f_warm - f_ref <= 0.01 * (f_start - f_ref) + 1e-9 * f_ref      # most of the way to the minimum
+
+
+def test_structured_step_never_exceeds_one_over_lambda_max():
+    """Drifting problems through one solver state: the kept lambda_max(G) plus the Weyl term and the largest
+    diagonal entry bound lambda_max of the free variables' normalised Hessian on every call."""
+    rng = np.random.default_rng(21)
+    ew, rw = 0.1, 1.0
+    a, b, lo, hi = _driver_shaped(rng, ew=ew)
+    n = a.shape[1]
+    st = np.zeros(n + 6 + n * n)
+    x = None
+    for _ in range(200):
+        a[:6, :18] *= 1.0 + 0.01 * rng.normal(size=(6, 18))
+        tpa, c = a[:6, :18], b[:6]
+        x, _it = _structured(tpa, c, ew, rw, lo, hi, None if x is None else np.clip(x, lo, hi), 60, 1e-4, st=st)
+        s = 1.0 / np.linalg.norm(a, axis=0)
+        free = lo < hi
+        h = (a * s).T @ (a * s)
+        lam_true = np.linalg.eigvalsh(h[np.ix_(free, free)]).max()
+        t_f = (a[:6] * s)[:, free]
+        g = t_f @ t_f.T
+        dmax = float(np.max(np.where(np.arange(n) < 18, ew * ew, rw * rw)[free] * s[free] ** 2))
+        g_ref = st[n + 6:n + 6 + 36].reshape(6, 6)
+        bound = st[n + 1] * (1.0 + 1e-3) + np.linalg.norm(g - g_ref) + dmax
+        assert bound >= lam_true * (1.0 - 1e-12)
+    assert 200 / 50 <= st[n + 4] < 100                    # kept between calls, recomputed now and then
