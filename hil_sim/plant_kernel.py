@@ -1824,6 +1824,9 @@ class StepLoop:
     (actuator + mj_step2); steps on which it is not due run whole in C. The actuator state lives in the
     plant's `PneumaticActuator`; `load_actuator()` / `store_actuator()` copy it in and out around a run.
     MuJoCo's own `mj_step1` / `mj_step2` are called through the library the `mujoco` package loaded.
+    During `steps()` MuJoCo's stage timers are off (`mjcb_time` NULL, its value at first use restored after
+    each run; `AFO_MUJOCO_TIMERS=1` keeps them): `data.timer` is not updated by those steps, nothing else
+    changes.
     """
 
     def __init__(self, plant, kernel: PlantKernel) -> None:
