@@ -464,3 +464,38 @@ bus.shutdown(); mb.shutdown()
     assert r.returncode == 0, r.stderr
     assert "backend python True RUNNING" in r.stdout
     assert "no C compiler" in r.stdout
+
+
+@needs_kernel
+def test_without_python_headers_the_loop_keeps_the_receive_kernel_path(tmp_path):
+    """No `Python.h` (a lean install): the fused kernel cannot be built, the loop runs on the receive
+    kernel with the reason noted, and requiring the fused kernel fails with it."""
+    code = f"""
+import can, sysconfig, uuid
+real = sysconfig.get_paths
+sysconfig.get_paths = lambda *a, **k: {{**real(*a, **k), "include": {str(tmp_path)!r}}}
+from device import step_kernel
+from device.config import config_from_dict
+from device.loop import build_controller, SetupError
+from device.scripted_mcu import ScriptedMcu
+ch = f"x-{{uuid.uuid4().hex}}"
+cfg = config_from_dict({{"bus": {{"interface": "virtual", "channel": ch}}}}, {str(ROOT / "device")!r})
+bus, mb = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+ctl = build_controller(cfg, bus=bus)
+mcu = ScriptedMcu(mb)
+for k in range(300):
+    mcu.step(k * 0.002)
+    ctl.step(10**10 + k * 2_000_000)
+print("backends", ctl.rx_backend, ctl.step_backend, ctl.samples > 200, ctl.safety.state.name)
+print("note", ctl.step_kernel_note)
+try:
+    build_controller(cfg, bus=bus, step_kernel=True)
+except SetupError as exc:
+    print("required:", exc)
+bus.shutdown(); mb.shutdown()
+"""
+    r = _in_subprocess(code, {"AFO_DEVICE_KERNEL_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr
+    assert "backends c python True RUNNING" in r.stdout
+    assert "note no Python headers" in r.stdout
+    assert "required: the fused step kernel was required but cannot be used: no Python headers" in r.stdout
