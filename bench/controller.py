@@ -110,19 +110,21 @@ def _percentiles(values: np.ndarray) -> dict:
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
                    warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = (),
                    rx_kernel: bool | None = None, mcu: str = "process", step_kernel: bool | None = None,
-                   phases: bool = False) -> dict:
+                   phases: bool = False, cpu_time: bool = True) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts. `rx_kernel`: as `Controller` takes it (None: the compiled receive
     path where available, False: the pure-Python reference path), `step_kernel` likewise for the fused
     step kernel (`device.step_kernel`; False: the round-3 `device.rx_kernel` path). `phases`: also time
-    the parts of each `step()` (per-phase wrappers, ~1 µs each; see `_phase_timers`). `mcu`: ``"process"`` (the HIL MCU
+    the parts of each `step()` (per-phase wrappers, ~1 µs each; see `_phase_timers`). `cpu_time`: wrap
+    `step()` in two `thread_time_ns` calls for the thread-CPU figure (inside the measured compute; False:
+    no wrapper, ``compute_cpu_us`` is then empty). `mcu`: ``"process"`` (the HIL MCU
     emulator in its own process, `bench.bus_load --role mcu`, on the `afo-local` bus, its own 1 kHz
     clock) or ``"thread"`` (`ScriptedMcu` co-simulated in the loop thread on a python-can virtual bus)."""
     if mcu not in ("process", "thread"):
         raise ValueError(f"mcu must be 'process' or 'thread', got {mcu!r}")
     if mcu == "process":
         return _controller_run_process(rate_hz, seconds, log_dir, spin_us, warm_spin, fifo, affinity, rx_kernel,
-                                       step_kernel, phases)
+                                       step_kernel, phases, cpu_time)
     channel = f"bench-{uuid.uuid4().hex}"
     cfg = config_from_dict(
         {
@@ -143,7 +145,7 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
         timers = _phase_timers(ctl) if phases else None
-        cpu_ns, gc_pauses, on_gc = _instrument(ctl)
+        cpu_ns, gc_pauses, on_gc = _instrument(ctl, cpu_time)
         gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
         t0 = time.monotonic_ns()
@@ -172,7 +174,7 @@ def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses,
         "involuntary_context_switches": switches,
         "cyclic_garbage_after_run": garbage,
         "gc_pauses_us": {f"gen{g}": {"n": len(v), "max": round(max(v), 1) if v else 0.0} for g, v in gc_pauses.items()},
-        "compute_cpu_us": _percentiles(np.asarray(cpu_ns, dtype=np.float64) * 1e-3),
+        "compute_cpu_us": _percentiles(np.asarray(cpu_ns, dtype=np.float64) * 1e-3) if cpu_ns else None,
         "policy_evaluations": ctl.policy_evaluations,
         "cycles": t.cycles,
         "overruns": t.overruns,
@@ -250,8 +252,9 @@ def _warm_keys(warm_spin) -> dict:
     return {"warm_spin": bool(warm_spin)}
 
 
-def _instrument(ctl) -> tuple[list, dict, object]:
-    """Wrap `ctl.step` to record its thread CPU time; a GC callback recording collector pauses."""
+def _instrument(ctl, cpu_time: bool = True) -> tuple[list, dict, object]:
+    """Wrap `ctl.step` to record its thread CPU time (unless `cpu_time` is False); a GC callback recording
+    collector pauses."""
     cpu_ns: list[int] = []
     step = ctl.step
     thread_ns = time.thread_time_ns
@@ -262,7 +265,8 @@ def _instrument(ctl) -> tuple[list, dict, object]:
         cpu_ns.append(thread_ns() - c)
         return out
 
-    ctl.step = cpu_timed_step
+    if cpu_time:
+        ctl.step = cpu_timed_step
     gc_pauses: dict[int, list[float]] = {0: [], 1: [], 2: []}
     gc_t = [0]
 
@@ -276,7 +280,8 @@ def _instrument(ctl) -> tuple[list, dict, object]:
 
 
 def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None, spin_us, warm_spin, fifo: int,
-                            affinity: tuple, rx_kernel, step_kernel=None, phases: bool = False) -> dict:
+                            affinity: tuple, rx_kernel, step_kernel=None, phases: bool = False,
+                            cpu_time: bool = True) -> dict:
     """`controller_run` with the MCU in its own process: the HIL MCU emulator of `bench.bus_load`
     (`--role mcu`: playback plant, 1 kHz on its own clock, 5 sensor frames per sample + MCU_STATUS,
     without GC pauses), the controller on the `afo-local` bus in this process, as on the orthosis PC."""
@@ -312,7 +317,7 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
         time.sleep(0.2)
         ctl.bus.drain(10**6)
         timers = _phase_timers(ctl) if phases else None
-        cpu_ns, gc_pauses, on_gc = _instrument(ctl)
+        cpu_ns, gc_pauses, on_gc = _instrument(ctl, cpu_time)
         gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
         ctl.run(duration_s=seconds)
@@ -463,6 +468,7 @@ AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path, fu
     "warmfull": ("full", True, None, None),
     "warmpol300": (300.0, "policy", None, None),  # one policy call in the spin before policy periods (= idle300)
     "cold300": (300.0, "cold", None, None),  # idle300 without realtime.warm_policy (the loop before round 4's switch)
+    "nocpu300": (300.0, False, None, None, False),  # idle300 without the bench's thread-CPU wrapper around step()
     "rx300": (300.0, False, None, False),    # idle300 on round 3's path: compiled receive kernel, Python for the rest
     "py300": (300.0, False, False, False),   # idle300 on the pure-Python path (AFO_DEVICE_KERNEL=python)
 }
@@ -477,20 +483,22 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
     for r in range(rounds):
         order = variants[r % len(variants):] + variants[:r % len(variants)]
         for v in order:
-            spin, warm, rx, fused = AB_VARIANTS[v]
+            spin, warm, rx, fused, *cpu = AB_VARIANTS[v]
             if spin == "full":
                 spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
             res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx, mcu=mcu,
-                                 step_kernel=fused, phases=phases)
+                                 step_kernel=fused, phases=phases, cpu_time=cpu[0] if cpu else True)
             seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
-                           "cpu_p50": res["compute_cpu_us"]["p50"], "period_p99": res["period_error_us"]["p99"],
+                           "cpu_p50": (res["compute_cpu_us"] or {}).get("p50"),
+                           "period_p99": res["period_error_us"]["p99"],
                            "overruns": res["overruns"], "final_state": res["final_state"],
                            "rx_backend": res["rx_backend"], "step_backend": res["step_backend"],
                            **({"phases_us": res["phases_us"]} if phases else {}),
                            "load": res["load_start_end"][0][:1]})
-            print(f"ab round {r} {v}: compute p50 {res['compute_us']['p50']:.1f} us (cpu {res['compute_cpu_us']['p50']:.1f}) "
-                  f"period p99 {res['period_error_us']['p99']:.1f} us load {res['load_start_end'][0][:1]}",
-                  file=sys.stderr, flush=True)
+            cpu = (res["compute_cpu_us"] or {}).get("p50")
+            print(f"ab round {r} {v}: compute p50 {res['compute_us']['p50']:.1f} us (cpu "
+                  f"{'-' if cpu is None else f'{cpu:.1f}'}) period p99 {res['period_error_us']['p99']:.1f} us load "
+                  f"{res['load_start_end'][0][:1]}", file=sys.stderr, flush=True)
     out = {}
     for v, rows in seg.items():
         p50s = sorted(x["compute_p50"] for x in rows)
