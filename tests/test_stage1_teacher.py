@@ -277,3 +277,19 @@ def test_upright_tuner_writes_state_and_resumes(tmp_path):
     assert st2["m"] != first["m"]  # the second generation moved the mean
     st3 = tune(str(state), cfg, BalanceGains(), generations=2, popsize=3, limit_s=0.1, log=lambda s: None)
     assert st3["evals"] == 6
+
+
+def test_tuner_keeps_untuned_base_fields_centre_and_fit(tmp_path):
+    """A base with a field the search does not move (stance_mode) is what every candidate runs; a centre's
+    options are the start point's; the fit spec is kept in the state (and used: the teacher tracks it)."""
+    from hil_sim.balance_driver import BalanceGains
+    from training.stage1_teacher import tune
+
+    cfg = dataclasses.replace(load_config(CFG).env, max_episode_s=0.2)
+    centre = ({}, {"grf_comp": (0.0, 0.0, 0.0), "comp_ff_knee": 1.0, "leg_phase": 0.0})
+    st = tune(str(tmp_path / "s.json"), cfg, BalanceGains(stance_mode="vmc", stance_joint_pd=0.5), generations=0,
+              popsize=3, limit_s=0.1, log=lambda s: None, fit="iterations=2", start=centre)
+    g, o = st["best"]["gains"], st["best"]["options"]
+    assert g["stance_mode"] == "vmc" and g["stance_joint_pd"] == 0.5
+    assert o["leg_phase"] == 0.0 and list(o["grf_comp"]) == [0.0, 0.0, 0.0] and o["comp_ff_knee"] == 1.0
+    assert st["fit"] == "iterations=2" and st["start_center"]["options"]["leg_phase"] == 0.0

@@ -645,8 +645,17 @@ def tune(state_path: str, env_cfg, base: BalanceGains, generations: int, popsize
     if pool is None:
         _worker_init(env_cfg, fit, start_fitted)
 
+    # BalanceGains fields of `base` that the search does not move but differ from the defaults (e.g.
+    # stance_mode) go with every candidate (candidate_cost builds the gains from the defaults)
+    from training.bc import TUNED_GAINS as _tg
+
+    moved = {name for name, _kind in _tg}
+    fixed = {k: v for k, v in dataclasses.asdict(base).items()
+             if k not in moved and v != getattr(BalanceGains(), k)}
+
     def dec(xv):
-        return decode(xv, base, x_opt)
+        g, o = decode(xv, base, x_opt)
+        return fixed | g, o
 
     def evaluate(cands):
         jobs = [(g, o, tuple(starts), limit_s) for g, o in cands]
