@@ -489,6 +489,44 @@ def fit_options_from(spec: str | dict | None) -> FitOptions:
     return FitOptions(**kw)
 
 
+def plot_fit(res: FitResult, ref: ReferenceGait, out_png: str | Path) -> None:
+    """Sphere heights (lowest per foot) and the fitted vs original leg angles over the cycle, with the measured
+    vertical GRF, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rep = res.report
+    ph = np.array(rep["sphere_heights_cm"]["phase"])
+    zb, za = np.array(rep["sphere_heights_cm"]["before"]), np.array(rep["sphere_heights_cm"]["after"])
+    fig, ax = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    for side, (name, col) in enumerate((("right", "C0"), ("left", "C1"))):
+        sl = slice(3 * side, 3 * side + 3)
+        ax[0].plot(ph, zb[:, sl].min(axis=1), "--", color=col, label=f"{name}, original")
+        ax[0].plot(ph, za[:, sl].min(axis=1), "-", color=col, label=f"{name}, fitted")
+        g = np.array([ref.grf(p * ref.period)[side][1] for p in ph]) / ref.body_weight_n
+        ax[1].plot(ph, g, color=col, label=f"{name} measured vGRF (BW)")
+    ax[0].axhline(0.0, color="k", lw=0.5)
+    ax[0].set_ylabel("lowest sphere (cm)")
+    ax[0].legend(fontsize=7)
+    ax[1].set_ylabel("vGRF (BW)")
+    ax[1].legend(fontsize=7)
+    ts = ph * ref.period
+    for c, col in (("hip_flexion_r", "C0"), ("knee_angle_r", "C2"), ("ankle_angle_r", "C3"), ("pelvis_tilt", "C4")):
+        i = COORDINATES.index(c)
+        ax[2].plot(ph, np.degrees([ref.q(t)[i] for t in ts]), "--", color=col)
+        ax[2].plot(ph, np.degrees([res.reference.q(t)[i] for t in ts]), "-", color=col, label=c)
+    ax[2].set_ylabel("angle (deg; -- original)")
+    ax[2].set_xlabel("gait phase (0 = right heel strike)")
+    ax[2].legend(fontsize=7)
+    ax[0].set_title(f"reference fitted to the model's feet: {rep['rmse_fitted_vs_original_deg']['mean']:.2f} deg "
+                    "from the original")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+
+
 def stage1_model(config: str = "training/configs/stage1_bc_balance.yaml") -> mujoco.MjModel:
     """The Stage 1 env's plant model (as `PlantStage1Env` builds it from the config's env)."""
     from training.config import load_config
@@ -502,8 +540,12 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="training/configs/stage1_bc_balance.yaml")
     ap.add_argument("--out", default=None, help="report JSON")
     ap.add_argument("--set", nargs="*", default=[], help="FitOptions field=value")
+    ap.add_argument("--plot", default=None, help="PNG of sphere heights and angles before / after")
     a = ap.parse_args(argv)
-    res = fit_reference(stage1_model(a.config), options=fit_options_from(";".join(a.set) or None), log=print)
+    ref = ReferenceGait()
+    res = fit_reference(stage1_model(a.config), ref, options=fit_options_from(";".join(a.set) or None), log=print)
+    if a.plot:
+        plot_fit(res, ref, a.plot)
     rep = res.report
     short = {k: v for k, v in rep.items() if k not in ("sphere_heights_cm", "events")}
     print(json.dumps(short, indent=1))
