@@ -183,7 +183,7 @@ class RealtimeConfig:
     gc_freeze: bool = True
     spin_us: float = field(default=300.0, metadata=_check(ge=0, le=10000))
     switch_interval_us: float = field(default=200.0, metadata=_check(gt=0, le=100000))
-    max_frames_per_cycle: int = field(default=256, metadata=_check(ge=1))
+    max_frames_per_cycle: int = field(default=256, metadata=_check(ge=1, le=4096))
     gc_manual: bool = True  # run(): no automatic GC; young generations collected in the slack after a step
     # spin with dry runs of the hot path (Controller.dry_run) instead of idly: with spin_us 1000 the step
     # ran 15-25 % faster on the shared VM, with 300 no faster (A/B in BENCHMARKS.md `controller`); off by

@@ -399,9 +399,13 @@ static int take_frame(StepObject *k, PyObject *msg, int i, PyObject **data_out, 
     if (x == NULL) return -1;
     int ext = PyObject_IsTrue(x); Py_DECREF(x);
     if (ext < 0) return -1;
-    if (err || ext || !PyLong_Check(arb)) return 0;
+    if (err || ext) return 0;
+    /* an id of another integer type (numpy.int64, ...) is taken as the Python path takes it */
+    PyObject *idx = PyLong_Check(arb) ? Py_NewRef(arb) : PyNumber_Index(arb);
+    if (idx == NULL) { PyErr_Clear(); return 0; }
     int overflow = 0;
-    long id = PyLong_AsLongAndOverflow(arb, &overflow);
+    long id = PyLong_AsLongAndOverflow(idx, &overflow);
+    Py_DECREF(idx);
     if (overflow || id < 0 || id >= 2048) return 0;
     const char *buf = NULL; Py_ssize_t len = -1;
     if (PyBytes_CheckExact(data)) { buf = PyBytes_AS_STRING(data); len = PyBytes_GET_SIZE(data); }
@@ -469,13 +473,16 @@ static PyObject *finish(StepObject *k, Py_ssize_t n, int simple, PyObject **arbs
 {
     const int r = rx_batch(k->s, (int)n, k->ids, k->data, k->codes, k->samples);
     if (!simple) return PyLong_FromLong(-1);
-    if (r >= 256) {  /* only good non-sensor contract frames besides the sensor frames: still ours */
+    int nsamp = r & 255;
+    if (r >= 256) {  /* special frames, or >= 256 samples (r = nsamp + 256 * special is then ambiguous) */
+        nsamp = 0;   /* so count the samples from the per-frame codes (the completing frame holds its number) */
         for (Py_ssize_t i = 0; i < n; ++i) {
             const int c = k->codes[i] & 0xFFFF;
-            if (c != 0 && c != 1) return PyLong_FromLong(-1);
+            if (c != 0 && c != 1) return PyLong_FromLong(-1);  /* only good non-sensor contract frames: ours */
+            const int sn = (int)((uint32_t)k->codes[i] >> 16);
+            if (sn > nsamp) nsamp = sn;
         }
     }
-    const int nsamp = r & 255;
     int pos = 0;
     for (int j = 0; j < nsamp; ++j) {
         const int upto = (int)k->samples[16 * j + 14] + 1;
@@ -748,8 +755,9 @@ static PyObject *mod_send_record(PyObject *self, PyObject *const *args, Py_ssize
         ssize_t k;
         do { k = send(fd, rec, 24, MSG_DONTWAIT | MSG_NOSIGNAL); } while (k < 0 && errno == EINTR);
         if (k == 24) continue;
+        const int e = k < 0 ? errno : 0;  /* read before any allocation can change it */
         if (bad == NULL && (bad = PyList_New(0)) == NULL) return NULL;
-        PyObject *item = Py_BuildValue("(nniy#)", i, (Py_ssize_t)(k < 0 ? 0 : k), k < 0 ? errno : 0,
+        PyObject *item = Py_BuildValue("(nniy#)", i, (Py_ssize_t)(k < 0 ? 0 : k), e,
                                        (const char *)rec, (Py_ssize_t)24);
         if (item == NULL || PyList_Append(bad, item) < 0) { Py_XDECREF(item); Py_DECREF(bad); return NULL; }
         Py_DECREF(item);

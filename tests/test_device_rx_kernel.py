@@ -267,6 +267,34 @@ def test_the_kernel_path_equals_the_python_path(codec, policy_path, tmp_path, pr
 
 @needs_kernel
 @pytest.mark.parametrize("path", PATHS)
+def test_a_drain_of_256_or_more_samples_equals_the_python_path(codec, policy_path, tmp_path, path):
+    """A backlog (e.g. after a stall) can complete >= 256 samples in one drain: the kernel's return value
+    encodes the sample count in its low 8 bits, so the count must come from the per-frame codes then."""
+    rng = random.Random(5)
+    pair = Pair(codec, policy_path, tmp_path, {"realtime": {"max_frames_per_cycle": 1024},
+                                               "sensors": {"required_frames": ["ENCODER", "FSR_RIGHT"]}}, path=path)
+    try:
+        st = Stream(codec, rng, CLEAN)
+        for k in range(50):
+            pair.send(st.period())
+            pair.step(T0 + k * PERIOD)
+        before = pair.ctls[0].samples
+        burst = []
+        for _ in range(300):  # 300 complete samples, 600 frames, one drain
+            st.sid = (st.sid + 1) % 4096
+            for name in ("ENCODER", "FSR_RIGHT"):
+                burst.append(st._frame(name, st.sid, st._plausible(name)))
+        pair.send(burst)
+        for k in range(50, 60):
+            pair.step(T0 + k * PERIOD)
+            pair.send(st.period())
+        assert pair.ctls[0].samples - before >= 300
+    finally:
+        pair.close()
+
+
+@needs_kernel
+@pytest.mark.parametrize("path", PATHS)
 def test_the_kernel_path_equals_the_python_path_with_a_calibrated_sensor_model(codec, policy_path, tmp_path, path):
     cal = Calibration(body_weight_n=650.0, fsr=FsrCalibration(zero_heel_code=41, zero_fore_code=7),
                       channels={"orthosis_angle": ChannelCalibration(scale=1.1, offset=-0.01),
