@@ -130,6 +130,7 @@ class RunSummary:
     realtime_notes: list[str] = field(default_factory=list)
     foreign_frames: int = 0  # received with ids outside the contract (ignored)
     foreign_unlogged: int = 0  # of those, not logged (beyond FOREIGN_LOG_PER_S); received = logged + this
+    backends: dict[str, Optional[str]] = field(default_factory=dict)  # which code paths ran: rx, step, note
 
     def as_dict(self) -> dict:
         return {
@@ -146,6 +147,7 @@ class RunSummary:
             "realtime_notes": list(self.realtime_notes),
             "foreign_frames": self.foreign_frames,
             "foreign_unlogged": self.foreign_unlogged,
+            "backends": dict(self.backends),
         }
 
 
@@ -1148,6 +1150,7 @@ class Controller:
             realtime_notes=self.realtime_notes,
             foreign_frames=self.foreign_frames,
             foreign_unlogged=self.foreign_unlogged,
+            backends={"rx": self.rx_backend, "step": self.step_backend, "step_kernel_note": self.step_kernel_note},
         )
 
 

@@ -91,6 +91,7 @@ STANDARD_TOPICS: dict[str, dict[str, Any]] = {
             "frames_logged": {"type": "integer"},
             "frames_sent": {"type": "integer"},
             "timing": {"type": ["object", "null"]},
+            "backends": {"type": "object", "description": "code paths that ran: rx / step (c or python), note"},
         },
         [],
     ),
