@@ -243,6 +243,9 @@ class LowPassDifferentiator:
             return 0.0
         if dt <= 0.0:
             return self.v
+        if self._zw2 * dt > 80.0:  # a gap of zeta*wc*dt > 40: the state would have settled on u to e^-40;
+            self.reset(u)           # restart there (bounds the sub-steps to < 230 for any gap)
+            return 0.0
         n = int(self._wc * dt / 0.25) + 1
         h = dt / n
         y, v, wc2, zw2 = self.y, self.v, self._wc2, self._zw2

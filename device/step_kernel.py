@@ -165,6 +165,7 @@ static double vel_update(StepObject *k, double u, double dt)
 {
     if (!k->vinit) { k->vy = u; k->vv = 0.0; k->vinit = 1; return 0.0; }
     if (dt <= 0.0) return k->vv;
+    if (k->zw2 * dt > 80.0) { k->vy = u; k->vv = 0.0; k->vinit = 1; return 0.0; }  /* as LowPassDifferentiator */
     const int64_t n = (int64_t)(k->wc * dt / 0.25) + 1;
     const double h = dt / (double)n;
     double y = k->vy, v = k->vv;

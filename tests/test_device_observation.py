@@ -160,6 +160,22 @@ def test_velocity_by_filtered_differentiation():
     assert np.std(noisy[100:]) < 0.2 * np.std(raw)
 
 
+def test_velocity_filter_after_a_long_gap_restarts_on_the_sample_instead_of_integrating_it():
+    """A gap of hours (a bus silence that stretched the sample clock) must not cost millions of sub-steps:
+    beyond zeta * wc * dt = 40 the filter restarts at the new sample, where it would have settled anyway."""
+    f = LowPassDifferentiator(cutoff_hz=15.0)
+    g = LowPassDifferentiator(cutoff_hz=15.0)
+    for k in range(200):
+        u = 0.3 * math.sin(k * 0.01)
+        f.update(u, 0.002)
+        g.update(u, 0.002)
+    gap = 40.0 / (math.sqrt(0.5) * 2 * math.pi * 15.0)  # the threshold: 0.60 s at 15 Hz
+    g.update(0.1, 0.9 * gap)  # below it: integrated, and already settled on u
+    assert abs(g.y - 0.1) < 1e-10 and abs(g.v) < 1e-8
+    assert f.update(0.1, 3600.0) == 0.0 and (f.y, f.v) == (0.1, 0.0)  # an hour: immediate, restarted on u
+    assert f.update(0.1, 0.002) == 0.0  # and it goes on from there
+
+
 def test_stride_tracker():
     tr = StrideTracker(threshold_bw=0.2, default_stride_s=1.1)
     assert tr.stride_s == 1.1

@@ -295,6 +295,24 @@ def test_a_drain_of_256_or_more_samples_equals_the_python_path(codec, policy_pat
 
 @needs_kernel
 @pytest.mark.parametrize("path", PATHS)
+def test_a_long_sample_gap_restarts_the_velocity_filter_on_both_paths(codec, policy_path, tmp_path, path):
+    """A sample-id jump of 1500 steps (3 s at 500 Hz) exceeds the velocity filter's gap limit: both paths
+    restart it the same way (LowPassDifferentiator's rule, mirrored in the fused kernel)."""
+    rng = random.Random(9)
+    pair = Pair(codec, policy_path, tmp_path, {}, path=path)
+    try:
+        st = Stream(codec, rng, CLEAN)
+        for k in range(60):
+            if k == 40:
+                st.sid = (st.sid + 1500) % 4096
+            pair.send(st.period())
+            pair.step(T0 + k * PERIOD)
+    finally:
+        pair.close()
+
+
+@needs_kernel
+@pytest.mark.parametrize("path", PATHS)
 def test_the_kernel_path_equals_the_python_path_with_a_calibrated_sensor_model(codec, policy_path, tmp_path, path):
     cal = Calibration(body_weight_n=650.0, fsr=FsrCalibration(zero_heel_code=41, zero_fore_code=7),
                       channels={"orthosis_angle": ChannelCalibration(scale=1.1, offset=-0.01),
