@@ -127,6 +127,7 @@ class Pair:
         assert [(t.to_state, t.reason) for t in a.safety.transitions] == [
             (t.to_state, t.reason) for t in b.safety.transitions]
         assert self.logs[0].events == self.logs[1].events
+        assert vars(a._inp) == vars(b._inp)  # what the supervisor saw: MCU state / reset count, times, checks
 
     def close(self) -> None:
         for bus in self.buses:
@@ -147,6 +148,8 @@ class Stream:
         self.sid = rng.randrange(4096)
         self.counter = {f.frame_id: rng.randrange(16) for f in codec.frames}
         self.recent: list[can.Message] = []
+        self.reset_count = 0
+        self.rng_reset = random.Random(self.sid * 7919 + 1)  # its own stream: the others' draws stay as they were
 
     def _frame(self, name: str, sid: int, payload: bytes | None = None) -> can.Message:
         rng = self.rng
@@ -188,7 +191,10 @@ class Stream:
                 out.append(self._frame(name, self.sid, payload))
         if rng.random() < 0.3:
             state = rng.choice((2, 2, 2, 1, 3, 4)) if rng.random() < p["mcu_state"] else 2
-            payload = self.codec.encode("MCU_STATUS", {"McuState": state, "FaultFlags": 0, "ResetCount": 0,
+            if self.rng_reset.random() < 0.2 * p["mcu_state"]:  # an MCU reset (the controller must notice the count)
+                self.reset_count = (self.reset_count + 1) & 0xFF
+            payload = self.codec.encode("MCU_STATUS", {"McuState": state, "FaultFlags": 0,
+                                                       "ResetCount": self.reset_count,
                                                        "UptimeMs": rng.randrange(65536)}, 0, 0)
             out.append(self._frame("MCU_STATUS", rng.randrange(4096), payload))
         if rng.random() < p["estop"]:
@@ -401,6 +407,7 @@ MUTATIONS = {
     "stuck-encoder window": ("held >= k->st_window &&", "held > 2 * k->st_window &&"),
     "another node's e-stop": ("k->q_estop, d) >= 0.5", "k->q_estop, d) >= 1.5"),
     "MCU state": ("k->a_mcu_state, PyLong_FromLong(state))", "k->a_mcu_state, PyLong_FromLong(2))"),
+    "MCU reset count": ("const long reset = (long)signal_value(k->s, slot, k->q_reset, d);", "const long reset = 0;"),
 }
 
 
