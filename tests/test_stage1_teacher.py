@@ -293,3 +293,20 @@ def test_tuner_keeps_untuned_base_fields_centre_and_fit(tmp_path):
     assert g["stance_mode"] == "vmc" and g["stance_joint_pd"] == 0.5
     assert o["leg_phase"] == 0.0 and list(o["grf_comp"]) == [0.0, 0.0, 0.0] and o["comp_ff_knee"] == 1.0
     assert st["fit"] == "iterations=2" and st["start_center"]["options"]["leg_phase"] == 0.0
+
+
+def test_candidate_cost_scores_a_blown_up_walk_as_a_fall(env, monkeypatch):
+    """A candidate whose physics raises (non-finite state: the plant's ValueError) costs as a fall at the time
+    it got to, with no RMSE (45 deg) and no speed, instead of ending the tuning run."""
+    import training.stage1_teacher as st
+
+    def boom(env_, start, limit_s):
+        env_.reset(seed=0)
+        for _ in range(10):
+            env_.step(None)
+        raise ValueError("EFM sphere 0: inputs must be finite")
+    monkeypatch.setattr(st, "walk_metrics", boom)
+    cost, rows = st.candidate_cost(env, {}, {}, (None,), 1.0)
+    assert rows[0]["walked_s"] == pytest.approx(0.05) and "EFM" in rows[0]["error"]
+    assert rows[0]["joint_rmse_deg"] is None
+    assert cost == pytest.approx(5.0 * (1.0 - 0.05) + 45.0 + 10.0 * float(env.ground_speed))

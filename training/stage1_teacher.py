@@ -569,9 +569,14 @@ def candidate_cost(env, gains: dict, opts: dict, starts, limit_s: float, referen
     rows = []
     attach(env, dataclasses.replace(BalanceGains(), **gains), UprightOptions(**opts), reference)
     for s in starts:
-        r = walk_metrics(env, s, limit_s)
+        try:
+            r = walk_metrics(env, s, limit_s)
+        except (ValueError, FloatingPointError) as exc:      # a candidate whose physics blew up (non-finite state)
+            r = {"start": "phase0" if s is None else int(s), "walked_s": round(env.steps * env.cfg.control_dt, 3),
+                 "speed_m_s": 0.0, "error": str(exc)[:160]}
         rows.append({k: r.get(k) for k in ("start", "walked_s", "joint_rmse_deg", "speed_m_s", "cycle_rmse_deg",
-                                           "grf_vertical_corr", "stance_knee_r_deg")})
+                                           "grf_vertical_corr", "stance_knee_r_deg")}
+                    | ({"error": r["error"]} if "error" in r else {}))
     env._held.teacher = None
     v_ref = float(env.ground_speed)
     cost = float(np.mean([5.0 * (limit_s - r["walked_s"]) + (r["joint_rmse_deg"] if r["joint_rmse_deg"] is not None
