@@ -18,10 +18,20 @@
   walker's current stance-leg angle (a leg-angle phase variable).
 * `swing_extend` (0..1, from `swing_extend_from` of the step): the late-swing knee target pulled to the knee
   angle the reference lands with; `swing_hip_extra` (rad): a hip-flexion bump over the reference swing.
+* `ff_extra` (hip, knee, ankle): extra multiples of the (mass-scaled) reference moment on both legs.
+* `vref_scale`: scales the reference COM speed the swing hip's c_v balance term compares with.
+
+The teacher may track another reference than the env's (`attach(..., reference=)`, CLI `--fitted`:
+`training.reference_fit`'s reference fitted to this model's feet; `--start-fitted` also starts the episodes in
+its state; the metrics stay on the env's own reference). `--support S` walks with the env's pelvis support.
+`attach_from_bc` builds the teacher a config's `bc` section names (`teacher_gains`, `teacher_options`,
+`teacher_reference`, `teacher_start_fitted`).
 
 Measured (BENCHMARKS.md `training_stage1`, 22 Dec): knee compensation + leg phase keep the teacher walking
 (tuned: 13 of 13 starts x 10 s, 21.0 deg against 21.9 deg), but it still lands early with a flexed knee and
-stays crouched; none of these options brings it near the 5 deg goal.
+stays crouched; none of these options brings it near the 5 deg goal. On the fitted reference (22 Dec, later):
+the walking teachers stay at 18.6-21.2 deg (a `stance_mode: vmc` variant the lowest, from 9 of 13 starts); with
+pelvis support a joint-space tracker reaches 9.6 deg over 5 s there (19.5 on the original).
 
 `walk_metrics` walks a teacher alone in `PlantStage1Env` from one start and measures what `afo-train eval
 stage1` measures (clock-time joint RMSE, vGRF correlation) and the gait-cycle-normalised ones, forward
