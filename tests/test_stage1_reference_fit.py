@@ -168,3 +168,17 @@ def test_bc_section_names_the_fitted_teacher(env):
     drv = attach_from_bc(env, {"teacher_options": {"leg_phase": 0.5}})
     assert isinstance(drv, UprightBalanceDriver) and drv.reference is env.ref
     env._held.teacher = None
+
+
+def test_fitted_teacher_config_builds_its_teacher(env):
+    """training/configs/stage1_bc_balance_fitted.yaml: a valid Stage 1 config whose bc section gives the vmc
+    UprightBalanceDriver on the fitted reference (what `afo-train stage1` would clone)."""
+    from training.reference_fit import FittedReference
+    from training.stage1_teacher import UprightBalanceDriver, attach_from_bc
+
+    cfg = load_config("training/configs/stage1_bc_balance_fitted.yaml")
+    assert cfg.stage == "stage1" and cfg.env.residual_scale == 0.0 and cfg.bc["teacher"] == "balance"
+    drv = attach_from_bc(env, cfg.bc)
+    env._held.teacher = None
+    assert isinstance(drv, UprightBalanceDriver) and isinstance(drv.reference, FittedReference)
+    assert drv.gains.stance_mode == "vmc" and drv.options.leg_phase == 0.0
