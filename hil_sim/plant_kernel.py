@@ -386,46 +386,16 @@ int bls_fista(int m, int n, const double *a, const double *b, const double *lo, 
 }
 #pragma GCC pop_options
 
-/* bls_fista with the same problem, normalisation, step rule and iteration, computed faster (opt-in
-   "fast" solver of the compiled BalanceDriver): lambda_max(h) by power iteration warm-started from the
-   previous call's Ritz vector `v` (n + 1 doubles kept by the caller, the last the previous lambda; all
-   zero = start from ones): 12 Lanczos
-   steps and Sturm bisection of the small tridiagonal, warm-bracketed (if that fails, the exact solve bls_fista is used),
-   instead of Householder + Sturm bisection of the full matrix; the iteration on the free variables only
-   (lo < hi: a variable with lo == hi stays at its bound in bls_fista too); loops vectorised (-O3). The
-   Lanczos value equals lambda_max to ~1e-15 relative on the driver's problems, so x equals bls_fista's
-   to round-off amplified by the 60 iterations (tests/test_drivers_balance_compiled.py). Returns the
-   bisection steps (>= 0), or -(bisection steps) - 1000 when it fell back to bls_fista. work: as bls_fista's. */
-#pragma GCC push_options
-#pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
-__attribute__((target_clones("avx2", "default")))
-int bls_fista_fast(int m, int n, const double *a, const double *b, const double *lo, const double *hi,
-                   const double *x0, int iterations, double *x, double *work, double *scratch, double *v)
+/* lambda_max(h) of a symmetric positive semi-definite n x n h by K <= 12 Lanczos steps from v's Ritz
+   vector, then Sturm bisection of the K x K tridiagonal (warm-bracketed by v[n]) to rel_tol relative;
+   returns the bracket's upper end (upper != 0: >= the Ritz value) or its midpoint, and keeps the Ritz
+   vector in v and lambda in v[n]; <= 0 / NaN when it failed (v zeroed). Inlined into its callers
+   (bls_fista_fast: 1e-15, midpoint; lanczos_lmax: 1e-6, upper end); *bisections: the bisection steps.
+   scratch: n * n, w: n doubles. */
+static inline __attribute__((always_inline)) double lanczos_core(int n, const double *h, double *scratch,
+                                                                double *w, double *v, double rel_tol, int upper,
+                                                                int *bisections)
 {
-    if (m < 7) return -bls_fista(m, n, a, b, lo, hi, x0, iterations, 0, x, work, scratch) - 1000;
-    double *an = work, *h = an + (long)m * n, *g0 = h + (long)n * n, *scale = g0 + n, *y = scale + n;
-    double *xn = y + n, *los = xn + n, *his = los + n, *w = his + n;
-    for (int j = 0; j < n; ++j) scale[j] = 0.0;
-    for (int i = 0; i < m; ++i)
-        for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
-    for (int j = 0; j < n; ++j) { const double s = sqrt(scale[j]); scale[j] = s == 0.0 ? 1.0 : 1.0 / s; }
-    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
-    for (int j = 0; j < n; ++j) g0[j] = 0.0;
-    for (int i = 0; i < m; ++i) {
-        double *ai = an + (long)i * n;
-        for (int j = 0; j < n; ++j) ai[j] = a[(long)i * n + j] * scale[j];
-        const double bi = b[i];
-        for (int j = 0; j < n; ++j) {
-            const double aij = ai[j];
-            if (aij == 0.0) continue;
-            double *hj = h + (long)j * n;
-            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
-            g0[j] += aij * bi;
-        }
-    }
-    /* lambda_max by Lanczos (h symmetric positive semi-definite), started from the previous call's
-       Ritz vector v: K steps, then the largest eigenvalue of the K x K tridiagonal by Newton's method from
-       above (monotone for the largest root), and the Ritz vector kept in v for the next call */
     enum { KMAX = 12 };
     const int K = n < KMAX ? n : KMAX;
     double al[KMAX], be[KMAX + 1];
@@ -479,14 +449,15 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
         if (ch == kk && cl < kk) { glo = wl; ghi = wh; }
     }
     int it = 0, ok = 1;
-    for (it = 0; it < 200 && ghi - glo > 1e-15 * fabs(ghi); ++it) {
+    for (it = 0; it < 200 && ghi - glo > rel_tol * fabs(ghi); ++it) {
         const double xm = 0.5 * (glo + ghi);
         int below;
         STURM_BELOW(xm, below);
         if (below == kk) ghi = xm; else glo = xm;
     }
 #undef STURM_BELOW
-    double lam = 0.5 * (glo + ghi);
+    *bisections = it;
+    double lam = upper ? ghi : 0.5 * (glo + ghi);
     if (!(lam == lam)) ok = 0;
     if (ok) {                                       /* Ritz vector: T's eigenvector by its recurrence */
         double sv[KMAX];
@@ -504,9 +475,53 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
     }
     if (!ok || !(lam > 0.0)) {
         for (int j = 0; j <= n; ++j) v[j] = 0.0;
-        return -bls_fista(m, n, a, b, lo, hi, x0, iterations, 0, x, work, scratch) - 1000;
+        return 0.0;
     }
     v[n] = lam;
+    return lam;
+}
+
+/* bls_fista with the same problem, normalisation, step rule and iteration, computed faster (opt-in
+   "fast" solver of the compiled BalanceDriver): lambda_max(h) by power iteration warm-started from the
+   previous call's Ritz vector `v` (n + 1 doubles kept by the caller, the last the previous lambda; all
+   zero = start from ones): 12 Lanczos
+   steps and Sturm bisection of the small tridiagonal, warm-bracketed (if that fails, the exact solve bls_fista is used),
+   instead of Householder + Sturm bisection of the full matrix; the iteration on the free variables only
+   (lo < hi: a variable with lo == hi stays at its bound in bls_fista too); loops vectorised (-O3). The
+   Lanczos value equals lambda_max to ~1e-15 relative on the driver's problems, so x equals bls_fista's
+   to round-off amplified by the 60 iterations (tests/test_drivers_balance_compiled.py). Returns the
+   bisection steps (>= 0), or -(bisection steps) - 1000 when it fell back to bls_fista. work: as bls_fista's. */
+#pragma GCC push_options
+#pragma GCC optimize ("O3", "associative-math", "no-signed-zeros", "no-trapping-math")
+__attribute__((target_clones("avx2", "default")))
+int bls_fista_fast(int m, int n, const double *a, const double *b, const double *lo, const double *hi,
+                   const double *x0, int iterations, double *x, double *work, double *scratch, double *v)
+{
+    if (m < 7) return -bls_fista(m, n, a, b, lo, hi, x0, iterations, 0, x, work, scratch) - 1000;
+    double *an = work, *h = an + (long)m * n, *g0 = h + (long)n * n, *scale = g0 + n, *y = scale + n;
+    double *xn = y + n, *los = xn + n, *his = los + n, *w = his + n;
+    for (int j = 0; j < n; ++j) scale[j] = 0.0;
+    for (int i = 0; i < m; ++i)
+        for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
+    for (int j = 0; j < n; ++j) { const double s = sqrt(scale[j]); scale[j] = s == 0.0 ? 1.0 : 1.0 / s; }
+    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
+    for (int j = 0; j < n; ++j) g0[j] = 0.0;
+    for (int i = 0; i < m; ++i) {
+        double *ai = an + (long)i * n;
+        for (int j = 0; j < n; ++j) ai[j] = a[(long)i * n + j] * scale[j];
+        const double bi = b[i];
+        for (int j = 0; j < n; ++j) {
+            const double aij = ai[j];
+            if (aij == 0.0) continue;
+            double *hj = h + (long)j * n;
+            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
+            g0[j] += aij * bi;
+        }
+    }
+    /* lambda_max by Lanczos from the previous call's Ritz vector v (kept in v for the next call) */
+    int it = 0;
+    const double lam = lanczos_core(n, h, scratch, w, v, 1e-15, 0, &it);
+    if (!(lam > 0.0)) return -bls_fista(m, n, a, b, lo, hi, x0, iterations, 0, x, work, scratch) - 1000;
     const double lip = 1.0 / lam;
     /* the free variables (lo < hi) in a compact problem: a fixed one stays at its bound in every
        iteration (clip to lo == hi), so its h column only adds a constant to the gradient */
@@ -576,88 +591,8 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
 __attribute__((target_clones("avx2", "default")))
 static double lanczos_lmax(int n, const double *h, double *scratch, double *w, double *v)
 {
-    enum { KMAX = 12 };
-    const int K = n < KMAX ? n : KMAX;
-    double al[KMAX], be[KMAX + 1];
-    double *qb = scratch;                           /* K x n Lanczos vectors (scratch: n * n >= K * n) */
-    double nv = 0.0;
-    for (int j = 0; j < n; ++j) nv += v[j] * v[j];
-    if (!(nv > 0.0) || nv != nv || nv > 1e300) { for (int j = 0; j < n; ++j) v[j] = 1.0; nv = (double)n; }
-    nv = 1.0 / sqrt(nv);
-    for (int j = 0; j < n; ++j) qb[j] = v[j] * nv;
-    int kk = 0;
-    be[0] = 0.0;
-    for (kk = 0; kk < K; ++kk) {
-        const double *qk = qb + (long)kk * n;
-        for (int j = 0; j < n; ++j) {
-            const double *restrict hj = h + (long)j * n;
-            double acc = 0.0;
-            for (int q = 0; q < n; ++q) acc += hj[q] * qk[q];
-            w[j] = acc;
-        }
-        double a_k = 0.0;
-        for (int j = 0; j < n; ++j) a_k += qk[j] * w[j];
-        al[kk] = a_k;
-        if (kk > 0) { const double *qp = qk - n; for (int j = 0; j < n; ++j) w[j] -= a_k * qk[j] + be[kk] * qp[j]; }
-        else for (int j = 0; j < n; ++j) w[j] -= a_k * qk[j];
-        double bb = 0.0;
-        for (int j = 0; j < n; ++j) bb += w[j] * w[j];
-        bb = sqrt(bb);
-        be[kk + 1] = bb;
-        if (kk + 1 == K || !(bb > 1e-14 * fabs(al[0]))) { ++kk; break; }
-        double *qn = qb + (long)(kk + 1) * n;
-        const double inv = 1.0 / bb;
-        for (int j = 0; j < n; ++j) qn[j] = w[j] * inv;
-    }
-    /* T's largest eigenvalue by bisection on the Sturm count (the LDL^T pivots of T - x I), from the
-       bracket [x_prev (1 - 1e-4), x_prev (1 + 1e-4)] around the previous call's value v[n] when it
-       holds, else [max diagonal, Gershgorin bound]; to 1e-15 relative */
-    double glo = -INFINITY, ghi = -INFINITY;
-    for (int i = 0; i < kk; ++i) {
-        const double r = al[i] + (i > 0 ? fabs(be[i]) : 0.0) + (i + 1 < kk ? fabs(be[i + 1]) : 0.0);
-        if (r > ghi) ghi = r;
-        if (al[i] > glo) glo = al[i];
-    }
-#define STURM_BELOW(xx, cnt) do { double piv_ = al[0] - (xx); int c_ = piv_ < 0.0; \
-        for (int i_ = 1; i_ < kk; ++i_) { const double pq_ = piv_ != 0.0 ? piv_ : 1e-300; \
-            piv_ = al[i_] - (xx) - be[i_] * be[i_] / pq_; c_ += piv_ < 0.0; } (cnt) = c_; } while (0)
-    if (v[n] > 0.0) {
-        const double wl = v[n] * (1.0 - 1e-4), wh = v[n] * (1.0 + 1e-4);
-        int cl, ch;
-        STURM_BELOW(wh, ch);
-        STURM_BELOW(wl, cl);
-        if (ch == kk && cl < kk) { glo = wl; ghi = wh; }
-    }
-    int it = 0, ok = 1;
-    for (it = 0; it < 200 && ghi - glo > 1e-6 * fabs(ghi); ++it) {
-        const double xm = 0.5 * (glo + ghi);
-        int below;
-        STURM_BELOW(xm, below);
-        if (below == kk) ghi = xm; else glo = xm;
-    }
-#undef STURM_BELOW
-    double lam = ghi;                       /* the bracket's upper end: >= the Ritz value */
-    if (!(lam == lam)) ok = 0;
-    if (ok) {                                       /* Ritz vector: T's eigenvector by its recurrence */
-        double sv[KMAX];
-        sv[0] = 1.0;
-        for (int i = 1; i < kk; ++i) {
-            const double prev2 = i >= 2 ? sv[i - 2] * be[i - 1] : 0.0;
-            sv[i] = ((lam - al[i - 1]) * sv[i - 1] - prev2) / be[i];
-            if (!(fabs(sv[i]) < 1e150)) { kk = i; break; }
-        }
-        for (int j = 0; j < n; ++j) {
-            double acc = 0.0;
-            for (int i = 0; i < kk; ++i) acc += sv[i] * qb[(long)i * n + j];
-            v[j] = acc;
-        }
-    }
-    if (!ok || !(lam > 0.0)) {
-        for (int j = 0; j <= n; ++j) v[j] = 0.0;
-        return 0.0;
-    }
-    v[n] = lam;
-    return lam;
+    int bisections = 0;
+    return lanczos_core(n, h, scratch, w, v, 1e-6, 1, &bisections);
 }
 #pragma GCC pop_options
 
