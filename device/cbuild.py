@@ -49,3 +49,11 @@ def build_library(name: str, source: str, cflags: Sequence[str], cache: Path) ->
                        check=True, capture_output=True, timeout=120)
         os.replace(tmp_lib, lib_path)
     return lib_path
+
+
+def build_error(exc: BaseException) -> str:
+    """One-line reason a build / load failed: the exception and the start of the compiler's stderr."""
+    detail = getattr(exc, "stderr", b"") or b""
+    if isinstance(detail, bytes):
+        detail = detail.decode(errors="replace")
+    return f"{exc} {detail[:500]}".strip()

@@ -34,7 +34,7 @@ import subprocess
 from pathlib import Path
 from typing import Optional
 
-from device.cbuild import build_library, cache_dir
+from device.cbuild import build_error, build_library, cache_dir
 from device.protocol.layout import HEADER_NAMES
 
 __all__ = [
@@ -339,10 +339,7 @@ def _load() -> Optional[ctypes.CDLL]:
         lib.rx_init_crc.argtypes = [ctypes.c_void_p]
         _LIB = lib
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-        detail = getattr(exc, "stderr", b"") or b""
-        if isinstance(detail, bytes):
-            detail = detail.decode(errors="replace")
-        _ERROR = f"{exc} {detail[:500]}".strip()
+        _ERROR = build_error(exc)
     return _LIB
 
 

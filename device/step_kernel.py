@@ -48,7 +48,7 @@ import sysconfig
 from pathlib import Path
 from typing import Any, Optional
 
-from device.cbuild import build_library
+from device.cbuild import build_error, build_library
 from device.rx_kernel import _CFLAGS as RX_CFLAGS
 from device.rx_kernel import _SOURCE as RX_SOURCE
 from device.rx_kernel import SI_NAMES, _cache_dir
@@ -814,10 +814,7 @@ def _load() -> Any:
             raise RuntimeError(f"rx_state layout mismatch ({mod.state_size()} vs {ctypes.sizeof(_State)} bytes)")
         _MOD = mod
     except (OSError, RuntimeError, ImportError, subprocess.SubprocessError) as exc:
-        detail = getattr(exc, "stderr", b"") or b""
-        if isinstance(detail, bytes):
-            detail = detail.decode(errors="replace")
-        _ERROR = f"{exc} {detail[:500]}".strip()
+        _ERROR = build_error(exc)
     return _MOD
 
 
