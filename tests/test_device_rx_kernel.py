@@ -128,6 +128,8 @@ class Pair:
             (t.to_state, t.reason) for t in b.safety.transitions]
         assert self.logs[0].events == self.logs[1].events
         assert vars(a._inp) == vars(b._inp)  # what the supervisor saw: MCU state / reset count, times, checks
+        # the kernel sets attributes by name from C: a misspelt one would appear only on the kernel side
+        assert set(vars(a)) == set(vars(b)) and set(vars(a.observation)) == set(vars(b.observation))
 
     def close(self) -> None:
         for bus in self.buses:
@@ -407,6 +409,7 @@ MUTATIONS = {
     "stuck-encoder window": ("held >= k->st_window &&", "held > 2 * k->st_window &&"),
     "another node's e-stop": ("k->q_estop, d) >= 0.5", "k->q_estop, d) >= 1.5"),
     "MCU state": ("k->a_mcu_state, PyLong_FromLong(state))", "k->a_mcu_state, PyLong_FromLong(2))"),
+    "misspelt attribute": ('INTERN(a_estop_req, "_estop_request")', 'INTERN(a_estop_req, "_estop_requests")'),
     "MCU reset count": ("const long reset = (long)signal_value(k->s, slot, k->q_reset, d);", "const long reset = 0;"),
 }
 
