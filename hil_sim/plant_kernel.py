@@ -386,6 +386,43 @@ int bls_fista(int m, int n, const double *a, const double *b, const double *lo, 
 }
 #pragma GCC pop_options
 
+/* One iteration of the adaptive solvers' FISTA after the product hy = H y (bls_fista_adaptive: dense H;
+   bal_solve_structured: its rank-6-plus-diagonal form): the projected gradient step into xn, the stop test
+   (max |xn - y| * s <= tol: then x = xn and it returns 1), else adaptive restart (momentum off when it
+   points uphill) or the momentum update of y, x and tk; returns 0. */
+static inline __attribute__((always_inline)) int fista_adaptive_update(
+    int nf, double *yf, const double *hy, const double *gf, double lip, const double *lf, const double *uf,
+    const double *sf, double tol, double *xnf, double *xf, double *tk)
+{
+    double step = 0.0, dir = 0.0;
+    for (int r = 0; r < nf; ++r) {
+        double z = yf[r] - (hy[r] - gf[r]) * lip;
+        z = z > lf[r] ? z : lf[r];
+        z = z < uf[r] ? z : uf[r];
+        xnf[r] = z;
+        const double e = fabs(z - yf[r]) * sf[r];
+        step = e > step ? e : step;
+        dir += (yf[r] - z) * (z - xf[r]);
+    }
+    if (step <= tol) {
+        for (int r = 0; r < nf; ++r) xf[r] = xnf[r];
+        return 1;
+    }
+    if (dir > 0.0) {                                /* restart: momentum off */
+        *tk = 1.0;
+        for (int r = 0; r < nf; ++r) { yf[r] = xnf[r]; xf[r] = xnf[r]; }
+        return 0;
+    }
+    const double tn = 0.5 * (1.0 + sqrt(1.0 + 4.0 * *tk * *tk));
+    const double beta = (*tk - 1.0) / tn;
+    for (int r = 0; r < nf; ++r) {
+        yf[r] = xnf[r] + beta * (xnf[r] - xf[r]);
+        xf[r] = xnf[r];
+    }
+    *tk = tn;
+    return 0;
+}
+
 /* lambda_max(h) of a symmetric positive semi-definite n x n h by K <= 12 Lanczos steps from v's Ritz
    vector, then Sturm bisection of the K x K tridiagonal (warm-bracketed by v[n]) to rel_tol relative;
    returns the bracket's upper end (upper != 0: >= the Ritz value) or its midpoint, and keeps the Ritz
@@ -706,33 +743,8 @@ int bls_fista_adaptive(int m, int n, const double *a, const double *b, const dou
             for (int q = 0; q < nf; ++q) acc += hr[q] * yf[q];
             hyf[r] = acc;
         }
-        double step = 0.0, dir = 0.0;
-        for (int r = 0; r < nf; ++r) {
-            double z = yf[r] - (hyf[r] - gf[r]) * lip;
-            z = z > lf[r] ? z : lf[r];
-            z = z < uf[r] ? z : uf[r];
-            xnf[r] = z;
-            const double e = fabs(z - yf[r]) * sf[r];
-            step = e > step ? e : step;
-            dir += (yf[r] - z) * (z - xf[r]);
-        }
         ++k;
-        if (step <= tol) {
-            for (int r = 0; r < nf; ++r) xf[r] = xnf[r];
-            break;
-        }
-        if (dir > 0.0) {                            /* restart: momentum off */
-            tk = 1.0;
-            for (int r = 0; r < nf; ++r) { yf[r] = xnf[r]; xf[r] = xnf[r]; }
-            continue;
-        }
-        const double tn = 0.5 * (1.0 + sqrt(1.0 + 4.0 * tk * tk));
-        const double beta = (tk - 1.0) / tn;
-        for (int r = 0; r < nf; ++r) {
-            yf[r] = xnf[r] + beta * (xnf[r] - xf[r]);
-            xf[r] = xnf[r];
-        }
-        tk = tn;
+        if (fista_adaptive_update(nf, yf, hyf, gf, lip, lf, uf, sf, tol, xnf, xf, &tk)) break;
     }
     for (int p = 0; p < nf; ++p) x[free_idx[p]] = xf[p];
     for (int j = 0; j < n; ++j) x[j] = x[j] * scale[j];
@@ -1207,33 +1219,8 @@ int bal_solve_structured(int m, int nm, const double *tpa, const double *c, doub
             const double vl = v6[l];
             for (int p = 0; p < nf; ++p) hy[p] += rl[p] * vl;
         }
-        double step = 0.0, dir = 0.0;
-        for (int p = 0; p < nf; ++p) {
-            double z = yf[p] - (hy[p] - gf[p]) * lip;
-            z = z > lf[p] ? z : lf[p];
-            z = z < uf[p] ? z : uf[p];
-            xnf[p] = z;
-            const double e = fabs(z - yf[p]) * sf[p];
-            step = e > step ? e : step;
-            dir += (yf[p] - z) * (z - xf[p]);
-        }
         ++k;
-        if (step <= tol) {
-            for (int p = 0; p < nf; ++p) xf[p] = xnf[p];
-            break;
-        }
-        if (dir > 0.0) {
-            tk = 1.0;
-            for (int p = 0; p < nf; ++p) { yf[p] = xnf[p]; xf[p] = xnf[p]; }
-            continue;
-        }
-        const double tn = 0.5 * (1.0 + sqrt(1.0 + 4.0 * tk * tk));
-        const double beta = (tk - 1.0) / tn;
-        for (int p = 0; p < nf; ++p) {
-            yf[p] = xnf[p] + beta * (xnf[p] - xf[p]);
-            xf[p] = xnf[p];
-        }
-        tk = tn;
+        if (fista_adaptive_update(nf, yf, hy, gf, lip, lf, uf, sf, tol, xnf, xf, &tk)) break;
     }
     for (int p = 0; p < nf; ++p) x[fidx[p]] = xf[p] * sf[p];
     st[n + 3] = (double)k;
