@@ -386,6 +386,31 @@ int bls_fista(int m, int n, const double *a, const double *b, const double *lo, 
 }
 #pragma GCC pop_options
 
+/* The fast and adaptive solvers' normalised normal equations: scale[j] = 1 / |a_j| (1 for a zero column),
+   an = a scaled to unit columns (m x n), h = an^T an (n x n), g0 = an^T b. */
+static inline __attribute__((always_inline)) void normal_equations(int m, int n, const double *a, const double *b,
+                                                                   double *an, double *h, double *g0, double *scale)
+{
+    for (int j = 0; j < n; ++j) scale[j] = 0.0;
+    for (int i = 0; i < m; ++i)
+        for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
+    for (int j = 0; j < n; ++j) { const double s = sqrt(scale[j]); scale[j] = s == 0.0 ? 1.0 : 1.0 / s; }
+    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
+    for (int j = 0; j < n; ++j) g0[j] = 0.0;
+    for (int i = 0; i < m; ++i) {
+        double *ai = an + (long)i * n;
+        for (int j = 0; j < n; ++j) ai[j] = a[(long)i * n + j] * scale[j];
+        const double bi = b[i];
+        for (int j = 0; j < n; ++j) {
+            const double aij = ai[j];
+            if (aij == 0.0) continue;
+            double *restrict hj = h + (long)j * n;
+            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
+            g0[j] += aij * bi;
+        }
+    }
+}
+
 /* One iteration of the adaptive solvers' FISTA after the product hy = H y (bls_fista_adaptive: dense H;
    bal_solve_structured: its rank-6-plus-diagonal form): the projected gradient step into xn, the stop test
    (max |xn - y| * s <= tol: then x = xn and it returns 1), else adaptive restart (momentum off when it
@@ -537,24 +562,7 @@ int bls_fista_fast(int m, int n, const double *a, const double *b, const double 
     if (m < 7) return -bls_fista(m, n, a, b, lo, hi, x0, iterations, 0, x, work, scratch) - 1000;
     double *an = work, *h = an + (long)m * n, *g0 = h + (long)n * n, *scale = g0 + n, *y = scale + n;
     double *xn = y + n, *los = xn + n, *his = los + n, *w = his + n;
-    for (int j = 0; j < n; ++j) scale[j] = 0.0;
-    for (int i = 0; i < m; ++i)
-        for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
-    for (int j = 0; j < n; ++j) { const double s = sqrt(scale[j]); scale[j] = s == 0.0 ? 1.0 : 1.0 / s; }
-    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
-    for (int j = 0; j < n; ++j) g0[j] = 0.0;
-    for (int i = 0; i < m; ++i) {
-        double *ai = an + (long)i * n;
-        for (int j = 0; j < n; ++j) ai[j] = a[(long)i * n + j] * scale[j];
-        const double bi = b[i];
-        for (int j = 0; j < n; ++j) {
-            const double aij = ai[j];
-            if (aij == 0.0) continue;
-            double *hj = h + (long)j * n;
-            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
-            g0[j] += aij * bi;
-        }
-    }
+    normal_equations(m, n, a, b, an, h, g0, scale);
     /* lambda_max by Lanczos from the previous call's Ritz vector v (kept in v for the next call) */
     int it = 0;
     const double lam = lanczos_core(n, h, scratch, w, v, 1e-15, 0, &it);
@@ -662,25 +670,8 @@ int bls_fista_adaptive(int m, int n, const double *a, const double *b, const dou
         st[n + 1] = 0.0;
         return bls_fista_fast(m, n, a, b, lo, hi, x0, max_iter, x, work, scratch, st);
     }
-    /* h = an^T an, g0 = an^T b with an = a scaled to unit columns: bls_fista_fast's quantities, the same loops */
-    for (int j = 0; j < n; ++j) scale[j] = 0.0;
-    for (int i = 0; i < m; ++i)
-        for (int j = 0; j < n; ++j) scale[j] += a[(long)i * n + j] * a[(long)i * n + j];
-    for (int j = 0; j < n; ++j) { const double sq = sqrt(scale[j]); scale[j] = sq == 0.0 ? 1.0 : 1.0 / sq; }
-    for (int j = 0; j < n * n; ++j) h[j] = 0.0;
-    for (int j = 0; j < n; ++j) g0[j] = 0.0;
-    for (int i = 0; i < m; ++i) {
-        double *ai = an + (long)i * n;
-        for (int j = 0; j < n; ++j) ai[j] = a[(long)i * n + j] * scale[j];
-        const double bi = b[i];
-        for (int j = 0; j < n; ++j) {
-            const double aij = ai[j];
-            if (aij == 0.0) continue;
-            double *restrict hj = h + (long)j * n;
-            for (int k = 0; k < n; ++k) hj[k] += aij * ai[k];
-            g0[j] += aij * bi;
-        }
-    }
+    /* h = an^T an, g0 = an^T b with an = a scaled to unit columns: bls_fista_fast's quantities */
+    normal_equations(m, n, a, b, an, h, g0, scale);
     int exact = !(st[n + 1] > 0.0) || st[n + 2] >= (double)every;
     if (!exact) {
         double df = 0.0;
