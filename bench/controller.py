@@ -126,18 +126,8 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         return _controller_run_process(rate_hz, seconds, log_dir, spin_us, warm_spin, fifo, affinity, rx_kernel,
                                        step_kernel, phases, cpu_time)
     channel = f"bench-{uuid.uuid4().hex}"
-    cfg = config_from_dict(
-        {
-            "rate_hz": rate_hz,
-            "bus": {"interface": "virtual", "channel": channel},
-            "policy": {"path": str(POLICY)},
-            "sensors": {"mcu_rate_hz": rate_hz},
-            "realtime": {"sched_fifo_priority": fifo, "cpu_affinity": affinity,
-                         **({"spin_us": spin_us} if spin_us is not None else {}),
-                         **_warm_keys(warm_spin)},
-        },
-        ROOT,
-    )
+    cfg = _bench_config(rate_hz, {"interface": "virtual", "channel": channel}, rate_hz, fifo, affinity, spin_us,
+                        warm_spin)
     bus = can.Bus(interface="virtual", channel=channel)
     mcu_bus = can.Bus(interface="virtual", channel=channel)
     logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz.mcap")
@@ -240,6 +230,22 @@ def _phase_summary(rows: dict, ctl) -> dict:
     return out
 
 
+def _bench_config(rate_hz, bus: dict, mcu_rate_hz, fifo, affinity, spin_us, warm_spin):
+    """The measured controller's config: the bench policy on `bus`, the MCU sending at `mcu_rate_hz`."""
+    return config_from_dict(
+        {
+            "rate_hz": rate_hz,
+            "bus": bus,
+            "policy": {"path": str(POLICY)},
+            "sensors": {"mcu_rate_hz": mcu_rate_hz},
+            "realtime": {"sched_fifo_priority": fifo, "cpu_affinity": affinity,
+                         **({"spin_us": spin_us} if spin_us is not None else {}),
+                         **_warm_keys(warm_spin)},
+        },
+        ROOT,
+    )
+
+
 def _warm_keys(warm_spin) -> dict:
     """realtime keys for `warm_spin`: None (the config's), a bool (realtime.warm_spin), or "policy"
     (realtime.warm_policy: one policy call in the spin before policy periods) or "cold" (warm_policy off)."""
@@ -290,18 +296,8 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
 
     channel = f"bench-{uuid.uuid4().hex[:12]}"
     mcu_hz = load_hil_config().mcu.rate_hz
-    cfg = config_from_dict(
-        {
-            "rate_hz": rate_hz,
-            "bus": {"interface": "afo-local", "channel": channel},
-            "policy": {"path": str(POLICY)},
-            "sensors": {"mcu_rate_hz": mcu_hz},
-            "realtime": {"sched_fifo_priority": fifo, "cpu_affinity": affinity,
-                         **({"spin_us": spin_us} if spin_us is not None else {}),
-                         **_warm_keys(warm_spin)},
-        },
-        ROOT,
-    )
+    cfg = _bench_config(rate_hz, {"interface": "afo-local", "channel": channel}, mcu_hz, fifo, affinity, spin_us,
+                        warm_spin)
     logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz_{channel}.mcap")
     ctl = build_controller(cfg, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)  # listens first
     proc = None
