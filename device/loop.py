@@ -652,7 +652,6 @@ class Controller:
                 latest = take(k - 1)
         return latest
 
-
     def _drain_step(self, now_ns: int, inp: CycleInputs) -> bool:
         """`_drain` + `_consume_sample` + `_check` through the fused kernel (`device.step_kernel`): one C
         call for the whole drain when every frame is a good sensor frame; otherwise the kernel's result
@@ -679,11 +678,7 @@ class Controller:
                         return r & 1 == 1
                 frames = self.bus.frames_of(blob)
                 if r == -1:
-                    consume = k.consume
-                    latest = self._kernel_walk(now_ns, inp, frames, [m.arbitration_id for m in frames],
-                                               [m.data for m in frames], k.codes(n), ev,
-                                               lambda j: consume(j, now_ns, ev, self, inp) + 1)
-                    return latest is not None
+                    return self._step_walk(now_ns, inp, frames, ev)
         if frames is None:
             frames = self._take_frames(now_ns, inp)
         if not frames:
@@ -694,9 +689,14 @@ class Controller:
         r = k.drain(frames, now_ns, ev, self, inp)
         if r >= 0:
             return r & 1 == 1
-        consume = k.consume
+        return self._step_walk(now_ns, inp, frames, ev)
+
+    def _step_walk(self, now_ns: int, inp: CycleInputs, frames: list, ev: Optional[list]) -> bool:
+        """The fused kernel left this drain to the frame-by-frame walk (`_kernel_walk` over its result
+        codes, the kernel consuming each completed sample); whether a sample came in."""
+        consume = self._step.consume
         latest = self._kernel_walk(now_ns, inp, frames, [m.arbitration_id for m in frames], [m.data for m in frames],
-                                   k.codes(len(frames)), ev, lambda j: consume(j, now_ns, ev, self, inp) + 1)
+                                   self._step.codes(len(frames)), ev, lambda j: consume(j, now_ns, ev, self, inp) + 1)
         return latest is not None
 
     def _kernel_sample(self, vals: tuple, now_ns: int, inp: CycleInputs) -> Sample:
