@@ -27,7 +27,9 @@ For each rate:
   older commit, ``git archive COMMIT device bench | tar -x -C DIR``) in a subprocess, in the same run
   (before the new code at the first rate, after it at the second): ratios new / baseline.
 Compute latency = one `step()` (drain + decode + E2E + observation + delay + policy + safety + send +
-logging calls), wall clock, as the loop measures it. Period error = wake-up lateness behind each
+logging calls), wall clock, as the loop measures it: one pair of monotonic readings (from round 5 the
+bench's thread-CPU readings sit outside it, see `_instrument`; ``controller_wrapped`` is the same run
+measured as in rounds 1-4, with them inside). Period error = wake-up lateness behind each
 absolute deadline. Also reported, to tell work from preemption on a shared machine: the same
 `step()` in thread CPU time (`time.thread_time_ns`, excludes time the thread was not running), the
 control thread's involuntary context switches, and the load average at the start and end of each
@@ -110,14 +112,15 @@ def _percentiles(values: np.ndarray) -> dict:
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
                    warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = (),
                    rx_kernel: bool | None = None, mcu: str = "process", step_kernel: bool | None = None,
-                   phases: bool = False, cpu_time: bool = True) -> dict:
+                   phases: bool = False, cpu_time="hooks") -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts. `rx_kernel`: as `Controller` takes it (None: the compiled receive
     path where available, False: the pure-Python reference path), `step_kernel` likewise for the fused
     step kernel (`device.step_kernel`; False: the round-3 `device.rx_kernel` path). `phases`: also time
-    the parts of each `step()` (per-phase wrappers, ~1 µs each; see `_phase_timers`). `cpu_time`: wrap
-    `step()` in two `thread_time_ns` calls for the thread-CPU figure (inside the measured compute; False:
-    no wrapper, ``compute_cpu_us`` is then empty). `mcu`: ``"process"`` (the HIL MCU
+    the parts of each `step()` (per-phase wrappers, ~1 µs each; see `_phase_timers`). `cpu_time`: how the
+    thread-CPU figure is taken (`_instrument`: ``"hooks"`` outside the measured compute, the default;
+    ``"wrap"`` two `thread_time_ns` calls around `step()`, inside it, as in rounds 1-4; ``"off"``: none,
+    ``compute_cpu_us`` is then empty). `mcu`: ``"process"`` (the HIL MCU
     emulator in its own process, `bench.bus_load --role mcu`, on the `afo-local` bus, its own 1 kHz
     clock) or ``"thread"`` (`ScriptedMcu` co-simulated in the loop thread on a python-can virtual bus)."""
     if mcu not in ("process", "thread"):
@@ -135,15 +138,21 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
         ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
         timers = _phase_timers(ctl) if phases else None
-        cpu_ns, gc_pauses, on_gc = _instrument(ctl, cpu_time)
+        cpu_ns, gc_pauses, on_gc, before, after = _instrument(ctl, cpu_time)
         gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
         t0 = time.monotonic_ns()
         period_ns = int(round(1e9 / rate_hz))
         mcu.step(0.0)  # the first sample
+
         # the MCU sends the next sample right after the controller's step (as a real MCU would, at
         # some phase of the period), so its Python work never sits between the wake-up and the deadline
-        ctl.run(duration_s=seconds, after_step=lambda deadline: mcu.step((deadline + period_ns - t0) * 1e-9))
+        def after_step(deadline: int) -> None:
+            if after is not None:
+                after(deadline)
+            mcu.step((deadline + period_ns - t0) * 1e-9)
+
+        ctl.run(duration_s=seconds, before_step=before, after_step=after_step)
         switches = _invol_switches() - switches
         gc.callbacks.remove(on_gc)
         summary = ctl.finish()
@@ -151,13 +160,15 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     finally:
         bus.shutdown()
         mcu_bus.shutdown()
-    return _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "thread", timers)
+    return _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "thread", timers, cpu_time)
 
 
-def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, mcu: str, timers=None) -> dict:
+def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, mcu: str, timers=None,
+            cpu_time="hooks") -> dict:
     t = summary.timing
     return {
         "mcu": mcu,
+        "cpu_time": cpu_time,
         "step_backend": ctl.step_backend,
         **({"phases_us": _phase_summary(timers, ctl)} if timers is not None else {}),
         "load_start_end": [load_start, _load()],
@@ -258,12 +269,29 @@ def _warm_keys(warm_spin) -> dict:
     return {"warm_spin": bool(warm_spin)}
 
 
-def _instrument(ctl, cpu_time: bool = True) -> tuple[list, dict, object]:
-    """Wrap `ctl.step` to record its thread CPU time (unless `cpu_time` is False); a GC callback recording
-    collector pauses."""
+CPU_TIME_MODES = ("hooks", "wrap", "off")
+
+
+def _instrument(ctl, cpu_time="hooks") -> tuple[list, dict, object, object, object]:
+    """How the bench gets the thread-CPU figure (`cpu_time`), and a GC callback recording collector pauses.
+
+    ``"hooks"`` (the default from round 5): `Controller.run`'s `before_step` / `after_step` hooks read
+    `time.thread_time_ns` OUTSIDE the measured compute (the loop then times the step with its own pair of
+    monotonic readings, the first right after the hook); the CPU figure spans the step plus the loop's own
+    per-period bookkeeping after it (timing record, `/timing` event, log hand-over), so it is a little
+    more than the step. ``"wrap"`` (rounds 1-4): two `thread_time_ns` calls around `step()`, INSIDE the
+    measured compute (adds ~5-11 µs to it). ``"off"`` / False: no CPU figure. Returns (cpu_ns, gc_pauses,
+    on_gc, before_step, after_step); the hooks are None unless ``"hooks"``."""
+    if cpu_time is True:
+        cpu_time = "wrap"
+    elif cpu_time is False or cpu_time is None:
+        cpu_time = "off"
+    if cpu_time not in CPU_TIME_MODES:
+        raise ValueError(f"cpu_time must be one of {CPU_TIME_MODES}, got {cpu_time!r}")
     cpu_ns: list[int] = []
     step = ctl.step
     thread_ns = time.thread_time_ns
+    before = after = None
 
     def cpu_timed_step(now_ns, deadline_ns=None):  # the loop calls self.step: this, for the bench
         c = thread_ns()
@@ -271,8 +299,18 @@ def _instrument(ctl, cpu_time: bool = True) -> tuple[list, dict, object]:
         cpu_ns.append(thread_ns() - c)
         return out
 
-    if cpu_time:
+    if cpu_time == "wrap":
         ctl.step = cpu_timed_step
+    elif cpu_time == "hooks":
+        mark = [0]
+        append = cpu_ns.append
+
+        def before(_wake_ns):
+            mark[0] = thread_ns()
+
+        def after(_deadline_ns):
+            append(thread_ns() - mark[0])
+
     gc_pauses: dict[int, list[float]] = {0: [], 1: [], 2: []}
     gc_t = [0]
 
@@ -282,12 +320,12 @@ def _instrument(ctl, cpu_time: bool = True) -> tuple[list, dict, object]:
         else:
             gc_pauses[info["generation"]].append((time.perf_counter_ns() - gc_t[0]) * 1e-3)
 
-    return cpu_ns, gc_pauses, on_gc
+    return cpu_ns, gc_pauses, on_gc, before, after
 
 
 def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None, spin_us, warm_spin, fifo: int,
                             affinity: tuple, rx_kernel, step_kernel=None, phases: bool = False,
-                            cpu_time: bool = True) -> dict:
+                            cpu_time="hooks") -> dict:
     """`controller_run` with the MCU in its own process: the HIL MCU emulator of `bench.bus_load`
     (`--role mcu`: playback plant, 1 kHz on its own clock, 5 sensor frames per sample + MCU_STATUS,
     without GC pauses), the controller on the `afo-local` bus in this process, as on the orthosis PC."""
@@ -313,10 +351,10 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
         time.sleep(0.2)
         ctl.bus.drain(10**6)
         timers = _phase_timers(ctl) if phases else None
-        cpu_ns, gc_pauses, on_gc = _instrument(ctl, cpu_time)
+        cpu_ns, gc_pauses, on_gc, before, after = _instrument(ctl, cpu_time)
         gc.callbacks.append(on_gc)
         load_start, switches = _load(), _invol_switches()
-        ctl.run(duration_s=seconds)
+        ctl.run(duration_s=seconds, before_step=before, after_step=after)
         switches = _invol_switches() - switches
         gc.callbacks.remove(on_gc)
         summary = ctl.finish()
@@ -328,7 +366,7 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
             proc.kill()
             proc.wait()
         ctl.bus.shutdown()
-    res = _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "process", timers)
+    res = _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses, "process", timers, cpu_time)
     res["mcu_process"] = {k: mcu_res.get(k) for k in ("frames_sent", "achieved_hz", "missed", "watchdog_trips",
                                                       "tx_dropped", "error", "sched")}
     return res
@@ -440,8 +478,12 @@ def baseline_run(tree: Path, rate_hz: float, seconds: float, fifo: int, mcu: str
     tree = tree.resolve()
     if not (tree / "bench" / "controller.py").is_file() or not (tree / "device" / "loop.py").is_file():
         raise SystemExit(f"--baseline-tree {tree}: needs bench/controller.py and device/loop.py (a source tree)")
+    # the compute is timed as the new code's is (no thread-CPU wrapper inside it) where that tree's
+    # controller_run can leave it out (`cpu_time`, from round 4); older trees time it with the wrapper
     code = ("import inspect, json, sys, tempfile; from pathlib import Path; from bench.controller import controller_run; "
-            f"kw = {{'mcu': {mcu!r}}} if 'mcu' in inspect.signature(controller_run).parameters else {{}}; "
+            "ps = inspect.signature(controller_run).parameters; "
+            f"kw = {{'mcu': {mcu!r}}} if 'mcu' in ps else {{}}; "
+            "kw.update({'cpu_time': False} if 'cpu_time' in ps else {}); "
             f"td = tempfile.mkdtemp(); r = controller_run({rate_hz!r}, {seconds!r}, Path(td), fifo={fifo!r}, **kw); "
             "print(json.dumps(r))")
     env = {**os.environ, "PYTHONPATH": str(tree)}
@@ -451,6 +493,7 @@ def baseline_run(tree: Path, rate_hz: float, seconds: float, fifo: int, mcu: str
         raise SystemExit(f"baseline run in {tree} failed:\n{proc.stderr[-2000:]}")
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     res["tree"] = str(tree)
+    res["cpu_time"] = "off" if res.get("compute_cpu_us") is None else "wrap"
     return res
 
 
@@ -464,7 +507,8 @@ AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path, fu
     "warmfull": ("full", True, None, None),
     "warmpol300": (300.0, "policy", None, None),  # one policy call in the spin before policy periods (= idle300)
     "cold300": (300.0, "cold", None, None),  # idle300 without realtime.warm_policy (the loop before round 4's switch)
-    "nocpu300": (300.0, False, None, None, False),  # idle300 without the bench's thread-CPU wrapper around step()
+    "nocpu300": (300.0, False, None, None, "off"),  # idle300 without any thread-CPU reading
+    "wrap300": (300.0, False, None, None, "wrap"),  # idle300 measured as in rounds 1-4 (thread_time_ns around step())
     "rx300": (300.0, False, None, False),    # idle300 on round 3's path: compiled receive kernel, Python for the rest
     "py300": (300.0, False, False, False),   # idle300 on the pure-Python path (AFO_DEVICE_KERNEL=python)
 }
@@ -483,7 +527,7 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
             if spin == "full":
                 spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
             res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx, mcu=mcu,
-                                 step_kernel=fused, phases=phases, cpu_time=cpu[0] if cpu else True)
+                                 step_kernel=fused, phases=phases, cpu_time=cpu[0] if cpu else "hooks")
             seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
                            "cpu_p50": (res["compute_cpu_us"] or {}).get("p50"),
                            "period_p99": res["period_error_us"]["p99"],
@@ -523,6 +567,9 @@ def main(argv: list[str] | None = None) -> int:
                          "commit: git archive COMMIT device bench | tar -x -C DIR), in a subprocess, alternating "
                          "the order per rate; reports compute and period-error ratios new / baseline (repeatable)")
     ap.add_argument("--skip-nolog", action="store_true", help="leave out the controller_nolog measurement")
+    ap.add_argument("--skip-wrapped", action="store_true",
+                    help="leave out `controller_wrapped` (the same run measured as in rounds 1-4: two thread_time_ns "
+                         "calls around step(), inside the measured compute), there to show the change of definition")
     ap.add_argument("--phases", action="store_true",
                     help="--ab only: also time the parts of each step() (per-phase wrappers, ~1 us each)")
     ap.add_argument("--mcu", choices=("process", "thread", "both"), default="process",
@@ -554,7 +601,8 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:  # pragma: no cover - tqdm is in the dev extras
         tqdm = None
     main_mcu = "thread" if args.mcu == "thread" else "process"
-    kinds = ("spin", "controller") + (("controller_thread",) if args.mcu == "both" else ()) + (
+    kinds = ("spin", "controller") + (() if args.skip_wrapped else ("controller_wrapped",)) + (
+        ("controller_thread",) if args.mcu == "both" else ()) + (
         () if args.skip_nolog else ("controller_nolog",)) + (("pace",) if args.sched_fifo > 0 else ())
     load_at_start = _load()
     jobs = []
@@ -581,7 +629,8 @@ def main(argv: list[str] | None = None) -> int:
                 spin = None if args.spin_margin_us is None else 1e6 / rate - args.spin_margin_us
                 r = controller_run(rate, seconds, None if kind == "controller_nolog" else Path(td), spin,
                                    warm_spin=False if args.idle_spin else None, fifo=args.sched_fifo,
-                                   mcu="thread" if kind == "controller_thread" else main_mcu)
+                                   mcu="thread" if kind == "controller_thread" else main_mcu,
+                                   cpu_time="wrap" if kind == "controller_wrapped" else "hooks")
             results.setdefault(key, {})[kind] = r
             if bar:
                 bar.update(1)
@@ -609,9 +658,10 @@ def main(argv: list[str] | None = None) -> int:
             base = r[f"baseline{j}"]
             bc = base["compute_us"]["p50"]
             bp = base["period_error_us"]["p99"]
+            bcpu = (base.get("compute_cpu_us") or {}).get("p50")
             r[f"new_vs_baseline{j}"] = {
                 "compute_p50": c["compute_us"]["p50"] / bc if bc > 0 else None,
-                "compute_cpu_p50": c["compute_cpu_us"]["p50"] / base["compute_cpu_us"]["p50"],
+                "compute_cpu_p50": c["compute_cpu_us"]["p50"] / bcpu if bcpu else None,
                 "period_error_p99": c["period_error_us"]["p99"] / bp if bp > 0 else None,
                 "baseline_period_error_p99_vs_spin": bp / spin_p99 if spin_p99 > 0 else None,
             }
@@ -633,10 +683,16 @@ def main(argv: list[str] | None = None) -> int:
                   f"period error p99 {pace['period_error_us']['p99']:.2f} us; controller / pacing x{pace_ratio:.2f}")
         for j in range(len(args.baseline_tree or ())):
             base, rr = r[f"baseline{j}"], r[f"new_vs_baseline{j}"]
+            bcpu = (base.get("compute_cpu_us") or {}).get("p50")
             print(f"{key} baseline{j} ({args.baseline_tree[j]}): compute p50 {base['compute_us']['p50']:.1f} us (thread CPU "
-                  f"p50 {base['compute_cpu_us']['p50']:.1f}) p99 {base['compute_us']['p99']:.1f}; period error p99 "
+                  f"p50 {'-' if bcpu is None else f'{bcpu:.1f}'}) p99 {base['compute_us']['p99']:.1f}; period error p99 "
                   f"{base['period_error_us']['p99']:.1f} us; end state {base['final_state']}; new / baseline: "
                   f"compute p50 x{rr['compute_p50']:.3f}, period error p99 x{rr['period_error_p99']:.3f}")
+        w = r.get("controller_wrapped")
+        if w is not None:
+            print(f"{key} the same, measured as in rounds 1-4 (thread_time_ns around step(), inside the compute): "
+                  f"compute p50 {w['compute_us']['p50']:.1f} us (thread CPU p50 {w['compute_cpu_us']['p50']:.1f}); "
+                  f"period error p99 {w['period_error_us']['p99']:.1f} us; end state {w['final_state']}")
         th = r.get("controller_thread")
         if th is not None:
             print(f"{key} MCU co-simulated in the loop thread (virtual bus): compute p50 {th['compute_us']['p50']:.1f} us "
