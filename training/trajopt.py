@@ -222,6 +222,7 @@ class PlantDynamics:
         self.eps_u = float(eps_u)
         self.centred = bool(centred)
         self._cur = None                   # the handle the live plant is in, when known
+        self._pool: list[PlantHandle] = []  # released handles, reused by save (MjData allocation is ~0.5 ms)
         self.n_steps = 0
         self.lin_s = 0.0
 
@@ -229,6 +230,8 @@ class PlantDynamics:
     def save(self, into: PlantHandle | None = None) -> PlantHandle:
         """The live plant's state as a handle (into a given one to reuse its buffers)."""
         m, d, p = self.model, self.data, self.plant
+        if into is None and self._pool:
+            into = self._pool.pop()
         if into is None:
             into = PlantHandle(mujoco.MjData(m), np.empty((self.sites.size, 3)), np.empty(self.dampers.size), 0, 0.0)
         mujoco.mj_copyData(into.data, m, d)
@@ -237,6 +240,13 @@ class PlantDynamics:
         into.steps, into.time = p._steps, p.time
         self._cur = into
         return into
+
+    def release(self, handles) -> None:
+        """Give handles back for reuse (the caller holds no other reference to them)."""
+        for h in handles:
+            if h is self._cur:
+                self._cur = None
+            self._pool.append(h)
 
     def restore(self, h: PlantHandle) -> None:
         m, d, p = self.model, self.data, self.plant
@@ -376,6 +386,7 @@ def ilqr(dyn, h0, U0: np.ndarray, Yref: np.ndarray, Uref: np.ndarray, wy: np.nda
     costs = [cost]
     nx = X.shape[1]
     mu = mu0
+    release = getattr(dyn, "release", None)     # handles of discarded rollouts go back to the dynamics' pool
     K = np.zeros((H, nu, nx))
     it = 0
     for it in range(1, iterations + 1):
@@ -433,6 +444,8 @@ def ilqr(dyn, h0, U0: np.ndarray, Yref: np.ndarray, Uref: np.ndarray, wy: np.nda
             if cn < cost:
                 accepted = True
                 break
+            if release is not None:
+                release(hn[1:])
         if log:
             log(f"ilqr it {it}: cost {cost:.6g} -> {cn if accepted else float('nan'):.6g} alpha {a if accepted else 0} "
                 f"mu {mu:.1e} expected {dV:.3g}")
@@ -443,6 +456,8 @@ def ilqr(dyn, h0, U0: np.ndarray, Yref: np.ndarray, Uref: np.ndarray, wy: np.nda
                 break
             continue
         rel = (cost - cn) / max(abs(cost), 1e-300)
+        if release is not None:
+            release(hs[1:])
         U, X, Y, hs, cost = Un, Xn, Yn, hn, cn
         costs.append(cost)
         mu = max(mu / 3.0, mu_min)

@@ -1,0 +1,71 @@
+"""training.stage1_mpc: the receding-horizon iLQR teacher on the real Stage 1 plant (short horizons, CI-sized)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from training.stage1_mpc import MpcOptions, MpcTeacher, MpcWeights, make_env, walk_metrics_clock
+
+
+def test_weights_spec_parses_and_rejects():
+    w = MpcWeights.from_spec("angle_deg=3; grf_bw=0.2")
+    assert w.angle_deg == 3.0 and w.grf_bw == 0.2 and w.pelvis_ty_m == MpcWeights().pelvis_ty_m
+    with pytest.raises(ValueError, match="field"):
+        MpcWeights.from_spec("nope=1")
+    with pytest.raises(ValueError, match="> 0"):
+        MpcWeights.from_spec("angle_deg=0")
+    with pytest.raises(ValueError, match="fitted"):
+        MpcTeacher(make_env(), options=MpcOptions(reference="other"))
+
+
+def _walk(env, act, periods):
+    env.reset(seed=0)
+    q, qr, ph, g = [], [], [], []
+    for _ in range(periods):
+        u = act()
+        assert u.shape == (18,) and np.all(u >= 0.0) and np.all(u <= 1.0)
+        _o, _r, term, _t, _i = env.step(u)
+        assert not term
+        q_ref, _ = env.reference_state(env.t)
+        q.append(env.q()[env._ang])
+        qr.append(q_ref[env._ang])
+        ph.append(float(env.ref.phase(env.t)))
+        g.append(env.grf()[0][1])
+    return walk_metrics_clock(env, np.array(q), np.array(qr), np.array(ph), np.array(g))
+
+
+def test_mpc_plans_from_the_live_state_and_tracks_better_than_open_loop():
+    env = make_env()
+    teacher = MpcTeacher(env, options=MpcOptions(horizon_s=0.03, iterations=1, reference="original"))
+    env.reset(seed=0)
+    qpos0 = env.data.qpos.copy()
+    steps0 = env.plant._steps
+    u = teacher.act()
+    np.testing.assert_array_equal(env.data.qpos, qpos0)          # planning leaves the live state as it was
+    assert env.plant._steps == steps0
+    assert teacher.last.costs[-1] <= teacher.last.costs[0]       # the iteration did not make the plan worse
+    assert teacher.U.shape == (teacher.H, 18)
+    np.testing.assert_array_equal(teacher.U[:-1], teacher.last.U[1:])   # warm start = shifted solution
+    assert np.all((u >= 0) & (u <= 1))
+    # 0.15 s from phase 0: the MPC's clock RMSE beats the reference CMC excitations applied open loop
+    periods = 30
+    teacher = MpcTeacher(env, options=MpcOptions(horizon_s=0.03, iterations=1, reference="original"))
+    mpc = _walk(env, teacher.act, periods)
+    open_loop = _walk(env, lambda: env.ref.excitations(env.t), periods)
+    assert mpc["joint_rmse_deg"] < 0.8 * open_loop["joint_rmse_deg"]
+
+
+def test_mpc_refresh_reuses_shifted_linearisations():
+    env = make_env()
+    env.reset(seed=0)
+    teacher = MpcTeacher(env, options=MpcOptions(horizon_s=0.03, refresh=3, reference="original"))
+    n0 = teacher.dyn.n_steps
+    teacher.act()
+    first = teacher.dyn.n_steps - n0                 # every stage linearised on the first period
+    env.step(teacher.U[0])
+    n1 = teacher.dyn.n_steps
+    teacher.act()
+    second = teacher.dyn.n_steps - n1
+    assert second < 0.7 * first
+    assert len(teacher._lin) == teacher.H
