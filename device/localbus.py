@@ -281,17 +281,24 @@ class LocalCanBus(can.BusABC):
                 return
             bad = send_record(fds, arb, data, wall())
             if bad is not None:
-                snd = self._senders
-                for p, sent, err, rec in [(snd[i], sent, err, rec) for i, sent, err, rec in bad]:
-                    if sent:
-                        p.out = rec[sent:]
-                    elif err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
-                        self.tx_dropped += 1
-                    else:
-                        self._drop(p)
-                self._refresh_fds()
+                self._plain_failed(bad)
 
         return send
+
+    def _plain_failed(self, bad: list) -> None:
+        """The peers a compiled `send_record` did not write whole (``[(index, bytes_sent, errno, record)]``,
+        index into `_send_fds`): a short write is kept and finished first next time, a full buffer loses
+        the frame (`tx_dropped`), a broken peer is dropped. (`plain_sender`'s send and the fused step
+        kernel's transmit, `device.step_kernel`, call it.)"""
+        snd = self._senders
+        for p, sent, err, rec in [(snd[i], sent, err, rec) for i, sent, err, rec in bad]:
+            if sent:
+                p.out = rec[sent:]
+            elif err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+                self.tx_dropped += 1
+            else:
+                self._drop(p)
+        self._refresh_fds()
 
     def _write(self, blob: bytes, n: int) -> None:
         """`blob` (`n` whole records) to every peer that wants frames (a node that joined since this

@@ -254,6 +254,12 @@ class Controller:
             from device.step_kernel import record_sender
 
             self._send_plain = bus.plain_sender(record_sender())
+        # the period's tail (safety supervisor, _watch, _transmit, _emit) in the same extension, where the
+        # fused kernel runs (device.step_kernel.Tail; the Python tail below stays the reference)
+        self._tail: Optional[Callable[[Any, int], Optional[CycleOutput]]] = None
+        self.tail_kernel_note: Optional[str] = None  # why not, when the fused kernel runs without it
+        if self._step is not None:
+            self._setup_tail()
         self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see dry_run)
         self._warm_sample: Optional[Sample] = None
         # state
@@ -320,6 +326,29 @@ class Controller:
             self.step_kernel_note = why
             if required:
                 raise SetupError(f"the fused step kernel was required but cannot be used: {why}")
+
+    def _setup_tail(self) -> None:
+        from device import step_kernel
+
+        why = step_kernel.tail_unsupported(self.config, self.codec, (self._enc_act, self._enc_hb, self._enc_ctl))
+        if why is None:
+            try:
+                plain = self._send_plain  # afo-local (device.localbus): the kernel writes the records itself
+                direct = plain is not None and all(hasattr(self.bus, a) for a in ("_plain_failed", "_closed",
+                                                                                  "_send_fds"))
+                self._tail = step_kernel.make_tail(
+                    self.codec, self.config.safety, self.safety.period_ns, HEARTBEAT_PERIOD_NS, CONTROL_PERIOD_NS,
+                    tuple(State), tuple(_STATE_NAMES[st] for st in State), CycleOutput,
+                    (can.CanError, OSError, ValueError), self.bus if direct else None, plain if direct else None)
+            except (RuntimeError, ValueError, AttributeError, TypeError) as exc:
+                why = f"{type(exc).__name__}: {exc}"
+        self.tail_kernel_note = why
+
+    @property
+    def tail_backend(self) -> str:
+        """``"c"`` (the period's tail, safety + transmit, in the fused kernel, `device.step_kernel`) or
+        ``"python"``."""
+        return "python" if self._tail is None else "c"
 
     @property
     def step_backend(self) -> str:
@@ -801,6 +830,13 @@ class Controller:
             self.policy_evaluated = False
             if self.obs_policy is not None and self._policy_due(now_ns if deadline_ns is None else deadline_ns):
                 self._run_policy(inp)
+            tail = self._tail
+            if tail is not None:
+                # the rest of this period in C when it is the steady RUNNING / FAULT one (the same decisions,
+                # frames, events and counters as the code below); None: nothing done, the code below runs it
+                out = tail(self, now_ns)
+                if out is not None:
+                    return out
             inp.estop = self._estop_request  # an event: the fault it causes is what latches
             self._estop_request = False
             if self._stopping:
@@ -1150,7 +1186,8 @@ class Controller:
             realtime_notes=self.realtime_notes,
             foreign_frames=self.foreign_frames,
             foreign_unlogged=self.foreign_unlogged,
-            backends={"rx": self.rx_backend, "step": self.step_backend, "step_kernel_note": self.step_kernel_note},
+            backends={"rx": self.rx_backend, "step": self.step_backend, "step_kernel_note": self.step_kernel_note,
+                      "tail": self.tail_backend, "tail_kernel_note": self.tail_kernel_note},
         )
 
 

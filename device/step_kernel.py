@@ -53,9 +53,759 @@ from device.rx_kernel import _CFLAGS as RX_CFLAGS
 from device.rx_kernel import _SOURCE as RX_SOURCE
 from device.rx_kernel import SI_NAMES, _cache_dir
 
-__all__ = ["StepKernel", "available", "record_sender", "unavailable_reason"]
+__all__ = ["StepKernel", "available", "make_tail", "record_sender", "tail_unsupported", "unavailable_reason"]
 
 MODULE = "afo_step"
+
+#: the period's tail (safety supervisor, _watch, _transmit, _emit): C source, part of `_EXT`
+_TAIL = r"""
+/* ------------------------------------------------------------------ the period's tail (safety, watch, transmit) */
+/* Controller.step after the drain and the policy: e-stop / stop / auto-start requests, _watch, the safety
+   supervisor's update, the command range check, _transmit (ACT_COMMAND every period, PC_HEARTBEAT and
+   PC_CONTROL on their schedule, each encoded with its alive counter and E2E CRC and sent), _emit,
+   _flush_transitions, the cycle count and last_output: tail(ctl, now_ns) -> CycleOutput, or None when this
+   period is not the steady one the kernel covers (then NOTHING was changed and the Python path runs it). */
+
+#define TX_MAXSIG 4
+
+typedef struct {
+    int id; int nsig;
+    int start[TX_MAXSIG], len[TX_MAXSIG], has_f[TX_MAXSIG], has_o[TX_MAXSIG];
+    double f[TX_MAXSIG], o[TX_MAXSIG]; long long lo[TX_MAXSIG], hi[TX_MAXSIG];
+} tx_spec;
+
+typedef struct {
+    PyObject_HEAD
+    tx_spec act, hb, ctl;
+    PyObject *id_act, *id_hb, *id_ctl;            /* int keys of Controller._tx_counter */
+    PyObject *st[5];                              /* State members CONFIGURED .. FAULT */
+    PyObject *st_name[5];                         /* their names (_STATE_NAMES values) */
+    PyObject *cycle_output;                       /* the CycleOutput type */
+    PyObject *exc_send;                           /* (can.CanError, OSError, ValueError) */
+    PyObject *float_zero;
+    PyObject *bus, *plain;                        /* afo-local: the bus and the plain sender it made (records
+                                                     written here while ctl._send_plain is that sender), or None */
+    int64_t hb_period, ctl_period;
+    double cmin, cmax, soft_s, max_rate;
+    int64_t period_ns;
+    /* interned names */
+    PyObject *n_estop_req, *n_stopping, *n_safety, *n_inp, *n_state, *n_stuck, *n_samples, *n_observation, *n_si,
+             *n_cable_force, *n_last_output, *n_vent, *n_off_since, *n_off_command, *n_window_ns, *n_max_force,
+             *n_art_checked, *n_art_reason, *n_policy, *n_art_changed, *n_log_failure, *n_logger, *n_failure,
+             *n_log_cycle, *n_mcu_state, *n_e2e, *n_bus, *n_overruns, *n_total, *n_e2e_errors, *n_bus_errors,
+             *n_overrun, *n_non_finite, *n_policy_error, *n_out_of_range, *n_last_sample, *n_stale_ns,
+             *n_last_status, *n_hb_ns, *n_t_start, *n_grace_ns, *n_reset_count, *n_mcu_reset, *n_last_ns,
+             *n_raw_command, *n_command, *n_valve, *n_estop, *n_sample_id, *n_tx_counter, *n_raw_action,
+             *n_policy_evaluated, *n_next_hb, *n_t0, *n_reset_pulse, *n_last_ctl, *n_next_ctl, *n_ev,
+             *n_frames_sent, *n_send_plain, *n_msg, *n_send_bus, *n_arb, *n_data, *n_timestamp, *n_bus_obj,
+             *n_closed, *n_send_fds, *n_plain_bad, *n_transitions, *n_logged_tr, *n_flush, *n_fault,
+             *n_logger_failed, *n_cycle, *t_tx, *t_action;
+} TailObject;
+
+static void Tail_dealloc(TailObject *t)
+{
+    PyObject **first = &t->id_act, **last = &t->plain;
+    for (PyObject **p = first; p <= last; ++p) Py_XDECREF(*p);
+    for (PyObject **p = &t->n_estop_req; p <= &t->t_action; ++p) Py_XDECREF(*p);
+    Py_TYPE(t)->tp_free((PyObject *)t);
+}
+
+static uint8_t crc_table[256];
+static int crc_ready = 0;
+static void crc_init(void)
+{
+    for (int b = 0; b < 256; ++b) {
+        int r = b;
+        for (int i = 0; i < 8; ++i) r = (r & 0x80) ? (((r << 1) ^ 0x1D) & 0xFF) : ((r << 1) & 0xFF);
+        crc_table[b] = (uint8_t)r;
+    }
+    crc_ready = 1;
+}
+
+/* encode payload values v (is_int: an integer argument) with counter c and sample id sid into out[8];
+   0 ok, 1 a value outside its raw range (the Python encoder would raise) */
+static int tx_encode(const tx_spec *s, const double *v, const int *is_int, int c, int sid, uint8_t *out)
+{
+    uint64_t p = 0;
+    for (int q = 0; q < s->nsig; ++q) {
+        long long r;
+        if (is_int[q] && !s->has_f[q] && !s->has_o[q]) r = (long long)v[q];
+        else {
+            double x = v[q];
+            if (s->has_o[q]) x = x - s->o[q];
+            if (s->has_f[q]) x = x / s->f[q];
+            if (!isfinite(x)) return 1;
+            r = (long long)nearbyint(x);
+        }
+        if (r < s->lo[q] || r > s->hi[q]) return 1;
+        const uint64_t m = (s->len[q] >= 64) ? ~0ULL : ((1ULL << s->len[q]) - 1);
+        p |= ((uint64_t)r & m) << (s->start[q] - 24);
+    }
+    const unsigned w12 = (unsigned)c | ((unsigned)sid << 4);
+    out[1] = w12 & 0xFF; out[2] = (w12 >> 8) & 0xFF;
+    for (int j = 0; j < 5; ++j) out[3 + j] = (p >> (8 * j)) & 0xFF;
+    int r = 0xFF;
+    r = crc_table[r ^ (s->id & 0xFF)];
+    r = crc_table[r ^ ((s->id >> 8) & 0xFF)];
+    for (int j = 1; j < 8; ++j) r = crc_table[r ^ out[j]];
+    out[0] = (uint8_t)(r ^ 0xFF);
+    return 0;
+}
+
+/* attribute readers for the decision phase: 0 ok, 1 not the steady case (hand over), -1 error */
+static int rd_none(PyObject *o, PyObject *name, int *is_none)
+{
+    PyObject *x = PyObject_GetAttr(o, name);
+    if (x == NULL) return -1;
+    *is_none = x == Py_None;
+    Py_DECREF(x);
+    return 0;
+}
+
+static int rd_true(PyObject *o, PyObject *name, int *out)
+{
+    PyObject *x = PyObject_GetAttr(o, name);
+    if (x == NULL) return -1;
+    *out = PyObject_IsTrue(x);
+    Py_DECREF(x);
+    return *out < 0 ? -1 : 0;
+}
+
+/* an exact int (or None when none_ok: *is_none = 1) */
+static int rd_i64(PyObject *o, PyObject *name, int64_t *out, int *is_none)
+{
+    PyObject *x = PyObject_GetAttr(o, name);
+    if (x == NULL) return -1;
+    if (is_none != NULL) *is_none = 0;
+    if (x == Py_None && is_none != NULL) { *is_none = 1; Py_DECREF(x); return 0; }
+    if (!PyLong_CheckExact(x)) { Py_DECREF(x); return 1; }
+    int overflow = 0;
+    long long v = PyLong_AsLongLongAndOverflow(x, &overflow);
+    Py_DECREF(x);
+    if (overflow) return 1;
+    if (v == -1 && PyErr_Occurred()) return -1;
+    *out = (int64_t)v;
+    return 0;
+}
+
+static int rd_f64(PyObject *o, PyObject *name, double *out)
+{
+    PyObject *x = PyObject_GetAttr(o, name);
+    if (x == NULL) return -1;
+    int r = 0;
+    if (PyFloat_CheckExact(x)) *out = PyFloat_AS_DOUBLE(x);
+    else r = 1;
+    Py_DECREF(x);
+    return r;
+}
+
+/* a number (exact float or int) as a double */
+static int num_f64(PyObject *x, double *out)
+{
+    if (PyFloat_CheckExact(x)) { *out = PyFloat_AS_DOUBLE(x); return 0; }
+    if (PyLong_CheckExact(x)) {
+        int overflow = 0;
+        long long v = PyLong_AsLongLongAndOverflow(x, &overflow);
+        if (overflow || v > (1LL << 53) || v < -(1LL << 53)) return 1;
+        *out = (double)v;
+        return 0;
+    }
+    return 1;
+}
+
+/* the raised exception, normalised (3.11: no PyErr_GetRaisedException) */
+static PyObject *fetch_exc(void)
+{
+    PyObject *type, *value, *tb;
+    PyErr_Fetch(&type, &value, &tb);
+    PyErr_NormalizeException(&type, &value, &tb);
+    if (value != NULL && tb != NULL) PyException_SetTraceback(value, tb);
+    Py_XDECREF(type); Py_XDECREF(tb);
+    return value;
+}
+
+/* getattr(o, name, None): 0 (*out a new reference or NULL when absent), -1 another error */
+static int optional_attr(PyObject *o, PyObject *name, PyObject **out)
+{
+    *out = PyObject_GetAttr(o, name);
+    if (*out != NULL) return 0;
+    if (!PyErr_ExceptionMatches(PyExc_AttributeError)) return -1;
+    PyErr_Clear();
+    return 0;
+}
+
+static int setattr_i64(PyObject *o, PyObject *name, int64_t v) { return setattr_steal(o, name, PyLong_FromLongLong(v)); }
+
+#define RD(call) do { const int rc_ = (call); if (rc_) { if (rc_ < 0) goto fail; goto handover; } } while (0)
+
+/* Controller._send for one frame (afo-local records written here, else the loop's sender); 0 sent or a bus
+   error recorded as _send records it, 1 another exception (the Python path's "internal error while sending"
+   fault is then applied by the caller), -1 a failure of this code */
+static int tx_send(TailObject *t, PyObject *ctl, PyObject *inp, PyObject *ev, PyObject *id, const uint8_t *d,
+                   PyObject *now)
+{
+    PyObject *data = PyBytes_FromStringAndSize((const char *)d, 8);
+    if (data == NULL) return -1;
+    int sent = 0, rc = 0;
+    PyObject *plain = PyObject_GetAttr(ctl, t->n_send_plain);
+    if (plain == NULL) { Py_DECREF(data); return -1; }
+    if (plain != Py_None && plain == t->plain) {
+        PyObject *bus = Py_NewRef(t->bus);
+        int closed = 0;
+        PyObject *fds = NULL;
+        if (rd_true(bus, t->n_closed, &closed) < 0 || (fds = PyObject_GetAttr(bus, t->n_send_fds)) == NULL) {
+            Py_DECREF(bus); Py_DECREF(plain); Py_DECREF(data); return -1; }
+        if (!closed && PyTuple_CheckExact(fds)) {
+            /* LocalCanBus.plain_sender's send: send_record(fds, arb, data, time.time()) */
+            struct timespec ts;
+            clock_gettime(CLOCK_REALTIME, &ts);
+            const int64_t ns = (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+            const double wall = (ns % 1000000000LL == 0) ? (double)(ns / 1000000000LL) : (double)ns / 1e9;
+            PyObject *tw = PyFloat_FromDouble(wall);
+            PyObject *bad = NULL;
+            if (tw != NULL) {
+                PyObject *a[4] = {fds, id, data, tw};
+                bad = mod_send_record(NULL, a, 4);
+                Py_DECREF(tw);
+            }
+            if (bad != NULL && bad != Py_None) {
+                PyObject *r = PyObject_CallMethodOneArg(bus, t->n_plain_bad, bad);
+                Py_DECREF(bad);
+                bad = r;
+            }
+            Py_XDECREF(bad);
+            sent = bad != NULL;
+        } else {
+            PyObject *a[2] = {id, data};
+            PyObject *r = PyObject_Vectorcall(plain, a, 2, NULL);
+            Py_XDECREF(r);
+            sent = r != NULL;
+        }
+        Py_DECREF(fds); Py_DECREF(bus);
+    } else if (plain != Py_None) {
+        PyObject *a[2] = {id, data};
+        PyObject *r = PyObject_Vectorcall(plain, a, 2, NULL);
+        Py_XDECREF(r);
+        sent = r != NULL;
+    } else {
+        PyObject *msg = PyObject_GetAttr(ctl, t->n_msg), *snd = NULL, *r = NULL;
+        if (msg == NULL) { Py_DECREF(plain); Py_DECREF(data); return -1; }
+        int64_t nn = PyLong_AsLongLong(now);
+        if (PyObject_SetAttr(msg, t->n_arb, id) == 0 && PyObject_SetAttr(msg, t->n_data, data) == 0
+            && setattr_steal(msg, t->n_timestamp, PyFloat_FromDouble((double)nn * 1e-9)) == 0
+            && (snd = PyObject_GetAttr(ctl, t->n_send_bus)) != NULL) {
+            r = PyObject_CallOneArg(snd, msg);
+        }
+        Py_XDECREF(snd); Py_XDECREF(r); Py_DECREF(msg);
+        sent = r != NULL;
+    }
+    Py_DECREF(plain);
+    if (!sent) {
+        if (!PyErr_ExceptionMatches(t->exc_send)) { Py_DECREF(data); return 1; }  /* the error stays set */
+        PyObject *exc = fetch_exc();
+        PyObject *text = exc == NULL ? NULL : PyObject_Str(exc);
+        Py_XDECREF(exc);
+        if (text == NULL) { Py_DECREF(data); return -1; }
+        int64_t n = 0;
+        if (rd_i64(ctl, t->n_bus_errors, &n, NULL) != 0 || setattr_i64(ctl, t->n_bus_errors, n + 1) < 0
+            || rd_i64(inp, t->n_bus_errors, &n, NULL) != 0 || setattr_i64(inp, t->n_bus_errors, n + 1) < 0) {
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_RuntimeError, "tail: bus_errors is not an int");
+            Py_DECREF(text); Py_DECREF(data); return -1;
+        }
+        if (ev != NULL) {
+            PyObject *tup = PyTuple_Pack(4, t->t_tx, id, data, text);
+            if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); Py_DECREF(text); Py_DECREF(data); return -1; }
+            Py_DECREF(tup);
+        }
+        Py_DECREF(text); Py_DECREF(data);
+        return 0;
+    }
+    int64_t n = 0;
+    rc = rd_i64(ctl, t->n_frames_sent, &n, NULL);
+    if (rc != 0 || setattr_i64(ctl, t->n_frames_sent, n + 1) < 0) {
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_RuntimeError, "tail: frames_sent is not an int");
+        Py_DECREF(data); return -1;
+    }
+    if (ev != NULL) {
+        PyObject *tup = PyTuple_Pack(4, t->t_tx, id, data, Py_None);
+        if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); Py_DECREF(data); return -1; }
+        Py_DECREF(tup);
+    }
+    Py_DECREF(data);
+    return 0;
+}
+
+/* Controller._next_counter */
+static int next_counter(PyObject *counters, PyObject *id, int *out)
+{
+    PyObject *c = PyDict_GetItemWithError(counters, id);
+    if (c == NULL) { if (!PyErr_Occurred()) PyErr_SetObject(PyExc_KeyError, id); return -1; }
+    const long v = PyLong_AsLong(c);
+    if (v == -1 && PyErr_Occurred()) return -1;
+    PyObject *nv = PyLong_FromLong((v + 1) & 0xF);
+    if (nv == NULL || PyDict_SetItem(counters, id, nv) < 0) { Py_XDECREF(nv); return -1; }
+    Py_DECREF(nv);
+    *out = (int)v;
+    return 0;
+}
+
+static int64_t floordiv(int64_t a, int64_t b) { int64_t q = a / b; if ((a % b != 0) && ((a < 0) != (b < 0))) --q; return q; }
+
+static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2 || !PyLong_CheckExact(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "tail(ctl, now_ns: int)");
+        return NULL;
+    }
+    PyObject *ctl = args[0], *now = args[1];
+    const int64_t now_ns = PyLong_AsLongLong(now);
+    if (now_ns == -1 && PyErr_Occurred()) return NULL;
+    PyObject *safety = NULL, *inp = NULL, *state = NULL, *vent = NULL, *logger = NULL, *counters = NULL;
+    PyObject *result = NULL, *log_cycle = NULL;
+    int b = 0, none = 0, si_state = -1;
+    /* ---- decide (nothing changed yet) */
+    RD(rd_true(ctl, t->n_estop_req, &b)); if (b) goto handover;
+    RD(rd_true(ctl, t->n_stopping, &b)); if (b) goto handover;
+    if ((safety = PyObject_GetAttr(ctl, t->n_safety)) == NULL) goto fail;
+    if ((inp = PyObject_GetAttr(ctl, t->n_inp)) == NULL) goto fail;
+    if ((state = PyObject_GetAttr(safety, t->n_state)) == NULL) goto fail;
+    if (state == t->st[2]) si_state = 2; else if (state == t->st[4]) si_state = 4; else goto handover;
+    /* _watch */
+    RD(rd_none(ctl, t->n_stuck, &none)); if (!none) goto handover;
+    RD(rd_true(ctl, t->n_samples, &b));
+    int has_force = 0, vent_write = 0, vent_none = 0;
+    double force = 0.0;
+    if (b) {
+        PyObject *obs = PyObject_GetAttr(ctl, t->n_observation);
+        if (obs == NULL) goto fail;
+        PyObject *si = PyObject_GetAttr(obs, t->n_si);
+        Py_DECREF(obs);
+        if (si == NULL) goto fail;
+        if (!PyDict_CheckExact(si)) { Py_DECREF(si); goto handover; }
+        PyObject *f = PyDict_GetItemWithError(si, t->n_cable_force);
+        if (f == NULL && PyErr_Occurred()) { Py_DECREF(si); goto fail; }
+        if (f != NULL && f != Py_None) {
+            if (num_f64(f, &force)) { Py_DECREF(si); goto handover; }
+            has_force = 1;
+        }
+        Py_DECREF(si);
+    }
+    if (has_force) {  /* ActuatorVentDetector.update(now, last.command, last.valve, force) */
+        if ((vent = PyObject_GetAttr(ctl, t->n_vent)) == NULL) goto fail;
+        PyObject *last = PyObject_GetAttr(ctl, t->n_last_output);
+        if (last == NULL) goto fail;
+        if (!PyTuple_Check(last) || PyTuple_GET_SIZE(last) < 2) { Py_DECREF(last); goto handover; }
+        double lc = 0.0, offc = 0.0, maxf = 0.0;
+        const int lv = PyObject_IsTrue(PyTuple_GET_ITEM(last, 1));
+        const int bad = num_f64(PyTuple_GET_ITEM(last, 0), &lc);
+        Py_DECREF(last);
+        if (lv < 0) goto fail;
+        if (bad) goto handover;
+        PyObject *x = PyObject_GetAttr(vent, t->n_off_command);
+        if (x == NULL) goto fail;
+        const int bad2 = num_f64(x, &offc);
+        Py_DECREF(x);
+        if (bad2) goto handover;
+        int64_t off_since = 0, window = 0;
+        RD(rd_i64(vent, t->n_off_since, &off_since, &vent_none));
+        if (lv && lc > offc) { vent_write = !vent_none; vent_none = 1; }  /* -> None */
+        else if (vent_none) { vent_write = 1; vent_none = 0; }             /* -> now */
+        else {
+            RD(rd_i64(vent, t->n_window_ns, &window, NULL));
+            if ((x = PyObject_GetAttr(vent, t->n_max_force)) == NULL) goto fail;
+            const int bad3 = num_f64(x, &maxf);
+            Py_DECREF(x);
+            if (bad3) goto handover;
+            if (now_ns - off_since >= window && force > maxf) goto handover;  /* not venting: the Python fault */
+        }
+    }
+    int checked = 0;
+    RD(rd_true(ctl, t->n_art_checked, &checked));
+    if (checked) {
+        RD(rd_none(ctl, t->n_art_reason, &none)); if (!none) goto handover;
+    } else {
+        PyObject *pol = PyObject_GetAttr(ctl, t->n_policy);
+        if (pol == NULL) goto fail;
+        PyObject *changed = NULL;
+        if (optional_attr(pol, t->n_art_changed, &changed) < 0) { Py_DECREF(pol); goto fail; }
+        Py_DECREF(pol);
+        if (changed != NULL && changed != Py_None) {
+            PyObject *why = PyObject_CallNoArgs(changed);
+            Py_DECREF(changed);
+            if (why == NULL) goto fail;  /* the Python path calls it again and words the error */
+            const int ok = why == Py_None;
+            Py_DECREF(why);
+            if (!ok) goto handover;
+        } else {
+            Py_XDECREF(changed);
+        }
+    }
+    RD(rd_none(ctl, t->n_log_failure, &none)); if (!none) goto handover;
+    if ((logger = PyObject_GetAttr(ctl, t->n_logger)) == NULL) goto fail;
+    if (logger != Py_None) {
+        PyObject *fl = NULL;
+        if (optional_attr(logger, t->n_failure, &fl) < 0) goto fail;
+        const int ok = fl == NULL || fl == Py_None;
+        Py_XDECREF(fl);
+        if (!ok) goto handover;
+        if ((log_cycle = PyObject_GetAttr(ctl, t->n_log_cycle)) == NULL) goto fail;
+        if (log_cycle == Py_None) goto handover;
+    } else {  /* no logger: _emit drops what is queued; the kernel covers only an empty queue */
+        PyObject *q = PyObject_GetAttr(ctl, t->n_ev);
+        if (q == NULL) goto fail;
+        const int empty = PyList_CheckExact(q) && PyList_GET_SIZE(q) == 0;
+        Py_DECREF(q);
+        if (!empty) goto handover;
+    }
+    /* SafetySupervisor.update: _detect (RUNNING), then the shaping */
+    int64_t x_last = 0, x_t0 = 0, st_ns = 0, hb_ns = 0, t_start = 0, grace = 0;
+    if (si_state == 2) {
+        int64_t ms = 0, n = 0, last_sample = 0, last_status = 0, rc = 0, mrc = 0;
+        int ms_none = 0, ls_none = 0, lst_none = 0, rc_none = 0, mrc_none = 0;
+        RD(rd_i64(inp, t->n_mcu_state, &ms, &ms_none));
+        if (!ms_none && ms == 4) goto handover;
+        PyObject *names[3] = {t->n_e2e, t->n_bus, t->n_overruns};
+        PyObject *counts[3] = {t->n_e2e_errors, t->n_bus_errors, NULL};
+        for (int w = 0; w < 3; ++w) {
+            PyObject *wc = PyObject_GetAttr(safety, names[w]);
+            if (wc == NULL) goto fail;
+            const int r = rd_i64(wc, t->n_total, &n, NULL);
+            Py_DECREF(wc);
+            RD(r);
+            if (n != 0) goto handover;
+            if (counts[w] != NULL) { RD(rd_i64(inp, counts[w], &n, NULL)); if (n != 0) goto handover; }
+            else { RD(rd_true(inp, t->n_overrun, &b)); if (b) goto handover; }
+        }
+        RD(rd_none(inp, t->n_non_finite, &none)); if (!none) goto handover;
+        RD(rd_none(inp, t->n_policy_error, &none)); if (!none) goto handover;
+        RD(rd_none(inp, t->n_out_of_range, &none)); if (!none) goto handover;
+        RD(rd_i64(inp, t->n_last_sample, &last_sample, &ls_none));
+        RD(rd_i64(safety, t->n_stale_ns, &st_ns, NULL));
+        if (ls_none || now_ns - last_sample > st_ns) goto handover;
+        RD(rd_i64(inp, t->n_last_status, &last_status, &lst_none));
+        RD(rd_i64(safety, t->n_hb_ns, &hb_ns, NULL));
+        if (lst_none || now_ns - last_status > hb_ns) goto handover;
+        RD(rd_i64(safety, t->n_t_start, &t_start, NULL));
+        RD(rd_i64(safety, t->n_grace_ns, &grace, NULL));
+        if (!ms_none && ms != 2 && now_ns - t_start > grace) goto handover;
+        RD(rd_i64(safety, t->n_reset_count, &rc, &rc_none));
+        RD(rd_i64(inp, t->n_mcu_reset, &mrc, &mrc_none));
+        if (!rc_none && !mrc_none && rc != mrc) goto handover;
+    }
+    int last_none = 0;
+    RD(rd_i64(safety, t->n_last_ns, &x_last, &last_none));
+    const int64_t dt_ns = last_none ? t->period_ns : (now_ns - x_last > 0 ? now_ns - x_last : 0);
+    double command = 0.0;
+    int valve = 0;
+    if (si_state == 2) {
+        double raw = 0.0, prev = 0.0;
+        RD(rd_f64(inp, t->n_raw_command, &raw));
+        RD(rd_f64(safety, t->n_command, &prev));
+        double target = raw < t->cmin ? t->cmin : (raw > t->cmax ? t->cmax : raw);
+        if (t->soft_s > 0) {
+            const double ramp = (double)(now_ns - t_start) / (t->soft_s * 1e9);
+            if (ramp < 1.0) target *= (0.0 > ramp ? 0.0 : ramp);
+        }
+        const double step = t->max_rate * (double)dt_ns * 1e-9;
+        if (target > prev + step) target = prev + step;
+        else if (target < prev - step) target = prev - step;
+        command = target; valve = 1;
+        if (!(0.0 <= command && command <= 1.0)) goto handover;  /* the Python path's internal-error fault */
+    }
+    /* _transmit's frames: checked here, encoded with their counters below */
+    int64_t sid = 0, next_hb = 0, next_ctl = 0;
+    RD(rd_i64(ctl, t->n_sample_id, &sid, NULL));
+    if (sid < 0 || sid > 4095) goto handover;
+    RD(rd_i64(ctl, t->n_next_hb, &next_hb, NULL));
+    RD(rd_i64(ctl, t->n_t0, &x_t0, NULL));
+    RD(rd_i64(ctl, t->n_next_ctl, &next_ctl, NULL));
+    int pulse = 0;
+    RD(rd_true(ctl, t->n_reset_pulse, &pulse));
+    if ((counters = PyObject_GetAttr(ctl, t->n_tx_counter)) == NULL) goto fail;
+    if (!PyDict_CheckExact(counters)) goto handover;
+    {
+        uint8_t probe[8];
+        const double av[2] = {command, (double)valve}; const int ai[2] = {0, 1};
+        if (tx_encode(&t->act, av, ai, 0, (int)sid, probe)) goto handover;
+        const double hv[2] = {(double)si_state, (double)(floordiv(now_ns - x_t0, 1000000) & 0xFFFF)};
+        const int hi[2] = {1, 1};
+        if (tx_encode(&t->hb, hv, hi, 0, (int)sid, probe)) goto handover;
+    }
+    PyObject *transitions = PyObject_GetAttr(safety, t->n_transitions);
+    if (transitions == NULL) goto fail;
+    const Py_ssize_t ntr = PyList_Check(transitions) ? PyList_GET_SIZE(transitions) : -1;
+    Py_DECREF(transitions);
+    int64_t logged = 0;
+    RD(rd_i64(ctl, t->n_logged_tr, &logged, NULL));
+    if (ntr != logged) goto handover;
+
+    /* ---- commit: from here on the period is this code's */
+    PyObject *cmd = PyFloat_FromDouble(command);
+    if (cmd == NULL) goto fail;
+    PyObject *vo = PyLong_FromLong(valve);
+    if (vo == NULL) { Py_DECREF(cmd); goto fail; }
+    PyObject *sido = NULL, *ev = NULL;
+    int err = 0;
+#define CK(call) do { if ((call) < 0) { err = 1; goto out; } } while (0)
+    CK(PyObject_SetAttr(inp, t->n_estop, Py_False));
+    CK(PyObject_SetAttr(ctl, t->n_estop_req, Py_False));
+    if (vent_write) {
+        if (vent_none) CK(PyObject_SetAttr(vent, t->n_off_since, Py_None));
+        else CK(PyObject_SetAttr(vent, t->n_off_since, now));
+    }
+    if (checked) CK(PyObject_SetAttr(ctl, t->n_art_checked, Py_False));
+    CK(PyObject_SetAttr(safety, t->n_last_ns, now));
+    CK(PyObject_SetAttr(safety, t->n_command, si_state == 2 ? cmd : t->float_zero));
+    CK(PyObject_SetAttr(safety, t->n_valve, vo));
+    if (si_state != 2) { Py_DECREF(cmd); cmd = Py_NewRef(t->float_zero); }
+    /* _transmit */
+    sido = PyLong_FromLongLong(sid);
+    if (sido == NULL) { err = 1; goto out; }
+    if (logger != Py_None) {
+        if ((ev = PyObject_GetAttr(ctl, t->n_ev)) == NULL) { err = 1; goto out; }
+        if (!PyList_CheckExact(ev)) { PyErr_SetString(PyExc_TypeError, "tail: _ev is not a list"); err = 1; goto out; }
+    }
+    int sending = 1;
+    {
+        uint8_t d[8];
+        int c = 0;
+        CK(next_counter(counters, t->id_act, &c));
+        const double av[2] = {command, (double)valve}; const int ai[2] = {0, 1};
+        tx_encode(&t->act, av, ai, c, (int)sid, d);
+        int r = tx_send(t, ctl, inp, ev, t->id_act, d, now);
+        if (r < 0) { err = 1; goto out; }
+        if (r == 1) sending = 0;
+    }
+    if (sending && ev != NULL) {
+        PyObject *raw = PyObject_GetAttr(ctl, t->n_raw_action), *pe = NULL;
+        if (raw == NULL || (pe = PyObject_GetAttr(ctl, t->n_policy_evaluated)) == NULL) { Py_XDECREF(raw); err = 1; goto out; }
+        PyObject *tup = PyTuple_Pack(7, t->t_action, sido, raw, cmd, vo, t->st_name[si_state], pe);
+        Py_DECREF(raw); Py_DECREF(pe);
+        if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); err = 1; goto out; }
+        Py_DECREF(tup);
+    }
+    if (sending && now_ns >= next_hb) {
+        next_hb += t->hb_period;
+        if (next_hb <= now_ns) next_hb = now_ns + t->hb_period;
+        CK(setattr_i64(ctl, t->n_next_hb, next_hb));
+        uint8_t d[8];
+        int c = 0;
+        CK(next_counter(counters, t->id_hb, &c));
+        const double hv[2] = {(double)si_state, (double)(floordiv(now_ns - x_t0, 1000000) & 0xFFFF)};
+        const int hi[2] = {1, 1};
+        tx_encode(&t->hb, hv, hi, c, (int)sid, d);
+        int r = tx_send(t, ctl, inp, ev, t->id_hb, d, now);
+        if (r < 0) { err = 1; goto out; }
+        if (r == 1) sending = 0;
+    }
+    if (sending) {
+        const int enable = si_state == 2 || si_state == 3, estop = si_state == 4;
+        PyObject *key = Py_BuildValue("(iii)", enable, estop, pulse ? 1 : 0);
+        if (key == NULL) { err = 1; goto out; }
+        PyObject *last_ctl = PyObject_GetAttr(ctl, t->n_last_ctl);
+        if (last_ctl == NULL) { Py_DECREF(key); err = 1; goto out; }
+        const int ne = PyObject_RichCompareBool(key, last_ctl, Py_NE);
+        Py_DECREF(last_ctl);
+        if (ne < 0) { Py_DECREF(key); err = 1; goto out; }
+        if (ne || now_ns >= next_ctl) {
+            if (setattr_i64(ctl, t->n_next_ctl, now_ns + t->ctl_period) < 0
+                || PyObject_SetAttr(ctl, t->n_last_ctl, key) < 0) { Py_DECREF(key); err = 1; goto out; }
+            Py_DECREF(key);
+            uint8_t d[8];
+            int c = 0;
+            CK(next_counter(counters, t->id_ctl, &c));
+            const double cv[3] = {(double)enable, (double)estop, (double)(pulse ? 1 : 0)};
+            const int ci[3] = {1, 1, 1};
+            if (tx_encode(&t->ctl, cv, ci, c, (int)sid, d)) {
+                PyErr_SetString(PyExc_RuntimeError, "tail: PC_CONTROL values outside the DBC range"); err = 1; goto out; }
+            int r = tx_send(t, ctl, inp, ev, t->id_ctl, d, now);
+            if (r < 0) { err = 1; goto out; }
+            if (r == 1) sending = 0;
+            else CK(PyObject_SetAttr(ctl, t->n_reset_pulse, Py_False));
+        } else {
+            Py_DECREF(key);
+        }
+    }
+    if (!sending) {  /* step(): safety.fault(now, f"internal error while sending: {type(exc).__name__}: {exc}") */
+        PyObject *exc = fetch_exc();
+        if (exc == NULL) { err = 1; goto out; }
+        PyObject *tname = PyType_GetName(Py_TYPE(exc));
+        PyObject *msg = tname == NULL ? NULL : PyUnicode_FromFormat("internal error while sending: %U: %S", tname, exc);
+        Py_XDECREF(tname);
+        Py_DECREF(exc);
+        if (msg == NULL) { err = 1; goto out; }
+        PyObject *r = PyObject_CallMethodObjArgs(safety, t->n_fault, now, msg, NULL);
+        Py_DECREF(msg);
+        if (r == NULL) { err = 1; goto out; }
+        Py_DECREF(r);
+    }
+    /* _emit */
+    if (ev != NULL && PyList_GET_SIZE(ev) > 0) {
+        PyObject *fresh = PyList_New(0);
+        if (fresh == NULL || PyObject_SetAttr(ctl, t->n_ev, fresh) < 0) { Py_XDECREF(fresh); err = 1; goto out; }
+        Py_DECREF(fresh);
+        PyObject *a[2] = {now, ev};
+        PyObject *r = PyObject_Vectorcall(log_cycle, a, 2, NULL);
+        if (r == NULL) {
+            if (!PyErr_ExceptionMatches(PyExc_Exception)) { err = 1; goto out; }
+            PyObject *exc = fetch_exc();
+            r = exc == NULL ? NULL : PyObject_CallMethodOneArg(ctl, t->n_logger_failed, exc);
+            Py_XDECREF(exc);
+            if (r == NULL) { err = 1; goto out; }
+        }
+        Py_DECREF(r);
+    }
+    /* _flush_transitions (a send failure above may have faulted) */
+    {
+        PyObject *tr = PyObject_GetAttr(safety, t->n_transitions);
+        if (tr == NULL) { err = 1; goto out; }
+        const Py_ssize_t n2 = PyList_Check(tr) ? PyList_GET_SIZE(tr) : 0;
+        Py_DECREF(tr);
+        if (n2 != ntr) {
+            PyObject *r = PyObject_CallMethodNoArgs(ctl, t->n_flush);
+            if (r == NULL) { err = 1; goto out; }
+            Py_DECREF(r);
+        }
+    }
+    int64_t cyc = 0;
+    if (rd_i64(ctl, t->n_cycle, &cyc, NULL) != 0 || setattr_i64(ctl, t->n_cycle, cyc + 1) < 0) {
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_RuntimeError, "tail: cycle is not an int");
+        err = 1; goto out;
+    }
+    {
+        PyObject *st_now = PyObject_GetAttr(safety, t->n_state);
+        if (st_now == NULL) { err = 1; goto out; }
+        PyObject *sid_now = PyObject_GetAttr(ctl, t->n_sample_id);
+        if (sid_now == NULL) { Py_DECREF(st_now); err = 1; goto out; }
+        PyObject *inner = PyTuple_Pack(4, cmd, vo, st_now, sid_now);
+        Py_DECREF(st_now); Py_DECREF(sid_now);
+        if (inner == NULL) { err = 1; goto out; }
+        PyObject *a = PyTuple_Pack(1, inner);
+        Py_DECREF(inner);
+        if (a == NULL) { err = 1; goto out; }
+        result = PyTuple_Type.tp_new((PyTypeObject *)t->cycle_output, a, NULL);
+        Py_DECREF(a);
+        if (result == NULL || PyObject_SetAttr(ctl, t->n_last_output, result) < 0) { Py_CLEAR(result); err = 1; goto out; }
+    }
+out:
+#undef CK
+    Py_XDECREF(ev); Py_XDECREF(sido); Py_DECREF(cmd); Py_DECREF(vo);
+    if (err) Py_CLEAR(result);
+    goto done;
+handover:
+    result = Py_NewRef(Py_None);
+    goto done;
+fail:
+    /* an error while deciding: nothing was changed; the Python path meets it again and handles it */
+    PyErr_Clear();
+    result = Py_NewRef(Py_None);
+done:
+    Py_XDECREF(safety); Py_XDECREF(inp); Py_XDECREF(state); Py_XDECREF(vent); Py_XDECREF(logger);
+    Py_XDECREF(counters); Py_XDECREF(log_cycle);
+    return result;
+}
+
+static PyMethodDef Tail_methods[] = {
+    {"tail", (PyCFunction)(void (*)(void))Tail_call, METH_FASTCALL, "the period after the policy: see device/step_kernel.py"},
+    {NULL, NULL, 0, NULL}
+};
+
+static PyTypeObject TailType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "afo_step.Tail",
+    .tp_basicsize = sizeof(TailObject),
+    .tp_dealloc = (destructor)Tail_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_methods = Tail_methods,
+};
+
+static int parse_spec(PyObject *o, tx_spec *s, PyObject **id_obj)
+{
+    PyObject *sigs;
+    if (!PyArg_ParseTuple(o, "iO", &s->id, &sigs)) return -1;
+    PyObject *f = PySequence_Fast(sigs, "signals");
+    if (f == NULL) return -1;
+    const Py_ssize_t n = PySequence_Fast_GET_SIZE(f);
+    if (n > TX_MAXSIG) { Py_DECREF(f); PyErr_SetString(PyExc_ValueError, "too many payload signals"); return -1; }
+    s->nsig = (int)n;
+    for (Py_ssize_t q = 0; q < n; ++q) {
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(f, q), "iiddLL", &s->start[q], &s->len[q], &s->f[q], &s->o[q],
+                              &s->lo[q], &s->hi[q])) { Py_DECREF(f); return -1; }
+        if (s->start[q] < 24 || s->len[q] < 1 || s->start[q] + s->len[q] > 64) {
+            Py_DECREF(f); PyErr_SetString(PyExc_ValueError, "payload signal outside bits 24..63"); return -1; }
+        s->has_f[q] = s->f[q] != 1.0; s->has_o[q] = s->o[q] != 0.0;
+    }
+    Py_DECREF(f);
+    *id_obj = PyLong_FromLong(s->id);
+    return *id_obj == NULL ? -1 : 0;
+}
+
+/* new_tail(act, hb, ctl: (id, [(start, len, factor, offset, lo, hi)]), states: 5 State members, names: their
+            names, cycle_output: type, send_errors: tuple of exception types, bus, plain (or None, None),
+            hb_period_ns, ctl_period_ns, command_min, command_max, soft_start_s, max_rate_per_s, period_ns) */
+static PyObject *mod_new_tail(PyObject *self, PyObject *args)
+{
+    PyObject *act, *hb, *ctl, *states, *names, *co, *excs, *bus, *plain;
+    long long hbp, ctp, per;
+    double cmin, cmax, soft, rate;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOLLddddL", &act, &hb, &ctl, &states, &names, &co, &excs, &bus, &plain,
+                          &hbp, &ctp, &cmin, &cmax, &soft, &rate, &per)) return NULL;
+    if (!PyTuple_CheckExact(states) || PyTuple_GET_SIZE(states) != 5 || !PyTuple_CheckExact(names)
+        || PyTuple_GET_SIZE(names) != 5) { PyErr_SetString(PyExc_ValueError, "states / names: 5 each"); return NULL; }
+    if (!PyType_Check(co) || !PyType_IsSubtype((PyTypeObject *)co, &PyTuple_Type)) {
+        PyErr_SetString(PyExc_TypeError, "cycle_output must be a tuple subclass"); return NULL; }
+    if (!PyTuple_CheckExact(excs)) { PyErr_SetString(PyExc_TypeError, "send_errors: a tuple"); return NULL; }
+    if (hbp <= 0 || ctp <= 0 || per <= 0) { PyErr_SetString(PyExc_ValueError, "periods must be > 0"); return NULL; }
+    if (!crc_ready) crc_init();
+    TailObject *t = PyObject_New(TailObject, &TailType);
+    if (t == NULL) return NULL;
+    char *base = (char *)&t->act;
+    memset(base, 0, sizeof(TailObject) - offsetof(TailObject, act));
+    if (parse_spec(act, &t->act, &t->id_act) < 0 || parse_spec(hb, &t->hb, &t->id_hb) < 0
+        || parse_spec(ctl, &t->ctl, &t->id_ctl) < 0) { Py_DECREF(t); return NULL; }
+    if (t->act.nsig != 2 || t->hb.nsig != 2 || t->ctl.nsig != 3) {
+        Py_DECREF(t); PyErr_SetString(PyExc_ValueError, "ACT_COMMAND 2, PC_HEARTBEAT 2, PC_CONTROL 3 signals"); return NULL; }
+    for (int i = 0; i < 5; ++i) {
+        t->st[i] = Py_NewRef(PyTuple_GET_ITEM(states, i));
+        t->st_name[i] = Py_NewRef(PyTuple_GET_ITEM(names, i));
+    }
+    t->cycle_output = Py_NewRef(co);
+    t->exc_send = Py_NewRef(excs);
+    t->bus = Py_NewRef(bus);
+    t->plain = Py_NewRef(plain);
+    if ((t->float_zero = PyFloat_FromDouble(0.0)) == NULL) { Py_DECREF(t); return NULL; }
+    t->hb_period = hbp; t->ctl_period = ctp; t->period_ns = per;
+    t->cmin = cmin; t->cmax = cmax; t->soft_s = soft; t->max_rate = rate;
+#define INTERN(field, text) if ((t->field = PyUnicode_InternFromString(text)) == NULL) { Py_DECREF(t); return NULL; }
+    INTERN(n_estop_req, "_estop_request") INTERN(n_stopping, "_stopping") INTERN(n_safety, "safety")
+    INTERN(n_inp, "_inp") INTERN(n_state, "state") INTERN(n_stuck, "_stuck_reason") INTERN(n_samples, "samples")
+    INTERN(n_observation, "observation") INTERN(n_si, "si") INTERN(n_cable_force, "cable_force")
+    INTERN(n_last_output, "last_output") INTERN(n_vent, "_vent_check") INTERN(n_off_since, "_off_since")
+    INTERN(n_off_command, "off_command") INTERN(n_window_ns, "window_ns") INTERN(n_max_force, "max_vented_force_n")
+    INTERN(n_art_checked, "_artifact_checked") INTERN(n_art_reason, "_artifact_reason") INTERN(n_policy, "policy")
+    INTERN(n_art_changed, "artifact_changed") INTERN(n_log_failure, "_log_failure") INTERN(n_logger, "_logger")
+    INTERN(n_failure, "failure") INTERN(n_log_cycle, "_log_cycle") INTERN(n_mcu_state, "mcu_state")
+    INTERN(n_e2e, "_e2e") INTERN(n_bus, "_bus") INTERN(n_overruns, "_overruns") INTERN(n_total, "_total")
+    INTERN(n_e2e_errors, "e2e_errors") INTERN(n_bus_errors, "bus_errors") INTERN(n_overrun, "overrun")
+    INTERN(n_non_finite, "non_finite") INTERN(n_policy_error, "policy_error") INTERN(n_out_of_range, "out_of_range")
+    INTERN(n_last_sample, "last_sample_ns") INTERN(n_stale_ns, "_stale_ns") INTERN(n_last_status, "last_mcu_status_ns")
+    INTERN(n_hb_ns, "_heartbeat_ns") INTERN(n_t_start, "_t_start") INTERN(n_grace_ns, "_grace_ns")
+    INTERN(n_reset_count, "_reset_count") INTERN(n_mcu_reset, "mcu_reset_count") INTERN(n_last_ns, "_last_ns")
+    INTERN(n_raw_command, "raw_command") INTERN(n_command, "command") INTERN(n_valve, "valve")
+    INTERN(n_estop, "estop") INTERN(n_sample_id, "sample_id") INTERN(n_tx_counter, "_tx_counter")
+    INTERN(n_raw_action, "raw_action") INTERN(n_policy_evaluated, "policy_evaluated") INTERN(n_next_hb, "_next_hb")
+    INTERN(n_t0, "_t0") INTERN(n_reset_pulse, "_reset_pulse") INTERN(n_last_ctl, "_last_ctl")
+    INTERN(n_next_ctl, "_next_ctl") INTERN(n_ev, "_ev") INTERN(n_frames_sent, "frames_sent")
+    INTERN(n_send_plain, "_send_plain") INTERN(n_msg, "_msg") INTERN(n_send_bus, "_send_bus")
+    INTERN(n_arb, "arbitration_id") INTERN(n_data, "data") INTERN(n_timestamp, "timestamp") INTERN(n_bus_obj, "bus")
+    INTERN(n_closed, "_closed") INTERN(n_send_fds, "_send_fds") INTERN(n_plain_bad, "_plain_failed")
+    INTERN(n_transitions, "transitions") INTERN(n_logged_tr, "_logged_transitions") INTERN(n_flush, "_flush_transitions")
+    INTERN(n_fault, "fault") INTERN(n_logger_failed, "_logger_failed") INTERN(n_cycle, "cycle")
+    INTERN(t_tx, "/can/tx") INTERN(t_action, "/action")
+#undef INTERN
+    return (PyObject *)t;
+}
+"""
 
 _EXT = r"""
 #define PY_SSIZE_T_CLEAN
@@ -63,6 +813,8 @@ _EXT = r"""
 #include <stddef.h>
 #include <errno.h>
 #include <sys/socket.h>
+#include <time.h>
+#include <math.h>
 """ + RX_SOURCE + r"""
 
 #define NSI 12            /* SI_NAMES (11) + orthosis_velocity */
@@ -767,8 +1519,10 @@ static PyObject *mod_send_record(PyObject *self, PyObject *const *args, Py_ssize
     return bad;
 }
 
+""" + _TAIL + r"""
 static PyMethodDef mod_methods[] = {
     {"new", mod_new, METH_VARARGS, "a Step kernel (see device/step_kernel.py)"},
+    {"new_tail", mod_new_tail, METH_VARARGS, "a Tail kernel (see device/step_kernel.py)"},
     {"state_size", mod_state_size, METH_NOARGS, "sizeof(rx_state)"},
     {"send_record", (PyCFunction)(void (*)(void))mod_send_record, METH_FASTCALL, "one afo-local record to fds"},
     {NULL, NULL, 0, NULL}
@@ -778,7 +1532,7 @@ static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "afo_step", NULL, -1,
 
 PyMODINIT_FUNC PyInit_afo_step(void)
 {
-    if (PyType_Ready(&StepType) < 0) return NULL;
+    if (PyType_Ready(&StepType) < 0 || PyType_Ready(&TailType) < 0) return NULL;
     return PyModule_Create(&moddef);
 }
 """
@@ -900,6 +1654,49 @@ class StepKernel:
         self.drain_records = self._k.drain_records
         self.consume = self._k.consume
         self.codes = self._k.codes
+
+
+TAIL_FRAMES = (("ACT_COMMAND", ("Command", "Valve")), ("PC_HEARTBEAT", ("PcState", "UptimeMs")),
+               ("PC_CONTROL", ("Enable", "EStop", "ResetFault")))
+
+
+def tail_unsupported(config, codec, encoders) -> Optional[str]:
+    """Why the period's tail cannot run in C for this controller (None when it can): the loop's command-frame
+    encoders must be the codec's positional ones (DBC payload order as the loop passes the values), and the
+    command limits floats (the Python supervisor returns them as they are)."""
+    if _load() is None:
+        return f"fused step kernel unavailable: {_ERROR}"
+    for (name, order), enc in zip(TAIL_FRAMES, encoders):
+        if not hasattr(codec, "encoder_args") or enc is not codec.encoder_args(name):
+            return f"{name}: the loop's encoder is not the codec's positional one (payload order {order})"
+    sc = config.safety
+    for key in ("command_min", "command_max"):
+        if type(getattr(sc, key)) is not float:
+            return f"safety.{key} is not a float"
+    return None
+
+
+def _tx_spec(codec, name: str) -> tuple:
+    from device.protocol.layout import PAYLOAD_START
+
+    sigs = [(s.start, s.length, float(s.factor), float(s.offset), *map(int, s.encode_limits))
+            for s in codec.frame(name).signals if s.start >= PAYLOAD_START]
+    return (codec.frame_id(name), sigs)
+
+
+def make_tail(codec, safety_cfg, period_ns: int, hb_period_ns: int, ctl_period_ns: int, states: tuple,
+              state_names: tuple, cycle_output: type, send_errors: tuple, bus, plain) -> Any:
+    """The compiled tail of a period, ``tail(ctl, now_ns) -> CycleOutput | None`` (see `_TAIL` and
+    `device.loop.Controller.step`): `bus` / `plain` the afo-local bus and its `plain_sender` (records written
+    by the kernel), or None / None (the loop's own sender is called)."""
+    mod = _load()
+    if mod is None:
+        raise RuntimeError(f"fused step kernel unavailable: {_ERROR}")
+    sc = safety_cfg
+    return mod.new_tail(*(_tx_spec(codec, name) for name, _ in TAIL_FRAMES), states, state_names, cycle_output,
+                        send_errors, bus, plain, int(hb_period_ns), int(ctl_period_ns), float(sc.command_min),
+                        float(sc.command_max), float(sc.soft_start_s), float(sc.max_rate_per_s),
+                        int(period_ns)).tail
 
 
 def record_sender() -> Any:

@@ -86,6 +86,7 @@ class Pair:
         self.buses: list[can.BusABC] = []
         self.logs: list[CaptureLogger] = []
         self.dirs: list[str] = []
+        self.transport = transport
         for kernel in (False, True):
             channel = f"rxk-{uuid.uuid4().hex}"
             cfg = config_from_dict({"bus": {"interface": "virtual", "channel": channel},
@@ -128,6 +129,11 @@ class Pair:
             (t.to_state, t.reason) for t in b.safety.transitions]
         assert self.logs[0].events == self.logs[1].events
         assert vars(a._inp) == vars(b._inp)  # what the supervisor saw: MCU state / reset count, times, checks
+        # the supervisor's and the transmit schedule's own state (the kernel's tail sets them from C)
+        assert _state(a) == _state(b)
+        if self.transport == "virtual":  # the frames on the wire, bit for bit, in order
+            wires = [_wire(tx) for tx in self.tx]
+            assert wires[0] == wires[1]
         # the kernel sets attributes by name from C: a misspelt one would appear only on the kernel side
         assert set(vars(a)) == set(vars(b)) and set(vars(a.observation)) == set(vars(b.observation))
 
@@ -136,6 +142,29 @@ class Pair:
             bus.shutdown()
         for d in self.dirs:
             shutil.rmtree(d, ignore_errors=True)
+
+
+_SAFETY_STATE = ("state", "reason", "command", "valve", "fault_count", "_t_start", "_t_stop", "_fade_from", "_last_ns",
+                 "_reset_count")
+_LOOP_STATE = ("_tx_counter", "_next_hb", "_next_ctl", "_last_ctl", "_reset_pulse", "_estop_request", "_stuck_reason",
+               "_artifact_checked", "_log_failure", "_logged_transitions", "cycle", "last_output", "policy_evaluated",
+               "_pending_overrun", "_ignore_mcu_fault_until", "_t0")
+
+
+def _state(ctl: Controller) -> str:
+    """The supervisor's, the vent check's, the error windows' and the transmit schedule's state, as text."""
+    sf = ctl.safety
+    return repr(([getattr(sf, k) for k in _SAFETY_STATE], [list(w._events) for w in (sf._e2e, sf._bus, sf._overruns)],
+                 [(w._total) for w in (sf._e2e, sf._bus, sf._overruns)], ctl._vent_check._off_since,
+                 [getattr(ctl, k) for k in _LOOP_STATE]))
+
+
+def _wire(tx: can.BusABC) -> list:
+    """Every frame the controller sent since the last call, as the MCU's end of the bus received it."""
+    out = []
+    while (m := tx.recv(timeout=0)) is not None:
+        out.append((m.arbitration_id, bytes(m.data), m.is_extended_id, m.dlc))
+    return out
 
 
 class Stream:
