@@ -313,7 +313,7 @@ def run(out: str | Path, seconds: float, start: str = "phase0", weights: MpcWeig
                                    np.array(rec["grf_r"]))
             log(f"t {env.steps * env.cfg.control_dt:.2f} s  rmse {m['joint_rmse_deg']:.2f}  corr "
                 f"{m['grf_vertical_corr']:.3f}  cost {teacher.last.cost:.4g}  wall {time.perf_counter() - t_start:.0f} s"
-                f"  pelvis {env.sim.pelvis_height():.3f}  "
+                f"  pelvis {env.sim.pelvis_height():.3f}  lag {float(q_ref[env._tx] - env.q()[env._tx]):.3f} m  "
                 + " ".join(f"{k} {v:.3g}" for k, v in teacher.breakdown().items()))
         if checkpoint_every and env.steps % checkpoint_every == 0:
             d, mm, p = env.data, env.model, env.plant

@@ -369,11 +369,13 @@ def rollout(dyn, h0, U: np.ndarray, Xbar=None, K=None, kff=None, alpha: float = 
 def ilqr(dyn, h0, U0: np.ndarray, Yref: np.ndarray, Uref: np.ndarray, wy: np.ndarray, wu: np.ndarray,
          lo: float | np.ndarray = 0.0, hi: float | np.ndarray = 1.0, iterations: int = 10, mu0: float = 1e-6,
          mu_min: float = 1e-8, mu_max: float = 1e10, alphas=(1.0, 0.5, 0.25, 0.1, 0.03), tol: float = 1e-9,
-         initial=None, log: Callable[[str], None] | None = None) -> ILQRResult:
+         initial=None, log: Callable[[str], None] | None = None, relinearise: int = 1) -> ILQRResult:
     """Box-constrained iLQR from state handle h0 with initial controls U0 (H, nu).
 
     Cost: `trajectory_cost` (wy / wu broadcast per stage). `initial`: (U, X, Y, handles) of a rollout of U0
-    already made (saves one rollout). Stops after `iterations` backward passes, or when the relative
+    already made (saves one rollout). `relinearise` n: the Jacobians are recomputed on every n-th
+    iteration only (in between: Gauss-Newton steps around the new rollout with the last Jacobians, cheap
+    where linearising dominates). Stops after `iterations` backward passes, or when the relative
     improvement falls under `tol`."""
     U0 = np.clip(np.asarray(U0, float), lo, hi)
     H, nu = U0.shape
@@ -390,7 +392,8 @@ def ilqr(dyn, h0, U0: np.ndarray, Yref: np.ndarray, Uref: np.ndarray, wy: np.nda
     K = np.zeros((H, nu, nx))
     it = 0
     for it in range(1, iterations + 1):
-        lin = [dyn.linearise(hs[k], U[k]) for k in range(H)]
+        if (it - 1) % max(1, relinearise) == 0:
+            lin = [dyn.linearise(hs[k], U[k]) for k in range(H)]
         # backward pass (retried with more regularisation when Quu is not positive definite)
         while True:
             ok = True
