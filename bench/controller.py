@@ -112,7 +112,7 @@ def _percentiles(values: np.ndarray) -> dict:
 def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us: float | None = None,
                    warm_spin: bool | None = None, fifo: int = 0, affinity: tuple = (),
                    rx_kernel: bool | None = None, mcu: str = "process", step_kernel: bool | None = None,
-                   phases: bool = False, cpu_time="hooks") -> dict:
+                   phases: bool = False, cpu_time="hooks", tail: bool = True) -> dict:
     """The real loop for `seconds` at `rate_hz` (MCAP logging into `log_dir`, or none); returns its
     timing summary and frame counts. `rx_kernel`: as `Controller` takes it (None: the compiled receive
     path where available, False: the pure-Python reference path), `step_kernel` likewise for the fused
@@ -120,14 +120,15 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     the parts of each `step()` (per-phase wrappers, ~1 µs each; see `_phase_timers`). `cpu_time`: how the
     thread-CPU figure is taken (`_instrument`: ``"hooks"`` outside the measured compute, the default;
     ``"wrap"`` two `thread_time_ns` calls around `step()`, inside it, as in rounds 1-4; ``"off"``: none,
-    ``compute_cpu_us`` is then empty). `mcu`: ``"process"`` (the HIL MCU
+    ``compute_cpu_us`` is then empty). `tail` False: the period's tail (safety, transmit) on the Python
+    path although the fused kernel runs (A/B of round 5's compiled tail). `mcu`: ``"process"`` (the HIL MCU
     emulator in its own process, `bench.bus_load --role mcu`, on the `afo-local` bus, its own 1 kHz
     clock) or ``"thread"`` (`ScriptedMcu` co-simulated in the loop thread on a python-can virtual bus)."""
     if mcu not in ("process", "thread"):
         raise ValueError(f"mcu must be 'process' or 'thread', got {mcu!r}")
     if mcu == "process":
         return _controller_run_process(rate_hz, seconds, log_dir, spin_us, warm_spin, fifo, affinity, rx_kernel,
-                                       step_kernel, phases, cpu_time)
+                                       step_kernel, phases, cpu_time, tail)
     channel = f"bench-{uuid.uuid4().hex}"
     cfg = _bench_config(rate_hz, {"interface": "virtual", "channel": channel}, rate_hz, fifo, affinity, spin_us,
                         warm_spin)
@@ -136,6 +137,8 @@ def controller_run(rate_hz: float, seconds: float, log_dir: Path | None, spin_us
     logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz.mcap")
     try:
         ctl = build_controller(cfg, bus=bus, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)
+        if not tail:
+            ctl._tail = None
         mcu = ScriptedMcu(mcu_bus, rate_hz=rate_hz)
         timers = _phase_timers(ctl) if phases else None
         cpu_ns, gc_pauses, on_gc, before, after = _instrument(ctl, cpu_time)
@@ -195,7 +198,7 @@ def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses,
 
 #: the parts of one step() timed by `phases` (method names of Controller / its safety supervisor)
 PHASES = ("_take_frames", "_drain_step", "_drain_kernel", "_drain", "_check", "_run_policy", "_watch", "update",
-          "_transmit", "_emit")
+          "_transmit", "_emit", "_tail")
 
 
 def _phase_timers(ctl) -> dict:
@@ -210,6 +213,8 @@ def _phase_timers(ctl) -> dict:
     for name in PHASES:
         owner = ctl.safety if name == "update" else ctl
         fn = getattr(owner, name)
+        if fn is None:  # (_tail: the compiled tail is not used)
+            continue
         acc = rows[name]
 
         def timed(*a, _fn=fn, _acc=acc, **kw):
@@ -325,7 +330,7 @@ def _instrument(ctl, cpu_time="hooks") -> tuple[list, dict, object, object, obje
 
 def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None, spin_us, warm_spin, fifo: int,
                             affinity: tuple, rx_kernel, step_kernel=None, phases: bool = False,
-                            cpu_time="hooks") -> dict:
+                            cpu_time="hooks", tail: bool = True) -> dict:
     """`controller_run` with the MCU in its own process: the HIL MCU emulator of `bench.bus_load`
     (`--role mcu`: playback plant, 1 kHz on its own clock, 5 sensor frames per sample + MCU_STATUS,
     without GC pauses), the controller on the `afo-local` bus in this process, as on the orthosis PC."""
@@ -338,6 +343,8 @@ def _controller_run_process(rate_hz: float, seconds: float, log_dir: Path | None
                         warm_spin)
     logger = None if log_dir is None else open_run_logger(log_dir / f"controller_{int(rate_hz)}hz_{channel}.mcap")
     ctl = build_controller(cfg, logger=logger, rx_kernel=rx_kernel, step_kernel=step_kernel)  # listens first
+    if not tail:
+        ctl._tail = None
     proc = None
     try:
         # the MCU is separate hardware: under FIFO keep it off the load too (one priority below the loop)
@@ -509,6 +516,7 @@ AB_VARIANTS = {  # name: (realtime.spin_us, realtime.warm_spin, receive path, fu
     "cold300": (300.0, "cold", None, None),  # idle300 without realtime.warm_policy (the loop before round 4's switch)
     "nocpu300": (300.0, False, None, None, "off"),  # idle300 without any thread-CPU reading
     "wrap300": (300.0, False, None, None, "wrap"),  # idle300 measured as in rounds 1-4 (thread_time_ns around step())
+    "notail300": (300.0, False, None, None, "hooks", False),  # idle300 with the period's tail on the Python path
     "rx300": (300.0, False, None, False),    # idle300 on round 3's path: compiled receive kernel, Python for the rest
     "py300": (300.0, False, False, False),   # idle300 on the pure-Python path (AFO_DEVICE_KERNEL=python)
 }
@@ -523,11 +531,13 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
     for r in range(rounds):
         order = variants[r % len(variants):] + variants[:r % len(variants)]
         for v in order:
-            spin, warm, rx, fused, *cpu = AB_VARIANTS[v]
+            spin, warm, rx, fused, *extra = AB_VARIANTS[v]
+            cpu = extra[:1]
+            tail = extra[1] if len(extra) > 1 else True
             if spin == "full":
                 spin = 1e6 / rate_hz - 100.0  # busy-wait all but 100 us of the period
             res = controller_run(rate_hz, seconds, log_dir, spin, warm_spin=warm, fifo=fifo, rx_kernel=rx, mcu=mcu,
-                                 step_kernel=fused, phases=phases, cpu_time=cpu[0] if cpu else "hooks")
+                                 step_kernel=fused, phases=phases, cpu_time=cpu[0] if cpu else "hooks", tail=tail)
             seg[v].append({"compute_p50": res["compute_us"]["p50"], "compute_p99": res["compute_us"]["p99"],
                            "cpu_p50": (res["compute_cpu_us"] or {}).get("p50"),
                            "period_p99": res["period_error_us"]["p99"],
