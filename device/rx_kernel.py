@@ -14,8 +14,10 @@ frames (same SI values bit for bit, same E2E decisions, same assembled samples).
 
 Built once with the system C compiler (``cc``, as `hil_sim.plant_kernel` does; ctypes, no Python
 headers) into ``$AFO_DEVICE_KERNEL_CACHE`` or ``~/.cache/afo-controller/device``, keyed by the hash
-of the source and flags. ``AFO_DEVICE_KERNEL=python``, a missing compiler or a failed build keep the
-Python path (`unavailable_reason()` says why).
+of the source, flags and interpreter ABI; the loaded library must report that identity
+(`device.cbuild.build_id`), so a stale or altered cache file is rebuilt or not used.
+``AFO_DEVICE_KERNEL=python``, a missing compiler or a failed build keep the Python path
+(`unavailable_reason()` says why).
 
 Result code of frame i (``codes[i]``), bit fields:
   bits 0-3  kind: 0 sensor frame taken, 1 other contract frame (CRC and counter checked; Python
@@ -34,7 +36,7 @@ import subprocess
 from pathlib import Path
 from typing import Optional
 
-from device.cbuild import build_error, build_library, cache_dir
+from device.cbuild import BUILD_ID_SYMBOL, build_error, build_id, build_library, cache_dir, check_build_id
 from device.protocol.layout import HEADER_NAMES
 
 __all__ = [
@@ -325,6 +327,12 @@ def _load() -> Optional[ctypes.CDLL]:
         # PyDLL: the calls keep the GIL (a CDLL call releases and re-takes it: ~3 us, and the MCAP writer
         # thread may take it meanwhile and hold it for up to the switch interval)
         lib = ctypes.PyDLL(str(lib_path))
+        # the file name is not trusted alone: the library must report the identity of this source, these
+        # flags and this interpreter (`device.cbuild`); a stale or altered file keeps the Python path
+        ident = getattr(lib, BUILD_ID_SYMBOL, None)
+        if ident is not None:
+            ident.restype, ident.argtypes = ctypes.c_char_p, []
+        check_build_id(None if ident is None else ident(), build_id(_SOURCE, _CFLAGS), lib_path)
         lib.rx_state_size.restype = ctypes.c_int
         lib.rx_state_size.argtypes = []
         if lib.rx_state_size() != ctypes.sizeof(_State):

@@ -31,8 +31,10 @@ decisions and the log stay those of the reference code. Predictive delay modes k
 `device.rx_kernel` path (their estimators are numpy code).
 
 Built at first use with the system C compiler and the running interpreter's headers into the same
-cache as `device.rx_kernel` (`device.cbuild`); ``AFO_DEVICE_KERNEL=python``, no compiler, no headers
-or a failed build keep the other paths (`unavailable_reason()`). The pure-Python path stays the
+cache as `device.rx_kernel` (`device.cbuild`); the module carries its build identity (``BUILD_ID``:
+source hash, flags, Python ABI), checked after import, so a stale or altered cache file is rebuilt or
+not used. ``AFO_DEVICE_KERNEL=python``, no compiler, no headers or a failed build keep the other paths
+(`unavailable_reason()`). The pure-Python path stays the
 reference: `tests/test_device_rx_kernel.py` runs the loop on it and on this kernel over the same random,
 corrupted and fault streams and compares every output, log event and safety decision bit for bit.
 """
@@ -48,7 +50,7 @@ import sysconfig
 from pathlib import Path
 from typing import Any, Optional
 
-from device.cbuild import build_error, build_library
+from device.cbuild import build_error, build_id, build_library, check_build_id
 from device.rx_kernel import _CFLAGS as RX_CFLAGS
 from device.rx_kernel import _SOURCE as RX_SOURCE
 from device.rx_kernel import SI_NAMES, _cache_dir
@@ -1530,10 +1532,14 @@ static PyMethodDef mod_methods[] = {
 
 static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "afo_step", NULL, -1, mod_methods};
 
+const char *afo_build_id(void);  /* appended by device.cbuild: this build's source / flags / ABI identity */
+
 PyMODINIT_FUNC PyInit_afo_step(void)
 {
     if (PyType_Ready(&StepType) < 0 || PyType_Ready(&TailType) < 0) return NULL;
-    return PyModule_Create(&moddef);
+    PyObject *m = PyModule_Create(&moddef);
+    if (m != NULL && PyModule_AddStringConstant(m, "BUILD_ID", afo_build_id()) < 0) { Py_DECREF(m); return NULL; }
+    return m;
 }
 """
 
@@ -1557,11 +1563,15 @@ def _load() -> Any:
 
         from device.rx_kernel import _State
 
-        path = build_library(MODULE, _EXT, (*RX_CFLAGS, f"-I{include}"), _cache_dir())
+        cflags = (*RX_CFLAGS, f"-I{include}")
+        path = build_library(MODULE, _EXT, cflags, _cache_dir())
         loader = importlib.machinery.ExtensionFileLoader(MODULE, str(path))
         spec = importlib.util.spec_from_file_location(MODULE, str(path), loader=loader)
         mod = importlib.util.module_from_spec(spec)
         loader.exec_module(mod)
+        # not trusted by file name alone: the module must carry the identity of this source, these flags
+        # and this interpreter's ABI (`device.cbuild`); a stale or altered file keeps the other paths
+        check_build_id(getattr(mod, "BUILD_ID", None), build_id(_EXT, cflags), path)
         if sys.byteorder != "little":
             raise RuntimeError("the step kernel writes little-endian wire records: big-endian host")
         if mod.state_size() != ctypes.sizeof(_State):
