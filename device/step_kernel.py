@@ -830,6 +830,9 @@ typedef struct {
     PyObject *stuck_fmt;              /* callable(angle, held_ns, change_bw) -> reason */
     int max_frames;
     uint16_t *ids; uint8_t *data; int32_t *codes; double *samples;
+    /* per-frame payload / id objects of one drain (max_frames each: up to 2 x 512 KiB, so on the heap,
+       allocated once; NULL between calls) */
+    PyObject **datas, **arbs;
     /* ObservationBuilder._advance_time */
     int has_mcu_dt; double mcu_dt, nominal_dt;
     int has_est; double period_est; int64_t est_t; int64_t est_n;
@@ -870,7 +873,7 @@ typedef struct {
 static void Step_dealloc(StepObject *k)
 {
     PyMem_Free(k->ids); PyMem_Free(k->data); PyMem_Free(k->codes); PyMem_Free(k->samples);
-    PyMem_Free(k->mt); PyMem_Free(k->mv);
+    PyMem_Free(k->mt); PyMem_Free(k->mv); PyMem_Free(k->datas); PyMem_Free(k->arbs);
     Py_XDECREF(k->owner); Py_XDECREF(k->observation); Py_XDECREF(k->stuck_fmt);
     for (int i = 0; i < NSI; ++i) Py_XDECREF(k->si_key[i]);
     Py_XDECREF(k->t_rx); Py_XDECREF(k->t_sensors); Py_XDECREF(k->t_obs);
@@ -1292,7 +1295,7 @@ static PyObject *Step_drain(StepObject *k, PyObject *const *args, Py_ssize_t nar
     PyObject *frames = args[0];
     const Py_ssize_t n = PyList_GET_SIZE(frames);
     if (n > k->max_frames) { PyErr_Format(PyExc_ValueError, "step kernel: %zd frames, at most %d", n, k->max_frames); return NULL; }
-    PyObject *datas[n > 0 ? n : 1], *arbs[n > 0 ? n : 1];
+    PyObject **datas = k->datas, **arbs = k->arbs;
     Py_ssize_t got = 0;
     int simple = 1;
     PyObject *result = NULL;
@@ -1306,7 +1309,7 @@ static PyObject *Step_drain(StepObject *k, PyObject *const *args, Py_ssize_t nar
     }
     result = finish(k, n, simple, arbs, datas, args[1], now_ns, args[2], args[3], args[4]);
 done:
-    for (Py_ssize_t i = 0; i < got; ++i) { Py_XDECREF(datas[i]); Py_XDECREF(arbs[i]); }
+    for (Py_ssize_t i = 0; i < got; ++i) { Py_CLEAR(datas[i]); Py_CLEAR(arbs[i]); }
     return result;
 }
 
@@ -1335,7 +1338,7 @@ static PyObject *Step_drain_records(StepObject *k, PyObject *const *args, Py_ssi
         memcpy(k->data + 8 * i, r + 16, 8);
     }
     PyObject *ev = args[2];
-    PyObject *datas[n > 0 ? n : 1], *arbs[n > 0 ? n : 1];
+    PyObject **datas = k->datas, **arbs = k->arbs;
     Py_ssize_t got = 0;
     PyObject *result = NULL;
     if (ev != Py_None) {  /* the /can/rx events hold the payload and id objects, as RxFrame has them */
@@ -1347,7 +1350,7 @@ static PyObject *Step_drain_records(StepObject *k, PyObject *const *args, Py_ssi
     }
     result = finish(k, n, 1, arbs, datas, args[1], now_ns, ev, args[3], args[4]);
 done:
-    for (Py_ssize_t i = 0; i < got; ++i) { Py_XDECREF(datas[i]); Py_XDECREF(arbs[i]); }
+    for (Py_ssize_t i = 0; i < got; ++i) { Py_CLEAR(datas[i]); Py_CLEAR(arbs[i]); }
     return result;
 }
 
@@ -1438,7 +1441,10 @@ static PyObject *mod_new(PyObject *self, PyObject *args)
     k->samples = PyMem_Calloc((size_t)max_frames * 16, sizeof(double));
     k->mt = PyMem_Calloc(MIRROR_CAP, sizeof(double));
     k->mv = PyMem_Calloc(MIRROR_CAP, sizeof(double));
-    if (!k->ids || !k->data || !k->codes || !k->samples || !k->mt || !k->mv) { Py_DECREF(k); return PyErr_NoMemory(); }
+    k->datas = PyMem_Calloc(max_frames, sizeof(PyObject *));
+    k->arbs = PyMem_Calloc(max_frames, sizeof(PyObject *));
+    if (!k->ids || !k->data || !k->codes || !k->samples || !k->mt || !k->mv || !k->datas || !k->arbs) {
+        Py_DECREF(k); return PyErr_NoMemory(); }
     k->has_mcu_dt = p[0] != 0.0; k->mcu_dt = p[1]; k->nominal_dt = p[2];
     k->wc = p[3]; k->wc2 = p[4]; k->zw2 = p[5];
     k->thr = p[6]; k->def_stride = p[7]; k->min_stride = p[8];

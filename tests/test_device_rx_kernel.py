@@ -331,6 +331,41 @@ def test_a_drain_of_256_or_more_samples_equals_the_python_path(codec, policy_pat
 
 
 @needs_kernel
+@pytest.mark.parametrize("transport", ["virtual", "local"])
+@pytest.mark.parametrize("path", PATHS)
+def test_a_drain_at_the_config_maximum_equals_the_python_path(codec, policy_path, tmp_path, path, transport):
+    """`realtime.max_frames_per_cycle` at its maximum (4096) and a backlog that fills it: the fused kernel's
+    per-frame object buffers (heap, sized by max_frames) hold a whole drain, on both drain forms (message
+    objects on the virtual bus, wire records on afo-local); the rest waits for the next drains."""
+    rng = random.Random(9)
+    pair = Pair(codec, policy_path, tmp_path, {"realtime": {"max_frames_per_cycle": 4096},
+                                               "sensors": {"required_frames": ["ENCODER", "FSR_RIGHT"]}}, path=path,
+                transport=transport)
+    try:
+        st = Stream(codec, rng, CLEAN)
+        for k in range(20):
+            pair.send(st.period())
+            pair.step(T0 + k * PERIOD)
+        before = pair.ctls[0].frames_received
+        burst = []
+        for _ in range(2100):  # 4200 frames: one full drain of 4096, the rest next time
+            st.sid = (st.sid + 1) % 4096
+            for name in ("ENCODER", "FSR_RIGHT"):
+                burst.append(st._frame(name, st.sid, st._plausible(name)))
+        pair.send(burst)
+        pair.step(T0 + 20 * PERIOD)
+        took = pair.ctls[0].frames_received - before
+        # afo-local: one recv per peer per drain (64 KiB = 2730 records), the rest in the next drains
+        assert took == 4096 if transport == "virtual" else 2000 < took <= 4096, took
+        for k in range(21, 30):
+            pair.step(T0 + k * PERIOD)
+            pair.send(st.period())
+        assert pair.ctls[0].frames_received - before > 4200
+    finally:
+        pair.close()
+
+
+@needs_kernel
 @pytest.mark.parametrize("path", PATHS)
 def test_a_long_sample_gap_restarts_the_velocity_filter_on_both_paths(codec, policy_path, tmp_path, path):
     """A sample-id jump of 1500 steps (3 s at 500 Hz) exceeds the velocity filter's gap limit: both paths
