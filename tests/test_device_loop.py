@@ -121,7 +121,9 @@ def test_end_to_end_with_mcap_read_back(policy_path, tmp_path, rigs):
     assert log["/run/summary"][0]["frames_received"] == summary.frames_received
     # which code paths drove the run is on record (incident analysis)
     assert log["/run/summary"][0]["backends"] == {"rx": rig.ctl.rx_backend, "step": rig.ctl.step_backend,
-                                                  "step_kernel_note": rig.ctl.step_kernel_note}
+                                                  "step_kernel_note": rig.ctl.step_kernel_note,
+                                                  "tail": rig.ctl.tail_backend,
+                                                  "tail_kernel_note": rig.ctl.tail_kernel_note}
     # every period one ACT_COMMAND, tagged with the sample id it was computed from
     cmds = rig.mcu.commands
     assert len(cmds) >= 1099
