@@ -173,6 +173,7 @@ def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses,
         "mcu": mcu,
         "cpu_time": cpu_time,
         "step_backend": ctl.step_backend,
+        "tail_backend": getattr(ctl, "tail_backend", None),
         **({"phases_us": _phase_summary(timers, ctl)} if timers is not None else {}),
         "load_start_end": [load_start, _load()],
         "involuntary_context_switches": switches,
@@ -543,6 +544,7 @@ def ab_runs(variants: list[str], rate_hz: float, seconds: float, rounds: int, fi
                            "period_p99": res["period_error_us"]["p99"],
                            "overruns": res["overruns"], "final_state": res["final_state"],
                            "rx_backend": res["rx_backend"], "step_backend": res["step_backend"],
+                           "tail_backend": res.get("tail_backend"),
                            **({"phases_us": res["phases_us"]} if phases else {}),
                            "load": res["load_start_end"][0][:1]})
             cpu = (res["compute_cpu_us"] or {}).get("p50")
