@@ -69,3 +69,35 @@ def test_mpc_refresh_reuses_shifted_linearisations():
     second = teacher.dyn.n_steps - n1
     assert second < 0.7 * first
     assert len(teacher._lin) == teacher.H
+
+
+def test_options_reject_iterations_with_refresh():
+    with pytest.raises(ValueError, match="iterations 1 or refresh 1"):
+        MpcOptions(refresh=3, iterations=2)
+    with pytest.raises(ValueError, match=">= 1"):
+        MpcOptions(iterations=0)
+    MpcOptions(refresh=3, iterations=1)
+
+
+def test_run_reports_cpu_and_resumes_from_its_checkpoint(tmp_path):
+    import json
+
+    from training.stage1_mpc import run
+
+    opts = MpcOptions(horizon_s=0.01, reference="original")
+    first = run(tmp_path, 0.01, options=opts, checkpoint_every=1, log=lambda s: None)
+    assert first["periods"] == 2 and first["seconds_walked"] == pytest.approx(0.01)
+    assert 0 < first["cpu_s_per_period"] and first["cpu_s"] == pytest.approx(2 * first["cpu_s_per_period"])
+    ck = tmp_path / "checkpoint.npz"
+    z = dict(np.load(ck))
+    assert float(z["cpu"]) > 0
+    z["cpu"] = np.float64(1000.0)                          # marks the CPU the checkpoint carries
+    np.savez(ck, **z)
+    again = run(tmp_path, 0.02, options=opts, checkpoint_every=1, log=lambda s: None)
+    assert again["periods"] == 4                           # the two recorded periods are kept, two more added
+    assert again["cpu_s"] > 1000.0                         # CPU carried over from the checkpoint
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["periods"] == 4 and rep["seconds_walked"] == pytest.approx(0.02)
+    # a resumed walk continues the same one: it matches a walk made in one go
+    one = run(tmp_path / "one", 0.02, options=opts, checkpoint_every=0, log=lambda s: None)
+    assert one["joint_rmse_deg"] == pytest.approx(again["joint_rmse_deg"], rel=1e-6)

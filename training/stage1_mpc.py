@@ -83,6 +83,14 @@ class MpcOptions:
     reference: str = "fitted"          # fitted | original
     mu0: float = 1e-3
 
+    def __post_init__(self):
+        if self.refresh > 1 and self.iterations > 1:
+            raise ValueError(f"MPC options: refresh {self.refresh} > 1 runs one iLQR iteration per period (the "
+                             f"shifted linearisations are only valid for it); set iterations 1 or refresh 1, got "
+                             f"iterations {self.iterations}")
+        if self.iterations < 1 or self.refresh < 1 or not self.horizon_s > 0:
+            raise ValueError(f"MPC options: iterations and refresh must be >= 1 and horizon_s > 0, got {self}")
+
 
 def make_env(config: str = DEFAULT_CONFIG):
     from training.config import load_config
@@ -256,7 +264,7 @@ def run(out: str | Path, seconds: float, start: str = "phase0", weights: MpcWeig
     teacher = MpcTeacher(env, weights, options)
     rec = {k: [] for k in ("obs", "u", "t", "q", "q_ref", "phase", "grf_r", "grf_l", "cost")}
     ck = out / "checkpoint.npz"
-    wall0 = 0.0
+    wall0 = cpu0 = 0.0
     fell = False
     if ck.is_file():
         z = np.load(ck, allow_pickle=False)
@@ -277,8 +285,10 @@ def run(out: str | Path, seconds: float, start: str = "phase0", weights: MpcWeig
         for k in rec:
             rec[k] = list(z["rec_" + k])
         wall0 = float(z["wall"])
+        cpu0 = float(z["cpu"]) if "cpu" in z else float("nan")
         log(f"resumed at {env.steps * env.cfg.control_dt:.3f} s")
     t_start = time.perf_counter() - wall0
+    c_start = time.process_time() - cpu0
     n_total = int(round(seconds / env.cfg.control_dt))
     obs = env.observation()
     while env.steps < n_total:
@@ -321,14 +331,17 @@ def run(out: str | Path, seconds: float, start: str = "phase0", weights: MpcWeig
                      time=d.time, site_pos=mm.site_pos[teacher.dyn.sites], bias=mm.actuator_biasprm[teacher.dyn.dampers, 2],
                      plant_steps=p._steps, plant_time=p.time, foot_forces=p.foot_forces, env_t=env.t,
                      env_steps=env.steps, U=teacher.U, period=teacher.period, wall=time.perf_counter() - t_start,
+                     cpu=time.process_time() - c_start,
                      **{"rec_" + k: np.array(v) for k, v in rec.items()})
     wall = time.perf_counter() - t_start
+    cpu = time.process_time() - c_start
     walked = len(rec["q"]) * env.cfg.control_dt
     metrics = walk_metrics_clock(env, np.array(rec["q"]), np.array(rec["q_ref"]), np.array(rec["phase"]),
                                  np.array(rec["grf_r"]))
     report = {"start": start, "seconds": seconds, "seconds_walked": walked, "fell": fell, **metrics,
               "weights": dataclasses.asdict(weights), "options": dataclasses.asdict(options), "config": config,
               "wall_s": wall, "periods": len(rec["u"]), "wall_s_per_period": wall / max(1, len(rec["u"])),
+              "cpu_s": cpu, "cpu_s_per_period": cpu / max(1, len(rec["u"])),
               "plant_control_periods_simulated": teacher.dyn.n_steps, "linearise_s": teacher.dyn.lin_s}
     np.savez_compressed(out / "teacher.npz", **{k: np.array(v) for k, v in rec.items()})
     (out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=True).replace("NaN", "null"))
