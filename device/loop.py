@@ -83,6 +83,10 @@ _ZERO8 = bytes(8)
 _IDS_STRUCTS: dict[int, struct.Struct] = {}
 
 
+class _NoTail(Exception):
+    """(Never raised: `Controller._tail_committed` where no compiled tail runs.)"""
+
+
 def _ids_struct(n: int) -> struct.Struct:
     """``struct.Struct('<nH')``, cached per n (the receive kernel's id array)."""
     st = _IDS_STRUCTS.get(n)
@@ -258,6 +262,7 @@ class Controller:
         # fused kernel runs (device.step_kernel.Tail; the Python tail below stays the reference)
         self._tail: Optional[Callable[[Any, int], Optional[CycleOutput]]] = None
         self.tail_kernel_note: Optional[str] = None  # why not, when the fused kernel runs without it
+        self._tail_committed: type = _NoTail  # device.step_kernel.TailCommitted where the C tail runs
         if self._step is not None:
             self._setup_tail()
         self._warm_frames: dict[int, Any] = {}  # last good payload per sensor id (see dry_run)
@@ -340,6 +345,7 @@ class Controller:
                     self.codec, self.config.safety, self.safety.period_ns, HEARTBEAT_PERIOD_NS, CONTROL_PERIOD_NS,
                     tuple(State), tuple(_STATE_NAMES[st] for st in State), CycleOutput,
                     (can.CanError, OSError, ValueError), self.bus if direct else None, plain if direct else None)
+                self._tail_committed = step_kernel.tail_committed_error()
             except (RuntimeError, ValueError, AttributeError, TypeError) as exc:
                 why = f"{type(exc).__name__}: {exc}"
         self.tail_kernel_note = why
@@ -797,8 +803,8 @@ class Controller:
         """
         inp = self._inp
         inp.now_ns = now_ns
-        inp.e2e_errors = 0
-        inp.bus_errors = 0
+        # (inp.e2e_errors / bus_errors are zeroed once the supervisor has seen them, below: a send's bus error,
+        #  counted after this period's update, is in the next period's)
         inp.overrun = self._pending_overrun
         self._pending_overrun = False
         safety = self.safety
@@ -811,6 +817,7 @@ class Controller:
                 self._reset_pending = False
                 if safety.reset(now_ns):
                     self._reset_pulse = True
+                    inp.e2e_errors = inp.bus_errors = 0  # (the error windows were cleared: so are those not yet seen)
                     self.counters.reset()
                     self.assembler.reset()  # sample ids restart when the MCU reboots
                     if self._rx is not None:
@@ -849,8 +856,12 @@ class Controller:
             self._watch(now_ns)
             command, valve = safety.update(inp)
         except Exception as exc:  # noqa: BLE001 - the loop must never raise
+            if type(exc) is self._tail_committed:  # the C tail failed after it had begun this period's transmit
+                return self._tail_failed(now_ns, exc)
             safety.fault(now_ns, f"internal error: {type(exc).__name__}: {exc}")
             command, valve = 0.0, 0
+        inp.e2e_errors = 0  # seen by the supervisor (or dropped with its error)
+        inp.bus_errors = 0
         if not (0.0 <= command <= 1.0) or math.isnan(command):
             safety.fault(now_ns, f"internal error: command {command!r} outside 0..1")
             command, valve = 0.0, 0
@@ -862,6 +873,18 @@ class Controller:
         self._flush_transitions()
         self.cycle += 1
         out = self.last_output = CycleOutput(command, valve, safety.state, self.sample_id)
+        return out
+
+    def _tail_failed(self, now_ns: int, exc: Exception) -> CycleOutput:
+        """The end of a period whose compiled tail raised `device.step_kernel.TailCommitted`: it had begun
+        the period (the supervisor's state set, frames possibly sent) and could not finish it. Nothing is sent
+        again (the MCU must not get a second command frame); the safe state, latched, and the period's end."""
+        safety = self.safety
+        safety.fault(now_ns, f"internal error in tail: {exc}")
+        self._emit(now_ns)
+        self._flush_transitions()
+        self.cycle += 1
+        out = self.last_output = CycleOutput(0.0, 0, safety.state, self.sample_id)
         return out
 
     def dry_run(self) -> None:

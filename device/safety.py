@@ -67,7 +67,9 @@ class Transition:
 class CycleInputs:
     """What the supervisor sees in one control period (reused by the loop; fields SI / ns).
 
-    `e2e_errors`, `bus_errors` count NEW events this cycle. `non_finite` / `out_of_range` name the
+    `e2e_errors`, `bus_errors` count the events the supervisor has not seen yet: the loop zeroes them after
+    each `update()`, so a bus error of a send (after that period's update) counts in the next period's; the
+    bus-error budget covers receiving and sending alike. `non_finite` / `out_of_range` name the
     first offending quantity (None when all fine). `policy_error` is the exception text, if any.
     """
 

@@ -55,7 +55,8 @@ from device.rx_kernel import _CFLAGS as RX_CFLAGS
 from device.rx_kernel import _SOURCE as RX_SOURCE
 from device.rx_kernel import SI_NAMES, _cache_dir
 
-__all__ = ["StepKernel", "available", "make_tail", "record_sender", "tail_unsupported", "unavailable_reason"]
+__all__ = ["StepKernel", "available", "make_tail", "record_sender", "tail_committed_error", "tail_unsupported",
+           "unavailable_reason"]
 
 MODULE = "afo_step"
 
@@ -66,7 +67,11 @@ _TAIL = r"""
    supervisor's update, the command range check, _transmit (ACT_COMMAND every period, PC_HEARTBEAT and
    PC_CONTROL on their schedule, each encoded with its alive counter and E2E CRC and sent), _emit,
    _flush_transitions, the cycle count and last_output: tail(ctl, now_ns) -> CycleOutput, or None when this
-   period is not the steady one the kernel covers (then NOTHING was changed and the Python path runs it). */
+   period is not the steady one the kernel covers (then nothing was changed, except that where it had called
+   policy.artifact_changed() its answer is left as precheck_artifact() leaves it, and the Python path runs the
+   period). An error that is no Exception (KeyboardInterrupt) leaves it as on the Python path. Once the commit
+   began, any other error is the fault "internal error in tail: ..." and the period goes on (nothing is sent
+   twice); TailCommitted only where even that could not be recorded. */
 
 #define TX_MAXSIG 4
 
@@ -104,10 +109,23 @@ typedef struct {
              *n_logger_failed, *n_cycle, *t_tx, *t_action;
 } TailObject;
 
+/* (GC support: the bus and the plain sender it holds could refer back to a controller that holds this kernel) */
+static int Tail_traverse(TailObject *t, visitproc visit, void *arg)
+{
+    for (PyObject **p = &t->id_act; p <= &t->plain; ++p) Py_VISIT(*p);
+    return 0;
+}
+
+static int Tail_clear(TailObject *t)
+{
+    for (PyObject **p = &t->id_act; p <= &t->plain; ++p) Py_CLEAR(*p);
+    return 0;
+}
+
 static void Tail_dealloc(TailObject *t)
 {
-    PyObject **first = &t->id_act, **last = &t->plain;
-    for (PyObject **p = first; p <= last; ++p) Py_XDECREF(*p);
+    PyObject_GC_UnTrack(t);
+    Tail_clear(t);
     for (PyObject **p = &t->n_estop_req; p <= &t->t_action; ++p) Py_XDECREF(*p);
     Py_TYPE(t)->tp_free((PyObject *)t);
 }
@@ -241,8 +259,8 @@ static int setattr_i64(PyObject *o, PyObject *name, int64_t v) { return setattr_
 #define RD(call) do { const int rc_ = (call); if (rc_) { if (rc_ < 0) goto fail; goto handover; } } while (0)
 
 /* Controller._send for one frame (afo-local records written here, else the loop's sender); 0 sent or a bus
-   error recorded as _send records it, 1 another exception (the Python path's "internal error while sending"
-   fault is then applied by the caller), -1 a failure of this code */
+   error recorded as _send records it, 1 another Exception (the Python path's "internal error while sending"
+   fault is then applied by the caller), -1 a failure of this code or a BaseException that is no Exception */
 static int tx_send(TailObject *t, PyObject *ctl, PyObject *inp, PyObject *ev, PyObject *id, const uint8_t *d,
                    PyObject *now)
 {
@@ -303,7 +321,11 @@ static int tx_send(TailObject *t, PyObject *ctl, PyObject *inp, PyObject *ev, Py
     }
     Py_DECREF(plain);
     if (!sent) {
-        if (!PyErr_ExceptionMatches(t->exc_send)) { Py_DECREF(data); return 1; }  /* the error stays set */
+        if (!PyErr_ExceptionMatches(t->exc_send)) {  /* the error stays set */
+            Py_DECREF(data);
+            /* not an Exception (KeyboardInterrupt, SystemExit): out of step(), as the Python path's except lets it */
+            return PyErr_ExceptionMatches(PyExc_Exception) ? 1 : -1;
+        }
         PyObject *exc = fetch_exc();
         PyObject *text = exc == NULL ? NULL : PyObject_Str(exc);
         Py_XDECREF(exc);
@@ -344,6 +366,7 @@ static int next_counter(PyObject *counters, PyObject *id, int *out)
     if (c == NULL) { if (!PyErr_Occurred()) PyErr_SetObject(PyExc_KeyError, id); return -1; }
     const long v = PyLong_AsLong(c);
     if (v == -1 && PyErr_Occurred()) return -1;
+    if (v < 0 || v > 15) { PyErr_SetString(PyExc_ValueError, "tail: alive counter outside 0..15"); return -1; }
     PyObject *nv = PyLong_FromLong((v + 1) & 0xF);
     if (nv == NULL || PyDict_SetItem(counters, id, nv) < 0) { Py_XDECREF(nv); return -1; }
     Py_DECREF(nv);
@@ -353,19 +376,74 @@ static int next_counter(PyObject *counters, PyObject *id, int *out)
 
 static int64_t floordiv(int64_t a, int64_t b) { int64_t q = a / b; if ((a % b != 0) && ((a < 0) != (b < 0))) --q; return q; }
 
+/* clock arithmetic: 1 where int64 overflows (the Python path's ints do not: the period is handed over) */
+#define SUB_OV(a, b, r) __builtin_sub_overflow((int64_t)(a), (int64_t)(b), (r))
+#define ADD_OV(a, b, r) __builtin_add_overflow((int64_t)(a), (int64_t)(b), (r))
+
+/* Controller._tx_counter[id] for the encoder: an exact int 0..15 (else the Python encoder raises): 0 yes, 1 no,
+   -1 error */
+static int counter_ok(PyObject *counters, PyObject *id)
+{
+    PyObject *c = PyDict_GetItemWithError(counters, id);
+    if (c == NULL) return PyErr_Occurred() ? -1 : 1;
+    if (!PyLong_CheckExact(c)) return 1;
+    int overflow = 0;
+    const long v = PyLong_AsLongAndOverflow(c, &overflow);
+    if (v == -1 && PyErr_Occurred()) return -1;
+    return (overflow || v < 0 || v > 15) ? 1 : 0;
+}
+
+/* a handed-over period after policy.artifact_changed() was called: its answer for the Python path's _watch, as
+   precheck_artifact() leaves it (so the file is checked once per period on either path) */
+static int keep_artifact_answer(TailObject *t, PyObject *ctl, PyObject *why)
+{
+    if (PyObject_SetAttr(ctl, t->n_art_reason, why) < 0) return -1;
+    return PyObject_SetAttr(ctl, t->n_art_checked, Py_True);
+}
+
+static PyObject *TailCommitted = NULL;  /* afo_step.TailCommitted (device.step_kernel.tail_committed_error) */
+
+/* an error while committing (after the period's supervisor state or frames were written): an Exception becomes
+   safety.fault(now, "internal error in tail: {type}: {exc}") and is cleared: 0, the commit goes on with its next
+   stage (as the Python path goes on after a failed _transmit: nothing is sent twice); -1 an error that is no
+   Exception (left set: out of step(), as the Python path's `except Exception` lets it), or the fault could not
+   be recorded (TailCommitted raised: the loop ends the period without sending it again) */
+static int tail_error(TailObject *t, PyObject *safety, PyObject *now)
+{
+    if (!PyErr_ExceptionMatches(PyExc_Exception)) return -1;
+    PyObject *exc = fetch_exc();
+    PyObject *tname = NULL, *msg = NULL, *r = NULL;
+    if (exc != NULL && (tname = PyObject_GetAttrString((PyObject *)Py_TYPE(exc), "__name__")) != NULL)
+        msg = PyUnicode_FromFormat("internal error in tail: %S: %S", tname, exc);
+    Py_XDECREF(tname);
+    if (msg != NULL) r = PyObject_CallMethodObjArgs(safety, t->n_fault, now, msg, NULL);
+    Py_XDECREF(msg);
+    if (r != NULL) { Py_DECREF(r); Py_XDECREF(exc); return 0; }
+    PyErr_Clear();
+    if (exc != NULL) PyErr_Format(TailCommitted, "%R (and its fault could not be recorded)", exc);
+    else PyErr_SetString(TailCommitted, "error while committing the period (and its fault could not be recorded)");
+    Py_XDECREF(exc);
+    return -1;
+}
+
 static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 2 || !PyLong_CheckExact(args[1])) {
+    if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "tail(ctl, now_ns: int)");
         return NULL;
     }
     PyObject *ctl = args[0], *now = args[1];
-    const int64_t now_ns = PyLong_AsLongLong(now);
+    if (!PyLong_CheckExact(now)) Py_RETURN_NONE;  /* (an int subclass, a float: the Python path's) */
+    int now_ov = 0;
+    const int64_t now_ns = PyLong_AsLongLongAndOverflow(now, &now_ov);
+    if (now_ov) Py_RETURN_NONE;  /* outside int64: the Python path's */
     if (now_ns == -1 && PyErr_Occurred()) return NULL;
     PyObject *safety = NULL, *inp = NULL, *state = NULL, *vent = NULL, *logger = NULL, *counters = NULL;
-    PyObject *result = NULL, *log_cycle = NULL;
-    int b = 0, none = 0, si_state = -1;
-    /* ---- decide (nothing changed yet) */
+    PyObject *result = NULL, *log_cycle = NULL, *art_why = NULL;
+    PyObject *cmd = NULL, *vo = NULL, *sido = NULL, *ev = NULL;
+    int b = 0, none = 0, si_state = -1, art_called = 0;
+    int64_t d = 0;  /* (a clock difference) */
+    /* ---- decide (nothing changed yet, but for the answer of policy.artifact_changed(): see handover) */
     RD(rd_true(ctl, t->n_estop_req, &b)); if (b) goto handover;
     RD(rd_true(ctl, t->n_stopping, &b)); if (b) goto handover;
     if ((safety = PyObject_GetAttr(ctl, t->n_safety)) == NULL) goto fail;
@@ -418,7 +496,8 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
             const int bad3 = num_f64(x, &maxf);
             Py_DECREF(x);
             if (bad3) goto handover;
-            if (now_ns - off_since >= window && force > maxf) goto handover;  /* not venting: the Python fault */
+            if (SUB_OV(now_ns, off_since, &d)) goto handover;
+            if (d >= window && force > maxf) goto handover;  /* not venting: the Python fault */
         }
     }
     int checked = 0;
@@ -432,12 +511,11 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
         if (optional_attr(pol, t->n_art_changed, &changed) < 0) { Py_DECREF(pol); goto fail; }
         Py_DECREF(pol);
         if (changed != NULL && changed != Py_None) {
-            PyObject *why = PyObject_CallNoArgs(changed);
+            art_why = PyObject_CallNoArgs(changed);
             Py_DECREF(changed);
-            if (why == NULL) goto fail;  /* the Python path calls it again and words the error */
-            const int ok = why == Py_None;
-            Py_DECREF(why);
-            if (!ok) goto handover;
+            if (art_why == NULL) goto fail;  /* the Python path calls it again and words the error */
+            art_called = 1;
+            if (art_why != Py_None) goto handover;
         } else {
             Py_XDECREF(changed);
         }
@@ -459,6 +537,13 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
         Py_DECREF(q);
         if (!empty) goto handover;
     }
+    /* the counters the commit adds to: exact ints (the Python path adds to anything) */
+    int64_t e2e_new = 0, bus_new = 0, ign = 0;
+    RD(rd_i64(inp, t->n_e2e_errors, &e2e_new, NULL));
+    RD(rd_i64(inp, t->n_bus_errors, &bus_new, NULL));
+    RD(rd_i64(ctl, t->n_bus_errors, &ign, NULL));
+    RD(rd_i64(ctl, t->n_frames_sent, &ign, NULL));
+    RD(rd_i64(ctl, t->n_cycle, &ign, NULL));
     /* SafetySupervisor.update: _detect (RUNNING), then the shaping */
     int64_t x_last = 0, x_t0 = 0, st_ns = 0, hb_ns = 0, t_start = 0, grace = 0;
     if (si_state == 2) {
@@ -466,8 +551,8 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
         int ms_none = 0, ls_none = 0, lst_none = 0, rc_none = 0, mrc_none = 0;
         RD(rd_i64(inp, t->n_mcu_state, &ms, &ms_none));
         if (!ms_none && ms == 4) goto handover;
+        if (e2e_new != 0 || bus_new != 0) goto handover;  /* new errors: the budgets are the Python path's */
         PyObject *names[3] = {t->n_e2e, t->n_bus, t->n_overruns};
-        PyObject *counts[3] = {t->n_e2e_errors, t->n_bus_errors, NULL};
         for (int w = 0; w < 3; ++w) {
             PyObject *wc = PyObject_GetAttr(safety, names[w]);
             if (wc == NULL) goto fail;
@@ -475,28 +560,32 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
             Py_DECREF(wc);
             RD(r);
             if (n != 0) goto handover;
-            if (counts[w] != NULL) { RD(rd_i64(inp, counts[w], &n, NULL)); if (n != 0) goto handover; }
-            else { RD(rd_true(inp, t->n_overrun, &b)); if (b) goto handover; }
         }
+        RD(rd_true(inp, t->n_overrun, &b)); if (b) goto handover;
         RD(rd_none(inp, t->n_non_finite, &none)); if (!none) goto handover;
         RD(rd_none(inp, t->n_policy_error, &none)); if (!none) goto handover;
         RD(rd_none(inp, t->n_out_of_range, &none)); if (!none) goto handover;
         RD(rd_i64(inp, t->n_last_sample, &last_sample, &ls_none));
         RD(rd_i64(safety, t->n_stale_ns, &st_ns, NULL));
-        if (ls_none || now_ns - last_sample > st_ns) goto handover;
+        if (ls_none || SUB_OV(now_ns, last_sample, &d) || d > st_ns) goto handover;
         RD(rd_i64(inp, t->n_last_status, &last_status, &lst_none));
         RD(rd_i64(safety, t->n_hb_ns, &hb_ns, NULL));
-        if (lst_none || now_ns - last_status > hb_ns) goto handover;
+        if (lst_none || SUB_OV(now_ns, last_status, &d) || d > hb_ns) goto handover;
         RD(rd_i64(safety, t->n_t_start, &t_start, NULL));
         RD(rd_i64(safety, t->n_grace_ns, &grace, NULL));
-        if (!ms_none && ms != 2 && now_ns - t_start > grace) goto handover;
+        if (SUB_OV(now_ns, t_start, &d)) goto handover;
+        if (!ms_none && ms != 2 && d > grace) goto handover;
         RD(rd_i64(safety, t->n_reset_count, &rc, &rc_none));
         RD(rd_i64(inp, t->n_mcu_reset, &mrc, &mrc_none));
         if (!rc_none && !mrc_none && rc != mrc) goto handover;
     }
     int last_none = 0;
     RD(rd_i64(safety, t->n_last_ns, &x_last, &last_none));
-    const int64_t dt_ns = last_none ? t->period_ns : (now_ns - x_last > 0 ? now_ns - x_last : 0);
+    int64_t dt_ns = t->period_ns;
+    if (!last_none) {
+        if (SUB_OV(now_ns, x_last, &d)) goto handover;
+        dt_ns = d > 0 ? d : 0;
+    }
     double command = 0.0;
     int valve = 0;
     if (si_state == 2) {
@@ -505,7 +594,7 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
         RD(rd_f64(safety, t->n_command, &prev));
         double target = raw < t->cmin ? t->cmin : (raw > t->cmax ? t->cmax : raw);
         if (t->soft_s > 0) {
-            const double ramp = (double)(now_ns - t_start) / (t->soft_s * 1e9);
+            const double ramp = (double)(now_ns - t_start) / (t->soft_s * 1e9);  /* (checked above) */
             if (ramp < 1.0) target *= (0.0 > ramp ? 0.0 : ramp);
         }
         const double step = t->max_rate * (double)dt_ns * 1e-9;
@@ -515,21 +604,27 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
         if (!(0.0 <= command && command <= 1.0)) goto handover;  /* the Python path's internal-error fault */
     }
     /* _transmit's frames: checked here, encoded with their counters below */
-    int64_t sid = 0, next_hb = 0, next_ctl = 0;
+    int64_t sid = 0, next_hb = 0, next_ctl = 0, uptime_ns = 0, hb_next = 0, hb_late = 0, ctl_next = 0;
     RD(rd_i64(ctl, t->n_sample_id, &sid, NULL));
     if (sid < 0 || sid > 4095) goto handover;
     RD(rd_i64(ctl, t->n_next_hb, &next_hb, NULL));
     RD(rd_i64(ctl, t->n_t0, &x_t0, NULL));
     RD(rd_i64(ctl, t->n_next_ctl, &next_ctl, NULL));
+    if (SUB_OV(now_ns, x_t0, &uptime_ns) || ADD_OV(next_hb, t->hb_period, &hb_next)
+        || ADD_OV(now_ns, t->hb_period, &hb_late) || ADD_OV(now_ns, t->ctl_period, &ctl_next)) goto handover;
     int pulse = 0;
     RD(rd_true(ctl, t->n_reset_pulse, &pulse));
     if ((counters = PyObject_GetAttr(ctl, t->n_tx_counter)) == NULL) goto fail;
     if (!PyDict_CheckExact(counters)) goto handover;
+    RD(counter_ok(counters, t->id_act));
+    RD(counter_ok(counters, t->id_hb));
+    RD(counter_ok(counters, t->id_ctl));
+    const int64_t uptime_ms = floordiv(uptime_ns, 1000000) & 0xFFFF;
     {
         uint8_t probe[8];
         const double av[2] = {command, (double)valve}; const int ai[2] = {0, 1};
         if (tx_encode(&t->act, av, ai, 0, (int)sid, probe)) goto handover;
-        const double hv[2] = {(double)si_state, (double)(floordiv(now_ns - x_t0, 1000000) & 0xFFFF)};
+        const double hv[2] = {(double)si_state, (double)uptime_ms};
         const int hi[2] = {1, 1};
         if (tx_encode(&t->hb, hv, hi, 0, (int)sid, probe)) goto handover;
     }
@@ -540,112 +635,112 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
     int64_t logged = 0;
     RD(rd_i64(ctl, t->n_logged_tr, &logged, NULL));
     if (ntr != logged) goto handover;
-
-    /* ---- commit: from here on the period is this code's */
-    PyObject *cmd = PyFloat_FromDouble(command);
-    if (cmd == NULL) goto fail;
-    PyObject *vo = PyLong_FromLong(valve);
-    if (vo == NULL) { Py_DECREF(cmd); goto fail; }
-    PyObject *sido = NULL, *ev = NULL;
-    int err = 0;
-#define CK(call) do { if ((call) < 0) { err = 1; goto out; } } while (0)
-    CK(PyObject_SetAttr(inp, t->n_estop, Py_False));
-    CK(PyObject_SetAttr(ctl, t->n_estop_req, Py_False));
-    if (vent_write) {
-        if (vent_none) CK(PyObject_SetAttr(vent, t->n_off_since, Py_None));
-        else CK(PyObject_SetAttr(vent, t->n_off_since, now));
+    if ((cmd = PyFloat_FromDouble(command)) == NULL || (vo = PyLong_FromLong(valve)) == NULL
+        || (sido = PyLong_FromLongLong(sid)) == NULL) goto fail;
+    if (logger != Py_None) {
+        if ((ev = PyObject_GetAttr(ctl, t->n_ev)) == NULL) goto fail;
+        if (!PyList_CheckExact(ev)) goto handover;
     }
-    if (checked) CK(PyObject_SetAttr(ctl, t->n_art_checked, Py_False));
-    CK(PyObject_SetAttr(safety, t->n_last_ns, now));
-    CK(PyObject_SetAttr(safety, t->n_command, si_state == 2 ? cmd : t->float_zero));
-    CK(PyObject_SetAttr(safety, t->n_valve, vo));
+    /* ---- commit: from here on the period is this code's; an error faults and the period goes on (tail_error) */
+    int err = 0;
+#define CK(call, next) do { if ((call) < 0) { if (tail_error(t, safety, now) < 0) { err = 1; goto out; } goto next; } } while (0)
+    /* inp.estop = ctl._estop_request (False when read above); ctl._estop_request = False: a no-op for the False
+       read above, so not written: an e-stop requested by another thread since that read (while artifact_changed's
+       os.stat or a logger's failure property ran) stays set for the next period, as on the Python path, which
+       clears the flag where it reads it, before those calls */
+    CK(PyObject_SetAttr(inp, t->n_estop, Py_False), s_emit);
+    if (e2e_new != 0) CK(setattr_i64(inp, t->n_e2e_errors, 0), s_emit);  /* (FAULT: not counted, as update) */
+    if (bus_new != 0) CK(setattr_i64(inp, t->n_bus_errors, 0), s_emit);
+    if (vent_write) {
+        if (vent_none) CK(PyObject_SetAttr(vent, t->n_off_since, Py_None), s_emit);
+        else CK(PyObject_SetAttr(vent, t->n_off_since, now), s_emit);
+    }
+    if (checked) CK(PyObject_SetAttr(ctl, t->n_art_checked, Py_False), s_emit);
+    CK(PyObject_SetAttr(safety, t->n_last_ns, now), s_emit);
+    CK(PyObject_SetAttr(safety, t->n_command, si_state == 2 ? cmd : t->float_zero), s_emit);
+    CK(PyObject_SetAttr(safety, t->n_valve, vo), s_emit);
     if (si_state != 2) { Py_DECREF(cmd); cmd = Py_NewRef(t->float_zero); }
     /* _transmit */
-    sido = PyLong_FromLongLong(sid);
-    if (sido == NULL) { err = 1; goto out; }
-    if (logger != Py_None) {
-        if ((ev = PyObject_GetAttr(ctl, t->n_ev)) == NULL) { err = 1; goto out; }
-        if (!PyList_CheckExact(ev)) { PyErr_SetString(PyExc_TypeError, "tail: _ev is not a list"); err = 1; goto out; }
-    }
     int sending = 1;
     {
-        uint8_t d[8];
+        uint8_t d8[8];
         int c = 0;
-        CK(next_counter(counters, t->id_act, &c));
+        CK(next_counter(counters, t->id_act, &c), s_emit);
         const double av[2] = {command, (double)valve}; const int ai[2] = {0, 1};
-        tx_encode(&t->act, av, ai, c, (int)sid, d);
-        int r = tx_send(t, ctl, inp, ev, t->id_act, d, now);
-        if (r < 0) { err = 1; goto out; }
+        tx_encode(&t->act, av, ai, c, (int)sid, d8);
+        const int r = tx_send(t, ctl, inp, ev, t->id_act, d8, now);
+        CK(r, s_emit);
         if (r == 1) sending = 0;
     }
     if (sending && ev != NULL) {
-        PyObject *raw = PyObject_GetAttr(ctl, t->n_raw_action), *pe = NULL;
-        if (raw == NULL || (pe = PyObject_GetAttr(ctl, t->n_policy_evaluated)) == NULL) { Py_XDECREF(raw); err = 1; goto out; }
-        PyObject *tup = PyTuple_Pack(7, t->t_action, sido, raw, cmd, vo, t->st_name[si_state], pe);
-        Py_DECREF(raw); Py_DECREF(pe);
-        if (tup == NULL || PyList_Append(ev, tup) < 0) { Py_XDECREF(tup); err = 1; goto out; }
-        Py_DECREF(tup);
+        PyObject *raw = PyObject_GetAttr(ctl, t->n_raw_action), *pe = NULL, *tup = NULL;
+        if (raw != NULL && (pe = PyObject_GetAttr(ctl, t->n_policy_evaluated)) != NULL)
+            tup = PyTuple_Pack(7, t->t_action, sido, raw, cmd, vo, t->st_name[si_state], pe);
+        Py_XDECREF(raw); Py_XDECREF(pe);
+        const int r = tup == NULL ? -1 : PyList_Append(ev, tup);
+        Py_XDECREF(tup);
+        CK(r, s_emit);
     }
     if (sending && now_ns >= next_hb) {
-        next_hb += t->hb_period;
-        if (next_hb <= now_ns) next_hb = now_ns + t->hb_period;
-        CK(setattr_i64(ctl, t->n_next_hb, next_hb));
-        uint8_t d[8];
+        next_hb = hb_next <= now_ns ? hb_late : hb_next;
+        CK(setattr_i64(ctl, t->n_next_hb, next_hb), s_emit);
+        uint8_t d8[8];
         int c = 0;
-        CK(next_counter(counters, t->id_hb, &c));
-        const double hv[2] = {(double)si_state, (double)(floordiv(now_ns - x_t0, 1000000) & 0xFFFF)};
+        CK(next_counter(counters, t->id_hb, &c), s_emit);
+        const double hv[2] = {(double)si_state, (double)uptime_ms};
         const int hi[2] = {1, 1};
-        tx_encode(&t->hb, hv, hi, c, (int)sid, d);
-        int r = tx_send(t, ctl, inp, ev, t->id_hb, d, now);
-        if (r < 0) { err = 1; goto out; }
+        tx_encode(&t->hb, hv, hi, c, (int)sid, d8);
+        const int r = tx_send(t, ctl, inp, ev, t->id_hb, d8, now);
+        CK(r, s_emit);
         if (r == 1) sending = 0;
     }
     if (sending) {
         const int enable = si_state == 2 || si_state == 3, estop = si_state == 4;
         PyObject *key = Py_BuildValue("(iii)", enable, estop, pulse ? 1 : 0);
-        if (key == NULL) { err = 1; goto out; }
+        CK(key == NULL ? -1 : 0, s_emit);
         PyObject *last_ctl = PyObject_GetAttr(ctl, t->n_last_ctl);
-        if (last_ctl == NULL) { Py_DECREF(key); err = 1; goto out; }
-        const int ne = PyObject_RichCompareBool(key, last_ctl, Py_NE);
-        Py_DECREF(last_ctl);
-        if (ne < 0) { Py_DECREF(key); err = 1; goto out; }
+        const int ne = last_ctl == NULL ? -1 : PyObject_RichCompareBool(key, last_ctl, Py_NE);
+        Py_XDECREF(last_ctl);
+        if (ne < 0) Py_DECREF(key);
+        CK(ne, s_emit);
         if (ne || now_ns >= next_ctl) {
-            if (setattr_i64(ctl, t->n_next_ctl, now_ns + t->ctl_period) < 0
-                || PyObject_SetAttr(ctl, t->n_last_ctl, key) < 0) { Py_DECREF(key); err = 1; goto out; }
+            const int r0 = setattr_i64(ctl, t->n_next_ctl, ctl_next) < 0 || PyObject_SetAttr(ctl, t->n_last_ctl, key) < 0;
             Py_DECREF(key);
-            uint8_t d[8];
+            CK(r0 ? -1 : 0, s_emit);
+            uint8_t d8[8];
             int c = 0;
-            CK(next_counter(counters, t->id_ctl, &c));
+            CK(next_counter(counters, t->id_ctl, &c), s_emit);
             const double cv[3] = {(double)enable, (double)estop, (double)(pulse ? 1 : 0)};
             const int ci[3] = {1, 1, 1};
-            if (tx_encode(&t->ctl, cv, ci, c, (int)sid, d)) {
-                PyErr_SetString(PyExc_RuntimeError, "tail: PC_CONTROL values outside the DBC range"); err = 1; goto out; }
-            int r = tx_send(t, ctl, inp, ev, t->id_ctl, d, now);
-            if (r < 0) { err = 1; goto out; }
+            if (tx_encode(&t->ctl, cv, ci, c, (int)sid, d8)) {
+                PyErr_SetString(PyExc_RuntimeError, "PC_CONTROL values outside the DBC range");
+                CK(-1, s_emit);
+            }
+            const int r = tx_send(t, ctl, inp, ev, t->id_ctl, d8, now);
+            CK(r, s_emit);
             if (r == 1) sending = 0;
-            else CK(PyObject_SetAttr(ctl, t->n_reset_pulse, Py_False));
+            else CK(PyObject_SetAttr(ctl, t->n_reset_pulse, Py_False), s_emit);
         } else {
             Py_DECREF(key);
         }
     }
     if (!sending) {  /* step(): safety.fault(now, f"internal error while sending: {type(exc).__name__}: {exc}") */
-        PyObject *exc = fetch_exc();
-        if (exc == NULL) { err = 1; goto out; }
-        PyObject *tname = PyType_GetName(Py_TYPE(exc));
-        PyObject *msg = tname == NULL ? NULL : PyUnicode_FromFormat("internal error while sending: %U: %S", tname, exc);
+        PyObject *exc = fetch_exc(), *tname = NULL, *msg = NULL, *r = NULL;
+        if (exc != NULL && (tname = PyObject_GetAttrString((PyObject *)Py_TYPE(exc), "__name__")) != NULL)
+            msg = PyUnicode_FromFormat("internal error while sending: %S: %S", tname, exc);
         Py_XDECREF(tname);
-        Py_DECREF(exc);
-        if (msg == NULL) { err = 1; goto out; }
-        PyObject *r = PyObject_CallMethodObjArgs(safety, t->n_fault, now, msg, NULL);
-        Py_DECREF(msg);
-        if (r == NULL) { err = 1; goto out; }
-        Py_DECREF(r);
+        Py_XDECREF(exc);
+        if (msg != NULL) r = PyObject_CallMethodObjArgs(safety, t->n_fault, now, msg, NULL);
+        Py_XDECREF(msg);
+        Py_XDECREF(r);
+        CK(r == NULL ? -1 : 0, s_emit);
     }
-    /* _emit */
+s_emit:  /* _emit */
     if (ev != NULL && PyList_GET_SIZE(ev) > 0) {
         PyObject *fresh = PyList_New(0);
-        if (fresh == NULL || PyObject_SetAttr(ctl, t->n_ev, fresh) < 0) { Py_XDECREF(fresh); err = 1; goto out; }
-        Py_DECREF(fresh);
+        const int r0 = fresh == NULL ? -1 : PyObject_SetAttr(ctl, t->n_ev, fresh);
+        Py_XDECREF(fresh);
+        CK(r0, s_flush);
         PyObject *a[2] = {now, ev};
         PyObject *r = PyObject_Vectorcall(log_cycle, a, 2, NULL);
         if (r == NULL) {
@@ -653,57 +748,62 @@ static PyObject *Tail_call(TailObject *t, PyObject *const *args, Py_ssize_t narg
             PyObject *exc = fetch_exc();
             r = exc == NULL ? NULL : PyObject_CallMethodOneArg(ctl, t->n_logger_failed, exc);
             Py_XDECREF(exc);
-            if (r == NULL) { err = 1; goto out; }
         }
-        Py_DECREF(r);
+        Py_XDECREF(r);
+        CK(r == NULL ? -1 : 0, s_flush);
     }
-    /* _flush_transitions (a send failure above may have faulted) */
+s_flush:  /* _flush_transitions (a send failure or an error above may have faulted) */
     {
         PyObject *tr = PyObject_GetAttr(safety, t->n_transitions);
-        if (tr == NULL) { err = 1; goto out; }
+        CK(tr == NULL ? -1 : 0, s_result);
         const Py_ssize_t n2 = PyList_Check(tr) ? PyList_GET_SIZE(tr) : 0;
         Py_DECREF(tr);
         if (n2 != ntr) {
             PyObject *r = PyObject_CallMethodNoArgs(ctl, t->n_flush);
-            if (r == NULL) { err = 1; goto out; }
-            Py_DECREF(r);
+            Py_XDECREF(r);
+            CK(r == NULL ? -1 : 0, s_result);
         }
     }
-    int64_t cyc = 0;
-    if (rd_i64(ctl, t->n_cycle, &cyc, NULL) != 0 || setattr_i64(ctl, t->n_cycle, cyc + 1) < 0) {
-        if (!PyErr_Occurred()) PyErr_SetString(PyExc_RuntimeError, "tail: cycle is not an int");
-        err = 1; goto out;
-    }
+s_result:  /* last_output, then the cycle count (TailCommitted before it: the loop counts the period) */
     {
-        PyObject *st_now = PyObject_GetAttr(safety, t->n_state);
-        if (st_now == NULL) { err = 1; goto out; }
-        PyObject *sid_now = PyObject_GetAttr(ctl, t->n_sample_id);
-        if (sid_now == NULL) { Py_DECREF(st_now); err = 1; goto out; }
-        PyObject *inner = PyTuple_Pack(4, cmd, vo, st_now, sid_now);
-        Py_DECREF(st_now); Py_DECREF(sid_now);
-        if (inner == NULL) { err = 1; goto out; }
-        PyObject *a = PyTuple_Pack(1, inner);
-        Py_DECREF(inner);
-        if (a == NULL) { err = 1; goto out; }
-        result = PyTuple_Type.tp_new((PyTypeObject *)t->cycle_output, a, NULL);
-        Py_DECREF(a);
-        if (result == NULL || PyObject_SetAttr(ctl, t->n_last_output, result) < 0) { Py_CLEAR(result); err = 1; goto out; }
+        PyObject *st_now = PyObject_GetAttr(safety, t->n_state), *sid_now = NULL, *inner = NULL, *a = NULL;
+        if (st_now != NULL && (sid_now = PyObject_GetAttr(ctl, t->n_sample_id)) != NULL)
+            inner = PyTuple_Pack(4, cmd, vo, st_now, sid_now);
+        Py_XDECREF(st_now); Py_XDECREF(sid_now);
+        if (inner != NULL) a = PyTuple_Pack(1, inner);
+        Py_XDECREF(inner);
+        if (a != NULL) result = PyTuple_Type.tp_new((PyTypeObject *)t->cycle_output, a, NULL);
+        Py_XDECREF(a);
+        if (result != NULL && PyObject_SetAttr(ctl, t->n_last_output, result) < 0) Py_CLEAR(result);
+        if (result == NULL) {
+            if (tail_error(t, safety, now) == 0)
+                PyErr_SetString(TailCommitted, "the period's CycleOutput could not be made (the fault is recorded)");
+            err = 1; goto out;
+        }
+        int64_t cyc = 0;
+        if (rd_i64(ctl, t->n_cycle, &cyc, NULL) != 0 || setattr_i64(ctl, t->n_cycle, cyc + 1) < 0) {
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_RuntimeError, "cycle is not an int");
+            if (tail_error(t, safety, now) < 0) { err = 1; goto out; }  /* (else the fault is in this result) */
+        }
     }
 out:
 #undef CK
-    Py_XDECREF(ev); Py_XDECREF(sido); Py_DECREF(cmd); Py_DECREF(vo);
     if (err) Py_CLEAR(result);
     goto done;
 handover:
+    if (art_called && keep_artifact_answer(t, ctl, art_why) < 0) goto fail;
     result = Py_NewRef(Py_None);
     goto done;
 fail:
-    /* an error while deciding: nothing was changed; the Python path meets it again and handles it */
+    /* an Exception while deciding: nothing was changed; the Python path meets it again and handles it */
+    if (!PyErr_ExceptionMatches(PyExc_Exception)) goto done;  /* (KeyboardInterrupt ...: out of step()) */
     PyErr_Clear();
+    if (art_called && keep_artifact_answer(t, ctl, art_why) < 0) PyErr_Clear();  /* (then it is called again) */
     result = Py_NewRef(Py_None);
 done:
     Py_XDECREF(safety); Py_XDECREF(inp); Py_XDECREF(state); Py_XDECREF(vent); Py_XDECREF(logger);
-    Py_XDECREF(counters); Py_XDECREF(log_cycle);
+    Py_XDECREF(counters); Py_XDECREF(log_cycle); Py_XDECREF(art_why);
+    Py_XDECREF(ev); Py_XDECREF(sido); Py_XDECREF(cmd); Py_XDECREF(vo);
     return result;
 }
 
@@ -717,7 +817,10 @@ static PyTypeObject TailType = {
     .tp_name = "afo_step.Tail",
     .tp_basicsize = sizeof(TailObject),
     .tp_dealloc = (destructor)Tail_dealloc,
-    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+    .tp_traverse = (traverseproc)Tail_traverse,
+    .tp_clear = (inquiry)Tail_clear,
+    .tp_free = PyObject_GC_Del,
     .tp_methods = Tail_methods,
 };
 
@@ -759,10 +862,11 @@ static PyObject *mod_new_tail(PyObject *self, PyObject *args)
     if (!PyTuple_CheckExact(excs)) { PyErr_SetString(PyExc_TypeError, "send_errors: a tuple"); return NULL; }
     if (hbp <= 0 || ctp <= 0 || per <= 0) { PyErr_SetString(PyExc_ValueError, "periods must be > 0"); return NULL; }
     if (!crc_ready) crc_init();
-    TailObject *t = PyObject_New(TailObject, &TailType);
+    TailObject *t = PyObject_GC_New(TailObject, &TailType);
     if (t == NULL) return NULL;
     char *base = (char *)&t->act;
     memset(base, 0, sizeof(TailObject) - offsetof(TailObject, act));
+    PyObject_GC_Track(t);
     if (parse_spec(act, &t->act, &t->id_act) < 0 || parse_spec(hb, &t->hb, &t->id_hb) < 0
         || parse_spec(ctl, &t->ctl, &t->id_ctl) < 0) { Py_DECREF(t); return NULL; }
     if (t->act.nsig != 2 || t->hb.nsig != 2 || t->ctl.nsig != 3) {
@@ -1545,6 +1649,12 @@ PyMODINIT_FUNC PyInit_afo_step(void)
     if (PyType_Ready(&StepType) < 0 || PyType_Ready(&TailType) < 0) return NULL;
     PyObject *m = PyModule_Create(&moddef);
     if (m != NULL && PyModule_AddStringConstant(m, "BUILD_ID", afo_build_id()) < 0) { Py_DECREF(m); return NULL; }
+    if (m != NULL && TailCommitted == NULL) {
+        TailCommitted = PyErr_NewException("afo_step.TailCommitted", PyExc_RuntimeError, NULL);
+        if (TailCommitted == NULL) { Py_DECREF(m); return NULL; }
+    }
+    if (m != NULL && PyModule_AddObject(m, "TailCommitted", Py_NewRef(TailCommitted)) < 0) {
+        Py_DECREF(TailCommitted); Py_DECREF(m); return NULL; }
     return m;
 }
 """
@@ -1713,6 +1823,17 @@ def make_tail(codec, safety_cfg, period_ns: int, hb_period_ns: int, ctl_period_n
                         send_errors, bus, plain, int(hb_period_ns), int(ctl_period_ns), float(sc.command_min),
                         float(sc.command_max), float(sc.soft_start_s), float(sc.max_rate_per_s),
                         int(period_ns)).tail
+
+
+def tail_committed_error() -> type:
+    """``TailCommitted``: what the compiled tail raises when it began a period (state written, frames possibly
+    sent) and could not even record its fault; the loop then ends the period without sending it again
+    (`device.loop.Controller._tail_failed`). Any other error after the commit began is the fault ``internal
+    error in tail: ...`` and the period goes on, in C."""
+    mod = _load()
+    if mod is None:
+        raise RuntimeError(f"fused step kernel unavailable: {_ERROR}")
+    return mod.TailCommitted
 
 
 def record_sender() -> Any:

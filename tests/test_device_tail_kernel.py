@@ -12,16 +12,34 @@ unusual ones over; and a mutation check: one-line mistakes in the tail's C sourc
 from __future__ import annotations
 
 import math
+import os
 import random
+import re
+import shutil
+import subprocess
+from pathlib import Path
 
 import can
 import pytest
-from test_device_rx_kernel import CLEAN, FAULTY, T0, Pair, Stream, needs_step
+from test_device_rx_kernel import (
+    CLEAN,
+    FAULTY,
+    ROOT,
+    T0,
+    CaptureLogger,
+    Pair,
+    Stream,
+    _state,
+    _wire,
+    needs_step,
+)
 from test_device_support import make_policy_onnx
 
 from device import step_kernel
+from device.cbuild import build_library
 from device.loop import load_policy_for
 from device.protocol import load_contract
+from device.rx_kernel import _CFLAGS as RX_CFLAGS
 
 PERIOD = 2_000_000
 TIGHT = {"safety": {"max_rate_per_s": 4.0, "command_max": 0.6, "soft_start_s": 0.2, "fade_out_s": 0.1}}
@@ -227,11 +245,12 @@ TAIL_MUTATIONS = {
     "rate limit": ("if (target > prev + step) target = prev + step;", "if (target > prev + 2 * step) target = prev + step;"),
     "soft start": ("if (ramp < 1.0) target *= (0.0 > ramp ? 0.0 : ramp);", "if (ramp < 0.5) target *= (0.0 > ramp ? 0.0 : ramp);"),
     "command clamp": ("double target = raw < t->cmin ? t->cmin : (raw > t->cmax ? t->cmax : raw);", "double target = raw;"),
-    "stale timeout": ("if (ls_none || now_ns - last_sample > st_ns) goto handover;",
-                      "if (ls_none || now_ns - last_sample > 2 * st_ns) goto handover;"),
-    "heartbeat timeout": ("if (lst_none || now_ns - last_status > hb_ns) goto handover;", "if (lst_none) goto handover;"),
-    "overrun window": ("else { RD(rd_true(inp, t->n_overrun, &b)); if (b) goto handover; }",
-                       "else { RD(rd_true(inp, t->n_overrun, &b)); }"),
+    "stale timeout": ("if (ls_none || SUB_OV(now_ns, last_sample, &d) || d > st_ns) goto handover;",
+                      "if (ls_none || SUB_OV(now_ns, last_sample, &d) || d > 2 * st_ns) goto handover;"),
+    "heartbeat timeout": ("if (lst_none || SUB_OV(now_ns, last_status, &d) || d > hb_ns) goto handover;",
+                          "if (lst_none) goto handover;"),
+    "overrun window": ("RD(rd_true(inp, t->n_overrun, &b)); if (b) goto handover;",
+                       "RD(rd_true(inp, t->n_overrun, &b));"),
     "MCU reset count": ("if (!rc_none && !mrc_none && rc != mrc) goto handover;", "if (0) goto handover;"),
     "non-finite input": ("RD(rd_none(inp, t->n_non_finite, &none)); if (!none) goto handover;",
                          "RD(rd_none(inp, t->n_non_finite, &none));"),
@@ -239,17 +258,19 @@ TAIL_MUTATIONS = {
     "E2E CRC": ("out[0] = (uint8_t)(r ^ 0xFF);", "out[0] = (uint8_t)r;"),
     "command encoding": ("r = (long long)nearbyint(x);", "r = (long long)x;"),
     "heartbeat schedule": ("if (sending && now_ns >= next_hb) {", "if (sending && now_ns > next_hb) {"),
-    "heartbeat sample id": ("tx_encode(&t->hb, hv, hi, c, (int)sid, d);", "tx_encode(&t->hb, hv, hi, c, (int)(sid + 1) & 4095, d);"),
+    "heartbeat sample id": ("tx_encode(&t->hb, hv, hi, c, (int)sid, d8);",
+                            "tx_encode(&t->hb, hv, hi, c, (int)(sid + 1) & 4095, d8);"),
     "control refresh": ("if (ne || now_ns >= next_ctl) {", "if (ne) {"),
     "control e-stop bit": ("const int enable = si_state == 2 || si_state == 3, estop = si_state == 4;",
                            "const int enable = si_state == 2 || si_state == 3, estop = 0;"),
     "bus error count": ("|| rd_i64(inp, t->n_bus_errors, &n, NULL) != 0 || setattr_i64(inp, t->n_bus_errors, n + 1) < 0) {",
                         "|| rd_i64(inp, t->n_bus_errors, &n, NULL) != 0 || setattr_i64(inp, t->n_bus_errors, n) < 0) {"),
-    "send-error fault": ('"internal error while sending: %U: %S"', '"internal error: %U: %S"'),
+    "send-error fault": ('"internal error while sending: %S: %S"', '"internal error: %S: %S"'),
     "vent check": ("else if (vent_none) { vent_write = 1; vent_none = 0; }",
                    "else if (vent_none) { vent_write = 0; vent_none = 0; }"),
     "log failure": ("if (!ok) goto handover;\n        if ((log_cycle", "(void)ok;\n        if ((log_cycle"),
-    "FAULT output": ("CK(PyObject_SetAttr(safety, t->n_valve, vo));", "CK(PyObject_SetAttr(safety, t->n_valve, Py_True));"),
+    "FAULT output": ("CK(PyObject_SetAttr(safety, t->n_valve, vo), s_emit);",
+                     "CK(PyObject_SetAttr(safety, t->n_valve, Py_True), s_emit);"),
 }
 
 
@@ -286,3 +307,302 @@ def test_the_flaky_policy_wraps_the_real_session(policy_path, tmp_path):
     fp = FlakyPolicy(load_policy_for(cfg), every=3)
     outs = [float(fp.run([0.1] * 8)[0]) for _ in range(6)]
     assert math.isnan(outs[2]) and math.isnan(outs[5]) and all(0.0 <= x <= 1.0 for x in outs[:2])
+
+
+# ---------------------------------------------------------------------------------------------- review findings
+def _steady(codec, policy_path, tmp_path, transport: str = "virtual", seed: int = 3, warm: int = 400,
+            overrides: dict = TIGHT):
+    """A pair brought to steady RUNNING on the clean stream (compared every period); (pair, stream, next k)."""
+    rng = random.Random(seed)
+    pair = Pair(codec, policy_path, tmp_path, overrides, transport=transport)
+    a, b = pair.ctls
+    assert a.tail_backend == "python" and b.tail_backend == "c", b.tail_kernel_note
+    b._tail = Counted(b._tail)
+    stream = QuietLoadStream(codec, rng, CLEAN)
+    for k in range(warm):
+        pair.send(stream.period())
+        pair.step(T0 + k * PERIOD)
+    assert a.safety.state.name == "RUNNING" and b.safety.state.name == "RUNNING"
+    return pair, stream, warm
+
+
+class EstopFromAnotherThread:
+    """The real policy, whose `artifact_changed` (an os.stat that gives the GIL away) is where another thread
+    calls `request_estop()` (an operator's e-stop button) once `fire` is set."""
+
+    def __init__(self, inner, ctl) -> None:
+        self.inner, self.ctl, self.fire = inner, ctl, False
+
+    def run(self, obs):
+        return self.inner.run(obs)
+
+    def artifact_changed(self):
+        if self.fire:
+            self.fire = False
+            self.ctl.request_estop()
+        return self.inner.artifact_changed()
+
+
+class FailureFromAnotherThread(CaptureLogger):
+    """A logger whose `failure` property is where another thread requests the e-stop."""
+
+    ctl = None
+    fire = False
+
+    @property
+    def failure(self):
+        if self.fire:
+            self.fire = False
+            self.ctl.request_estop()
+        return None
+
+    @failure.setter
+    def failure(self, value) -> None:
+        pass
+
+
+@needs_step
+@pytest.mark.parametrize("where", ["artifact_changed", "logger.failure"])
+def test_an_estop_requested_while_the_tail_calls_python_code_is_not_lost(codec, policy_path, tmp_path, where):
+    """Review finding 1: an e-stop requested (by another thread) while the tail's decision phase runs Python code
+    latches the safe state in the next period on both paths (the C tail used to clear it: RUNNING on)."""
+    pair, stream, k = _steady(codec, policy_path, tmp_path)
+    try:
+        a, b = pair.ctls
+        hooks = []
+        for i, c in enumerate(pair.ctls):
+            if where == "artifact_changed":
+                c.policy = EstopFromAnotherThread(c.policy, c)
+                hooks.append(c.policy)
+            else:
+                lg = FailureFromAnotherThread()
+                lg.events = pair.logs[i].events
+                lg.ctl = c
+                c.logger = lg
+                hooks.append(lg)
+        took = b._tail.took
+        for j in range(4):
+            for h in hooks:
+                h.fire = j == 0
+            pair.send(stream.period())
+            pair.step(T0 + (k + j) * PERIOD)  # (equal every period)
+            if j == 0:
+                assert b._tail.took == took + 1  # the C tail ran the period of the request
+        for c in pair.ctls:
+            assert c.safety.state.name == "FAULT" and c.safety.reason == "e-stop requested"
+            assert c.safety.transitions[-1].t_ns == T0 + (k + 1) * PERIOD
+    finally:
+        pair.close()
+
+
+@needs_step
+@pytest.mark.parametrize("where", ["send", "artifact_changed"])
+def test_a_keyboard_interrupt_leaves_step_on_both_paths(codec, policy_path, tmp_path, where):
+    """Review finding 2: a BaseException that is no Exception (Ctrl-C in the sender or in the policy file check)
+    leaves `step()` on the C tail as on the Python path, neither a FAULT nor swallowed; the file checked once."""
+    pair, stream, k = _steady(codec, policy_path, tmp_path)
+    try:
+        calls = []
+        for c in pair.ctls:
+            n = {"send": 0, "check": 0}
+            calls.append(n)
+            if where == "send":
+                inner = c._send_bus
+
+                def send(msg, inner=inner, n=n):
+                    n["send"] += 1
+                    if n["send"] == 1:
+                        raise KeyboardInterrupt
+                    inner(msg)
+                c._send_bus = send
+            else:
+                class Check:
+                    def __init__(self, inner, n) -> None:
+                        self.inner, self.n = inner, n
+
+                    def run(self, obs):
+                        return self.inner.run(obs)
+
+                    def artifact_changed(self):
+                        self.n["check"] += 1
+                        if self.n["check"] == 1:
+                            raise KeyboardInterrupt
+                        return self.inner.artifact_changed()
+                c.policy = Check(c.policy, n)
+                c._artifact_checked = False
+        pair.send(stream.period())
+        for c in pair.ctls:
+            with pytest.raises(KeyboardInterrupt):
+                c.step(T0 + k * PERIOD)
+            assert c.safety.state.name == "RUNNING" and c.safety.fault_count == 0
+        assert calls[0] == calls[1] and calls[0][where.replace("artifact_changed", "check")] == 1
+    finally:
+        pair.close()
+
+
+@needs_step
+@pytest.mark.parametrize("fault_fails", [False, True], ids=["faulted-in-c", "tail-committed"])
+def test_an_error_after_the_tail_began_sends_the_period_once(codec, policy_path, tmp_path, fault_fails):
+    """Review finding 3: an error inside the C tail after its first frame went out (here: the heartbeat's alive
+    counter made a str by the sender) is the safe state, latched, and nothing of the period is sent again: one
+    ACT_COMMAND, as on the Python path (it used to fault in the loop and transmit the period a second time). With
+    `fault_fails` even recording that fault fails once: the loop ends the period (TailCommitted), still once."""
+    pair, stream, k = _steady(codec, policy_path, tmp_path)
+    try:
+        a, b = pair.ctls
+        act, hb = codec.frame_id("ACT_COMMAND"), codec.frame_id("PC_HEARTBEAT")
+        for tx in pair.tx:
+            _wire(tx)
+        for c in pair.ctls:
+            inner = c._send_bus
+
+            def send(msg, inner=inner, c=c):
+                inner(msg)
+                if msg.arbitration_id == act:
+                    c._tx_counter[hb] = "x"  # (what a bug elsewhere could do)
+            c._send_bus = send
+            c._next_hb = 0  # the heartbeat is due
+        if fault_fails:
+            real = b.safety.fault
+            left = [1]
+
+            def fault(t_ns, reason):
+                if left[0]:
+                    left[0] -= 1
+                    raise MemoryError
+                return real(t_ns, reason)
+            b.safety.fault = fault
+        pair.send(stream.period())
+        cycles = [c.cycle for c in pair.ctls]
+        took = b._tail.took
+        outs = [c.step(T0 + k * PERIOD) for c in pair.ctls]
+        wires = [_wire(tx) for tx in pair.tx]
+        assert wires[0] == wires[1] and [w[0] for w in wires[1]] == [act], wires  # one command frame, once
+        assert b._tail.took == took + (0 if fault_fails else 1)  # (the C tail ran it; raised TailCommitted)
+        for c, out, n in zip(pair.ctls, outs, cycles):
+            assert c.safety.state.name == "FAULT" and c.cycle == n + 1 and c.last_output is out
+            assert out.state.name == "FAULT"
+        assert a.safety.reason.startswith("internal error while sending: TypeError")
+        assert b.safety.reason.startswith("internal error in tail: TypeError")
+        if fault_fails:
+            assert "could not be recorded" in b.safety.reason and out.valve == 0
+        assert a.frames_sent == b.frames_sent
+        # and the next periods are the safe state on both paths (the C tail's), the same frames
+        for c in pair.ctls:
+            c._tx_counter[hb] = 0
+            c._send_bus = c.bus.send
+        for j in range(1, 30):
+            pair.send(stream.period())
+            outs = [c.step(T0 + (k + j) * PERIOD) for c in pair.ctls]
+            assert repr(outs[0]) == repr(outs[1]) and outs[0].valve == 0
+            wires = [_wire(tx) for tx in pair.tx]
+            assert wires[0] == wires[1]
+        assert b._tail.took > took + 25
+    finally:
+        pair.close()
+
+
+@needs_step
+@pytest.mark.parametrize("transport", ["virtual", "local"])
+def test_failed_sends_count_toward_the_bus_error_budget(codec, policy_path, tmp_path, transport):
+    """Review finding 4 (the Python reference and the C tail): bus errors of the *sends* count in the next
+    period's update, so a bus that refuses every frame ends in the safe state (README: "bus errors ... end in the
+    safe state"; default budget 3 in 1 s); they used to be zeroed before any update saw them (RUNNING for ever)."""
+    pair, stream, k = _steady(codec, policy_path, tmp_path, transport=transport, overrides={})
+    try:
+        def refuse(*args):
+            raise can.CanOperationError("tx FIFO full")
+        for c in pair.ctls:
+            c._send_bus = refuse  # (receiving goes on: only the sends fail)
+            if c._send_plain is not None:  # (afo-local, the fused kernel's controller)
+                c._send_plain = refuse
+        for j in range(6):
+            pair.send(stream.period())
+            pair.step(T0 + (k + j) * PERIOD)
+        for c in pair.ctls:
+            assert c.safety.state.name == "FAULT", c.safety.reason
+            assert c.safety.reason == "bus errors: more than 3 in 1 s"
+            assert c.frames_sent == pair.ctls[0].frames_sent and c.bus_errors >= 4
+    finally:
+        pair.close()
+
+
+#: C-API functions newer than 3.10 (3.11: PyType_GetName / GetQualName, PyFloat_Pack*; 3.12: the raised-exception
+#: API, PyType_GetDict; 3.13: GetOptionalAttr, GetItemRef, PyLong_AsInt, PyList_Extend, Py_GetConstant, PyModule_Add)
+_NEWER_C_API = ("PyType_GetName", "PyType_GetQualName", "PyFloat_Pack2", "PyFloat_Pack4", "PyFloat_Pack8",
+                "PyErr_GetRaisedException", "PyErr_SetRaisedException", "PyType_GetDict", "PyObject_GetOptionalAttr",
+                "PyDict_GetItemRef", "PyLong_AsInt", "PyList_Extend", "Py_GetConstant", "PyModule_Add",
+                "PyThreadState_GetUnchecked")
+
+
+def test_the_kernel_sources_use_no_c_api_newer_than_python_3_10():
+    """Review finding 5: pyproject says requires-python >= 3.10; a C-API function from 3.11+ (PyType_GetName was)
+    breaks the whole extension there. (The build under a real 3.10, where there is one: the next test.)"""
+    src = step_kernel._EXT
+    assert not [name for name in _NEWER_C_API if re.search(rf"\b{name}\s*\(", src)]
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert 'requires-python = ">=3.10"' in pyproject  # (widen the list above if this moves)
+
+
+def _python310():
+    cand = [os.environ.get("AFO_TEST_PYTHON310"), shutil.which("python3.10"),
+            *sorted(str(p) for p in Path.home().glob(".pyenv/versions/3.10*/bin/python3.10"))]
+    for exe in filter(None, cand):
+        try:
+            r = subprocess.run([exe, "-c", "import sysconfig; print(sysconfig.get_paths()['include'])"],
+                               capture_output=True, text=True, timeout=30)
+        except OSError:
+            continue
+        if r.returncode == 0 and (Path(r.stdout.strip()) / "Python.h").is_file():
+            return exe, r.stdout.strip()
+    return None
+
+
+@needs_step
+def test_the_fused_kernel_builds_and_loads_under_python_3_10(tmp_path):
+    """Review finding 5, for real where a Python 3.10 with headers is found (AFO_TEST_PYTHON310, PATH, pyenv):
+    the extension compiled against its headers imports there and makes a tail kernel's exception type."""
+    found = _python310()
+    if found is None:
+        pytest.skip("no Python 3.10 with headers here (set AFO_TEST_PYTHON310)")
+    exe, include = found
+    lib = build_library("afo_step", step_kernel._EXT, (*RX_CFLAGS, f"-I{include}"), tmp_path)
+    mod = tmp_path / "afo_step.so"
+    shutil.copy(lib, mod)
+    r = subprocess.run([exe, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import afo_step; "
+                        "print(sys.version_info[:2], afo_step.TailCommitted.__mro__[1].__name__, "
+                        "callable(afo_step.new_tail))", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["(3,", "10)", "RuntimeError", "True"], r.stdout
+
+
+@needs_step
+@pytest.mark.parametrize("case", ["uptime-overflows-int64", "now-near-2**63"])
+def test_clock_values_beyond_int64_arithmetic_go_to_the_python_path(codec, policy_path, tmp_path, case):
+    """Review findings 9 and 10: a clock difference or sum that int64 cannot hold (a start time far in the past,
+    a `now_ns` so near 2**63 that the next PC_CONTROL time is beyond it) is handed to the Python path, whose ints
+    have no overflow: the same frames and decisions (the C tail used to compute a wrapped heartbeat uptime,
+    undefined behaviour, and to raise for a `now_ns` >= 2**63, which the loop turned into an internal-error fault
+    and a second transmit); a `now_ns` that is no exact int or beyond int64 is handed over, nothing changed."""
+    pair, stream, k = _steady(codec, policy_path, tmp_path)
+    try:
+        b = pair.ctls[1]
+        if case == "uptime-overflows-int64":
+            for c in pair.ctls:
+                c._t0 = -(2**63) + 5  # (an int64 still: now - t0 is not)
+                c._next_hb = 0
+            start = T0 + k * PERIOD
+        else:
+            start = 2**63 - 45 * PERIOD  # (now + the PC_CONTROL period overflows int64; now itself not yet)
+            # not an int, an int subclass, beyond int64: handed over, nothing changed
+            before = _state(b)
+            for now in (2**63, 2**64 + 3, True, float(T0)):
+                assert b._tail(b, now) is None
+            assert _state(b) == before
+        handed = b._tail.handed
+        for j in range(20):
+            pair.send(stream.period())
+            pair.step(start + j * PERIOD)  # (equal every period, frames included)
+        assert b._tail.handed > handed
+    finally:
+        pair.close()
