@@ -198,14 +198,14 @@ def _result(ctl, cfg, summary, load_start, switches, garbage, cpu_ns, gc_pauses,
 
 
 #: the parts of one step() timed by `phases` (method names of Controller / its safety supervisor)
-PHASES = ("_take_frames", "_drain_step", "_drain_kernel", "_drain", "_check", "_run_policy", "_watch", "update",
-          "_transmit", "_emit", "_tail")
+PHASES = ("_take_frames", "_drain_records", "_drain_step", "_drain_kernel", "_drain", "_check", "_run_policy",
+          "_watch", "update", "_transmit", "_emit", "_tail")
 
 
 def _phase_timers(ctl) -> dict:
     """Wrap the parts of `ctl.step` in perf_counter_ns timers (instance attributes shadow the methods; each
     wrapper adds ~1 µs). Per period one row: the cycle number, whether the policy ran, and each part's ns
-    (0: not called). `_take_frames` (the bus drain) is inside the drain methods' time."""
+    (0: not called). `_take_frames` / `_drain_records` (the bus read) are inside the drain methods' time."""
     import functools
 
     rows: dict[str, list] = {name: [] for name in PHASES}
@@ -214,7 +214,7 @@ def _phase_timers(ctl) -> dict:
     for name in PHASES:
         owner = ctl.safety if name == "update" else ctl
         fn = getattr(owner, name)
-        if fn is None:  # (_tail: the compiled tail is not used)
+        if fn is None:  # (_tail: the compiled tail is not used; _drain_records: not the afo-local bus)
             continue
         acc = rows[name]
 
