@@ -101,3 +101,62 @@ def test_run_reports_cpu_and_resumes_from_its_checkpoint(tmp_path):
     # a resumed walk continues the same one: it matches a walk made in one go
     one = run(tmp_path / "one", 0.02, options=opts, checkpoint_every=0, log=lambda s: None)
     assert one["joint_rmse_deg"] == pytest.approx(again["joint_rmse_deg"], rel=1e-6)
+
+
+def test_run_records_plan_start_state_and_first_stage_gain(tmp_path):
+    from training.stage1_mpc import run
+
+    opts = MpcOptions(horizon_s=0.01, reference="original")
+    run(tmp_path, 0.01, options=opts, checkpoint_every=1, log=lambda s: None)
+    z = np.load(tmp_path / "teacher.npz")
+    env = make_env()
+    env.reset(seed=0)
+    nx = env.model.nq + env.model.nv + 18
+    assert z["x0"].shape == (2, nx) and z["K0"].shape == (2, 18, nx) and z["K0"].dtype == np.float32
+    # the first plan starts from the reset state; the checkpoint carries the same records
+    x_reset = np.concatenate([env.data.qpos, env.data.qvel, env.data.act[env.muscle_ids]])
+    np.testing.assert_array_equal(z["x0"][0], x_reset)
+    assert not np.array_equal(z["x0"][1], z["x0"][0])
+    ck = np.load(tmp_path / "checkpoint.npz")
+    np.testing.assert_array_equal(ck["rec_K0"], z["K0"])
+    np.testing.assert_array_equal(ck["rec_x0"], z["x0"])
+    assert np.abs(z["K0"]).max() > 0
+
+
+def test_first_stage_gain_predicts_the_replanned_control():
+    import mujoco
+
+    env = make_env()
+    env.reset(seed=0)
+    # a (nearly) converged plan, so that a one-iteration re-plan from it is a local correction
+    ta = MpcTeacher(env, options=MpcOptions(horizon_s=0.03, iterations=10, reference="original"))
+    ta.act()
+    x0, K0 = ta.last_x0, ta.last_K0
+    np.testing.assert_array_equal(K0, ta.last.K[0].astype(np.float32))
+    np.testing.assert_array_equal(x0, np.concatenate([env.data.qpos, env.data.qvel, env.data.act[env.muscle_ids]]))
+    U_conv = ta.last.U.copy()
+    nq, nv = env.model.nq, env.model.nv
+
+    def replan(d):
+        env.reset(seed=0)
+        env.data.qpos[:] += d[:nq]
+        env.data.qvel[:] += d[nq:nq + nv]
+        env.data.act[env.muscle_ids] += d[nq + nv:]
+        mujoco.mj_forward(env.model, env.data)
+        tb = MpcTeacher(env, options=MpcOptions(horizon_s=0.03, iterations=1, reference="original"))
+        tb.U = U_conv.copy()
+        return tb.act()
+
+    base = replan(np.zeros_like(x0))
+    rng = np.random.default_rng(0)
+    cos = []
+    for _ in range(4):
+        d = np.zeros_like(x0)
+        d[:nq] = 5e-4 * rng.standard_normal(nq)            # ~0.03 deg / 0.5 mm
+        d[nq:nq + nv] = 1e-2 * rng.standard_normal(nv)     # ~0.6 deg/s
+        du = replan(d) - base
+        pred = K0.astype(float) @ d
+        cos.append(du @ pred / (np.linalg.norm(du) * np.linalg.norm(pred)))
+    # the re-plan's change points where u0 + K0 d says (FD Jacobians through contact: not exactly;
+    # an unrelated gain gives cosines ~0)
+    assert np.mean(cos) > 0.6 and min(cos) > 0.3, cos

@@ -24,7 +24,12 @@ reference state at phase 0 (`--start phase0`) or at a reset seed's random phase 
 
 `python -m training.stage1_mpc --seconds 10 --out runs/mpc/phase0` (resumable: a checkpoint every
 `--checkpoint-every` periods in `--out`; records `teacher.npz`: observations, controls, reference time,
-the metrics in `report.json`). Slow: ~0.1-0.5 s of CPU per 5 ms period on this VM.
+per period the plant state x0 the plan started from (`PlantDynamics.state`: qpos, qvel, muscle act) and
+the plan's first-stage feedback gain K0 = `ILQRResult.K[0]` (float32, (18, nx); u ~ clip(u0 + K0 (x - x0)),
+what `training.stage1_distill` labels perturbed states with), the metrics in `report.json`, with wall and CPU seconds per period). Slow: on the shared 2-core VM ~0.36 CPU s
+per 5 ms period at a 0.2 s horizon, ~0.6 at the default 0.3 s (one iteration, refresh 1), so a 10 s walk is
+~20 CPU minutes; the defaults are the configuration of the 22 Dec 10 s record run (BENCHMARKS
+`## training_stage1`).
 """
 
 from __future__ import annotations
@@ -46,11 +51,11 @@ DEFAULT_CONFIG = "training/configs/stage1_bc_balance_fitted.yaml"
 class MpcWeights:
     """Scales of the cost terms (an error of one scale costs 0.5)."""
     angle_deg: float = 2.0            # the 7 eval joints
-    tilt_deg: float = 2.0             # pelvis tilt (one of them) on its own
+    tilt_deg: float = 0.5             # pelvis tilt (one of them) on its own (2: the torso pitches off in ~1 s)
     velocity_dps: float = 30.0        # their angular velocities
     pelvis_ty_m: float = 0.01
-    pelvis_vx_mps: float = 0.1
-    pelvis_tx_m: float = 0.05
+    pelvis_vx_mps: float = 0.03       # (0.1 with tx 0.05: the walker falls behind the clock, 1.1 m in 2 s)
+    pelvis_tx_m: float = 0.01
     grf_bw: float = 0.1               # right / left vertical GRF vs the measured one
     excitation: float = 0.5           # u vs the reference CMC excitations
     terminal: float = 1.0             # the last stage x this
@@ -77,7 +82,7 @@ class MpcWeights:
 
 @dataclasses.dataclass(frozen=True)
 class MpcOptions:
-    horizon_s: float = 0.2
+    horizon_s: float = 0.3             # 0.2 s: falls behind the clock and tips (BENCHMARKS training_stage1, MPC)
     iterations: int = 1
     refresh: int = 1
     reference: str = "fitted"          # fitted | original
@@ -147,6 +152,8 @@ class MpcTeacher:
         self._lin = None
         self.period = 0
         self.plan_s = 0.0
+        self.last_x0 = None                # state the last plan started from (dyn.state of its first handle)
+        self.last_K0 = None                # its first-stage feedback gain res.K[0] (nu, nx), float32
 
     def references(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(Yref (H, ny), Uref (H, nu)) of the window starting at env time t."""
@@ -224,6 +231,10 @@ class MpcTeacher:
         self._last_refs = (Yref, Uref)
         self.U = np.vstack([res.U[1:], res.U[-1:]])
         self.last = res
+        # local feedback of the plan around its start: u(x0 + d) ~ clip(u0 + K0 d) (first order; clamped
+        # controls have zero rows), what `training.stage1_distill` labels perturbed states with
+        self.last_x0 = dyn.state(h0).copy()
+        self.last_K0 = np.asarray(res.K[0], dtype=np.float32).copy()
         self.period += 1
         self.plan_s += time.perf_counter() - t0
         return res.U[0].copy()
@@ -262,7 +273,7 @@ def run(out: str | Path, seconds: float, start: str = "phase0", weights: MpcWeig
         env.reset(seed=int(start))
         env.cfg = dataclasses.replace(env.cfg, random_init_phase=False)
     teacher = MpcTeacher(env, weights, options)
-    rec = {k: [] for k in ("obs", "u", "t", "q", "q_ref", "phase", "grf_r", "grf_l", "cost")}
+    rec = {k: [] for k in ("obs", "u", "t", "q", "q_ref", "phase", "grf_r", "grf_l", "cost", "x0", "K0")}
     ck = out / "checkpoint.npz"
     wall0 = cpu0 = 0.0
     fell = False
@@ -282,6 +293,10 @@ def run(out: str | Path, seconds: float, start: str = "phase0", weights: MpcWeig
         mujoco.mj_forward(m, d)
         teacher.U = z["U"]
         teacher.period = int(z["period"])
+        missing = [k for k in rec if "rec_" + k not in z]
+        if missing:
+            raise ValueError(f"{ck}: checkpoint without rec_{missing[0]} (written before x0 / K0 were recorded); "
+                             f"start a new --out")
         for k in rec:
             rec[k] = list(z["rec_" + k])
         wall0 = float(z["wall"])
@@ -302,6 +317,8 @@ def run(out: str | Path, seconds: float, start: str = "phase0", weights: MpcWeig
         rec["u"].append(u)
         rec["t"].append(env.t)
         rec["cost"].append(teacher.last.cost)
+        rec["x0"].append(teacher.last_x0)
+        rec["K0"].append(teacher.last_K0)
         try:
             obs, _r, term, _tr, _info = env.step(u)
         except ValueError as exc:
