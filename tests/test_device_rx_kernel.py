@@ -11,6 +11,7 @@ with a clear error."""
 
 from __future__ import annotations
 
+import collections
 import os
 import random
 import shutil
@@ -62,8 +63,12 @@ class CaptureLogger:
     def __init__(self) -> None:
         self.events: list[str] = []
         self.failure = None
+        self.boom = False  # the next log_cycle raises (a log file that went away)
 
     def log_cycle(self, t_ns: int, ev: list) -> None:
+        if self.boom:
+            self.boom = False
+            raise OSError(5, "Input/output error")
         self.events.append(f"{t_ns} {ev!r}")
 
     def log(self, topic: str, t_ns: int, msg: dict) -> None:
@@ -87,6 +92,8 @@ class Pair:
         self.logs: list[CaptureLogger] = []
         self.dirs: list[str] = []
         self.transport = transport
+        self.hold_wire = False  # True: the MCU's end does not read the wire (its buffer fills), nor is it compared
+        self.wire_ids: collections.Counter = collections.Counter()  # the ids of the frames compared on the wire
         for kernel in (False, True):
             channel = f"rxk-{uuid.uuid4().hex}"
             cfg = config_from_dict({"bus": {"interface": "virtual", "channel": channel},
@@ -95,7 +102,7 @@ class Pair:
                 base = tempfile.mkdtemp(prefix="lb")  # short: unix socket paths are limited to 107 bytes
                 self.dirs.append(base)
                 bus = LocalCanBus(channel[:12], dir=base)
-                tx = LocalCanBus(channel[:12], receive=False, dir=base)
+                tx = LocalCanBus(channel[:12], dir=base)  # (receiving: the command frames are compared too)
             else:
                 bus = can.Bus(interface="virtual", channel=channel)
                 tx = can.Bus(interface="virtual", channel=channel)
@@ -131,9 +138,12 @@ class Pair:
         assert vars(a._inp) == vars(b._inp)  # what the supervisor saw: MCU state / reset count, times, checks
         # the supervisor's and the transmit schedule's own state (the kernel's tail sets them from C)
         assert _state(a) == _state(b)
-        if self.transport == "virtual":  # the frames on the wire, bit for bit, in order
+        if not self.hold_wire:  # the frames on the wire, bit for bit, in order (either transport)
             wires = [_wire(tx) for tx in self.tx]
             assert wires[0] == wires[1]
+            self.wire_ids.update(w[0] for w in wires[0])
+        if self.transport == "local":  # frames a full peer buffer lost, peers dropped (device.localbus)
+            assert (a.bus.tx_dropped, a.bus.peers_lost) == (b.bus.tx_dropped, b.bus.peers_lost)
         # the kernel sets attributes by name from C: a misspelt one would appear only on the kernel side
         assert set(vars(a)) == set(vars(b)) and set(vars(a.observation)) == set(vars(b.observation))
 

@@ -16,6 +16,7 @@ import os
 import random
 import re
 import shutil
+import socket
 import subprocess
 from pathlib import Path
 
@@ -64,10 +65,14 @@ class FlakyPolicy:
         self.inner = inner
         self.every = every  # 0: never NaN
         self.calls = 0
+        self.nan_next = False  # the next evaluation returns NaN
 
     def run(self, obs):
         self.calls += 1
         out = self.inner.run(obs)
+        if self.nan_next:
+            self.nan_next = False
+            return [math.nan]
         return [math.nan] if self.every and self.calls % self.every == 0 else out
 
     def artifact_changed(self):
@@ -76,18 +81,27 @@ class FlakyPolicy:
 
 class FlakySender:
     """The loop's bus sender, raising a bus error (`can.CanError`) on some calls (by its own random stream) and,
-    once `boom` is set, a non-bus error on the next call (RuntimeError: the "internal error while sending" fault)."""
+    once `boom` is set, a non-bus error on the next call (RuntimeError: the "internal error while sending" fault);
+    `fail_ctl` = n: a non-bus error on each of the next n PC_CONTROL sends. `bus_errors` False: no bus errors
+    (they count toward the bus-error budget, and the C tail leaves RUNNING periods with errors in its window to
+    the Python path, for the window's 1 s)."""
 
     def __init__(self, send, seed: int) -> None:
         self.send = send
         self.rng = random.Random(seed)
         self.boom = False
+        self.fail_ctl = 0
+        self.bus_errors = True
+        self.ctl_id = load_contract().frame_id("PC_CONTROL")
 
     def __call__(self, msg) -> None:
         if self.boom:
             self.boom = False
             raise RuntimeError("driver bug")
-        if self.rng.random() < 0.01:
+        if self.fail_ctl and msg.arbitration_id == self.ctl_id:
+            self.fail_ctl -= 1
+            raise RuntimeError("driver bug (PC_CONTROL)")
+        if self.rng.random() < 0.01 and self.bus_errors:
             raise can.CanOperationError("tx FIFO full")
         self.send(msg)
 
@@ -96,7 +110,12 @@ class QuietLoadStream(Stream):
     """`Stream` with a load cell that mostly reads below the vent check's 100 N (so that the other faults get
     their turn; a stuck-open valve still shows up now and then)."""
 
+    stuck = 0  # > 0: the encoder repeats one reading (for that many more sensor payloads)
+
     def _plausible(self, name: str) -> bytes:
+        if name == "ENCODER" and self.stuck:
+            self.stuck -= 1
+            return self.codec.encode(name, {"EncCount": 0.1234}, 0, 0)
         if name == "LOADCELL":
             force = 300.0 if self.rng.random() < 0.003 else self.rng.uniform(0, 99.0)
             return self.codec.encode(name, {"LcCode": force}, 0, 0)
@@ -119,10 +138,46 @@ class Counted:
         return out
 
 
-def _drive(pair: Pair, stream: Stream, periods: int, rng: random.Random, flaky_send: bool) -> Counted:
-    """`periods` steps of both controllers with the same injected conditions: random ones first, then a quiet
-    end: reset, e-stop, reset, a sender failure (`flaky_send`), reset, a graceful stop (fade-out, ARMED), an
-    e-stop and, in FAULT, a failing log."""
+def _mcu_status(stream: Stream, state: int) -> can.Message:
+    """An MCU_STATUS frame of `stream`'s MCU (its alive counter, its reset count) reporting McuState `state`."""
+    payload = stream.codec.encode("MCU_STATUS", {"McuState": state, "FaultFlags": 0, "ResetCount": stream.reset_count,
+                                                 "UptimeMs": 1234}, 0, 0)
+    rng, stream.rng = stream.rng, random.Random(state)  # (the stream's own draws stay as they were)
+    try:
+        return stream._frame("MCU_STATUS", 0, payload)
+    finally:
+        stream.rng = rng
+
+
+def _short_write(pair: Pair, k: int) -> None:
+    """A short write on the afo-local bus, as a full socket buffer leaves one: the first bytes of a record reach
+    the MCU's end, the rest is kept to be finished first (`LocalCanBus._plain_failed`); the next command frame
+    goes the bus's `_write` way (and must arrive whole, after it)."""
+    from device.localbus import RECORD
+
+    rec = RECORD.pack(0.0, 0x7F0, 0, 8, bytes([k & 0xFF] * 8))
+    for c in pair.ctls:
+        peer = c.bus._senders[0]
+        assert peer.sock.send(rec[:10]) == 10
+        peer.out = rec[10:]
+        c.bus._refresh_fds()
+
+
+#: the scripted checks between the random periods and the quiet end of `_drive` (period offset: what)
+SCRIPT = 600
+
+
+def _drive(pair: Pair, stream: Stream, periods: int, rng: random.Random, flaky_send: bool,
+           policy_file: Path | None = None) -> Counted:
+    """`periods` steps of both controllers with the same injected conditions: random ones first (and two stalls
+    of 13 ms; on afo-local two short writes and a peer whose buffer fills), then `SCRIPT` periods of scripted
+    faults, each from a fresh start: stale sensors, an overrun burst, the MCU VENTED past its grace, a stuck
+    encoder, the policy file replaced (and restored), a stall, a NaN action, a clock jump of 40 s (the
+    heartbeat's UptimeMs past 32.8 s from then on); then a quiet end: reset, e-stop, reset, a sender failure
+    (`flaky_send`), reset with its PC_CONTROL pulse failing twice (`flaky_send`), reset, a graceful stop
+    (fade-out, ARMED), a new start, a log_cycle that raises (and a new logger), reset, the MCU reporting its
+    FAULT state, in FAULT a failing log and a clock jump of 30 s (UptimeMs wraps); on afo-local finally the bus
+    shut down. Half the periods' `now_ns` are jittered (0-0.4 ms), the others on the 2 ms grid."""
     a, b = pair.ctls
     assert b.tail_backend == "c", b.tail_kernel_note
     assert a.tail_backend == "python"
@@ -132,28 +187,65 @@ def _drive(pair: Pair, stream: Stream, periods: int, rng: random.Random, flaky_s
         if flaky_send:
             assert c._send_plain is None  # (virtual bus: the loop's sender)
             c._send_bus = FlakySender(c._send_bus, seed=11)
+    local = pair.transport == "local"
     sensor_gap = status_gap = 0
     overruns = 0
-    quiet = periods - 360
+    end = periods - 360  # the quiet end
+    quiet = end - SCRIPT  # the scripted checks
     status_id = stream.codec.frame_id("MCU_STATUS")
+    original = policy_file.read_bytes() if policy_file is not None else b""
+    jitter = random.Random(periods)  # (its own stream: the other draws stay as they were)
+    offset = 0
     for k in range(periods):
+        j = k - quiet
         frames = stream.period()
         if k < quiet and sensor_gap == 0 and rng.random() < 0.006:
             sensor_gap = rng.randrange(5, 30)  # stale sensors after 10 periods (20 ms)
         if k < quiet and status_gap == 0 and rng.random() < 0.006:
             status_gap = rng.randrange(30, 60)  # MCU heartbeat lost after 25 periods (50 ms)
+        if j == 0:  # (from here on the MCU stays ACTIVE, never resets, and no other node asserts an e-stop)
+            stream.p = {**stream.p, "mcu_state": 0.0, "estop": 0.0}
+        if j == 160:
+            sensor_gap = 15
         if sensor_gap:
             sensor_gap -= 1
             frames = [m for m in frames if m.arbitration_id == status_id]
         if status_gap:
             status_gap -= 1
             frames = [m for m in frames if m.arbitration_id != status_id]
+        if j == 320:  # (RUNNING for 120 ms: past the MCU's 100 ms grace) the MCU stops driving
+            frames.append(_mcu_status(stream, 3))
+        if j == 360:
+            stream.stuck = 120  # > 100 ms of one encoder reading while the right foot's load changes
+        if k == periods - 160:  # (RUNNING since the reset 30 periods ago, past the ResetFault pulse's 50 ms)
+            frames.append(_mcu_status(stream, 4))  # the MCU reports its FAULT state: the e-stop
         pair.send(frames)
         if k < quiet and overruns == 0 and rng.random() < 0.002:
             overruns = rng.choice((1, 2, 6))  # 6 in a row: a burst (5 within 0.1 s latch FAULT)
+        if j == 230:
+            overruns = 6
         pre = rng.random() < 0.5
+        if j in (500, 520):
+            pre = j == 500  # the replaced file seen by precheck_artifact, then by the tail's own check
         estop = (k < quiet and rng.random() < 0.002) or k in (periods - 342, periods - 200)
-        reset = (k < quiet and rng.random() < 0.012) or k in (periods - 350, periods - 335, periods - 318)
+        reset = (k < quiet and rng.random() < 0.012) or j in (5, 190, 260, 330, 490, 510, 550, 585) or k in (
+            periods - 350, periods - 335, periods - 318, periods - 312, periods - 190)
+        if policy_file is not None and j in (500, 520):
+            policy_file.write_bytes(original + b"\0")  # replaced on disk (another sha256): the safe state
+        if policy_file is not None and j in (505, 540):
+            policy_file.write_bytes(original)  # the verified bytes again: accepted after a reset
+        if k in (400, 1100) or j == 565:
+            offset += 13_000_000  # a stall of 13 ms (no timeout yet; the heartbeat catches up)
+        if j == 590 or k == periods - 100:
+            offset += 40_000_000_000 if j == 590 else 30_000_000_000  # the clock jumps (stale: FAULT)
+        if local and k in (300, 1300):
+            _short_write(pair, k)
+        if local and k in (600, 1400):
+            pair.hold_wire = True  # the MCU's end stops reading: its (small) buffer fills, frames are lost
+            for c in pair.ctls:
+                c.bus._senders[0].sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        if local and k in (640, 1440):
+            pair.hold_wire = False
         for c in pair.ctls:
             if overruns:
                 c._pending_overrun = True
@@ -165,17 +257,33 @@ def _drive(pair: Pair, stream: Stream, periods: int, rng: random.Random, flaky_s
                 c.request_reset()
             if k == quiet:
                 c.policy.every = 0
+            if k == quiet - 520 and flaky_send:
+                c._send_bus.bus_errors = False  # (their 1 s window is empty again when the scripted checks begin)
+            if j == 575:
+                c.policy.nan_next = True
             if k == periods - 327 and flaky_send:
                 c._send_bus.boom = True
+            if k == periods - 318 and flaky_send:
+                c._send_bus.fail_ctl = 2  # the reset's PC_CONTROL (ResetFault pulse) fails, and its retry
             if k == periods - 300:
                 c.request_stop()  # fade-out, then ARMED
             if k == periods - 230:  # (a new run on the same controller: auto-start again)
                 c._stopping = False
                 c._stop_request.clear()
+            if k == periods - 215:
+                c.logger.boom = True  # log_cycle raises: logging off, the safe state
+            if k == periods - 205:  # (a new log)
+                c.logger = pair.logs[pair.ctls.index(c)]
+                c._log_failure = None
             if k == periods - 150:
                 c.logger.failure = "disk full"  # a log that is no longer written (in FAULT: latched, reported)
+            if k == periods - 130:  # (a new log again: the C tail takes the FAULT periods again)
+                assert c._log_failure == "disk full"  # (latched since)
+                c.logger.failure = c._log_failure = None
+            if local and k == periods - 20:
+                c.bus.shutdown()  # the controller's bus goes away under it: bus errors, receiving and sending
         overruns = max(0, overruns - 1)
-        pair.step(T0 + k * PERIOD)
+        pair.step(T0 + k * PERIOD + offset + (jitter.randrange(400_000) if jitter.random() < 0.5 else 0))
     return counted
 
 
@@ -189,25 +297,31 @@ def _reasons(ctl) -> set[str]:
 def test_the_c_tail_equals_the_python_tail_on_fault_streams(codec, policy_path, tmp_path, probs, transport,
                                                             flaky_send):
     rng = random.Random(17 + (probs is FAULTY) + 2 * flaky_send + 4 * (transport == "local"))
-    pair = Pair(codec, policy_path, tmp_path, TIGHT, transport=transport)
+    own = tmp_path / "tail.onnx"  # (its own copy: the drive replaces it on disk)
+    shutil.copy(policy_path, own)
+    pair = Pair(codec, own, tmp_path, TIGHT, transport=transport)
     try:
-        counted = _drive(pair, QuietLoadStream(codec, rng, probs), 2500, rng, flaky_send)
+        counted = _drive(pair, QuietLoadStream(codec, rng, probs), 3000, rng, flaky_send, policy_file=own)
         a, b = pair.ctls
         # the C tail drove most steady periods, and the unusual ones went to the Python tail
         assert counted.took > 600 and counted.handed > 50, (counted.took, counted.handed)
         seen = _reasons(a)  # the conditions were really exercised (each parametrization covers all three timeouts)
         need = {"started", "e-stop requested", "fault reset"}
-        need |= {"stop requested", "stopped", "non-finite value"} if probs is CLEAN else {"E2E errors",
-                                                                                           "sensor out of range"}
-        assert a._log_failure == "disk full"
+        need |= {"stop requested", "stopped", "non-finite value", "log write failed", "sensor stuck",
+                 "policy artifact changed",
+                 "MCU not driving", "e-stop", "stale sensors", "overrun burst"} if probs is CLEAN else {
+            "E2E errors", "sensor out of range"}
         if flaky_send and probs is CLEAN:
             need.add("internal error while sending")
         assert need <= seen, (need - seen, seen)
         if probs is CLEAN:  # (the faulty stream's own faults leave the timeouts less room)
             assert seen & {"stale sensors", "MCU heartbeat lost", "overrun burst"}, seen
         if flaky_send:
-            assert a.bus_errors > 5, a.bus_errors
-        assert a.frames_sent > 2500
+            assert a.bus_errors >= 3, a.bus_errors
+        assert a.frames_sent > 3000
+        assert pair.wire_ids[codec.frame_id("ACT_COMMAND")] > 2000  # (compared on the wire, either transport)
+        if transport == "local":  # the short writes were finished in order, the full buffer lost frames
+            assert pair.wire_ids[0x7F0] == 2 and a.bus.tx_dropped > 0 and a.bus.peers_lost == 0
     finally:
         pair.close()
 
@@ -271,6 +385,55 @@ TAIL_MUTATIONS = {
     "log failure": ("if (!ok) goto handover;\n        if ((log_cycle", "(void)ok;\n        if ((log_cycle"),
     "FAULT output": ("CK(PyObject_SetAttr(safety, t->n_valve, vo), s_emit);",
                      "CK(PyObject_SetAttr(safety, t->n_valve, Py_True), s_emit);"),
+    # (the review of 8e7be44: mutations the drive did not catch then)
+    "artifact reason ignored": ("RD(rd_none(ctl, t->n_art_reason, &none)); if (!none) goto handover;",
+                                "RD(rd_none(ctl, t->n_art_reason, &none));"),
+    "artifact_changed ignored": ("if (art_why != Py_None) goto handover;", "(void)0;"),
+    "logger_failed not called": ("r = exc == NULL ? NULL : PyObject_CallMethodOneArg(ctl, t->n_logger_failed, exc);",
+                                 "r = exc == NULL ? NULL : Py_NewRef(Py_None);"),
+    "stuck reason": ("RD(rd_none(ctl, t->n_stuck, &none)); if (!none) goto handover;",
+                     "RD(rd_none(ctl, t->n_stuck, &none));"),
+    "MCU not driving": ("if (!ms_none && ms != 2 && d > grace) goto handover;", "if (0) goto handover;"),
+    "MCU FAULT state": ("if (!ms_none && ms == 4) goto handover;", "(void)ms;"),
+    "vent fault": ("if (d >= window && force > maxf) goto handover;", "(void)maxf;"),
+    "e-stop request": ("RD(rd_true(ctl, t->n_estop_req, &b)); if (b) goto handover;",
+                       "RD(rd_true(ctl, t->n_estop_req, &b));"),
+    "stop request": ("RD(rd_true(ctl, t->n_stopping, &b)); if (b) goto handover;",
+                     "RD(rd_true(ctl, t->n_stopping, &b));"),
+    "uptime wrap": ("floordiv(uptime_ns, 1000000) & 0xFFFF;", "floordiv(uptime_ns, 1000000) & 0x7FFF;"),
+    "heartbeat catch-up": ("next_hb = hb_next <= now_ns ? hb_late : hb_next;", "next_hb = hb_next;"),
+    "/action after a failed ACT send": ("if (sending && ev != NULL) {", "if (ev != NULL) {"),
+    "reset pulse cleared on a non-bus error": (
+        "if (r == 1) sending = 0;\n            else CK(PyObject_SetAttr(ctl, t->n_reset_pulse, Py_False), s_emit);",
+        "if (r == 1) { PyObject *e1, *e2, *e3; PyErr_Fetch(&e1, &e2, &e3); PyObject_SetAttr(ctl, t->n_reset_pulse, "
+        "Py_False); PyErr_Restore(e1, e2, e3); sending = 0; }\n"
+        "            else CK(PyObject_SetAttr(ctl, t->n_reset_pulse, Py_False), s_emit);"),
+    "FAULT keeps unseen bus errors": ("if (bus_new != 0) CK(setattr_i64(inp, t->n_bus_errors, 0), s_emit);", "(void)0;"),
+}
+
+#: mistakes only the afo-local drive (the kernel writes the records itself) can show
+LOCAL_TAIL_MUTATIONS = {
+    "afo-local record with the ACT id": ("PyObject *a[4] = {fds, id, data, tw};", "PyObject *a[4] = {fds, t->id_act, data, tw};"),
+    "afo-local partial write dropped": ("if (bad != NULL && bad != Py_None) {", "if (0) {"),
+    "afo-local closed bus ignored": ("if (!closed && PyTuple_CheckExact(fds)) {", "if (PyTuple_CheckExact(fds)) {"),
+}
+
+#: mistakes of the review findings' own tests (name: (old, new, the test that must fail and its argument))
+TARGETED_TAIL_MUTATIONS = {
+    "e-stop flag cleared by the commit": (
+        "    CK(PyObject_SetAttr(inp, t->n_estop, Py_False), s_emit);\n",
+        "    CK(PyObject_SetAttr(inp, t->n_estop, Py_False), s_emit);\n"
+        "    CK(PyObject_SetAttr(ctl, t->n_estop_req, Py_False), s_emit);\n", "estop", "artifact_changed"),
+    "BaseException while sending is a fault": ("return PyErr_ExceptionMatches(PyExc_Exception) ? 1 : -1;", "return 1;",
+                                               "interrupt", "send"),
+    "BaseException while deciding is swallowed": ("if (!PyErr_ExceptionMatches(PyExc_Exception)) goto done;",
+                                                  "if (0) goto done;", "interrupt", "artifact_changed"),
+    "an error after the commit began raises": (
+        "if (r != NULL) { Py_DECREF(r); Py_XDECREF(exc); return 0; }",
+        "if (r != NULL) { Py_DECREF(r); PyErr_SetObject((PyObject *)Py_TYPE(exc), exc); Py_XDECREF(exc); return -1; }",
+        "commit", False),
+    "carried send errors ignored": ("if (e2e_new != 0 || bus_new != 0) goto handover;", "if (e2e_new != 0) goto handover;",
+                                    "budget", "virtual"),
 }
 
 
@@ -278,22 +441,41 @@ TAIL_MUTATIONS = {
 MUTATION_STREAM = {**CLEAN, "mcu_state": 0.3, "estop": 0.002}
 
 
+def _targeted(check: str):
+    return {"estop": lambda *a: test_an_estop_requested_while_the_tail_calls_python_code_is_not_lost(*a),
+            "interrupt": lambda *a: test_a_keyboard_interrupt_leaves_step_on_both_paths(*a),
+            "commit": lambda *a: test_an_error_after_the_tail_began_sends_the_period_once(*a),
+            "budget": lambda *a: test_failed_sends_count_toward_the_bus_error_budget(*a)}[check]
+
+
 @needs_step
-@pytest.mark.parametrize("mutation", list(TAIL_MUTATIONS))
+@pytest.mark.parametrize("mutation", [*TAIL_MUTATIONS, *LOCAL_TAIL_MUTATIONS, *TARGETED_TAIL_MUTATIONS])
 def test_a_wrong_tail_fails_the_comparison(codec, policy_path, tmp_path, monkeypatch, mutation):
-    """Mutation check of the harness above: a kernel built from a tail with one small mistake must fail."""
-    old, new = TAIL_MUTATIONS[mutation]
+    """Mutation check of the harness above: a kernel built from a tail with one small mistake must fail (the
+    drive on the virtual bus with a flaky sender; the afo-local drive; or the review finding's own test)."""
+    old, new, *target = {**TAIL_MUTATIONS, **LOCAL_TAIL_MUTATIONS, **TARGETED_TAIL_MUTATIONS}[mutation]
     assert step_kernel._EXT.count(old) == 1, old
     monkeypatch.setattr(step_kernel, "_EXT", step_kernel._EXT.replace(old, new))
     monkeypatch.setattr(step_kernel, "_MOD", None)
     monkeypatch.setattr(step_kernel, "_ERROR", None)
     monkeypatch.setenv("AFO_DEVICE_KERNEL_CACHE", str(tmp_path / "cache"))
     assert step_kernel.available(), step_kernel.unavailable_reason()
-    rng = random.Random(17 + 2)
-    pair = Pair(codec, policy_path, tmp_path, TIGHT)
+    local = mutation in LOCAL_TAIL_MUTATIONS
+    rng = random.Random(17 + 2 + 4 * local)
+    own = tmp_path / "tail.onnx"  # (the drive replaces it on disk)
+    shutil.copy(policy_path, own)
+    pair = Pair(codec, own, tmp_path, TIGHT, transport="local" if local else "virtual")
     try:
-        with pytest.raises(AssertionError):
-            _drive(pair, QuietLoadStream(codec, rng, MUTATION_STREAM), 2500, rng, flaky_send=True)
+        # the mutated kernel was built and runs the tail (outside the raises: a kernel that no longer builds, or
+        # gives no tail, must not count as caught)
+        assert pair.ctls[1].tail_backend == "c", pair.ctls[1].tail_kernel_note
+        with pytest.raises((AssertionError, pytest.fail.Exception)):
+            if target:
+                check, arg = target
+                _targeted(check)(codec, own, tmp_path, arg)
+            else:
+                _drive(pair, QuietLoadStream(codec, rng, MUTATION_STREAM), 3000, rng, flaky_send=not local,
+                       policy_file=own)
     finally:
         pair.close()
 
