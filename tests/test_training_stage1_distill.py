@@ -140,10 +140,13 @@ def test_distill_smoke_writes_rounds_and_best(record, tmp_path):
     from training.evaluate import load_policy
 
     o = DistillOptions(aug_per_period=2, rounds=1, starts_per_round=2, segment_s=0.01, epochs=1, min_updates=5,
-                       walk_limit_s=0.05)
+                       walk_limit_s=0.05, mpc_labels=2, mpc_after_s=0.01, near=0.01, near_act=0.01)
     s = distill(record / "teacher.npz", tmp_path, o, log=lambda m: None)
     assert s["periods"] == 6 and s["augmented_pairs"] == 12 and len(s["rounds"]) == 2
-    assert s["rounds"][0]["pairs"] == 18 and s["rounds"][1]["pairs"] >= 18
+    r1 = s["rounds"][1]
+    assert s["rounds"][0]["pairs"] == 18 and r1["pairs"] == 18 + r1["dagger_pairs"] + r1["mpc_labels"]
+    assert r1["mpc_candidates"] >= 2 and r1["mpc_labels"] == 2      # tight neighbourhood: MPC re-plans label
+    assert s["mpc_labeller"]["options"]["horizon_s"] == pytest.approx(0.01)       # the record's own MPC
     assert (tmp_path / "round_0.zip").is_file() and (tmp_path / "round_1.zip").is_file()
     rep = json.loads((tmp_path / "summary.json").read_text())
     assert rep["best_round"] in (0, 1) and rep["best"]["seconds_walked"] > 0
@@ -157,3 +160,22 @@ def test_options_are_checked():
         DistillOptions(near=0)
     with pytest.raises(ValueError, match="rounds"):
         DistillOptions(rounds=-1)
+
+
+def test_mpc_labeller_replans_from_a_recorded_state(record, setter):
+    from training.stage1_distill import MpcLabeller
+
+    rec = load_teacher(record / "teacher.npz")
+    rep = json.loads((record / "report.json").read_text())
+    lab = MpcLabeller(setter.env, setter, rec, rep)
+    assert lab.options.horizon_s == pytest.approx(0.01) and lab.teacher.H == 2
+    u = lab.label(rec["x0"][3], 3)
+    # from the teacher's own state, warm-started with what it applied next: near its control there
+    assert np.abs(u - rec["u"][3]).mean() < 0.15
+    assert lab.n == 1 and lab.cpu_s > 0
+    # it plans from the state it is given (the live plant is put there, the env clock too)
+    assert setter.env.t == pytest.approx(rec["t"][3])
+    x = rec["x0"][3].copy()
+    x[setter.ang_q[2]] += np.deg2rad(5.0)                    # right knee 5 deg more extended
+    u2 = lab.label(x, 3)
+    assert np.abs(u2 - u).max() > 0.02 and np.all((u2 >= 0) & (u2 <= 1))

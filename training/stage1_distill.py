@@ -16,6 +16,12 @@ the student will visit, neither of which calls the MPC:
   clock-matched teacher period while x is near x0_i (every perturbed component within `near` of its
   sigma, pelvis tx / ty within `near_tx_m` / `near_ty_m`); the segment stops at the first state beyond that,
   on a fall, or at the end of the record. Refit on everything so far, repeat.
+* optionally (`mpc_labels` N per round): the segments drive on for `mpc_after_s` past the first state
+  beyond the teacher's neighbourhood, and N of those states are labelled by a re-plan of the MPC itself
+  (`MpcLabeller`: the record's weights / options, warm-started with the recorded controls), ~0.5-1 CPU s
+  each. The local feedback law alone does not hold the walk: u0 + K0 (x - x0) driven from a perturbed
+  teacher state (1 deg, 10 deg/s) or with 0.02 control noise falls within ~1 s, as the open-loop replay
+  does (the teacher walks because it re-plans every period), so labels far from x0 need the re-plan.
 
 After each fit the student walks alone from phase 0 (the `afo-train eval stage1` start, 10 s cap) with
 the eval's clock metrics (`training.stage1_mpc.walk_metrics_clock`); the round that walks longest (ties:
@@ -57,6 +63,9 @@ class DistillOptions:
     near_ty_m: float = 0.02
     near_vel_dps: float = 120.0      # and their velocities within this (the light ankle / foot: ~50 deg/s in 5 ms)
     near_act: float = 0.6            # and every activation within this (force is linear in it: wide)
+    mpc_labels: int = 0              # per round: states beyond the teacher's neighbourhood labelled by an MPC re-plan
+    mpc_after_s: float = 0.5         # candidates: the first this many seconds after a segment left the teacher
+    mpc_iterations: int = 1          # iLQR iterations of such a re-plan (warm start: the recorded controls)
     epochs: int = 30                 # first fit; later rounds: epochs // 2
     min_updates: int = 3000          # at least this many gradient steps per fit (more epochs on small data)
     batch_size: int = 512
@@ -70,7 +79,7 @@ class DistillOptions:
             v = getattr(self, f.name)
             if f.name == "log_std":
                 continue
-            if f.name in ("aug_per_period", "rounds", "starts_per_round", "seed"):
+            if f.name in ("aug_per_period", "rounds", "starts_per_round", "seed", "mpc_labels"):
                 if v < 0:
                     raise ValueError(f"DistillOptions.{f.name} must be >= 0, got {v}")
             elif not v > 0:
@@ -211,10 +220,12 @@ def near_scale(setter: StateSetter, o: DistillOptions) -> tuple[np.ndarray, np.n
 
 
 def dagger_segment(env, setter: StateSetter, rec: dict, policy, start: int | None, steps: int,
-                   o: DistillOptions) -> tuple[np.ndarray, np.ndarray, dict]:
+                   o: DistillOptions, far_steps: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
     """The student drives from recorded period `start` (its teacher state) or, with start None, from the
     env's phase-0 reset; each visited state near the clock-matched teacher state is labelled by that
-    period's feedback law. Returns (obs, labels, info: periods driven, labelled, why it stopped)."""
+    period's feedback law. After it leaves the teacher's neighbourhood it drives on for up to `far_steps`
+    periods, collecting those states unlabelled (info["far"]: (x, period, obs) for `MpcLabeller`).
+    Returns (obs, labels, info: periods driven, labelled, why it stopped)."""
     n = len(rec["u"])
     if start is None:
         obs, _ = env.reset(seed=0)
@@ -223,28 +234,69 @@ def dagger_segment(env, setter: StateSetter, rec: dict, policy, start: int | Non
         obs = setter.set(rec["x0"][start], t=rec["t"][start], steps=start)
         i = int(start)
     idx, lim = near_scale(setter, o)
-    obs_l, lab_l = [], []
+    obs_l, lab_l, far = [], [], []
     why = "length"
     driven = 0
+    left = False
     for _ in range(steps):
         if i >= n:
-            why = "end of record"
+            why = why if left else "end of record"
             break
-        d = setter.state() - rec["x0"][i]
-        if np.any(np.abs(d[idx]) > lim):
+        x = setter.state()
+        d = x - rec["x0"][i]
+        if not left and np.any(np.abs(d[idx]) > lim):
             why = "left the teacher"
-            break
-        obs_l.append(np.asarray(obs, np.float32))
-        lab_l.append(feedback_label(rec["u"][i], rec["K0"][i], d))
+            left = True
+        if left:
+            if len(far) >= far_steps:
+                break
+            far.append((x, i, np.asarray(obs, np.float32)))
+        else:
+            obs_l.append(np.asarray(obs, np.float32))
+            lab_l.append(feedback_label(rec["u"][i], rec["K0"][i], d))
         obs, _r, term, _tr, _info = env.step(policy(obs))
         driven += 1
         i += 1
         if term:
-            why = "fell"
+            why = "fell" if not left else "left the teacher, fell"
             break
     obs_a = np.asarray(obs_l, np.float32).reshape(-1, 37)
     lab_a = np.asarray(lab_l, np.float32).reshape(-1, rec["u"].shape[1])
-    return obs_a, lab_a, {"start": start, "driven": driven, "labelled": len(obs_a), "stop": why}
+    return obs_a, lab_a, {"start": start, "driven": driven, "labelled": len(obs_a), "stop": why, "far": far}
+
+
+class MpcLabeller:
+    """Labels a state x at recorded period i by a re-plan of the MPC teacher from it (env time t_i), warm
+    started with the recorded controls u_i, u_i+1, ... (the teacher's plan there, shifted). The MPC's
+    weights / options: the record's report.json when given, else `training.stage1_mpc`'s defaults."""
+
+    def __init__(self, env, setter: StateSetter, rec: dict, report: dict | None = None, iterations: int = 1):
+        from training.stage1_mpc import MpcOptions, MpcTeacher, MpcWeights
+
+        w, op = MpcWeights(), MpcOptions()
+        if report:
+            w = MpcWeights(**report["weights"])
+            op = MpcOptions(**report["options"])
+        op = dataclasses.replace(op, iterations=int(iterations), refresh=1)
+        self.weights, self.options = w, op
+        self.env, self.setter, self.rec = env, setter, rec
+        self.teacher = MpcTeacher(env, w, op)
+        self.n = 0
+        self.cpu_s = 0.0
+
+    def label(self, x: np.ndarray, i: int) -> np.ndarray:
+        c0 = time.process_time()
+        rec, tch = self.rec, self.teacher
+        self.setter.set(x, t=rec["t"][i], steps=i)
+        U = rec["u"][i:i + tch.H]
+        if len(U) < tch.H:
+            U = np.vstack([U, np.repeat(rec["u"][-1:], tch.H - len(U), axis=0)])
+        tch.U = np.array(U, dtype=float)
+        tch._lin = None
+        u = tch.act()
+        self.n += 1
+        self.cpu_s += time.process_time() - c0
+        return np.clip(u, 0.0, 1.0)
 
 
 def new_actor(seed: int = 0):
@@ -323,22 +375,46 @@ def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOpt
     actor = model.policy.actor
     policy = actor_policy(actor)
     rounds, best, best_round = [], None, -1
+    labeller = None
+    rep_path = Path(teacher).with_name("report.json")
+    report = json.loads(rep_path.read_text()) if rep_path.is_file() else None
     for r in range(o.rounds + 1):
         info = {"round": r}
         if r > 0:
             t0 = time.perf_counter()
-            segs = [dagger_segment(env, setter, rec, policy, None, n, o)]
+            far_n = int(round(o.mpc_after_s / env.cfg.control_dt)) if o.mpc_labels else 0
+            segs = [dagger_segment(env, setter, rec, policy, None, n, o, far_n)]
             seg_n = max(1, int(round(o.segment_s / env.cfg.control_dt)))
             for s in rng.integers(0, max(1, n - 1), size=o.starts_per_round):
-                segs.append(dagger_segment(env, setter, rec, policy, int(s), seg_n, o))
+                segs.append(dagger_segment(env, setter, rec, policy, int(s), seg_n + far_n, o, far_n))
             for so, sl, _ in segs:
                 if len(so):
                     obs_all.append(so)
                     lab_all.append(sl)
             info["dagger_pairs"] = int(sum(s[2]["labelled"] for s in segs))
-            info["dagger_phase0"] = segs[0][2]
-            info["dagger_stops"] = {k: sum(s[2]["stop"] == k for s in segs)
+            info["dagger_phase0"] = {k: v for k, v in segs[0][2].items() if k != "far"}
+            info["dagger_stops"] = {k: sum(s[2]["stop"].startswith(k) for s in segs)
                                     for k in ("left the teacher", "fell", "end of record", "length")}
+            far = [f for s in segs for f in s[2]["far"]]
+            if o.mpc_labels and far:
+                if labeller is None:
+                    labeller = MpcLabeller(env, setter, rec, report, o.mpc_iterations)
+                c0, n0 = labeller.cpu_s, labeller.n
+                pick = rng.choice(len(far), size=min(o.mpc_labels, len(far)), replace=False)
+                mo, ml = [], []
+                for j in pick:
+                    x, i, ob = far[int(j)]
+                    try:
+                        ml.append(labeller.label(x, i))
+                    except FloatingPointError:
+                        continue
+                    mo.append(ob)
+                if mo:
+                    obs_all.append(np.asarray(mo, np.float32))
+                    lab_all.append(np.asarray(ml, np.float32))
+                info["mpc_candidates"] = len(far)
+                info["mpc_labels"] = labeller.n - n0
+                info["mpc_cpu_s"] = labeller.cpu_s - c0
             info["dagger_s"] = time.perf_counter() - t0
         X, Y = np.concatenate(obs_all), np.concatenate(lab_all)
         t0 = time.perf_counter()
@@ -358,6 +434,9 @@ def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOpt
         rounds.append(info)
         log(json.dumps(info))
     summary = {"teacher": str(teacher), "periods": n, "options": dataclasses.asdict(o), "config": config,
+               "mpc_labeller": None if labeller is None else {
+                   "weights": dataclasses.asdict(labeller.weights), "options": dataclasses.asdict(labeller.options),
+                   "labels": labeller.n, "cpu_s": labeller.cpu_s},
                "augmented_pairs": int(n * o.aug_per_period), "augment_s": aug_s, "rounds": rounds,
                "best_round": best_round, "best": best, "wall_s": time.perf_counter() - t_start,
                "cpu_s": time.process_time() - c_start}
