@@ -344,6 +344,20 @@ def _better(a: dict, b: dict | None) -> bool:
     return ra is not None and (rb is None or ra < rb)
 
 
+def _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best, t_start, c_start) -> dict:
+    return {"teacher": str(teacher), "periods": n, "options": dataclasses.asdict(o), "config": config,
+            "mpc_labeller": None if labeller is None else {
+                "weights": dataclasses.asdict(labeller.weights), "options": dataclasses.asdict(labeller.options),
+                "labels": labeller.n, "cpu_s": labeller.cpu_s},
+            "augmented_pairs": int(n * o.aug_per_period), "augment_s": aug_s, "rounds": rounds,
+            "best_round": best_round, "best": best, "wall_s": time.perf_counter() - t_start,
+            "cpu_s": time.process_time() - c_start}
+
+
+def _write(path: Path, summary: dict) -> None:
+    path.write_text(json.dumps(summary, indent=1, allow_nan=True).replace("NaN", "null"))
+
+
 def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOptions(), config: str = DEFAULT_CONFIG,
             log=print) -> dict:
     """BC + augmentation + DAgger rounds (module doc); writes OUT/round_K.zip, OUT/best.zip, OUT/summary.json."""
@@ -433,14 +447,10 @@ def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOpt
         info["wall_s"] = time.perf_counter() - t_start
         rounds.append(info)
         log(json.dumps(info))
-    summary = {"teacher": str(teacher), "periods": n, "options": dataclasses.asdict(o), "config": config,
-               "mpc_labeller": None if labeller is None else {
-                   "weights": dataclasses.asdict(labeller.weights), "options": dataclasses.asdict(labeller.options),
-                   "labels": labeller.n, "cpu_s": labeller.cpu_s},
-               "augmented_pairs": int(n * o.aug_per_period), "augment_s": aug_s, "rounds": rounds,
-               "best_round": best_round, "best": best, "wall_s": time.perf_counter() - t_start,
-               "cpu_s": time.process_time() - c_start}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True).replace("NaN", "null"))
+        _write(out / "summary.json", _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best,
+                                              t_start, c_start))     # kept up to date: a run may be stopped
+    summary = _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best, t_start, c_start)
+    _write(out / "summary.json", summary)
     return summary
 
 
