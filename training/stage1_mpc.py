@@ -28,8 +28,8 @@ per period the plant state x0 the plan started from (`PlantDynamics.state`: qpos
 the plan's first-stage feedback gain K0 = `ILQRResult.K[0]` (float32, (18, nx); u ~ clip(u0 + K0 (x - x0)),
 what `training.stage1_distill` labels perturbed states with), the metrics in `report.json`, with wall and CPU seconds per period). Slow: on the shared 2-core VM ~0.36 CPU s
 per 5 ms period at a 0.2 s horizon, ~0.6 at the default 0.3 s (one iteration, refresh 1), so a 10 s walk is
-~20 CPU minutes; the defaults are the configuration of the 22 Dec 10 s record run (BENCHMARKS
-`## training_stage1`).
+~20 CPU minutes. The defaults walk 10 s from phase 0 without support at 1.64 deg clock RMSE and vGRF corr
+0.935 (22 Dec record run, 1137 CPU s; grf_bw 0.2: 1.46 deg, corr 0.88; BENCHMARKS `## training_stage1`).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class MpcWeights:
     pelvis_ty_m: float = 0.01
     pelvis_vx_mps: float = 0.03       # (0.1 with tx 0.05: the walker falls behind the clock, 1.1 m in 2 s)
     pelvis_tx_m: float = 0.01
-    grf_bw: float = 0.1               # right / left vertical GRF vs the measured one
+    grf_bw: float = 0.1               # right / left vertical GRF vs the measured one (0.2: corr 0.88 over 10 s)
     excitation: float = 0.5           # u vs the reference CMC excitations
     terminal: float = 1.0             # the last stage x this
 
