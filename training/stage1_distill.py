@@ -454,14 +454,45 @@ def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOpt
     return summary
 
 
+def evaluate_teacher(teacher: str | Path, out: str | Path, config: str = DEFAULT_CONFIG) -> dict:
+    """`afo-train eval stage1`'s own code (`training.evaluate.evaluate_stage1`: report.json, gait plots) on
+    the teacher's recorded controls replayed open loop from phase 0: the plant is deterministic, so this
+    reproduces the teacher's walk through the eval's env and metrics (the record must start at phase 0)."""
+    import training.evaluate as ev
+    from training.config import load_config
+
+    rec = load_teacher(teacher)
+    cfg = load_config(config).env
+    k = {"i": 0}
+
+    def replay(_obs):
+        i = min(k["i"], len(rec["u"]) - 1)
+        k["i"] += 1
+        return rec["u"][i]
+
+    keep = ev.load_policy
+    ev.load_policy = lambda _p: replay
+    try:
+        return ev.evaluate_stage1(f"{teacher} (recorded MPC controls, replayed)", out,
+                                  duration_s=len(rec["u"]) * cfg.control_dt, env_cfg=cfg)
+    finally:
+        ev.load_policy = keep
+
+
 def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m training.stage1_distill", description=__doc__.split("\n")[0])
     ap.add_argument("--teacher", required=True, help="stage1_mpc teacher.npz (or a run's checkpoint.npz)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--config", default=DEFAULT_CONFIG)
+    ap.add_argument("--eval-teacher", action="store_true",
+                    help="instead: afo-train eval stage1's report of the teacher's controls replayed (in --out)")
     for f in dataclasses.fields(DistillOptions):
         ap.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
     a = ap.parse_args(argv)
+    if a.eval_teacher:
+        r = evaluate_teacher(a.teacher, a.out, a.config)
+        print(json.dumps({k: r[k] for k in ("seconds_walked", "fell", "joint_rmse_deg", "grf_vertical_corr")}))
+        return 0
     o = DistillOptions(**{f.name: getattr(a, f.name) for f in dataclasses.fields(DistillOptions)})
     distill(a.teacher, a.out, o, a.config, log=lambda s: print(s, flush=True))
     return 0
