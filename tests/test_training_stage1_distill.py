@@ -179,3 +179,14 @@ def test_mpc_labeller_replans_from_a_recorded_state(record, setter):
     x[setter.ang_q[2]] += np.deg2rad(5.0)                    # right knee 5 deg more extended
     u2 = lab.label(x, 3)
     assert np.abs(u2 - u).max() > 0.02 and np.all((u2 >= 0) & (u2 <= 1))
+
+
+def test_evaluate_teacher_replays_the_record_through_the_eval(record, tmp_path):
+    from training.stage1_distill import evaluate_teacher
+
+    r = evaluate_teacher(record / "teacher.npz", tmp_path)
+    run_rep = json.loads((record / "report.json").read_text())
+    assert r["seconds_walked"] == pytest.approx(run_rep["seconds_walked"]) and not r["fell"]
+    # the eval's env and metric on the replayed controls give the MPC run's own clock RMSE
+    assert r["joint_rmse_deg"] == pytest.approx(run_rep["joint_rmse_deg"], rel=1e-9)
+    assert (tmp_path / "report.json").is_file()
