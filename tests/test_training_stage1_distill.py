@@ -190,3 +190,19 @@ def test_evaluate_teacher_replays_the_record_through_the_eval(record, tmp_path):
     # the eval's env and metric on the replayed controls give the MPC run's own clock RMSE
     assert r["joint_rmse_deg"] == pytest.approx(run_rep["joint_rmse_deg"], rel=1e-9)
     assert (tmp_path / "report.json").is_file()
+
+
+def test_distill_resume_equals_a_run_in_one_go(record, tmp_path):
+    kw = dict(aug_per_period=2, starts_per_round=2, segment_s=0.01, epochs=1, min_updates=5, walk_limit_s=0.05,
+              mpc_labels=2, mpc_after_s=0.01, near=0.01, near_act=0.01)
+    one = distill(record / "teacher.npz", tmp_path / "one", DistillOptions(rounds=2, **kw), log=lambda m: None)
+    distill(record / "teacher.npz", tmp_path / "two", DistillOptions(rounds=1, **kw), log=lambda m: None)
+    assert (tmp_path / "two" / "data.npz").is_file()
+    two = distill(record / "teacher.npz", tmp_path / "two", DistillOptions(rounds=2, **kw), log=lambda m: None,
+                  resume=True)
+    assert len(two["rounds"]) == 3
+    for a, b in zip(one["rounds"], two["rounds"], strict=True):
+        assert a["pairs"] == b["pairs"] and a["fit_mse"] == pytest.approx(b["fit_mse"], rel=1e-6)
+        assert a["walk"]["seconds_walked"] == b["walk"]["seconds_walked"]
+        assert a["walk"]["joint_rmse_deg"] == pytest.approx(b["walk"]["joint_rmse_deg"], rel=1e-9)
+    assert two["mpc_labeller"]["labels"] == one["mpc_labeller"]["labels"] == 4

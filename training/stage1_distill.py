@@ -29,7 +29,7 @@ lower clock RMSE) is kept as `best.zip`. The selection is on the eval's own star
 reported.
 
 `python -m training.stage1_distill --teacher runs/mpc/T10/teacher.npz --out runs/distill/T10`
-(writes round_K.zip per round, best.zip, summary.json).
+(writes round_K.zip per round, best.zip, summary.json, data.npz; `--resume --rounds N` goes on to round N).
 """
 
 from __future__ import annotations
@@ -344,14 +344,20 @@ def _better(a: dict, b: dict | None) -> bool:
     return ra is not None and (rb is None or ra < rb)
 
 
-def _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best, t_start, c_start) -> dict:
+def _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best, t_start, c_start, rng=None,
+             prior=None) -> dict:
+    prior = prior or {"labels": 0, "mpc_cpu_s": 0.0}
+    ml = None
+    if labeller is not None:
+        ml = {"weights": dataclasses.asdict(labeller.weights), "options": dataclasses.asdict(labeller.options),
+              "labels": prior["labels"] + labeller.n, "cpu_s": prior["mpc_cpu_s"] + labeller.cpu_s}
+    elif prior["labels"]:
+        ml = {"labels": prior["labels"], "cpu_s": prior["mpc_cpu_s"]}
     return {"teacher": str(teacher), "periods": n, "options": dataclasses.asdict(o), "config": config,
-            "mpc_labeller": None if labeller is None else {
-                "weights": dataclasses.asdict(labeller.weights), "options": dataclasses.asdict(labeller.options),
-                "labels": labeller.n, "cpu_s": labeller.cpu_s},
-            "augmented_pairs": int(n * o.aug_per_period), "augment_s": aug_s, "rounds": rounds,
+            "mpc_labeller": ml, "augmented_pairs": int(n * o.aug_per_period), "augment_s": aug_s, "rounds": rounds,
             "best_round": best_round, "best": best, "wall_s": time.perf_counter() - t_start,
-            "cpu_s": time.process_time() - c_start}
+            "cpu_s": time.process_time() - c_start,
+            "rng_state": None if rng is None else rng.bit_generator.state}
 
 
 def _write(path: Path, summary: dict) -> None:
@@ -359,8 +365,11 @@ def _write(path: Path, summary: dict) -> None:
 
 
 def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOptions(), config: str = DEFAULT_CONFIG,
-            log=print) -> dict:
-    """BC + augmentation + DAgger rounds (module doc); writes OUT/round_K.zip, OUT/best.zip, OUT/summary.json."""
+            log=print, resume: bool = False) -> dict:
+    """BC + augmentation + DAgger rounds (module doc); writes OUT/round_K.zip, OUT/best.zip, OUT/summary.json and,
+    after every round, OUT/data.npz (all pairs so far) with the random state in summary.json. `resume`: go on
+    from the last round recorded in OUT (its pairs, actor, best and random state; `o.rounds` is the new total),
+    the same rounds as a run made in one go."""
     import torch
 
     from training.bc import actor_policy, fit_actor
@@ -380,19 +389,39 @@ def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOpt
     obs_all = [rec["obs"].astype(np.float32)]
     lab_all = [rec["u"].astype(np.float32)]
     t0 = time.perf_counter()
-    if o.aug_per_period:
+    if o.aug_per_period and not (resume and (out / "data.npz").is_file()):
         oa, la = augment(rec, setter, o, rng)
         obs_all.append(oa)
         lab_all.append(la)
     aug_s = time.perf_counter() - t0
-    model = new_actor(o.seed)
+    rounds, best, best_round = [], None, -1
+    first = 0
+    prior = {"wall_s": 0.0, "cpu_s": 0.0, "labels": 0, "mpc_cpu_s": 0.0}
+    if resume and (out / "summary.json").is_file() and (out / "data.npz").is_file():
+        from stable_baselines3 import SAC
+
+        old = json.loads((out / "summary.json").read_text())
+        rounds, best, best_round = old["rounds"], old["best"], old["best_round"]
+        first = len(rounds)
+        z = np.load(out / "data.npz")
+        obs_all, lab_all = [z["obs"]], [z["labels"]]
+        rng.bit_generator.state = old["rng_state"]
+        model = SAC.load(out / f"round_{first - 1}.zip", device="cpu")
+        prior = {"wall_s": old["wall_s"], "cpu_s": old["cpu_s"],
+                 "labels": (old.get("mpc_labeller") or {}).get("labels", 0),
+                 "mpc_cpu_s": (old.get("mpc_labeller") or {}).get("cpu_s", 0.0)}
+        aug_s = old["augment_s"]
+        t_start -= prior["wall_s"]
+        c_start -= prior["cpu_s"]
+        log(f"resumed after round {first - 1} ({len(obs_all[0])} pairs)")
+    else:
+        model = new_actor(o.seed)
     actor = model.policy.actor
     policy = actor_policy(actor)
-    rounds, best, best_round = [], None, -1
     labeller = None
     rep_path = Path(teacher).with_name("report.json")
     report = json.loads(rep_path.read_text()) if rep_path.is_file() else None
-    for r in range(o.rounds + 1):
+    for r in range(first, o.rounds + 1):
         info = {"round": r}
         if r > 0:
             t0 = time.perf_counter()
@@ -431,6 +460,7 @@ def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOpt
                 info["mpc_cpu_s"] = labeller.cpu_s - c0
             info["dagger_s"] = time.perf_counter() - t0
         X, Y = np.concatenate(obs_all), np.concatenate(lab_all)
+        obs_all, lab_all = [X], [Y]
         t0 = time.perf_counter()
         epochs = max(o.epochs if r == 0 else max(1, o.epochs // 2),
                      -(-o.min_updates * o.batch_size // len(X)) if r == 0 else -(-o.min_updates * o.batch_size // (2 * len(X))))
@@ -447,9 +477,10 @@ def distill(teacher: str | Path, out: str | Path, o: DistillOptions = DistillOpt
         info["wall_s"] = time.perf_counter() - t_start
         rounds.append(info)
         log(json.dumps(info))
+        np.savez(out / "data.npz", obs=X, labels=Y)
         _write(out / "summary.json", _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best,
-                                              t_start, c_start))     # kept up to date: a run may be stopped
-    summary = _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best, t_start, c_start)
+                                              t_start, c_start, rng, prior))     # kept up to date: a run may stop
+    summary = _summary(teacher, n, o, config, labeller, aug_s, rounds, best_round, best, t_start, c_start, rng, prior)
     _write(out / "summary.json", summary)
     return summary
 
@@ -484,6 +515,7 @@ def _main(argv=None) -> int:
     ap.add_argument("--teacher", required=True, help="stage1_mpc teacher.npz (or a run's checkpoint.npz)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--config", default=DEFAULT_CONFIG)
+    ap.add_argument("--resume", action="store_true", help="go on from the last round recorded in --out")
     ap.add_argument("--eval-teacher", action="store_true",
                     help="instead: afo-train eval stage1's report of the teacher's controls replayed (in --out)")
     for f in dataclasses.fields(DistillOptions):
@@ -494,7 +526,7 @@ def _main(argv=None) -> int:
         print(json.dumps({k: r[k] for k in ("seconds_walked", "fell", "joint_rmse_deg", "grf_vertical_corr")}))
         return 0
     o = DistillOptions(**{f.name: getattr(a, f.name) for f in dataclasses.fields(DistillOptions)})
-    distill(a.teacher, a.out, o, a.config, log=lambda s: print(s, flush=True))
+    distill(a.teacher, a.out, o, a.config, log=lambda s: print(s, flush=True), resume=a.resume)
     return 0
 
 
