@@ -57,6 +57,8 @@ def cmd_check(args: argparse.Namespace) -> int:
         why_step = step_kernel.unavailable_reason() or step_kernel.supports(cfg)
         rx += ("; fused step kernel (device.step_kernel: receive + observation + delay + checks in one call)"
                if why_step is None else f"; observation, delay and checks in Python ({why_step})")
+        if why_step is None:
+            rx += f"; period tail {_tail_path(cfg, step_kernel)}"
     print(
         f"ok: config {args.config}; policy {cfg.policy.path.name} sha256 {desc.get('sha256', '?')[:12]} "
         f"({desc.get('stage', '?')}, {len(desc.get('observations', []))} obs); calibration "
@@ -67,6 +69,17 @@ def cmd_check(args: argparse.Namespace) -> int:
         f"bus {cfg.bus.interface}:{cfg.bus.channel} (not opened); receive path {rx}"
     )
     return 0
+
+
+def _tail_path(cfg: Any, step_kernel: Any) -> str:
+    """Which way the period's tail (safety update, command range check, transmit, log hand-over) will run,
+    as `device.loop.Controller` decides it (`tail_backend`), without opening the bus."""
+    from device.loop import command_encoders
+    from device.protocol import load_contract
+
+    codec = load_contract()
+    why = step_kernel.tail_unsupported(cfg, codec, command_encoders(codec))
+    return "compiled (in the fused step kernel)" if why is None else f"in Python ({why})"
 
 
 def open_logger(cfg: Any, run_name: str) -> tuple[Optional[Any], str]:

@@ -222,9 +222,7 @@ class Controller:
         self._id_pc_control = fid("PC_CONTROL")
         self._sensor_ids = {fid(n) for n in SENSOR_FRAMES}
         self._decoders = {f.frame_id: codec.decoder(f.frame_id) for f in codec.frames}
-        self._enc_act = _positional(codec, "ACT_COMMAND", ("Command", "Valve"))
-        self._enc_hb = _positional(codec, "PC_HEARTBEAT", ("PcState", "UptimeMs"))
-        self._enc_ctl = _positional(codec, "PC_CONTROL", ("Enable", "EStop", "ResetFault"))
+        self._enc_act, self._enc_hb, self._enc_ctl = command_encoders(codec)
         self._id_act = fid("ACT_COMMAND")
         self._id_hb = fid("PC_HEARTBEAT")
         self._id_ctl = fid("PC_CONTROL")
@@ -1212,6 +1210,16 @@ class Controller:
             backends={"rx": self.rx_backend, "step": self.step_backend, "step_kernel_note": self.step_kernel_note,
                       "tail": self.tail_backend, "tail_kernel_note": self.tail_kernel_note},
         )
+
+
+#: the frames the loop sends and the order it passes their payload values in
+COMMAND_PAYLOADS = (("ACT_COMMAND", ("Command", "Valve")), ("PC_HEARTBEAT", ("PcState", "UptimeMs")),
+                    ("PC_CONTROL", ("Enable", "EStop", "ResetFault")))
+
+
+def command_encoders(codec: Contract) -> tuple[Callable[..., bytes], ...]:
+    """The loop's encoders of `COMMAND_PAYLOADS` (ACT_COMMAND, PC_HEARTBEAT, PC_CONTROL), see `_positional`."""
+    return tuple(_positional(codec, name, order) for name, order in COMMAND_PAYLOADS)
 
 
 def _positional(codec: Contract, name: str, order: tuple[str, ...]) -> Callable[..., bytes]:

@@ -1782,8 +1782,8 @@ class StepKernel:
         self.codes = self._k.codes
 
 
-TAIL_FRAMES = (("ACT_COMMAND", ("Command", "Valve")), ("PC_HEARTBEAT", ("PcState", "UptimeMs")),
-               ("PC_CONTROL", ("Enable", "EStop", "ResetFault")))
+#: the command frames the tail encodes, in the loop's payload order (one definition: `device.loop`)
+from device.loop import COMMAND_PAYLOADS as TAIL_FRAMES  # noqa: E402  (device.loop imports this module lazily)
 
 
 def tail_unsupported(config, codec, encoders) -> Optional[str]:

@@ -146,3 +146,34 @@ def test_check_compares_the_artifact_with_the_policy_period_not_the_loop_period(
     slow = write_config(tmp_path, rate_hz=100)
     assert main(["check", "--config", str(slow)]) == 2
     assert "rate_hz: must be >= the policy rate" in capsys.readouterr().err
+
+
+
+@pytest.mark.parametrize("delay_mode", ["scale_shift", "predictive"])
+def test_check_says_which_way_the_period_tail_runs_as_the_controller_does(tmp_path, capsys, delay_mode):
+    """`check`'s receive-path line names the tail path that a controller built from the same config takes:
+    compiled or Python where the fused step kernel runs (the tail is part of it), nothing about a tail where
+    it does not (predictive delay keeps the Python path)."""
+    import uuid
+
+    import can
+
+    from device import step_kernel
+    from device.config import load_config
+    from device.loop import build_controller
+
+    path = write_config(tmp_path, delay={"mode": delay_mode},
+                        bus={"interface": "virtual", "channel": f"chk-{uuid.uuid4().hex}"})
+    assert main(["check", "--config", str(path)]) == 0
+    out = capsys.readouterr().out
+    cfg = load_config(path)
+    with can.Bus(interface="virtual", channel=cfg.bus.channel) as bus:
+        ctl = build_controller(cfg, bus=bus, logger=None)
+        if ctl.step_backend == "python":
+            assert "period tail" not in out, out
+        else:
+            assert {"c": "period tail compiled", "python": "period tail in Python"}[ctl.tail_backend] in out, out
+    if delay_mode == "scale_shift" and step_kernel.unavailable_reason() is None:
+        assert "period tail compiled" in out  # (the shipped set-up: the C tail, as /run/summary says)
+    if delay_mode == "predictive":
+        assert "period tail" not in out
