@@ -562,7 +562,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="5 s per measurement instead of 60 s")
     ap.add_argument("--seconds", type=float, default=None, help="seconds per measurement (default 60)")
-    ap.add_argument("--rates", default="500,1000", help="comma-separated loop rates, Hz")
+    ap.add_argument("--rates", default=None, help="comma-separated loop rates, Hz (default 500,1000; --ab: one rate, "
+                                                  "default 500)")
     ap.add_argument("--spin-margin-us", type=float, default=None,
                     help="dedicated-core mode: busy-wait the whole period except this many us "
                          "(realtime.spin_us = period - margin; default: the shipped config's spin_us)")
@@ -595,7 +596,10 @@ def main(argv: list[str] | None = None) -> int:
         if bad:
             ap.error(f"--ab: unknown variants {bad}; choose from {sorted(AB_VARIANTS)}")
         secs = args.seconds if args.seconds is not None else 10.0
-        rate = float(args.rates.split(",")[0])
+        ab_rates = [r for r in (args.rates or "500").split(",") if r.strip()]
+        if len(ab_rates) != 1:
+            ap.error(f"--ab runs one rate per invocation; got --rates {args.rates} (run it once per rate)")
+        rate = float(ab_rates[0])
         with tempfile.TemporaryDirectory() as td:
             ab = ab_runs(variants, rate, secs, args.ab_rounds, args.sched_fifo, Path(td),
                          mcu="thread" if args.mcu == "thread" else "process", phases=args.phases)
@@ -607,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
                           "load_average_end": _load()}))
         return 0
     seconds = args.seconds if args.seconds is not None else (5.0 if args.quick else 60.0)
-    rates = [float(r) for r in args.rates.split(",")]
+    rates = [float(r) for r in (args.rates or "500,1000").split(",")]
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is in the dev extras
