@@ -867,23 +867,22 @@ class Controller:
             self._transmit(now_ns, command, valve)
         except Exception as exc:  # noqa: BLE001
             safety.fault(now_ns, f"internal error while sending: {type(exc).__name__}: {exc}")
+        return self._end_period(now_ns, command, valve)
+
+    def _end_period(self, now_ns: int, command: float, valve: int) -> CycleOutput:
+        """The period's log events and transitions, the cycle count and its output (after the transmit)."""
         self._emit(now_ns)
         self._flush_transitions()
         self.cycle += 1
-        out = self.last_output = CycleOutput(command, valve, safety.state, self.sample_id)
+        out = self.last_output = CycleOutput(command, valve, self.safety.state, self.sample_id)
         return out
 
     def _tail_failed(self, now_ns: int, exc: Exception) -> CycleOutput:
         """The end of a period whose compiled tail raised `device.step_kernel.TailCommitted`: it had begun
         the period (the supervisor's state set, frames possibly sent) and could not finish it. Nothing is sent
         again (the MCU must not get a second command frame); the safe state, latched, and the period's end."""
-        safety = self.safety
-        safety.fault(now_ns, f"internal error in tail: {exc}")
-        self._emit(now_ns)
-        self._flush_transitions()
-        self.cycle += 1
-        out = self.last_output = CycleOutput(0.0, 0, safety.state, self.sample_id)
-        return out
+        self.safety.fault(now_ns, f"internal error in tail: {exc}")
+        return self._end_period(now_ns, 0.0, 0)
 
     def dry_run(self) -> None:
         """Run the hot path once without effect (no state changes, nothing sent or logged): decode the
