@@ -44,6 +44,7 @@ import mujoco
 import numpy as np
 
 from training.stage1_mpc import DEFAULT_CONFIG, make_env, walk_metrics_clock
+from training.trajopt import plant_state, set_plant_state
 
 KEYS = ("obs", "u", "t", "x0", "K0")
 
@@ -157,16 +158,12 @@ class StateSetter:
         return x - x0
 
     def state(self) -> np.ndarray:
-        d = self.env.data
-        return np.concatenate([d.qpos, d.qvel, d.act[self.mus]])
+        return plant_state(self.env.data, self.mus)
 
     def set(self, x: np.ndarray, t: float | None = None, steps: int | None = None) -> np.ndarray:
         """Put the plant in state x (env time t, step count `steps` when given) and return the observation."""
         env, m, d, p = self.env, self.env.model, self.env.data, self.env.plant
-        nq, nv = self.nq, self.nv
-        d.qpos[:] = x[:nq]
-        d.qvel[:] = x[nq:nq + nv]
-        d.act[self.mus] = x[nq + nv:]
+        set_plant_state(d, self.mus, x)
         d.qfrc_applied[:] = 0.0
         d.qacc_warmstart[:] = 0.0
         if t is not None:

@@ -185,6 +185,19 @@ class LinearDynamics:
         return self._y(x, u), np.vstack([self.A, self.C]), np.vstack([self.B, self.D])
 
 
+def plant_state(data: mujoco.MjData, muscles: np.ndarray) -> np.ndarray:
+    """x = (qpos, qvel, act of the muscle actuators `muscles`): the plant state of `PlantDynamics`."""
+    return np.concatenate([data.qpos, data.qvel, data.act[muscles]])
+
+
+def set_plant_state(data: mujoco.MjData, muscles: np.ndarray, x: np.ndarray) -> None:
+    """Write x (`plant_state`'s layout) into `data` (no forward pass)."""
+    nq, nv = data.qpos.size, data.qvel.size
+    data.qpos[:] = x[:nq]
+    data.qvel[:] = x[nq:nq + nv]
+    data.act[muscles] = x[nq + nv:]
+
+
 @dataclasses.dataclass
 class PlantHandle:
     """One saved plant state (everything a control period reads, see the module doc)."""
@@ -257,15 +270,10 @@ class PlantDynamics:
         self._cur = h
 
     def state(self, h: PlantHandle) -> np.ndarray:
-        d = h.data
-        return np.concatenate([d.qpos, d.qvel, d.act[self.mus]])
+        return plant_state(h.data, self.mus)
 
     def _set_x(self, x: np.ndarray) -> None:
-        d = self.data
-        nq, nv = self.nq, self.nv
-        d.qpos[:] = x[:nq]
-        d.qvel[:] = x[nq:nq + nv]
-        d.act[self.mus] = x[nq + nv:]
+        set_plant_state(self.data, self.mus, x)
 
     def _output(self) -> np.ndarray:
         d = self.data
